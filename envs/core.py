@@ -1,0 +1,67 @@
+"""Environment state and registry shared by every jittable environment.
+
+Environments work on a whole world batch (see docs/DESIGN.md): MJX's batch renderer is one
+FFI call over all worlds, so ``reset``/``step`` vmap physics and rendering internally and are
+never vmapped by callers.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Dict
+
+import jax
+from flax import struct
+
+
+@struct.dataclass
+class State:
+  """One step of a batch of worlds; every leaf has leading axis ``num_envs``.
+
+  Attributes:
+    data: batched ``mjx.Data`` (Warp impl).
+    obs: ``{"pixels": uint8 (B, V, H, W, C), "state": float32 (B, S), "proprio": float32 (B, P)}``.
+    reward: float32 (B,) reward of the step that produced this state.
+    done: float32 (B,) 1 where an episode ended at this step (termination or time limit).
+    info: ``(B, ...)`` arrays; always ``truncation``, ``steps``, ``key``.
+    metrics: ``(B,)`` float32 per-step quantities to average in logs.
+  """
+
+  data: Any
+  obs: Dict[str, jax.Array]
+  reward: jax.Array
+  done: jax.Array
+  info: Dict[str, Any] = struct.field(default_factory=dict)
+  metrics: Dict[str, jax.Array] = struct.field(default_factory=dict)
+
+
+_REGISTRY: Dict[str, Callable[..., Any]] = {}
+
+
+def register(name: str, factory: Callable[..., Any]) -> None:
+  """Registers ``factory(**options) -> env`` under ``name``."""
+  _REGISTRY[name] = factory
+
+
+def registered() -> list[str]:
+  """Names accepted by :func:`make`, sorted."""
+  _load_builtin()
+  return sorted(_REGISTRY)
+
+
+def make(name: str, **options) -> Any:
+  """Builds the environment registered as ``name`` (e.g. ``"metaworld/drawer-close"``)."""
+  _load_builtin()
+  if name not in _REGISTRY:
+    raise ValueError(
+        f"unknown environment {name!r}; known: {', '.join(sorted(_REGISTRY))}")
+  return _REGISTRY[name](**options)
+
+
+def _load_builtin() -> None:
+  # Imported lazily: building the registry must not import mujoco-warp for users of one env.
+  import importlib
+  for module in ("envs.metaworld", "envs.ant"):
+    try:
+      importlib.import_module(module)
+    except ModuleNotFoundError as e:  # an env family not written yet
+      if e.name != module:
+        raise
