@@ -59,7 +59,7 @@ def make(name: str, **options) -> Any:
 def _load_builtin() -> None:
   # Imported lazily: building the registry must not import mujoco-warp for users of one env.
   import importlib
-  for module in ("envs.metaworld", "envs.ant"):
+  for module in ("envs.metaworld", "envs.ant", "envs.toy"):
     try:
       importlib.import_module(module)
     except ModuleNotFoundError as e:  # an env family not written yet
