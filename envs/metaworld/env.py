@@ -1,0 +1,261 @@
+"""Batched, jittable Meta-World v3 envs on MuJoCo MJX (Warp backend); contract: docs/DESIGN.md.
+
+``MetaWorldEnv(task, num_envs, ...)``: ``reset(key)`` / ``step(state, action)`` work on the whole
+world batch (never vmap them). Physics = metaworld's: mocap += 0.01 * a[:3] clipped to the task's
+mocap box, mocap_quat [1,0,1,0], ctrl [a3, -a3], 5 x mj_step (timestep 0.0025), then kinematics
+for the observation (metaworld calls mj_forward). Reset = the settled robot state computed once
+natively (model.py) + the task's placement (tasks.py); auto-reset inside ``step`` under
+``lax.cond(any(done))``. Differences from metaworld: docs/METAWORLD.md.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from envs.core import State
+from envs.metaworld import model as _model
+from envs.metaworld import tasks as _tasks
+
+VIEWS = ("view1", "view2", "view3")
+IMAGE_SIZES = (64, 128)
+EPISODE_LENGTHS = (200, 500)
+TASK_SAMPLING = ("mt1", "uniform")
+_SUBSTEPS = 5  # metaworld frame_skip
+
+
+def _rewards():
+  from envs.metaworld import rewards
+  return rewards
+
+
+class MetaWorldEnv:
+  """One Meta-World task, ``num_envs`` worlds.
+
+  Args:
+    task: short name ("drawer-close") or metaworld's ("drawer-close-v3").
+    num_envs: worlds B.
+    image_size: 64 or 128 (H == W).
+    views: camera names rendered, in order (obs["pixels"] V axis).
+    episode_length: 200 (paper) or 500 (metaworld's max_path_length).
+    task_sampling: "mt1" (one of the 50 fixed MT1(task, seed) task vectors per episode,
+      uniformly) or "uniform" (uniform over ``_random_reset_space`` with metaworld's rejection).
+    seed: the MT1 benchmark seed of the task vectors.
+    render: False -> no renderer, obs["pixels"] is an empty (B, V, 0, 0, 3) array.
+    solver_iterations, ls_iterations: Newton iterations (metaworld: 50/50).
+    contacts_per_world, njmax: MJX-Warp buffers (default: measured per task, tasks.py).
+  """
+
+  def __init__(self, task: str, num_envs: int, image_size: int = 64,
+               views: Sequence[str] = VIEWS, episode_length: int = 200,
+               task_sampling: str = "mt1", seed: int = 0, render: bool = True,
+               solver_iterations: int = _model.DEFAULT_SOLVER_ITERATIONS,
+               ls_iterations: int = _model.DEFAULT_LS_ITERATIONS,
+               contacts_per_world: int | None = None, njmax: int | None = None):
+    spec = _tasks.spec(task)
+    if int(num_envs) < 1:
+      raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if image_size not in IMAGE_SIZES:
+      raise ValueError(f"image_size must be one of {IMAGE_SIZES}, got {image_size}")
+    views = tuple(views)
+    if not views or any(v not in VIEWS for v in views) or len(set(views)) != len(views):
+      raise ValueError(f"views must be distinct names from {VIEWS}, got {views}")
+    if episode_length not in EPISODE_LENGTHS:
+      raise ValueError(f"episode_length must be one of {EPISODE_LENGTHS}, got {episode_length}")
+    if task_sampling not in TASK_SAMPLING:
+      raise ValueError(f"task_sampling must be one of {TASK_SAMPLING}, got {task_sampling!r}")
+    if int(solver_iterations) < 1 or int(ls_iterations) < 1:
+      raise ValueError("solver_iterations and ls_iterations must be >= 1")
+
+    self.task = spec.name
+    self.spec = spec
+    self.num_envs = int(num_envs)
+    self.image_size = int(image_size)
+    self.views = views
+    self.frame_stack = 1
+    self.episode_length = int(episode_length)
+    self.action_size = 4
+    self.task_sampling = task_sampling
+    self.seed = int(seed)
+    self.render_pixels = bool(render)
+    self.contacts_per_world = int(contacts_per_world or spec.contacts_per_world)
+    self.njmax = int(njmax or spec.njmax)
+
+    self.model = _model.build(spec.name, solver_iterations, ls_iterations, cameras=True)
+    m = self.model.mj_model
+    self.mj_model = m
+    self._axes = self.model.model_in_axes()
+    self._rw = _rewards()
+    self._rw_task_name = spec.mw_name
+    self._ids = self._rw.resolve_ids(self._rw_task_name, m)
+    self._rand_vecs = jnp.asarray(
+        _tasks.mt1_rand_vecs(spec.name, self.seed) if task_sampling == "mt1"
+        else np.zeros((1, len(spec.rand_low))), jnp.float32)
+    self._settled_qpos = jnp.asarray(self.model.settled_qpos, jnp.float32)
+    self._settled_qvel = jnp.asarray(self.model.settled_qvel, jnp.float32)
+    self._settled_ctrl = jnp.asarray(self.model.settled_ctrl, jnp.float32)
+    self._robot_dofs = np.arange(m.nv) < self.model.n_robot_dof
+    self._renderer = None
+    if self.render_pixels:
+      from envs.render.renderer import BatchRenderer
+      self._renderer = BatchRenderer(m, views, self.num_envs, self.image_size, self.image_size)
+
+  # ------------------------------------------------------------------ spec
+  def observation_spec(self) -> dict:
+    hw = self.image_size if self.render_pixels else 0
+    return {
+        "pixels": ((self.num_envs, len(self.views), hw, hw, 3 * self.frame_stack), jnp.uint8),
+        "state": ((self.num_envs, 39), jnp.float32),
+        "proprio": ((self.num_envs, 1), jnp.float32),
+    }
+
+  # ------------------------------------------------------------------ internals
+  def _make_data(self) -> mjx.Data:
+    m, B = self.mj_model, self.num_envs
+    return jax.vmap(lambda _: mjx.make_data(
+        m, impl="warp", naconmax=self.contacts_per_world * B, njmax=self.njmax))(jnp.arange(B))
+
+  def _sample_world(self, key):
+    """One world's new episode: (key, rand_vec, placement dict)."""
+    key, sub = jax.random.split(key)
+    if self.task_sampling == "mt1":
+      rv = self._rand_vecs[jax.random.randint(sub, (), 0, self._rand_vecs.shape[0])]
+    else:
+      rv = _tasks.sample_uniform(self.task, sub)
+    p = _tasks.placement(self.task, rv, self._settled_qpos, self.model.consts)
+    return key, rv, p
+
+  def _reset_where(self, done, d, keys, episode):
+    """New episodes in worlds where ``done``; returns (data, keys, episode, obs18 or None)."""
+    B = self.num_envs
+    new_keys, rv, p = jax.vmap(self._sample_world)(keys)
+    w = lambda n, o: jnp.where(done.reshape((B,) + (1,) * (o.ndim - 1)), n, o)
+    rob = jnp.asarray(self._robot_dofs)
+    qvel = jnp.where(rob, self._settled_qvel, 0.0)  # objects at rest (docs: peg-unplug-side)
+    hand = jnp.asarray(self.spec.hand_init_pos, jnp.float32)
+    d = d.replace(
+        qpos=w(p["qpos"], d.qpos),
+        qvel=w(jnp.broadcast_to(qvel, d.qvel.shape), d.qvel),
+        mocap_pos=w(jnp.broadcast_to(hand, d.mocap_pos.shape), d.mocap_pos),
+        mocap_quat=w(jnp.broadcast_to(jnp.array([1.0, 0.0, 1.0, 0.0]), d.mocap_quat.shape),
+                     d.mocap_quat),
+        ctrl=w(jnp.broadcast_to(self._settled_ctrl, d.ctrl.shape), d.ctrl),
+        qacc_warmstart=w(jnp.zeros_like(d.qacc_warmstart), d.qacc_warmstart),
+        time=w(jnp.zeros_like(d.time), d.time),
+    )
+    body_pos = episode["body_pos"]
+    if p["body_pos"] is not None:
+      body_pos = w(p["body_pos"], body_pos)
+    mxb = self.model.batched_model(body_pos)
+    d = jax.vmap(mjx.kinematics, in_axes=(self._axes, 0))(mxb, d)
+    if self.model.moved_body_id is not None:
+      d = jax.vmap(self.model.refresh_static_geoms)(d)
+    target = w(p["target_pos"], episode["target_pos"])
+    init_tcp = jnp.asarray(self.model.consts["init_tcp"], jnp.float32)
+    if p["obj_init_pos"] is None:  # read from the placed data (drawer handle, peg end)
+      consts = jax.vmap(lambda dd, t: self._rw.episode_consts(
+          self._rw_task_name, self._ids, dd, t, None, init_tcp=init_tcp))(d, target)
+    else:
+      consts = jax.vmap(lambda dd, t, o: self._rw.episode_consts(
+          self._rw_task_name, self._ids, dd, t, o, init_tcp=init_tcp))(d, target, p["obj_init_pos"])
+    consts = jax.tree.map(w, consts, episode["consts"]) if episode["consts"] else consts
+    keys = w(new_keys, keys)
+    episode = dict(body_pos=body_pos, target_pos=target, consts=consts,
+                   rand_vec=w(rv, episode["rand_vec"]))
+    return d, keys, episode
+
+  def _obs(self, d, prev18, target):
+    """39-D state obs per world; prev18 None -> metaworld's reset (prev = current)."""
+    if prev18 is None:
+      def one(dd, t):
+        o = self._rw.observation(self._rw_task_name, self._ids, dd, jnp.zeros(18, jnp.float32), t,
+                                 clip=False)
+        return o.at[18:36].set(o[:18])
+      return jax.vmap(one)(d, target)
+    return jax.vmap(lambda dd, p, t: self._rw.observation(self._rw_task_name, self._ids, dd, p, t))(
+        d, prev18, target)
+
+  def _pixels(self, mxb, d):
+    B, V = self.num_envs, len(self.views)
+    if self._renderer is None:
+      return d, jnp.zeros((B, V, 0, 0, 3), jnp.uint8)
+    d, rgb = self._renderer.render(mxb, d, self._axes)[:2]
+    return d, rgb
+
+  def _empty_episode(self):
+    B = self.num_envs
+    return dict(body_pos=jnp.zeros((B, 3), jnp.float32), target_pos=jnp.zeros((B, 3), jnp.float32),
+                consts={}, rand_vec=jnp.zeros((B,) + self._rand_vecs.shape[1:], jnp.float32))
+
+  # ------------------------------------------------------------------ API
+  def reset(self, key: jax.Array) -> State:
+    B = self.num_envs
+    keys = jax.random.split(key, B)
+    d = self._make_data()
+    done = jnp.ones((B,), bool)
+    d, keys, episode = self._reset_where(done, d, keys, self._empty_episode())
+    obs_state = self._obs(d, None, episode["target_pos"]).astype(jnp.float32)
+    d, pixels = self._pixels(self.model.batched_model(episode["body_pos"]), d)
+    zeros = jnp.zeros((B,), jnp.float32)
+    metrics = self._metric_template(d, obs_state, episode)
+    info = dict(success=zeros, truncation=zeros, steps=jnp.zeros((B,), jnp.int32), key=keys,
+                episode=episode)
+    return State(data=d, obs=dict(pixels=pixels, state=obs_state,
+                                  proprio=d.ctrl[:, :1].astype(jnp.float32)),
+                 reward=zeros, done=zeros, info=info, metrics=metrics)
+
+  def _metric_template(self, d, obs, episode):
+    r, rinfo = jax.vmap(lambda dd, o, c: self._rw.reward(
+        self._rw_task_name, self._ids, dd, o, jnp.zeros(4, jnp.float32), c))(d, obs, episode["consts"])
+    return {k: jnp.zeros_like(v, jnp.float32) for k, v in rinfo.items() if k != "success"}
+
+  def step(self, state: State, action: jax.Array) -> State:
+    B = self.num_envs
+    a = jnp.clip(jnp.asarray(action, jnp.float32).reshape(B, 4), -1.0, 1.0)
+    episode = state.info["episode"]
+    d = state.data
+    lo = jnp.asarray(self.spec.mocap_low, jnp.float32)
+    hi = jnp.asarray(self.spec.mocap_high, jnp.float32)
+    d = d.replace(
+        mocap_pos=jnp.clip(d.mocap_pos + 0.01 * a[:, None, :3], lo, hi),
+        mocap_quat=jnp.broadcast_to(jnp.array([1.0, 0.0, 1.0, 0.0]), d.mocap_quat.shape),
+        ctrl=jnp.stack([a[:, 3], -a[:, 3]], axis=-1))
+    mxb = self.model.batched_model(episode["body_pos"])
+    step = jax.vmap(mjx.step, in_axes=(self._axes, 0))
+    d = jax.lax.fori_loop(0, _SUBSTEPS, lambda _, dd: step(mxb, dd), d)
+    d = jax.vmap(mjx.kinematics, in_axes=(self._axes, 0))(mxb, d)
+    obs = self._obs(d, state.obs["state"][:, :18], episode["target_pos"]).astype(jnp.float32)
+    reward, rinfo = jax.vmap(lambda dd, o, aa, c: self._rw.reward(
+        self._rw_task_name, self._ids, dd, o, aa, c))(d, obs, a, episode["consts"])
+    success = rinfo["success"].astype(jnp.float32)
+    metrics = {k: v.astype(jnp.float32) for k, v in rinfo.items() if k != "success"}
+    steps = state.info["steps"] + 1
+    done = steps >= self.episode_length
+    keys = state.info["key"]
+
+    def do_reset(args):
+      d, keys, episode, obs = args
+      d, keys, episode = self._reset_where(done, d, keys, episode)
+      obs_new = self._obs(d, None, episode["target_pos"]).astype(jnp.float32)
+      obs = jnp.where(done[:, None], obs_new, obs)
+      return d, keys, episode, obs
+
+    d, keys, episode, obs = jax.lax.cond(jnp.any(done), do_reset, lambda x: x,
+                                         (d, keys, episode, obs))
+    steps = jnp.where(done, 0, steps)
+    d, pixels = self._pixels(self.model.batched_model(episode["body_pos"]), d)
+    donef = done.astype(jnp.float32)
+    info = dict(success=success, truncation=donef, steps=steps.astype(jnp.int32), key=keys,
+                episode=episode)
+    return State(data=d, obs=dict(pixels=pixels, state=obs,
+                                  proprio=d.ctrl[:, :1].astype(jnp.float32)),
+                 reward=reward.astype(jnp.float32), done=donef, info=info, metrics=metrics)
+
+
+def make(task: str, num_envs: int = 16, **options: Any) -> MetaWorldEnv:
+  """``envs.make("metaworld/<task>", num_envs=..., ...)`` entry point."""
+  return MetaWorldEnv(task, num_envs, **options)
