@@ -24,7 +24,11 @@ Conventions
 * Geom groups 0, 1, 2 are drawn (MuJoCo's viewer default); sites, tendons, lights' markers etc.
   are not drawn at all (Meta-World's goal site never shows).
 * Colours: single-hit ray casting with MuJoCo-style lights/materials/textures; close to
-  OpenGL but not identical (measured in tests/test_render.py).
+  OpenGL but not identical (measured in tests/test_render.py: mean abs difference 7 grey levels
+  on a primitive scene, 12-15 on Meta-World at 64x64). Known visible differences: no
+  mipmapping (fine textures alias instead of blurring), and a cube texture on a box (Meta-World's
+  wooden table top) is mapped with a finer grain than OpenGL's one-image-per-face
+  (docs/render_side_by_side.png); geometry, depth and segmentation match closely.
 
 Near plane
 ----------
