@@ -30,6 +30,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs.core import State, register
+from envs.render import ANT_CAMERAS, BatchRenderer, add_cameras, pinned_z, stack_frames
 
 __all__ = ["Ant", "ANT_VIEWS", "NOCOLOR_RGBA", "LIMB_COLORS", "make_ant_xml"]
 
@@ -115,16 +116,6 @@ def make_ant_xml(colored: bool = True, substeps: int = 4, floor_size: float = 20
 """
 
 
-def _stack(prev, new, frame_stack):
-  try:  # engineer R's helper, when present
-    from envs.render.image import stack_frames
-    return stack_frames(prev, new)
-  except ImportError:
-    if frame_stack == 1:
-      return new
-    return jnp.concatenate([prev[..., 3:], new], axis=-1)
-
-
 _OPTIONS = ("num_envs", "image_size", "render", "frame_stack", "episode_length", "colored",
             "views", "substeps", "joint_speed_scale", "reset_noise", "naconmax_per_world",
             "njmax")
@@ -184,7 +175,6 @@ class Ant:
     self.dt = CONTROL_DT
     self.target = TARGET
 
-    from envs.render.rig import ANT_CAMERAS, add_cameras, pinned_z
     spec = mujoco.MjSpec.from_string(make_ant_xml(self.colored, self.substeps))
     cams = [c for c in ANT_CAMERAS if c.name in views]
     names = {c.name for c in ANT_CAMERAS}
@@ -212,7 +202,6 @@ class Ant:
 
     self.renderer = None
     if self.render_pixels:
-      from envs.render.renderer import BatchRenderer
       self.renderer = BatchRenderer(m, camera_names=self.views, nworld=self.num_envs,
                                     height=self.image_size, width=self.image_size,
                                     pinned_z=pinned_z(cams))
@@ -364,7 +353,7 @@ class Ant:
                         time=jnp.where(done, 0.0, data.time))
     data = self._forward(data)  # kinematics of the state shown (mjx.step leaves them stale)
     data, frame = self.render(data)
-    stacked = _stack(state.obs["pixels"], frame, self.frame_stack)
+    stacked = stack_frames(state.obs["pixels"], frame)
     fresh = jnp.tile(frame, (1, 1, 1, 1, self.frame_stack))
     pixels = jnp.where(done[:, None, None, None, None], fresh, stacked)
     f = lambda x: x.astype(jnp.float32)

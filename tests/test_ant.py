@@ -221,3 +221,14 @@ def test_colours(env):
   assert mask.sum() > 50
   r, g, b_ = img[..., 0][mask], img[..., 1][mask], img[..., 2][mask]
   assert np.all(r >= g) and np.all(g >= b_)
+
+
+def test_state_only_mode():
+  e = envs.make("ant", num_envs=B, image_size=16, render=False, frame_stack=1)
+  s = jax.jit(e.reset)(jax.random.PRNGKey(3))
+  s = jax.jit(e.step)(s, jnp.full((B, 8), 0.5))
+  assert e.renderer is None
+  assert s.obs["pixels"].shape == (B, 3, 16, 16, 3) and not np.asarray(s.obs["pixels"]).any()
+  st = np.asarray(s.obs["state"])
+  assert st.shape == (B, 28) and np.all(np.isfinite(st))
+  np.testing.assert_allclose(st[:, 2], 1.0, atol=0.02)  # cos(angle to target), facing +x
