@@ -533,15 +533,18 @@ def touching_from_contacts(contact_geom, contact_force, contact_valid, ids: Task
 def touching_object(ids: TaskIds, d, geom_id: int):
     """metaworld ``touching_object`` read from ``d``'s contacts.
 
-    Works for :class:`DataView` (``native_data_view``), native MjData (eager) and MJX-JAX data
-    (``d.contact.geom``, ``d.contact.efc_address`` (-1 = no rows), ``d.efc_force``). For
-    MJX-Warp data (contacts in one pool shared by all worlds, ``contact.worldid``/``nacon``)
-    call :func:`touching_from_contacts` with a per-world mask yourself and pass ``touching=``
-    to :func:`reward`; if neither works, :func:`reward` falls back to
-    :func:`touching_approx` (documented there).
+    Works for :class:`DataView` (``native_data_view``), native MjData (eager), MJX-JAX data
+    (``d.contact.geom``, ``d.contact.efc_address`` (-1 = no rows), ``d.efc_force``) and
+    single-world MJX-Warp data (:func:`touching_object_warp`). For batched Warp data under
+    ``vmap`` the contact pool is not per world: call :func:`touching_object_warp` at batch
+    level and pass its per-world result to :func:`reward` as ``touching=``. If reading contacts
+    fails, :func:`reward` falls back to :func:`touching_approx` (documented there).
     """
     if isinstance(d, DataView):
         return touching_from_contacts(d.contact_geom, d.contact_force, d.contact_valid, ids, geom_id)
+    impl = getattr(d, "_impl", None)
+    if impl is not None and hasattr(impl, "contact__geom"):
+        return touching_object_warp(ids, d, geom_id)
     c = d.contact
     geom = getattr(c, "geom", None)
     if geom is None or np.ndim(geom) != 2:
@@ -552,6 +555,40 @@ def touching_object(ids: TaskIds, d, geom_id: int):
     valid = adr >= 0
     force = jnp.where(valid, jnp.asarray(d.efc_force)[jnp.maximum(adr, 0)], 0.0)
     return touching_from_contacts(geom, force, valid, ids, geom_id)
+
+
+def touching_object_warp(ids: TaskIds, d, geom_id: int):
+    """``touching_object`` for MJX-Warp data, read from its contact pool.
+
+    Warp keeps the contacts of ALL worlds in one pool (``_impl.contact__geom (naconmax, 2)``,
+    ``contact__efc_address (naconmax, 6)`` (normal row first, -1 = none), ``contact__worldid``,
+    ``nacon`` = used slots) and ``_impl.efc__force`` as ``(njmax,)`` for one world
+    (``mjx.put_data``) or ``(nworld, njmax)`` for a batch. Returns a bool scalar for one world,
+    ``(nworld,)`` bool for a batch. Call it at batch level (outside ``vmap``) for batched data
+    and pass the per-world result to :func:`reward` as ``touching=``.
+    """
+    im = d._impl
+    geom = jnp.asarray(im.contact__geom)
+    adr = jnp.asarray(im.contact__efc_address)
+    adr = adr[:, 0] if adr.ndim > 1 else adr
+    nacon = jnp.reshape(jnp.asarray(im.nacon), (-1,))[0]
+    slot = jnp.arange(geom.shape[0])
+    valid = (slot < nacon) & (adr >= 0)
+    efc_force = jnp.asarray(im.efc__force)
+    safe = jnp.maximum(adr, 0)
+    if efc_force.ndim == 1:
+        force = jnp.where(valid, efc_force[safe], 0.0)
+        return touching_from_contacts(geom, force, valid, ids, geom_id)
+    nworld = efc_force.shape[0]
+    world = jnp.clip(jnp.asarray(im.contact__worldid), 0, nworld - 1)
+    force = jnp.where(valid, efc_force[world, safe], 0.0)
+    has_obj = (geom[:, 0] == geom_id) | (geom[:, 1] == geom_id)
+
+    def pad_force(pad):
+        sel = valid & has_obj & ((geom[:, 0] == pad) | (geom[:, 1] == pad))
+        return jnp.zeros(nworld, force.dtype).at[world].add(jnp.where(sel, force, 0.0))
+
+    return (pad_force(ids.leftpad_geom) > 0) & (pad_force(ids.rightpad_geom) > 0)
 
 
 def touching_approx(ids: TaskIds, d, obj_pos, obj_radius: float = 0.02, tol: float = 0.012):
