@@ -404,7 +404,11 @@ def episode_consts(
     where metaworld reads them from the data (``init_tcp`` = :func:`tcp_center`,
     drawer/peg ``obj_init_pos``, hammer ``target_pos``, window ``window_handle_pos_init``,
     pads = ``xpos`` of leftpad/rightpad); ``d`` should then be the data right after placement
-    (+ settle). ``init_left_pad``/``init_right_pad`` are stored by metaworld at env construction
+    (+ settle). ``init_tcp`` is metaworld's tcp right after the hand-reset loop (50 x 5
+    ``mj_step`` with the mocap at ``hand_init_pos``), before the task placement: read from
+    post-placement data it differs by < 1e-4 (box-close, which runs 5 more ``mj_step`` after
+    placing the box: 4e-4), so pass it explicitly if you have it. The v1-only constants
+    (``maxDist``, ``maxPullDist``, ``heightTarget``, ``maxPlacingDist`` ...) are not needed. ``init_left_pad``/``init_right_pad`` are stored by metaworld at env construction
     and are not used by any v2 reward here; they are kept for completeness.
     """
     _check_task(task)
