@@ -33,6 +33,8 @@ _VIEWS = {
 class ToyReach:
   """Batch-level 2-D reach with multi-view pixel observations."""
 
+  reset_accepts_world_keys = True  # reset((num_envs, 2) keys): worlds seeded individually
+
   def __init__(self, num_envs: int = 16, image_size: int = 32,
                views: Sequence[str] = ("view1", "view2", "view3"), frame_stack: int = 1,
                episode_length: int = 50, action_size: int = 4, step_size: float = 0.1,

@@ -1,0 +1,217 @@
+"""Training configuration: one frozen dataclass, presets, validation.
+
+Every field can be overridden from the command line (``experiments/common.py``). ``validate``
+checks a config against an env description BEFORE anything is compiled and raises
+:class:`ConfigError` with a message naming the valid choices.
+
+Presets (see ``docs/TRAINING.md`` for the reasoning):
+
+* ``paper``: the paper's Meta-World PPO setting: 16 envs x 400 steps per seed, minibatch 64,
+  8 epochs, target KL 0.12, 128^2 renders centre-cropped to 108 for acting, randomly cropped
+  (per view, offsets 0..19) in training minibatches, lr 2e-4, 4M env steps per seed.
+* ``fast``: accelerator-sized: 1024 envs x 32 steps = 32,768 transitions per seed and
+  iteration, minibatch 2048 (16 minibatches), 4 epochs, 64^2 renders cropped to 56 (offsets
+  0..8, i.e. +-4 px, the DrQ/RAD shift strength) with a 14x14 mask grid (4-px patches).
+* ``tiny``: a few-second CPU configuration for tests and demos (toy/reach, 32^2 -> 28).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Dict, Optional, Tuple
+
+ALGOS = ("mfsc", "ppo", "rad")
+AUGMENTS = ("crop", "none")
+FUSIONS = ("attention", "mean")
+DTYPES = ("float32", "bfloat16")
+
+
+class ConfigError(ValueError):
+  """A user-facing configuration error (printed without traceback by the CLI)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  # ---- experiment
+  env: str = "metaworld/drawer-close"
+  algo: str = "mfsc"                   # mfsc | ppo (views stacked in channels) | rad (ppo + crop)
+  num_seeds: int = 1                   # agents trained in one program (folded into the world batch)
+  seed: int = 0
+  views: Optional[Tuple[str, ...]] = None  # None = all views of the env
+  # ---- rollout
+  num_envs: int = 16                   # worlds per seed
+  num_steps: int = 400                 # rollout length T per iteration
+  total_timesteps: int = 4_000_000     # env steps per seed
+  episode_length: Optional[int] = None  # None = env default
+  # ---- observation / augmentation
+  image_size: int = 128                # render size
+  crop_size: int = 108                 # network input size (centre crop when acting)
+  augment: str = "crop"                # training-minibatch augmentation for mfsc/rad: crop | none
+  frame_stack: int = 1
+  # ---- PPO
+  minibatch_size: int = 64
+  update_epochs: int = 8
+  target_kl: Optional[float] = 0.12    # None/0 = no early stop; stop once epoch KL > 1.5 target
+  lr: float = 2e-4
+  adam_eps: float = 1e-5
+  max_grad_norm: float = 0.5
+  gamma: float = 0.99
+  gae_lambda: float = 0.95
+  clip_eps: float = 0.2
+  vf_coef: float = 0.5
+  ent_coef: float = 0.0
+  normalize_advantages: bool = True
+  normalize_rewards: bool = True
+  reward_clip: float = 10.0
+  bootstrap_truncation: bool = False   # paper: time limit treated as terminal
+  # ---- MFSC
+  bisim: bool = True                   # L_fus (False = w/o Bis ablation)
+  mlr: bool = True                     # L_rec (False = w/o MLR ablation)
+  dyn: bool = True                     # L_dyn (train the dynamics ensemble)
+  rec_coef: float = 1.0                # lambda
+  fusion: str = "attention"            # attention | mean (w/o SAFM ablation)
+  momentum_target: bool = False        # EMA target encoder for L_rec / L_dyn targets
+  momentum_tau: float = 0.99           # target <- tau target + (1 - tau) online
+  mask_grid: int = 12
+  mask_ratio: float = 0.8
+  mask_per_sample: bool = True
+  view_dropout: float = 0.2            # prob. a view of the masked branch -> mask token
+  dyn_members: int = 5
+  # ---- network
+  latent_dim: int = 128
+  cnn_channels: int = 64
+  cnn_layers: int = 4
+  fusion_layers: int = 2
+  fusion_heads: int = 4
+  compute_dtype: str = "float32"
+  # ---- host loop
+  iters_per_chunk: int = 1             # training iterations per compiled call
+  checkpoint_every: int = 10           # iterations (rounded up to whole chunks); 0 = only at end
+  keep_checkpoints: int = 3
+
+  # ---------------------------------------------------------------- derived
+  @property
+  def batch_size(self) -> int:
+    """Transitions per seed and iteration."""
+    return self.num_envs * self.num_steps
+
+  @property
+  def num_minibatches(self) -> int:
+    return self.batch_size // self.minibatch_size
+
+  @property
+  def num_iterations(self) -> int:
+    return max(1, self.total_timesteps // self.batch_size)
+
+  @property
+  def world_batch(self) -> int:
+    return self.num_seeds * self.num_envs
+
+  @property
+  def uses_aux(self) -> bool:
+    return self.algo == "mfsc"
+
+  @property
+  def train_augment(self) -> str:
+    return "none" if self.algo == "ppo" else self.augment
+
+  def replace(self, **kw) -> "TrainConfig":
+    return dataclasses.replace(self, **kw)
+
+  def to_dict(self) -> Dict[str, Any]:
+    return dataclasses.asdict(self)
+
+
+PRESETS: Dict[str, Dict[str, Any]] = {
+    "paper": dict(num_envs=16, num_steps=400, minibatch_size=64, update_epochs=8,
+                  target_kl=0.12, image_size=128, crop_size=108, mask_grid=12, lr=2e-4,
+                  total_timesteps=4_000_000, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
+                  iters_per_chunk=1, checkpoint_every=10),
+    "fast": dict(num_envs=1024, num_steps=32, minibatch_size=2048, update_epochs=4,
+                 target_kl=0.12, image_size=64, crop_size=56, mask_grid=14, lr=2e-4,
+                 total_timesteps=4_000_000, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
+                 iters_per_chunk=4, checkpoint_every=20),
+    "tiny": dict(env="toy/reach", num_envs=8, num_steps=16, minibatch_size=32, update_epochs=2,
+                 target_kl=None, image_size=32, crop_size=28, mask_grid=7, total_timesteps=1024,
+                 cnn_channels=8, cnn_layers=2, latent_dim=32, fusion_layers=1, fusion_heads=2,
+                 dyn_members=2, iters_per_chunk=1, checkpoint_every=2),
+}
+
+
+def preset(name: str, **overrides) -> TrainConfig:
+  if name not in PRESETS:
+    raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
+  return TrainConfig(**{**PRESETS[name], **overrides})
+
+
+def field_names() -> Tuple[str, ...]:
+  return tuple(f.name for f in dataclasses.fields(TrainConfig))
+
+
+def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
+             explicit: Tuple[str, ...] = ()) -> None:
+  """Raises :class:`ConfigError` for inconsistent settings.
+
+  Args:
+    env_views: the env's available view names (checks ``cfg.views``).
+    explicit: field names the user set explicitly; options that do not apply to the chosen
+      algorithm are errors only when set explicitly (presets may carry MFSC defaults).
+  """
+  def err(msg):
+    raise ConfigError(msg)
+
+  if cfg.algo not in ALGOS:
+    err(f"unknown algorithm {cfg.algo!r}; valid algorithms: {', '.join(ALGOS)}")
+  if cfg.augment not in AUGMENTS:
+    err(f"unknown augment {cfg.augment!r}; valid: {', '.join(AUGMENTS)}")
+  if cfg.fusion not in FUSIONS:
+    err(f"unknown fusion {cfg.fusion!r}; valid: {', '.join(FUSIONS)}")
+  if cfg.compute_dtype not in DTYPES:
+    err(f"unknown compute_dtype {cfg.compute_dtype!r}; valid: {', '.join(DTYPES)}")
+  if cfg.compute_dtype != "float32":
+    err("compute_dtype=bfloat16 is not available yet: mfsc_jax.networks has no dtype option "
+        "(scale_pixels casts to float32); use float32")
+  if cfg.algo != "mfsc":
+    mfsc_only = {"bisim": "--no-bisim", "mlr": "--no-mlr", "dyn": "--no-dyn",
+                 "fusion": "--fusion", "momentum_target": "--momentum-target",
+                 "rec_coef": "rec_coef", "mask_ratio": "mask_ratio", "mask_grid": "mask_grid",
+                 "view_dropout": "view_dropout", "momentum_tau": "momentum_tau",
+                 "dyn_members": "dyn_members", "mask_per_sample": "mask_per_sample"}
+    bad = [flag for f, flag in mfsc_only.items() if f in explicit]
+    if bad:
+      err(f"option(s) {', '.join(bad)} apply only to --algo mfsc, not {cfg.algo!r}")
+  if cfg.algo == "ppo" and "augment" in explicit and cfg.augment != "none":
+    err("--algo ppo uses no augmentation (that is --algo rad); drop augment or use rad")
+  for name in ("num_seeds", "num_envs", "num_steps", "minibatch_size", "update_epochs",
+               "image_size", "crop_size", "frame_stack", "iters_per_chunk", "latent_dim",
+               "cnn_channels", "cnn_layers", "dyn_members", "mask_grid", "fusion_heads"):
+    if getattr(cfg, name) < 1:
+      err(f"{name} must be >= 1 (got {getattr(cfg, name)})")
+  if cfg.batch_size % cfg.minibatch_size:
+    err(f"minibatch_size={cfg.minibatch_size} must divide num_envs*num_steps="
+        f"{cfg.num_envs}*{cfg.num_steps}={cfg.batch_size}")
+  if cfg.total_timesteps < cfg.batch_size:
+    err(f"total_timesteps={cfg.total_timesteps} is less than one iteration "
+        f"(num_envs*num_steps={cfg.batch_size})")
+  if cfg.crop_size > cfg.image_size:
+    err(f"crop_size={cfg.crop_size} must be <= image_size={cfg.image_size}")
+  if cfg.algo == "mfsc" and cfg.mlr and cfg.crop_size % cfg.mask_grid:
+    err(f"mask_grid={cfg.mask_grid} must divide crop_size={cfg.crop_size} (square patches)")
+  if cfg.latent_dim % cfg.fusion_heads:
+    err(f"fusion_heads={cfg.fusion_heads} must divide latent_dim={cfg.latent_dim}")
+  if not 0.0 <= cfg.mask_ratio <= 1.0:
+    err(f"mask_ratio must be in [0, 1] (got {cfg.mask_ratio})")
+  if not 0.0 <= cfg.view_dropout < 1.0:
+    err(f"view_dropout must be in [0, 1) (got {cfg.view_dropout})")
+  if not 0.0 <= cfg.momentum_tau <= 1.0:
+    err(f"momentum_tau must be in [0, 1] (got {cfg.momentum_tau})")
+  if cfg.target_kl is not None and cfg.target_kl < 0:
+    err(f"target_kl must be >= 0 or None (got {cfg.target_kl})")
+  if cfg.views is not None:
+    if len(cfg.views) == 0:
+      err("views must name at least one view")
+    if len(set(cfg.views)) != len(cfg.views):
+      err(f"views contain duplicates: {cfg.views}")
+    if env_views is not None:
+      unknown = [v for v in cfg.views if v not in env_views]
+      if unknown:
+        err(f"unknown view(s) {', '.join(unknown)}; valid views: {', '.join(env_views)}")

@@ -1,0 +1,440 @@
+"""PPO with MFSC's representation losses, the whole training iteration as one XLA program.
+
+Read top to bottom (PureJaxRL style):
+
+  train_chunk(state)                     N iterations: lax.scan(_iteration)
+    _iteration
+      rollout: lax.scan over T steps     seed-vmapped policy -> world-batch env.step (renders)
+      GAE                                per seed (vmap)
+      update: vmap over seeds of
+        lax.scan over epochs             (target-KL stop = masked updates, no Python control)
+          lax.scan over minibatches      one Adam step on L_ppo + L_fus + lambda L_rec + L_dyn
+
+Seeds: ``config.num_seeds`` agents train in one program. The env sees ONE world batch of
+``num_seeds * num_envs`` worlds (MJX's renderer cannot sit under ``vmap(scan)``); learner
+state (params, optimiser state, reward normaliser, PRNG key) has a leading seed axis and the
+learner is ``vmap``-ed over it; actions of the seed-vmapped policy are reshaped into the world
+batch.
+
+Rollout storage keeps pixels as uint8, once: ``pixels[t]`` is the observation the action of
+step ``t`` was taken from; the next observation of step ``t`` is ``pixels[t + 1]`` or, for
+the last step, the observation after the rollout (``last_pixels``). After an episode end the
+stored next observation is the new episode's first, so the dynamics loss masks those steps.
+
+Algorithms share this code path: ``mfsc`` (all losses), ``ppo`` (views stacked channel-wise
+into one CNN, no auxiliary loss, centre crop everywhere) and ``rad`` (ppo + random crop).
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, Dict, NamedTuple, Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from envs.render import image as image_ops
+from mfsc_jax import losses, masking, networks, normalize
+from mfsc_jax.config import TrainConfig
+
+
+# --------------------------------------------------------------------------- networks
+
+
+class Agent(nn.Module):
+  """Encoder + actor-critic (+ prediction head and dynamics ensemble for MFSC)."""
+
+  encoder_config: networks.EncoderConfig
+  action_size: int
+  aux: bool
+  dyn_members: int = 5
+
+  def setup(self):
+    self.encoder = networks.MFSCEncoder(self.encoder_config)
+    self.actor_critic = networks.ActorCritic(self.action_size)
+    if self.aux:
+      self.predictor = networks.PredictionHead()
+      self.dynamics_model = networks.DynamicsEnsemble(num_members=self.dyn_members)
+
+  def __call__(self, pixels, proprio, action):
+    """Touches every submodule (used for ``init``)."""
+    out = self.encoder(pixels, proprio=proprio)
+    heads = self.actor_critic(out.fused)
+    if self.aux:
+      self.predictor(out.tokens)
+      self.dynamics_model(out.fused, action)
+    return heads
+
+  def encode(self, pixels, view_mask=None, proprio=None):
+    return self.encoder(pixels, view_mask=view_mask, proprio=proprio)
+
+  def policy(self, fused):
+    return self.actor_critic(fused)
+
+  def predict(self, tokens):
+    return self.predictor(tokens)
+
+  def dynamics(self, z, a):
+    return self.dynamics_model(z, a)
+
+
+def encoder_config(config: TrainConfig) -> networks.EncoderConfig:
+  fusion = config.fusion if config.algo == "mfsc" else "mean"  # ppo/rad: one CNN, no fusion
+  return networks.EncoderConfig(
+      view=networks.ViewEncoderConfig(channels=config.cnn_channels,
+                                      num_layers=config.cnn_layers,
+                                      embed_dim=config.latent_dim),
+      transformer=networks.FusionConfig(num_layers=config.fusion_layers,
+                                        num_heads=config.fusion_heads,
+                                        mlp_dim=2 * config.latent_dim),
+      fusion=fusion)
+
+
+# --------------------------------------------------------------------------- state
+
+
+@struct.dataclass
+class TrainState:
+  """Everything a resumed run needs; learner leaves have a leading seed axis ``S``."""
+
+  params: Any              # (S, ...)
+  target_params: Any       # (S, ...) EMA encoder params ({} without --momentum-target)
+  opt_state: Any           # (S, ...)
+  norm: normalize.RewardNormState  # (S, ...) per-seed reward normaliser over its envs
+  env_state: Any           # envs.State of the world batch (S * E worlds)
+  key: jax.Array           # (S, 2) per-seed PRNG keys (raw uint32)
+  iteration: jax.Array     # () int32, completed iterations
+  ep_return: jax.Array     # (S, E) running raw return of the current episode
+  ep_length: jax.Array     # (S, E)
+  ep_success: jax.Array    # (S, E) 1 once the current episode has succeeded
+
+
+class Transition(NamedTuple):
+  pixels: jax.Array        # uint8 (E, V, H, W, C) observation the action was taken from
+  proprio: jax.Array       # (E, P)
+  action: jax.Array        # (E, A) unclipped sample
+  log_prob: jax.Array      # (E,)
+  value: jax.Array         # (E,)
+  reward: jax.Array        # (E,) normalised reward (raw if normalize_rewards=False)
+  done: jax.Array          # (E,)
+  truncation: jax.Array    # (E,)
+
+
+class Batch(NamedTuple):
+  pixels: jax.Array
+  next_pixels: jax.Array   # zeros-size placeholder when unused
+  proprio: jax.Array
+  next_proprio: jax.Array
+  action: jax.Array
+  log_prob: jax.Array
+  value: jax.Array
+  advantage: jax.Array
+  target: jax.Array
+  reward: jax.Array
+  done: jax.Array
+
+
+class Trainer(NamedTuple):
+  """What :func:`make_train` returns.
+
+  ``init(key)`` and ``train_chunk(state) -> (state, metrics)`` are jitted; metrics are
+  ``(iters_per_chunk, S)`` arrays. ``train(key)`` runs all iterations (init + chunks).
+  ``init_from_seed_keys(keys (S, 2))`` starts from explicit per-seed keys (``seed_keys``).
+  ``loss_terms(params, target_params, batch, key)`` exposes the per-seed loss (tests).
+  """
+
+  init: Callable
+  init_from_seed_keys: Callable
+  train_chunk: Callable
+  train: Callable
+  loss_terms: Callable
+  agent: Agent
+  config: TrainConfig
+  env: Any
+
+
+def seed_keys(key: jax.Array, num_seeds: int) -> jax.Array:
+  """Per-seed keys ``fold_in(key, s)``: seed ``s`` gets the same key whatever ``num_seeds``."""
+  return jax.vmap(lambda s: jax.random.fold_in(key, s))(jnp.arange(num_seeds))
+
+
+def _tree_where(pred, a, b):
+  return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
+
+
+# --------------------------------------------------------------------------- make_train
+
+
+def make_train(config: TrainConfig, env) -> Trainer:
+  cfg = config
+  S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
+  if env.num_envs != S * E:
+    raise ValueError(f"env has {env.num_envs} worlds, expected num_seeds*num_envs={S * E}")
+  A = env.action_size
+  V = len(env.views)
+  obs_spec = env.observation_spec()
+  H = env.image_size
+  C = obs_spec["pixels"][0][-1]
+  P = obs_spec["proprio"][0][-1]
+  crop = cfg.crop_size
+  aux = cfg.algo == "mfsc"
+  use_bisim, use_mlr, use_dyn = aux and cfg.bisim, aux and cfg.mlr, aux and cfg.dyn
+  use_target = aux and cfg.momentum_target and (use_mlr or use_dyn)
+  mb = cfg.minibatch_size
+  num_mb = cfg.num_minibatches
+  kl_limit = 1.5 * cfg.target_kl if cfg.target_kl else jnp.inf
+
+  agent = Agent(encoder_config(cfg), A, aux, cfg.dyn_members)
+  tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                   optax.adam(cfg.lr, eps=cfg.adam_eps))
+
+  # ---- observation preprocessing (uint8 in, uint8 out: the encoder scales to [-1, 1])
+  def to_network(pixels):
+    """(B, V, h, w, C) -> network layout; ppo/rad stack the views channel-wise (one CNN)."""
+    if aux:
+      return pixels
+    b, v, h, w, c = pixels.shape
+    return pixels.transpose(0, 2, 3, 1, 4).reshape(b, 1, h, w, v * c)
+
+  def act_view(pixels):
+    return to_network(image_ops.center_crop(pixels, crop) if crop != H else pixels)
+
+  def train_view(key, pixels):
+    if cfg.train_augment == "crop":
+      return to_network(image_ops.random_crop(key, pixels, crop))
+    return act_view(pixels)
+
+  # ---- acting
+  def policy_step(params, pixels, proprio, key):
+    out = agent.apply(params, act_view(pixels), None, proprio, method=Agent.encode)
+    mean, log_std, value = agent.apply(params, out.fused, method=Agent.policy)
+    action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    return action, losses.gaussian_log_prob(mean, log_std, action), value
+
+  def value_fn(params, pixels, proprio):
+    out = agent.apply(params, act_view(pixels), None, proprio, method=Agent.encode)
+    return agent.apply(params, out.fused, method=Agent.policy)[2]
+
+  def per_seed(x):  # world batch (S*E, ...) -> (S, E, ...)
+    return x.reshape((S, E) + x.shape[1:])
+
+  # ---- init
+  def init_from_seed_keys(keys):
+    assert keys.shape[0] == S, keys.shape
+
+    def init_seed(k):
+      k_param, k_env, k_run = jax.random.split(k, 3)
+      dummy_pix = act_view(jnp.zeros((1, V, H, H, C), jnp.uint8))
+      params = agent.init(k_param, dummy_pix, jnp.zeros((1, P)), jnp.zeros((1, A)))
+      return params, tx.init(params), jax.random.split(k_env, E), k_run
+
+    params, opt_state, world_keys, run_keys = jax.vmap(init_seed)(keys)
+    target = ({"params": {"encoder": params["params"]["encoder"]}} if use_target else {})
+    world_keys = world_keys.reshape((S * E,) + world_keys.shape[2:])
+    env_state = _reset(env, world_keys, keys)
+    zeros = jnp.zeros((S, E), jnp.float32)
+    return TrainState(params=params, target_params=target, opt_state=opt_state,
+                      norm=jax.vmap(lambda _: normalize.init_reward_norm(E))(jnp.arange(S)),
+                      env_state=env_state, key=run_keys, iteration=jnp.zeros((), jnp.int32),
+                      ep_return=zeros, ep_length=zeros, ep_success=zeros)
+
+  # ---- losses (one seed, one minibatch)
+  def loss_terms(params, target_params, batch: Batch, key):
+    k_crop, k_crop_next, k_mask, k_int, k_drop, k_member = jax.random.split(key, 6)
+    x = train_view(k_crop, batch.pixels)
+    out = agent.apply(params, x, None, batch.proprio, method=Agent.encode)
+    mean, log_std, value = agent.apply(params, out.fused, method=Agent.policy)
+    log_prob = losses.gaussian_log_prob(mean, log_std, batch.action)
+    entropy = losses.gaussian_entropy(log_std, log_prob.shape)
+    l_ppo, metrics = losses.ppo_loss(log_prob, batch.log_prob, batch.advantage, value,
+                                     batch.target, entropy, cfg.clip_eps, cfg.vf_coef,
+                                     cfg.ent_coef, cfg.normalize_advantages)
+    terms = {"ppo": l_ppo}
+    if use_bisim or use_dyn:
+      preds = agent.apply(params, out.fused, batch.action, method=Agent.dynamics)  # (K, B, d)
+    if use_bisim:
+      next_pred = jax.lax.stop_gradient(networks.sample_member(k_member, preds))
+      terms["fus"] = losses.bisimulation_loss(out.fused, batch.reward, next_pred, cfg.gamma)
+    if use_mlr or use_dyn:
+      tgt_params = target_params if use_target else params
+    if use_mlr:
+      xm = masking.apply_patch_mask(networks.scale_pixels(x), masking.cube_mask(
+          k_mask, mb, cfg.mask_grid, cfg.mask_ratio, cfg.mask_per_sample))
+      xm = masking.intensity_augment(k_int, xm)
+      vmask = masking.view_dropout(k_drop, mb, x.shape[1], cfg.view_dropout)
+      out_m = agent.apply(params, xm, vmask, batch.proprio, method=Agent.encode)
+      pred = agent.apply(params, out_m.tokens, method=Agent.predict)
+      if use_target:
+        target_tokens = agent.apply(tgt_params, x, None, batch.proprio,
+                                    method=Agent.encode).tokens
+      else:
+        target_tokens = out.tokens
+      terms["rec"] = losses.latent_reconstruction_loss(pred, jax.lax.stop_gradient(target_tokens))
+    if use_dyn:
+      xn = train_view(k_crop_next, batch.next_pixels)
+      z_next = agent.apply(tgt_params, xn, None, batch.next_proprio, method=Agent.encode).fused
+      z_next = jax.lax.stop_gradient(z_next)
+      per_sample = jax.vmap(lambda p, t: losses.dynamics_loss(p[:, None], t[None]),
+                            in_axes=(1, 0))(preds, z_next)
+      valid = 1.0 - batch.done  # the stored next obs after an episode end is a reset
+      terms["dyn"] = jnp.sum(per_sample * valid) / jnp.maximum(jnp.sum(valid), 1.0)
+    total = (terms["ppo"] + terms.get("fus", 0.0) + cfg.rec_coef * terms.get("rec", 0.0)
+             + terms.get("dyn", 0.0))
+    metrics = {**metrics, **{f"loss_{k}": v for k, v in terms.items()}, "loss": total}
+    return total, metrics
+
+  # ---- update (one seed)
+  def update_seed(params, target_params, opt_state, traj: Transition, last_pixels,
+                  last_proprio, advantages, targets, key):
+    n = T * E
+
+    def gather(idx):
+      t, e = idx // E, idx % E
+      tn = jnp.minimum(t + 1, T - 1)
+      is_last = t == T - 1
+      if use_dyn:
+        nxt = jnp.where(is_last[:, None, None, None, None], last_pixels[e],
+                        traj.pixels[tn, e])
+        nxt_p = jnp.where(is_last[:, None], last_proprio[e], traj.proprio[tn, e])
+      else:
+        nxt, nxt_p = jnp.zeros((0,), jnp.uint8), jnp.zeros((0,))
+      return Batch(pixels=traj.pixels[t, e], next_pixels=nxt, proprio=traj.proprio[t, e],
+                   next_proprio=nxt_p, action=traj.action[t, e],
+                   log_prob=traj.log_prob[t, e], value=traj.value[t, e],
+                   advantage=advantages[t, e], target=targets[t, e],
+                   reward=traj.reward[t, e], done=traj.done[t, e])
+
+    def minibatch_step(carry, xs):
+      params, target_params, opt_state, active = carry
+      idx, k = xs
+      grads, metrics = jax.grad(loss_terms, has_aux=True)(params, target_params, gather(idx), k)
+      updates, new_opt = tx.update(grads, opt_state, params)
+      new_params = optax.apply_updates(params, updates)
+      new_target = target_params
+      if use_target:
+        new_target = jax.tree.map(
+            lambda t_, o: cfg.momentum_tau * t_ + (1.0 - cfg.momentum_tau) * o,
+            target_params, {"params": {"encoder": new_params["params"]["encoder"]}})
+      metrics["grad_norm"] = optax.global_norm(grads)
+      carry = (_tree_where(active, new_params, params),
+               _tree_where(active, new_target, target_params),
+               _tree_where(active, new_opt, opt_state), active)
+      return carry, metrics
+
+    def epoch_step(carry, k):
+      k_perm, k_mb = jax.random.split(k)
+      perm = jax.random.permutation(k_perm, n).reshape(num_mb, mb)
+      carry, metrics = jax.lax.scan(minibatch_step, carry, (perm, jax.random.split(k_mb, num_mb)))
+      params, target_params, opt_state, active = carry
+      metrics = jax.tree.map(jnp.mean, metrics)
+      metrics["active"] = active.astype(jnp.float32)
+      # Target-KL early stop: once an epoch's mean KL exceeds the limit, later epochs' updates
+      # are masked out (the computation still runs; no Python control flow).
+      active = active & (metrics["approx_kl"] <= kl_limit)
+      return (params, target_params, opt_state, active), metrics
+
+    carry = (params, target_params, opt_state, jnp.ones((), bool))
+    carry, metrics = jax.lax.scan(epoch_step, carry, jax.random.split(key, cfg.update_epochs))
+    params, target_params, opt_state, _ = carry
+    w = metrics.pop("active")
+    metrics = jax.tree.map(lambda m: jnp.sum(m * w) / jnp.maximum(jnp.sum(w), 1.0), metrics)
+    metrics["epochs"] = jnp.sum(w)
+    return params, target_params, opt_state, metrics
+
+  # ---- one iteration
+  def iteration(ts: TrainState, _):
+    def env_step(carry, _):
+      env_state, norm, keys, ep_ret, ep_len, ep_succ, stats = carry
+      keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
+      pixels = per_seed(env_state.obs["pixels"])
+      proprio = per_seed(env_state.obs["proprio"])
+      action, log_prob, value = jax.vmap(policy_step)(ts.params, pixels, proprio, k_act)
+      env_state = env.step(env_state, action.reshape(S * E, A))
+      reward = per_seed(env_state.reward)
+      done = per_seed(env_state.done)
+      trunc = per_seed(env_state.info["truncation"])
+      success = per_seed(env_state.info.get("success", jnp.zeros_like(env_state.reward)))
+      if cfg.normalize_rewards:
+        norm, train_reward = jax.vmap(
+            lambda s, r, d: normalize.update_reward_norm(s, r, d, cfg.gamma, cfg.reward_clip)
+        )(norm, reward, done)
+      else:
+        train_reward = reward
+      ep_ret, ep_len = ep_ret + reward, ep_len + 1.0
+      ep_succ = jnp.maximum(ep_succ, success)
+      stats = {"episodes": stats["episodes"] + done.sum(-1),
+               "return_sum": stats["return_sum"] + (ep_ret * done).sum(-1),
+               "success_sum": stats["success_sum"] + (ep_succ * done).sum(-1),
+               "length_sum": stats["length_sum"] + (ep_len * done).sum(-1),
+               "reward_sum": stats["reward_sum"] + reward.sum(-1)}
+      keep = 1.0 - done
+      carry = (env_state, norm, keys, ep_ret * keep, ep_len * keep, ep_succ * keep, stats)
+      trans = Transition(pixels=pixels, proprio=proprio, action=action, log_prob=log_prob,
+                         value=value, reward=train_reward, done=done, truncation=trunc)
+      return carry, trans
+
+    zeros_s = jnp.zeros((S,), jnp.float32)
+    stats0 = {k: zeros_s for k in ("episodes", "return_sum", "success_sum", "length_sum",
+                                   "reward_sum")}
+    carry = (ts.env_state, ts.norm, ts.key, ts.ep_return, ts.ep_length, ts.ep_success, stats0)
+    carry, traj = jax.lax.scan(env_step, carry, None, length=T)
+    env_state, norm, keys, ep_ret, ep_len, ep_succ, stats = carry
+    # traj leaves: (T, S, E, ...) -> learner wants (S, T, E, ...)
+    traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)
+    last_pixels = per_seed(env_state.obs["pixels"])
+    last_proprio = per_seed(env_state.obs["proprio"])
+    last_value = jax.vmap(value_fn)(ts.params, last_pixels, last_proprio)
+    truncs = traj.truncation if cfg.bootstrap_truncation else jnp.zeros_like(traj.truncation)
+    advantages, targets = jax.vmap(
+        lambda r, v, d, tr, lv: losses.gae(r, v, d, tr, lv, cfg.gamma, cfg.gae_lambda)
+    )(traj.reward, traj.value, traj.done, truncs, last_value)
+
+    keys, k_upd = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
+    params, target_params, opt_state, metrics = jax.vmap(update_seed)(
+        ts.params, ts.target_params, ts.opt_state, traj, last_pixels, last_proprio,
+        advantages, targets, k_upd)
+
+    n_ep = stats["episodes"]
+    metrics.update({
+        "episodes": n_ep,
+        "episode_return": jnp.where(n_ep > 0, stats["return_sum"] / jnp.maximum(n_ep, 1), jnp.nan),
+        "success_rate": jnp.where(n_ep > 0, stats["success_sum"] / jnp.maximum(n_ep, 1), jnp.nan),
+        "episode_length": jnp.where(n_ep > 0, stats["length_sum"] / jnp.maximum(n_ep, 1), jnp.nan),
+        "step_reward": stats["reward_sum"] / (T * E),
+        "reward_std": jnp.sqrt(norm.var),
+        "value_mean": traj.value.mean((1, 2)),
+    })
+    ts = TrainState(params=params, target_params=target_params, opt_state=opt_state, norm=norm,
+                    env_state=env_state, key=keys, iteration=ts.iteration + 1,
+                    ep_return=ep_ret, ep_length=ep_len, ep_success=ep_succ)
+    return ts, metrics
+
+  def train_chunk(ts: TrainState):
+    return jax.lax.scan(iteration, ts, None, length=cfg.iters_per_chunk)
+
+  init_j = jax.jit(init_from_seed_keys)
+  init = jax.jit(lambda key: init_from_seed_keys(seed_keys(key, S)))
+  chunk_j = jax.jit(train_chunk, donate_argnums=0)
+
+  def train(key):
+    ts = init(key)
+    num_chunks = -(-cfg.num_iterations // cfg.iters_per_chunk)
+    all_metrics = []
+    for _ in range(num_chunks):
+      ts, m = chunk_j(ts)
+      all_metrics.append(m)
+    return ts, jax.tree.map(lambda *xs: jnp.concatenate(xs), *all_metrics)
+
+  return Trainer(init=init, init_from_seed_keys=init_j, train_chunk=chunk_j, train=train,
+                 loss_terms=loss_terms, agent=agent, config=cfg, env=env)
+
+
+def _reset(env, world_keys, seed_keys_):
+  """Resets the world batch from per-world keys when the env accepts them (toy/reach and
+  any env whose ``reset`` takes ``(num_envs, 2)`` keys), so seed ``s``'s worlds do not depend on
+  the number of seeds; otherwise from one key derived from all seed keys."""
+  if getattr(env, "reset_accepts_world_keys", False):
+    return env.reset(world_keys)
+  return env.reset(jax.random.fold_in(seed_keys_[0], seed_keys_.shape[0]))
