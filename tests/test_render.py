@@ -244,6 +244,18 @@ def test_tracking_camera_and_pinned_z():
     np.testing.assert_allclose(d.cam_xmat, xmat0, atol=1e-6)
     assert pinned_z(cams) == {"top": 1.6, "side": 0.5, "front": 0.5}
 
+    # through the renderer: pinned height holds while the torso rises (world 0) or not (world 1)
+    r = BatchRenderer(m, ("top",), nworld=2, height=8, width=8, depth=True, pinned_z=pinned_z(cams))
+    mx = mjx.put_model(m, impl="warp")
+    dx = _warp_data(m, 2)
+    dx = dx.replace(qpos=dx.qpos.at[0, 2].set(1.0))
+    dx = jax.jit(jax.vmap(mjx.forward, in_axes=(None, 0)))(mx, dx)
+    np.testing.assert_allclose(np.asarray(dx.cam_xpos[:, ids[0], 2]), [1.85, 1.6], atol=1e-5)  # MuJoCo
+    dx, _, dep = jax.jit(r.render)(mx, dx)
+    np.testing.assert_allclose(np.asarray(dx.cam_xpos[:, ids[0], 2]), [1.6, 1.6], atol=1e-6)
+    centre = np.asarray(dep)[:, 0, 3:5, 3:5].mean((1, 2))  # sphere top at torso z + 0.25
+    np.testing.assert_allclose(centre, [1.6 - 1.25, 1.6 - 1.0], atol=0.03)  # unpinned: 0.6, 0.6
+
 
 def test_lookat_quat_points_at_target():
     spec = mujoco.MjSpec.from_string("<mujoco><worldbody/></mujoco>")

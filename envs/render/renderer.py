@@ -47,6 +47,9 @@ otherwise, as for ``jax.vmap``) to :meth:`BatchRenderer.render`. MJX-Warp's FFI 
 leaf of shape ``(nworld, ...)`` where the Warp kernel indexes it per world (``geom_rgba``,
 ``geom_size``, ``geom_matid``, ``mat_rgba``, ``cam_fovy``, lights ...); fields that only enter
 physics (``body_pos``) affect rendering through ``geom_xpos`` computed by the physics step.
+A model whose leaves already carry a world axis but is passed with ``model_in_axes=None`` is
+not supported (vmap would treat those leaves as shared arrays of the wrong shape). Tested: a
+per-world ``geom_rgba`` (tests/test_render.py::test_model_in_axes_per_world_colour).
 """
 from __future__ import annotations
 
@@ -126,10 +129,13 @@ class BatchRenderer:
         self.znear = float(mj_model.vis.map.znear * mj_model.stat.extent)
         self.zfar = float(mj_model.vis.map.zfar * mj_model.stat.extent)
         pinned_z = dict(pinned_z or {})
-        unknown = set(pinned_z) - set(camera_names)
+        unknown = [n for n in pinned_z if mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, n) < 0]
         if unknown:
-            raise ValueError(f"pinned_z names cameras not rendered: {sorted(unknown)}")
-        self._pinned = tuple((cam_ids[camera_names.index(n)], float(z)) for n, z in pinned_z.items())
+            raise ValueError(f"pinned_z names cameras not in the model: {sorted(unknown)}")
+        # entries for model cameras that are not rendered here are ignored
+        self._pinned = tuple(
+            (cam_ids[camera_names.index(n)], float(z)) for n, z in pinned_z.items() if n in camera_names
+        )
 
         # cam_active as a per-camera boolean mask keeps the model's camera order; the packed
         # buffers follow it, so we map our requested order onto it below.
