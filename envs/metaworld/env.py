@@ -23,7 +23,6 @@ from envs.metaworld import tasks as _tasks
 
 VIEWS = ("view1", "view2", "view3")
 IMAGE_SIZES = (64, 128)
-EPISODE_LENGTHS = (200, 500)
 TASK_SAMPLING = ("mt1", "uniform")
 _SUBSTEPS = 5  # metaworld frame_skip
 
@@ -41,7 +40,7 @@ class MetaWorldEnv:
     num_envs: worlds B.
     image_size: 64 or 128 (H == W).
     views: camera names rendered, in order (obs["pixels"] V axis).
-    episode_length: 200 (paper) or 500 (metaworld's max_path_length).
+    episode_length: 200 (paper) or 500 (metaworld's max_path_length); any length >= 1 works.
     task_sampling: "mt1" (one of the 50 fixed MT1(task, seed) task vectors per episode,
       uniformly) or "uniform" (uniform over ``_random_reset_space`` with metaworld's rejection).
     seed: the MT1 benchmark seed of the task vectors.
@@ -64,8 +63,8 @@ class MetaWorldEnv:
     views = tuple(views)
     if not views or any(v not in VIEWS for v in views) or len(set(views)) != len(views):
       raise ValueError(f"views must be distinct names from {VIEWS}, got {views}")
-    if episode_length not in EPISODE_LENGTHS:
-      raise ValueError(f"episode_length must be one of {EPISODE_LENGTHS}, got {episode_length}")
+    if int(episode_length) < 1:
+      raise ValueError(f"episode_length must be >= 1 (paper 200, metaworld 500), got {episode_length}")
     if task_sampling not in TASK_SAMPLING:
       raise ValueError(f"task_sampling must be one of {TASK_SAMPLING}, got {task_sampling!r}")
     if int(solver_iterations) < 1 or int(ls_iterations) < 1:

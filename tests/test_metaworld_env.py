@@ -1,0 +1,202 @@
+"""envs.metaworld on MJX-Warp (CPU): options, determinism, parity with native MuJoCo/metaworld,
+scripted experts, auto-reset, pixels. Few worlds, few steps (Warp CPU is slow; the full scripted
+success check is benchmarks/scripted_success.py, run on GPU).
+
+Tolerances (float32 MJX-Warp vs float64 C MuJoCo, same model):
+* reset observation vs native metaworld env.reset(): 2e-3 (robot state is metaworld's own
+  settle, computed natively once; objects placed by the jax port of reset_model);
+* first 3 steps vs native metaworld (same actions): obs 5e-3, reward 0.05 (v2 rewards in [0, 10]);
+* 50 identical random actions vs native mj_step on the same MjModel: hand 5e-3 m, object dofs 1e-2.
+"""
+import copy
+
+import numpy as np
+import pytest
+
+jax = pytest.importorskip("jax")
+pytest.importorskip("mujoco.mjx")
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+
+import envs  # noqa: E402
+from envs.metaworld import tasks as mw_tasks  # noqa: E402
+from tests import metaworld_native as native  # noqa: E402
+
+B = 2
+
+
+def _env(task, **kw):
+  kw.setdefault("render", False)
+  env = envs.make(f"metaworld/{task}", num_envs=B, **kw)
+  return env, jax.jit(env.reset), jax.jit(env.step)
+
+
+@pytest.fixture(scope="module")
+def drawer():
+  return _env("drawer-close", episode_length=500)
+
+
+@pytest.fixture(scope="module")
+def window():
+  return _env("window-open", episode_length=500)
+
+
+@pytest.fixture(scope="module")
+def pix():
+  return _env("drawer-close", render=True, image_size=64, episode_length=3)
+
+
+def test_registry_and_bad_options():
+  for t in mw_tasks.TASKS:
+    assert f"metaworld/{t}" in envs.registered()
+  bad = [dict(image_size=100), dict(views=("view9",)), dict(views=()), dict(task_sampling="x"),
+         dict(episode_length=0), dict(num_envs=0), dict(solver_iterations=0)]
+  for kw in bad:
+    kw = {"num_envs": 1, **kw}
+    with pytest.raises(ValueError):
+      envs.make("metaworld/drawer-close", **kw)
+  with pytest.raises(ValueError):
+    mw_tasks.spec("door-open")
+
+
+def test_uniform_sampling_rejects_like_metaworld():
+  keys = jax.random.split(jax.random.PRNGKey(0), 64)
+  for t, thr in (("box-close", 0.25), ("push-wall", 0.15)):
+    rv = np.asarray(jax.vmap(lambda k: mw_tasks.sample_uniform(t, k))(keys))
+    s = mw_tasks.spec(t)
+    assert np.all(rv >= np.array(s.rand_low) - 1e-6) and np.all(rv <= np.array(s.rand_high) + 1e-6)
+    assert np.all(np.linalg.norm(rv[:, :2] - rv[:, 3:5], axis=1) >= thr)
+
+
+def test_mt1_vectors_match_metaworld():
+  for t in ("drawer-close", "window-open"):
+    np.testing.assert_allclose(mw_tasks.mt1_rand_vecs(t, 0), native.task_rand_vecs(t + "-v3", 0))
+
+
+def test_determinism(drawer):
+  env, reset, step = drawer
+  s1, s2 = reset(jax.random.PRNGKey(3)), reset(jax.random.PRNGKey(3))
+  np.testing.assert_array_equal(s1.obs["state"], s2.obs["state"])
+  a = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (B, 4)), jnp.float32)
+  for _ in range(3):
+    s1, s2 = step(s1, a), step(s2, a)
+  np.testing.assert_array_equal(s1.obs["state"], s2.obs["state"])
+  np.testing.assert_array_equal(s1.reward, s2.reward)
+  s3 = reset(jax.random.PRNGKey(4))
+  assert not np.array_equal(s3.info["episode"]["rand_vec"], reset(jax.random.PRNGKey(3)).info["episode"]["rand_vec"])
+
+
+def _task_index(env, rv):
+  table = mw_tasks.mt1_rand_vecs(env.task, 0)
+  i = int(np.argmin(np.abs(table - np.asarray(rv)[None]).sum(1)))
+  assert np.abs(table[i] - rv).max() < 1e-5
+  return i
+
+
+@pytest.mark.parametrize("which", ["drawer", "window"])
+def test_reset_and_first_steps_match_native_metaworld(which, request):
+  env, reset, step = request.getfixturevalue(which)
+  s = reset(jax.random.PRNGKey(0))
+  rng = np.random.default_rng(1)
+  for w in range(B):
+    idx = _task_index(env, s.info["episode"]["rand_vec"][w])
+    nenv = native.make_native(env.spec.mw_name, seed=0, task_index=idx)
+    nobs, _ = nenv.reset()
+    np.testing.assert_allclose(np.asarray(s.obs["state"][w]), nobs, atol=2e-3)
+  ss = s
+  for k in range(3):
+    a = rng.uniform(-1, 1, (B, 4)).astype(np.float32)
+    ss = step(ss, jnp.asarray(a))
+    if k == 0:
+      natives = []
+      for w in range(B):
+        idx = _task_index(env, s.info["episode"]["rand_vec"][w])
+        nenv = native.make_native(env.spec.mw_name, seed=0, task_index=idx)
+        nenv.reset()
+        natives.append(nenv)
+    for w in range(B):
+      nobs, nr, _, _, ninfo = natives[w].step(a[w])
+      np.testing.assert_allclose(np.asarray(ss.obs["state"][w]), nobs, atol=5e-3)
+      assert abs(float(ss.reward[w]) - nr) < 0.05, (k, w, float(ss.reward[w]), nr)
+      assert float(ss.info["success"][w]) == float(ninfo["success"])
+
+
+def test_physics_parity_vs_native_mujoco(drawer):
+  """50 identical random actions, MJX-Warp vs C MuJoCo on the same MjModel (same options)."""
+  env, reset, step = drawer
+  s = reset(jax.random.PRNGKey(5))
+  m = env.mj_model
+  rng = np.random.default_rng(2)
+  acts = rng.uniform(-1, 1, (50, B, 4)).astype(np.float32)
+  natives = []
+  for w in range(B):
+    mm = copy.copy(m)
+    bid = env.model.moved_body_id
+    mm.body_pos[bid] = np.asarray(s.info["episode"]["body_pos"][w])
+    d = mujoco.MjData(mm)
+    d.qpos[:] = np.asarray(s.data.qpos[w]); d.qvel[:] = np.asarray(s.data.qvel[w])
+    d.mocap_pos[:] = np.asarray(s.data.mocap_pos[w]); d.mocap_quat[:] = np.asarray(s.data.mocap_quat[w])
+    d.ctrl[:] = np.asarray(s.data.ctrl[w])
+    mujoco.mj_forward(mm, d)
+    natives.append((mm, d))
+  hand = m.body("hand").id
+  for k in range(50):
+    s = step(s, jnp.asarray(acts[k]))
+    for w, (mm, d) in enumerate(natives):
+      a = acts[k, w]
+      d.mocap_pos[0] = np.clip(d.mocap_pos[0] + 0.01 * a[:3], env.spec.mocap_low, env.spec.mocap_high)
+      d.mocap_quat[0] = (1, 0, 1, 0)
+      d.ctrl[:] = (a[3], -a[3])
+      for _ in range(5):
+        mujoco.mj_step(mm, d)
+      mujoco.mj_kinematics(mm, d)
+  for w, (mm, d) in enumerate(natives):
+    np.testing.assert_allclose(np.asarray(s.data.xpos[w, hand]), d.xpos[hand], atol=5e-3)
+    np.testing.assert_allclose(np.asarray(s.data.qpos[w, 9:]), d.qpos[9:], atol=1e-2)
+
+
+def _run_scripted(env, reset, step, max_steps):
+  pol = native.scripted_policy(env.spec.mw_name)
+  s = reset(jax.random.PRNGKey(11))
+  ok = np.zeros(B, bool)
+  for _ in range(max_steps):
+    o = np.asarray(s.obs["state"], np.float64)
+    a = np.stack([pol.get_action(o[i]) for i in range(B)]).astype(np.float32)
+    s = step(s, jnp.asarray(a))
+    ok |= np.asarray(s.info["success"]) > 0
+    if ok.all():
+      break
+  return ok
+
+
+def test_scripted_drawer_close(drawer):
+  assert _run_scripted(*drawer, max_steps=110).all()
+
+
+def test_scripted_window_open(window):
+  assert _run_scripted(*window, max_steps=120).all()
+
+
+def test_pixels_and_auto_reset(pix):
+  env, reset, step = pix
+  s0 = reset(jax.random.PRNGKey(0))
+  px = s0.obs["pixels"]
+  assert px.shape == (B, 3, 64, 64, 3) and px.dtype == jnp.uint8
+  assert env.observation_spec()["pixels"][0] == px.shape
+  np.testing.assert_array_equal(s0.obs["proprio"], -np.ones((B, 1)))
+  a = jnp.tile(jnp.array([[1.0, 0.0, -1.0, 1.0]]), (B, 1))
+  s1 = step(s0, a)
+  s2 = step(s1, a)
+  assert float(jnp.abs(s2.obs["pixels"].astype(jnp.int32) - px.astype(jnp.int32)).sum()) > 0
+  np.testing.assert_allclose(s2.obs["proprio"], np.ones((B, 1)))
+  assert np.all(np.asarray(s2.done) == 0) and np.all(np.asarray(s2.info["steps"]) == 2)
+  s3 = step(s2, a)  # episode_length=3: ends and auto-resets
+  assert np.all(np.asarray(s3.done) == 1) and np.all(np.asarray(s3.info["truncation"]) == 1)
+  assert np.all(np.asarray(s3.info["steps"]) == 0)
+  o = np.asarray(s3.obs["state"])
+  np.testing.assert_array_equal(o[:, :18], o[:, 18:36])  # a reset observation
+  np.testing.assert_allclose(o[:, :3], np.asarray(s0.obs["state"])[:, :3], atol=1e-4)
+  np.testing.assert_array_equal(s3.obs["proprio"], -np.ones((B, 1)))
+  assert not np.array_equal(np.asarray(s3.info["key"]), np.asarray(s2.info["key"]))
+  s4 = step(s3, a)
+  assert np.all(np.asarray(s4.done) == 0) and np.all(np.asarray(s4.info["steps"]) == 1)
