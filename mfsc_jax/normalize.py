@@ -1,0 +1,110 @@
+"""Running reward normalisation by the std of the discounted return (pure functions).
+
+The scheme of OpenAI baselines' ``VecNormalize`` (used by Keypoint3D / MFSC), per step::
+
+  ret     = ret * gamma + r              # per-env running discounted return
+  rms.update(ret)                        # running mean/var over all envs' returns so far
+  r_norm  = clip(r / sqrt(rms.var + 1e-8), -10, 10)   # scaled, NOT mean-centred
+  ret     = where(done, 0, ret)          # the return restarts after an episode ends
+
+``rms.update`` is the parallel-variance (Chan et al.) update of gym/baselines'
+``RunningMeanStd`` with the batch of ``B`` per-env returns: mean 0, var 1, count 1e-4 at
+start; ``batch_var`` is the population variance (``np.var``). State is float32 (the count is
+exact up to 2^24 samples and only weakly affects the estimate beyond).
+"""
+from __future__ import annotations
+
+from typing import Tuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+EPSILON = 1e-8
+COUNT_INIT = 1e-4
+CLIP = 10.0
+
+
+@struct.dataclass
+class RewardNormState:
+  """Running statistics of the discounted return.
+
+  Attributes:
+    mean: () running mean of the discounted returns (only used for the variance update).
+    var: () running variance.
+    count: () number of return samples seen (starts at 1e-4).
+    returns: (B,) per-env discounted return of the current episode.
+  """
+
+  mean: jax.Array
+  var: jax.Array
+  count: jax.Array
+  returns: jax.Array
+
+
+def init_reward_norm(num_envs: int) -> RewardNormState:
+  """Fresh statistics for ``num_envs`` parallel envs."""
+  return RewardNormState(
+      mean=jnp.zeros((), jnp.float32),
+      var=jnp.ones((), jnp.float32),
+      count=jnp.full((), COUNT_INIT, jnp.float32),
+      returns=jnp.zeros((num_envs,), jnp.float32),
+  )
+
+
+def _update_moments(mean, var, count, x):
+  """Parallel mean/variance update with the samples ``x (B,)``."""
+  b_mean = jnp.mean(x)
+  b_var = jnp.var(x)
+  b_count = jnp.asarray(x.shape[0], jnp.float32)
+  delta = b_mean - mean
+  tot = count + b_count
+  new_mean = mean + delta * b_count / tot
+  m2 = var * count + b_var * b_count + jnp.square(delta) * count * b_count / tot
+  return new_mean, m2 / tot, tot
+
+
+def normalize_rewards(state: RewardNormState, rewards: jax.Array, clip: float = CLIP,
+                      epsilon: float = EPSILON) -> jax.Array:
+  """``clip(rewards / sqrt(var + eps), -clip, clip)`` with the current statistics (no update)."""
+  return jnp.clip(rewards / jnp.sqrt(state.var + epsilon), -clip, clip)
+
+
+def update_reward_norm(state: RewardNormState, rewards: jax.Array, dones: jax.Array,
+                       gamma: float = 0.99, clip: float = CLIP,
+                       epsilon: float = EPSILON) -> Tuple[RewardNormState, jax.Array]:
+  """One env step: update the statistics with this step's returns, then normalise.
+
+  Args:
+    state: current statistics.
+    rewards: ``(B,)`` raw rewards of the step.
+    dones: ``(B,)`` 1 where the episode ended at this step (termination or time limit);
+      the discounted return restarts there (after being used for this step's update).
+    gamma: discount of the running return.
+
+  Returns:
+    ``(new_state, normalised rewards (B,))``.
+  """
+  rewards = rewards.astype(jnp.float32)
+  returns = state.returns * gamma + rewards
+  mean, var, count = _update_moments(state.mean, state.var, state.count, returns)
+  new = RewardNormState(mean=mean, var=var, count=count,
+                        returns=jnp.where(dones.astype(bool), 0.0, returns))
+  return new, normalize_rewards(new, rewards, clip, epsilon)
+
+
+def update_reward_norm_rollout(state: RewardNormState, rewards: jax.Array, dones: jax.Array,
+                               gamma: float = 0.99, clip: float = CLIP,
+                               epsilon: float = EPSILON
+                               ) -> Tuple[RewardNormState, jax.Array]:
+  """:func:`update_reward_norm` over a ``(T, B)`` rollout in time order (``lax.scan``).
+
+  Each step is normalised with the statistics updated up to and including that step, exactly
+  as if the steps had been processed online. Returns ``(new_state, normalised (T, B))``.
+  """
+
+  def step(s, xs):
+    r, d = xs
+    return update_reward_norm(s, r, d, gamma, clip, epsilon)
+
+  return jax.lax.scan(step, state, (rewards, dones))
