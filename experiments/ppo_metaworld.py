@@ -1,0 +1,30 @@
+"""PPO / RAD / MFSC on Meta-World from multi-view pixels.
+
+  python -m experiments.ppo_metaworld --task drawer-close --algo mfsc --preset fast --seeds 4
+  python -m experiments.ppo_metaworld --env toy/reach --preset tiny --algo mfsc   # CPU demo
+  python -m experiments.ppo_metaworld --resume runs/<name>
+
+Ablations: --no-bisim, --no-mlr, --set fusion=mean (or --fusion mean), --views view1,view3,
+--momentum-target. Every config field: --<field-name> VALUE or --set field=value.
+"""
+from __future__ import annotations
+
+import sys
+
+from experiments import common
+
+EXPERIMENT = common.Experiment(
+    prog="python -m experiments.ppo_metaworld",
+    env_prefix="metaworld/",
+    default_task="drawer-close",
+    default_preset="fast",
+    description=__doc__,
+)
+
+
+def main(argv=None) -> int:
+  return common.main(EXPERIMENT, argv)
+
+
+if __name__ == "__main__":
+  sys.exit(main())

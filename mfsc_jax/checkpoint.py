@@ -1,0 +1,107 @@
+"""Checkpoints of the whole train state with orbax.
+
+The state (params, optimiser state, reward normaliser, env state incl. ``mjx.Data``, PRNG keys,
+episode accumulators) is an arbitrary pytree of arrays. It is saved as a flat dict of its
+leaves (``leaf_00000`` ...), and restored into the structure of an abstract template
+(``jax.eval_shape(trainer.init, key)``), so any pytree node type (flax structs, mjx dataclasses)
+round-trips without orbax having to know it. Typed PRNG key arrays are stored as their raw
+key data. A small ``host.json`` next to each step holds host-side counters (env steps, wall time).
+"""
+from __future__ import annotations
+
+import json
+import os
+from typing import Any, Dict, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+def _is_key(x) -> bool:
+  return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _flatten(state) -> Dict[str, Any]:
+  leaves = jax.tree.leaves(state)
+  return {f"leaf_{i:05d}": (jax.random.key_data(x) if _is_key(x) else x)
+          for i, x in enumerate(leaves)}
+
+
+def _abstract(template) -> Tuple[Dict[str, Any], Any, list]:
+  leaves, treedef = jax.tree.flatten(template)
+  sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  flat = {}
+  for i, x in enumerate(leaves):
+    if _is_key(x):
+      data = jax.eval_shape(jax.random.key_data, x)
+      flat[f"leaf_{i:05d}"] = jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=sharding)
+    else:
+      flat[f"leaf_{i:05d}"] = jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
+  return flat, treedef, leaves
+
+
+class Checkpointer:
+  """``Checkpointer(dir).save(step, state, host={...})``; ``restore(template) -> (state, host)``."""
+
+  def __init__(self, directory: str, max_to_keep: Optional[int] = 3):
+    self.directory = os.path.abspath(directory)
+    os.makedirs(self.directory, exist_ok=True)
+    self._mgr = ocp.CheckpointManager(
+        self.directory,
+        options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+
+  def latest_step(self) -> Optional[int]:
+    return self._mgr.latest_step()
+
+  def all_steps(self):
+    return list(self._mgr.all_steps())
+
+  def save(self, step: int, state, host: Optional[Dict[str, Any]] = None,
+           wait: bool = True) -> None:
+    if step in self._mgr.all_steps():
+      return
+    self._mgr.save(step, args=ocp.args.StandardSave(_flatten(state)), force=True)
+    if wait:
+      self._mgr.wait_until_finished()
+    with open(os.path.join(self.directory, f"host_{step}.json"), "w") as f:
+      json.dump({"step": step, "num_leaves": len(jax.tree.leaves(state)), **(host or {})}, f)
+    kept = set(self._mgr.all_steps())
+    for name in os.listdir(self.directory):  # host files of checkpoints orbax rotated out
+      if name.startswith("host_") and name.endswith(".json"):
+        try:
+          if int(name[5:-5]) not in kept:
+            os.remove(os.path.join(self.directory, name))
+        except ValueError:
+          pass
+
+  def restore(self, template, step: Optional[int] = None):
+    """Restores into the structure of ``template`` (arrays or ``ShapeDtypeStruct``s)."""
+    step = self.latest_step() if step is None else step
+    if step is None:
+      raise FileNotFoundError(f"no checkpoint in {self.directory}")
+    flat, treedef, leaves = _abstract(template)
+    restored = self._mgr.restore(step, args=ocp.args.StandardRestore(flat))
+    out = []
+    for i, x in enumerate(leaves):
+      v = restored[f"leaf_{i:05d}"]
+      if _is_key(x):
+        v = jax.random.wrap_key_data(v, impl=jax.random.key_impl(x))
+      out.append(v)
+    host = {}
+    path = os.path.join(self.directory, f"host_{step}.json")
+    if os.path.exists(path):
+      with open(path) as f:
+        host = json.load(f)
+    if host.get("num_leaves", len(leaves)) != len(leaves):
+      raise ValueError(f"checkpoint has {host['num_leaves']} leaves, the train state "
+                       f"{len(leaves)}: different config or code version")
+    return jax.tree.unflatten(treedef, out), host
+
+  def wait(self) -> None:
+    self._mgr.wait_until_finished()
+
+  def close(self) -> None:
+    self._mgr.wait_until_finished()
+    self._mgr.close()
