@@ -175,8 +175,10 @@ def test_mean_fusion_is_mean_of_views(mean):
   assert "pos_embedding" not in mean.params["params"]["fusion"]
   out = mean.apply(mean.params, _pixels(7), ALL, PROP)
   np.testing.assert_allclose(out.tokens[:, 0], jnp.mean(out.tokens[:, 1:], axis=1), atol=1e-6)
-  att = np.asarray(out.attention)
-  np.testing.assert_allclose(att[:, :, 0], np.broadcast_to([0, 1 / 3, 1 / 3, 1 / 3], att[:, :, 0].shape))
+  mix = np.asarray(out.attention)
+  row0 = np.broadcast_to([0, 1 / 3, 1 / 3, 1 / 3], mix[:, :, 0].shape)
+  np.testing.assert_allclose(mix[:, :, 0], row0, rtol=1e-6)
+  np.testing.assert_allclose(mix[:, :, 1:, 1:], np.broadcast_to(np.eye(3), mix[:, :, 1:, 1:].shape))
   vm = ALL.at[:, 0].set(False)
   out = mean.apply(mean.params, _pixels(7), vm, PROP)
   np.testing.assert_allclose(out.tokens[:, 1], jnp.broadcast_to(
@@ -233,24 +235,25 @@ def test_heads(heads):
   dyn, pd, dyn_apply, (z, a) = heads["dyn"]
   assert pd["params"]["members"]["fc1"]["kernel"].shape == (5, 128 + A, 512)
   assert pd["params"]["members"]["norm"]["scale"].shape == (5, 512)
-  preds = dyn_apply(pd, z, a)
+  preds_j = dyn_apply(pd, z, a)
+  preds = np.asarray(preds_j)
   assert preds.shape == (5, B, 128)
   np.testing.assert_allclose(np.linalg.norm(preds, axis=-1), 1.0, atol=1e-5)
   assert not np.allclose(preds[0], preds[1])  # members are initialised independently
   sample_member = jax.jit(N.sample_member, static_argnames="per_sample")
-  s = sample_member(jax.random.PRNGKey(3), preds)
+  s = np.asarray(sample_member(jax.random.PRNGKey(3), preds_j))
   assert s.shape == (B, 128)
   assert any(np.array_equal(s, preds[k]) for k in range(5))
-  s2 = sample_member(jax.random.PRNGKey(3), preds, per_sample=True)
+  s2 = np.asarray(sample_member(jax.random.PRNGKey(3), preds_j, per_sample=True))
   for i in range(B):
     assert any(np.array_equal(s2[i], preds[k, i]) for k in range(5))
-  per_row = jax.jit(jax.vmap(lambda k: sample_member(k, preds, per_sample=True)))(
-      jax.random.split(jax.random.PRNGKey(5), 20))
+  per_row_fn = jax.jit(jax.vmap(lambda k: sample_member(k, preds_j, per_sample=True)))
+  per_row = np.asarray(per_row_fn(jax.random.split(jax.random.PRNGKey(5), 20)))
   rows_mixed = [len({next(k for k in range(5) if np.array_equal(r[i], preds[k, i]))
                      for i in range(B)}) for r in per_row]
   assert max(rows_mixed) > 1  # per-sample draws pick different members within a batch
   sample = jax.jit(jax.vmap(N.sample_member, in_axes=(0, None)))
-  picks = sample(jax.random.split(jax.random.PRNGKey(4), 40), preds)
+  picks = np.asarray(sample(jax.random.split(jax.random.PRNGKey(4), 40), preds_j))
   chosen = {next(k for k in range(5) if np.array_equal(p, preds[k])) for p in picks}
   assert len(chosen) > 1
 
