@@ -121,6 +121,34 @@ def test_reset_and_first_steps_match_native_metaworld(which, request):
       assert float(ss.info["success"][w]) == float(ninfo["success"])
 
 
+@pytest.mark.parametrize("task", ["box-close", "hammer", "peg-unplug-side", "push-wall"])
+def test_reset_and_first_step_other_tasks(task):
+  """Reset obs and the first step vs native metaworld for the remaining tasks.
+
+  box-close: the lid's settled quaternion differs by ~1.4e-3 (metaworld settles the lid with
+  the box already moved; we settle once with the box at its XML pose). peg-unplug-side:
+  metaworld leaves the plug's angular velocity from the settle (up to ~50 rad/s after the plug
+  is teleported into the socket); we zero it, so the plug quaternion (obs[7:11]) differs after
+  the first step.
+  """
+  env, reset, step = _env(task, episode_length=500)
+  s = reset(jax.random.PRNGKey(0))
+  a = np.random.default_rng(1).uniform(-1, 1, (B, 4)).astype(np.float32)
+  s1 = step(s, jnp.asarray(a))
+  keep = np.ones(39, bool)
+  if task == "peg-unplug-side":
+    keep[7:11] = False
+  for w in range(B):
+    nenv = native.make_native(env.spec.mw_name, seed=0,
+                              task_index=_task_index(env, s.info["episode"]["rand_vec"][w]))
+    nobs, _ = nenv.reset()
+    np.testing.assert_allclose(np.asarray(s.obs["state"][w]), nobs, atol=2e-3)
+    nobs1, nr, _, _, ninfo = nenv.step(a[w])
+    np.testing.assert_allclose(np.asarray(s1.obs["state"][w])[keep], nobs1[keep], atol=5e-3)
+    assert abs(float(s1.reward[w]) - nr) < 0.05
+    assert float(s1.info["success"][w]) == float(ninfo["success"])
+
+
 def test_physics_parity_vs_native_mujoco(drawer):
   """50 identical random actions, MJX-Warp vs C MuJoCo on the same MjModel (same options)."""
   env, reset, step = drawer

@@ -64,29 +64,29 @@ SPECS = {
     "drawer-close": TaskSpec(
         "drawer-close", "sawyer_drawer.xml", (0.0, 0.6, 0.2),
         (-0.1, 0.9, 0.0), (0.1, 0.9, 0.0), moved_body="drawer",
-        contacts_per_world=24, njmax=128),
+        contacts_per_world=24, njmax=96),
     "window-open": TaskSpec(
         "window-open", "sawyer_window_horizontal.xml", (0.0, 0.4, 0.2),
         (-0.1, 0.7, 0.16), (0.1, 0.9, 0.16), moved_body="window",
-        contacts_per_world=24, njmax=128),
+        contacts_per_world=24, njmax=96),
     "box-close": TaskSpec(
         "box-close", "sawyer_box.xml", (0.0, 0.6, 0.2),
         (-0.05, 0.5, 0.02, -0.1, 0.7, 0.133), (0.05, 0.55, 0.02, 0.1, 0.8, 0.133),
         min_xy_dist=0.25, moved_body="boxbody", extra_settle_steps=5,
-        contacts_per_world=48, njmax=224),
+        contacts_per_world=64, njmax=256),
     "hammer": TaskSpec(
         "hammer", "sawyer_hammer.xml", (0.0, 0.4, 0.2),
         (-0.1, 0.4, 0.0), (0.1, 0.5, 0.0),
-        contacts_per_world=48, njmax=224),
+        contacts_per_world=40, njmax=160),
     "peg-unplug-side": TaskSpec(
         "peg-unplug-side", "sawyer_peg_unplug_side.xml", (0.0, 0.6, 0.2),
         (-0.25, 0.6, -0.001), (-0.15, 0.8, 0.001), moved_body="box",
-        contacts_per_world=64, njmax=288),
+        contacts_per_world=40, njmax=160),
     "push-wall": TaskSpec(
         "push-wall", "sawyer_push_wall_v3.xml", (0.0, 0.6, 0.2),
         (-0.05, 0.6, 0.015, -0.05, 0.85, 0.01), (0.05, 0.65, 0.015, 0.05, 0.9, 0.02),
         min_xy_dist=0.15,
-        contacts_per_world=32, njmax=160),
+        contacts_per_world=40, njmax=160),
 }
 
 
