@@ -1,0 +1,422 @@
+"""Figures from runs: learning curves, condition bars, attention and Grad-CAM maps (PNGs).
+
+  python -m experiments.plot curves runs/* --out figures/            # mean +- 95% CI over seeds
+  python -m experiments.plot bars runs/*/eval.csv --out figures/     # full vs missing vs noisy
+  python -m experiments.plot interpret runs/<mfsc run> --out figures/  # attention + Grad-CAM
+
+Curves: one figure per task (``config.env``), one panel per metric (success rate, episode
+return), one line per algorithm (label ``algo`` plus ablation flags), x = env steps per seed.
+Seeds are pooled over every run of a (task, label) group: a run with ``--seeds N`` contributes
+N seeds. ``metrics.csv`` is read in any of three layouts: one row per iteration and seed (a
+``seed`` column, what ``experiments.common`` writes), per-seed columns (``<metric>_seed<k>``
+or ``<metric>/seed<k>``), or one row per iteration of seed means (then the run counts as one
+seed). Iterations where no episode ended (NaN) are left out of that seed's mean at that step.
+The band is the Student-t 95% interval over seeds (none with a single seed).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import re
+import sys
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+METRICS = ("success_rate", "episode_return")
+LABELS = {"success_rate": "success rate", "episode_return": "episode return"}
+
+
+def _plt():
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  return plt
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def mean_ci(values: np.ndarray, confidence: float = 0.95) -> Tuple[np.ndarray, ...]:
+  """Column-wise NaN-aware ``(mean, low, high, n)`` of ``values (S, T)`` (Student t)."""
+  from scipy import special
+  v = np.asarray(values, np.float64)
+  n = np.sum(~np.isnan(v), axis=0)
+  with np.errstate(invalid="ignore", divide="ignore"):
+    mean = np.nansum(v, 0) / np.where(n > 0, n, np.nan)
+    dev = np.where(np.isnan(v), 0.0, v - mean)
+    sd = np.sqrt(np.sum(dev ** 2, 0) / np.where(n > 1, n - 1, np.nan))
+    tq = special.stdtrit(np.maximum(n - 1, 1), 0.5 + confidence / 2)
+    half = np.where(n > 1, tq * sd / np.sqrt(np.maximum(n, 1)), np.nan)
+  return mean, mean - half, mean + half, n
+
+
+# --------------------------------------------------------------------------- runs
+
+
+def load_metrics(run_dir: str, metrics: Sequence[str] = METRICS) -> Dict[str, np.ndarray]:
+  """``{"env_steps": (T,), metric: (S, T)}`` from a run's ``metrics.csv`` (three layouts)."""
+  path = os.path.join(run_dir, "metrics.csv")
+  with open(path, newline="") as f:
+    rows = list(csv.DictReader(f))
+  if not rows:
+    raise ValueError(f"{path}: no rows")
+  cols = rows[0].keys()
+
+  def num(x):
+    try:
+      return float(x)
+    except (TypeError, ValueError):
+      return float("nan")
+
+  step_col = "env_steps" if "env_steps" in cols else "iteration"
+  out: Dict[str, np.ndarray] = {}
+  if "seed" in cols:                                           # long: a row per (iter, seed)
+    steps = sorted({num(r[step_col]) for r in rows})
+    seeds = sorted({int(num(r["seed"])) for r in rows})
+    si, ti = {s: i for i, s in enumerate(seeds)}, {s: i for i, s in enumerate(steps)}
+    for m in metrics:
+      a = np.full((len(seeds), len(steps)), np.nan)
+      if m in cols:
+        for r in rows:  # a resumed run may repeat an iteration: the last row wins
+          a[si[int(num(r["seed"]))], ti[num(r[step_col])]] = num(r[m])
+      out[m] = a
+  else:
+    steps = [num(r[step_col]) for r in rows]
+    for m in metrics:
+      pat = re.compile(rf"^{re.escape(m)}(?:_seed|/seed|\[)(\d+)\]?$")
+      per = sorted(((int(pat.match(c).group(1)), c) for c in cols if pat.match(c)))
+      if per:                                                  # wide: per-seed columns
+        out[m] = np.array([[num(r[c]) for r in rows] for _, c in per])
+      elif m in cols:                                          # means only: one "seed"
+        out[m] = np.array([[num(r[m]) for r in rows]])
+      else:
+        out[m] = np.full((1, len(rows)), np.nan)
+  out["env_steps"] = np.asarray(steps, np.float64)
+  return out
+
+
+def run_info(run_dir: str) -> Dict[str, str]:
+  """``task`` (the env name) and ``label`` (algo + ablations) of a run, from config.json."""
+  with open(os.path.join(run_dir, "config.json")) as f:
+    meta = json.load(f)
+  c = meta.get("config", {})
+  algo = c.get("algo", "?")
+  tags = []
+  if algo == "mfsc":
+    for field, tag in (("bisim", "w/o Bis"), ("mlr", "w/o MLR")):
+      if c.get(field) is False:
+        tags.append(tag)
+    if c.get("fusion") == "mean":
+      tags.append("w/o SAFM")
+    if c.get("momentum_target"):
+      tags.append("momentum")
+  if c.get("noisy_view") or meta.get("noisy_view") or "noise" in (meta.get("env_views") or ()):
+    tags.append("noisy view")
+  label = algo.upper() if algo != "mfsc" else "MFSC"
+  if tags:
+    label += " (" + ", ".join(tags) + ")"
+  return {"task": c.get("env", "?"), "label": label}
+
+
+def group_runs(run_dirs: Sequence[str], metrics: Sequence[str] = METRICS):
+  """``{task: {label: {"env_steps": (T,), metric: (S_total, T)}}}``, seeds pooled.
+
+  Runs of one group are put on the env-step grid of the group's longest run (linear
+  interpolation inside each run's range, NaN outside).
+  """
+  groups: Dict[str, Dict[str, List[Dict]]] = {}
+  for d in run_dirs:
+    if not os.path.exists(os.path.join(d, "metrics.csv")):
+      continue
+    info = run_info(d)
+    groups.setdefault(info["task"], {}).setdefault(info["label"], []).append(load_metrics(d, metrics))
+  out: Dict[str, Dict[str, Dict[str, np.ndarray]]] = {}
+  for task, by_label in groups.items():
+    for label, runs in by_label.items():
+      grid = max((r["env_steps"] for r in runs), key=len)
+      merged = {"env_steps": grid}
+      for m in metrics:
+        seeds = []
+        for r in runs:
+          for row in r[m]:
+            if len(r["env_steps"]) == len(grid) and np.allclose(r["env_steps"], grid):
+              seeds.append(row)
+              continue
+            ok = ~np.isnan(row)
+            if ok.sum() < 2:
+              seeds.append(np.full(len(grid), np.nan))
+              continue
+            x, y = r["env_steps"][ok], row[ok]
+            seeds.append(np.where((grid >= x[0]) & (grid <= x[-1]), np.interp(grid, x, y), np.nan))
+        merged[m] = np.stack(seeds)
+      out.setdefault(task, {})[label] = merged
+  return out
+
+
+def _smooth(a: np.ndarray, k: int) -> np.ndarray:
+  """NaN-aware trailing moving average over the last ``k`` points of each row."""
+  if k <= 1:
+    return a
+  out = np.full_like(a, np.nan)
+  for t in range(a.shape[1]):
+    win = a[:, max(0, t - k + 1):t + 1]
+    with np.errstate(invalid="ignore"), _quiet():
+      out[:, t] = np.nanmean(win, axis=1)
+  return out
+
+
+class _quiet:
+  def __enter__(self):
+    import warnings
+    self._w = warnings.catch_warnings()
+    self._w.__enter__()
+    warnings.simplefilter("ignore", RuntimeWarning)
+
+  def __exit__(self, *a):
+    self._w.__exit__(*a)
+
+
+def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
+                         metrics: Sequence[str] = METRICS, smooth: int = 1,
+                         confidence: float = 0.95) -> List[str]:
+  """One PNG per task (``curves_<task>.png``); returns the paths."""
+  plt = _plt()
+  os.makedirs(out_dir, exist_ok=True)
+  paths = []
+  for task, by_label in sorted(group_runs(run_dirs, metrics).items()):
+    fig, axes = plt.subplots(1, len(metrics), figsize=(5.2 * len(metrics), 3.8), squeeze=False)
+    for ax, m in zip(axes[0], metrics):
+      for label, d in sorted(by_label.items()):
+        vals = _smooth(d[m], smooth)
+        mean, lo, hi, n = mean_ci(vals, confidence)
+        x = d["env_steps"]
+        (line,) = ax.plot(x, mean, label=f"{label} (n={int(np.max(n)) if n.size else 0})")
+        if np.any(~np.isnan(lo)):
+          ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+      ax.set_xlabel("env steps (per seed)")
+      ax.set_ylabel(LABELS.get(m, m))
+      if m == "success_rate":
+        ax.set_ylim(-0.05, 1.05)
+      ax.grid(alpha=0.3)
+      ax.set_title(f"{task}: {LABELS.get(m, m)}")
+      ax.legend(fontsize=8)
+    fig.suptitle(f"mean and {int(confidence * 100)}% CI over seeds", fontsize=9)
+    fig.tight_layout()
+    path = os.path.join(out_dir, f"curves_{task.replace('/', '_')}.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    paths.append(path)
+  return paths
+
+
+# --------------------------------------------------------------------------- condition bars
+
+
+def _condition_order(c: str) -> Tuple[int, str]:
+  return ({"full": 0, "noisy": 2}.get(c, 1 if c.startswith("missing:") else 3),
+          "~" if c == "missing:random" else c)
+
+
+def plot_condition_bars(csv_paths: Sequence[str], out_dir: str, metric: str = "success_rate",
+                        mode: str = "deterministic") -> List[str]:
+  """Bars of ``metric`` per condition (x) and run label (colour) with CI error bars; one PNG
+  per task (``bars_<task>_<metric>.png``). Rows of runs with the same (task, label, condition)
+  are pooled by their per-seed values."""
+  from experiments.eval_sweep import read_csv
+  from mfsc_jax.evaluate import t_interval
+  plt = _plt()
+  os.makedirs(out_dir, exist_ok=True)
+  pooled: Dict[str, Dict[Tuple[str, str], List[float]]] = {}
+  for p in csv_paths:
+    run_dirs = {}
+    for r in read_csv(p):
+      if r["metric"] != metric or r["mode"] != mode:
+        continue
+      label = r["algo"].upper()
+      rd = os.path.join(os.path.dirname(os.path.abspath(p)))
+      if os.path.exists(os.path.join(rd, "config.json")) and \
+          os.path.basename(rd) == r["run"]:  # eval.csv inside its run dir: full label
+        label = run_dirs.setdefault(rd, run_info(rd)["label"])
+      pooled.setdefault(r["env"], {}).setdefault((label, r["condition"]), []).extend(r["per_seed"])
+  paths = []
+  for task, d in sorted(pooled.items()):
+    labels = sorted({k[0] for k in d})
+    conds = sorted({k[1] for k in d}, key=_condition_order)
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(conds) * max(1, len(labels)) * 0.6 + 2), 3.8))
+    width = 0.8 / max(1, len(labels))
+    for i, label in enumerate(labels):
+      means, errs = [], [[], []]
+      for c in conds:
+        mean, lo, hi = t_interval(d.get((label, c), []))
+        means.append(mean)
+        errs[0].append(0.0 if math.isnan(lo) else mean - lo)
+        errs[1].append(0.0 if math.isnan(hi) else hi - mean)
+      x = np.arange(len(conds)) + (i - (len(labels) - 1) / 2) * width
+      ax.bar(x, means, width, yerr=errs, capsize=3, label=label)
+    ax.set_xticks(np.arange(len(conds)))
+    ax.set_xticklabels(conds, rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel(LABELS.get(metric, metric))
+    if metric == "success_rate":
+      ax.set_ylim(0, 1.05)
+    ax.set_title(f"{task} ({mode}): mean and 95% CI over seeds", fontsize=9)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = os.path.join(out_dir, f"bars_{task.replace('/', '_')}_{metric}.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    paths.append(path)
+  return paths
+
+
+# --------------------------------------------------------------------------- interpretation
+
+
+def _rgb(img: np.ndarray) -> np.ndarray:
+  """(h, w, C) uint8 with C = 3 x frame stack -> the newest RGB frame."""
+  return np.asarray(img)[..., -3:]
+
+
+def _upsample(cam: np.ndarray, size: int) -> np.ndarray:
+  from PIL import Image
+  im = Image.fromarray(np.uint8(np.clip(cam, 0, 1) * 255))
+  return np.asarray(im.resize((size, size), Image.BILINEAR), np.float32) / 255.0
+
+
+def plot_attention(images: np.ndarray, attention: np.ndarray, view_names: Sequence[str],
+                   out_path: str, title: str = "") -> str:
+  """[state]-token attention over views.
+
+  Args:
+    images: uint8 ``(V, h, w, C)`` one observation (shown with its own weights).
+    attention: ``(B, heads, V+1, V+1)`` over a batch of observations; row 0 = [state] query.
+  """
+  plt = _plt()
+  att = np.asarray(attention, np.float64)[:, :, 0, :]        # (B, heads, V+1)
+  mean = att.mean(axis=(0, 1))
+  per_head = att.mean(axis=0)                                  # (heads, V+1)
+  v = len(view_names)
+  names = ["[state]"] + list(view_names)
+  fig, axes = plt.subplots(1, v + 1, figsize=(2.6 * (v + 1), 2.9))
+  for i in range(v):
+    axes[i].imshow(_rgb(images[i]))
+    axes[i].set_title(f"{view_names[i]}: {att[0, :, i + 1].mean():.2f}", fontsize=9)
+    axes[i].axis("off")
+  ax = axes[-1]
+  x = np.arange(v + 1)
+  for h in range(per_head.shape[0]):
+    ax.plot(x, per_head[h], "o", ms=3, alpha=0.6, color="grey")
+  ax.bar(x, mean, color="tab:blue", alpha=0.8)
+  ax.set_xticks(x)
+  ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
+  ax.set_title(f"mean over {att.shape[0]} obs, dots: heads", fontsize=8)
+  fig.suptitle(title or "attention of the [state] token (last block)", fontsize=9)
+  fig.tight_layout()
+  fig.savefig(out_path, dpi=110)
+  plt.close(fig)
+  return out_path
+
+
+def plot_gradcam(images: np.ndarray, cams: np.ndarray, view_names: Sequence[str],
+                 out_path: str, title: str = "") -> str:
+  """Grad-CAM overlays: ``images`` uint8 ``(N, V, h, w, C)``, ``cams`` ``(N, V, fh, fw)`` in
+  [0, 1]; a row per observation, a column per view."""
+  plt = _plt()
+  images, cams = np.asarray(images), np.asarray(cams)
+  n, v = images.shape[:2]
+  fig, axes = plt.subplots(n, v, figsize=(2.4 * v, 2.4 * n), squeeze=False)
+  for i in range(n):
+    for j in range(v):
+      ax = axes[i, j]
+      img = _rgb(images[i, j])
+      ax.imshow(img)
+      ax.imshow(_upsample(cams[i, j], img.shape[0]), cmap="jet", alpha=0.45, vmin=0, vmax=1)
+      ax.axis("off")
+      if i == 0:
+        ax.set_title(view_names[j], fontsize=9)
+  fig.suptitle(title or "Grad-CAM of the last conv layer per view", fontsize=9)
+  fig.tight_layout()
+  fig.savefig(out_path, dpi=110)
+  plt.close(fig)
+  return out_path
+
+
+def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
+                  steps: int = 16, samples: int = 3, target: str = "value",
+                  step: Optional[int] = None, params=None, config=None) -> List[str]:
+  """Attention and Grad-CAM PNGs for seed ``seed`` of an MFSC run, on observations of its own
+  policy (``num_envs`` worlds x ``steps`` steps); returns the paths. ``params`` / ``config``
+  may be given instead of reading ``run_dir``'s checkpoint."""
+  import jax
+  import jax.numpy as jnp
+  from mfsc_jax import evaluate as ev
+  noisy = False
+  if params is None:
+    config, params, info = ev.load_run(run_dir, step)
+    noisy = info["noisy_view"]
+  if config.algo != "mfsc":
+    raise ValueError(f"{run_dir}: attention / Grad-CAM need an MFSC run (algo {config.algo!r})")
+  os.makedirs(out_dir, exist_ok=True)
+  p = jax.tree.map(lambda x: x[seed], params)
+  env = ev.make_eval_env(config, num_envs, noisy)
+  pix, prop = ev.collect_observations(p, config, env, steps, jax.random.PRNGKey(seed))
+  flat_pix = pix.reshape((-1,) + pix.shape[2:])
+  flat_prop = prop.reshape((-1,) + prop.shape[2:])
+  cams, attn, _ = jax.jit(lambda a, b: ev.grad_cam(p, config, a, b, target))(flat_pix, flat_prop)
+  name = os.path.basename(os.path.normpath(run_dir))
+  crop = np.asarray(ev.network_input(config, flat_pix)[0])
+  paths = [plot_attention(crop[0], np.asarray(attn), env.views,
+                          os.path.join(out_dir, f"attention_{name}.png"),
+                          f"{name} seed {seed}: [state]-token attention (last block)")]
+  t_idx = np.linspace(0, steps - 1, samples).astype(int)     # spread over time and worlds
+  idx = t_idx * num_envs + np.arange(samples) % num_envs
+  paths.append(plot_gradcam(crop[idx], np.asarray(cams)[idx], env.views,
+                            os.path.join(out_dir, f"gradcam_{name}.png"),
+                            f"{name} seed {seed}: Grad-CAM of {target}"))
+  return paths
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  sub = p.add_subparsers(dest="cmd", required=True)
+  c = sub.add_parser("curves", help="learning curves from runs/*/metrics.csv")
+  c.add_argument("runs", nargs="+")
+  c.add_argument("--smooth", type=int, default=1, help="moving average over N iterations")
+  b = sub.add_parser("bars", help="condition bars from eval_sweep CSVs")
+  b.add_argument("csvs", nargs="+")
+  b.add_argument("--metric", default="success_rate", choices=("success_rate", "episode_return"))
+  b.add_argument("--mode", default="deterministic", choices=("deterministic", "stochastic"))
+  i = sub.add_parser("interpret", help="attention + Grad-CAM of an MFSC run")
+  i.add_argument("run")
+  i.add_argument("--seed", type=int, default=0)
+  i.add_argument("--target", default="value", help="value | action:<i>")
+  i.add_argument("--steps", type=int, default=16)
+  i.add_argument("--num-envs", type=int, default=4)
+  for s in (c, b, i):
+    s.add_argument("--out", default="figures")
+  args = p.parse_args(argv)
+  if args.cmd == "curves":
+    paths = plot_learning_curves(args.runs, args.out, smooth=args.smooth)
+  elif args.cmd == "bars":
+    paths = plot_condition_bars(args.csvs, args.out, args.metric, args.mode)
+  else:
+    paths = interpret_run(args.run, args.out, args.seed, args.num_envs, args.steps,
+                          target=args.target)
+  if not paths:
+    print("plot: error: nothing to plot (no metrics.csv / matching rows)", file=sys.stderr)
+    return 2
+  for path in paths:
+    print(path)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
