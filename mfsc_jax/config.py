@@ -4,7 +4,7 @@ Every field can be overridden from the command line (``experiments/common.py``).
 checks a config against an env description BEFORE anything is compiled and raises
 :class:`ConfigError` with a message naming the valid choices.
 
-Presets (see ``docs/TRAINING.md`` for the reasoning):
+Presets (reasoning below each):
 
 * ``paper``: the paper's Meta-World PPO setting: 16 envs x 400 steps per seed, minibatch 64,
   8 epochs, target KL 0.12, 128^2 renders centre-cropped to 108 for acting, randomly cropped

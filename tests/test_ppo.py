@@ -1,0 +1,224 @@
+"""Training loop tests (CPU, tiny configs; each trainer compiles once and is shared).
+
+Covers: every algorithm trains end to end with finite losses; interrupt + checkpoint + resume
+is bitwise identical to an uninterrupted run; two seeds in one program equal each seed run
+alone; MFSC's losses reach the encoder and stop-gradients hold; the target-KL stop masks
+epochs; the toy env's contract; one tiny Meta-World run.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+import envs
+from mfsc_jax import checkpoint as ckpt_lib
+from mfsc_jax import config as config_lib
+from mfsc_jax import ppo
+
+KEY = jax.random.PRNGKey(7)
+
+
+def tiny(**kw) -> config_lib.TrainConfig:
+  base = dict(num_envs=4, num_steps=8, minibatch_size=16, update_epochs=2, target_kl=None,
+              total_timesteps=64)
+  base.update(kw)
+  cfg = config_lib.preset("tiny", **base)
+  config_lib.validate(cfg)
+  return cfg
+
+
+def make(cfg):
+  env = envs.make(cfg.env, num_envs=cfg.world_batch, image_size=cfg.image_size)
+  return ppo.make_train(cfg, env)
+
+
+def leaves_equal(a, b) -> bool:
+  la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+  return len(la) == len(lb) and all(
+      x.shape == y.shape and np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+def run(trainer, state, chunks):
+  ms = []
+  for _ in range(chunks):
+    state, m = trainer.train_chunk(state)
+    ms.append(jax.tree.map(np.asarray, m))
+  return state, {k: np.concatenate([m[k] for m in ms]) for k in ms[0]}
+
+
+@pytest.fixture(scope="module")
+def mfsc2():
+  """MFSC, two seeds in one program; 3 chunks from KEY (shared by several tests)."""
+  trainer = make(tiny(num_seeds=2))
+  state, metrics = run(trainer, trainer.init(KEY), 3)
+  return trainer, state, metrics
+
+
+def test_mfsc_trains_with_finite_losses(mfsc2):
+  trainer, state, m = mfsc2
+  for k in ("loss", "loss_ppo", "loss_fus", "loss_rec", "loss_dyn", "approx_kl", "value_loss"):
+    assert m[k].shape == (3, 2), k
+    assert np.all(np.isfinite(m[k])), (k, m[k])
+  assert np.all(m["loss_rec"] > 0) and np.all(m["loss_dyn"] > 0) and np.all(m["loss_fus"] > 0)
+  assert np.all(m["epochs"] == 2)
+  assert int(state.iteration) == 3
+  # The encoder moved.
+  init = trainer.init(KEY)
+  k0 = init.params["params"]["encoder"]["view_encoder"]["conv0"]["kernel"]
+  k1 = state.params["params"]["encoder"]["view_encoder"]["conv0"]["kernel"]
+  assert not np.allclose(np.asarray(k0), np.asarray(k1))
+
+
+def test_resume_is_bitwise_identical(mfsc2, tmp_path):
+  trainer, straight, _ = mfsc2
+  state, _ = run(trainer, trainer.init(KEY), 1)
+  ck = ckpt_lib.Checkpointer(str(tmp_path / "ck"))
+  ck.save(int(state.iteration), state, host={"env_steps": 1})
+  del state
+  template = jax.eval_shape(trainer.init, KEY)
+  restored, host = ck.restore(template)
+  ck.close()
+  assert host["env_steps"] == 1 and int(restored.iteration) == 1
+  resumed, _ = run(trainer, restored, 2)
+  assert leaves_equal(resumed.params, straight.params)
+  assert leaves_equal(resumed, straight)  # whole state: opt, normaliser, env, keys
+
+
+def test_two_seeds_in_one_program_equal_each_seed_alone(mfsc2):
+  trainer2, state2, m2 = mfsc2
+  trainer1 = make(tiny(num_seeds=1))
+  keys = ppo.seed_keys(KEY, 2)
+  for s in range(2):
+    alone, m1 = run(trainer1, trainer1.init_from_seed_keys(keys[s:s + 1]), 3)
+    mine = jax.tree.map(lambda x: x[s:s + 1], state2.params)
+    la, lb = jax.tree.leaves(alone.params), jax.tree.leaves(mine)
+    # Not bitwise on CPU: the seed-vmapped program runs its convolutions as one grouped
+    # convolution (feature_group_count = seeds), whose float summation order differs from the
+    # single-seed program's plain convolution. The same per-seed keys give the same
+    # trajectory up to float rounding.
+    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in zip(la, lb))
+    assert diff < 1e-5, diff
+    np.testing.assert_allclose(m1["loss"][:, 0], m2["loss"][:, s], rtol=1e-4)
+
+
+def test_mfsc_losses_reach_encoder_and_stop_gradients_hold():
+  # Momentum-target variant: the L_rec / L_dyn targets come from a separate (EMA) encoder, so
+  # "no gradient through the target branch" is checkable as a zero gradient w.r.t. its params.
+  trainer = make(tiny(momentum_target=True))
+  state = trainer.init(KEY)
+  params = jax.tree.map(lambda x: x[0], state.params)
+  target = jax.tree.map(lambda x: x[0], state.target_params)
+  assert set(target["params"]) == {"encoder"}
+  batch = _random_batch(trainer)
+  names = ("loss_fus", "loss_rec", "loss_dyn", "loss_ppo")
+
+  @jax.jit
+  def grads(p, t):  # one backward pass per term (jacrev of the vector of terms)
+    f = lambda p_, t_: jnp.stack([trainer.loss_terms(p_, t_, batch, KEY)[1][n] for n in names])
+    return jax.jacrev(f, argnums=(0, 1))(p, t)
+
+  gp, gt = grads(params, target)
+
+  def norm(tree, i):
+    return float(sum(jnp.sum(jnp.abs(x[i])) for x in jax.tree.leaves(tree)))
+
+  fus, rec, dyn, ppo_ = range(4)
+  p = gp["params"]
+  for i in range(4):
+    assert norm(p["encoder"]["view_encoder"], i) > 0, names[i]
+    assert norm(gt, i) == 0.0, names[i]  # target encoder: stop-gradient everywhere
+  # L_fus: the target (dynamics prediction) is stop-gradient -> no gradient to the ensemble.
+  assert norm(p["dynamics_model"], fus) == 0.0 and norm(p["predictor"], fus) == 0.0
+  # L_rec trains the prediction head (and encoder), not the actor-critic or the dynamics.
+  assert norm(p["predictor"], rec) > 0
+  assert norm(p["actor_critic"], rec) == 0.0 and norm(p["dynamics_model"], rec) == 0.0
+  # L_dyn trains the ensemble; PPO does not touch the auxiliary heads.
+  assert norm(p["dynamics_model"], dyn) > 0 and norm(p["predictor"], dyn) == 0.0
+  assert norm(p["predictor"], ppo_) == 0.0 and norm(p["dynamics_model"], ppo_) == 0.0
+
+
+@pytest.mark.parametrize("algo", ["ppo", "rad"])
+def test_baseline_algorithms_train(algo):
+  # ppo also exercises the target-KL stop: a tiny target stops after the first epoch.
+  cfg = tiny(algo=algo, target_kl=1e-12 if algo == "ppo" else None, update_epochs=3)
+  trainer = make(cfg)
+  state, m = run(trainer, trainer.init(KEY), 2)
+  assert not any(k in m for k in ("loss_fus", "loss_rec", "loss_dyn"))
+  for k in ("loss", "loss_ppo", "approx_kl", "value_loss"):
+    assert np.all(np.isfinite(m[k])), (k, m[k])
+  assert np.all(m["epochs"] == (1 if algo == "ppo" else 3))
+  # Views stacked channel-wise into one CNN.
+  kernel = state.params["params"]["encoder"]["view_encoder"]["conv0"]["kernel"]
+  assert kernel.shape[-2] == 3 * len(trainer.env.views)
+  assert "predictor" not in state.params["params"]
+
+
+@pytest.mark.parametrize("kw", [dict(bisim=False), dict(mlr=False), dict(fusion="mean"),
+                                dict(views=("view1", "view3")), dict(mask_per_sample=False)])
+def test_ablations_trace(kw):
+  """Each ablation builds and its loss traces (eval_shape: no compile)."""
+  cfg = tiny(**kw)
+  env = envs.make(cfg.env, num_envs=cfg.world_batch, image_size=cfg.image_size,
+                  **({"views": cfg.views} if cfg.views else {}))
+  trainer = ppo.make_train(cfg, env)
+  state = jax.eval_shape(trainer.init, KEY)
+  params = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.params)
+  _, m = jax.eval_shape(trainer.loss_terms, params, {}, _random_batch(trainer), KEY)
+  assert ("loss_fus" in m) == cfg.bisim and ("loss_rec" in m) == cfg.mlr
+  out, _ = jax.eval_shape(trainer.train_chunk, state)
+  assert out.iteration.shape == ()
+
+
+def test_toy_env_contract():
+  env = envs.make("toy/reach", num_envs=3, image_size=16, episode_length=5)
+  s = env.reset(KEY)
+  step = jax.jit(env.step)
+  assert s.obs["pixels"].shape == (3, 3, 16, 16, 3) and s.obs["pixels"].dtype == jnp.uint8
+  assert s.obs["proprio"].shape == (3, 1) and s.obs["state"].shape == (3, 4)
+  for t in range(5):
+    s = step(s, jnp.ones((3, 4)))
+    assert float(s.done.max()) == (1.0 if t == 4 else 0.0)
+  assert np.all(np.asarray(s.info["truncation"]) == 1) and np.all(np.asarray(s.info["steps"]) == 0)
+  assert np.all(np.isfinite(np.asarray(s.reward))) and float(s.reward.max()) <= 0
+  # Per-world keys: a world's episode does not depend on the batch it sits in.
+  keys = jax.random.split(KEY, 3)
+  one = envs.make("toy/reach", num_envs=1, image_size=16).reset(keys[1:2])
+  three = envs.make("toy/reach", num_envs=3, image_size=16).reset(keys)
+  assert np.array_equal(np.asarray(one.obs["pixels"][0]), np.asarray(three.obs["pixels"][1]))
+
+
+def _random_batch(trainer):
+  cfg, env = trainer.config, trainer.env
+  mb, v, h = cfg.minibatch_size, len(env.views), env.image_size
+  c = env.observation_spec()["pixels"][0][-1]
+  ks = jax.random.split(jax.random.PRNGKey(3), 6)
+  pix = jax.random.randint(ks[0], (mb, v, h, h, c), 0, 256).astype(jnp.uint8)
+  npix = jax.random.randint(ks[1], (mb, v, h, h, c), 0, 256).astype(jnp.uint8)
+  f = lambda k, *s: jax.random.normal(k, s)
+  return ppo.Batch(pixels=pix, next_pixels=npix, proprio=f(ks[2], mb, 1),
+                   next_proprio=f(ks[2], mb, 1), action=f(ks[3], mb, env.action_size),
+                   log_prob=f(ks[4], mb) - 5.0, value=f(ks[5], mb), advantage=f(ks[4], mb),
+                   target=f(ks[5], mb), reward=f(ks[3], mb), done=jnp.zeros((mb,)))
+
+
+@pytest.fixture(scope="module")
+def metaworld_run():
+  if "metaworld/drawer-close" not in envs.registered():
+    pytest.skip("metaworld envs not available")
+  cfg = config_lib.preset("tiny", env="metaworld/drawer-close", num_envs=2, num_steps=4,
+                          minibatch_size=4, update_epochs=1, total_timesteps=8,
+                          image_size=64, crop_size=56, mask_grid=14)
+  config_lib.validate(cfg)
+  env = envs.make(cfg.env, num_envs=cfg.world_batch, image_size=cfg.image_size)
+  trainer = ppo.make_train(cfg, env)
+  return run(trainer, trainer.init(KEY), 1)
+
+
+def test_metaworld_drawer_close_tiny(metaworld_run):
+  state, m = metaworld_run
+  for k in ("loss", "loss_ppo", "loss_fus", "loss_rec", "loss_dyn"):
+    assert np.all(np.isfinite(m[k])), (k, m[k])
+  assert int(state.iteration) == 1
