@@ -122,6 +122,14 @@ class Transition(NamedTuple):
   truncation: jax.Array    # (E,)
 
 
+class Rollout(NamedTuple):
+  """What ``collect`` hands to ``learn``: pixels stored once, uint8."""
+  traj: Transition         # leaves (S, T, E, ...)
+  last_pixels: jax.Array   # (S, E, V, H, W, C) observation after the last step
+  last_proprio: jax.Array  # (S, E, P)
+  stats: Dict[str, jax.Array]  # (S,) episode sums of this rollout
+
+
 class Batch(NamedTuple):
   pixels: jax.Array
   next_pixels: jax.Array   # zeros-size placeholder when unused
@@ -143,6 +151,10 @@ class Trainer(NamedTuple):
   ``(iters_per_chunk, S)`` arrays. ``train(key)`` runs all iterations (init + chunks).
   ``init_from_seed_keys(keys (S, 2))`` starts from explicit per-seed keys (``seed_keys``).
   ``loss_terms(params, target_params, batch, key)`` exposes the per-seed loss (tests).
+  Pieces for benchmarks / external rollouts (all jitted): ``collect(state) -> (state,
+  Rollout)``, ``learn(state, Rollout) -> (state, metrics)``, ``act(params, pixels (S, E, ...),
+  proprio (S, E, P), keys (S, 2)) -> (action, log_prob, value)`` and ``normalise(norm,
+  reward (S, E), done (S, E)) -> (norm, normalised reward)``.
   """
 
   init: Callable
@@ -150,6 +162,10 @@ class Trainer(NamedTuple):
   train_chunk: Callable
   train: Callable
   loss_terms: Callable
+  collect: Callable
+  learn: Callable
+  act: Callable
+  normalise: Callable
   agent: Agent
   config: TrainConfig
   env: Any
@@ -219,6 +235,17 @@ def make_train(config: TrainConfig, env) -> Trainer:
 
   def per_seed(x):  # world batch (S*E, ...) -> (S, E, ...)
     return x.reshape((S, E) + x.shape[1:])
+
+  def normalise(norm, reward, done):
+    """Per-seed running reward normalisation: (S, E) rewards -> (norm, normalised)."""
+    if not cfg.normalize_rewards:
+      return norm, reward
+    return jax.vmap(lambda s_, r, d: normalize.update_reward_norm(
+        s_, r, d, cfg.gamma, cfg.reward_clip))(norm, reward, done)
+
+  def empty_stats():
+    return {k: jnp.zeros((S,), jnp.float32) for k in
+            ("episodes", "return_sum", "success_sum", "length_sum", "reward_sum")}
 
   # ---- init
   def init_from_seed_keys(keys):
@@ -343,8 +370,9 @@ def make_train(config: TrainConfig, env) -> Trainer:
     metrics["epochs"] = jnp.sum(w)
     return params, target_params, opt_state, metrics
 
-  # ---- one iteration
-  def iteration(ts: TrainState, _):
+  # ---- one iteration = collect (rollout) + learn (GAE + epochs of minibatch updates)
+  def collect(ts: TrainState):
+    """T env steps of the world batch with the seed-vmapped policy -> (ts, Rollout)."""
     def env_step(carry, _):
       env_state, norm, keys, ep_ret, ep_len, ep_succ, stats = carry
       keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
@@ -356,12 +384,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
       done = per_seed(env_state.done)
       trunc = per_seed(env_state.info["truncation"])
       success = per_seed(env_state.info.get("success", jnp.zeros_like(env_state.reward)))
-      if cfg.normalize_rewards:
-        norm, train_reward = jax.vmap(
-            lambda s, r, d: normalize.update_reward_norm(s, r, d, cfg.gamma, cfg.reward_clip)
-        )(norm, reward, done)
-      else:
-        train_reward = reward
+      norm, train_reward = normalise(norm, reward, done)
       ep_ret, ep_len = ep_ret + reward, ep_len + 1.0
       ep_succ = jnp.maximum(ep_succ, success)
       stats = {"episodes": stats["episodes"] + done.sum(-1),
@@ -375,41 +398,49 @@ def make_train(config: TrainConfig, env) -> Trainer:
                          value=value, reward=train_reward, done=done, truncation=trunc)
       return carry, trans
 
-    zeros_s = jnp.zeros((S,), jnp.float32)
-    stats0 = {k: zeros_s for k in ("episodes", "return_sum", "success_sum", "length_sum",
-                                   "reward_sum")}
-    carry = (ts.env_state, ts.norm, ts.key, ts.ep_return, ts.ep_length, ts.ep_success, stats0)
+    carry = (ts.env_state, ts.norm, ts.key, ts.ep_return, ts.ep_length, ts.ep_success,
+             empty_stats())
     carry, traj = jax.lax.scan(env_step, carry, None, length=T)
     env_state, norm, keys, ep_ret, ep_len, ep_succ, stats = carry
-    # traj leaves: (T, S, E, ...) -> learner wants (S, T, E, ...)
+    # traj leaves: (T, S, E, ...) -> learner layout (S, T, E, ...)
     traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)
-    last_pixels = per_seed(env_state.obs["pixels"])
-    last_proprio = per_seed(env_state.obs["proprio"])
-    last_value = jax.vmap(value_fn)(ts.params, last_pixels, last_proprio)
+    ro = Rollout(traj=traj, last_pixels=per_seed(env_state.obs["pixels"]),
+                 last_proprio=per_seed(env_state.obs["proprio"]), stats=stats)
+    ts = ts.replace(env_state=env_state, norm=norm, key=keys, ep_return=ep_ret,
+                    ep_length=ep_len, ep_success=ep_succ)
+    return ts, ro
+
+  def learn(ts: TrainState, ro: "Rollout"):
+    """GAE + epochs of minibatch updates, vmapped over seeds -> (ts, metrics (S,))."""
+    traj = ro.traj
+    last_value = jax.vmap(value_fn)(ts.params, ro.last_pixels, ro.last_proprio)
     truncs = traj.truncation if cfg.bootstrap_truncation else jnp.zeros_like(traj.truncation)
     advantages, targets = jax.vmap(
         lambda r, v, d, tr, lv: losses.gae(r, v, d, tr, lv, cfg.gamma, cfg.gae_lambda)
     )(traj.reward, traj.value, traj.done, truncs, last_value)
-
-    keys, k_upd = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
+    keys, k_upd = jax.vmap(lambda k: tuple(jax.random.split(k)))(ts.key)
     params, target_params, opt_state, metrics = jax.vmap(update_seed)(
-        ts.params, ts.target_params, ts.opt_state, traj, last_pixels, last_proprio,
+        ts.params, ts.target_params, ts.opt_state, traj, ro.last_pixels, ro.last_proprio,
         advantages, targets, k_upd)
-
+    stats = ro.stats
     n_ep = stats["episodes"]
+    per_ep = lambda x: jnp.where(n_ep > 0, x / jnp.maximum(n_ep, 1), jnp.nan)
     metrics.update({
         "episodes": n_ep,
-        "episode_return": jnp.where(n_ep > 0, stats["return_sum"] / jnp.maximum(n_ep, 1), jnp.nan),
-        "success_rate": jnp.where(n_ep > 0, stats["success_sum"] / jnp.maximum(n_ep, 1), jnp.nan),
-        "episode_length": jnp.where(n_ep > 0, stats["length_sum"] / jnp.maximum(n_ep, 1), jnp.nan),
+        "episode_return": per_ep(stats["return_sum"]),
+        "success_rate": per_ep(stats["success_sum"]),
+        "episode_length": per_ep(stats["length_sum"]),
         "step_reward": stats["reward_sum"] / (T * E),
-        "reward_std": jnp.sqrt(norm.var),
+        "reward_std": jnp.sqrt(ts.norm.var),
         "value_mean": traj.value.mean((1, 2)),
     })
-    ts = TrainState(params=params, target_params=target_params, opt_state=opt_state, norm=norm,
-                    env_state=env_state, key=keys, iteration=ts.iteration + 1,
-                    ep_return=ep_ret, ep_length=ep_len, ep_success=ep_succ)
+    ts = ts.replace(params=params, target_params=target_params, opt_state=opt_state, key=keys,
+                    iteration=ts.iteration + 1)
     return ts, metrics
+
+  def iteration(ts: TrainState, _):
+    ts, ro = collect(ts)
+    return learn(ts, ro)
 
   def train_chunk(ts: TrainState):
     return jax.lax.scan(iteration, ts, None, length=cfg.iters_per_chunk)
@@ -428,7 +459,9 @@ def make_train(config: TrainConfig, env) -> Trainer:
     return ts, jax.tree.map(lambda *xs: jnp.concatenate(xs), *all_metrics)
 
   return Trainer(init=init, init_from_seed_keys=init_j, train_chunk=chunk_j, train=train,
-                 loss_terms=loss_terms, agent=agent, config=cfg, env=env)
+                 loss_terms=loss_terms, collect=jax.jit(collect), learn=jax.jit(learn),
+                 act=jax.jit(jax.vmap(policy_step)), normalise=jax.jit(normalise),
+                 agent=agent, config=cfg, env=env)
 
 
 def _reset(env, world_keys, seed_keys_):

@@ -1,0 +1,294 @@
+"""Training throughput: env steps/s of the presets, with a physics / render / learner split.
+
+For each preset, each piece jitted and timed separately (compile excluded, median of repeats):
+  physics   T env steps of the world batch, rendering off (env built with render=False)
+  render    T env steps with rendering (physics + render)
+  collect   the rollout: env + render + seed-vmapped policy (what training actually runs)
+  learn     GAE + epochs of minibatch updates on a fixed rollout (the learner alone)
+  fused     train_chunk: rollout + learner in one XLA program (iters_per_chunk iterations)
+and the conventional pipeline: native metaworld (C MuJoCo) + mujoco.Renderer in CPU worker
+processes, the same jitted policy acting every step and the same jitted learner per iteration.
+
+  python -m benchmarks.train --env metaworld/drawer-close --presets paper,fast --out bench.json
+  python -m benchmarks.train --env toy/reach --presets tiny --tiny --out /tmp/b.json   # CPU
+
+``--tiny`` shrinks every preset's rollout/batch (2 worlds, 4 steps, minibatch 4, 1 epoch;
+image sizes kept) so the whole thing runs on a CPU; steps/s are then only a smoke test.
+All steps/s count env steps of all worlds (seeds x envs).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import platform
+import statistics
+import sys
+import time
+from typing import Any, Dict, List
+
+NATIVE_CAMERAS = ("corner", "corner2", "topview")  # cameras of metaworld's own XML
+
+
+def _timeit(fn, repeats: int) -> float:
+  import jax
+  jax.block_until_ready(fn())           # compile + warm up
+  ts = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    ts.append(time.perf_counter() - t0)
+  return statistics.median(ts)
+
+
+def bench_preset(name: str, args) -> Dict[str, Any]:
+  import jax
+  import jax.numpy as jnp
+  import envs
+  from experiments.common import env_options
+  from mfsc_jax import config as C
+  from mfsc_jax import ppo
+
+  over: Dict[str, Any] = {"env": args.env, "num_seeds": args.seeds, "algo": args.algo}
+  if args.tiny:
+    over.update(num_envs=2, num_steps=4, minibatch_size=4, update_epochs=1, iters_per_chunk=1,
+                total_timesteps=8)
+  for item in args.set:
+    k, v = item.split("=", 1)
+    f = {f.name: f for f in __import__("dataclasses").fields(C.TrainConfig)}[k]
+    from experiments.common import _parse_value
+    over[k] = _parse_value(f, v)
+  cfg = C.preset(name, **over)
+  C.validate(cfg)
+  opts = env_options(cfg)
+  S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
+  steps = S * E * T
+  out: Dict[str, Any] = {"preset": name, "config": cfg.to_dict(), "world_batch": S * E,
+                         "rollout_steps": T, "steps_per_iteration": steps}
+  key = jax.random.PRNGKey(0)
+
+  def env_loop(env):
+    A = env.action_size
+
+    @jax.jit
+    def run(state, k):
+      def body(s, kk):
+        a = jax.random.uniform(kk, (env.num_envs, A), minval=-1, maxval=1)
+        s = env.step(s, a)
+        return s, s.reward
+      return jax.lax.scan(body, state, jax.random.split(k, T))
+
+    state = jax.jit(env.reset)(key)
+    return lambda: run(state, key)
+
+  try:
+    phys_env = envs.make(cfg.env, **opts, render=False)
+    out["physics_s"] = _timeit(env_loop(phys_env), args.repeats)
+    del phys_env
+  except TypeError as e:
+    out["physics_s"] = None
+    out["physics_note"] = f"env has no render=False option: {e}"
+  env = envs.make(cfg.env, **opts)
+  out["render_s"] = _timeit(env_loop(env), args.repeats)
+
+  trainer = ppo.make_train(cfg, env)
+  ts = trainer.init(key)
+  out["collect_s"] = _timeit(lambda: trainer.collect(ts), args.repeats)
+  ts2, ro = trainer.collect(ts)
+  out["learn_s"] = _timeit(lambda: trainer.learn(ts2, ro), args.repeats)
+  del ts2, ro
+  state = {"ts": ts}
+
+  def fused():
+    state["ts"], m = trainer.train_chunk(state["ts"])
+    return m
+  out["fused_s"] = _timeit(fused, args.repeats) / cfg.iters_per_chunk
+  for k in ("physics", "render", "collect", "fused"):
+    if out.get(f"{k}_s"):
+      out[f"{k}_sps"] = steps / out[f"{k}_s"]
+  out["learn_sps"] = steps / out["learn_s"]
+  out["render_only_s"] = (out["render_s"] - out["physics_s"]) if out.get("physics_s") else None
+  out["policy_s"] = out["collect_s"] - out["render_s"]
+  if args.baseline and cfg.env.startswith("metaworld/"):
+    out["baseline"] = bench_baseline(cfg, trainer, args)
+  return out
+
+
+# --------------------------------------------------------------------------- baseline
+
+
+def _worker(conn, task: str, n: int, image_size: int, episode_length: int, seed: int,
+            cameras):
+  os.environ.setdefault("MUJOCO_GL", "egl")
+  import numpy as np
+  import mujoco
+  from tests.metaworld_native import make_native
+  envs_ = [make_native(task, seed=seed, task_index=(seed + i) % 50) for i in range(n)]
+  rend = mujoco.Renderer(envs_[0].model, image_size, image_size)
+  steps = np.zeros(n, np.int64)
+  grip = np.zeros(n, np.float32)
+
+  def pixels(e):
+    views = []
+    for c in cameras:
+      rend.update_scene(e.data, camera=c)
+      views.append(rend.render())
+    return np.stack(views)
+
+  def obs():
+    return np.stack([pixels(e) for e in envs_]), grip[:, None].copy()
+
+  for e in envs_:
+    e.reset()
+  conn.send(obs())
+  while True:
+    msg = conn.recv()
+    if msg is None:
+      break
+    rew = np.zeros(n, np.float32)
+    done = np.zeros(n, np.float32)
+    succ = np.zeros(n, np.float32)
+    for i, e in enumerate(envs_):
+      a = np.clip(msg[i], -1, 1)
+      _, r, _, _, info = e.step(a)
+      rew[i], succ[i] = r, float(info.get("success", 0.0))
+      grip[i] = a[3]
+      steps[i] += 1
+      if steps[i] >= episode_length:   # time limit (treated as terminal, as the paper)
+        e.reset()
+        steps[i], grip[i], done[i] = 0, 0.0, 1.0
+    p, pr = obs()
+    conn.send((p, pr, rew, done, succ))
+  conn.close()
+
+
+def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
+  """Native metaworld + mujoco.Renderer in worker processes feeding the same learner."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  from mfsc_jax import ppo
+
+  S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
+  B = S * E
+  workers = max(1, min(args.baseline_workers, B))
+  per = [B // workers + (1 if i < B % workers else 0) for i in range(workers)]
+  task = cfg.env.split("/", 1)[1] + "-v3"
+  ctx = mp.get_context("spawn")
+  procs, conns = [], []
+  for w, n in enumerate(per):
+    a, b = ctx.Pipe()
+    p = ctx.Process(target=_worker, args=(b, task, n, cfg.image_size,
+                                          cfg.episode_length or 200, w * 1000, NATIVE_CAMERAS),
+                    daemon=True)
+    p.start()
+    procs.append(p)
+    conns.append(a)
+  try:
+    first = [c.recv() for c in conns]
+    pix = np.concatenate([f[0] for f in first])
+    prop = np.concatenate([f[1] for f in first])
+    ts = trainer.init(jax.random.PRNGKey(0))
+    V = pix.shape[1]
+
+    def seeds(x):
+      return jnp.asarray(x).reshape((S, E) + x.shape[1:])
+
+    def iteration(ts, pix, prop):
+      keys = ts.key
+      buf = {k: [] for k in ("pixels", "proprio", "action", "log_prob", "value", "reward",
+                             "done")}
+      norm = ts.norm
+      t_env = 0.0
+      for _ in range(T):
+        keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
+        a, lp, v = trainer.act(ts.params, seeds(pix), seeds(prop), k_act)
+        a_np = np.asarray(a).reshape(B, -1)
+        t0 = time.perf_counter()
+        off = 0
+        for c, n in zip(conns, per):
+          c.send(a_np[off:off + n])
+          off += n
+        res = [c.recv() for c in conns]
+        t_env += time.perf_counter() - t0
+        buf["pixels"].append(seeds(pix))
+        buf["proprio"].append(seeds(prop))
+        pix = np.concatenate([r[0] for r in res])
+        prop = np.concatenate([r[1] for r in res])
+        rew = seeds(np.concatenate([r[2] for r in res]))
+        done = seeds(np.concatenate([r[3] for r in res]))
+        norm, nrew = trainer.normalise(norm, rew, done)
+        for k, x in (("action", a), ("log_prob", lp), ("value", v), ("reward", nrew),
+                     ("done", done)):
+          buf[k].append(x)
+      st = {k: jnp.stack(v, axis=1) for k, v in buf.items()}  # (S, T, E, ...)
+      traj = ppo.Transition(truncation=jnp.zeros_like(st["done"]), **st)
+      zeros = jnp.zeros((S,), jnp.float32)
+      ro = ppo.Rollout(traj=traj, last_pixels=seeds(pix), last_proprio=seeds(prop),
+                       stats={k: zeros for k in ("episodes", "return_sum", "success_sum",
+                                                 "length_sum", "reward_sum")})
+      ts = ts.replace(norm=norm, key=keys)
+      t0 = time.perf_counter()
+      ts, m = trainer.learn(ts, ro)
+      jax.block_until_ready(ts)
+      t_learn = time.perf_counter() - t0
+      return ts, pix, prop, t_env, t_learn
+
+    ts, pix, prop, _, _ = iteration(ts, pix, prop)   # compile / warm up
+    times = []
+    for _ in range(args.repeats):
+      t0 = time.perf_counter()
+      ts, pix, prop, t_env, t_learn = iteration(ts, pix, prop)
+      times.append((time.perf_counter() - t0, t_env, t_learn))
+    total, t_env, t_learn = (statistics.median(x) for x in zip(*times))
+    steps = B * T
+    return {"workers": workers, "cameras": list(NATIVE_CAMERAS),
+            "mujoco_gl": os.environ.get("MUJOCO_GL", "egl"), "iteration_s": total,
+            "env_render_s": t_env, "learn_s": t_learn, "policy_and_host_s": total - t_env - t_learn,
+            "sps": steps / total, "env_render_sps": steps / t_env}
+  finally:
+    for c in conns:
+      try:
+        c.send(None)
+      except Exception:
+        pass
+    for p in procs:
+      p.join(timeout=10)
+      if p.is_alive():
+        p.terminate()
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m benchmarks.train", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--env", default="metaworld/drawer-close")
+  p.add_argument("--presets", default="paper,fast")
+  p.add_argument("--algo", default="mfsc", choices=("mfsc", "ppo", "rad"))
+  p.add_argument("--seeds", type=int, default=1)
+  p.add_argument("--tiny", action="store_true", help="shrink every preset (CPU smoke run)")
+  p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+  p.add_argument("--repeats", type=int, default=3)
+  p.add_argument("--no-baseline", dest="baseline", action="store_false")
+  p.add_argument("--baseline-workers", type=int, default=os.cpu_count() or 1)
+  p.add_argument("--out", default=None, help="write results JSON here")
+  args = p.parse_args(argv)
+  import jax
+  results: Dict[str, Any] = {
+      "device": str(jax.devices()[0]), "backend": jax.default_backend(),
+      "host": platform.node(), "cpus": os.cpu_count(), "argv": sys.argv,
+      "presets": []}
+  for name in [x for x in args.presets.split(",") if x]:
+    r = bench_preset(name, args)
+    results["presets"].append(r)
+    show = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()
+            if k.endswith(("_s", "_sps")) or k == "baseline"}
+    print(name, json.dumps(show, default=str), flush=True)
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump(results, f, indent=1, default=str)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
