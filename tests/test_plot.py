@@ -1,0 +1,139 @@
+"""experiments.plot on a synthetic runs/ directory (no training, no jax programs)."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from experiments import eval_sweep, plot
+
+
+def _run(root, name, algo, layout, seeds=2, iters=6, env="toy/reach", **cfg):
+  d = os.path.join(root, name)
+  os.makedirs(d)
+  with open(os.path.join(d, "config.json"), "w") as f:
+    json.dump({"config": {"env": env, "algo": algo, "num_seeds": seeds, **cfg},
+               "env_views": ["view1", "view2", "view3"]}, f)
+  rng = np.random.default_rng(abs(hash(name)) % 2**32)
+  rows = []
+  for it in range(1, iters + 1):
+    per = [{"success_rate": min(1.0, it / iters + 0.1 * rng.random()),
+            "episode_return": -50 + 5 * it + rng.normal()} for _ in range(seeds)]
+    if it == 1:
+      for p in per:
+        p["success_rate"] = float("nan")  # no episode ended yet
+    rows.append((it, it * 128, per))
+  with open(os.path.join(d, "metrics.csv"), "w", newline="") as f:
+    w = csv.writer(f)
+    if layout == "long":   # what experiments.common writes
+      w.writerow(["iteration", "env_steps", "seed", "sps", "episode_return", "loss",
+                  "success_rate"])
+      for it, st, per in rows:
+        for s, p in enumerate(per):
+          w.writerow([it, st, s, 1.0, p["episode_return"], 0.1, p["success_rate"]])
+    elif layout == "wide":
+      w.writerow(["iteration", "env_steps"] + [f"{m}_seed{s}" for m in plot.METRICS
+                                               for s in range(seeds)])
+      for it, st, per in rows:
+        w.writerow([it, st] + [p[m] for m in plot.METRICS for p in per])
+    else:                  # seed means only
+      w.writerow(["iteration", "env_steps", "success_rate", "episode_return"])
+      for it, st, per in rows:
+        w.writerow([it, st] + [np.mean([p[m] for p in per]) for m in plot.METRICS])
+  return d
+
+
+@pytest.fixture
+def runs(tmp_path):
+  root = str(tmp_path / "runs")
+  os.makedirs(root)
+  return [_run(root, "a-mfsc", "mfsc", "long", seeds=3),
+          _run(root, "b-mfsc", "mfsc", "wide", seeds=2),          # pooled with a: 5 seeds
+          _run(root, "c-ppo", "ppo", "mean", seeds=4),
+          _run(root, "d-nobis", "mfsc", "long", bisim=False),
+          _run(root, "e-mw", "rad", "long", env="metaworld/drawer-close", iters=4)]
+
+
+def test_load_metrics_layouts(runs):
+  a = plot.load_metrics(runs[0])
+  assert a["env_steps"].tolist() == [128 * i for i in range(1, 7)]
+  assert a["success_rate"].shape == (3, 6) and np.isnan(a["success_rate"][:, 0]).all()
+  assert plot.load_metrics(runs[1])["episode_return"].shape == (2, 6)
+  assert plot.load_metrics(runs[2])["episode_return"].shape == (1, 6)
+  g = plot.group_runs(runs)
+  assert set(g) == {"toy/reach", "metaworld/drawer-close"}
+  assert set(g["toy/reach"]) == {"MFSC", "PPO", "MFSC (w/o Bis)"}
+  assert g["toy/reach"]["MFSC"]["success_rate"].shape == (5, 6)
+
+
+def test_mean_ci_matches_scipy():
+  rng = np.random.default_rng(0)
+  v = rng.normal(size=(4, 5))
+  v[0, 1] = np.nan                                   # column 1 has 3 values
+  v[1:, 2] = np.nan                                  # column 2 has 1 value: no interval
+  mean, lo, hi, n = plot.mean_ci(v)
+  for t in (0, 1, 3):
+    col = v[:, t][~np.isnan(v[:, t])]
+    ref = stats.t.interval(0.95, len(col) - 1, loc=col.mean(), scale=stats.sem(col))
+    np.testing.assert_allclose([lo[t], hi[t]], ref, rtol=1e-10)
+    assert mean[t] == pytest.approx(col.mean()) and n[t] == len(col)
+  assert np.isnan(lo[2]) and mean[2] == v[0, 2]
+
+
+def test_learning_curve_pngs(runs, tmp_path):
+  paths = plot.plot_learning_curves(runs, str(tmp_path / "fig"), smooth=2)
+  assert sorted(os.path.basename(p) for p in paths) == [
+      "curves_metaworld_drawer-close.png", "curves_toy_reach.png"]
+  for p in paths:
+    assert os.path.getsize(p) > 5000
+  assert plot.main(["curves", *runs, "--out", str(tmp_path / "cli")]) == 0
+
+
+def _eval_rows(run, algo, env, conds, rng, seeds=3):
+  rows = []
+  for c in conds:
+    for metric in ("success_rate", "episode_return"):
+      vals = rng.random(seeds) if metric == "success_rate" else -rng.random(seeds) * 10
+      rows.append({"run": run, "env": env, "algo": algo, "checkpoint_step": 10,
+                   "env_steps": 1280, "condition": c, "mode": "deterministic",
+                   "metric": metric, "mean": float(vals.mean()), "ci_low": 0.0, "ci_high": 1.0,
+                   "n_seeds": seeds, "episodes": 10, "per_seed": list(vals)})
+  return rows
+
+
+def test_condition_bar_pngs(runs, tmp_path):
+  rng = np.random.default_rng(1)
+  conds = ["full", "missing:view1", "missing:view2", "missing:random"]
+  # an eval.csv inside its run dir (label from its config) and a combined sweep CSV
+  eval_sweep.write_csv(os.path.join(runs[0], "eval.csv"),
+                       _eval_rows("a-mfsc", "mfsc", "toy/reach", conds, rng))
+  combined = str(tmp_path / "eval_sweep.csv")
+  eval_sweep.write_csv(combined, _eval_rows("c-ppo", "ppo", "toy/reach", conds, rng)
+                       + _eval_rows("n-mfsc", "mfsc", "toy/reach", ["noisy"], rng))
+  back = eval_sweep.read_csv(combined)
+  assert len(back) == 10 and len(back[0]["per_seed"]) == 3
+  md = eval_sweep.markdown(back)
+  assert md.count("\n") == 2 + 5 and "noisy" in md
+  paths = plot.plot_condition_bars([os.path.join(runs[0], "eval.csv"), combined],
+                                   str(tmp_path / "fig"))
+  assert [os.path.basename(p) for p in paths] == ["bars_toy_reach_success_rate.png"]
+  assert os.path.getsize(paths[0]) > 5000
+  assert plot.main(["bars", combined, "--metric", "episode_return",
+                    "--out", str(tmp_path / "cli")]) == 0
+
+
+def test_attention_and_gradcam_pngs(tmp_path):
+  rng = np.random.default_rng(2)
+  images = rng.integers(0, 256, (2, 3, 28, 28, 6), dtype=np.uint8)   # frame stack 2
+  att = rng.random((5, 2, 4, 4))
+  att /= att.sum(-1, keepdims=True)
+  p1 = plot.plot_attention(images[0], att, ("view1", "view2", "view3"),
+                           str(tmp_path / "att.png"))
+  p2 = plot.plot_gradcam(images, rng.random((2, 3, 12, 12)), ("view1", "view2", "view3"),
+                         str(tmp_path / "cam.png"))
+  for p in (p1, p2):
+    assert os.path.getsize(p) > 5000
