@@ -21,7 +21,7 @@ import sys
 import time
 from typing import Dict, List, Optional, Sequence
 
-CSV_FIELDS = ("run", "env", "algo", "checkpoint_step", "env_steps", "condition", "mode",
+CSV_FIELDS = ("run", "env", "algo", "label", "checkpoint_step", "env_steps", "condition", "mode",
               "metric", "mean", "ci_low", "ci_high", "n_seeds", "episodes", "per_seed")
 
 
@@ -58,7 +58,7 @@ def markdown(rows: Sequence[Dict], metrics=("success_rate", "episode_return")) -
   keyed: Dict[tuple, Dict[str, Dict]] = {}
   for r in rows:
     keyed.setdefault((r["run"], r["mode"], r["condition"]), {})[r["metric"]] = r
-  head = "| run | algo | mode | condition | seeds | episodes | " + " | ".join(
+  head = "| run | agent | mode | condition | seeds | episodes | " + " | ".join(
       f"{m} (mean [95% CI])" for m in metrics) + " |"
   lines = [head, "|" + "---|" * (6 + len(metrics))]
   for (run, mode, cond), per in keyed.items():
@@ -68,7 +68,7 @@ def markdown(rows: Sequence[Dict], metrics=("success_rate", "episode_return")) -
       r = per.get(m)
       cells.append("" if r is None else
                    f"{_fmt(r['mean'])} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}]")
-    lines.append(f"| {run} | {any_r['algo']} | {mode} | {cond} | {any_r['n_seeds']} | "
+    lines.append(f"| {run} | {any_r.get('label') or any_r['algo']} | {mode} | {cond} | {any_r['n_seeds']} | "
                  f"{any_r['episodes']} | " + " | ".join(cells) + " |")
   return "\n".join(lines) + "\n"
 
@@ -85,10 +85,12 @@ def evaluate_run(run_dir: str, conditions: str, episodes: int, modes,
                        modes, key=key, noisy_view=info["noisy_view"])
   dt = time.time() - t0
   host = _host(run_dir, info["step"])
+  from experiments.plot import run_info
+  label = run_info(run_dir)["label"]
   name = os.path.basename(os.path.normpath(run_dir))
   rows = []
   for r in result.summary():
-    rows.append({"run": name, "env": config.env, "algo": config.algo,
+    rows.append({"run": name, "env": config.env, "algo": config.algo, "label": label,
                  "checkpoint_step": info["step"], "env_steps": host.get("env_steps", ""), **r})
   print(f"{name}: {len(result.conditions)} condition x mode pairs, {len(result.seeds)} seeds, "
         f"{episodes} episodes each in {dt:.1f} s (compile included)", flush=True)

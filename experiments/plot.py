@@ -221,11 +221,17 @@ def _condition_order(c: str) -> Tuple[int, str]:
           "~" if c == "missing:random" else c)
 
 
+def _strip_noisy(label: str) -> str:
+  label = label.replace(", noisy view", "").replace(" (noisy view)", "")
+  return label.replace("(noisy view, ", "(")
+
+
 def plot_condition_bars(csv_paths: Sequence[str], out_dir: str, metric: str = "success_rate",
                         mode: str = "deterministic") -> List[str]:
   """Bars of ``metric`` per condition (x) and run label (colour) with CI error bars; one PNG
   per task (``bars_<task>_<metric>.png``). Rows of runs with the same (task, label, condition)
-  are pooled by their per-seed values."""
+  are pooled by their per-seed values; a run trained with the noisy view shares its label's
+  colour (its rows are the ``noisy`` condition)."""
   from experiments.eval_sweep import read_csv
   from mfsc_jax.evaluate import t_interval
   plt = _plt()
@@ -236,11 +242,12 @@ def plot_condition_bars(csv_paths: Sequence[str], out_dir: str, metric: str = "s
     for r in read_csv(p):
       if r["metric"] != metric or r["mode"] != mode:
         continue
-      label = r["algo"].upper()
-      rd = os.path.join(os.path.dirname(os.path.abspath(p)))
-      if os.path.exists(os.path.join(rd, "config.json")) and \
-          os.path.basename(rd) == r["run"]:  # eval.csv inside its run dir: full label
+      label = r.get("label") or r["algo"].upper()
+      rd = os.path.dirname(os.path.abspath(p))
+      if not r.get("label") and os.path.exists(os.path.join(rd, "config.json")) and \
+          os.path.basename(rd) == r["run"]:  # old eval.csv inside its run dir: read config
         label = run_dirs.setdefault(rd, run_info(rd)["label"])
+      label = _strip_noisy(label)  # the "noisy" condition already says it
       pooled.setdefault(r["env"], {}).setdefault((label, r["condition"]), []).extend(r["per_seed"])
   paths = []
   for task, d in sorted(pooled.items()):

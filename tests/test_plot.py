@@ -113,7 +113,8 @@ def test_condition_bar_pngs(runs, tmp_path):
                        _eval_rows("a-mfsc", "mfsc", "toy/reach", conds, rng))
   combined = str(tmp_path / "eval_sweep.csv")
   eval_sweep.write_csv(combined, _eval_rows("c-ppo", "ppo", "toy/reach", conds, rng)
-                       + _eval_rows("n-mfsc", "mfsc", "toy/reach", ["noisy"], rng))
+                       + [dict(r, label="MFSC (noisy view)") for r in
+                          _eval_rows("n-mfsc", "mfsc", "toy/reach", ["noisy"], rng)])
   back = eval_sweep.read_csv(combined)
   assert len(back) == 10 and len(back[0]["per_seed"]) == 3
   md = eval_sweep.markdown(back)
@@ -121,6 +122,8 @@ def test_condition_bar_pngs(runs, tmp_path):
   paths = plot.plot_condition_bars([os.path.join(runs[0], "eval.csv"), combined],
                                    str(tmp_path / "fig"))
   assert [os.path.basename(p) for p in paths] == ["bars_toy_reach_success_rate.png"]
+  assert plot._strip_noisy("MFSC (noisy view)") == "MFSC"
+  assert plot._strip_noisy("MFSC (w/o Bis, noisy view)") == "MFSC (w/o Bis)"
   assert os.path.getsize(paths[0]) > 5000
   assert plot.main(["bars", combined, "--metric", "episode_return",
                     "--out", str(tmp_path / "cli")]) == 0
