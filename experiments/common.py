@@ -202,6 +202,20 @@ class MetricsLog:
     from tensorboardX import SummaryWriter
     self.tb = SummaryWriter(os.path.join(run_dir, "tb"))
 
+  def truncate_after(self, iteration: int) -> None:
+    """Drops rows past ``iteration`` (logged after the checkpoint a run resumes from)."""
+    if not os.path.exists(self.path):
+      return
+    with open(self.path, newline="") as f:
+      rows = list(csv.reader(f))
+    if not rows:
+      return
+    i = rows[0].index("iteration") if "iteration" in rows[0] else 0
+    kept = [rows[0]] + [r for r in rows[1:] if r and int(r[i]) <= iteration]
+    if len(kept) != len(rows):
+      with open(self.path, "w", newline="") as f:
+        csv.writer(f).writerows(kept)
+
   def write(self, iteration: int, env_steps: int, sps: float, wall: float,
             metrics: Dict[str, Any]) -> None:
     import numpy as np
@@ -330,6 +344,8 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
   else:
     state = trainer.init(key)
   log = MetricsLog(run_dir, cfg.num_seeds)
+  if resume:
+    log.truncate_after(int(state.iteration))
 
   interrupted = {"flag": False}
 

@@ -4,15 +4,29 @@ Every field can be overridden from the command line (``experiments/common.py``).
 checks a config against an env description BEFORE anything is compiled and raises
 :class:`ConfigError` with a message naming the valid choices.
 
-Presets (reasoning below each):
+Presets:
 
 * ``paper``: the paper's Meta-World PPO setting: 16 envs x 400 steps per seed, minibatch 64,
   8 epochs, target KL 0.12, 128^2 renders centre-cropped to 108 for acting, randomly cropped
-  (per view, offsets 0..19) in training minibatches, lr 2e-4, 4M env steps per seed.
-* ``fast``: accelerator-sized: 1024 envs x 32 steps = 32,768 transitions per seed and
-  iteration, minibatch 2048 (16 minibatches), 4 epochs, 64^2 renders cropped to 56 (offsets
-  0..8, i.e. +-4 px, the DrQ/RAD shift strength) with a 14x14 mask grid (4-px patches).
-* ``tiny``: a few-second CPU configuration for tests and demos (toy/reach, 32^2 -> 28).
+  (per view, offsets 0..19) in training minibatches, 12x12 mask grid (9-px patches), lr 2e-4,
+  4M env steps per seed.
+* ``fast``: accelerator-sized, same algorithm and budget (4M env steps per seed):
+  - 1024 envs x 32 steps = 32,768 transitions per seed and iteration. The env (MJX-Warp physics,
+    one batched ray-tracing call) only reaches GPU throughput with ~10^3 worlds; 32-step
+    segments are ~2x GAE's effective horizon 1/(1 - gamma*lambda) ~ 17 and are bootstrapped
+    (the usual Brax / PureJaxRL choice for thousands of envs).
+  - minibatch 512 (64 minibatches), 4 epochs: 256 sequential Adam steps per iteration,
+    ~31k over the run (the paper takes ~500k steps of 64). Each transition is still seen 4
+    times; the learner's FLOPs per env step are half the paper's (4 vs 8 epochs) while
+    512-sample minibatches (x 3 views x 3-4 encoder passes) keep an H100 busy. L_fus's
+    all-pairs matrix is 512^2 = 262k pairs: one matmul.
+  - 64^2 renders cropped to 56 (offsets 0..8, i.e. +-4 px around the centre: the DrQ / RAD
+    shift strength at this resolution; crop ratio 0.875 vs the paper's 0.84): the same random
+    crop code path as ``paper`` and 23% fewer conv FLOPs than 64^2. Mask grid 14 so patches
+    stay square and whole (4 px = 7% of the width; paper 9 px = 8%), mask ratio 0.8 as paper.
+  - 4 iterations per compiled chunk (host logging every ~130k env steps per seed).
+  bf16 compute is not offered yet: ``mfsc_jax.networks`` has no dtype option.
+* ``tiny``: a CPU configuration for tests and demos (toy/reach, 32^2 -> 28, small nets).
 """
 from __future__ import annotations
 
@@ -126,7 +140,7 @@ PRESETS: Dict[str, Dict[str, Any]] = {
                   target_kl=0.12, image_size=128, crop_size=108, mask_grid=12, lr=2e-4,
                   total_timesteps=4_000_000, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
                   iters_per_chunk=1, checkpoint_every=10),
-    "fast": dict(num_envs=1024, num_steps=32, minibatch_size=2048, update_epochs=4,
+    "fast": dict(num_envs=1024, num_steps=32, minibatch_size=512, update_epochs=4,
                  target_kl=0.12, image_size=64, crop_size=56, mask_grid=14, lr=2e-4,
                  total_timesteps=4_000_000, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
                  iters_per_chunk=4, checkpoint_every=20),
