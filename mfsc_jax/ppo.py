@@ -344,7 +344,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
         new_target = jax.tree.map(
             lambda t_, o: cfg.momentum_tau * t_ + (1.0 - cfg.momentum_tau) * o,
             target_params, {"params": {"encoder": new_params["params"]["encoder"]}})
-      metrics["grad_norm"] = optax.global_norm(grads)
+      metrics["grad_norm"] = optax.tree.norm(grads)
       carry = (_tree_where(active, new_params, params),
                _tree_where(active, new_target, target_params),
                _tree_where(active, new_opt, opt_state), active)

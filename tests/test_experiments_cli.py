@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -59,10 +60,10 @@ def _rows(path):
 
 
 def test_run_interrupt_and_resume(tmp_path):
-  """Train toy/reach from the CLI, Ctrl-C after the first logged iteration, then resume."""
+  """Train toy/reach (rad) from the CLI, Ctrl-C after the first logged iteration, resume."""
   runs, cache = tmp_path / "runs", tmp_path / "xla"
   batch = 4 * 8
-  common = ["--env", "toy/reach", "--preset", "tiny", "--seeds", "2", "--num-envs", "4",
+  common = ["--env", "toy/reach", "--preset", "tiny", "--algo", "rad", "--seeds", "2", "--num-envs", "4",
             "--num-steps", "8", "--minibatch-size", "16", "--runs-dir", str(runs),
             "--no-progress", "--compile-cache", str(cache), "--checkpoint-every", "0"]
   proc = subprocess.Popen(CMD + common + ["--name", "demo", "--total-timesteps",
@@ -81,7 +82,7 @@ def test_run_interrupt_and_resume(tmp_path):
   assert proc.returncode == 130, out + err
   assert "Traceback" not in err and "--resume" in err
   cfg = json.load(open(run_dir / "config.json"))["config"]
-  assert cfg["num_seeds"] == 2 and cfg["algo"] == "mfsc" and cfg["env"] == "toy/reach"
+  assert cfg["num_seeds"] == 2 and cfg["algo"] == "rad" and cfg["env"] == "toy/reach"
   done = int(_rows(metrics)[-1]["iteration"])
   steps = [int(s) for s in os.listdir(run_dir / "checkpoints") if s.isdigit()]
   assert steps and max(steps) == done
@@ -93,9 +94,13 @@ def test_run_interrupt_and_resume(tmp_path):
   assert f"resumed from iteration {done}" in r.stdout
   rows = _rows(metrics)
   assert len(rows) == 2 * (done + 1) and rows[-1]["iteration"] == str(done + 1)
-  for k in ("env_steps", "episode_return", "success_rate", "loss_ppo", "loss_fus", "loss_rec",
-            "loss_dyn", "approx_kl", "sps"):
+  for k in ("env_steps", "episode_return", "success_rate", "loss", "loss_ppo", "value_loss",
+            "approx_kl", "sps"):
     assert k in rows[0], k
+  for row in rows:
+    for k in ("loss", "loss_ppo", "value_loss", "approx_kl"):
+      assert np.isfinite(float(row[k])), (k, row)
+  assert "loss_fus" not in rows[0]
   # Changing the algorithm of an existing run is refused.
   r = cli("--resume", str(run_dir), "--algo", "ppo")
   assert r.returncode == 2 and "only" in r.stderr and "Traceback" not in r.stderr

@@ -140,16 +140,16 @@ def test_mfsc_losses_reach_encoder_and_stop_gradients_hold():
   assert norm(p["predictor"], ppo_) == 0.0 and norm(p["dynamics_model"], ppo_) == 0.0
 
 
-@pytest.mark.parametrize("algo", ["ppo", "rad"])
+@pytest.mark.parametrize("algo", ["ppo"])  # rad trains end to end in test_experiments_cli
 def test_baseline_algorithms_train(algo):
-  # ppo also exercises the target-KL stop: a tiny target stops after the first epoch.
-  cfg = tiny(algo=algo, target_kl=1e-12 if algo == "ppo" else None, update_epochs=3)
+  # Also exercises the target-KL stop: a tiny target stops after the first epoch.
+  cfg = tiny(algo=algo, target_kl=1e-12, update_epochs=3)
   trainer = make(cfg)
   state, m = run(trainer, trainer.init(KEY), 2)
   assert not any(k in m for k in ("loss_fus", "loss_rec", "loss_dyn"))
   for k in ("loss", "loss_ppo", "approx_kl", "value_loss"):
     assert np.all(np.isfinite(m[k])), (k, m[k])
-  assert np.all(m["epochs"] == (1 if algo == "ppo" else 3))
+  assert np.all(m["epochs"] == 1)
   # Views stacked channel-wise into one CNN.
   kernel = state.params["params"]["encoder"]["view_encoder"]["conv0"]["kernel"]
   assert kernel.shape[-2] == 3 * len(trainer.env.views)
