@@ -92,6 +92,8 @@ def build_parser(exp: Experiment) -> argparse.ArgumentParser:
   p.add_argument("--no-mlr", action="store_true", help="w/o MLR: drop L_rec (mfsc only)")
   p.add_argument("--no-dyn", action="store_true", help="do not train the dynamics ensemble")
   p.add_argument("--momentum-target", action="store_true", help="EMA target encoder (mfsc only)")
+  p.add_argument("--noisy-view", action="store_true",
+                 help="train with a 4th view of moving natural images (envs/noisy_view.py)")
   p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                  help="override any config field (repeatable)")
   p.add_argument("--name", default=None, help="run name (runs/<name>)")
@@ -141,6 +143,8 @@ def resolve_config(exp: Experiment, args) -> Tuple[TrainConfig, Tuple[str, ...]]
     explicit["dyn"] = False
   if args.momentum_target:
     explicit["momentum_target"] = True
+  if args.noisy_view:
+    explicit["noisy_view"] = True
   if args.env is not None and args.task is not None:
     raise ConfigError("give either --task or --env, not both")
   if args.env is not None:
@@ -155,15 +159,7 @@ def resolve_config(exp: Experiment, args) -> Tuple[TrainConfig, Tuple[str, ...]]
   return TrainConfig(**values), tuple(explicit)
 
 
-def env_options(cfg: TrainConfig) -> Dict[str, Any]:
-  opts: Dict[str, Any] = {"num_envs": cfg.world_batch, "image_size": cfg.image_size}
-  if cfg.views is not None:
-    opts["views"] = tuple(cfg.views)
-  if cfg.frame_stack != 1:
-    opts["frame_stack"] = cfg.frame_stack
-  if cfg.episode_length is not None:
-    opts["episode_length"] = cfg.episode_length
-  return opts
+env_options = config_lib.env_options  # one definition, shared with mfsc_jax.evaluate
 
 
 def check_env(exp: Experiment, cfg: TrainConfig) -> None:
@@ -318,6 +314,7 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
   import jax
   import numpy as np
   import envs
+  from envs import noisy_view
   from mfsc_jax import checkpoint as ckpt_lib
   from mfsc_jax import ppo
 
@@ -325,6 +322,7 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
     env = envs.make(cfg.env, **env_options(cfg))
   except (TypeError, ValueError) as e:
     raise ConfigError(f"cannot build env {cfg.env!r} with {env_options(cfg)}: {e}") from None
+  env = noisy_view.wrap(env, cfg.noisy_view)   # env.views gains "noise" (saved in config.json)
   # The run directory is created only once the env could be built from the config.
   os.makedirs(run_dir, exist_ok=True)
   if not resume:

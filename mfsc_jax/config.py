@@ -51,6 +51,8 @@ class TrainConfig:
   num_seeds: int = 1                   # agents trained in one program (folded into the world batch)
   seed: int = 0
   views: Optional[Tuple[str, ...]] = None  # None = all views of the env
+  noisy_view: bool = False             # append the 4th view of moving natural images (paper's
+                                       # robustness run; envs/noisy_view.py, view "noise")
   # ---- rollout
   num_envs: int = 16                   # worlds per seed
   num_steps: int = 400                 # rollout length T per iteration
@@ -155,6 +157,22 @@ def preset(name: str, **overrides) -> TrainConfig:
   if name not in PRESETS:
     raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
   return TrainConfig(**{**PRESETS[name], **overrides})
+
+
+def env_options(cfg: TrainConfig, num_envs: Optional[int] = None) -> Dict[str, Any]:
+  """``envs.make`` options of ``cfg``'s env (``num_envs`` worlds; default ``cfg.world_batch``).
+
+  The noisy view is a wrapper, not an env option: ``envs.noisy_view.wrap(env, cfg.noisy_view)``.
+  """
+  opts: Dict[str, Any] = {"num_envs": int(cfg.world_batch if num_envs is None else num_envs),
+                          "image_size": cfg.image_size}
+  if cfg.views is not None:
+    opts["views"] = tuple(cfg.views)
+  if cfg.frame_stack != 1:
+    opts["frame_stack"] = cfg.frame_stack
+  if cfg.episode_length is not None:
+    opts["episode_length"] = cfg.episode_length
+  return opts
 
 
 def field_names() -> Tuple[str, ...]:

@@ -52,7 +52,7 @@ import numpy as np
 
 from envs.render import image as image_ops
 from mfsc_jax import networks
-from mfsc_jax.config import TrainConfig
+from mfsc_jax.config import TrainConfig, env_options
 
 FULL = "full"
 NOISY = "noisy"
@@ -207,18 +207,6 @@ class EvalResult:
 # --------------------------------------------------------------------------- the program
 
 
-def env_options(config: TrainConfig, num_envs: int) -> Dict[str, Any]:
-  """Options of the training env (as ``experiments.common.env_options``) for ``num_envs`` worlds."""
-  opts: Dict[str, Any] = {"num_envs": int(num_envs), "image_size": config.image_size}
-  if config.views is not None:
-    opts["views"] = tuple(config.views)
-  if config.frame_stack != 1:
-    opts["frame_stack"] = config.frame_stack
-  if config.episode_length is not None:
-    opts["episode_length"] = config.episode_length
-  return opts
-
-
 def make_eval_env(config: TrainConfig, num_envs: int, noisy_view: bool = False, **overrides):
   """The training env of ``config`` with ``num_envs`` worlds (wrapped with the noisy view)."""
   import envs
@@ -353,7 +341,7 @@ def evaluate(params, config: TrainConfig, env=None, conditions: Union[str, Seque
     modes: "deterministic", "stochastic", "both", or a list.
     key: PRNG key (default ``PRNGKey(config.seed + 10_000)``, disjoint from training's).
     noisy_view: the agent was trained with the noisy view; None = ``env.views`` ends with
-      "noise" when ``env`` is given, else False.
+      "noise" when ``env`` is given, else ``config.noisy_view``.
   """
   total = jax.tree.leaves(params)[0].shape[0]
   if seeds is None:
@@ -366,7 +354,8 @@ def evaluate(params, config: TrainConfig, env=None, conditions: Union[str, Seque
   if isinstance(modes, str):
     modes = MODES if modes == "both" else (modes,)
   if noisy_view is None:
-    noisy_view = env is not None and tuple(env.views)[-1:] == (NOISE_VIEW,)
+    noisy_view = (tuple(env.views)[-1:] == (NOISE_VIEW,) if env is not None
+                  else config.noisy_view)
   N = min(int(parallel_episodes or episodes), episodes)
   if env is None:
     import envs

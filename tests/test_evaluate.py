@@ -305,3 +305,30 @@ def test_interpret_run_pngs(trained_run, tmp_path):
   assert [os.path.basename(p) for p in paths] == ["attention_e2e.png", "gradcam_e2e.png"]
   for p in paths:
     assert os.path.getsize(p) > 1000
+
+
+def test_cli_noisy_view_trains_with_a_4th_view(tmp_path):
+  """``--noisy-view`` (flag alone) trains one iteration on V+1 views; config.json records it."""
+  import json
+  from experiments import ppo_metaworld
+  argv = ["--env", "toy/reach", "--preset", "tiny", "--noisy-view", "--runs-dir", str(tmp_path),
+          "--name", "noisy", "--no-progress", "--num-envs", "2", "--num-steps", "8",
+          "--minibatch-size", "16", "--update-epochs", "1", "--episode-length", "4",
+          "--image-size", "16", "--crop-size", "16", "--mask-grid", "4", "--cnn-layers", "1",
+          "--cnn-channels", "4", "--latent-dim", "16", "--total-timesteps", "16"]
+  assert ppo_metaworld.main(argv) == 0
+  run = os.path.join(str(tmp_path), "noisy")
+  with open(os.path.join(run, "config.json")) as f:
+    meta = json.load(f)
+  assert meta["config"]["noisy_view"] is True
+  assert meta["env_views"] == ["view1", "view2", "view3", NOISE_VIEW]
+  assert "noisy_view" not in meta["env_options"]        # a wrapper, not an envs.make option
+  assert ev.run_uses_noisy_view(meta)
+  with open(os.path.join(run, "metrics.csv")) as f:
+    rows = list(csv.DictReader(f))
+  assert len(rows) == 1 and np.isfinite(float(rows[0]["loss"]))
+  # the trained network saw V+1 = 4 views: positional embedding of [state] + 4 views
+  config, params, info = ev.load_run(run)
+  assert config.noisy_view and info["noisy_view"]
+  assert info["env_views"] == ("view1", "view2", "view3", NOISE_VIEW)
+  assert params["params"]["encoder"]["fusion"]["pos_embedding"].shape[-2] == 4 + 1
