@@ -11,7 +11,7 @@ lasts ``R x episode_length`` steps, so every world completes at least ``R`` epis
 early terminations, and the first ``R`` completed episodes of each world are kept. The policy
 is ``vmap``-ed over the seeds' parameters (leading axis ``S``, as in ``ppo.TrainState.params``).
 Worlds of seed ``s`` and episode slot ``n`` are reset from ``fold_in(fold_in(key, s), n)``
-whatever the condition when the env accepts per-world keys (toy/reach), so conditions are
+whatever the condition when the env accepts per-world keys (toy/reach, Meta-World), so conditions are
 compared on the same start states (paired evaluation).
 
 Conditions (over the agent's input views, ``input_views``):

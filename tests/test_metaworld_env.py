@@ -86,6 +86,23 @@ def test_determinism(drawer):
   assert not np.array_equal(s3.info["episode"]["rand_vec"], reset(jax.random.PRNGKey(3)).info["episode"]["rand_vec"])
 
 
+def test_reset_per_world_keys(drawer):
+  """reset((B, 2) keys) == reset(key) for the keys reset(key) splits; worlds follow their keys
+  (ppo's "two seeds in one program equal each seed alone" relies on it)."""
+  env, reset, step = drawer
+  assert env.reset_accepts_world_keys
+  key = jax.random.PRNGKey(3)
+  keys = jax.random.split(key, B)
+  s1, s2 = reset(key), reset(keys)   # one new (small) compile: the (B, 2) key variant
+  jax.tree.map(np.testing.assert_array_equal, s1, s2)
+  sw = reset(keys[::-1])             # same shape: no compile
+  assert not np.array_equal(s2.obs["state"][0], s2.obs["state"][1])
+  for a, b in ((s2.obs, sw.obs), (s2.info, sw.info), (s2.data.qpos, sw.data.qpos)):
+    jax.tree.map(lambda x, y: np.testing.assert_array_equal(x, np.asarray(y)[::-1]), a, b)
+  with pytest.raises(ValueError, match="per-world"):
+    env.reset(jax.random.split(key, B + 1))
+
+
 def _task_index(env, rv):
   table = mw_tasks.mt1_rand_vecs(env.task, 0)
   i = int(np.argmin(np.abs(table - np.asarray(rv)[None]).sum(1)))

@@ -49,6 +49,8 @@ class MetaWorldEnv:
     contacts_per_world, njmax: MJX-Warp buffers (default: measured per task, tasks.py).
   """
 
+  reset_accepts_world_keys = True  # reset((num_envs, 2) keys): worlds seeded individually
+
   def __init__(self, task: str, num_envs: int, image_size: int = 64,
                views: Sequence[str] = VIEWS, episode_length: int = 200,
                task_sampling: str = "mt1", seed: int = 0, render: bool = True,
@@ -192,8 +194,19 @@ class MetaWorldEnv:
 
   # ------------------------------------------------------------------ API
   def reset(self, key: jax.Array) -> State:
+    """``key``: one PRNG key (split into the worlds' keys) or per-world keys ``(num_envs, 2)``.
+
+    World ``b`` depends only on its own key, so ``reset(jax.random.split(key, B))`` equals
+    ``reset(key)`` and a world's start does not depend on the batch it is in.
+    """
     B = self.num_envs
-    keys = jax.random.split(key, B)
+    key = jnp.asarray(key)
+    if key.ndim == 2:
+      if key.shape[0] != B:
+        raise ValueError(f"per-world reset keys must be ({B}, 2), got {key.shape}")
+      keys = key
+    else:
+      keys = jax.random.split(key, B)
     d = self._make_data()
     done = jnp.ones((B,), bool)
     d, keys, episode = self._reset_where(done, d, keys, self._empty_episode())
