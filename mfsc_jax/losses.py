@@ -39,8 +39,11 @@ def cosine_distance_matrix(z: jax.Array) -> jax.Array:
 
 def bisimulation_loss(z: jax.Array, rewards: jax.Array, next_pred: jax.Array,
                       gamma: float = 0.99, delta: float = 1.0, c_r: Optional[float] = None,
-                      c_t: Optional[float] = None) -> jax.Array:
+                      c_t: Optional[float] = None, columns=None) -> jax.Array:
   """Fusion (bisimulation) loss L_fus over all ``B x B`` pairs of a minibatch.
+
+  ``columns=(z, rewards, next_pred)`` of the WHOLE minibatch (data-parallel: the arguments
+  are one device's rows, ``columns`` all-gathered): the mean is over local rows x all columns.
 
   ``target_ij = c_r |r_i - r_j| + c_t G(next_pred_i, next_pred_j)`` (the whole target under
   ``stop_gradient``), ``L = mean_ij Huber_delta(G(z_i, z_j) - target_ij)``, ``G = 1 - cos``.
@@ -60,6 +63,12 @@ def bisimulation_loss(z: jax.Array, rewards: jax.Array, next_pred: jax.Array,
   c_r = 1.0 - gamma if c_r is None else c_r
   c_t = gamma if c_t is None else c_t
   r = rewards.astype(z.dtype)
+  if columns is not None:
+    zc, rc, nc = columns
+    rc = rc.astype(z.dtype)
+    target = c_r * jnp.abs(r[:, None] - rc[None, :]) + c_t * (1.0 - next_pred @ nc.T)
+    target = jax.lax.stop_gradient(target)
+    return jnp.mean(huber((1.0 - z @ zc.T) - target, delta))
   target = c_r * jnp.abs(r[:, None] - r[None, :]) + c_t * cosine_distance_matrix(next_pred)
   target = jax.lax.stop_gradient(target)
   return jnp.mean(huber(cosine_distance_matrix(z) - target, delta))

@@ -73,9 +73,16 @@ def apply_patch_mask(pixels: jax.Array, mask: jax.Array, fill: float = 0.0) -> j
 
 
 def intensity_augment(key: jax.Array, x: jax.Array, scale: float = 0.05,
-                      clip: float = 2.0) -> jax.Array:
-  """``x * (1 + scale * clip(N(0, 1), -clip, clip))`` with one factor per sample (axis 0)."""
-  noise = jax.random.normal(key, (x.shape[0],) + (1,) * (x.ndim - 1), dtype=x.dtype)
+                      clip: float = 2.0, rows=None) -> jax.Array:
+  """``x * (1 + scale * clip(N(0, 1), -clip, clip))`` with one factor per sample (axis 0).
+
+  ``rows=(start, total)``: ``x`` is rows ``start..`` of a batch of ``total`` (data-parallel
+  shard); the factors are drawn for ``total`` rows and this shard's taken.
+  """
+  n = x.shape[0] if rows is None else rows[1]
+  noise = jax.random.normal(key, (n,) + (1,) * (x.ndim - 1), dtype=x.dtype)
+  if rows is not None:
+    noise = jax.lax.dynamic_slice_in_dim(noise, rows[0], x.shape[0], 0)
   return x * (1.0 + scale * jnp.clip(noise, -clip, clip))
 
 

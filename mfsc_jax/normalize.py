@@ -14,7 +14,7 @@ exact up to 2^24 samples and only weakly affects the estimate beyond).
 """
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -52,11 +52,17 @@ def init_reward_norm(num_envs: int) -> RewardNormState:
   )
 
 
-def _update_moments(mean, var, count, x):
-  """Parallel mean/variance update with the samples ``x (B,)``."""
-  b_mean = jnp.mean(x)
-  b_var = jnp.var(x)
-  b_count = jnp.asarray(x.shape[0], jnp.float32)
+def _update_moments(mean, var, count, x, axis_name=None):
+  """Parallel mean/variance update with the samples ``x (B,)`` (with ``axis_name``: the
+  samples of all devices along that mapped axis, ``x`` being this device's equal share)."""
+  if axis_name is None:
+    b_mean = jnp.mean(x)
+    b_var = jnp.var(x)
+    b_count = jnp.asarray(x.shape[0], jnp.float32)
+  else:
+    b_mean = jax.lax.pmean(jnp.mean(x), axis_name)
+    b_var = jax.lax.pmean(jnp.mean(jnp.square(x - b_mean)), axis_name)
+    b_count = jnp.asarray(x.shape[0], jnp.float32) * jax.lax.psum(1, axis_name)
   delta = b_mean - mean
   tot = count + b_count
   new_mean = mean + delta * b_count / tot
@@ -72,8 +78,11 @@ def normalize_rewards(state: RewardNormState, rewards: jax.Array, clip: float = 
 
 def update_reward_norm(state: RewardNormState, rewards: jax.Array, dones: jax.Array,
                        gamma: float = 0.99, clip: float = CLIP,
-                       epsilon: float = EPSILON) -> Tuple[RewardNormState, jax.Array]:
+                       epsilon: float = EPSILON,
+                       axis_name: Optional[str] = None) -> Tuple[RewardNormState, jax.Array]:
   """One env step: update the statistics with this step's returns, then normalise.
+
+  ``axis_name``: data-parallel envs; batch moments over all devices' envs along that axis.
 
   Args:
     state: current statistics.
@@ -87,7 +96,7 @@ def update_reward_norm(state: RewardNormState, rewards: jax.Array, dones: jax.Ar
   """
   rewards = rewards.astype(jnp.float32)
   returns = state.returns * gamma + rewards
-  mean, var, count = _update_moments(state.mean, state.var, state.count, returns)
+  mean, var, count = _update_moments(state.mean, state.var, state.count, returns, axis_name)
   new = RewardNormState(mean=mean, var=var, count=count,
                         returns=jnp.where(dones.astype(bool), 0.0, returns))
   return new, normalize_rewards(new, rewards, clip, epsilon)

@@ -16,18 +16,25 @@ def center_crop(x: jax.Array, size: int) -> jax.Array:
     return x[..., top:top + size, left:left + size, :]
 
 
-def random_crop(key: jax.Array, x: jax.Array, size: int, return_offsets: bool = False):
+def random_crop(key: jax.Array, x: jax.Array, size: int, return_offsets: bool = False,
+                rows=None):
     """Random ``size`` crop with an independent offset per sample and per view.
 
     Offsets (top, left) are uniform integers in ``0 .. H - size`` (inclusive), drawn
     independently for every (b, v). With ``return_offsets`` also returns them, int32 (B, V, 2).
+    ``rows=(start, total)``: ``x`` is rows ``start..start+B`` of a batch of ``total`` (a
+    device's shard of a minibatch); offsets are drawn for ``total`` rows and these taken.
     """
     b, v, h, w, c = x.shape
     if size > h or size > w:
         raise ValueError(f"crop {size} larger than image {h}x{w}")
     kt, kl = jax.random.split(key)
-    top = jax.random.randint(kt, (b, v), 0, h - size + 1)
-    left = jax.random.randint(kl, (b, v), 0, w - size + 1)
+    n = b if rows is None else rows[1]
+    top = jax.random.randint(kt, (n, v), 0, h - size + 1)
+    left = jax.random.randint(kl, (n, v), 0, w - size + 1)
+    if rows is not None:
+        top = jax.lax.dynamic_slice_in_dim(top, rows[0], b, 0)
+        left = jax.lax.dynamic_slice_in_dim(left, rows[0], b, 0)
 
     def crop_one(img, t, l):
         return jax.lax.dynamic_slice(img, (t, l, 0), (size, size, c))
