@@ -25,7 +25,9 @@ Presets:
     crop code path as ``paper`` and 23% fewer conv FLOPs than 64^2. Mask grid 14 so patches
     stay square and whole (4 px = 7% of the width; paper 9 px = 8%), mask ratio 0.8 as paper.
   - 4 iterations per compiled chunk (host logging every ~130k env steps per seed).
-  bf16 compute is not offered yet: ``mfsc_jax.networks`` has no dtype option.
+  Both presets compute in float32; ``--compute-dtype bfloat16`` runs the encoder's convs /
+  matmuls in bf16 (params, LayerNorm, softmax, L2-normalisation, heads and losses float32;
+  ``mfsc_jax.networks``).
 * ``tiny``: a CPU configuration for tests and demos (toy/reach, 32^2 -> 28, small nets).
 """
 from __future__ import annotations
@@ -98,7 +100,7 @@ class TrainConfig:
   cnn_layers: int = 4
   fusion_layers: int = 2
   fusion_heads: int = 4
-  compute_dtype: str = "float32"
+  compute_dtype: str = "float32"      # float32 | bfloat16 (encoder convs/matmuls; params f32)
   # ---- host loop
   iters_per_chunk: int = 1             # training iterations per compiled call
   checkpoint_every: int = 10           # iterations (rounded up to whole chunks); 0 = only at end
@@ -199,9 +201,6 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
     err(f"unknown fusion {cfg.fusion!r}; valid: {', '.join(FUSIONS)}")
   if cfg.compute_dtype not in DTYPES:
     err(f"unknown compute_dtype {cfg.compute_dtype!r}; valid: {', '.join(DTYPES)}")
-  if cfg.compute_dtype != "float32":
-    err("compute_dtype=bfloat16 is not available yet: mfsc_jax.networks has no dtype option "
-        "(scale_pixels casts to float32); use float32")
   if cfg.algo != "mfsc":
     mfsc_only = {"bisim": "--no-bisim", "mlr": "--no-mlr", "dyn": "--no-dyn",
                  "fusion": "--fusion", "momentum_target": "--momentum-target",

@@ -16,19 +16,31 @@ Design choices that the paper leaves open (see each config for the knob):
   * ``FusedStateHead`` projects with ``Dense(d)`` only when proprioception is given (Meta-World:
     concat(z0, gripper) -> Linear(129 -> 128)); without it (Ant) the fused state is the
     L2-normalised ``[state]`` output (``FusedStateConfig.project_without_proprio`` adds the Dense).
+
+Mixed precision: every config has a ``dtype``, the computation dtype of its conv / dense /
+attention matmuls (``jnp.bfloat16`` for bf16 compute; default float32). Parameters stay float32
+(``param_dtype``), and LayerNorm, the softmax, L2-normalisation and every module output stay
+float32: the transformer's residual stream, the view embeddings, the fused state, the
+attention weights, head outputs (so losses and the Gaussian log-prob are computed in float32).
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Optional, Sequence
+from typing import Any, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
 
+F32 = jnp.float32
+
+
 def l2_normalize(x: jax.Array, axis: int = -1, eps: float = 1e-12) -> jax.Array:
-  """``x / ||x||`` along ``axis`` (``eps`` inside the square root keeps gradients finite)."""
+  """``x / ||x||`` along ``axis`` in float32 (``eps`` inside the square root keeps gradients
+  finite); low-precision inputs are upcast first."""
+  if jnp.issubdtype(x.dtype, jnp.floating) and jnp.finfo(x.dtype).bits < 32:
+    x = x.astype(F32)
   return x * jax.lax.rsqrt(jnp.sum(jnp.square(x), axis=axis, keepdims=True) + eps)
 
 
@@ -53,6 +65,7 @@ class ViewEncoderConfig:
     first_stride: stride of the first conv (2).
     embed_dim: output embedding size ``d`` (128).
     layer_norm: LayerNorm after the Dense projection (True).
+    dtype: computation dtype of the convs and the projection (params and output: float32).
   """
 
   channels: int = 64
@@ -61,6 +74,7 @@ class ViewEncoderConfig:
   first_stride: int = 2
   embed_dim: int = 128
   layer_norm: bool = True
+  dtype: Any = F32
 
 
 class ViewEncoder(nn.Module):
@@ -83,13 +97,13 @@ class ViewEncoder(nn.Module):
     for i in range(cfg.num_layers):
       stride = cfg.first_stride if i == 0 else 1
       x = nn.Conv(cfg.channels, k, strides=(stride, stride), padding="VALID",
-                  name=f"conv{i}")(x)
+                  dtype=cfg.dtype, name=f"conv{i}")(x)
       x = nn.relu(x)
     x = x.reshape((x.shape[0], -1))
-    x = nn.Dense(cfg.embed_dim, name="proj")(x)
+    x = nn.Dense(cfg.embed_dim, dtype=cfg.dtype, name="proj")(x)
     if cfg.layer_norm:
-      x = nn.LayerNorm(name="norm")(x)
-    return x.reshape(lead + (cfg.embed_dim,))
+      x = nn.LayerNorm(dtype=F32, name="norm")(x)
+    return x.astype(F32).reshape(lead + (cfg.embed_dim,))
 
 
 # --------------------------------------------------------------------------- fusion
@@ -106,6 +120,8 @@ class FusionConfig:
     final_norm: LayerNorm on all output tokens (True, ViT style).
     pos_init_std: std of the normal init of the learnable positional embedding (0.02).
     token_init_std: std of the normal init of the [state] and mask tokens (0.02).
+    dtype: computation dtype of the qkv / output projections, attention matmuls and MLP
+      (LayerNorms, softmax and the residual stream stay float32).
   """
 
   num_layers: int = 2
@@ -114,15 +130,19 @@ class FusionConfig:
   final_norm: bool = True
   pos_init_std: float = 0.02
   token_init_std: float = 0.02
+  dtype: Any = F32
 
 
 class SelfAttention(nn.Module):
   """Multi-head self-attention that also returns its weights.
 
   ``x (B, N, d)`` -> ``(y (B, N, d), weights (B, heads, N, N))``; rows of ``weights`` sum to 1.
+  Projections and the two attention matmuls run in ``dtype``; logits are upcast and the
+  softmax (and the returned weights) are float32.
   """
 
   num_heads: int
+  dtype: Any = F32
 
   @nn.compact
   def __call__(self, x: jax.Array):
@@ -130,34 +150,37 @@ class SelfAttention(nn.Module):
     if d % self.num_heads:
       raise ValueError(f"num_heads={self.num_heads} must divide the embedding size {d}")
     hd = d // self.num_heads
-    qkv = nn.DenseGeneral((3, self.num_heads, hd), name="qkv")(x)  # (B, N, 3, h, hd)
-    q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
-    logits = jnp.einsum("...qhc,...khc->...hqk", q, k) / jnp.sqrt(hd).astype(x.dtype)
+    qkv = nn.DenseGeneral((3, self.num_heads, hd), dtype=self.dtype, name="qkv")(x)
+    q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]  # (B, N, h, hd)
+    logits = jnp.einsum("...qhc,...khc->...hqk", q, k).astype(F32) / jnp.sqrt(hd).astype(F32)
     weights = jax.nn.softmax(logits, axis=-1)
-    y = jnp.einsum("...hqk,...khc->...qhc", weights, v)
-    y = nn.DenseGeneral(d, axis=(-2, -1), name="out")(y)
-    return y, weights
+    y = jnp.einsum("...hqk,...khc->...qhc", weights.astype(self.dtype), v)
+    y = nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(y)
+    return y.astype(F32), weights
 
 
 class TransformerBlock(nn.Module):
   """Pre-LN block: ``z' = MHSA(LN z) + z``; ``z = MLP(LN z') + z'`` (MLP d->mlp_dim->d, GELU).
 
-  ``z (B, N, d)`` -> ``(z (B, N, d), attention (B, heads, N, N))``.
+  ``z (B, N, d)`` -> ``(z (B, N, d), attention (B, heads, N, N))``. The residual stream ``z``
+  and the LayerNorms are float32; attention and MLP compute in ``dtype``.
   """
 
   num_heads: int
   mlp_dim: int
+  dtype: Any = F32
 
   @nn.compact
   def __call__(self, z: jax.Array):
     d = z.shape[-1]
-    y, attn = SelfAttention(self.num_heads, name="attn")(nn.LayerNorm(name="ln1")(z))
+    y, attn = SelfAttention(self.num_heads, self.dtype, name="attn")(
+        nn.LayerNorm(dtype=F32, name="ln1")(z))
     z = z + y
-    y = nn.LayerNorm(name="ln2")(z)
-    y = nn.Dense(self.mlp_dim, name="mlp_in")(y)
+    y = nn.LayerNorm(dtype=F32, name="ln2")(z)
+    y = nn.Dense(self.mlp_dim, dtype=self.dtype, name="mlp_in")(y)
     y = nn.gelu(y)
-    y = nn.Dense(d, name="mlp_out")(y)
-    return z + y, attn
+    y = nn.Dense(d, dtype=self.dtype, name="mlp_out")(y)
+    return z + y.astype(F32), attn
 
 
 def _substitute_mask_token(x: jax.Array, view_mask: Optional[jax.Array],
@@ -186,6 +209,7 @@ class FusionTransformer(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array, view_mask: Optional[jax.Array] = None):
     cfg = self.config
+    x = x.astype(F32)
     b, v, d = x.shape
     state_token = self.param("state_token", nn.initializers.normal(cfg.token_init_std), (d,))
     mask_token = self.param("mask_token", nn.initializers.normal(cfg.token_init_std), (d,))
@@ -195,11 +219,11 @@ class FusionTransformer(nn.Module):
     z = jnp.concatenate([s, x], axis=1) + pos.astype(x.dtype)
     attn = None
     for i in range(cfg.num_layers):
-      z, attn = TransformerBlock(cfg.num_heads, cfg.mlp_dim, name=f"block{i}")(z)
+      z, attn = TransformerBlock(cfg.num_heads, cfg.mlp_dim, cfg.dtype, name=f"block{i}")(z)
     if attn is None:  # num_layers == 0: report "no mixing"
       attn = jnp.broadcast_to(jnp.eye(v + 1, dtype=x.dtype), (b, cfg.num_heads, v + 1, v + 1))
     if cfg.final_norm:
-      z = nn.LayerNorm(name="final_norm")(z)
+      z = nn.LayerNorm(dtype=F32, name="final_norm")(z)
     return z, attn
 
 
@@ -237,9 +261,11 @@ class FusedStateConfig:
   Attributes:
     project_without_proprio: also apply ``Dense(d)`` when no proprio is given (False: the
       Ant setting, fused = L2-normalised [state] token).
+    dtype: computation dtype of the projection (the L2-normalised output is float32).
   """
 
   project_without_proprio: bool = False
+  dtype: Any = F32
 
 
 class FusedStateHead(nn.Module):
@@ -258,8 +284,8 @@ class FusedStateHead(nn.Module):
     if has_proprio:
       z0 = jnp.concatenate([z0, proprio.astype(z0.dtype)], axis=-1)
     if has_proprio or self.config.project_without_proprio:
-      z0 = nn.Dense(d, name="proj")(z0)
-    return l2_normalize(z0)
+      z0 = nn.Dense(d, dtype=self.config.dtype, name="proj")(z0)
+    return l2_normalize(z0.astype(F32))
 
 
 # --------------------------------------------------------------------------- full encoder
@@ -334,29 +360,33 @@ class MFSCEncoder(nn.Module):
 
 @dataclasses.dataclass(frozen=True)
 class PredictionHeadConfig:
-  """SimSiam-style predictor: d -> hidden (256) -> ReLU -> d."""
+  """SimSiam-style predictor: d -> hidden (256) -> ReLU -> d; ``dtype``: computation dtype."""
 
   hidden_dim: int = 256
+  dtype: Any = F32
 
 
 class PredictionHead(nn.Module):
-  """``(..., d) -> (..., d)``: Dense(hidden) ReLU Dense(d) (no normalisation)."""
+  """``(..., d) -> (..., d)`` float32: Dense(hidden) ReLU Dense(d) (no normalisation)."""
 
   config: PredictionHeadConfig = PredictionHeadConfig()
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     d = x.shape[-1]
-    x = nn.Dense(self.config.hidden_dim, name="fc1")(x)
+    x = nn.Dense(self.config.hidden_dim, dtype=self.config.dtype, name="fc1")(x)
     x = nn.relu(x)
-    return nn.Dense(d, name="fc2")(x)
+    return nn.Dense(d, dtype=self.config.dtype, name="fc2")(x).astype(F32)
 
 
 @dataclasses.dataclass(frozen=True)
 class DynamicsConfig:
-  """Latent dynamics ensemble member: Dense(d+A -> hidden) LayerNorm ReLU Dense(-> d), L2."""
+  """Latent dynamics ensemble member: Dense(d+A -> hidden) LayerNorm ReLU Dense(-> d), L2.
+
+  ``dtype``: computation dtype of the Dense layers (LayerNorm and the L2 output: float32)."""
 
   hidden_dim: int = 512
+  dtype: Any = F32
 
 
 class DynamicsMember(nn.Module):
@@ -368,11 +398,11 @@ class DynamicsMember(nn.Module):
   def __call__(self, z: jax.Array, a: jax.Array) -> jax.Array:
     d = z.shape[-1]
     x = jnp.concatenate([z, a.astype(z.dtype)], axis=-1)
-    x = nn.Dense(self.config.hidden_dim, name="fc1")(x)
-    x = nn.LayerNorm(name="norm")(x)
+    x = nn.Dense(self.config.hidden_dim, dtype=self.config.dtype, name="fc1")(x)
+    x = nn.LayerNorm(dtype=F32, name="norm")(x)
     x = nn.relu(x)
-    x = nn.Dense(d, name="fc2")(x)
-    return l2_normalize(x)
+    x = nn.Dense(d, dtype=self.config.dtype, name="fc2")(x)
+    return l2_normalize(x.astype(F32))
 
 
 class DynamicsEnsemble(nn.Module):
@@ -418,11 +448,13 @@ class ActorCriticConfig:
       choice: near-zero initial mean).
     critic_init_scale: orthogonal init scale of the critic (1.0).
     log_std_init: initial state-independent log-std (0.0).
+    dtype: computation dtype of the two Dense layers (outputs and log-std: float32).
   """
 
   actor_init_scale: float = 0.01
   critic_init_scale: float = 1.0
   log_std_init: float = 0.0
+  dtype: Any = F32
 
 
 class ActorCritic(nn.Module):
@@ -439,9 +471,9 @@ class ActorCritic(nn.Module):
   def __call__(self, fused: jax.Array):
     cfg = self.config
     mean = nn.Dense(self.action_size, kernel_init=nn.initializers.orthogonal(cfg.actor_init_scale),
-                    bias_init=nn.initializers.zeros, name="actor")(fused)
+                    bias_init=nn.initializers.zeros, dtype=cfg.dtype, name="actor")(fused)
     log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init),
                          (self.action_size,))
     value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(cfg.critic_init_scale),
-                     bias_init=nn.initializers.zeros, name="critic")(fused)[..., 0]
-    return mean, log_std, value
+                     bias_init=nn.initializers.zeros, dtype=cfg.dtype, name="critic")(fused)[..., 0]
+    return mean.astype(F32), log_std, value.astype(F32)

@@ -81,14 +81,17 @@ class Agent(nn.Module):
 
 
 def encoder_config(config: TrainConfig) -> networks.EncoderConfig:
+  """The encoder of ``config``; ``compute_dtype`` is its matmul/conv dtype (params float32)."""
   fusion = config.fusion if config.algo == "mfsc" else "mean"  # ppo/rad: one CNN, no fusion
+  dtype = jnp.dtype(config.compute_dtype)
   return networks.EncoderConfig(
       view=networks.ViewEncoderConfig(channels=config.cnn_channels,
                                       num_layers=config.cnn_layers,
-                                      embed_dim=config.latent_dim),
+                                      embed_dim=config.latent_dim, dtype=dtype),
       transformer=networks.FusionConfig(num_layers=config.fusion_layers,
                                         num_heads=config.fusion_heads,
-                                        mlp_dim=2 * config.latent_dim),
+                                        mlp_dim=2 * config.latent_dim, dtype=dtype),
+      fused=networks.FusedStateConfig(dtype=dtype),
       fusion=fusion)
 
 

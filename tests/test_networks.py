@@ -294,3 +294,55 @@ def test_unknown_fusion_raises():
   enc = N.MFSCEncoder(dataclasses.replace(SMALL, fusion="sum"))
   with pytest.raises(ValueError):
     jax.eval_shape(enc.init, _key(0), _pixels(0))
+
+
+def _jaxpr_ops(jaxpr, out=None):
+  """(primitive name, output dtype) of every equation, nested jaxprs included."""
+  out = [] if out is None else out
+  for e in jaxpr.eqns:
+    out += [(e.primitive.name, str(v.aval.dtype)) for v in e.outvars]
+    for p in e.params.values():
+      for sub in (p if isinstance(p, (tuple, list)) else (p,)):
+        if hasattr(sub, "jaxpr") and hasattr(sub.jaxpr, "eqns"):
+          _jaxpr_ops(sub.jaxpr, out)
+        elif hasattr(sub, "eqns"):
+          _jaxpr_ops(sub, out)
+  return out
+
+
+def test_bfloat16_compute_close_to_float32(att):
+  """dtype=bfloat16 on the same float32 params: convs / matmuls run in bf16, outputs stay
+  float32 and close to the float32 encoder. Tolerances (bf16 has an 8-bit mantissa, ~4e-3
+  relative): fused (unit vectors) 1e-2 abs and cosine > 0.999; tokens (LayerNorm-ed, O(1))
+  0.1 abs; attention weights 2e-2 abs (measured: 3e-3, 2.4e-2, 5e-3)."""
+  bf = jnp.bfloat16
+  cfg = dataclasses.replace(SMALL, view=dataclasses.replace(SMALL.view, dtype=bf),
+                            transformer=dataclasses.replace(SMALL.transformer, dtype=bf),
+                            fused=N.FusedStateConfig(dtype=bf))
+  module = N.MFSCEncoder(cfg)
+  px, vm = _pixels(3), ALL.at[0, 1].set(False)
+  ref = att.apply(att.params, px, vm, PROP)
+  out = jax.jit(module.apply)(att.params, px, vm, PROP)          # the one new compile
+  for x in out:
+    assert x.dtype == jnp.float32
+  np.testing.assert_allclose(out.fused, ref.fused, atol=1e-2)
+  assert np.all(np.sum(np.asarray(out.fused) * np.asarray(ref.fused), -1) > 0.999)
+  np.testing.assert_allclose(out.tokens, ref.tokens, atol=0.1)
+  np.testing.assert_allclose(out.attention, ref.attention, atol=2e-2)
+  np.testing.assert_allclose(out.attention.sum(-1), 1.0, atol=1e-5)   # float32 softmax
+  ops = _jaxpr_ops(jax.make_jaxpr(module.apply)(att.params, px, vm, PROP).jaxpr)
+  assert ("conv_general_dilated", "bfloat16") in ops and ("dot_general", "bfloat16") in ops
+  assert ("conv_general_dilated", "float32") not in ops
+  # params are float32 whatever the compute dtype
+  p = jax.eval_shape(module.init, _key(0), px, ALL, PROP)
+  assert {x.dtype for x in jax.tree.leaves(p)} == {jnp.dtype(jnp.float32)}
+  # heads: float32 outputs with bf16 compute (shapes only, no compile)
+  z = jnp.zeros((B, 128))
+  a = jnp.zeros((B, A))
+  for mod, args in ((N.ActorCritic(A, N.ActorCriticConfig(dtype=bf)), (z,)),
+                    (N.PredictionHead(N.PredictionHeadConfig(dtype=bf)), (z,)),
+                    (N.DynamicsEnsemble(2, N.DynamicsConfig(dtype=bf)), (z, a))):
+    p = jax.eval_shape(mod.init, _key(0), *args)
+    assert {x.dtype for x in jax.tree.leaves(p)} == {jnp.dtype(jnp.float32)}
+    for y in jax.tree.leaves(jax.eval_shape(mod.apply, p, *args)):
+      assert y.dtype == jnp.float32, mod

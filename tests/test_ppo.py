@@ -156,6 +156,21 @@ def test_baseline_algorithms_train(algo):
   assert "predictor" not in state.params["params"]
 
 
+def test_bfloat16_compute_trains_with_finite_losses():
+  """compute_dtype=bfloat16 (validated, wired through encoder_config): one MFSC iteration with
+  every loss, finite; params and losses stay float32."""
+  cfg = tiny(compute_dtype="bfloat16", update_epochs=1)
+  assert ppo.encoder_config(cfg).view.dtype == jnp.bfloat16
+  assert ppo.encoder_config(cfg).transformer.dtype == jnp.bfloat16
+  trainer = make(cfg)
+  state, m = run(trainer, trainer.init(KEY), 1)
+  for k in ("loss", "loss_ppo", "loss_fus", "loss_rec", "loss_dyn", "approx_kl", "value_loss",
+            "grad_norm"):
+    assert np.all(np.isfinite(m[k])), (k, m[k])
+  assert {x.dtype for x in jax.tree.leaves(state.params)} == {jnp.dtype(jnp.float32)}
+  assert int(state.iteration) == 1
+
+
 @pytest.mark.parametrize("kw", [dict(bisim=False), dict(mlr=False), dict(fusion="mean"),
                                 dict(views=("view1", "view3")), dict(mask_per_sample=False)])
 def test_ablations_trace(kw):
