@@ -105,6 +105,8 @@ class TrainConfig:
   iters_per_chunk: int = 1             # training iterations per compiled call
   checkpoint_every: int = 10           # iterations (rounded up to whole chunks); 0 = only at end
   keep_checkpoints: int = 3
+  # ---- devices (mfsc_jax/distributed.py)
+  devices: int = 1                     # data-parallel devices; 0 = all (CLI: --devices all)
 
   # ---------------------------------------------------------------- derived
   @property
@@ -217,6 +219,11 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
                "cnn_channels", "cnn_layers", "dyn_members", "mask_grid", "fusion_heads"):
     if getattr(cfg, name) < 1:
       err(f"{name} must be >= 1 (got {getattr(cfg, name)})")
+  if cfg.devices < 0:
+    err(f"devices must be >= 1, or 0 / 'all' for every device (got {cfg.devices})")
+  if cfg.devices > 1 and (cfg.num_envs % cfg.devices or cfg.minibatch_size % cfg.devices):
+    err(f"devices={cfg.devices} must divide num_envs={cfg.num_envs} and "
+        f"minibatch_size={cfg.minibatch_size}")
   if cfg.batch_size % cfg.minibatch_size:
     err(f"minibatch_size={cfg.minibatch_size} must divide num_envs*num_steps="
         f"{cfg.num_envs}*{cfg.num_steps}={cfg.batch_size}")

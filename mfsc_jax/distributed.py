@@ -173,18 +173,6 @@ def mesh(devices: int) -> Mesh:
   return Mesh(np.asarray(jax.devices()[:devices]), (AXIS,))
 
 
-def state_specs(ts) -> Any:
-  """PartitionSpecs of a TrainState: env leaves and (S, E) arrays split over envs, the rest
-  (learner) replicated."""
-  rep = lambda tree: jax.tree.map(lambda _: P(), tree)
-  norm = ts.norm.replace(mean=P(), var=P(), count=P(), returns=P(None, AXIS))
-  return ts.replace(params=rep(ts.params), target_params=rep(ts.target_params),
-                    opt_state=rep(ts.opt_state), norm=norm,
-                    env_state=jax.tree.map(lambda _: P(AXIS), ts.env_state), key=P(),
-                    iteration=P(), ep_return=P(None, AXIS), ep_length=P(None, AXIS),
-                    ep_success=P(None, AXIS))
-
-
 def permute_worlds(env_state, num_seeds: int, devices: int, to_device_major: bool):
   """Env leaves ``(S*E, ...)``: seed-major ``(S, D, E/D)`` <-> device-major ``(D, S, E/D)``."""
   if num_seeds == 1 or devices == 1:
@@ -212,3 +200,56 @@ def put(tree, shardings):
     host = np.asarray(x)
     return jax.make_array_from_callback(host.shape, s, lambda i: host[i])
   return jax.tree.map(one, tree, shardings)
+
+
+def _spec_prefix(state_cls, norm_cls):
+  """PartitionSpec prefix of a TrainState: env leaves and (S, E) arrays split over envs, the
+  learner (params, optimiser, normaliser moments, keys) replicated."""
+  split = P(None, AXIS)
+  return state_cls(params=P(), target_params=P(), opt_state=P(),
+                   norm=norm_cls(mean=P(), var=P(), count=P(), returns=split),
+                   env_state=P(AXIS), key=P(), iteration=P(), ep_return=split,
+                   ep_length=split, ep_success=split)
+
+
+def _full(prefix, tree):
+  is_spec = lambda x: isinstance(x, (P, NamedSharding))
+  return jax.tree.map(lambda s, sub: jax.tree.map(lambda _: s, sub), prefix, tree,
+                      is_leaf=is_spec)
+
+
+def shard_trainer(init_from_seed_keys, train_chunk, seed_keys, state_cls, norm_cls,
+                  num_seeds: int, devices: int):
+  """``shard_map`` + ``jit`` of the per-device ``init_from_seed_keys`` / ``train_chunk``
+  (written against :class:`Sharded`) over a mesh of ``devices``. Returns ``(init_from_seed_keys,
+  init, train_chunk)`` taking and returning states in the one-device (checkpoint) layout;
+  ``train_chunk`` first places a state that is not yet on the mesh (restored, one-device)."""
+  m = mesh(devices)
+  specs = _spec_prefix(state_cls, norm_cls)
+  shardings = jax.tree.map(lambda s: NamedSharding(m, s), specs,
+                           is_leaf=lambda x: isinstance(x, P))
+  rep = NamedSharding(m, P())
+  smap = lambda f, i, o: jax.shard_map(f, mesh=m, in_specs=i, out_specs=o, check_vma=False)
+  # check_vma=False: MJX-Warp's env.step has lax.cond branches whose outputs mix values that
+  # are device-varying and replicated, which the varying-axes type check rejects.
+
+  def layout(ts, to_device_major):
+    return ts.replace(env_state=permute_worlds(ts.env_state, num_seeds, devices,
+                                               to_device_major))
+
+  def init_keys(keys):
+    return layout(smap(init_from_seed_keys, P(), specs)(keys), False)
+
+  def chunk(ts):
+    ts, metrics = smap(train_chunk, (specs,), (specs, P()))(layout(ts, True))
+    return layout(ts, False), metrics
+
+  init_j = jax.jit(init_keys, out_shardings=shardings)
+  init = jax.jit(lambda key: init_keys(seed_keys(key, num_seeds)), out_shardings=shardings)
+  chunk_j = jax.jit(chunk, in_shardings=(shardings,), out_shardings=(shardings, rep),
+                    donate_argnums=0)
+
+  def train_chunk_placed(ts):
+    return chunk_j(put(ts, _full(shardings, ts)))
+
+  return init_j, init, train_chunk_placed

@@ -36,7 +36,7 @@ import optax
 from flax import struct
 
 from envs.render import image as image_ops
-from mfsc_jax import losses, masking, networks, normalize
+from mfsc_jax import distributed, losses, masking, networks, normalize
 from mfsc_jax.config import TrainConfig
 
 
@@ -189,8 +189,17 @@ def _tree_where(pred, a, b):
 def make_train(config: TrainConfig, env) -> Trainer:
   cfg = config
   S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
-  if env.num_envs != S * E:
-    raise ValueError(f"env has {env.num_envs} worlds, expected num_seeds*num_envs={S * E}")
+  # Data parallel (mfsc_jax/distributed.py): each of D devices holds E_l = E / D envs of every
+  # seed, and ``env`` is one device's env (S * E_l worlds); dp's collectives are no-ops for D=1.
+  D = 1 if cfg.devices == 1 else distributed.resolve_devices(cfg.devices)
+  dp = distributed.make(D)
+  E_l = E // D
+  if E % D or cfg.minibatch_size % D:
+    raise ValueError(f"devices={D} must divide num_envs={E} and minibatch_size="
+                     f"{cfg.minibatch_size}")
+  if env.num_envs != S * E_l:
+    raise ValueError(f"env has {env.num_envs} worlds, expected num_seeds*num_envs/devices="
+                     f"{S * E_l}")
   A = env.action_size
   V = len(env.views)
   obs_spec = env.observation_spec()
@@ -202,6 +211,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
   use_bisim, use_mlr, use_dyn = aux and cfg.bisim, aux and cfg.mlr, aux and cfg.dyn
   use_target = aux and cfg.momentum_target and (use_mlr or use_dyn)
   mb = cfg.minibatch_size
+  mb_l = mb // D                  # this device's rows of each minibatch
   num_mb = cfg.num_minibatches
   kl_limit = 1.5 * cfg.target_kl if cfg.target_kl else jnp.inf
 
@@ -220,31 +230,35 @@ def make_train(config: TrainConfig, env) -> Trainer:
   def act_view(pixels):
     return to_network(image_ops.center_crop(pixels, crop) if crop != H else pixels)
 
+  def rows(n_local):  # (start, total) of this device's rows in a batch (None: one device)
+    return None if D == 1 else (dp.index() * n_local, n_local * D)
+
   def train_view(key, pixels):
     if cfg.train_augment == "crop":
-      return to_network(image_ops.random_crop(key, pixels, crop))
+      return to_network(image_ops.random_crop(key, pixels, crop, rows=rows(pixels.shape[0])))
     return act_view(pixels)
 
   # ---- acting
   def policy_step(params, pixels, proprio, key):
     out = agent.apply(params, act_view(pixels), None, proprio, method=Agent.encode)
     mean, log_std, value = agent.apply(params, out.fused, method=Agent.policy)
-    action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    noise = dp.draw(lambda k, n: jax.random.normal(k, (n,) + mean.shape[1:]), key, mean.shape[0])
+    action = mean + jnp.exp(log_std) * noise
     return action, losses.gaussian_log_prob(mean, log_std, action), value
 
   def value_fn(params, pixels, proprio):
     out = agent.apply(params, act_view(pixels), None, proprio, method=Agent.encode)
     return agent.apply(params, out.fused, method=Agent.policy)[2]
 
-  def per_seed(x):  # world batch (S*E, ...) -> (S, E, ...)
-    return x.reshape((S, E) + x.shape[1:])
+  def per_seed(x):  # world batch (S*E_l, ...) -> (S, E_l, ...)
+    return x.reshape((S, E_l) + x.shape[1:])
 
   def normalise(norm, reward, done):
     """Per-seed running reward normalisation: (S, E) rewards -> (norm, normalised)."""
     if not cfg.normalize_rewards:
       return norm, reward
     return jax.vmap(lambda s_, r, d: normalize.update_reward_norm(
-        s_, r, d, cfg.gamma, cfg.reward_clip))(norm, reward, done)
+        s_, r, d, cfg.gamma, cfg.reward_clip, axis_name=dp.axis_name))(norm, reward, done)
 
   def empty_stats():
     return {k: jnp.zeros((S,), jnp.float32) for k in
@@ -258,15 +272,15 @@ def make_train(config: TrainConfig, env) -> Trainer:
       k_param, k_env, k_run = jax.random.split(k, 3)
       dummy_pix = act_view(jnp.zeros((1, V, H, H, C), jnp.uint8))
       params = agent.init(k_param, dummy_pix, jnp.zeros((1, P)), jnp.zeros((1, A)))
-      return params, tx.init(params), jax.random.split(k_env, E), k_run
+      return params, tx.init(params), dp.draw(jax.random.split, k_env, E_l), k_run
 
     params, opt_state, world_keys, run_keys = jax.vmap(init_seed)(keys)
     target = ({"params": {"encoder": params["params"]["encoder"]}} if use_target else {})
-    world_keys = world_keys.reshape((S * E,) + world_keys.shape[2:])
-    env_state = _reset(env, world_keys, keys)
-    zeros = jnp.zeros((S, E), jnp.float32)
+    world_keys = world_keys.reshape((S * E_l,) + world_keys.shape[2:])
+    env_state = _reset(env, world_keys, keys, dp)
+    zeros = jnp.zeros((S, E_l), jnp.float32)
     return TrainState(params=params, target_params=target, opt_state=opt_state,
-                      norm=jax.vmap(lambda _: normalize.init_reward_norm(E))(jnp.arange(S)),
+                      norm=jax.vmap(lambda _: normalize.init_reward_norm(E_l))(jnp.arange(S)),
                       env_state=env_state, key=run_keys, iteration=jnp.zeros((), jnp.int32),
                       ep_return=zeros, ep_length=zeros, ep_success=zeros)
 
@@ -278,22 +292,29 @@ def make_train(config: TrainConfig, env) -> Trainer:
     mean, log_std, value = agent.apply(params, out.fused, method=Agent.policy)
     log_prob = losses.gaussian_log_prob(mean, log_std, batch.action)
     entropy = losses.gaussian_entropy(log_std, log_prob.shape)
-    l_ppo, metrics = losses.ppo_loss(log_prob, batch.log_prob, batch.advantage, value,
+    adv, norm_adv = batch.advantage, cfg.normalize_advantages
+    if norm_adv and D > 1:  # standardise over the whole (all devices') minibatch
+      adv, norm_adv = dp.standardise(adv), False
+    l_ppo, metrics = losses.ppo_loss(log_prob, batch.log_prob, adv, value,
                                      batch.target, entropy, cfg.clip_eps, cfg.vf_coef,
-                                     cfg.ent_coef, cfg.normalize_advantages)
+                                     cfg.ent_coef, norm_adv)
     terms = {"ppo": l_ppo}
     if use_bisim or use_dyn:
       preds = agent.apply(params, out.fused, batch.action, method=Agent.dynamics)  # (K, B, d)
     if use_bisim:
       next_pred = jax.lax.stop_gradient(networks.sample_member(k_member, preds))
-      terms["fus"] = losses.bisimulation_loss(out.fused, batch.reward, next_pred, cfg.gamma)
+      cols = None if D == 1 else tuple(map(dp.all_gather, (out.fused, batch.reward, next_pred)))
+      terms["fus"] = losses.bisimulation_loss(out.fused, batch.reward, next_pred, cfg.gamma,
+                                              columns=cols)
     if use_mlr or use_dyn:
       tgt_params = target_params if use_target else params
     if use_mlr:
-      xm = masking.apply_patch_mask(networks.scale_pixels(x), masking.cube_mask(
-          k_mask, mb, cfg.mask_grid, cfg.mask_ratio, cfg.mask_per_sample))
-      xm = masking.intensity_augment(k_int, xm)
-      vmask = masking.view_dropout(k_drop, mb, x.shape[1], cfg.view_dropout)
+      xm = masking.apply_patch_mask(networks.scale_pixels(x), dp.draw(
+          lambda k, n: masking.cube_mask(k, n, cfg.mask_grid, cfg.mask_ratio,
+                                         cfg.mask_per_sample), k_mask, mb_l))
+      xm = masking.intensity_augment(k_int, xm, rows=rows(mb_l))
+      vmask = dp.draw(lambda k, n: masking.view_dropout(k, n, x.shape[1], cfg.view_dropout),
+                      k_drop, mb_l)
       out_m = agent.apply(params, xm, vmask, batch.proprio, method=Agent.encode)
       pred = agent.apply(params, out_m.tokens, method=Agent.predict)
       if use_target:
@@ -309,7 +330,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
       per_sample = jax.vmap(lambda p, t: losses.dynamics_loss(p[:, None], t[None]),
                             in_axes=(1, 0))(preds, z_next)
       valid = 1.0 - batch.done  # the stored next obs after an episode end is a reset
-      terms["dyn"] = jnp.sum(per_sample * valid) / jnp.maximum(jnp.sum(valid), 1.0)
+      terms["dyn"] = dp.ratio(jnp.sum(per_sample * valid), jnp.sum(valid))
     total = (terms["ppo"] + terms.get("fus", 0.0) + cfg.rec_coef * terms.get("rec", 0.0)
              + terms.get("dyn", 0.0))
     metrics = {**metrics, **{f"loss_{k}": v for k, v in terms.items()}, "loss": total}
@@ -320,8 +341,10 @@ def make_train(config: TrainConfig, env) -> Trainer:
                   last_proprio, advantages, targets, key):
     n = T * E
 
-    def gather(idx):
+    def gather(idx):  # idx: (t * E + e), e a global env index; read from this device's envs
       t, e = idx // E, idx % E
+      if D > 1:  # rows of other devices' envs are dropped by dp.exchange
+        e = jnp.clip(e - dp.index() * E_l, 0, E_l - 1)
       tn = jnp.minimum(t + 1, T - 1)
       is_last = t == T - 1
       if use_dyn:
@@ -339,7 +362,9 @@ def make_train(config: TrainConfig, env) -> Trainer:
     def minibatch_step(carry, xs):
       params, target_params, opt_state, active = carry
       idx, k = xs
-      grads, metrics = jax.grad(loss_terms, has_aux=True)(params, target_params, gather(idx), k)
+      batch = dp.exchange(gather, idx, E)  # this device's mb_l rows of the minibatch
+      grads, metrics = jax.grad(loss_terms, has_aux=True)(params, target_params, batch, k)
+      grads, metrics = dp.pmean((grads, metrics))
       updates, new_opt = tx.update(grads, opt_state, params)
       new_params = optax.apply_updates(params, updates)
       new_target = target_params
@@ -382,7 +407,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
       pixels = per_seed(env_state.obs["pixels"])
       proprio = per_seed(env_state.obs["proprio"])
       action, log_prob, value = jax.vmap(policy_step)(ts.params, pixels, proprio, k_act)
-      env_state = env.step(env_state, action.reshape(S * E, A))
+      env_state = env.step(env_state, action.reshape(S * E_l, A))
       reward = per_seed(env_state.reward)
       done = per_seed(env_state.done)
       trunc = per_seed(env_state.info["truncation"])
@@ -425,7 +450,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
     params, target_params, opt_state, metrics = jax.vmap(update_seed)(
         ts.params, ts.target_params, ts.opt_state, traj, ro.last_pixels, ro.last_proprio,
         advantages, targets, k_upd)
-    stats = ro.stats
+    stats = dp.psum(ro.stats)
     n_ep = stats["episodes"]
     per_ep = lambda x: jnp.where(n_ep > 0, x / jnp.maximum(n_ep, 1), jnp.nan)
     metrics.update({
@@ -435,7 +460,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
         "episode_length": per_ep(stats["length_sum"]),
         "step_reward": stats["reward_sum"] / (T * E),
         "reward_std": jnp.sqrt(ts.norm.var),
-        "value_mean": traj.value.mean((1, 2)),
+        "value_mean": dp.pmean(traj.value.mean((1, 2))),
     })
     ts = ts.replace(params=params, target_params=target_params, opt_state=opt_state, key=keys,
                     iteration=ts.iteration + 1)
@@ -451,6 +476,9 @@ def make_train(config: TrainConfig, env) -> Trainer:
   init_j = jax.jit(init_from_seed_keys)
   init = jax.jit(lambda key: init_from_seed_keys(seed_keys(key, S)))
   chunk_j = jax.jit(train_chunk, donate_argnums=0)
+  if D > 1:  # shard_map over the device mesh; states keep the one-device layout
+    init_j, init, chunk_j = distributed.shard_trainer(
+        init_from_seed_keys, train_chunk, seed_keys, TrainState, normalize.RewardNormState, S, D)
 
   def train(key):
     ts = init(key)
@@ -467,10 +495,11 @@ def make_train(config: TrainConfig, env) -> Trainer:
                  agent=agent, config=cfg, env=env)
 
 
-def _reset(env, world_keys, seed_keys_):
+def _reset(env, world_keys, seed_keys_, dp=distributed.Local()):
   """Resets the world batch from per-world keys when the env accepts them (toy/reach and
   any env whose ``reset`` takes ``(num_envs, 2)`` keys), so seed ``s``'s worlds do not depend on
   the number of seeds; otherwise from one key derived from all seed keys."""
   if getattr(env, "reset_accepts_world_keys", False):
     return env.reset(world_keys)
-  return env.reset(jax.random.fold_in(seed_keys_[0], seed_keys_.shape[0]))
+  key = jax.random.fold_in(seed_keys_[0], seed_keys_.shape[0])
+  return env.reset(key if dp.n == 1 else jax.random.fold_in(key, 1000 + dp.index()))
