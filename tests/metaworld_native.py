@@ -45,14 +45,7 @@ import metaworld
 import metaworld.policies as _policies
 from metaworld.sawyer_xyz_env import SawyerMocapBase
 
-TASKS = (
-    "box-close-v3",
-    "drawer-close-v3",
-    "hammer-v3",
-    "peg-unplug-side-v3",
-    "push-wall-v3",
-    "window-open-v3",
-)
+from envs.metaworld.rewards import TASKS  # the six MFSC tasks, one list for the project
 
 #: The weld ``eq_data`` row metaworld intends, widened to mujoco 3.17's 12 slots (see module doc).
 WELD_EQ_DATA = np.array(
