@@ -30,7 +30,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 from mfsc_jax import config as config_lib
 from mfsc_jax.config import ConfigError, TrainConfig
 
-RESUME_MUTABLE = ("total_timesteps", "checkpoint_every", "keep_checkpoints")
+RESUME_MUTABLE = ("total_timesteps", "checkpoint_every", "keep_checkpoints", "devices")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +51,8 @@ class Experiment:
 
 def _parse_value(field: dataclasses.Field, text: str):
   t = str(field.type)
+  if field.name == "devices" and text.strip().lower() == "all":
+    return 0
   optional = t.startswith("Optional[")
   if optional and text.strip().lower() in ("none", "null", ""):
     return None
@@ -103,6 +105,10 @@ def build_parser(exp: Experiment) -> argparse.ArgumentParser:
   p.add_argument("--compile-cache", default=os.environ.get("MFSC_COMPILE_CACHE", ""),
                  help="JAX persistent compilation cache directory ('' = off)")
   p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+  p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                 help="several hosts: jax.distributed coordinator (process 0's address)")
+  p.add_argument("--num-processes", type=int, default=None, help="several hosts: processes")
+  p.add_argument("--process-id", type=int, default=None, help="several hosts: this process")
   for f in dataclasses.fields(TrainConfig):
     flag = "--" + f.name.replace("_", "-")
     if flag in p._option_string_actions:  # --env, --algo, --momentum-target above
@@ -188,6 +194,7 @@ class MetricsLog:
   """metrics.csv (one row per iteration and seed) + TensorBoard (seed means, per-seed returns)."""
 
   def __init__(self, run_dir: str, num_seeds: int):
+    os.makedirs(run_dir, exist_ok=True)
     self.path = os.path.join(run_dir, "metrics.csv")
     self.num_seeds = num_seeds
     self._fields: Optional[List[str]] = None
@@ -267,6 +274,11 @@ def _load_run_config(run_dir: str) -> TrainConfig:
 def main(exp: Experiment, argv: Optional[Sequence[str]] = None) -> int:
   parser = build_parser(exp)
   args = parser.parse_args(argv)   # argparse: bad choices -> usage + error, exit 2
+  if args.coordinator is not None:  # before anything else touches a JAX backend
+    if args.num_processes is None or args.process_id is None:
+      return _error(exp.prog, "--coordinator needs --num-processes and --process-id")
+    from mfsc_jax import distributed
+    distributed.initialize(args.coordinator, args.num_processes, args.process_id)
   try:
     cfg, explicit = resolve_config(exp, args)
     if args.resume:
@@ -318,14 +330,17 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
   from mfsc_jax import checkpoint as ckpt_lib
   from mfsc_jax import ppo
 
-  try:
-    env = envs.make(cfg.env, **env_options(cfg))
+  from mfsc_jax import distributed
+  try:  # one device's env: its share of the world batch (mfsc_jax/distributed.py)
+    devices = 1 if cfg.devices == 1 else distributed.resolve_devices(cfg.devices)
+    env = envs.make(cfg.env, **env_options(cfg, num_envs=cfg.world_batch // devices))
   except (TypeError, ValueError) as e:
     raise ConfigError(f"cannot build env {cfg.env!r} with {env_options(cfg)}: {e}") from None
+  primary = jax.process_index() == 0   # several processes: only process 0 writes the run dir
   env = noisy_view.wrap(env, cfg.noisy_view)   # env.views gains "noise" (saved in config.json)
   # The run directory is created only once the env could be built from the config.
   os.makedirs(run_dir, exist_ok=True)
-  if not resume:
+  if not resume and primary:
     with open(os.path.join(run_dir, "config.json"), "w") as f:
       json.dump({"config": cfg.to_dict(), "env_options": env_options(cfg),
                  "env_views": list(env.views), "argv": sys.argv, "preset": args.preset},
@@ -341,7 +356,8 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
     print(f"resumed from iteration {int(state.iteration)}", flush=True)
   else:
     state = trainer.init(key)
-  log = MetricsLog(run_dir, cfg.num_seeds)
+  log = MetricsLog(run_dir if primary else os.path.join(
+      run_dir, f"process{jax.process_index()}"), cfg.num_seeds)
   if resume:
     log.truncate_after(int(state.iteration))
 
@@ -358,7 +374,7 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
   steps_per_iter = cfg.batch_size                    # per seed
   it = int(state.iteration)
   bar = None
-  if not args.no_progress:
+  if not args.no_progress and primary:
     from tqdm import tqdm
     bar = tqdm(total=n_iter * steps_per_iter, initial=it * steps_per_iter, unit="step",
                unit_scale=True, desc="env steps/seed", dynamic_ncols=True)
@@ -406,4 +422,9 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
       bar.close()
     log.close()
     ckpt.close()
+  if jax.process_count() > 1:  # processes must agree (replicated learner state)
+    import hashlib
+    digest = hashlib.sha256(b"".join(np.asarray(x).tobytes()
+                                     for x in jax.tree.leaves(state.params))).hexdigest()
+    print(f"process {jax.process_index()}: params sha256 {digest}", flush=True)
   return code

@@ -65,6 +65,8 @@ class Checkpointer:
     self._mgr.save(step, args=ocp.args.StandardSave(_flatten(state)), force=True)
     if wait:
       self._mgr.wait_until_finished()
+    if jax.process_index() != 0:  # several processes: orbax wrote the shards; host file once
+      return
     with open(os.path.join(self.directory, f"host_{step}.json"), "w") as f:
       json.dump({"step": step, "num_leaves": len(jax.tree.leaves(state)), **(host or {})}, f)
     kept = set(self._mgr.all_steps())

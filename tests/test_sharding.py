@@ -1,0 +1,77 @@
+"""Data parallelism (mfsc_jax/distributed.py) on CPU.
+
+* 4 forced host devices vs 1 device, same total batch (toy/reach, mfsc with every auxiliary
+  loss, 2 seeds x 8 envs, minibatch 32, one iteration): the initial states are bitwise equal,
+  after the iteration float leaves agree to 1e-5 absolute (observed ~2e-6: reduction order
+  of pmean / psum_scatter vs one device), integer / uint8 leaves (pixels, keys, step counts)
+  exactly; a checkpoint saved with 4 devices restores bitwise onto 1 device and vice versa, and
+  the next iteration from each agrees to 1e-5. Runs in a subprocess (tests/sharding_worker.py)
+  because XLA_FLAGS must be set before JAX starts.
+* jax.distributed: two CPU processes on 127.0.0.1 (one device each, --devices all) run one
+  tiny CLI iteration and report the same parameter hash.
+"""
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TOL = 1e-5
+
+
+def _env(**extra):
+  env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+  env.update(JAX_PLATFORMS="cpu", PYTHONPATH=ROOT, **extra)
+  return env
+
+
+def test_sharded_equals_one_device_and_checkpoints_cross_restore():
+  proc = subprocess.run(
+      [sys.executable, "-m", "tests.sharding_worker", "mfsc"], cwd=ROOT, capture_output=True,
+      text=True, timeout=300,
+      env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"))
+  lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+  assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
+  r = json.loads(lines[-1][len("RESULT "):])
+  assert r["init"] == [0.0, 0]
+  assert r["chunk"][0] <= TOL and r["chunk"][1] == 0, r
+  assert r["epochs"] == 2.0                       # updates really ran
+  assert r["restore_4_on_1"] == [0.0, 0] and r["restore_1_on_4"] == [0.0, 0], r
+  assert r["continued"][0] <= TOL and r["continued"][1] == 0, r
+
+
+def _free_port():
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    return s.getsockname()[1]
+
+
+def test_two_processes_agree(tmp_path):
+  port = _free_port()
+  procs = []
+  for i in range(2):
+    cmd = [sys.executable, "-m", "experiments.ppo_metaworld", "--preset", "tiny",
+           "--env", "toy/reach", "--algo", "ppo", "--devices", "all", "--num-envs", "8",
+           "--num-steps", "8", "--minibatch-size", "32", "--update-epochs", "1",
+           "--total-timesteps", "64", "--runs-dir", str(tmp_path), "--name", "mh",
+           "--no-progress", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+           "--process-id", str(i)]
+    procs.append(subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True))
+  outs = []
+  for p in procs:
+    try:
+      outs.append(p.communicate(timeout=240)[0])
+    except subprocess.TimeoutExpired:
+      for q in procs:
+        q.kill()
+      pytest.fail("multi-process run timed out")
+  for p, o in zip(procs, outs):
+    assert p.returncode == 0, o[-4000:]
+  hashes = [l.split()[-1] for o in outs for l in o.splitlines() if "params sha256" in l]
+  assert len(hashes) == 2 and hashes[0] == hashes[1], outs
+  assert os.path.exists(tmp_path / "mh" / "metrics.csv")       # process 0 writes the run dir
+  assert os.path.exists(tmp_path / "mh" / "config.json")
