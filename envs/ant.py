@@ -140,6 +140,8 @@ class Ant:
     naconmax_per_world, njmax: MJX-Warp contact / constraint buffer sizes.
   """
 
+  reset_accepts_world_keys = True  # reset((num_envs, 2) keys): worlds seeded individually
+
   def __init__(self, num_envs: int = 16, image_size: int = 128, render: bool = True,
                frame_stack: int = 2, episode_length: int = 1000, colored: bool = True,
                views: Sequence[str] = ANT_VIEWS, substeps: int = 4,

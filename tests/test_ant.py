@@ -86,6 +86,9 @@ def test_determinism(env, fns, rollout):
   keys = jax.random.split(jax.random.PRNGKey(0), B)
   k_state = _np(fns["reset"](keys))
   assert not np.allclose(k_state.data.qpos[0, 7:], k_state.data.qpos[1, 7:])
+  # one key is split into exactly these per-world keys, so the trainer may seed worlds itself
+  assert env.reset_accepts_world_keys
+  np.testing.assert_array_equal(k_state.data.qpos, again.data.qpos)
   s1, a1 = rollout[1]
   rerun = _np(fns["step"](s0, a1))
   np.testing.assert_array_equal(rerun.data.qpos, np.asarray(s1.data.qpos))
