@@ -9,7 +9,6 @@ natively (model.py) + the task's placement (tasks.py); auto-reset inside ``step`
 """
 from __future__ import annotations
 
-import functools
 from typing import Any, Sequence
 
 import jax
@@ -131,7 +130,7 @@ class MetaWorldEnv:
     return key, rv, p
 
   def _reset_where(self, done, d, keys, episode):
-    """New episodes in worlds where ``done``; returns (data, keys, episode, obs18 or None)."""
+    """New episodes in worlds where ``done``; returns (data, keys, episode)."""
     B = self.num_envs
     new_keys, rv, p = jax.vmap(self._sample_world)(keys)
     w = lambda n, o: jnp.where(done.reshape((B,) + (1,) * (o.ndim - 1)), n, o)
@@ -241,8 +240,12 @@ class MetaWorldEnv:
     d = jax.lax.fori_loop(0, _SUBSTEPS, lambda _, dd: step(mxb, dd), d)
     d = jax.vmap(mjx.kinematics, in_axes=(self._axes, 0))(mxb, d)
     obs = self._obs(d, state.obs["state"][:, :18], episode["target_pos"]).astype(jnp.float32)
-    reward, rinfo = jax.vmap(lambda dd, o, aa, c: self._rw.reward(
-        self._rw_task_name, self._ids, dd, o, aa, c))(d, obs, a, episode["consts"])
+    # Warp keeps one contact pool for all worlds, which vmap does not split: read the pads'
+    # contacts (push-wall's grasp_success) per world at batch level, outside the vmap.
+    touching = self._rw.touching_object_warp(self._ids, d, self._ids.main_geom)
+    reward, rinfo = jax.vmap(lambda dd, o, aa, c, t: self._rw.reward(
+        self._rw_task_name, self._ids, dd, o, aa, c, touching=t))(
+            d, obs, a, episode["consts"], touching)
     success = rinfo["success"].astype(jnp.float32)
     metrics = {k: v.astype(jnp.float32) for k, v in rinfo.items() if k != "success"}
     steps = state.info["steps"] + 1
