@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.core import State, register
+from envs.render.image import stack_frames
 
 # Per view: 2x2 projection of the 2-D position to image coordinates (in [-1, 1] units),
 # agent colour, goal colour, background colour (RGB 0..255).
@@ -88,11 +89,6 @@ class ToyReach:
     img = img * (1 - wa) + self._agent_rgb[None, :, None, None] * wa
     return jnp.clip(jnp.round(img), 0, 255).astype(jnp.uint8)
 
-  def _stack(self, prev, new):
-    if self.frame_stack == 1:
-      return new
-    return jnp.concatenate([prev[..., 3:], new], axis=-1)
-
   def _sample(self, keys):
     def one(k):
       k1, k2 = jax.random.split(k)
@@ -139,7 +135,7 @@ class ToyReach:
     goal_n = jnp.where(d, new_goal, goal)
     grip_n = jnp.where(done > 0, 0.0, gripper)
     frame = self.render(pos_n, goal_n)
-    stacked = self._stack(state.obs["pixels"], frame)
+    stacked = stack_frames(state.obs["pixels"], frame)
     fresh = jnp.tile(frame, (1, 1, 1, 1, self.frame_stack))
     pixels = jnp.where(done[:, None, None, None, None] > 0, fresh, stacked)
     info = {"truncation": done, "success": success,
