@@ -62,7 +62,7 @@ def build_mj_model(task: str, solver_iterations: int = DEFAULT_SOLVER_ITERATIONS
   return m
 
 
-def settle(m: mujoco.MjModel, task: str) -> mujoco.MjData:
+def settle(m: mujoco.MjModel, task: str) -> tuple[mujoco.MjData, np.ndarray]:
   """-> (data, init_tcp). metaworld's final reset settle, natively: ``mj_resetData``, then ``_reset_hand`` (50 x
   (mocap at hand_init_pos, quat [1,0,1,0], ctrl [-1,1], 5 mj_step)), then the task's extra
   steps (box-close: 5). Uses the model as compiled (moved bodies at their XML positions)."""

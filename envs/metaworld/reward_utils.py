@@ -19,7 +19,7 @@ metaworld only accepts with ``margin == 0`` or the cosine/linear/quadratic sigmo
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 import jax.numpy as jnp
 
@@ -35,16 +35,7 @@ SigmoidType = Literal[
     "quadratic",
     "tanh_squared",
 ]
-SIGMOIDS = (
-    "gaussian",
-    "hyperbolic",
-    "long_tail",
-    "reciprocal",
-    "cosine",
-    "linear",
-    "quadratic",
-    "tanh_squared",
-)
+SIGMOIDS = get_args(SigmoidType)
 
 
 def _check_value_at_1(value_at_1: float, sigmoid: str) -> None:

@@ -50,15 +50,9 @@ import mujoco
 import numpy as np
 
 from envs.metaworld import reward_utils as ru
+from envs.metaworld import tasks as _tasks
 
-TASKS = (
-    "box-close-v3",
-    "drawer-close-v3",
-    "hammer-v3",
-    "peg-unplug-side-v3",
-    "push-wall-v3",
-    "window-open-v3",
-)
+TASKS = tuple(_tasks.spec(t).mw_name for t in _tasks.TASKS)  # metaworld's names ("...-v3")
 
 HAND_LOW = np.array([-0.525, 0.348, -0.0525])
 HAND_HIGH = np.array([0.525, 1.025, 0.7])

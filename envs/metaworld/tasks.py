@@ -108,13 +108,15 @@ def _patch_metaworld() -> None:
   import mujoco
   from metaworld.sawyer_xyz_env import SawyerMocapBase
 
+  from envs.metaworld.model import WELD_EQ_DATA
+
   def reset_mocap_welds(self):
     m = self.model
     if m.nmocap > 0 and m.eq_data is not None:
       for i in range(m.neq):
         if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
           m.eq_data[i] = 0.0
-          m.eq_data[i, :11] = [0, 0, 0, 0, 0, 0, -1, 0, 0, 0, 5]
+          m.eq_data[i, :11] = WELD_EQ_DATA[:11]
 
   SawyerMocapBase.reset_mocap_welds = reset_mocap_welds
 
@@ -168,8 +170,7 @@ def placement(task: str, rv: jax.Array, settled_qpos: jax.Array, consts: dict):
       "puck_geom_z", "hammer_goal".
 
   Returns:
-    dict with ``qpos`` (nq,), ``obj_qvel_zero`` (bool mask (nv,) of object dofs metaworld zeroes
-    -- we zero all object dofs, see docs), ``body_pos`` (3,) of ``moved_body`` or None,
+    dict with ``qpos`` (nq,), ``body_pos`` (3,) of ``moved_body`` or None,
     ``target_pos`` (3,), ``obj_init_pos`` (3,) or None when it must be read after forward
     (drawer-close: drawer handle; peg-unplug-side: site pegEnd).
   """
