@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-TASKS = ("box-close", "drawer-close", "hammer", "peg-unplug-side", "push-wall", "window-open")
+from envs.metaworld.tasks import TASKS  # the paper's six (jax + numpy only)
 
 
 def _native_env(task: str, seed: int = 0):

@@ -36,10 +36,9 @@ VIEWS = ("view1", "view2", "view3")
 
 
 def drawer_close_model() -> mujoco.MjModel:
-    import metaworld
+    from envs.metaworld.model import xml_path
 
-    path = pathlib.Path(metaworld.__file__).parent / "assets/sawyer_xyz/sawyer_drawer.xml"
-    spec = mujoco.MjSpec.from_file(str(path))
+    spec = mujoco.MjSpec.from_file(xml_path("drawer-close"))
     add_cameras(spec, METAWORLD_CAMERAS)
     return spec.compile()
 
@@ -114,8 +113,6 @@ def main(argv=None):
     m = drawer_close_model()
     device = str(jax.devices()[0].device_kind if on_gpu else jax.devices()[0])
     try:
-        import warp as wp
-
         warp_dev = str(wp.get_device())
         if on_gpu:
             warp_dev += f" ({wp.get_device().name})"

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-TASKS = ("box-close", "drawer-close", "hammer", "peg-unplug-side", "push-wall", "window-open")
+from envs.metaworld.tasks import TASKS  # the paper's six (jax + numpy only)
 
 
 def run_mjx(task, episodes, steps, seed, solver_iterations=None):
