@@ -61,7 +61,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-__all__ = ["BatchRenderer", "near_clearance", "RenderOutput"]
+__all__ = ["BatchRenderer", "near_clearance"]
 
 
 class BatchRenderer:
@@ -231,9 +231,6 @@ class BatchRenderer:
         return tuple(out)
 
     __call__ = render
-
-
-RenderOutput = tuple
 
 
 def near_clearance(renderer: BatchRenderer, depth: np.ndarray) -> dict[str, float]:
