@@ -28,6 +28,9 @@ import sys
 import time
 from typing import Any, Dict, List
 
+from experiments.common import parse_set
+from mfsc_jax import config as config_lib
+
 NATIVE_CAMERAS = ("corner", "corner2", "topview")  # cameras of metaworld's own XML
 
 
@@ -54,11 +57,7 @@ def bench_preset(name: str, args) -> Dict[str, Any]:
   if args.tiny:
     over.update(num_envs=2, num_steps=4, minibatch_size=4, update_epochs=1, iters_per_chunk=1,
                 total_timesteps=8)
-  for item in args.set:
-    k, v = item.split("=", 1)
-    f = {f.name: f for f in __import__("dataclasses").fields(C.TrainConfig)}[k]
-    from experiments.common import _parse_value
-    over[k] = _parse_value(f, v)
+  over.update(parse_set(args.set))
   cfg = C.preset(name, **over)
   C.validate(cfg)
   opts = env_options(cfg)
@@ -264,7 +263,7 @@ def main(argv=None) -> int:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--env", default="metaworld/drawer-close")
   p.add_argument("--presets", default="paper,fast")
-  p.add_argument("--algo", default="mfsc", choices=("mfsc", "ppo", "rad"))
+  p.add_argument("--algo", default="mfsc", choices=config_lib.ALGOS)
   p.add_argument("--seeds", type=int, default=1)
   p.add_argument("--tiny", action="store_true", help="shrink every preset (CPU smoke run)")
   p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
@@ -273,6 +272,11 @@ def main(argv=None) -> int:
   p.add_argument("--baseline-workers", type=int, default=os.cpu_count() or 1)
   p.add_argument("--out", default=None, help="write results JSON here")
   args = p.parse_args(argv)
+  from mfsc_jax.config import ConfigError
+  try:
+    parse_set(args.set)   # bad --set: one error line before any compile
+  except ConfigError as e:
+    p.error(str(e))
   import jax
   results: Dict[str, Any] = {
       "device": str(jax.devices()[0]), "backend": jax.default_backend(),

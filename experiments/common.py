@@ -119,20 +119,27 @@ def build_parser(exp: Experiment) -> argparse.ArgumentParser:
   return p
 
 
-def resolve_config(exp: Experiment, args) -> Tuple[TrainConfig, Tuple[str, ...]]:
-  """Preset + experiment defaults + flags; returns the config and the explicitly set fields."""
+def parse_set(items: Sequence[str]) -> Dict[str, Any]:
+  """``--set FIELD=VALUE`` items -> {field: parsed value}; ConfigError names the valid fields."""
   fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
-  values: Dict[str, Any] = dict(config_lib.PRESETS[args.preset])
-  values.update(dict(exp.defaults))
-  explicit: Dict[str, Any] = {}
-  for item in args.set:
+  out: Dict[str, Any] = {}
+  for item in items:
     if "=" not in item:
       raise ConfigError(f"--set expects FIELD=VALUE, got {item!r}")
     name, text = item.split("=", 1)
     name = name.strip().replace("-", "_")
     if name not in fields:
       raise ConfigError(f"unknown config field {name!r}; valid fields: {', '.join(fields)}")
-    explicit[name] = _parse_value(fields[name], text)
+    out[name] = _parse_value(fields[name], text)
+  return out
+
+
+def resolve_config(exp: Experiment, args) -> Tuple[TrainConfig, Tuple[str, ...]]:
+  """Preset + experiment defaults + flags; returns the config and the explicitly set fields."""
+  fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+  values: Dict[str, Any] = dict(config_lib.PRESETS[args.preset])
+  values.update(dict(exp.defaults))
+  explicit: Dict[str, Any] = parse_set(args.set)
   for name, f in fields.items():
     text = getattr(args, f"field__{name}", None)
     if text is not None:
@@ -261,14 +268,10 @@ def _error(prog: str, msg: str) -> int:
 
 
 def _load_run_config(run_dir: str) -> TrainConfig:
-  path = os.path.join(run_dir, "config.json")
-  if not os.path.exists(path):
+  if not os.path.exists(os.path.join(run_dir, "config.json")):
     raise ConfigError(f"--resume {run_dir}: no config.json there (not a run directory)")
-  with open(path) as f:
-    d = json.load(f)["config"]
-  if d.get("views") is not None:
-    d["views"] = tuple(d["views"])
-  return TrainConfig(**d)
+  from mfsc_jax.evaluate import load_run_config  # the one reader of a run's config.json
+  return load_run_config(run_dir)[0]
 
 
 def main(exp: Experiment, argv: Optional[Sequence[str]] = None) -> int:
@@ -317,13 +320,12 @@ def main(exp: Experiment, argv: Optional[Sequence[str]] = None) -> int:
 
 def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
          resume: bool) -> int:
+  import jax
   if args.compile_cache:
-    import jax
     jax.config.update("jax_compilation_cache_dir", args.compile_cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
-  import jax
   import numpy as np
   import envs
   from envs import noisy_view
