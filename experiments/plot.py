@@ -410,13 +410,17 @@ def main(argv=None) -> int:
   for s in (c, b, i):
     s.add_argument("--out", default="figures")
   args = p.parse_args(argv)
-  if args.cmd == "curves":
-    paths = plot_learning_curves(args.runs, args.out, smooth=args.smooth)
-  elif args.cmd == "bars":
-    paths = plot_condition_bars(args.csvs, args.out, args.metric, args.mode)
-  else:
-    paths = interpret_run(args.run, args.out, args.seed, args.num_envs, args.steps,
-                          target=args.target)
+  try:
+    if args.cmd == "curves":
+      paths = plot_learning_curves(args.runs, args.out, smooth=args.smooth)
+    elif args.cmd == "bars":
+      paths = plot_condition_bars(args.csvs, args.out, args.metric, args.mode)
+    else:
+      paths = interpret_run(args.run, args.out, args.seed, args.num_envs, args.steps,
+                            target=args.target)
+  except (ValueError, FileNotFoundError) as e:  # not an MFSC run, no checkpoint, bad csv ...
+    print(f"plot: error: {e}", file=sys.stderr)
+    return 2
   if not paths:
     print("plot: error: nothing to plot (no metrics.csv / matching rows)", file=sys.stderr)
     return 2
