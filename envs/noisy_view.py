@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.render.image import stack_frames
+
 # Colour photographs stored in skimage/data/ inside the scikit-image wheel (checked with
 # scikit-image 0.26.0: these load without pooch / network).
 IMAGE_NAMES: Tuple[str, ...] = ("astronaut", "coffee", "chelsea", "rocket",
@@ -184,8 +186,8 @@ class NoisyView:
     spec["pixels"] = (shape[:1] + (shape[1] + 1,) + tuple(shape[2:]), dtype)
     return spec
 
-  def _append(self, state, seed, episode, step):
-    noise = self.stream.frames(seed, episode, step, self.frame_stack)    # (B, H, W, C)
+  def _append(self, state, seed, episode, step, noise):
+    """``noise``: uint8 (B, H, W, C) frame stack of the noise view."""
     pixels = jnp.concatenate([state.obs["pixels"], noise[:, None]], axis=1)
     info = {**state.info, "noise_seed": seed, "noise_episode": episode, "noise_step": step}
     return state.replace(obs={**state.obs, "pixels": pixels}, info=info)
@@ -200,14 +202,23 @@ class NoisyView:
     b = self.num_envs
     seed = world_seeds(key, b)
     zeros = jnp.zeros((b,), jnp.int32)
-    return self._append(state, seed, zeros, zeros)
+    return self._append(state, seed, zeros, zeros,
+                        self.stream.frames(seed, zeros, zeros, self.frame_stack))
 
   def step(self, state, action):
     new = self.env.step(self._inner(state), action)
     done = new.done > 0
-    episode = jnp.where(done, state.info["noise_episode"] + 1, state.info["noise_episode"])
+    seed = state.info["noise_seed"]
+    episode = jnp.where(done, state.info["noise_episode"] + 1,
+                        state.info["noise_episode"]).astype(jnp.int32)
     step = jnp.where(done, 0, state.info["noise_step"] + 1).astype(jnp.int32)
-    return self._append(new, state.info["noise_seed"], episode.astype(jnp.int32), step)
+    # Only the newest frame is drawn; the older ones are the previous stack's (the stream is a
+    # pure function of (seed, episode, step), so this equals stream.frames(..., frame_stack)).
+    frame = self.stream.frames(seed, episode, step)                      # (B, H, W, 3)
+    stacked = stack_frames(state.obs["pixels"][:, -1:], frame[:, None])[:, 0]
+    fresh = jnp.tile(frame, (1, 1, 1, self.frame_stack))
+    noise = jnp.where(done[:, None, None, None], fresh, stacked)
+    return self._append(new, seed, episode, step, noise)
 
 
 def wrap(env, noisy_view: bool = True, **options):
