@@ -31,7 +31,9 @@ def _flatten(state) -> Dict[str, Any]:
 
 def _abstract(template) -> Tuple[Dict[str, Any], Any, list]:
   leaves, treedef = jax.tree.flatten(template)
-  sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  # This process's own first device: under jax.distributed, jax.devices()[0] belongs to process
+  # 0 and is not addressable elsewhere, so the other processes could not read the restore.
+  sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
   flat = {}
   for i, x in enumerate(leaves):
     if _is_key(x):
