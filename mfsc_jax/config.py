@@ -8,8 +8,9 @@ Presets:
 
 * ``paper``: the paper's Meta-World PPO setting: 16 envs x 400 steps per seed, minibatch 64,
   8 epochs, target KL 0.12, 128^2 renders centre-cropped to 108 for acting, randomly cropped
-  (per view, offsets 0..19) in training minibatches, 12x12 mask grid (9-px patches), lr 2e-4,
-  4M env steps per seed.
+  (per view, offsets 0..20 inclusive, centred on the acting crop's 10: ``random_crop`` draws
+  0..H-crop; the spec / released code say 0..19, one pixel less) in training minibatches,
+  12x12 mask grid (9-px patches), lr 2e-4, 4M env steps per seed.
 * ``fast``: accelerator-sized, same algorithm and budget (4M env steps per seed):
   - 1024 envs x 32 steps = 32,768 transitions per seed and iteration. The env (MJX-Warp physics,
     one batched ray-tracing call) only reaches GPU throughput with ~10^3 worlds; 32-step
