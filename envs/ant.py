@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.core import State, register
+from envs.core import State, register, world_keys
 from envs.render import ANT_CAMERAS, BatchRenderer, add_cameras, pinned_z, stack_frames
 
 __all__ = ["Ant", "ANT_VIEWS", "NOCOLOR_RGBA", "LIMB_COLORS", "make_ant_xml"]
@@ -310,8 +310,7 @@ class Ant:
   # ---------------------------------------------------------------- reset / step
   def reset(self, key) -> State:
     """``key``: one PRNG key, or per-world keys of shape ``(num_envs, 2)``."""
-    key = jnp.asarray(key)
-    keys = key if key.ndim == 2 else jax.random.split(key, self.num_envs)
+    keys = world_keys(key, self.num_envs)
     keys, sub = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
     data = self._make_data()
     data = data.replace(qpos=self._initial_qpos(sub))
@@ -331,8 +330,8 @@ class Ant:
     action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
     data0 = state.data
     data = data0.replace(ctrl=action)
-    for _ in range(self.substeps):
-      data = jax.vmap(mjx.step, in_axes=(None, 0))(self.mx, data)
+    batched_step = jax.vmap(mjx.step, in_axes=(None, 0))
+    data = jax.lax.fori_loop(0, self.substeps, lambda _, d: batched_step(self.mx, d), data)
     qpos, qvel = data.qpos, data.qvel
     terms = self.reward_terms(data0.qpos, qpos, qvel, action)
     finite = jnp.all(jnp.isfinite(qpos), -1) & jnp.all(jnp.isfinite(qvel), -1)

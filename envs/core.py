@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any, Callable, Dict
 
 import jax
+import jax.numpy as jnp
 from flax import struct
 
 
@@ -31,6 +32,17 @@ class State:
   done: jax.Array
   info: Dict[str, Any] = struct.field(default_factory=dict)
   metrics: Dict[str, jax.Array] = struct.field(default_factory=dict)
+
+
+def world_keys(key, num_envs: int) -> jax.Array:
+  """Per-world PRNG keys for ``reset``: one key is split into ``num_envs``; ``(num_envs, 2)`` keys
+  pass through, so ``reset(jax.random.split(key, B))`` equals ``reset(key)``."""
+  key = jnp.asarray(key)
+  if key.ndim == 2:
+    if key.shape[0] != num_envs:
+      raise ValueError(f"per-world reset keys must be ({num_envs}, 2), got {key.shape}")
+    return key
+  return jax.random.split(key, num_envs)
 
 
 _REGISTRY: Dict[str, Callable[..., Any]] = {}

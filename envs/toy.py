@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.core import State, register
+from envs.core import State, register, world_keys
 from envs.render.image import stack_frames
 
 # Per view: 2x2 projection of the 2-D position to image coordinates (in [-1, 1] units),
@@ -103,8 +103,7 @@ class ToyReach:
   # ---------------------------------------------------------------- reset / step
   def reset(self, key) -> State:
     """``key``: one PRNG key, or per-world keys of shape ``(num_envs, 2)``."""
-    key = jnp.asarray(key)
-    keys = key if key.ndim == 2 else jax.random.split(key, self.num_envs)
+    keys = world_keys(key, self.num_envs)
     keys, sub = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
     pos, goal = self._sample(sub)
     b = self.num_envs

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from envs.core import State
+from envs.core import State, world_keys
 from envs.metaworld import model as _model
 from envs.metaworld import tasks as _tasks
 
@@ -199,13 +199,7 @@ class MetaWorldEnv:
     ``reset(key)`` and a world's start does not depend on the batch it is in.
     """
     B = self.num_envs
-    key = jnp.asarray(key)
-    if key.ndim == 2:
-      if key.shape[0] != B:
-        raise ValueError(f"per-world reset keys must be ({B}, 2), got {key.shape}")
-      keys = key
-    else:
-      keys = jax.random.split(key, B)
+    keys = world_keys(key, B)
     d = self._make_data()
     done = jnp.ones((B,), bool)
     d, keys, episode = self._reset_where(done, d, keys, self._empty_episode())
