@@ -45,6 +45,15 @@ def world_keys(key, num_envs: int) -> jax.Array:
   return jax.random.split(key, num_envs)
 
 
+def is_scratch_leaf(path: str) -> bool:
+  """True for train-state leaves (``jax.tree_util.keystr`` paths) that hold MJX-Warp work
+  buffers (``mjx.Data._impl``: contact pool, constraint rows, their counters), which every
+  ``mjx.step`` recomputes from qpos/qvel before reading them. Under data parallelism their
+  global shape depends on the device count (one ``nacon`` counter per device), so a checkpoint
+  restored onto another device count rebuilds them (``mfsc_jax.checkpoint``, ``scratch=``)."""
+  return "._impl." in path
+
+
 _REGISTRY: Dict[str, Callable[..., Any]] = {}
 
 

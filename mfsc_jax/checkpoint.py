@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -23,10 +23,16 @@ def _is_key(x) -> bool:
   return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
+def _empty(x) -> bool:
+  """Zero-size leaves (MJX-Warp's unused buffers, e.g. ``cdof_tri_col`` of shape (0,)) are not
+  stored: orbax refuses to save them; restore rebuilds them from the template."""
+  return int(np.prod(x.shape)) == 0
+
+
 def _flatten(state) -> Dict[str, Any]:
   leaves = jax.tree.leaves(state)
   return {f"leaf_{i:05d}": (jax.random.key_data(x) if _is_key(x) else x)
-          for i, x in enumerate(leaves)}
+          for i, x in enumerate(leaves) if not _empty(x)}
 
 
 def _abstract(template) -> Tuple[Dict[str, Any], Any, list]:
@@ -36,6 +42,8 @@ def _abstract(template) -> Tuple[Dict[str, Any], Any, list]:
   sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
   flat = {}
   for i, x in enumerate(leaves):
+    if _empty(x):
+      continue
     if _is_key(x):
       data = jax.eval_shape(jax.random.key_data, x)
       flat[f"leaf_{i:05d}"] = jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=sharding)
@@ -52,7 +60,8 @@ class Checkpointer:
     os.makedirs(self.directory, exist_ok=True)
     self._mgr = ocp.CheckpointManager(
         self.directory,
-        options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+        options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+        item_handlers=ocp.StandardCheckpointHandler())  # so item_metadata reads saved shapes
 
   def latest_step(self) -> Optional[int]:
     return self._mgr.latest_step()
@@ -80,19 +89,22 @@ class Checkpointer:
         except ValueError:
           pass
 
-  def restore(self, template, step: Optional[int] = None):
-    """Restores into the structure of ``template`` (arrays or ``ShapeDtypeStruct``s)."""
+  def restore(self, template, step: Optional[int] = None,
+              scratch: Optional[Callable[[str], bool]] = None):
+    """Restores into the structure of ``template`` (arrays or ``ShapeDtypeStruct``s).
+
+    Args:
+      template: the train state's structure, shapes and dtypes (``jax.eval_shape(init, key)``).
+      step: which checkpoint (default the latest).
+      scratch: ``scratch(path) -> bool`` for leaves (``jax.tree_util.keystr`` paths) that may be
+        rebuilt as zeros when their saved shape differs from the template's: work buffers that
+        every step recomputes, e.g. MJX-Warp's per-device contact counters when a run resumes
+        on another device count (``envs.core.is_scratch_leaf``). Any other shape mismatch raises.
+    """
     step = self.latest_step() if step is None else step
     if step is None:
       raise FileNotFoundError(f"no checkpoint in {self.directory}")
     flat, treedef, leaves = _abstract(template)
-    restored = self._mgr.restore(step, args=ocp.args.StandardRestore(flat))
-    out = []
-    for i, x in enumerate(leaves):
-      v = restored[f"leaf_{i:05d}"]
-      if _is_key(x):
-        v = jax.random.wrap_key_data(v, impl=jax.random.key_impl(x))
-      out.append(v)
     host = {}
     path = os.path.join(self.directory, f"host_{step}.json")
     if os.path.exists(path):
@@ -101,6 +113,32 @@ class Checkpointer:
     if host.get("num_leaves", len(leaves)) != len(leaves):
       raise ValueError(f"checkpoint has {host['num_leaves']} leaves, the train state "
                        f"{len(leaves)}: different config or code version")
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(template)[0]]
+    saved = self._mgr.item_metadata(step)
+    saved = getattr(saved, "tree", None) or {}
+    rebuilt = set()
+    for name, want in list(flat.items()):
+      have = getattr(saved.get(name), "shape", want.shape)
+      if tuple(have) != tuple(want.shape):
+        i = int(name[5:])
+        if scratch is None or not scratch(paths[i]):
+          raise ValueError(f"checkpoint {self.directory}/{step}: {paths[i]} was saved with "
+                           f"shape {tuple(have)}, the train state has {tuple(want.shape)}: "
+                           "a different config or code version")
+        rebuilt.add(i)   # read as saved (orbax restores whole trees), then replaced by zeros
+        flat[name] = jax.ShapeDtypeStruct(tuple(have), want.dtype, sharding=want.sharding)
+    restored = self._mgr.restore(step, args=ocp.args.StandardRestore(flat))
+    out = []
+    for i, x in enumerate(leaves):
+      if _empty(x) or i in rebuilt:
+        out.append(jnp.zeros(x.shape, x.dtype))
+        continue
+      v = restored[f"leaf_{i:05d}"]
+      if _is_key(x):
+        # a template from jax.eval_shape holds ShapeDtypeStructs, whose key dtype carries the impl
+        impl = jax.random.key_impl(x) if isinstance(x, jax.Array) else x.dtype._impl  # noqa: SLF001
+        v = jax.random.wrap_key_data(v, impl=impl)
+      out.append(v)
     return jax.tree.unflatten(treedef, out), host
 
   def wait(self) -> None:

@@ -28,8 +28,11 @@ the plain one-device reductions: the single-device program is unchanged.
 Global layout (what ``init`` / ``train_chunk`` take and return, and what checkpoints hold) is
 the one-device layout: env leaves ``(S*E, ...)`` in seed-major order, ``(S, E)`` accumulators.
 Inside the program the env leaves are permuted to device-major order (a no-op for one seed), so
-checkpoints restore onto any device count (for pure-JAX envs; MJX-Warp data holds a contact
-pool sized by the per-device world count, so its env state restores only onto the same ``D``).
+checkpoints restore onto any device count. MJX-Warp's work buffers (``mjx.Data._impl``: contact
+pool and its per-device counters, whose global shape depends on ``D``) are recomputed by every
+step, so a restore onto another ``D`` rebuilds them (``envs.is_scratch_leaf``). MJX-Warp physics
+of one world is not bitwise independent of how many worlds share its device (contact and
+constraint order), so a sharded MJX run matches the one-device run to solver precision only.
 
 Several hosts: call :func:`initialize` (``jax.distributed.initialize``) before any other JAX
 call in every process; the mesh then spans ``jax.devices()`` of all processes.

@@ -197,6 +197,13 @@ def make_train(config: TrainConfig, env) -> Trainer:
   if E % D or cfg.minibatch_size % D:
     raise ValueError(f"devices={D} must divide num_envs={E} and minibatch_size="
                      f"{cfg.minibatch_size}")
+  if D > 1 and getattr(env, "renderer", None) is not None and all(
+      d.platform == "cpu" for d in jax.devices()):
+    # MJX finds a render context by Warp device; JAX's CPU devices all map to Warp's one CPU
+    # device, so D shards would render concurrently into one context's buffers (corrupt pixels,
+    # seen in tests). On GPUs each device has its own context (envs.render.renderer).
+    raise ValueError(f"devices={D} on CPU: MJX's renderer has one render context for all CPU "
+                     "devices, so sharded rendering is unsupported there; use GPUs or devices=1")
   if env.num_envs != S * E_l:
     raise ValueError(f"env has {env.num_envs} worlds, expected num_seeds*num_envs/devices="
                      f"{S * E_l}")

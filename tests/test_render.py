@@ -361,3 +361,19 @@ def test_to_float():
     x = jnp.array([0, 255, 128], jnp.uint8)
     np.testing.assert_allclose(to_float(x), [-1.0, 1.0, 128 / 127.5 - 1], atol=1e-6)
     assert to_float(x).dtype == jnp.float32
+
+
+def test_render_contexts_on_every_local_gpu(monkeypatch):
+  """One render context per local GPU (MJX picks it by the Warp device a shard runs on)."""
+  from envs.render import renderer as rmod
+
+  assert rmod.local_render_devices() is None          # CPU: Warp's one CPU device
+
+  class FakeGpu:
+    platform = "gpu"
+
+    def __init__(self, i):
+      self.local_hardware_id = i
+
+  monkeypatch.setattr(rmod.jax, "local_devices", lambda: [FakeGpu(2), FakeGpu(3)])
+  assert rmod.local_render_devices() == ["cuda:2", "cuda:3"]

@@ -7,6 +7,10 @@
   exactly; a checkpoint saved with 4 devices restores bitwise onto 1 device and vice versa, and
   the next iteration from each agrees to 1e-5. Runs in a subprocess (tests/sharding_worker.py)
   because XLA_FLAGS must be set before JAX starts.
+* MJX-Warp env state (drawer-close physics, 4 worlds) checkpointed from 2 shards restores onto
+  1 device and vice versa: strict restore names the per-device contact counter whose shape
+  differs, restore with ``envs.is_scratch_leaf`` gives qpos bitwise and 8 more steps that equal
+  the original device count's bitwise (tests/mjx_sharding_worker.py).
 * jax.distributed: two CPU processes on 127.0.0.1 (one device each, --devices all) run one
   tiny CLI iteration and report the same parameter hash.
 """
@@ -41,6 +45,23 @@ def test_sharded_equals_one_device_and_checkpoints_cross_restore():
   assert r["epochs"] == 2.0                       # updates really ran
   assert r["restore_4_on_1"] == [0.0, 0] and r["restore_1_on_4"] == [0.0, 0], r
   assert r["continued"][0] <= TOL and r["continued"][1] == 0, r
+
+
+def test_mjx_state_restores_across_device_counts():
+  proc = subprocess.run(
+      [sys.executable, "-m", "tests.mjx_sharding_worker"], cwd=ROOT, capture_output=True,
+      text=True, timeout=600,
+      env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+  lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+  assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
+  r = json.loads(lines[-1][len("RESULT "):])
+  assert r["same_trajectory"] == 0.0, r          # sharding does not change the physics
+  assert r["nacon_shapes"] == [[1], [2]], r      # one contact counter per device
+  for d, src in ((1, 2), (2, 1)):
+    assert "_impl.nacon" in r[f"strict_{src}_on_{d}"], r
+    assert r[f"qpos_{src}_on_{d}"] == 0.0, r
+    assert r[f"continued_{src}_on_{d}"] == 0.0 and r[f"reward_{src}_on_{d}"] == 0.0, r
+  assert "unsupported" in r["cpu_sharded_render"], r
 
 
 def _free_port():

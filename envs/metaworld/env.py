@@ -104,6 +104,11 @@ class MetaWorldEnv:
       from envs.render.renderer import BatchRenderer
       self._renderer = BatchRenderer(m, views, self.num_envs, self.image_size, self.image_size)
 
+  @property
+  def renderer(self):
+    """The env's ``BatchRenderer`` (None with ``render=False``)."""
+    return self._renderer
+
   # ------------------------------------------------------------------ spec
   def observation_spec(self) -> dict:
     hw = self.image_size if self.render_pixels else 0

@@ -61,7 +61,19 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-__all__ = ["BatchRenderer", "near_clearance"]
+__all__ = ["BatchRenderer", "local_render_devices", "near_clearance"]
+
+
+def local_render_devices() -> list[str] | None:
+    """Warp device names of this process's GPUs (``cuda:<local id>``), or None off GPU.
+
+    One render context per entry; a context is only reachable from the device it lives on, so a
+    multi-GPU ``shard_map`` needs every local GPU listed.
+    """
+    gpus = [d for d in jax.local_devices() if d.platform == "gpu"]
+    if not gpus:
+        return None
+    return [f"cuda:{d.local_hardware_id}" for d in gpus]
 
 
 class BatchRenderer:
@@ -83,6 +95,10 @@ class BatchRenderer:
       enable_specular: Warp's specular term. Default False: on Meta-World it makes surfaces
         much brighter than OpenGL's (foreground mean abs difference 24 vs 15 grey levels at
         64x64, tests/test_render.py); turn on for glossy scenes.
+      devices: Warp device names that get a render context (``["cuda:0", "cuda:1"]``). Default:
+        every local GPU JAX sees, so that each device of a ``shard_map`` finds its own context
+        (MJX looks the context up by the Warp device the FFI call runs on); on CPU, Warp's one
+        CPU device.
       **context_kwargs: extra options for ``mjx.create_render_context``.
 
     The object keeps the Warp render context alive: keep the renderer alive while any jitted
@@ -104,6 +120,7 @@ class BatchRenderer:
         pinned_z: Mapping[str, float] | None = None,
         render_skybox: bool = True,
         enable_specular: bool = False,
+        devices: Sequence[str] | None = None,
         **context_kwargs: Any,
     ):
         camera_names = tuple(camera_names)
@@ -155,6 +172,7 @@ class BatchRenderer:
             enabled_geom_groups=list(enabled_geom_groups),
             render_skybox=render_skybox,
             enable_specular=enable_specular,
+            devices=list(devices) if devices is not None else local_render_devices(),
             **context_kwargs,
         )
         id_map = [int(i) for i in self._ctx.cam_id_map.numpy()]

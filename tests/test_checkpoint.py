@@ -1,0 +1,72 @@
+"""mfsc_jax.checkpoint: what a train state holds round-trips, mismatches fail loudly, and a real
+Meta-World run (MJX-Warp ``mjx.Data`` in the state, with zero-size leaves orbax cannot save)
+checkpoints and resumes through the CLI."""
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mfsc_jax import checkpoint as ckpt_lib
+
+
+def _state():
+  return {"w": jnp.arange(6.0).reshape(2, 3), "empty": jnp.zeros((0, 2), jnp.int32),
+          "key": jax.random.key(3), "raw_key": jax.random.PRNGKey(4),
+          "data": {"_impl": {"nacon": jnp.array([5], jnp.int32)}}}
+
+
+def test_round_trip_with_empty_and_key_leaves(tmp_path):
+  s = _state()
+  ck = ckpt_lib.Checkpointer(str(tmp_path))
+  ck.save(7, s, host={"env_steps": 12})
+  ck.close()
+  r, host = ckpt_lib.Checkpointer(str(tmp_path)).restore(jax.eval_shape(lambda: s))
+  assert host["env_steps"] == 12 and host["step"] == 7
+  np.testing.assert_array_equal(r["w"], s["w"])
+  assert r["empty"].shape == (0, 2) and r["empty"].dtype == jnp.int32
+  np.testing.assert_array_equal(jax.random.key_data(r["key"]), jax.random.key_data(s["key"]))
+  np.testing.assert_array_equal(r["raw_key"], s["raw_key"])
+  np.testing.assert_array_equal(r["data"]["_impl"]["nacon"], [5])
+
+
+def test_shape_mismatch_raises_unless_scratch(tmp_path):
+  s = _state()
+  ck = ckpt_lib.Checkpointer(str(tmp_path))
+  ck.save(1, s)
+  ck.close()
+  other = dict(s, data={"_impl": {"nacon": jnp.zeros((2,), jnp.int32)}})
+  template = jax.eval_shape(lambda: other)
+  ck = ckpt_lib.Checkpointer(str(tmp_path))
+  with pytest.raises(ValueError, match=r"_impl'\]\['nacon'\].*\(1,\).*\(2,\)"):
+    ck.restore(template)
+  r, _ = ck.restore(template, scratch=lambda path: "nacon" in path)
+  np.testing.assert_array_equal(r["data"]["_impl"]["nacon"], [0, 0])   # rebuilt
+  np.testing.assert_array_equal(r["w"], s["w"])
+  bad = dict(s, w=jnp.zeros((3, 3)))
+  with pytest.raises(ValueError, match=r"\['w'\]"):     # not scratch: still refused
+    ck.restore(jax.eval_shape(lambda: bad), scratch=lambda path: "nacon" in path)
+
+
+def test_metaworld_run_checkpoints_and_resumes(tmp_path):
+  from experiments import ppo_metaworld
+  argv = ["--task", "drawer-close", "--preset", "tiny", "--runs-dir", str(tmp_path),
+          "--name", "mw", "--no-progress", "--num-envs", "2", "--num-steps", "4",
+          "--minibatch-size", "8", "--update-epochs", "1", "--episode-length", "6",
+          "--image-size", "64", "--crop-size", "56", "--mask-grid", "7", "--cnn-layers", "1",
+          "--cnn-channels", "4", "--latent-dim", "16", "--total-timesteps", "8",
+          "--checkpoint-every", "1"]
+  assert ppo_metaworld.main(argv) == 0
+  run = tmp_path / "mw"
+  assert [s for s in os.listdir(run / "checkpoints") if s.isdigit()] == ["1"]
+  assert ppo_metaworld.main(["--resume", str(run), "--total-timesteps", "16",
+                             "--no-progress"]) == 0
+  steps = sorted(int(s) for s in os.listdir(run / "checkpoints") if s.isdigit())
+  assert steps[-1] == 2, steps
+  with open(run / "metrics.csv") as f:
+    rows = f.read().strip().splitlines()
+  assert len(rows) == 1 + 2, rows             # header + one row per iteration, none repeated
+  with open(run / "config.json") as f:
+    assert json.load(f)["config"]["env"] == "metaworld/drawer-close"
