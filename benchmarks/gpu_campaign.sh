@@ -1,25 +1,33 @@
 #!/usr/bin/env bash
-# The GPU measurement campaign in one call, on a device machine where the wheels are installed
-# (../shared/device/README.md: pieces 1..N-1, then piece N + install). Writes under $OUT (or ./out):
-#   render.json physics.json train.json and runs/<name>/metrics.csv of a drawer-close fast run.
-# Usage: bash benchmarks/gpu_campaign.sh [render] [physics] [train] [learn]   (default: all four)
-# Each step has its own time limit so one slow compile cannot eat the whole call.
+# The GPU measurement campaign, for a device machine (../shared/device/README.md). Writes under
+# $OUT (or ./out): render.json physics.json train.json, and metrics.csv of a fast learning run.
+# Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learn]
+#   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site
+#   learn    $LEARN_TASK (default drawer-close), fast preset, 2 seeds; at its time limit it gets
+#            SIGINT, so the run saves a checkpoint and its metrics before it stops
+# Each step has its own time limit (T_RENDER T_PHYSICS T_TRAIN T_LEARN seconds, overridable), so
+# one slow compile cannot eat the whole call; the benchmarks write their JSON after every
+# measurement, so a step cut short keeps what it measured.
 set -u
 out=${OUT:-out}; mkdir -p "$out"
 steps=${*:-render physics train learn}
 quiet() { grep -v -e '^Module ' -e 'load on device' ; }
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/device.txt"
+export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
 for s in $steps; do
   case $s in
-    render)  timeout 150 python3 -m benchmarks.render --batch 256 1024 4096 --size 64 128 \
+    unpack)  mkdir -p /tmp/site && cat /tmp/carry/piece.* | xz -d | tar -x -C /tmp/site || exit 3
+             for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
+             nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/device.txt" ;;
+    render)  timeout "${T_RENDER:-150}" python3 -m benchmarks.render --batch 1024 4096 --size 64 128 \
                --out "$out/render.json" 2>&1 | quiet | tail -20 ;;
-    physics) timeout 240 python3 -m benchmarks.physics --num-envs 1024 4096 --native-steps 500 \
+    physics) timeout "${T_PHYSICS:-200}" python3 -m benchmarks.physics --num-envs 4096 --native-steps 500 \
                --out "$out/physics.json" 2>&1 | quiet | tail -20 ;;
-    train)   timeout 240 python3 -m benchmarks.train --presets fast,paper --repeats 2 \
+    train)   timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets fast,paper --repeats 2 \
                --out "$out/train.json" 2>&1 | quiet | tail -20 ;;
-    learn)   timeout 420 python3 -m experiments.ppo_metaworld --task drawer-close --preset fast \
-               --seeds 2 --name gpu_drawer_close --no-progress 2>&1 | quiet | tail -20
-             cp runs/gpu_drawer_close/metrics.csv "$out/" 2>/dev/null ;;
-    *) echo "unknown step $s (render physics train learn)"; exit 2 ;;
+    learn)   task=${LEARN_TASK:-drawer-close}
+             timeout -s INT -k 40 "${T_LEARN:-420}" python3 -m experiments.ppo_metaworld --task "$task" --preset fast \
+               --seeds 2 --name "gpu_$task" --no-progress 2>&1 | quiet | tail -20
+             cp "runs/gpu_$task/metrics.csv" "$out/metrics_$task.csv" 2>/dev/null ;;
+    *) echo "unknown step $s (unpack render physics train learn)"; exit 2 ;;
   esac
 done

@@ -146,9 +146,9 @@ def main(argv=None):
       print(f"{'':16s} mjx B={n:5d} {m['steps_per_s']:10.1f}/s  x native {m['steps_per_s'] / r['native']:.3g}"
             f"  x pool {ratio_pool}  (compile+first {m['compile_plus_first_s']:.0f}s, nacon {m['nacon_last']}/{m['naconmax']})",
             flush=True)
-  if a.out:
-    with open(a.out, "w") as f:
-      json.dump(results, f, indent=1)
+    if a.out:  # after every task: a run cut short by a time limit keeps what it measured
+      with open(a.out, "w") as f:
+        json.dump(results, f, indent=1)
   return results
 
 

@@ -132,9 +132,9 @@ def main(argv=None):
             res["mjx"].append(r)
             print(f"MJX-Warp {size}x{size} batch {b:5d}: {r['images_per_s']:10.1f} view-images/s "
                   f"({r['env_steps_per_s']:.1f} world-steps/s; first call {r['first_call_s']:.1f} s) "
-                  f"= {r['ratio_vs_mujoco_renderer']:.2f}x mujoco.Renderer")
-    if a.out:
-        pathlib.Path(a.out).write_text(json.dumps(res, indent=2))
+                  f"= {r['ratio_vs_mujoco_renderer']:.2f}x mujoco.Renderer", flush=True)
+            if a.out:  # after every measurement: a run cut short keeps what it measured
+                pathlib.Path(a.out).write_text(json.dumps(res, indent=2))
     return res
 
 

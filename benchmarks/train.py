@@ -288,9 +288,9 @@ def main(argv=None) -> int:
     show = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()
             if k.endswith(("_s", "_sps")) or k == "baseline"}
     print(name, json.dumps(show, default=str), flush=True)
-  if args.out:
-    with open(args.out, "w") as f:
-      json.dump(results, f, indent=1, default=str)
+    if args.out:   # after every preset: a run cut short by a time limit keeps what it measured
+      with open(args.out, "w") as f:
+        json.dump(results, f, indent=1, default=str)
   return 0
 
 
