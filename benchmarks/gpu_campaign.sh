@@ -15,7 +15,7 @@ quiet() { grep -v -e '^Module ' -e 'load on device' ; }
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
 for s in $steps; do
   case $s in
-    unpack)  mkdir -p /tmp/site && cat /tmp/carry/piece.* | xz -d | tar -x -C /tmp/site || exit 3
+    unpack)  mkdir -p /tmp/site && cat /tmp/carry/piece.* | python3 -c "import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.stdin.buffer), sys.stdout.buffer)" | tar -x -C /tmp/site || exit 3
              for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
              nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/device.txt" ;;
     render)  timeout "${T_RENDER:-150}" python3 -m benchmarks.render --batch 1024 4096 --size 64 128 \
