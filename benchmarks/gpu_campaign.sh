@@ -27,7 +27,8 @@ for s in $steps; do
     learn)   task=${LEARN_TASK:-drawer-close}
              timeout -s INT -k 40 "${T_LEARN:-420}" python3 -m experiments.ppo_metaworld --task "$task" --preset fast \
                --seeds 2 --name "gpu_$task" --no-progress 2>&1 | quiet | tail -20
-             cp "runs/gpu_$task/metrics.csv" "$out/metrics_$task.csv" 2>/dev/null ;;
+             cp "runs/gpu_$task/metrics.csv" "$out/metrics_$task.csv" 2>/dev/null
+             cp "runs/gpu_$task/config.json" "$out/config_$task.json" 2>/dev/null ;;
     *) echo "unknown step $s (unpack render physics train learn)"; exit 2 ;;
   esac
 done
