@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The GPU measurement campaign, for a device machine (../shared/device/README.md). Writes under
 # $OUT (or ./out): render.json physics.json train.json, and metrics.csv of a fast learning run.
-# Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learn]
+# Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learn] [ant]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site
 #   learn    $LEARN_TASK (default drawer-close), fast preset, 2 seeds; at its time limit it gets
 #            SIGINT, so the run saves a checkpoint and its metrics before it stops
+#   ant      ant-nocolor (issue 6): fast-preset throughput with rendering, then a fast 2-seed run
 # Each step has its own time limit (T_RENDER T_PHYSICS T_TRAIN T_LEARN seconds, overridable), so
 # one slow compile cannot eat the whole call; the benchmarks write their JSON after every
 # measurement, so a step cut short keeps what it measured.
@@ -29,6 +30,12 @@ for s in $steps; do
                --seeds 2 --name "gpu_$task" --no-progress 2>&1 | quiet | tail -20
              cp "runs/gpu_$task/metrics.csv" "$out/metrics_$task.csv" 2>/dev/null
              cp "runs/gpu_$task/config.json" "$out/config_$task.json" 2>/dev/null ;;
-    *) echo "unknown step $s (unpack render physics train learn)"; exit 2 ;;
+    ant)     timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor --presets fast \
+               --set frame_stack=2 --repeats 2 --out "$out/train_ant.json" 2>&1 | quiet | tail -20
+             timeout -s INT -k 40 "${T_LEARN:-420}" python3 -m experiments.ppo_ant --task ant-nocolor \
+               --preset fast --seeds 2 --name gpu_ant-nocolor --no-progress 2>&1 | quiet | tail -20
+             cp runs/gpu_ant-nocolor/metrics.csv "$out/metrics_ant-nocolor.csv" 2>/dev/null
+             cp runs/gpu_ant-nocolor/config.json "$out/config_ant-nocolor.json" 2>/dev/null ;;
+    *) echo "unknown step $s (unpack render physics train learn ant)"; exit 2 ;;
   esac
 done
