@@ -6,6 +6,7 @@
 #   learn    $LEARN_TASK (default drawer-close), fast preset, 2 seeds; at its time limit it gets
 #            SIGINT, so the run saves a checkpoint and its metrics before it stops
 #   ant      ant-nocolor (issue 6): fast-preset throughput with rendering, then a fast 2-seed run
+# RENDER_ARGS / PHYSICS_ARGS replace those benchmarks' arguments (sizes, batches, tasks).
 # Each step has its own time limit (T_RENDER T_PHYSICS T_TRAIN T_LEARN seconds, overridable), so
 # one slow compile cannot eat the whole call; the benchmarks write their JSON after every
 # measurement, so a step cut short keeps what it measured.
@@ -19,9 +20,9 @@ for s in $steps; do
     unpack)  mkdir -p /tmp/site && cat /tmp/carry/piece.* | python3 -c "import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.stdin.buffer), sys.stdout.buffer)" | tar -x -C /tmp/site || exit 3
              for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
              nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/device.txt" ;;
-    render)  timeout "${T_RENDER:-150}" python3 -m benchmarks.render --batch 1024 4096 --size 64 128 \
+    render)  timeout "${T_RENDER:-150}" python3 -m benchmarks.render ${RENDER_ARGS:---batch 1024 4096 --size 64 128} \
                --out "$out/render.json" 2>&1 | quiet | tail -20 ;;
-    physics) timeout "${T_PHYSICS:-200}" python3 -m benchmarks.physics --num-envs 4096 --native-steps 500 \
+    physics) timeout "${T_PHYSICS:-200}" python3 -m benchmarks.physics ${PHYSICS_ARGS:---num-envs 4096 --native-steps 500} \
                --out "$out/physics.json" 2>&1 | quiet | tail -20 ;;
     train)   timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets fast,paper --repeats 2 \
                --out "$out/train.json" 2>&1 | quiet | tail -20 ;;
