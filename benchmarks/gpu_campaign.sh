@@ -14,6 +14,11 @@ set -u
 out=${OUT:-out}; mkdir -p "$out"
 steps=${*:-render physics train learn}
 quiet() { grep -v -e '^Module ' -e 'load on device' ; }
+# a learning run's config.json + metrics.csv into $out, now and every 15 s while it runs (so the
+# curve so far comes back even if the whole device call is stopped)
+copy_run() { cp "runs/$1/metrics.csv" "$out/metrics_$2.csv" 2>/dev/null
+             cp "runs/$1/config.json" "$out/config_$2.json" 2>/dev/null; true; }
+keep_copying() { while sleep 15; do copy_run "$1" "$2"; done; }
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
 for s in $steps; do
   case $s in
@@ -27,16 +32,16 @@ for s in $steps; do
     train)   timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets fast,paper --repeats 2 \
                --out "$out/train.json" 2>&1 | quiet | tail -20 ;;
     learn)   task=${LEARN_TASK:-drawer-close}
-             timeout -s INT -k 40 "${T_LEARN:-420}" python3 -m experiments.ppo_metaworld --task "$task" --preset fast \
+             keep_copying "gpu_$task" "$task" & copier=$!
+             timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m experiments.ppo_metaworld --task "$task" --preset fast \
                --seeds 2 --name "gpu_$task" --no-progress 2>&1 | quiet | tail -20
-             cp "runs/gpu_$task/metrics.csv" "$out/metrics_$task.csv" 2>/dev/null
-             cp "runs/gpu_$task/config.json" "$out/config_$task.json" 2>/dev/null ;;
+             kill $copier; copy_run "gpu_$task" "$task" ;;
     ant)     timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor --presets fast \
                --set frame_stack=2 --repeats 2 --out "$out/train_ant.json" 2>&1 | quiet | tail -20
-             timeout -s INT -k 40 "${T_LEARN:-420}" python3 -m experiments.ppo_ant --task ant-nocolor \
+             keep_copying gpu_ant-nocolor ant-nocolor & copier=$!
+             timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m experiments.ppo_ant --task ant-nocolor \
                --preset fast --seeds 2 --name gpu_ant-nocolor --no-progress 2>&1 | quiet | tail -20
-             cp runs/gpu_ant-nocolor/metrics.csv "$out/metrics_ant-nocolor.csv" 2>/dev/null
-             cp runs/gpu_ant-nocolor/config.json "$out/config_ant-nocolor.json" 2>/dev/null ;;
+             kill $copier; copy_run gpu_ant-nocolor ant-nocolor ;;
     *) echo "unknown step $s (unpack render physics train learn ant)"; exit 2 ;;
   esac
 done
