@@ -1,10 +1,13 @@
 #!/usr/bin/env bash
 # The GPU measurement campaign, for a device machine (../shared/device/README.md). Writes under
 # $OUT (or ./out): render.json physics.json train.json, and metrics.csv of a fast learning run.
-# Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learn] [ant]
+# Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learn] [ant] [savecache]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site
 #   learn    $LEARN_TASK (default drawer-close), fast preset, 2 seeds; at its time limit it gets
 #            SIGINT, so the run saves a checkpoint and its metrics before it stops
+#   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/cache.tgz.N (bring them
+#            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
+#            over a minute for the renderer alone, 2026-12-15, H100)
 #   ant      ant-nocolor (issue 6): fast-preset throughput with rendering, then a fast 2-seed run
 # RENDER_ARGS / PHYSICS_ARGS replace those benchmarks' arguments (sizes, batches, tasks).
 # Each step has its own time limit (T_RENDER T_PHYSICS T_TRAIN T_LEARN seconds, overridable), so
@@ -20,9 +23,16 @@ copy_run() { cp "runs/$1/metrics.csv" "$out/metrics_$2.csv" 2>/dev/null
              cp "runs/$1/config.json" "$out/config_$2.json" 2>/dev/null; true; }
 keep_copying() { while sleep 15; do copy_run "$1" "$2"; done; }
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 for s in $steps; do
   case $s in
     unpack)  mkdir -p /tmp/site && cat /tmp/carry/piece.* | python3 -c "import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.stdin.buffer), sys.stdout.buffer)" | tar -x -C /tmp/site || exit 3
+             # compile caches from an earlier machine (carry .warpcache): Warp's CUDA kernels and
+             # XLA executables, which otherwise take minutes on a fresh machine
+             if ls .warpcache/cache.tgz.* >/dev/null 2>&1; then
+               mkdir -p /root/.cache "$JAX_COMPILATION_CACHE_DIR"
+               cat .warpcache/cache.tgz.* | tar -xz -C / && echo "compile caches restored: $(du -sh /root/.cache/warp | cut -f1) warp, $(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1) jax"
+             fi
              for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
              nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/device.txt" ;;
     render)  timeout "${T_RENDER:-150}" python3 -m benchmarks.render ${RENDER_ARGS:---batch 1024 4096 --size 64 128} \
@@ -42,6 +52,10 @@ for s in $steps; do
              timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m experiments.ppo_ant --task ant-nocolor \
                --preset fast --seeds 2 --name gpu_ant-nocolor --no-progress 2>&1 | quiet | tail -20
              kill $copier; copy_run gpu_ant-nocolor ant-nocolor ;;
-    *) echo "unknown step $s (unpack render physics train learn ant)"; exit 2 ;;
+    savecache) # Warp kernel + XLA caches into $OUT as <=15 MB pieces (cache.tgz.N): put them in
+             # .warpcache/ here and carry it next time (unpack restores them)
+             tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
+               | split -b 15m -d -a 1 - "$out/cache.tgz."; ls -la "$out"/cache.tgz.* ;;
+    *) echo "unknown step $s (unpack render physics train learn ant savecache)"; exit 2 ;;
   esac
 done
