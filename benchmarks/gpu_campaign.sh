@@ -2,7 +2,9 @@
 # The GPU measurement campaign, for a device machine (../shared/device/README.md). Writes under
 # $OUT (or ./out): render.json physics.json train.json, and metrics.csv of a fast learning run.
 # Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learn] [ant] [savecache]
-#   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site
+#   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
+#            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
+#            or brought back from a GPU machine by savecache)
 #   learn    $LEARN_TASK (default drawer-close), fast preset, 2 seeds; at its time limit it gets
 #            SIGINT, so the run saves a checkpoint and its metrics before it stops
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/cache.tgz.N (bring them
@@ -29,10 +31,12 @@ for s in $steps; do
     unpack)  mkdir -p /tmp/site && cat /tmp/carry/piece.* | python3 -c "import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.stdin.buffer), sys.stdout.buffer)" | tar -x -C /tmp/site || exit 3
              # compile caches from an earlier machine (carry .warpcache): Warp's CUDA kernels and
              # XLA executables, which otherwise take minutes on a fresh machine
-             if ls .warpcache/cache.tgz.* >/dev/null 2>&1; then
-               mkdir -p /root/.cache "$JAX_COMPILATION_CACHE_DIR"
-               cat .warpcache/cache.tgz.* | tar -xz -C / && echo "compile caches restored: $(du -sh /root/.cache/warp | cut -f1) warp, $(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1) jax"
-             fi
+             # (.warpcache/cache.tgz.N: pieces of one archive, from savecache or benchmarks.warp_aot;
+             # .warpcache/*.tgz: whole archives)
+             mkdir -p /root/.cache "$JAX_COMPILATION_CACHE_DIR"
+             for f in .warpcache/*.tgz; do [ -f "$f" ] && tar -xzf "$f" -C /; done
+             if ls .warpcache/cache.tgz.* >/dev/null 2>&1; then cat .warpcache/cache.tgz.* | tar -xz -C /; fi
+             echo "compile caches: $(ls /root/.cache/warp/*/ 2>/dev/null | wc -l) warp entries, $(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1) jax"
              for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
              nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/device.txt" ;;
     render)  timeout "${T_RENDER:-150}" python3 -m benchmarks.render ${RENDER_ARGS:---batch 1024 4096 --size 64 128} \

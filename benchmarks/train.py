@@ -12,6 +12,8 @@ processes, the same jitted policy acting every step and the same jitted learner 
   python -m benchmarks.train --env metaworld/drawer-close --presets paper,fast --out bench.json
   python -m benchmarks.train --env toy/reach --presets tiny --tiny --out /tmp/b.json   # CPU
 
+``--set devices=N`` (0 = all) times only the fused loop, data-parallel over N devices (the
+scaling run of mfsc_jax/distributed.py); run it for N = 1, 2, 4, 8 for parallel efficiency.
 ``--tiny`` shrinks every preset's rollout/batch (2 worlds, 4 steps, minibatch 4, 1 epoch;
 image sizes kept) so the whole thing runs on a CPU; steps/s are then only a smoke test.
 All steps/s count env steps of all worlds (seeds x envs).
@@ -66,6 +68,22 @@ def bench_preset(name: str, args) -> Dict[str, Any]:
   out: Dict[str, Any] = {"preset": name, "config": cfg.to_dict(), "world_batch": S * E,
                          "rollout_steps": T, "steps_per_iteration": steps}
   key = jax.random.PRNGKey(0)
+  if cfg.devices != 1:
+    # data parallel (--set devices=N, N=0: all): only the fused loop, whose env is one device's
+    # share of the worlds; the split pieces above are single-device programs
+    from mfsc_jax import distributed
+    D = distributed.resolve_devices(cfg.devices)
+    env = envs.make(cfg.env, **env_options(cfg, num_envs=cfg.world_batch // D))
+    trainer = ppo.make_train(cfg, env)
+    state = {"ts": trainer.init(key)}
+
+    def fused_dp():
+      state["ts"], m = trainer.train_chunk(state["ts"])
+      return m
+    out["devices"] = D
+    out["fused_s"] = _timeit(fused_dp, args.repeats) / cfg.iters_per_chunk
+    out["fused_sps"] = steps / out["fused_s"]
+    return out
 
   def env_loop(env):
     A = env.action_size
