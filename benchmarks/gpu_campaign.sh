@@ -12,7 +12,7 @@
 #            or brought back from a GPU machine by savecache)
 #   learn    $LEARN_TASK (default drawer-close), fast preset, 2 seeds; at its time limit it gets
 #            SIGINT, so the run saves a checkpoint and its metrics before it stops
-#   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/cache.tgz.N (bring them
+#   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
 #   ant      ant-nocolor (issue 6): fast-preset throughput with rendering, then a fast 2-seed run
@@ -36,11 +36,12 @@ for s in $steps; do
     unpack)  mkdir -p /tmp/site && cat /tmp/carry/piece.* | python3 -c "import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.stdin.buffer), sys.stdout.buffer)" | tar -x -C /tmp/site || exit 3
              # compile caches from an earlier machine (carry .warpcache): Warp's CUDA kernels and
              # XLA executables, which otherwise take minutes on a fresh machine
-             # (.warpcache/cache.tgz.N: pieces of one archive, from savecache or benchmarks.warp_aot;
-             # .warpcache/*.tgz: whole archives)
+             # (.warpcache/<name>.tgz.N: pieces of one archive, cache.tgz.N from benchmarks.warp_aot,
+             # gpucache.tgz.N from savecache; .warpcache/*.tgz: whole archives)
              mkdir -p /root/.cache "$JAX_COMPILATION_CACHE_DIR"
              for f in .warpcache/*.tgz; do [ -f "$f" ] && tar -xzf "$f" -C /; done
-             if ls .warpcache/cache.tgz.* >/dev/null 2>&1; then cat .warpcache/cache.tgz.* | tar -xz -C /; fi
+             for g in $(ls .warpcache/*.tgz.[0-9] 2>/dev/null | sed 's/\.[0-9]$//' | sort -u); do
+               cat "$g".[0-9] | tar -xz -C /; done
              echo "compile caches: $(ls /root/.cache/warp/*/ 2>/dev/null | wc -l) warp entries, $(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1) jax"
              for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
              nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/device.txt" ;;
@@ -61,10 +62,10 @@ for s in $steps; do
              timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m experiments.ppo_ant --task ant-nocolor \
                --preset fast --seeds 2 --name gpu_ant-nocolor --no-progress 2>&1 | quiet | tail -20
              kill $copier; copy_run gpu_ant-nocolor ant-nocolor ;;
-    savecache) # Warp kernel + XLA caches into $OUT as <=15 MB pieces (cache.tgz.N): put them in
+    savecache) # Warp kernel + XLA caches into $OUT as <=15 MB pieces (gpucache.tgz.N): put them in
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
-               | split -b 15m -d -a 1 - "$out/cache.tgz."; ls -la "$out"/cache.tgz.* ;;
+               | split -b 15m -d -a 1 - "$out/gpucache.tgz."; ls -la "$out"/gpucache.tgz.* ;;
     *) echo "unknown step $s (unpack render physics train learn ant savecache)"; exit 2 ;;
   esac
 done
