@@ -47,6 +47,17 @@ def _timeit(fn, repeats: int) -> float:
   return statistics.median(ts)
 
 
+def _time_fused(trainer, ts, cfg, repeats: int) -> float:
+  """Seconds per training iteration of ``train_chunk`` (rollout + learner in one program),
+  chained from ``ts`` (which is donated)."""
+  state = {"ts": ts}
+
+  def fused():
+    state["ts"], m = trainer.train_chunk(state["ts"])
+    return m
+  return _timeit(fused, repeats) / cfg.iters_per_chunk
+
+
 def bench_preset(name: str, args) -> Dict[str, Any]:
   import jax
   import jax.numpy as jnp
@@ -70,18 +81,13 @@ def bench_preset(name: str, args) -> Dict[str, Any]:
   key = jax.random.PRNGKey(0)
   if cfg.devices != 1:
     # data parallel (--set devices=N, N=0: all): only the fused loop, whose env is one device's
-    # share of the worlds; the split pieces above are single-device programs
+    # share of the worlds; the split pieces below are single-device programs
     from mfsc_jax import distributed
-    D = distributed.resolve_devices(cfg.devices)
-    env = envs.make(cfg.env, **env_options(cfg, num_envs=cfg.world_batch // D))
+    env = envs.make(cfg.env, **env_options(
+        cfg, num_envs=distributed.local_worlds(cfg.world_batch, cfg.devices)))
     trainer = ppo.make_train(cfg, env)
-    state = {"ts": trainer.init(key)}
-
-    def fused_dp():
-      state["ts"], m = trainer.train_chunk(state["ts"])
-      return m
-    out["devices"] = D
-    out["fused_s"] = _timeit(fused_dp, args.repeats) / cfg.iters_per_chunk
+    out["devices"] = cfg.world_batch // env.num_envs
+    out["fused_s"] = _time_fused(trainer, trainer.init(key), cfg, args.repeats)
     out["fused_sps"] = steps / out["fused_s"]
     return out
 
@@ -115,12 +121,7 @@ def bench_preset(name: str, args) -> Dict[str, Any]:
   ts2, ro = trainer.collect(ts)
   out["learn_s"] = _timeit(lambda: trainer.learn(ts2, ro), args.repeats)
   del ts2, ro
-  state = {"ts": ts}
-
-  def fused():
-    state["ts"], m = trainer.train_chunk(state["ts"])
-    return m
-  out["fused_s"] = _timeit(fused, args.repeats) / cfg.iters_per_chunk
+  out["fused_s"] = _time_fused(trainer, ts, cfg, args.repeats)
   for k in ("physics", "render", "collect", "fused"):
     if out.get(f"{k}_s"):
       out[f"{k}_sps"] = steps / out[f"{k}_s"]

@@ -9,7 +9,7 @@ first use), then compiles each of those modules for ``--arch`` (90: H100 and H20
 kernel cache, and packs the CUDA entries as ``cache.tgz.N`` pieces (<= 15 MB) for
 ``benchmarks/gpu_campaign.sh unpack`` (carry ``.warpcache``).
 
-  python -m benchmarks.warp_aot --out .warpcache                       # six tasks + ant
+  python -m benchmarks.warp_aot --out .warpcache           # six tasks, ant, ant-nocolor
   python -m benchmarks.warp_aot --envs metaworld/drawer-close --out .warpcache
 
 Checked 2026-12-15: the CPU-built module ``mujoco_warp._src.forward`` compiled here for sm_90
@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import io
 import os
-import subprocess
 import sys
 import tarfile
 import time
@@ -83,12 +82,13 @@ def compile_modules(arch: int) -> list:
 
 
 def pack(entries, out: str, piece_mb: int = 15) -> list:
-  """tar.gz of the cache entries (paths relative to /, as gpu_campaign.sh unpacks them)."""
+  """tar.gz of the cache entries, named as the device machine's Warp cache (it runs as root:
+  ``/root/.cache/warp/<version>/<entry>``; gpu_campaign.sh unpacks into ``/``)."""
   buf = io.BytesIO()
   with tarfile.open(fileobj=buf, mode="w:gz") as tar:
-    for e in entries:
-      tar.add(e, arcname=os.path.relpath(os.path.realpath(e), "/").replace(
-          os.path.relpath(os.path.realpath(os.path.expanduser("~")), "/"), "root", 1))
+    for e in entries:  # e = <kernel cache dir>/<entry>; the cache dir's name is Warp's version
+      version = os.path.basename(os.path.dirname(e))
+      tar.add(e, arcname=f"root/.cache/warp/{version}/{os.path.basename(e)}")
   data = buf.getvalue()
   os.makedirs(out, exist_ok=True)
   for f in os.listdir(out):

@@ -354,9 +354,7 @@ class Ant:
                         time=jnp.where(done, 0.0, data.time))
     data = self._forward(data)  # kinematics of the state shown (mjx.step leaves them stale)
     data, frame = self.render(data)
-    stacked = stack_frames(state.obs["pixels"], frame)
-    fresh = jnp.tile(frame, (1, 1, 1, 1, self.frame_stack))
-    pixels = jnp.where(done[:, None, None, None, None], fresh, stacked)
+    pixels = stack_frames(state.obs["pixels"], frame, restart=done)
     f = lambda x: x.astype(jnp.float32)
     info = {"truncation": f(truncated), "termination": f(terminated),
             "steps": jnp.where(done, 0, steps).astype(jnp.int32), "key": keys}

@@ -215,9 +215,7 @@ class NoisyView:
     # Only the newest frame is drawn; the older ones are the previous stack's (the stream is a
     # pure function of (seed, episode, step), so this equals stream.frames(..., frame_stack)).
     frame = self.stream.frames(seed, episode, step)                      # (B, H, W, 3)
-    stacked = stack_frames(state.obs["pixels"][:, -1:], frame[:, None])[:, 0]
-    fresh = jnp.tile(frame, (1, 1, 1, self.frame_stack))
-    noise = jnp.where(done[:, None, None, None], fresh, stacked)
+    noise = stack_frames(state.obs["pixels"][:, -1], frame, restart=done)
     return self._append(new, seed, episode, step, noise)
 
 

@@ -134,9 +134,7 @@ class ToyReach:
     goal_n = jnp.where(d, new_goal, goal)
     grip_n = jnp.where(done > 0, 0.0, gripper)
     frame = self.render(pos_n, goal_n)
-    stacked = stack_frames(state.obs["pixels"], frame)
-    fresh = jnp.tile(frame, (1, 1, 1, 1, self.frame_stack))
-    pixels = jnp.where(done[:, None, None, None, None] > 0, fresh, stacked)
+    pixels = stack_frames(state.obs["pixels"], frame, restart=done > 0)
     info = {"truncation": done, "success": success,
             "steps": jnp.where(done > 0, 0, steps).astype(jnp.int32), "key": keys}
     return State(data={"pos": pos_n, "goal": goal_n, "gripper": grip_n},

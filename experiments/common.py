@@ -334,8 +334,8 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
 
   from mfsc_jax import distributed
   try:  # one device's env: its share of the world batch (mfsc_jax/distributed.py)
-    devices = 1 if cfg.devices == 1 else distributed.resolve_devices(cfg.devices)
-    env = envs.make(cfg.env, **env_options(cfg, num_envs=cfg.world_batch // devices))
+    env = envs.make(cfg.env, **env_options(
+        cfg, num_envs=distributed.local_worlds(cfg.world_batch, cfg.devices)))
   except (TypeError, ValueError) as e:
     raise ConfigError(f"cannot build env {cfg.env!r} with {env_options(cfg)}: {e}") from None
   primary = jax.process_index() == 0   # several processes: only process 0 writes the run dir

@@ -39,6 +39,7 @@ from mfsc_jax.masking import (
     cube_mask,
     drop_one_view,
     intensity_augment,
+    intensity_factors,
     view_dropout,
 )
 from mfsc_jax.normalize import (

@@ -31,8 +31,10 @@ Inside the program the env leaves are permuted to device-major order (a no-op fo
 checkpoints restore onto any device count. MJX-Warp's work buffers (``mjx.Data._impl``: contact
 pool and its per-device counters, whose global shape depends on ``D``) are recomputed by every
 step, so a restore onto another ``D`` rebuilds them (``envs.is_scratch_leaf``). MJX-Warp physics
-of one world is not bitwise independent of how many worlds share its device (contact and
-constraint order), so a sharded MJX run matches the one-device run to solver precision only.
+of a world does not depend on the other worlds of its device: sharded and one-device physics
+agree bitwise (tests/mjx_sharding_worker.py). Rendering needs one render context per device,
+which Warp has only on GPUs (``envs.render.renderer.local_render_devices``); on CPU a sharded
+trainer over a rendering env is refused (``ppo.make_train``).
 
 Several hosts: call :func:`initialize` (``jax.distributed.initialize``) before any other JAX
 call in every process; the mesh then spans ``jax.devices()`` of all processes.
@@ -163,6 +165,11 @@ class Sharded(Local):
                                   scatter_dimension=0, tiled=False)
 
     return jax.tree.map(scatter, batch)
+
+
+def local_worlds(world_batch: int, devices: int) -> int:
+  """Worlds of one device's env: ``world_batch`` split over ``devices`` (0 = all)."""
+  return world_batch // (1 if devices == 1 else resolve_devices(devices))
 
 
 def make(devices: int):

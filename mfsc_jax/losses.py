@@ -32,9 +32,10 @@ def huber(x: jax.Array, delta: float = 1.0) -> jax.Array:
   return jnp.where(a <= delta, 0.5 * jnp.square(x), delta * (a - 0.5 * delta))
 
 
-def cosine_distance_matrix(z: jax.Array) -> jax.Array:
-  """``G`` for all pairs: ``z (B, d)`` with L2-normalised rows -> ``1 - z z^T`` ``(B, B)``."""
-  return 1.0 - z @ z.T
+def cosine_distance_matrix(z: jax.Array, other: Optional[jax.Array] = None) -> jax.Array:
+  """``G`` for all pairs: ``z (B, d)`` with L2-normalised rows -> ``1 - z z^T`` ``(B, B)``;
+  with ``other (C, d)``: ``1 - z other^T`` ``(B, C)``."""
+  return 1.0 - z @ (z if other is None else other).T
 
 
 def bisimulation_loss(z: jax.Array, rewards: jax.Array, next_pred: jax.Array,
@@ -62,16 +63,12 @@ def bisimulation_loss(z: jax.Array, rewards: jax.Array, next_pred: jax.Array,
   """
   c_r = 1.0 - gamma if c_r is None else c_r
   c_t = gamma if c_t is None else c_t
-  r = rewards.astype(z.dtype)
-  if columns is not None:
-    zc, rc, nc = columns
-    rc = rc.astype(z.dtype)
-    target = c_r * jnp.abs(r[:, None] - rc[None, :]) + c_t * (1.0 - next_pred @ nc.T)
-    target = jax.lax.stop_gradient(target)
-    return jnp.mean(huber((1.0 - z @ zc.T) - target, delta))
-  target = c_r * jnp.abs(r[:, None] - r[None, :]) + c_t * cosine_distance_matrix(next_pred)
+  zc, rc, nc = (None, rewards, None) if columns is None else columns
+  r, rc = rewards.astype(z.dtype), rc.astype(z.dtype)
+  target = (c_r * jnp.abs(r[:, None] - rc[None, :])
+            + c_t * cosine_distance_matrix(next_pred, nc))
   target = jax.lax.stop_gradient(target)
-  return jnp.mean(huber(cosine_distance_matrix(z) - target, delta))
+  return jnp.mean(huber(cosine_distance_matrix(z, zc) - target, delta))
 
 
 def latent_reconstruction_loss(pred: jax.Array, target: jax.Array) -> jax.Array:

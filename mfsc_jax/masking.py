@@ -72,18 +72,18 @@ def apply_patch_mask(pixels: jax.Array, mask: jax.Array, fill: float = 0.0) -> j
   return jnp.where(pix, jnp.asarray(fill, pixels.dtype), pixels)
 
 
-def intensity_augment(key: jax.Array, x: jax.Array, scale: float = 0.05,
-                      clip: float = 2.0, rows=None) -> jax.Array:
-  """``x * (1 + scale * clip(N(0, 1), -clip, clip))`` with one factor per sample (axis 0).
+def intensity_factors(key: jax.Array, batch: int, ndim: int, scale: float = 0.05,
+                      clip: float = 2.0, dtype=jnp.float32) -> jax.Array:
+  """``1 + scale * clip(N(0, 1), -clip, clip)``, one factor per sample: ``(batch, 1, ...)``
+  with ``ndim`` axes, to multiply a ``(batch, ...)`` array."""
+  noise = jax.random.normal(key, (batch,) + (1,) * (ndim - 1), dtype=dtype)
+  return 1.0 + scale * jnp.clip(noise, -clip, clip)
 
-  ``rows=(start, total)``: ``x`` is rows ``start..`` of a batch of ``total`` (data-parallel
-  shard); the factors are drawn for ``total`` rows and this shard's taken.
-  """
-  n = x.shape[0] if rows is None else rows[1]
-  noise = jax.random.normal(key, (n,) + (1,) * (x.ndim - 1), dtype=x.dtype)
-  if rows is not None:
-    noise = jax.lax.dynamic_slice_in_dim(noise, rows[0], x.shape[0], 0)
-  return x * (1.0 + scale * jnp.clip(noise, -clip, clip))
+
+def intensity_augment(key: jax.Array, x: jax.Array, scale: float = 0.05,
+                      clip: float = 2.0) -> jax.Array:
+  """``x * (1 + scale * clip(N(0, 1), -clip, clip))`` with one factor per sample (axis 0)."""
+  return x * intensity_factors(key, x.shape[0], x.ndim, scale, clip, x.dtype)
 
 
 def view_dropout(key: jax.Array, batch: int, num_views: int, p: float) -> jax.Array:

@@ -237,12 +237,11 @@ def make_train(config: TrainConfig, env) -> Trainer:
   def act_view(pixels):
     return to_network(image_ops.center_crop(pixels, crop) if crop != H else pixels)
 
-  def rows(n_local):  # (start, total) of this device's rows in a batch (None: one device)
-    return None if D == 1 else (dp.index() * n_local, n_local * D)
-
   def train_view(key, pixels):
     if cfg.train_augment == "crop":
-      return to_network(image_ops.random_crop(key, pixels, crop, rows=rows(pixels.shape[0])))
+      b, v, h, w, _ = pixels.shape
+      offsets = dp.draw(lambda k, n: image_ops.crop_offsets(k, n, v, h, w, crop), key, b)
+      return to_network(image_ops.crop_at(pixels, offsets, crop))
     return act_view(pixels)
 
   # ---- acting
@@ -319,7 +318,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
       xm = masking.apply_patch_mask(networks.scale_pixels(x), dp.draw(
           lambda k, n: masking.cube_mask(k, n, cfg.mask_grid, cfg.mask_ratio,
                                          cfg.mask_per_sample), k_mask, mb_l))
-      xm = masking.intensity_augment(k_int, xm, rows=rows(mb_l))
+      xm = xm * dp.draw(lambda k, n: masking.intensity_factors(k, n, xm.ndim, dtype=xm.dtype),
+                        k_int, mb_l)
       vmask = dp.draw(lambda k, n: masking.view_dropout(k, n, x.shape[1], cfg.view_dropout),
                       k_drop, mb_l)
       out_m = agent.apply(params, xm, vmask, batch.proprio, method=Agent.encode)
