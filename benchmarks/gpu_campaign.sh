@@ -6,7 +6,8 @@
 # benchmarks/gpu_campaign.sh unpack render physics ...`; later calls on the warm machine name only
 # the steps (no unpack). Writes under
 # $OUT (or ./out): render.json physics.json train.json, and metrics.csv of a fast learning run.
-# Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learn] [ant] [savecache]
+# Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [profile] [learn]
+#          [antbench] [antlearn] [ant] [savecache]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
@@ -15,7 +16,12 @@
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
-#   ant      ant-nocolor (issue 6): fast-preset throughput with rendering, then a fast 2-seed run
+#   train    benchmarks.train of $TRAIN_PRESETS (fast,paper), extra args $TRAIN_SET, -> train$TRAIN_TAG.json
+#   profile  one fused chunk of $PROFILE_PRESET (fast) under jax.profiler -> profile_<preset>.txt
+#            (busy time per GPU stream and its top ops: benchmarks.profile_summary)
+#   ant      ant-nocolor (issue 6): antbench (fast-preset throughput with rendering), then
+#            antlearn (a fast 2-seed run)
+# learn / antlearn continue a run of the same name left by an earlier call on the warm machine.
 # RENDER_ARGS / PHYSICS_ARGS replace those benchmarks' arguments (sizes, batches, tasks).
 # Each step has its own time limit (T_RENDER T_PHYSICS T_TRAIN T_LEARN seconds, overridable), so
 # one slow compile cannot eat the whole call; the benchmarks write their JSON after every
@@ -29,6 +35,8 @@ quiet() { grep -v -e '^Module ' -e 'load on device' ; }
 copy_run() { cp "runs/$1/metrics.csv" "$out/metrics_$2.csv" 2>/dev/null
              cp "runs/$1/config.json" "$out/config_$2.json" 2>/dev/null; true; }
 keep_copying() { while sleep 15; do copy_run "$1" "$2"; done; }
+# a run of that name from an earlier call on this warm machine continues from its checkpoint
+run_args() { if [ -f "runs/$1/config.json" ]; then echo "--resume runs/$1"; else echo "$2 --name $1"; fi; }
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 for s in $steps; do
@@ -49,23 +57,31 @@ for s in $steps; do
                --out "$out/render.json" 2>&1 | quiet | tail -20 ;;
     physics) timeout "${T_PHYSICS:-200}" python3 -m benchmarks.physics ${PHYSICS_ARGS:---num-envs 4096 --native-steps 500} \
                --out "$out/physics.json" 2>&1 | quiet | tail -20 ;;
-    train)   timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets fast,paper --repeats 2 \
-               --out "$out/train.json" 2>&1 | quiet | tail -20 ;;
+    train)   timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets ${TRAIN_PRESETS:-fast,paper} \
+               --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
     learn)   task=${LEARN_TASK:-drawer-close}
              keep_copying "gpu_$task" "$task" & copier=$!
-             timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m experiments.ppo_metaworld --task "$task" --preset fast \
-               --seeds 2 --name "gpu_$task" --no-progress 2>&1 | quiet | tail -20
+             timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m experiments.ppo_metaworld \
+               $(run_args "gpu_$task" "--task $task --preset fast --seeds 2") --no-progress 2>&1 | quiet | tail -20
              kill $copier; copy_run "gpu_$task" "$task" ;;
-    ant)     timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor --presets fast \
-               --set frame_stack=2 --repeats 2 --out "$out/train_ant.json" 2>&1 | quiet | tail -20
+    profile) # one fused chunk of the fast preset under jax.profiler; its busiest ops come back as text
+             timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets ${PROFILE_PRESET:-fast} \
+               --pieces fused --repeats 2 --profile /tmp/profile ${TRAIN_SET:-} --out "$out/profile.json" 2>&1 \
+               | quiet | grep -v '^ *[0-9.]* ms  *0\.[0-9]%' | head -${PROFILE_LINES:-150}
+             for f in /tmp/profile/*/summary.txt; do [ -f "$f" ] && cp "$f" "$out/profile_$(basename "$(dirname "$f")").txt"; done ;;
+    antbench) timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor --presets fast \
+               --set frame_stack=2 --repeats 2 --out "$out/train_ant.json" 2>&1 | quiet | tail -20 ;;
+    antlearn|ant)
+             [ "$s" = ant ] && timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor \
+               --presets fast --set frame_stack=2 --repeats 2 --out "$out/train_ant.json" 2>&1 | quiet | tail -20
              keep_copying gpu_ant-nocolor ant-nocolor & copier=$!
-             timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m experiments.ppo_ant --task ant-nocolor \
-               --preset fast --seeds 2 --name gpu_ant-nocolor --no-progress 2>&1 | quiet | tail -20
+             timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m experiments.ppo_ant \
+               $(run_args gpu_ant-nocolor "--task ant-nocolor --preset fast --seeds 2") --no-progress 2>&1 | quiet | tail -20
              kill $copier; copy_run gpu_ant-nocolor ant-nocolor ;;
     savecache) # Warp kernel + XLA caches into $OUT as <=15 MB pieces (gpucache.tgz.N): put them in
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
                | split -b 15m -d -a 1 - "$out/gpucache.tgz."; ls -la "$out"/gpucache.tgz.* ;;
-    *) echo "unknown step $s (unpack render physics train learn ant savecache)"; exit 2 ;;
+    *) echo "unknown step $s (unpack render physics train profile learn antbench antlearn ant savecache)"; exit 2 ;;
   esac
 done

@@ -58,7 +58,31 @@ def _time_fused(trainer, ts, cfg, repeats: int) -> float:
   return _timeit(fused, repeats) / cfg.iters_per_chunk
 
 
-def bench_preset(name: str, args) -> Dict[str, Any]:
+PIECES = ("physics", "render", "collect", "learn", "fused", "baseline")
+
+
+def _profile_fused(trainer, ts, log_dir: str, top: int = 25):
+  """One ``train_chunk`` under jax.profiler (after a warm-up one; ``ts`` is donated, so the
+  chained state comes back). Returns (state, text): the per-thread busy time and top ops of
+  benchmarks.profile_summary, also written to ``log_dir/summary.txt``."""
+  import jax
+  from benchmarks import profile_summary
+  ts, m = trainer.train_chunk(ts)             # compiled and warm before the trace
+  jax.block_until_ready(m)
+  with jax.profiler.trace(log_dir, create_perfetto_trace=True):
+    ts, m = trainer.train_chunk(ts)
+    jax.block_until_ready(m)
+  text = profile_summary.report(profile_summary.summarise(
+      profile_summary.load_events(profile_summary.find_trace(log_dir))), top)
+  with open(os.path.join(log_dir, "summary.txt"), "w") as f:
+    f.write(text + "\n")
+  return ts, text
+
+
+def bench_preset(name: str, args, out: Dict[str, Any] = None, save=lambda: None
+                 ) -> Dict[str, Any]:
+  """Times ``args.pieces`` of preset ``name`` into ``out`` (returned); ``save()`` is called
+  after every measurement, so a run stopped by a time limit keeps what it measured."""
   import jax
   import jax.numpy as jnp
   import envs
@@ -76,8 +100,9 @@ def bench_preset(name: str, args) -> Dict[str, Any]:
   opts = env_options(cfg)
   S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
   steps = S * E * T
-  out: Dict[str, Any] = {"preset": name, "config": cfg.to_dict(), "world_batch": S * E,
-                         "rollout_steps": T, "steps_per_iteration": steps}
+  out = {} if out is None else out
+  out.update({"preset": name, "config": cfg.to_dict(), "world_batch": S * E,
+              "rollout_steps": T, "steps_per_iteration": steps})
   key = jax.random.PRNGKey(0)
   if cfg.devices != 1:
     # data parallel (--set devices=N, N=0: all): only the fused loop, whose env is one device's
@@ -105,31 +130,49 @@ def bench_preset(name: str, args) -> Dict[str, Any]:
     state = jax.jit(env.reset)(key)
     return lambda: run(state, key)
 
-  try:
-    phys_env = envs.make(cfg.env, **opts, render=False)
-    out["physics_s"] = _timeit(env_loop(phys_env), args.repeats)
-    del phys_env
-  except TypeError as e:
-    out["physics_s"] = None
-    out["physics_note"] = f"env has no render=False option: {e}"
+  def record(piece: str, seconds: float):
+    out[f"{piece}_s"] = seconds
+    out[f"{piece}_sps"] = steps / seconds
+    save()
+
+  pieces = args.pieces
+  if "physics" in pieces:
+    try:
+      phys_env = envs.make(cfg.env, **opts, render=False)
+      record("physics", _timeit(env_loop(phys_env), args.repeats))
+      del phys_env
+    except TypeError as e:
+      out["physics_s"] = None
+      out["physics_note"] = f"env has no render=False option: {e}"
   env = envs.make(cfg.env, **opts)
-  out["render_s"] = _timeit(env_loop(env), args.repeats)
+  if "render" in pieces:
+    record("render", _timeit(env_loop(env), args.repeats))
 
   trainer = ppo.make_train(cfg, env)
   ts = trainer.init(key)
-  out["collect_s"] = _timeit(lambda: trainer.collect(ts), args.repeats)
-  ts2, ro = trainer.collect(ts)
-  out["learn_s"] = _timeit(lambda: trainer.learn(ts2, ro), args.repeats)
-  del ts2, ro
-  out["fused_s"] = _time_fused(trainer, ts, cfg, args.repeats)
-  for k in ("physics", "render", "collect", "fused"):
-    if out.get(f"{k}_s"):
-      out[f"{k}_sps"] = steps / out[f"{k}_s"]
-  out["learn_sps"] = steps / out["learn_s"]
-  out["render_only_s"] = (out["render_s"] - out["physics_s"]) if out.get("physics_s") else None
-  out["policy_s"] = out["collect_s"] - out["render_s"]
-  if args.baseline and cfg.env.startswith("metaworld/"):
+  if "collect" in pieces:
+    record("collect", _timeit(lambda: trainer.collect(ts), args.repeats))
+  if "learn" in pieces:
+    ts2, ro = trainer.collect(ts)
+    record("learn", _timeit(lambda: trainer.learn(ts2, ro), args.repeats))
+    del ts2, ro
+  if out.get("physics_s") and "render_s" in out:
+    out["render_only_s"] = out["render_s"] - out["physics_s"]
+  if "render_s" in out and "collect_s" in out:
+    out["policy_s"] = out["collect_s"] - out["render_s"]
+  if args.profile:
+    # before the fused timing, which donates ts
+    log_dir = os.path.join(args.profile, name)
+    ts, text = _profile_fused(trainer, ts, log_dir)
+    print(text, flush=True)
+    out["profile"] = log_dir
+  if "fused" in pieces:
+    out["fused_s"] = _time_fused(trainer, ts, cfg, args.repeats)
+    out["fused_sps"] = steps / out["fused_s"]
+    save()
+  if "baseline" in pieces and args.baseline and cfg.env.startswith("metaworld/"):
     out["baseline"] = bench_baseline(cfg, trainer, args)
+    save()
   return out
 
 
@@ -289,8 +332,17 @@ def main(argv=None) -> int:
   p.add_argument("--repeats", type=int, default=3)
   p.add_argument("--no-baseline", dest="baseline", action="store_false")
   p.add_argument("--baseline-workers", type=int, default=os.cpu_count() or 1)
+  p.add_argument("--pieces", default=",".join(PIECES),
+                 help=f"comma list of what to time, from {','.join(PIECES)}")
+  p.add_argument("--profile", default=None, metavar="DIR",
+                 help="also trace one fused chunk with jax.profiler into DIR/<preset> and print "
+                      "its busiest ops (benchmarks.profile_summary)")
   p.add_argument("--out", default=None, help="write results JSON here")
   args = p.parse_args(argv)
+  args.pieces = tuple(x for x in args.pieces.split(",") if x)
+  bad = sorted(set(args.pieces) - set(PIECES))
+  if bad:
+    p.error(f"--pieces: unknown {', '.join(bad)} (choose from {', '.join(PIECES)})")
   from mfsc_jax.config import ConfigError
   try:
     parse_set(args.set)   # bad --set: one error line before any compile
@@ -301,15 +353,19 @@ def main(argv=None) -> int:
       "device": str(jax.devices()[0]), "backend": jax.default_backend(),
       "host": platform.node(), "cpus": os.cpu_count(), "argv": sys.argv,
       "presets": []}
+  def save():    # after every measurement: a run cut short by a time limit keeps what it measured
+    if args.out:
+      with open(args.out, "w") as f:
+        json.dump(results, f, indent=1, default=str)
+
   for name in [x for x in args.presets.split(",") if x]:
-    r = bench_preset(name, args)
+    r: Dict[str, Any] = {}
     results["presets"].append(r)
+    bench_preset(name, args, out=r, save=save)
     show = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()
             if k.endswith(("_s", "_sps")) or k == "baseline"}
     print(name, json.dumps(show, default=str), flush=True)
-    if args.out:   # after every preset: a run cut short by a time limit keeps what it measured
-      with open(args.out, "w") as f:
-        json.dump(results, f, indent=1, default=str)
+    save()
   return 0
 
 

@@ -1,0 +1,55 @@
+"""benchmarks.profile_summary on a real jax.profiler trace (CPU) and on hand-made events."""
+import jax
+import jax.numpy as jnp
+
+from benchmarks import profile_summary as ps
+
+
+def test_summary_of_a_real_trace_names_the_program_and_its_ops(tmp_path):
+  f = jax.jit(lambda x: jnp.tanh(x @ x.T).sum())
+  x = jnp.ones((128, 128))
+  f(x).block_until_ready()
+  with jax.profiler.trace(str(tmp_path), create_perfetto_trace=True):
+    for _ in range(3):
+      f(x).block_until_ready()
+  path = ps.find_trace(str(tmp_path))
+  summary = ps.summarise(ps.load_events(path), device_only=False)
+  names = {n for s in summary.values() for n in s["ops"]}
+  assert any("PjitFunction" in n for n in names), sorted(names)[:20]
+  assert any(n.startswith(("dot", "ynn_fusion", "fusion")) for n in names), sorted(names)[:20]
+  for s in summary.values():   # ops and their suffix-free groups share one total
+    assert abs(sum(s["ops"].values()) - s["busy_us"]) < 1e-6 * max(s["busy_us"], 1)
+    assert abs(sum(s["groups"].values()) - s["busy_us"]) < 1e-6 * max(s["busy_us"], 1)
+  assert "PjitFunction" in ps.report(summary)
+
+
+def test_device_threads_are_kept_and_numbered_ops_grouped():
+  ev = [
+      {"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/host:CPU"}},
+      {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+      {"ph": "M", "pid": 2, "tid": 7, "name": "thread_name", "args": {"name": "Stream #7"}},
+      {"ph": "X", "pid": 1, "tid": 1, "ts": 0, "dur": 1000, "name": "host work"},
+      {"ph": "X", "pid": 2, "tid": 7, "ts": 0, "dur": 30, "name": "fusion.12"},
+      {"ph": "X", "pid": 2, "tid": 7, "ts": 40, "dur": 50, "name": "fusion.3"},
+      {"ph": "X", "pid": 2, "tid": 7, "ts": 100, "dur": 20, "name": "render_megakernel"},
+  ]
+  s = ps.summarise(ev)
+  assert list(s) == [("/device:GPU:0", "Stream #7")]
+  t = s[("/device:GPU:0", "Stream #7")]
+  assert t["busy_us"] == 100 and t["span_us"] == 120
+  assert t["groups"]["fusion"] == 80 and t["groups"]["render_megakernel"] == 20
+  assert len(ps.summarise(ev, device_only=False)) == 2
+
+
+def test_train_benchmark_profiles_the_fused_loop_and_keeps_partial_results(tmp_path):
+  import json
+  from benchmarks import train
+  out = tmp_path / "b.json"
+  assert train.main(["--env", "toy/reach", "--presets", "fast", "--tiny", "--repeats", "1",
+                     "--pieces", "fused", "--profile", str(tmp_path / "prof"),
+                     "--out", str(out)]) == 0
+  r = json.loads(out.read_text())["presets"][0]
+  assert r["fused_sps"] > 0
+  assert "physics_s" not in r and "learn_s" not in r    # only the pieces asked for
+  text = (tmp_path / "prof" / "fast" / "summary.txt").read_text()
+  assert "busy" in text and "top ops" in text
