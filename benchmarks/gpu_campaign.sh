@@ -11,8 +11,9 @@
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
-#   learn    $LEARN_TASK (default drawer-close), fast preset, 2 seeds; at its time limit it gets
-#            SIGINT, so the run saves a checkpoint and its metrics before it stops
+#   learn    $LEARN_TASK (default drawer-close; several: "drawer-close window-open" run side by
+#            side on the GPU), fast preset, 2 seeds; at its time limit ($T_LEARN) each gets SIGINT,
+#            so the run saves a checkpoint and its metrics before it stops
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
@@ -37,6 +38,23 @@ copy_run() { cp "runs/$1/metrics.csv" "$out/metrics_$2.csv" 2>/dev/null
 keep_copying() { while sleep 15; do copy_run "$1" "$2"; done; }
 # a run of that name from an earlier call on this warm machine continues from its checkpoint
 run_args() { if [ -f "runs/$1/config.json" ]; then echo "--resume runs/$1"; else echo "$2 --name $1"; fi; }
+# fast-preset learning runs (2 seeds each) of the tasks in $1 side by side on the one GPU, each
+# with 1/n of its memory; ant* tasks go to experiments.ppo_ant, the rest to ppo_metaworld. Each
+# gets SIGINT at $T_LEARN (it checkpoints and writes its metrics before it stops).
+learn_runs() {
+  set -- $1; local n=$# pids="" task mod
+  local frac; frac=$(python3 -c "print(round(0.8 / $n, 3))")
+  for task in "$@"; do
+    case $task in ant*) mod=experiments.ppo_ant ;; *) mod=experiments.ppo_metaworld ;; esac
+    ( keep_copying "gpu_$task" "$task" & c=$!
+      XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m $mod \
+        $(run_args "gpu_$task" "--task $task --preset fast --seeds 2") --no-progress > "/tmp/log_$task.txt" 2>&1
+      kill $c; copy_run "gpu_$task" "$task"
+      echo "== $task"; quiet < "/tmp/log_$task.txt" | tail -"${LOG_LINES:-12}" ) &
+    pids="$pids $!"
+  done
+  wait $pids
+}
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 for s in $steps; do
@@ -59,11 +77,7 @@ for s in $steps; do
                --out "$out/physics.json" 2>&1 | quiet | tail -20 ;;
     train)   timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets ${TRAIN_PRESETS:-fast,paper} \
                --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
-    learn)   task=${LEARN_TASK:-drawer-close}
-             keep_copying "gpu_$task" "$task" & copier=$!
-             timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m experiments.ppo_metaworld \
-               $(run_args "gpu_$task" "--task $task --preset fast --seeds 2") --no-progress 2>&1 | quiet | tail -20
-             kill $copier; copy_run "gpu_$task" "$task" ;;
+    learn)   learn_runs "${LEARN_TASK:-drawer-close}" ;;
     profile) # one fused chunk of the fast preset under jax.profiler; its busiest ops come back as text
              timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets ${PROFILE_PRESET:-fast} \
                --pieces fused --repeats 2 --profile /tmp/profile ${TRAIN_SET:-} --out "$out/profile.json" 2>&1 \
@@ -74,10 +88,7 @@ for s in $steps; do
     antlearn|ant)
              [ "$s" = ant ] && timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor \
                --presets fast --set frame_stack=2 --repeats 2 --out "$out/train_ant.json" 2>&1 | quiet | tail -20
-             keep_copying gpu_ant-nocolor ant-nocolor & copier=$!
-             timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m experiments.ppo_ant \
-               $(run_args gpu_ant-nocolor "--task ant-nocolor --preset fast --seeds 2") --no-progress 2>&1 | quiet | tail -20
-             kill $copier; copy_run gpu_ant-nocolor ant-nocolor ;;
+             learn_runs ant-nocolor ;;
     savecache) # Warp kernel + XLA caches into $OUT as <=15 MB pieces (gpucache.tgz.N): put them in
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
