@@ -1,0 +1,89 @@
+"""Markdown tables for benchmarks/RESULTS.md from the benchmarks' JSON (no transcription by hand).
+
+  python -m benchmarks.results_tables render.json physics.json train.json
+
+Each file is recognised by its content: benchmarks.render (``mjx`` + ``mujoco_renderer``),
+benchmarks.physics (``tasks``), benchmarks.train (``presets``).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from typing import List
+
+
+def _f(x, nd=1):
+  return "-" if x is None else f"{x:,.{nd}f}"
+
+
+def render_table(r: dict) -> List[str]:
+  base = {b["size"]: b["images_per_s"] for b in r["mujoco_renderer"]}
+  rows = [f"device: jax {r.get('jax_device')}, warp {r.get('warp_device')}, MUJOCO_GL="
+          f"{r.get('mujoco_gl')}, {r.get('date')}, commit {r.get('commit')}", "",
+          "| size | batch | MJX-Warp view-images/s | world-steps/s | first call s | "
+          "mujoco.Renderer images/s | ratio |", "|---|---|---|---|---|---|---|"]
+  for m in r["mjx"]:
+    rows.append(f"| {m['size']}² | {m['batch']} | {_f(m['images_per_s'])} | "
+                f"{_f(m['env_steps_per_s'])} | {_f(m['first_call_s'])} | "
+                f"{_f(base.get(m['size']))} | {m['ratio_vs_mujoco_renderer']:.1f}× |")
+  return rows
+
+
+def physics_table(r: dict) -> List[str]:
+  sizes = sorted({int(n) for t in r["tasks"].values() for n in t["mjx"]})
+  head = ("| task | native /s | native physics /s | pool /s | "
+          + " | ".join(f"MJX B={n} /s" for n in sizes) + f" | MJX B={sizes[-1]} / native | "
+          f"MJX B={sizes[-1]} / pool |")
+  rows = [f"device: {r.get('device')}, {r.get('cores')} host cores, scan of {r.get('steps')} steps",
+          "", head, "|" + "---|" * (6 + len(sizes))]
+  for task, t in r["tasks"].items():
+    mjx = {int(n): m["steps_per_s"] for n, m in t["mjx"].items()}
+    top = mjx.get(sizes[-1])
+    ratio = lambda b: "-" if (top is None or not b) else f"{top / b:.1f}×"
+    rows.append(f"| {task} | {_f(t['native'], 0)} | {_f(t['native_physics'], 0)} | "
+                f"{_f(t.get('pool'), 0)} | " + " | ".join(_f(mjx.get(n), 0) for n in sizes)
+                + f" | {ratio(t['native'])} | {ratio(t.get('pool'))} |")
+  return rows
+
+
+def train_table(r: dict) -> List[str]:
+  rows = [f"device: {r.get('device')}, {r.get('cpus')} host cores", "",
+          "| preset | worlds x steps | physics | render | collect | learn | fused | "
+          "conventional (workers) | fused / conventional | 4M steps at fused |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+  for p in r["presets"]:
+    b = p.get("baseline") or {}
+    fused = p.get("fused_sps")
+    conv = b.get("sps")
+    ratio = f"{fused / conv:.1f}×" if fused and conv else "-"
+    t4m = f"{4e6 * p['config'].get('num_seeds', 1) / fused / 60:.1f} min" if fused else "-"
+    rows.append(f"| {p['preset']} | {p['world_batch']} x {p['rollout_steps']} | "
+                + " | ".join(_f(p.get(f"{k}_sps"), 0) for k in
+                             ("physics", "render", "collect", "learn", "fused"))
+                + f" | {_f(conv, 0)} ({b.get('workers', '-')}) | {ratio} | {t4m} |")
+  rows.append("")
+  rows.append("(env-steps/s of every piece, all worlds counted; 4M steps per seed)")
+  return rows
+
+
+def tables(doc: dict) -> List[str]:
+  if "mjx" in doc and "mujoco_renderer" in doc:
+    return render_table(doc)
+  if "tasks" in doc:
+    return physics_table(doc)
+  if "presets" in doc:
+    return train_table(doc)
+  raise ValueError("not a benchmarks.render / physics / train JSON")
+
+
+def main(argv=None) -> int:
+  for path in (argv if argv is not None else sys.argv[1:]):
+    with open(path) as f:
+      print(f"<!-- {path} -->")
+      print("\n".join(tables(json.load(f))))
+      print()
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,24 @@
+"""benchmarks.results_tables: each benchmark's JSON becomes a markdown table with its ratio."""
+from benchmarks import results_tables as rt
+
+
+def _cells(line):
+  return [c.strip() for c in line.strip("|").split("|")]
+
+
+def test_render_physics_train_tables():
+  render = {"jax_device": "H100", "mujoco_renderer": [{"size": 64, "images_per_s": 400.0}],
+            "mjx": [{"size": 64, "batch": 1024, "images_per_s": 120000.0, "env_steps_per_s": 40000.0,
+                     "first_call_s": 12.0, "ratio_vs_mujoco_renderer": 300.0}]}
+  rows = rt.tables(render)
+  assert _cells(rows[-1]) == ["64²", "1024", "120,000.0", "40,000.0", "12.0", "400.0", "300.0×"]
+  physics = {"device": "gpu", "cores": 16, "steps": 100, "tasks": {"drawer-close": {
+      "native": 2000.0, "native_physics": 5000.0, "pool": 20000.0,
+      "mjx": {"1024": {"steps_per_s": 90000.0}, "4096": {"steps_per_s": 200000.0}}}}}
+  cells = _cells(rt.tables(physics)[-1])
+  assert cells[0] == "drawer-close" and cells[4:] == ["90,000", "200,000", "100.0×", "10.0×"]
+  train = {"device": "gpu", "cpus": 16, "presets": [{
+      "preset": "fast", "world_batch": 1024, "rollout_steps": 32, "config": {"num_seeds": 1},
+      "fused_sps": 40000.0, "baseline": {"sps": 2000.0, "workers": 16}}]}
+  cells = _cells(rt.tables(train)[4])
+  assert cells[6:] == ["40,000", "2,000 (16)", "20.0×", "1.7 min"]
