@@ -55,6 +55,9 @@ learn_runs() {
   done
   wait $pids
 }
+# ant-nocolor's fast-preset throughput with rendering (the physics / render / learner split)
+ant_bench() { timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor --presets fast \
+                --set frame_stack=2 --repeats 2 --out "$out/train_ant.json" 2>&1 | quiet | tail -20; }
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 for s in $steps; do
@@ -83,12 +86,9 @@ for s in $steps; do
                --pieces fused --repeats 2 --profile /tmp/profile ${TRAIN_SET:-} --out "$out/profile.json" 2>&1 \
                | quiet | grep -v '^ *[0-9.]* ms  *0\.[0-9]%' | head -${PROFILE_LINES:-150}
              for f in /tmp/profile/*/summary.txt; do [ -f "$f" ] && cp "$f" "$out/profile_$(basename "$(dirname "$f")").txt"; done ;;
-    antbench) timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor --presets fast \
-               --set frame_stack=2 --repeats 2 --out "$out/train_ant.json" 2>&1 | quiet | tail -20 ;;
-    antlearn|ant)
-             [ "$s" = ant ] && timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor \
-               --presets fast --set frame_stack=2 --repeats 2 --out "$out/train_ant.json" 2>&1 | quiet | tail -20
-             learn_runs ant-nocolor ;;
+    antbench) ant_bench ;;
+    antlearn) learn_runs ant-nocolor ;;
+    ant)     ant_bench; learn_runs ant-nocolor ;;
     savecache) # Warp kernel + XLA caches into $OUT as <=15 MB pieces (gpucache.tgz.N): put them in
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \

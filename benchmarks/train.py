@@ -79,8 +79,7 @@ def _profile_fused(trainer, ts, log_dir: str, top: int = 25):
   return ts, text
 
 
-def bench_preset(name: str, args, out: Dict[str, Any] = None, save=lambda: None
-                 ) -> Dict[str, Any]:
+def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dict[str, Any]:
   """Times ``args.pieces`` of preset ``name`` into ``out`` (returned); ``save()`` is called
   after every measurement, so a run stopped by a time limit keeps what it measured."""
   import jax
@@ -100,10 +99,15 @@ def bench_preset(name: str, args, out: Dict[str, Any] = None, save=lambda: None
   opts = env_options(cfg)
   S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
   steps = S * E * T
-  out = {} if out is None else out
   out.update({"preset": name, "config": cfg.to_dict(), "world_batch": S * E,
               "rollout_steps": T, "steps_per_iteration": steps})
   key = jax.random.PRNGKey(0)
+
+  def record(piece: str, seconds: float):
+    out[f"{piece}_s"] = seconds
+    out[f"{piece}_sps"] = steps / seconds
+    save()
+
   if cfg.devices != 1:
     # data parallel (--set devices=N, N=0: all): only the fused loop, whose env is one device's
     # share of the worlds; the split pieces below are single-device programs
@@ -112,8 +116,7 @@ def bench_preset(name: str, args, out: Dict[str, Any] = None, save=lambda: None
         cfg, num_envs=distributed.local_worlds(cfg.world_batch, cfg.devices)))
     trainer = ppo.make_train(cfg, env)
     out["devices"] = cfg.world_batch // env.num_envs
-    out["fused_s"] = _time_fused(trainer, trainer.init(key), cfg, args.repeats)
-    out["fused_sps"] = steps / out["fused_s"]
+    record("fused", _time_fused(trainer, trainer.init(key), cfg, args.repeats))
     return out
 
   def env_loop(env):
@@ -129,11 +132,6 @@ def bench_preset(name: str, args, out: Dict[str, Any] = None, save=lambda: None
 
     state = jax.jit(env.reset)(key)
     return lambda: run(state, key)
-
-  def record(piece: str, seconds: float):
-    out[f"{piece}_s"] = seconds
-    out[f"{piece}_sps"] = steps / seconds
-    save()
 
   pieces = args.pieces
   if "physics" in pieces:
@@ -167,9 +165,7 @@ def bench_preset(name: str, args, out: Dict[str, Any] = None, save=lambda: None
     print(text, flush=True)
     out["profile"] = log_dir
   if "fused" in pieces:
-    out["fused_s"] = _time_fused(trainer, ts, cfg, args.repeats)
-    out["fused_sps"] = steps / out["fused_s"]
-    save()
+    record("fused", _time_fused(trainer, ts, cfg, args.repeats))
   if "baseline" in pieces and args.baseline and cfg.env.startswith("metaworld/"):
     out["baseline"] = bench_baseline(cfg, trainer, args)
     save()
