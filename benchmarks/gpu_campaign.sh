@@ -12,7 +12,7 @@
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
 #   learn    $LEARN_TASK (default drawer-close; several: "drawer-close window-open" run side by
-#            side on the GPU), fast preset, 2 seeds; at its time limit ($T_LEARN) each gets SIGINT,
+#            side on the GPU; "drawer-close.no-dyn" adds --no-dyn), fast preset, 2 seeds; at its time limit ($T_LEARN) each gets SIGINT,
 #            so the run saves a checkpoint and its metrics before it stops
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
@@ -44,13 +44,15 @@ run_args() { if [ -f "runs/$1/config.json" ]; then echo "--resume runs/$1"; else
 learn_runs() {
   set -- $1; local n=$# pids="" task mod
   local frac; frac=$(python3 -c "print(round(0.8 / $n, 3))")
-  for task in "$@"; do
+  for run in "$@"; do
+    # "task.flag1.flag2" runs task with --flag1 --flag2 (e.g. drawer-close.no-dyn), named after the whole
+    local task=${run%%.*} flags=""; [ "$run" != "$task" ] && flags="--${run#*.}" && flags=${flags//./ --}
     case $task in ant*) mod=experiments.ppo_ant ;; *) mod=experiments.ppo_metaworld ;; esac
-    ( keep_copying "gpu_$task" "$task" & c=$!
+    ( keep_copying "gpu_$run" "$run" & c=$!
       XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m $mod \
-        $(run_args "gpu_$task" "--task $task --preset fast --seeds 2") --no-progress > "/tmp/log_$task.txt" 2>&1
-      kill $c; copy_run "gpu_$task" "$task"
-      echo "== $task"; quiet < "/tmp/log_$task.txt" | tail -"${LOG_LINES:-12}" ) &
+        $(run_args "gpu_$run" "--task $task --preset fast --seeds 2 $flags") --no-progress > "/tmp/log_$run.txt" 2>&1
+      kill $c; copy_run "gpu_$run" "$run"
+      echo "== $run"; quiet < "/tmp/log_$run.txt" | tail -"${LOG_LINES:-12}" ) &
     pids="$pids $!"
   done
   wait $pids
