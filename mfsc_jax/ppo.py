@@ -305,6 +305,9 @@ def make_train(config: TrainConfig, env) -> Trainer:
                                      batch.target, entropy, cfg.clip_eps, cfg.vf_coef,
                                      cfg.ent_coef, norm_adv)
     terms = {"ppo": l_ppo}
+    if aux:  # mean G(z_i, z_j) over all pairs = 1 - |mean z|^2: near 0 = fused states collapsed
+      zbar = dp.pmean(jnp.mean(jax.lax.stop_gradient(out.fused).astype(jnp.float32), axis=0))
+      metrics = {**metrics, "fused_spread": 1.0 - jnp.sum(jnp.square(zbar))}
     if use_bisim or use_dyn:
       preds = agent.apply(params, out.fused, batch.action, method=Agent.dynamics)  # (K, B, d)
     if use_bisim:

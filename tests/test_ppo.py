@@ -63,6 +63,8 @@ def test_mfsc_trains_with_finite_losses(mfsc2):
     assert m[k].shape == (3, 2), k
     assert np.all(np.isfinite(m[k])), (k, m[k])
   assert np.all(m["loss_rec"] > 0) and np.all(m["loss_dyn"] > 0) and np.all(m["loss_fus"] > 0)
+  # mean pairwise cosine distance of L2-normalised fused states: in (0, 2], not collapsed here
+  assert np.all(m["fused_spread"] > 1e-3) and np.all(m["fused_spread"] <= 2.0), m["fused_spread"]
   assert np.all(m["epochs"] == 2)
   assert int(state.iteration) == 3
   # The encoder moved.
