@@ -173,7 +173,8 @@ def test_bfloat16_compute_trains_with_finite_losses():
   assert int(state.iteration) == 1
 
 
-@pytest.mark.parametrize("kw", [dict(bisim=False), dict(mlr=False), dict(fusion="mean"),
+@pytest.mark.parametrize("kw", [dict(bisim=False), dict(mlr=False), dict(dyn=False),
+                                dict(fusion="mean"),
                                 dict(views=("view1", "view3")), dict(mask_per_sample=False)])
 def test_ablations_trace(kw):
   """Each ablation builds and its loss traces (eval_shape: no compile)."""
@@ -185,6 +186,8 @@ def test_ablations_trace(kw):
   params = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.params)
   _, m = jax.eval_shape(trainer.loss_terms, params, {}, _random_batch(trainer), KEY)
   assert ("loss_fus" in m) == cfg.bisim and ("loss_rec" in m) == cfg.mlr
+  # no L_dyn: with L_fus's stop-gradient target (test above) the ensemble gets no gradient at all
+  assert ("loss_dyn" in m) == cfg.dyn
   out, _ = jax.eval_shape(trainer.train_chunk, state)
   assert out.iteration.shape == ()
 
