@@ -30,7 +30,8 @@
 set -u
 out=${OUT:-out}; mkdir -p "$out"
 steps=${*:-render physics train learn}
-quiet() { grep -v -e '^Module ' -e 'load on device' ; }
+# drop Warp's module-load chatter and repeats (MJX-Warp prints an overflow warning per step)
+quiet() { grep -v -e '^Module ' -e 'load on device' | awk '!seen[$0]++' ; }
 # a learning run's config.json + metrics.csv into $out, now and every 15 s while it runs (so the
 # curve so far comes back even if the whole device call is stopped)
 copy_run() { cp "runs/$1/metrics.csv" "$out/metrics_$2.csv" 2>/dev/null
