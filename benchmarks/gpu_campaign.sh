@@ -12,8 +12,8 @@
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
 #   learn    $LEARN_TASK (default drawer-close; several: "drawer-close window-open" run side by
-#            side on the GPU; "drawer-close.no-dyn" adds --no-dyn), fast preset, 2 seeds; at its time limit ($T_LEARN) each gets SIGINT,
-#            so the run saves a checkpoint and its metrics before it stops
+#            side on the GPU; "drawer-close.no-dyn" adds --no-dyn), fast preset, 2 seeds; at its
+#            time limit ($T_LEARN) each gets SIGINT, so the run saves a checkpoint and its metrics
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
@@ -43,11 +43,12 @@ run_args() { if [ -f "runs/$1/config.json" ]; then echo "--resume runs/$1"; else
 # with 1/n of its memory; ant* tasks go to experiments.ppo_ant, the rest to ppo_metaworld. Each
 # gets SIGINT at $T_LEARN (it checkpoints and writes its metrics before it stops).
 learn_runs() {
-  set -- $1; local n=$# pids="" task mod
+  set -- $1; local n=$# pids="" run task flags mod
   local frac; frac=$(python3 -c "print(round(0.8 / $n, 3))")
   for run in "$@"; do
     # "task.flag1.flag2" runs task with --flag1 --flag2 (e.g. drawer-close.no-dyn), named after the whole
-    local task=${run%%.*} flags=""; [ "$run" != "$task" ] && flags="--${run#*.}" && flags=${flags//./ --}
+    task=${run%%.*}; flags=""
+    [ "$run" != "$task" ] && flags="--${run#*.}" && flags=${flags//./ --}
     case $task in ant*) mod=experiments.ppo_ant ;; *) mod=experiments.ppo_metaworld ;; esac
     ( keep_copying "gpu_$run" "$run" & c=$!
       XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m $mod \
