@@ -9,7 +9,8 @@ of ONE env batch: ``num_envs = K x S x N`` with ``K`` = (condition, mode) pairs,
 ``R = ceil(episodes / N)`` rounds back to back in the same scan (the envs auto-reset); the scan
 lasts ``R x episode_length`` steps, so every world completes at least ``R`` episodes even with
 early terminations, and the first ``R`` completed episodes of each world are kept. The policy
-is ``vmap``-ed over the seeds' parameters (leading axis ``S``, as in ``ppo.TrainState.params``).
+runs seed after seed over the seeds' parameters (leading axis ``S``, as in
+``ppo.TrainState.params``; ``networks.seed_map``).
 Worlds of seed ``s`` and episode slot ``n`` are reset from ``fold_in(fold_in(key, s), n)``
 whatever the condition when the env accepts per-world keys (toy/reach, Meta-World), so conditions are
 compared on the same start states (paired evaluation).
@@ -294,8 +295,9 @@ def make_evaluator(config: TrainConfig, env, conditions: Sequence[str], num_seed
       state, ep_ret, ep_len, ep_succ, count, res = carry
       mask = view_masks(k_mask, count)
       keys = jax.random.split(jax.random.fold_in(k_act, t), S)
-      action = jax.vmap(act)(params, to_seeds(state.obs["pixels"]),
-                             to_seeds(state.obs["proprio"]), to_seeds(mask), keys, det_w)
+      action = networks.seed_map(act)(params, to_seeds(state.obs["pixels"]),
+                                      to_seeds(state.obs["proprio"]), to_seeds(mask), keys,
+                                      det_w)
       state = env.step(state, to_worlds(action))
       succ = state.info["success"] if has_success else jnp.full((W,), jnp.nan)
       ep_ret, ep_len = ep_ret + state.reward, ep_len + 1.0

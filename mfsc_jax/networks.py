@@ -51,6 +51,22 @@ def scale_pixels(pixels: jax.Array) -> jax.Array:
   return pixels.astype(jnp.float32)
 
 
+def seed_map(fn):
+  """``fn`` over a leading seed axis ``S`` of every argument, one seed after another.
+
+  ``seed_map(f)(params (S, ...), x (S, ...), ...)`` = ``jax.vmap(f)(...)`` in values, but as a
+  ``lax.map`` (a scan over seeds). ``vmap`` over per-seed parameters turns every convolution
+  into ONE grouped convolution (``feature_group_count = S``), and cuDNN's grouped kernels,
+  backward ones above all, are far slower: on an H100 the fast preset's 2-seed training
+  iteration took 62.9 s vmapped against 5.0 s for one seed (benchmarks/RESULTS.md, Training).
+  Each seed's batch (hundreds of samples x views) already fills the GPU, so running the seeds
+  in sequence loses nothing.
+  """
+  def mapped(*args):
+    return jax.lax.map(lambda a: fn(*a), args)
+  return mapped
+
+
 # --------------------------------------------------------------------------- view encoder
 
 

@@ -4,17 +4,18 @@ Read top to bottom (PureJaxRL style):
 
   train_chunk(state)                     N iterations: lax.scan(_iteration)
     _iteration
-      rollout: lax.scan over T steps     seed-vmapped policy -> world-batch env.step (renders)
+      rollout: lax.scan over T steps     policy per seed -> world-batch env.step (renders)
       GAE                                per seed (vmap)
-      update: vmap over seeds of
+      update: seed after seed (lax.map) of
         lax.scan over epochs             (target-KL stop = masked updates, no Python control)
           lax.scan over minibatches      one Adam step on L_ppo + L_fus + lambda L_rec + L_dyn
 
 Seeds: ``config.num_seeds`` agents train in one program. The env sees ONE world batch of
 ``num_seeds * num_envs`` worlds (MJX's renderer cannot sit under ``vmap(scan)``); learner
 state (params, optimiser state, reward normaliser, PRNG key) has a leading seed axis and the
-learner is ``vmap``-ed over it; actions of the seed-vmapped policy are reshaped into the world
-batch.
+learner runs over it seed after seed (``networks.seed_map``: ``vmap`` over per-seed params
+would turn each convolution into a slow grouped one); the seeds' actions are reshaped into the
+world batch.
 
 Rollout storage keeps pixels as uint8, once: ``pixels[t]`` is the observation the action of
 step ``t`` was taken from; the next observation of step ``t`` is ``pixels[t + 1]`` or, for
@@ -410,13 +411,14 @@ def make_train(config: TrainConfig, env) -> Trainer:
 
   # ---- one iteration = collect (rollout) + learn (GAE + epochs of minibatch updates)
   def collect(ts: TrainState):
-    """T env steps of the world batch with the seed-vmapped policy -> (ts, Rollout)."""
+    """T env steps of the world batch with each seed's policy -> (ts, Rollout)."""
     def env_step(carry, _):
       env_state, norm, keys, ep_ret, ep_len, ep_succ, stats = carry
       keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
       pixels = per_seed(env_state.obs["pixels"])
       proprio = per_seed(env_state.obs["proprio"])
-      action, log_prob, value = jax.vmap(policy_step)(ts.params, pixels, proprio, k_act)
+      action, log_prob, value = networks.seed_map(policy_step)(ts.params, pixels, proprio,
+                                                               k_act)
       env_state = env.step(env_state, action.reshape(S * E_l, A))
       reward = per_seed(env_state.reward)
       done = per_seed(env_state.done)
@@ -449,15 +451,15 @@ def make_train(config: TrainConfig, env) -> Trainer:
     return ts, ro
 
   def learn(ts: TrainState, ro: "Rollout"):
-    """GAE + epochs of minibatch updates, vmapped over seeds -> (ts, metrics (S,))."""
+    """GAE + epochs of minibatch updates, seed after seed -> (ts, metrics (S,))."""
     traj = ro.traj
-    last_value = jax.vmap(value_fn)(ts.params, ro.last_pixels, ro.last_proprio)
+    last_value = networks.seed_map(value_fn)(ts.params, ro.last_pixels, ro.last_proprio)
     truncs = traj.truncation if cfg.bootstrap_truncation else jnp.zeros_like(traj.truncation)
     advantages, targets = jax.vmap(
         lambda r, v, d, tr, lv: losses.gae(r, v, d, tr, lv, cfg.gamma, cfg.gae_lambda)
     )(traj.reward, traj.value, traj.done, truncs, last_value)
     keys, k_upd = jax.vmap(lambda k: tuple(jax.random.split(k)))(ts.key)
-    params, target_params, opt_state, metrics = jax.vmap(update_seed)(
+    params, target_params, opt_state, metrics = networks.seed_map(update_seed)(
         ts.params, ts.target_params, ts.opt_state, traj, ro.last_pixels, ro.last_proprio,
         advantages, targets, k_upd)
     stats = dp.psum(ro.stats)
@@ -501,7 +503,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
 
   return Trainer(init=init, init_from_seed_keys=init_j, train_chunk=chunk_j, train=train,
                  loss_terms=loss_terms, collect=jax.jit(collect), learn=jax.jit(learn),
-                 act=jax.jit(jax.vmap(policy_step)), normalise=jax.jit(normalise),
+                 act=jax.jit(networks.seed_map(policy_step)), normalise=jax.jit(normalise),
                  agent=agent, config=cfg, env=env)
 
 

@@ -2,10 +2,12 @@
 
 Covers: every algorithm trains end to end with finite losses; interrupt + checkpoint + resume
 is bitwise identical to an uninterrupted run; two seeds in one program equal each seed run
-alone; MFSC's losses reach the encoder and stop-gradients hold; the target-KL stop masks
-epochs; the toy env's contract; one tiny Meta-World run.
+alone, without grouped convolutions; MFSC's losses reach the encoder and stop-gradients hold;
+the target-KL stop masks epochs; the toy env's contract; one tiny Meta-World run.
 """
 from __future__ import annotations
+
+import re
 
 import numpy as np
 import pytest
@@ -97,13 +99,23 @@ def test_two_seeds_in_one_program_equal_each_seed_alone(mfsc2):
     alone, m1 = run(trainer1, trainer1.init_from_seed_keys(keys[s:s + 1]), 3)
     mine = jax.tree.map(lambda x: x[s:s + 1], state2.params)
     la, lb = jax.tree.leaves(alone.params), jax.tree.leaves(mine)
-    # Not bitwise on CPU: the seed-vmapped program runs its convolutions as one grouped
-    # convolution (feature_group_count = seeds), whose float summation order differs from the
-    # single-seed program's plain convolution. The same per-seed keys give the same
-    # trajectory up to float rounding.
     diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in zip(la, lb))
+    print("max |param diff|", diff)
     assert diff < 1e-5, diff
     np.testing.assert_allclose(m1["loss"][:, 0], m2["loss"][:, s], rtol=1e-4)
+
+
+def test_seeds_do_not_share_grouped_convolutions(mfsc2):
+  # vmap over per-seed params turns each conv into one grouped conv (feature_group_count = S),
+  # which cuDNN ran ~12x slower per seed on an H100 (benchmarks/RESULTS.md); networks.seed_map
+  # keeps every seed's convs plain, in training and in evaluation's acting.
+  trainer, _, _ = mfsc2
+  shapes = jax.eval_shape(trainer.init, KEY)
+  hlo = trainer.train_chunk.lower(shapes).as_text()
+  convs = [l for l in hlo.splitlines() if "stablehlo.convolution" in l]
+  counts = [int(n) for l in convs for n in re.findall(r"(?:feature|batch)_group_count = (\d+)", l)]
+  assert len(convs) >= 4 and len(counts) == 2 * len(convs)  # forward and backward convs
+  assert set(counts) == {1}, [l for l in convs if re.search(r"group_count = [^1]", l)][:2]
 
 
 def test_mfsc_losses_reach_encoder_and_stop_gradients_hold():
