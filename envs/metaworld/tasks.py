@@ -64,11 +64,11 @@ SPECS = {
     "drawer-close": TaskSpec(
         "drawer-close", "sawyer_drawer.xml", (0.0, 0.6, 0.2),
         (-0.1, 0.9, 0.0), (0.1, 0.9, 0.0), moved_body="drawer",
-        contacts_per_world=24, njmax=160),
+        contacts_per_world=24, njmax=256),
     "window-open": TaskSpec(
         "window-open", "sawyer_window_horizontal.xml", (0.0, 0.4, 0.2),
         (-0.1, 0.7, 0.16), (0.1, 0.9, 0.16), moved_body="window",
-        contacts_per_world=24, njmax=160),
+        contacts_per_world=24, njmax=256),
     "box-close": TaskSpec(
         "box-close", "sawyer_box.xml", (0.0, 0.6, 0.2),
         (-0.05, 0.5, 0.02, -0.1, 0.7, 0.133), (0.05, 0.55, 0.02, 0.1, 0.8, 0.133),
