@@ -5,7 +5,8 @@
 # /tmp/carry), then carry [.carry/3, .gl, .warpcache] with `cp .carry/3/* /tmp/carry/ && bash
 # benchmarks/gpu_campaign.sh unpack render physics ...`; later calls on the warm machine name only
 # the steps (no unpack). Writes under
-# $OUT (or ./out): render.json physics.json train.json, and metrics.csv of a fast learning run.
+# $OUT (or ./out): render.json physics.json train.json, and runs/<run>/ (config.json, metrics.csv)
+# of each learning run.
 # Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [profile] [learn]
 #          [antbench] [antlearn] [ant] [savecache]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
@@ -32,10 +33,10 @@ out=${OUT:-out}; mkdir -p "$out"
 steps=${*:-render physics train learn}
 # drop Warp's module-load chatter and repeats (MJX-Warp prints an overflow warning per step)
 quiet() { grep -v -e '^Module ' -e 'load on device' | awk '!seen[$0]++' ; }
-# a learning run's config.json + metrics.csv into $out, now and every 15 s while it runs (so the
-# curve so far comes back even if the whole device call is stopped)
-copy_run() { cp "runs/$1/metrics.csv" "$out/metrics_$2.csv" 2>/dev/null
-             cp "runs/$1/config.json" "$out/config_$2.json" 2>/dev/null; true; }
+# a learning run's config.json + metrics.csv into $out/runs/<run>/ (a run dir for
+# `python -m experiments.plot curves`), now and every 15 s while it runs (so the curve so far
+# comes back even if the whole device call is stopped)
+copy_run() { mkdir -p "$out/runs/$2"; cp "runs/$1/metrics.csv" "runs/$1/config.json" "$out/runs/$2/" 2>/dev/null; true; }
 keep_copying() { while sleep 15; do copy_run "$1" "$2"; done; }
 # a run of that name from an earlier call on this warm machine continues from its checkpoint
 run_args() { if [ -f "runs/$1/config.json" ]; then echo "--resume runs/$1"; else echo "$2 --name $1"; fi; }
