@@ -14,7 +14,9 @@
 #            or brought back from a GPU machine by savecache)
 #   learn    $LEARN_TASK (default drawer-close; several: "drawer-close window-open" run side by
 #            side on the GPU; "drawer-close.no-dyn" adds --no-dyn), fast preset, 2 seeds; at its
-#            time limit ($T_LEARN) each gets SIGINT, so the run saves a checkpoint and its metrics
+#            time limit ($T_LEARN) each gets SIGINT, so the run finishes its chunk and saves a
+#            checkpoint and its metrics ($LEARN_GRACE s for that, default 90, then it is killed:
+#            give the device call T_LEARN + LEARN_GRACE + ~30 s)
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
@@ -42,7 +44,8 @@ keep_copying() { while sleep 15; do copy_run "$1" "$2"; done; }
 run_args() { if [ -f "runs/$1/config.json" ]; then echo "--resume runs/$1"; else echo "$2 --name $1"; fi; }
 # fast-preset learning runs (2 seeds each) of the tasks in $1 side by side on the one GPU, each
 # with 1/n of its memory; ant* tasks go to experiments.ppo_ant, the rest to ppo_metaworld. Each
-# gets SIGINT at $T_LEARN (it checkpoints and writes its metrics before it stops).
+# gets SIGINT at $T_LEARN (it checkpoints and writes its metrics before it stops, within
+# $LEARN_GRACE s).
 learn_runs() {
   set -- $1; local n=$# pids="" run task flags mod
   local frac; frac=$(python3 -c "print(round(0.8 / $n, 3))")
@@ -52,7 +55,7 @@ learn_runs() {
     [ "$run" != "$task" ] && flags="--${run#*.}" && flags=${flags//./ --}
     case $task in ant*) mod=experiments.ppo_ant ;; *) mod=experiments.ppo_metaworld ;; esac
     ( keep_copying "gpu_$run" "$run" & c=$!
-      XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k 20 "${T_LEARN:-420}" python3 -m $mod \
+      XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k "${LEARN_GRACE:-90}" "${T_LEARN:-420}" python3 -m $mod \
         $(run_args "gpu_$run" "--task $task --preset fast --seeds 2 $flags") --no-progress > "/tmp/log_$run.txt" 2>&1
       kill $c; copy_run "gpu_$run" "$run"
       echo "== $run"; quiet < "/tmp/log_$run.txt" | tail -"${LOG_LINES:-12}" ) &

@@ -3,7 +3,7 @@
 For each preset, each piece jitted and timed separately (compile excluded, median of repeats):
   physics   T env steps of the world batch, rendering off (env built with render=False)
   render    T env steps with rendering (physics + render)
-  collect   the rollout: env + render + seed-vmapped policy (what training actually runs)
+  collect   the rollout: env + render + each seed's policy (what training actually runs)
   learn     GAE + epochs of minibatch updates on a fixed rollout (the learner alone)
   fused     train_chunk: rollout + learner in one XLA program (iters_per_chunk iterations)
 and the conventional pipeline: native metaworld (C MuJoCo) + mujoco.Renderer in CPU worker
