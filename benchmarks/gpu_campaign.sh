@@ -41,7 +41,10 @@ quiet() { grep -v -e '^Module ' -e 'load on device' | awk '!seen[$0]++' ; }
 copy_run() { mkdir -p "$out/runs/$2"; cp "runs/$1/metrics.csv" "runs/$1/config.json" "$out/runs/$2/" 2>/dev/null; true; }
 keep_copying() { while sleep 15; do copy_run "$1" "$2"; done; }
 # a run of that name from an earlier call on this warm machine continues from its checkpoint
-run_args() { if [ -f "runs/$1/config.json" ]; then echo "--resume runs/$1"; else echo "$2 --name $1"; fi; }
+# (a finished step directory, runs/<run>/checkpoints/<N>); one stopped before its first
+# checkpoint starts again
+run_args() { if ls "runs/$1/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then echo "--resume runs/$1"
+             else rm -rf "runs/$1"; echo "$2 --name $1"; fi; }
 # fast-preset learning runs (2 seeds each) of the tasks in $1 side by side on the one GPU, each
 # with 1/n of its memory; ant* tasks go to experiments.ppo_ant, the rest to ppo_metaworld. Each
 # gets SIGINT at $T_LEARN (it checkpoints and writes its metrics before it stops, within
