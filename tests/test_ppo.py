@@ -99,8 +99,9 @@ def test_two_seeds_in_one_program_equal_each_seed_alone(mfsc2):
     alone, m1 = run(trainer1, trainer1.init_from_seed_keys(keys[s:s + 1]), 3)
     mine = jax.tree.map(lambda x: x[s:s + 1], state2.params)
     la, lb = jax.tree.leaves(alone.params), jax.tree.leaves(mine)
+    # Same per-seed keys, same trajectory; not bitwise, as XLA fuses the 2-seed program's
+    # float sums differently (~6e-8 on CPU).
     diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in zip(la, lb))
-    print("max |param diff|", diff)
     assert diff < 1e-5, diff
     np.testing.assert_allclose(m1["loss"][:, 0], m2["loss"][:, s], rtol=1e-4)
 
