@@ -8,7 +8,7 @@
 # $OUT (or ./out): render.json physics.json train.json, and runs/<run>/ (config.json, metrics.csv)
 # of each learning run.
 # Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [profile] [learn]
-#          [antbench] [antlearn] [ant] [savecache]
+#          [pickdtype] [antbench] [antlearn] [ant] [savecache]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
@@ -16,7 +16,11 @@
 #            side on the GPU; "drawer-close.no-dyn" adds --no-dyn), fast preset, 2 seeds; at its
 #            time limit ($T_LEARN) each gets SIGINT, so the run finishes its chunk and saves a
 #            checkpoint and its metrics ($LEARN_GRACE s for that, default 90, then it is killed:
-#            give the device call T_LEARN + LEARN_GRACE + ~30 s)
+#            give the device call T_LEARN + LEARN_GRACE + ~30 s). LEARN_UNTIL=S instead sends SIGINT
+#            S seconds after this script started (so earlier steps of the same call count).
+#            LEARN_FLAGS: extra flags of a fresh run (a resumed run keeps its own config)
+#   pickdtype  adds `--compute-dtype bfloat16` to LEARN_FLAGS if train_s2bf16.json's fused
+#            iteration was >= 15% faster than train_s2.json's (both from `train` steps of this call)
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
@@ -52,14 +56,17 @@ run_args() { if ls "runs/$1/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; t
 learn_runs() {
   set -- $1; local n=$# pids="" run task flags mod
   local frac; frac=$(python3 -c "print(round(0.8 / $n, 3))")
+  local t_learn=${T_LEARN:-420}; [ -n "${LEARN_UNTIL:-}" ] && t_learn=$(( LEARN_UNTIL - SECONDS ))
+  [ "$t_learn" -lt 60 ] && { echo "learn: only ${t_learn} s left, not started"; return; }
+  echo "learn: $* for $t_learn s (+ ${LEARN_GRACE:-90} s grace) ${LEARN_FLAGS:-}"
   for run in "$@"; do
     # "task.flag1.flag2" runs task with --flag1 --flag2 (e.g. drawer-close.no-dyn), named after the whole
     task=${run%%.*}; flags=""
     [ "$run" != "$task" ] && flags="--${run#*.}" && flags=${flags//./ --}
     case $task in ant*) mod=experiments.ppo_ant ;; *) mod=experiments.ppo_metaworld ;; esac
     ( keep_copying "gpu_$run" "$run" & c=$!
-      XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k "${LEARN_GRACE:-90}" "${T_LEARN:-420}" python3 -m $mod \
-        $(run_args "gpu_$run" "--task $task --preset fast --seeds 2 $flags") --no-progress > "/tmp/log_$run.txt" 2>&1
+      XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k "${LEARN_GRACE:-90}" "$t_learn" python3 -m $mod \
+        $(run_args "gpu_$run" "--task $task --preset fast --seeds 2 $flags ${LEARN_FLAGS:-}") --no-progress > "/tmp/log_$run.txt" 2>&1
       kill $c; copy_run "gpu_$run" "$run"
       echo "== $run"; quiet < "/tmp/log_$run.txt" | tail -"${LOG_LINES:-12}" ) &
     pids="$pids $!"
@@ -92,6 +99,17 @@ for s in $steps; do
     train)   timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets ${TRAIN_PRESETS:-fast,paper} \
                --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
     learn)   learn_runs "${LEARN_TASK:-drawer-close}" ;;
+    pickdtype) LEARN_FLAGS="${LEARN_FLAGS:-} $(python3 - "$out/train_s2.json" "$out/train_s2bf16.json" <<'EOF'
+import json, sys
+try:
+  f32, bf16 = (json.load(open(p))["presets"][0]["fused_s"] for p in sys.argv[1:])
+except (OSError, KeyError, IndexError, ValueError) as e:   # a bench that did not finish
+  sys.exit(print(f"pickdtype: float32 ({e!r})", file=sys.stderr))
+print(f"pickdtype: float32 {f32:.2f} s, bfloat16 {bf16:.2f} s per iteration", file=sys.stderr)
+if bf16 < 0.85 * f32:
+  print("--compute-dtype bfloat16")
+EOF
+)" ;;
     profile) # one fused chunk of the fast preset under jax.profiler; its busiest ops come back as text
              timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets ${PROFILE_PRESET:-fast} \
                --pieces fused --repeats 2 --profile /tmp/profile ${TRAIN_SET:-} --out "$out/profile.json" 2>&1 \
@@ -104,6 +122,6 @@ for s in $steps; do
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
                | split -b 15m -d -a 1 - "$out/gpucache.tgz."; ls -la "$out"/gpucache.tgz.* ;;
-    *) echo "unknown step $s (unpack render physics train profile learn antbench antlearn ant savecache)"; exit 2 ;;
+    *) echo "unknown step $s (unpack render physics train profile learn pickdtype antbench antlearn ant savecache)"; exit 2 ;;
   esac
 done
