@@ -1,9 +1,10 @@
 """Markdown tables for benchmarks/RESULTS.md from the benchmarks' JSON (no transcription by hand).
 
-  python -m benchmarks.results_tables render.json physics.json train.json
+  python -m benchmarks.results_tables render.json physics.json train.json runs/<run>
 
 Each file is recognised by its content: benchmarks.render (``mjx`` + ``mujoco_renderer``),
-benchmarks.physics (``tasks``), benchmarks.train (``presets``).
+benchmarks.physics (``tasks``), benchmarks.train (``presets``); a directory is a learning run
+(its ``metrics.csv`` + ``config.json``).
 """
 from __future__ import annotations
 
@@ -66,6 +67,45 @@ def train_table(r: dict) -> List[str]:
   return rows
 
 
+LEARN_MARKS = (0.5e6, 1e6, 2e6, 3e6, 4e6)   # env steps per seed
+
+
+def learning_table(run_dir: str, window: int = 5) -> List[str]:
+  """A learning run at 0.5M / 1M / 2M / 3M / 4M env steps per seed (those it reached) and its
+  last iteration: each seed's success rate and episode return, NaN-mean over the ``window``
+  logged iterations up to that point (an iteration's figure covers only the episodes that ended
+  in it), the mean step reward, and the run's env-steps/s (all seeds) and wall time."""
+  import numpy as np
+  from experiments import plot
+  m = plot.load_metrics(run_dir, ("success_rate", "episode_return", "step_reward", "sps",
+                                  "wall_time"))
+  steps = m["env_steps"]
+  info = plot.run_info(run_dir)
+  S = m["success_rate"].shape[0]
+  marks = [int(np.searchsorted(steps, x, side="right")) - 1 for x in LEARN_MARKS if x <= steps[-1]]
+  marks = sorted(set(i for i in marks if i >= 0) | {len(steps) - 1})
+
+  def recent(a, i):   # (S,) NaN-mean over the window ending at iteration index i
+    w = a[:, max(0, i - window + 1): i + 1]
+    ok = ~np.isnan(w)
+    return np.where(ok.any(1), np.nansum(w, 1) / np.maximum(ok.sum(1), 1), np.nan)
+
+  def seeds(v, nd):
+    return " / ".join("-" if np.isnan(x) else f"{x:.{nd}f}" for x in v)
+
+  rows = [f"{info['task']} {info['label']}, {S} seeds, {run_dir}; success / return: NaN-mean "
+          f"over the last {window} logged iterations, per seed", "",
+          "| env steps / seed | wall s | env-steps/s (all seeds) | success rate | episode return "
+          "| step reward |", "|---|---|---|---|---|---|"]
+  for i in marks:
+    rows.append(f"| {steps[i] / 1e6:.2f}M | {_f(np.nanmax(m['wall_time'][:, i]), 0)} | "
+                f"{_f(float(np.nanmean(m['sps'][:, : i + 1])), 0)} | "
+                f"{seeds(recent(m['success_rate'], i), 2)} | "
+                f"{seeds(recent(m['episode_return'], i), 1)} | "
+                f"{float(np.nanmean(m['step_reward'][:, i])):.3f} |")
+  return rows
+
+
 def tables(doc: dict) -> List[str]:
   if "mjx" in doc and "mujoco_renderer" in doc:
     return render_table(doc)
@@ -77,7 +117,13 @@ def tables(doc: dict) -> List[str]:
 
 
 def main(argv=None) -> int:
+  import os
   for path in (argv if argv is not None else sys.argv[1:]):
+    if os.path.isdir(path):
+      print(f"<!-- {path} -->")
+      print("\n".join(learning_table(path)))
+      print()
+      continue
     with open(path) as f:
       print(f"<!-- {path} -->")
       print("\n".join(tables(json.load(f))))

@@ -22,3 +22,24 @@ def test_render_physics_train_tables():
       "fused_sps": 40000.0, "baseline": {"sps": 2000.0, "workers": 16}}]}
   cells = _cells(rt.tables(train)[4])
   assert cells[6:] == ["40,000", "2,000 (16)", "20.0×", "1.7 min"]
+
+
+def test_learning_table_reads_a_run_dir(tmp_path):
+  import json
+  (tmp_path / "config.json").write_text(json.dumps({"config": {"env": "metaworld/drawer-close",
+                                                                "algo": "mfsc"}}))
+  lines = ["iteration,env_steps,seed,sps,wall_time,episode_return,step_reward,success_rate"]
+  for it in range(1, 41):             # 40 iterations of 32,768 steps: 1.31M per seed
+    for seed in (0, 1):
+      succ = "nan" if it < 16 else str(0.5 * seed + it / 100)
+      lines.append(f"{it},{it * 32768},{seed},{6000 + seed},{it * 10.0},{it},{0.01 * it},{succ}")
+  (tmp_path / "metrics.csv").write_text("\n".join(lines) + "\n")
+  rows = rt.learning_table(str(tmp_path))
+  assert "drawer-close MFSC, 2 seeds" in rows[0]
+  body = [_cells(r) for r in rows[4:]]
+  assert [b[0] for b in body] == ["0.49M", "0.98M", "1.31M"]   # 0.5M, 1M marks, then the last
+  # at iteration 30 (0.98M) the window is iterations 26..30: success 0.28, 0.78 (mean of i/100)
+  assert body[1][1] == "300" and body[1][2] == "6,000"
+  assert body[1][3] == "0.28 / 0.78" and body[1][4] == "28.0 / 28.0" and body[1][5] == "0.300"
+  # 0.49M is iteration 15: no episode had ended, so no success figure
+  assert body[0][3] == "- / -"
