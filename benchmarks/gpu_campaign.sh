@@ -20,7 +20,8 @@
 #            S seconds after this script started (so earlier steps of the same call count).
 #            LEARN_FLAGS: extra flags of a fresh run (a resumed run keeps its own config)
 #   pickdtype  adds `--compute-dtype bfloat16` to LEARN_FLAGS if train_s2bf16.json's fused
-#            iteration was >= 15% faster than train_s2.json's (both from `train` steps of this call)
+#            iteration was >= 15% faster than train_s2.json's (both from `train` steps of this call);
+#            also writes them to /tmp/learn_flags
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
@@ -109,7 +110,7 @@ print(f"pickdtype: float32 {f32:.2f} s, bfloat16 {bf16:.2f} s per iteration", fi
 if bf16 < 0.85 * f32:
   print("--compute-dtype bfloat16")
 EOF
-)" ;;
+)"; echo "$LEARN_FLAGS" > /tmp/learn_flags ;;   # for later calls on this machine
     profile) # one fused chunk of the fast preset under jax.profiler; its busiest ops come back as text
              timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets ${PROFILE_PRESET:-fast} \
                --pieces fused --repeats 2 --profile /tmp/profile ${TRAIN_SET:-} --out "$out/profile.json" 2>&1 \
