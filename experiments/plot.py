@@ -5,12 +5,15 @@
   python -m experiments.plot interpret runs/<mfsc run> --out figures/  # attention + Grad-CAM
 
 Curves: one figure per task (``config.env``), one panel per metric (success rate, episode
-return), one line per algorithm (label ``algo`` plus ablation flags), x = env steps per seed.
+return, and the mean reward per env step where the runs log it: the one dense signal while
+episodes are long), one line per algorithm (label ``algo`` plus ablation flags), x = env steps per seed.
 Seeds are pooled over every run of a (task, label) group: a run with ``--seeds N`` contributes
 N seeds. ``metrics.csv`` is read in any of three layouts: one row per iteration and seed (a
 ``seed`` column, what ``experiments.common`` writes), per-seed columns (``<metric>_seed<k>``
 or ``<metric>/seed<k>``), or one row per iteration of seed means (then the run counts as one
-seed). Iterations where no episode ended (NaN) are left out of that seed's mean at that step.
+seed). Iterations where no episode ended (NaN) are left out of that seed's mean at that step,
+and steps where no seed has a value are not drawn (a run whose worlds all end their 500-step
+episodes together logs success only every 16th iteration: those points are joined, with markers).
 The band is the Student-t 95% interval over seeds (none with a single seed).
 """
 from __future__ import annotations
@@ -27,7 +30,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 METRICS = ("success_rate", "episode_return")
-LABELS = {"success_rate": "success rate", "episode_return": "episode return"}
+LABELS = {"success_rate": "success rate", "episode_return": "episode return",
+          "step_reward": "reward per env step"}
+DENSE = ("step_reward",)   # drawn as a third panel when a run logs it
 
 
 def _plt():
@@ -180,6 +185,13 @@ class _quiet:
     self._w.__exit__(*a)
 
 
+def curve_points(x: np.ndarray, values: np.ndarray, confidence: float = 0.95):
+  """``(x, mean, low, high, n)`` of ``values (S, T)`` at the steps where some seed has a value."""
+  mean, lo, hi, n = mean_ci(values, confidence)
+  ok = ~np.isnan(mean)
+  return x[ok], mean[ok], lo[ok], hi[ok], n[ok]
+
+
 def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
                          metrics: Sequence[str] = METRICS, smooth: int = 1,
                          confidence: float = 0.95) -> List[str]:
@@ -187,16 +199,20 @@ def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
   plt = _plt()
   os.makedirs(out_dir, exist_ok=True)
   paths = []
-  for task, by_label in sorted(group_runs(run_dirs, metrics).items()):
-    fig, axes = plt.subplots(1, len(metrics), figsize=(5.2 * len(metrics), 3.8), squeeze=False)
-    for ax, m in zip(axes[0], metrics):
+  for task, by_label in sorted(group_runs(run_dirs, tuple(metrics) + DENSE).items()):
+    shown = list(metrics) + [m for m in DENSE if m not in metrics and any(
+        np.any(~np.isnan(d[m])) for d in by_label.values())]
+    fig, axes = plt.subplots(1, len(shown), figsize=(5.2 * len(shown), 3.8), squeeze=False)
+    for ax, m in zip(axes[0], shown):
       for label, d in sorted(by_label.items()):
-        vals = _smooth(d[m], smooth)
-        mean, lo, hi, n = mean_ci(vals, confidence)
-        x = d["env_steps"]
-        (line,) = ax.plot(x, mean, label=f"{label} (n={int(np.max(n)) if n.size else 0})")
+        x, mean, lo, hi, n = curve_points(d["env_steps"], _smooth(d[m], smooth), confidence)
+        (line,) = ax.plot(x, mean, marker="o" if 0 < len(x) <= 40 else None, markersize=3,
+                          label=f"{label} (n={int(np.max(n)) if n.size else 0})")
         if np.any(~np.isnan(lo)):
           ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+      if not any(np.any(~np.isnan(d[m])) for d in by_label.values()):
+        ax.text(0.5, 0.5, "no value logged yet\n(no episode has ended)", ha="center",
+                va="center", transform=ax.transAxes, color="0.4")
       ax.set_xlabel("env steps (per seed)")
       ax.set_ylabel(LABELS.get(m, m))
       if m == "success_rate":

@@ -140,3 +140,14 @@ def test_attention_and_gradcam_pngs(tmp_path):
                          str(tmp_path / "cam.png"))
   for p in (p1, p2):
     assert os.path.getsize(p) > 5000
+
+
+def test_sparse_success_points_are_kept_and_joined():
+  # worlds that all end their episodes together log success every 16th iteration only
+  x = np.arange(1, 65) * 32768.0
+  v = np.full((2, 64), np.nan)
+  v[:, 15::16] = [[0.1, 0.5, 0.8, 0.9], [0.2, 0.6, 0.7, 1.0]]
+  px, mean, lo, hi, n = plot.curve_points(x, v)
+  assert px.tolist() == (x[15::16]).tolist() and n.tolist() == [2, 2, 2, 2]
+  np.testing.assert_allclose(mean, [0.15, 0.55, 0.75, 0.95])
+  assert np.all(lo < mean) and np.all(hi > mean)
