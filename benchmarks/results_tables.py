@@ -85,11 +85,8 @@ def learning_table(run_dir: str, window: int = 5) -> List[str]:
   marks = [int(np.searchsorted(steps, x, side="right")) - 1 for x in LEARN_MARKS if x <= steps[-1]]
   marks = sorted(set(i for i in marks if i >= 0) | {len(steps) - 1})
 
-  def recent(a, i):   # (S,) NaN-mean over the window ending at iteration index i
-    w = a[:, max(0, i - window + 1): i + 1]
-    ok = ~np.isnan(w)
-    return np.where(ok.any(1), np.nansum(w, 1) / np.maximum(ok.sum(1), 1), np.nan)
-
+  succ = plot.trailing_mean(m["success_rate"], window)    # (S, T)
+  ret = plot.trailing_mean(m["episode_return"], window)
   def seeds(v, nd):
     return " / ".join("-" if np.isnan(x) else f"{x:.{nd}f}" for x in v)
 
@@ -100,8 +97,7 @@ def learning_table(run_dir: str, window: int = 5) -> List[str]:
   for i in marks:
     rows.append(f"| {steps[i] / 1e6:.2f}M | {_f(np.nanmax(m['wall_time'][:, i]), 0)} | "
                 f"{_f(float(np.nanmean(m['sps'][:, : i + 1])), 0)} | "
-                f"{seeds(recent(m['success_rate'], i), 2)} | "
-                f"{seeds(recent(m['episode_return'], i), 1)} | "
+                f"{seeds(succ[:, i], 2)} | {seeds(ret[:, i], 1)} | "
                 f"{float(np.nanmean(m['step_reward'][:, i])):.3f} |")
   return rows
 
@@ -120,14 +116,13 @@ def main(argv=None) -> int:
   import os
   for path in (argv if argv is not None else sys.argv[1:]):
     if os.path.isdir(path):
-      print(f"<!-- {path} -->")
-      print("\n".join(learning_table(path)))
-      print()
-      continue
-    with open(path) as f:
-      print(f"<!-- {path} -->")
-      print("\n".join(tables(json.load(f))))
-      print()
+      rows = learning_table(path)
+    else:
+      with open(path) as f:
+        rows = tables(json.load(f))
+    print(f"<!-- {path} -->")
+    print("\n".join(rows))
+    print()
   return 0
 
 

@@ -162,7 +162,7 @@ def group_runs(run_dirs: Sequence[str], metrics: Sequence[str] = METRICS):
   return out
 
 
-def _smooth(a: np.ndarray, k: int) -> np.ndarray:
+def trailing_mean(a: np.ndarray, k: int) -> np.ndarray:
   """NaN-aware trailing moving average over the last ``k`` points of each row."""
   if k <= 1:
     return a
@@ -200,17 +200,17 @@ def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
   os.makedirs(out_dir, exist_ok=True)
   paths = []
   for task, by_label in sorted(group_runs(run_dirs, tuple(metrics) + DENSE).items()):
-    shown = list(metrics) + [m for m in DENSE if m not in metrics and any(
-        np.any(~np.isnan(d[m])) for d in by_label.values())]
+    logged = lambda m: any(np.any(~np.isnan(d[m])) for d in by_label.values())
+    shown = list(metrics) + [m for m in DENSE if m not in metrics and logged(m)]
     fig, axes = plt.subplots(1, len(shown), figsize=(5.2 * len(shown), 3.8), squeeze=False)
     for ax, m in zip(axes[0], shown):
       for label, d in sorted(by_label.items()):
-        x, mean, lo, hi, n = curve_points(d["env_steps"], _smooth(d[m], smooth), confidence)
+        x, mean, lo, hi, n = curve_points(d["env_steps"], trailing_mean(d[m], smooth), confidence)
         (line,) = ax.plot(x, mean, marker="o" if 0 < len(x) <= 40 else None, markersize=3,
                           label=f"{label} (n={int(np.max(n)) if n.size else 0})")
         if np.any(~np.isnan(lo)):
           ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
-      if not any(np.any(~np.isnan(d[m])) for d in by_label.values()):
+      if not logged(m):
         ax.text(0.5, 0.5, "no value logged yet\n(no episode has ended)", ha="center",
                 va="center", transform=ax.transAxes, color="0.4")
       ax.set_xlabel("env steps (per seed)")
