@@ -12,8 +12,9 @@ N seeds. ``metrics.csv`` is read in any of three layouts: one row per iteration 
 ``seed`` column, what ``experiments.common`` writes), per-seed columns (``<metric>_seed<k>``
 or ``<metric>/seed<k>``), or one row per iteration of seed means (then the run counts as one
 seed). Iterations where no episode ended (NaN) are left out of that seed's mean at that step,
-and steps where no seed has a value are not drawn (a run whose worlds all end their 500-step
-episodes together logs success only every 16th iteration: those points are joined, with markers).
+and steps where no seed has a value are not drawn (a run whose worlds all end their episodes
+together, without ``stagger_episodes``, logs success only every few iterations: those points are
+joined, with markers).
 The band is the Student-t 95% interval over seeds (none with a single seed).
 """
 from __future__ import annotations

@@ -61,6 +61,10 @@ class TrainConfig:
   num_steps: int = 400                 # rollout length T per iteration
   total_timesteps: int = 4_000_000     # env steps per seed
   episode_length: Optional[int] = None  # None = env default
+  stagger_episodes: bool = False       # start world i's first episode at a random step in
+                                       # [0, episode_length) so episodes end every iteration, not
+                                       # all at once; those shortened first episodes are not
+                                       # counted in the episode statistics
   # ---- observation / augmentation
   image_size: int = 128                # render size
   crop_size: int = 108                 # network input size (centre crop when acting)
@@ -150,7 +154,7 @@ PRESETS: Dict[str, Dict[str, Any]] = {
     "fast": dict(num_envs=1024, num_steps=32, minibatch_size=512, update_epochs=4,
                  target_kl=0.12, image_size=64, crop_size=56, mask_grid=14, lr=2e-4,
                  total_timesteps=4_000_000, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
-                 iters_per_chunk=4, checkpoint_every=20),
+                 iters_per_chunk=4, checkpoint_every=20, stagger_episodes=True),
     "tiny": dict(env="toy/reach", num_envs=8, num_steps=16, minibatch_size=32, update_epochs=2,
                  target_kl=None, image_size=32, crop_size=28, mask_grid=7, total_timesteps=1024,
                  cnn_channels=8, cnn_layers=2, latent_dim=32, fusion_layers=1, fusion_heads=2,

@@ -113,6 +113,8 @@ class TrainState:
   ep_return: jax.Array     # (S, E) running raw return of the current episode
   ep_length: jax.Array     # (S, E)
   ep_success: jax.Array    # (S, E) 1 once the current episode has succeeded
+  ep_counted: jax.Array    # (S, E) 1 if the current episode enters the episode statistics (0 for
+                           # a first episode shortened by ``stagger_episodes``)
 
 
 class Transition(NamedTuple):
@@ -286,10 +288,13 @@ def make_train(config: TrainConfig, env) -> Trainer:
     world_keys = world_keys.reshape((S * E_l,) + world_keys.shape[2:])
     env_state = _reset(env, world_keys, keys, dp)
     zeros = jnp.zeros((S, E_l), jnp.float32)
+    counted = jnp.ones((S, E_l), jnp.float32)
+    if cfg.stagger_episodes:
+      env_state, counted = _stagger(env, env_state, keys, E_l, dp)
     return TrainState(params=params, target_params=target, opt_state=opt_state,
                       norm=jax.vmap(lambda _: normalize.init_reward_norm(E_l))(jnp.arange(S)),
                       env_state=env_state, key=run_keys, iteration=jnp.zeros((), jnp.int32),
-                      ep_return=zeros, ep_length=zeros, ep_success=zeros)
+                      ep_return=zeros, ep_length=zeros, ep_success=zeros, ep_counted=counted)
 
   # ---- losses (one seed, one minibatch)
   def loss_terms(params, target_params, batch: Batch, key):
@@ -413,7 +418,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
   def collect(ts: TrainState):
     """T env steps of the world batch with each seed's policy -> (ts, Rollout)."""
     def env_step(carry, _):
-      env_state, norm, keys, ep_ret, ep_len, ep_succ, stats = carry
+      env_state, norm, keys, ep_ret, ep_len, ep_succ, ep_cnt, stats = carry
       keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
       pixels = per_seed(env_state.obs["pixels"])
       proprio = per_seed(env_state.obs["proprio"])
@@ -427,27 +432,29 @@ def make_train(config: TrainConfig, env) -> Trainer:
       norm, train_reward = normalise(norm, reward, done)
       ep_ret, ep_len = ep_ret + reward, ep_len + 1.0
       ep_succ = jnp.maximum(ep_succ, success)
-      stats = {"episodes": stats["episodes"] + done.sum(-1),
-               "return_sum": stats["return_sum"] + (ep_ret * done).sum(-1),
-               "success_sum": stats["success_sum"] + (ep_succ * done).sum(-1),
-               "length_sum": stats["length_sum"] + (ep_len * done).sum(-1),
+      ended = done * ep_cnt  # episodes that enter the statistics
+      stats = {"episodes": stats["episodes"] + ended.sum(-1),
+               "return_sum": stats["return_sum"] + (ep_ret * ended).sum(-1),
+               "success_sum": stats["success_sum"] + (ep_succ * ended).sum(-1),
+               "length_sum": stats["length_sum"] + (ep_len * ended).sum(-1),
                "reward_sum": stats["reward_sum"] + reward.sum(-1)}
       keep = 1.0 - done
-      carry = (env_state, norm, keys, ep_ret * keep, ep_len * keep, ep_succ * keep, stats)
+      carry = (env_state, norm, keys, ep_ret * keep, ep_len * keep, ep_succ * keep,
+               jnp.maximum(ep_cnt, done), stats)
       trans = Transition(pixels=pixels, proprio=proprio, action=action, log_prob=log_prob,
                          value=value, reward=train_reward, done=done, truncation=trunc)
       return carry, trans
 
     carry = (ts.env_state, ts.norm, ts.key, ts.ep_return, ts.ep_length, ts.ep_success,
-             empty_stats())
+             ts.ep_counted, empty_stats())
     carry, traj = jax.lax.scan(env_step, carry, None, length=T)
-    env_state, norm, keys, ep_ret, ep_len, ep_succ, stats = carry
+    env_state, norm, keys, ep_ret, ep_len, ep_succ, ep_cnt, stats = carry
     # traj leaves: (T, S, E, ...) -> learner layout (S, T, E, ...)
     traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)
     ro = Rollout(traj=traj, last_pixels=per_seed(env_state.obs["pixels"]),
                  last_proprio=per_seed(env_state.obs["proprio"]), stats=stats)
     ts = ts.replace(env_state=env_state, norm=norm, key=keys, ep_return=ep_ret,
-                    ep_length=ep_len, ep_success=ep_succ)
+                    ep_length=ep_len, ep_success=ep_succ, ep_counted=ep_cnt)
     return ts, ro
 
   def learn(ts: TrainState, ro: "Rollout"):
@@ -505,6 +512,23 @@ def make_train(config: TrainConfig, env) -> Trainer:
                  loss_terms=loss_terms, collect=jax.jit(collect), learn=jax.jit(learn),
                  act=jax.jit(networks.seed_map(policy_step)), normalise=jax.jit(normalise),
                  agent=agent, config=cfg, env=env)
+
+
+def _stagger(env, env_state, seed_keys_, n_local, dp=distributed.Local()):
+  """Moves each world's episode clock to a random step in ``[0, episode_length)`` (drawn per
+  seed from its key, so independent of the number of seeds) -> (env_state, counted (S, E)).
+
+  A world batch reset at once ends all its episodes in the same iteration (1024 worlds, 200-step
+  episodes, 32-step rollouts: episode statistics every 7th iteration only, and every rollout holds
+  one phase of the episode). With the clocks spread, ~1/episode_length of the worlds finish per
+  step. Worlds started past step 0 have a shortened first episode: ``counted`` is 0 for them.
+  """
+  length = int(env.episode_length)
+  offsets = jax.vmap(lambda k: dp.draw(
+      lambda kk, n: jax.random.randint(kk, (n,), 0, length), jax.random.fold_in(k, 0x57A6),
+      n_local))(seed_keys_)                                      # (S, E_l)
+  info = dict(env_state.info, steps=offsets.reshape(-1).astype(env_state.info["steps"].dtype))
+  return env_state.replace(info=info), (offsets == 0).astype(jnp.float32)
 
 
 def _reset(env, world_keys, seed_keys_, dp=distributed.Local()):

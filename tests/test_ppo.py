@@ -223,6 +223,33 @@ def test_toy_env_contract():
   assert np.array_equal(np.asarray(one.obs["pixels"][0]), np.asarray(three.obs["pixels"][1]))
 
 
+def test_staggered_episodes_end_every_step_and_skip_shortened_first_ones():
+  # 16 worlds of 5-step episodes, 2 seeds, 8 collected steps: world clocks start at random steps;
+  # a world started at offset o ends its first episode at step 5 - o (not counted unless o = 0)
+  # and its second at 10 - o (counted when <= 8). Reference: that count in numpy.
+  L, E, T = 5, 16, 8
+  cfg = tiny(num_seeds=2, num_envs=E, num_steps=T, stagger_episodes=True, episode_length=L,
+             total_timesteps=E * T)
+  env = envs.make(cfg.env, num_envs=cfg.world_batch, image_size=cfg.image_size, episode_length=L)
+  trainer = ppo.make_train(cfg, env)
+  ts = trainer.init(KEY)
+  offsets = np.asarray(ts.env_state.info["steps"]).reshape(2, E)
+  assert offsets.min() >= 0 and offsets.max() < L and len(np.unique(offsets)) > 2, offsets
+  np.testing.assert_array_equal(np.asarray(ts.ep_counted), offsets == 0)
+  _, ro = trainer.collect(ts)
+  expected = (offsets == 0).sum(-1) + (10 - offsets <= T).sum(-1)
+  np.testing.assert_array_equal(np.asarray(ro.stats["episodes"]), expected)
+  # every counted episode ran the full 5 steps
+  np.testing.assert_allclose(np.asarray(ro.stats["length_sum"]), L * expected)
+  # a seed's offsets come from its own key: seed 1 of two equals that seed alone
+  alone = ppo.make_train(tiny(num_envs=E, num_steps=T, stagger_episodes=True, episode_length=L,
+                              total_timesteps=E * T),
+                         envs.make(cfg.env, num_envs=E, image_size=cfg.image_size,
+                                   episode_length=L))
+  one = alone.init_from_seed_keys(ppo.seed_keys(KEY, 2)[1:2])
+  np.testing.assert_array_equal(np.asarray(one.env_state.info["steps"]), offsets[1])
+
+
 def _random_batch(trainer):
   cfg, env = trainer.config, trainer.env
   mb, v, h = cfg.minibatch_size, len(env.views), env.image_size
