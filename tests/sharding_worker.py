@@ -37,7 +37,8 @@ def diff(a, b):
 def main(algo):
   assert jax.device_count() == 4, jax.devices()
   cfg = config.preset("tiny", algo=algo, num_seeds=2, num_envs=8, num_steps=8,
-                      minibatch_size=32, update_epochs=2, total_timesteps=64)
+                      minibatch_size=32, update_epochs=2, total_timesteps=64,
+                      stagger_episodes=True)  # per-device slices of the episode clocks too
   trainers = {}
   for d in (1, 4):
     env = envs.make("toy/reach", num_envs=cfg.world_batch // d, image_size=32,
