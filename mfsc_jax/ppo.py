@@ -519,8 +519,8 @@ def _stagger(env, env_state, seed_keys_, n_local, dp=distributed.Local()):
   seed from its key, so independent of the number of seeds) -> (env_state, counted (S, E)).
 
   A world batch reset at once ends all its episodes in the same iteration (1024 worlds, 200-step
-  episodes, 32-step rollouts: episode statistics every 7th iteration only, and every rollout holds
-  one phase of the episode). With the clocks spread, ~1/episode_length of the worlds finish per
+  episodes, 32-step rollouts: episode statistics in one iteration of every ~6, and every rollout
+  holds one phase of the episode). With the clocks spread, ~1/episode_length of the worlds finish per
   step. Worlds started past step 0 have a shortened first episode: ``counted`` is 0 for them.
   """
   length = int(env.episode_length)
