@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.core import State, register, world_keys
+from envs.core import State, buffer_metrics, register, world_keys
 from envs.render import ANT_CAMERAS, BatchRenderer, add_cameras, pinned_z, stack_frames
 
 __all__ = ["Ant", "ANT_VIEWS", "NOCOLOR_RGBA", "LIMB_COLORS", "make_ant_xml"]
@@ -301,7 +301,7 @@ class Ant:
     m["y_position"] = data.qpos[:, 1]
     m["forward_velocity"] = data.qvel[:, 0]
     m["speed"] = jnp.linalg.norm(data.qvel[:, :2], axis=-1)
-    return m
+    return {**m, **buffer_metrics(data)}
 
   def _obs(self, data, pixels):
     return {"pixels": pixels, "state": self._state_obs(data),

@@ -23,7 +23,9 @@ class State:
     reward: float32 (B,) reward of the step that produced this state.
     done: float32 (B,) 1 where an episode ended at this step (termination or time limit).
     info: ``(B, ...)`` arrays; always ``truncation``, ``steps``, ``key``.
-    metrics: ``(B,)`` float32 per-step quantities to average in logs.
+    metrics: ``(B,)`` float32 per-step quantities; the trainer logs each one's mean over a
+      rollout's steps and worlds as ``env_<name>``, or its maximum when the name starts with
+      ``max_`` (see :func:`buffer_metrics`).
   """
 
   data: Any
@@ -52,6 +54,14 @@ def is_scratch_leaf(path: str) -> bool:
   global shape depends on the device count (one ``nacon`` counter per device), so a checkpoint
   restored onto another device count rebuilds them (``mfsc_jax.checkpoint``, ``scratch=``)."""
   return "._impl." in path
+
+
+def buffer_metrics(data) -> Dict[str, jax.Array]:
+  """``{"max_nefc": (B,) float32}``: constraint rows each world asked for in its last physics
+  step (MJX-Warp's ``nefc``, which counts past ``njmax`` when rows overflow and are dropped), so
+  a training log shows how close a run comes to its ``njmax``. Empty for data without it."""
+  nefc = getattr(getattr(data, "_impl", None), "nefc", None)
+  return {} if nefc is None else {"max_nefc": nefc.astype(jnp.float32)}
 
 
 _REGISTRY: Dict[str, Callable[..., Any]] = {}

@@ -114,7 +114,12 @@ class ToyReach:
             "key": keys}
     return State(data={"pos": pos, "goal": goal, "gripper": zeros},
                  obs=self._obs(pos, goal, zeros, pixels), reward=zeros, done=zeros,
-                 info=info, metrics={"distance": jnp.linalg.norm(pos - goal, axis=-1)})
+                 info=info, metrics=self._metrics(jnp.linalg.norm(pos - goal, axis=-1)))
+
+  @staticmethod
+  def _metrics(dist):
+    """Logged as ``env_distance`` (rollout mean) and ``env_max_distance`` (farthest world)."""
+    return {"distance": dist, "max_distance": dist}
 
   def step(self, state: State, action) -> State:
     action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
@@ -139,7 +144,7 @@ class ToyReach:
             "steps": jnp.where(done > 0, 0, steps).astype(jnp.int32), "key": keys}
     return State(data={"pos": pos_n, "goal": goal_n, "gripper": grip_n},
                  obs=self._obs(pos_n, goal_n, grip_n, pixels), reward=reward, done=done,
-                 info=info, metrics={"distance": dist})
+                 info=info, metrics=self._metrics(dist))
 
 
 register("toy/reach", lambda **options: ToyReach(**options))

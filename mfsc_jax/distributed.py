@@ -97,6 +97,9 @@ class Local:
   def psum(self, tree):
     return tree
 
+  def pmax(self, tree):
+    return tree
+
   def all_gather(self, x):
     return x
 
@@ -132,6 +135,9 @@ class Sharded(Local):
 
   def psum(self, tree):
     return jax.lax.psum(tree, AXIS)
+
+  def pmax(self, tree):
+    return jax.lax.pmax(tree, AXIS)
 
   def all_gather(self, x):
     return jax.lax.all_gather(x, AXIS, tiled=True)

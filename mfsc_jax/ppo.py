@@ -133,7 +133,8 @@ class Rollout(NamedTuple):
   traj: Transition         # leaves (S, T, E, ...)
   last_pixels: jax.Array   # (S, E, V, H, W, C) observation after the last step
   last_proprio: jax.Array  # (S, E, P)
-  stats: Dict[str, jax.Array]  # (S,) episode sums of this rollout
+  stats: Dict[str, jax.Array]  # (S,) episode sums of this rollout; ``env_<k>``: env metric
+                               # ``k`` summed over steps and worlds (``env_max_<k>``: its max)
 
 
 class Batch(NamedTuple):
@@ -269,9 +270,22 @@ def make_train(config: TrainConfig, env) -> Trainer:
     return jax.vmap(lambda s_, r, d: normalize.update_reward_norm(
         s_, r, d, cfg.gamma, cfg.reward_clip, axis_name=dp.axis_name))(norm, reward, done)
 
-  def empty_stats():
-    return {k: jnp.zeros((S,), jnp.float32) for k in
-            ("episodes", "return_sum", "success_sum", "length_sum", "reward_sum")}
+  def empty_stats(env_metrics):
+    stats = {k: jnp.zeros((S,), jnp.float32) for k in
+             ("episodes", "return_sum", "success_sum", "length_sum", "reward_sum")}
+    for k in env_metrics:
+      stats[f"env_{k}"] = jnp.full((S,), -jnp.inf if k.startswith("max_") else 0.0, jnp.float32)
+    return stats
+
+  def add_env_metrics(stats, env_metrics):
+    """Per-step env metrics (envs/core.State.metrics, (S*E_l,)) added to the rollout's (S,)
+    ``env_<k>`` sums, or maxima for names starting ``max_`` (buffer high-water marks such as
+    ``max_nefc``) -> the updated ``env_*`` entries."""
+    out = {}
+    for k, v in env_metrics.items():
+      v, acc = per_seed(v.astype(jnp.float32)), stats[f"env_{k}"]
+      out[f"env_{k}"] = jnp.maximum(acc, v.max(-1)) if k.startswith("max_") else acc + v.sum(-1)
+    return out
 
   # ---- init
   def init_from_seed_keys(keys):
@@ -437,7 +451,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
                "return_sum": stats["return_sum"] + (ep_ret * ended).sum(-1),
                "success_sum": stats["success_sum"] + (ep_succ * ended).sum(-1),
                "length_sum": stats["length_sum"] + (ep_len * ended).sum(-1),
-               "reward_sum": stats["reward_sum"] + reward.sum(-1)}
+               "reward_sum": stats["reward_sum"] + reward.sum(-1),
+               **add_env_metrics(stats, env_state.metrics)}
       keep = 1.0 - done
       carry = (env_state, norm, keys, ep_ret * keep, ep_len * keep, ep_succ * keep,
                jnp.maximum(ep_cnt, done), stats)
@@ -446,7 +461,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
       return carry, trans
 
     carry = (ts.env_state, ts.norm, ts.key, ts.ep_return, ts.ep_length, ts.ep_success,
-             ts.ep_counted, empty_stats())
+             ts.ep_counted, empty_stats(ts.env_state.metrics))
     carry, traj = jax.lax.scan(env_step, carry, None, length=T)
     env_state, norm, keys, ep_ret, ep_len, ep_succ, ep_cnt, stats = carry
     # traj leaves: (T, S, E, ...) -> learner layout (S, T, E, ...)
@@ -469,7 +484,9 @@ def make_train(config: TrainConfig, env) -> Trainer:
     params, target_params, opt_state, metrics = networks.seed_map(update_seed)(
         ts.params, ts.target_params, ts.opt_state, traj, ro.last_pixels, ro.last_proprio,
         advantages, targets, k_upd)
-    stats = dp.psum(ro.stats)
+    maxima = {k: v for k, v in ro.stats.items() if k.startswith("env_max_")}
+    stats = {**dp.psum({k: v for k, v in ro.stats.items() if k not in maxima}),
+             **dp.pmax(maxima)}
     n_ep = stats["episodes"]
     per_ep = lambda x: jnp.where(n_ep > 0, x / jnp.maximum(n_ep, 1), jnp.nan)
     metrics.update({
@@ -481,6 +498,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
         "reward_std": jnp.sqrt(ts.norm.var),
         "value_mean": dp.pmean(traj.value.mean((1, 2))),
     })
+    metrics.update({k: v if k in maxima else v / (T * E) for k, v in stats.items()
+                    if k.startswith("env_")})
     ts = ts.replace(params=params, target_params=target_params, opt_state=opt_state, key=keys,
                     iteration=ts.iteration + 1)
     return ts, metrics

@@ -59,6 +59,8 @@ def main(algo):
   out["init"] = diff(init[1], init[4])
   out["chunk"] = diff(chunk[1], chunk[4])
   out["epochs"] = float(np.asarray(chunk[1][1]["epochs"]).mean())
+  # env metrics are reduced across devices: psum for means, pmax for "max_" ones
+  out["env_metrics"] = sorted(k for k in chunk[4][1] if k.startswith("env_"))
   # cross restore: the 4-device checkpoint onto 1 device, the 1-device one onto 4 devices
   cont = {}
   for d, src in ((1, 4), (4, 1)):

@@ -16,9 +16,11 @@ import jax
 import jax.numpy as jnp
 
 import envs
+from envs.toy import ToyReach
 from mfsc_jax import checkpoint as ckpt_lib
 from mfsc_jax import config as config_lib
 from mfsc_jax import ppo
+
 
 KEY = jax.random.PRNGKey(7)
 
@@ -68,6 +70,9 @@ def test_mfsc_trains_with_finite_losses(mfsc2):
   # mean pairwise cosine distance of L2-normalised fused states: in (0, 2], not collapsed here
   assert np.all(m["fused_spread"] > 1e-3) and np.all(m["fused_spread"] <= 2.0), m["fused_spread"]
   assert np.all(m["epochs"] == 2)
+  # toy's per-step metric reaches the log as its rollout mean (exact sums: the stagger test)
+  assert m["env_distance"].shape == (3, 2) and np.all(m["env_distance"] > 0), m["env_distance"]
+  assert np.all(m["env_max_distance"] > m["env_distance"]), m["env_max_distance"]
   assert int(state.iteration) == 3
   # The encoder moved.
   init = trainer.init(KEY)
@@ -223,6 +228,20 @@ def test_toy_env_contract():
   assert np.array_equal(np.asarray(one.obs["pixels"][0]), np.asarray(three.obs["pixels"][1]))
 
 
+class _ClockMetrics(ToyReach):
+  """toy/reach whose State.metrics report each world's step counter, summed and maximised."""
+
+  def _with_clock(self, s):
+    c = s.info["steps"].astype(jnp.float32)
+    return s.replace(metrics={**s.metrics, "clock": c, "max_clock": c})
+
+  def reset(self, key):
+    return self._with_clock(super().reset(key))
+
+  def step(self, state, action):
+    return self._with_clock(super().step(state, action))
+
+
 def test_staggered_episodes_end_every_step_and_skip_shortened_first_ones():
   # 16 worlds of 5-step episodes, 2 seeds, 8 collected steps: world clocks start at random steps;
   # a world started at offset o ends its first episode at step 5 - o (not counted unless o = 0)
@@ -230,7 +249,7 @@ def test_staggered_episodes_end_every_step_and_skip_shortened_first_ones():
   L, E, T = 5, 16, 8
   cfg = tiny(num_seeds=2, num_envs=E, num_steps=T, stagger_episodes=True, episode_length=L,
              total_timesteps=E * T)
-  env = envs.make(cfg.env, num_envs=cfg.world_batch, image_size=cfg.image_size, episode_length=L)
+  env = _ClockMetrics(num_envs=cfg.world_batch, image_size=cfg.image_size, episode_length=L)
   trainer = ppo.make_train(cfg, env)
   ts = trainer.init(KEY)
   offsets = np.asarray(ts.env_state.info["steps"]).reshape(2, E)
@@ -241,6 +260,11 @@ def test_staggered_episodes_end_every_step_and_skip_shortened_first_ones():
   np.testing.assert_array_equal(np.asarray(ro.stats["episodes"]), expected)
   # every counted episode ran the full 5 steps
   np.testing.assert_allclose(np.asarray(ro.stats["length_sum"]), L * expected)
+  # env metrics: summed over steps and worlds, "max_" ones maximised; after step t a world's
+  # clock reads (o + t) mod L
+  clock = (offsets[:, :, None] + np.arange(1, T + 1)) % L  # (S, E, T)
+  np.testing.assert_allclose(np.asarray(ro.stats["env_clock"]), clock.sum((1, 2)))
+  np.testing.assert_allclose(np.asarray(ro.stats["env_max_clock"]), clock.max((1, 2)))
   # a seed's offsets come from its own key: seed 1 of two equals that seed alone
   alone = ppo.make_train(tiny(num_envs=E, num_steps=T, stagger_episodes=True, episode_length=L,
                               total_timesteps=E * T),
@@ -274,11 +298,15 @@ def metaworld_run():
   config_lib.validate(cfg)
   env = envs.make(cfg.env, num_envs=cfg.world_batch, image_size=cfg.image_size)
   trainer = ppo.make_train(cfg, env)
-  return run(trainer, trainer.init(KEY), 1)
+  return (*run(trainer, trainer.init(KEY), 1), env)
 
 
 def test_metaworld_drawer_close_tiny(metaworld_run):
-  state, m = metaworld_run
+  state, m, env = metaworld_run
   for k in ("loss", "loss_ppo", "loss_fus", "loss_rec", "loss_dyn"):
     assert np.all(np.isfinite(m[k])), (k, m[k])
   assert int(state.iteration) == 1
+  # the constraint-row high-water mark reaches the log: the mocap weld alone gives rows; none
+  # overflowed here
+  assert np.all(m["env_max_nefc"] > 0) and np.all(m["env_max_nefc"] <= env.njmax), m
+  assert "env_near_object" in m

@@ -43,6 +43,8 @@ def test_sharded_equals_one_device_and_checkpoints_cross_restore():
   assert r["init"] == [0.0, 0]
   assert r["chunk"][0] <= TOL and r["chunk"][1] == 0, r
   assert r["epochs"] == 2.0                       # updates really ran
+  # the metrics compared by "chunk" include env metrics reduced across devices (psum, pmax)
+  assert r["env_metrics"] == ["env_distance", "env_max_distance"], r
   assert r["restore_4_on_1"] == [0.0, 0] and r["restore_1_on_4"] == [0.0, 0], r
   assert r["continued"][0] <= TOL and r["continued"][1] == 0, r
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from envs.core import State, world_keys
+from envs.core import State, buffer_metrics, world_keys
 from envs.metaworld import model as _model
 from envs.metaworld import tasks as _tasks
 
@@ -221,7 +221,8 @@ class MetaWorldEnv:
   def _metric_template(self, d, obs, episode):
     r, rinfo = jax.vmap(lambda dd, o, c: self._rw.reward(
         self._rw_task_name, self._ids, dd, o, jnp.zeros(4, jnp.float32), c))(d, obs, episode["consts"])
-    return {k: jnp.zeros_like(v, jnp.float32) for k, v in rinfo.items() if k != "success"}
+    return {**{k: jnp.zeros_like(v, jnp.float32) for k, v in rinfo.items() if k != "success"},
+            **buffer_metrics(d)}
 
   def step(self, state: State, action: jax.Array) -> State:
     B = self.num_envs
@@ -246,7 +247,8 @@ class MetaWorldEnv:
         self._rw_task_name, self._ids, dd, o, aa, c, touching=t))(
             d, obs, a, episode["consts"], touching)
     success = rinfo["success"].astype(jnp.float32)
-    metrics = {k: v.astype(jnp.float32) for k, v in rinfo.items() if k != "success"}
+    metrics = {**{k: v.astype(jnp.float32) for k, v in rinfo.items() if k != "success"},
+               **buffer_metrics(d)}  # d: this step's physics, before any reset below
     steps = state.info["steps"] + 1
     done = steps >= self.episode_length
     keys = state.info["key"]
