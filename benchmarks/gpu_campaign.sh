@@ -50,6 +50,8 @@ keep_copying() { while sleep 15; do copy_run "$1" "$2"; done; }
 # checkpoint starts again
 run_args() { if ls "runs/$1/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then echo "--resume runs/$1"
              else rm -rf "runs/$1"; echo "$2 --name $1"; fi; }
+# the run's constraint-row high-water mark (metrics.csv env_max_nefc; compare with the task's njmax)
+nefc_peak() { python3 -c "import csv,sys; r=list(csv.DictReader(open(sys.argv[1]))); v=[float(x['env_max_nefc']) for x in r if x.get('env_max_nefc')]; print('env_max_nefc: peak', max(v), 'at iteration', r[v.index(max(v))]['iteration'], 'of', r[-1]['iteration']) if v else None" "runs/$1/metrics.csv" 2>/dev/null; true; }
 # fast-preset learning runs (2 seeds each) of the tasks in $1 side by side on the one GPU, each
 # with 1/n of its memory; ant* tasks go to experiments.ppo_ant, the rest to ppo_metaworld. Each
 # gets SIGINT at $T_LEARN (it checkpoints and writes its metrics before it stops, within
@@ -69,7 +71,7 @@ learn_runs() {
       XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k "${LEARN_GRACE:-90}" "$t_learn" python3 -m $mod \
         $(run_args "gpu_$run" "--task $task --preset fast --seeds 2 $flags ${LEARN_FLAGS:-}") --no-progress > "/tmp/log_$run.txt" 2>&1
       kill $c; copy_run "gpu_$run" "$run"
-      echo "== $run"; quiet < "/tmp/log_$run.txt" | tail -"${LOG_LINES:-12}" ) &
+      echo "== $run"; quiet < "/tmp/log_$run.txt" | tail -"${LOG_LINES:-12}"; nefc_peak "gpu_$run" ) &
     pids="$pids $!"
   done
   wait $pids
