@@ -51,7 +51,7 @@ keep_copying() { while sleep 15; do copy_run "$1" "$2"; done; }
 run_args() { if ls "runs/$1/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then echo "--resume runs/$1"
              else rm -rf "runs/$1"; echo "$2 --name $1"; fi; }
 # the run's constraint-row high-water mark (metrics.csv env_max_nefc; compare with the task's njmax)
-nefc_peak() { python3 -c "import csv,sys; r=list(csv.DictReader(open(sys.argv[1]))); v=[float(x['env_max_nefc']) for x in r if x.get('env_max_nefc')]; print('env_max_nefc: peak', max(v), 'at iteration', r[v.index(max(v))]['iteration'], 'of', r[-1]['iteration']) if v else None" "runs/$1/metrics.csv" 2>/dev/null; true; }
+nefc_peak() { python3 -c "import csv,sys; r=list(csv.DictReader(open(sys.argv[1]))); v=[(float(x['env_max_nefc']), x['iteration']) for x in r if x.get('env_max_nefc')]; print('env_max_nefc: peak %g at iteration %s of' % max(v), r[-1]['iteration']) if v else None" "runs/$1/metrics.csv" 2>/dev/null; true; }
 # fast-preset learning runs (2 seeds each) of the tasks in $1 side by side on the one GPU, each
 # with 1/n of its memory; ant* tasks go to experiments.ppo_ant, the rest to ppo_metaworld. Each
 # gets SIGINT at $T_LEARN (it checkpoints and writes its metrics before it stops, within

@@ -133,8 +133,8 @@ class Rollout(NamedTuple):
   traj: Transition         # leaves (S, T, E, ...)
   last_pixels: jax.Array   # (S, E, V, H, W, C) observation after the last step
   last_proprio: jax.Array  # (S, E, P)
-  stats: Dict[str, jax.Array]  # (S,) episode sums of this rollout; ``env_<k>``: env metric
-                               # ``k`` summed over steps and worlds (``env_max_<k>``: its max)
+  stats: Dict[str, jax.Array]  # (S,) episode sums of this rollout; ``env_<name>``: env metric
+                               # summed over steps and worlds (maximised: see _is_max_metric)
 
 
 class Batch(NamedTuple):
@@ -181,6 +181,12 @@ class Trainer(NamedTuple):
 def seed_keys(key: jax.Array, num_seeds: int) -> jax.Array:
   """Per-seed keys ``fold_in(key, s)``: seed ``s`` gets the same key whatever ``num_seeds``."""
   return jax.vmap(lambda s: jax.random.fold_in(key, s))(jnp.arange(num_seeds))
+
+
+def _is_max_metric(name: str) -> bool:
+  """Env metrics named ``max_*`` (envs/core.State.metrics) are high-water marks: the rollout
+  keeps their maximum, not their sum."""
+  return name.startswith("max_")
 
 
 def _tree_where(pred, a, b):
@@ -274,17 +280,16 @@ def make_train(config: TrainConfig, env) -> Trainer:
     stats = {k: jnp.zeros((S,), jnp.float32) for k in
              ("episodes", "return_sum", "success_sum", "length_sum", "reward_sum")}
     for k in env_metrics:
-      stats[f"env_{k}"] = jnp.full((S,), -jnp.inf if k.startswith("max_") else 0.0, jnp.float32)
+      stats[f"env_{k}"] = jnp.full((S,), -jnp.inf if _is_max_metric(k) else 0.0, jnp.float32)
     return stats
 
   def add_env_metrics(stats, env_metrics):
     """Per-step env metrics (envs/core.State.metrics, (S*E_l,)) added to the rollout's (S,)
-    ``env_<k>`` sums, or maxima for names starting ``max_`` (buffer high-water marks such as
-    ``max_nefc``) -> the updated ``env_*`` entries."""
+    ``env_<name>`` sums or maxima -> the updated ``env_*`` entries."""
     out = {}
     for k, v in env_metrics.items():
       v, acc = per_seed(v.astype(jnp.float32)), stats[f"env_{k}"]
-      out[f"env_{k}"] = jnp.maximum(acc, v.max(-1)) if k.startswith("max_") else acc + v.sum(-1)
+      out[f"env_{k}"] = jnp.maximum(acc, v.max(-1)) if _is_max_metric(k) else acc + v.sum(-1)
     return out
 
   # ---- init
@@ -484,7 +489,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
     params, target_params, opt_state, metrics = networks.seed_map(update_seed)(
         ts.params, ts.target_params, ts.opt_state, traj, ro.last_pixels, ro.last_proprio,
         advantages, targets, k_upd)
-    maxima = {k: v for k, v in ro.stats.items() if k.startswith("env_max_")}
+    maxima = {k: v for k, v in ro.stats.items()
+              if k.startswith("env_") and _is_max_metric(k[len("env_"):])}
     stats = {**dp.psum({k: v for k, v in ro.stats.items() if k not in maxima}),
              **dp.pmax(maxima)}
     n_ep = stats["episodes"]

@@ -21,7 +21,6 @@ from mfsc_jax import checkpoint as ckpt_lib
 from mfsc_jax import config as config_lib
 from mfsc_jax import ppo
 
-
 KEY = jax.random.PRNGKey(7)
 
 
