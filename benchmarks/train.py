@@ -1,6 +1,7 @@
 """Training throughput: env steps/s of the presets, with a physics / render / learner split.
 
-For each preset, each piece jitted and timed separately (compile excluded, median of repeats):
+For each preset, each piece jitted and timed separately (compile excluded, median of repeats;
+``<piece>_first_s`` is its first call, compile included, for planning a fresh machine's time):
   physics   T env steps of the world batch, rendering off (env built with render=False)
   render    T env steps with rendering (physics + render)
   collect   the rollout: env + render + each seed's policy (what training actually runs)
@@ -28,7 +29,7 @@ import platform
 import statistics
 import sys
 import time
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Tuple
 
 from experiments.common import parse_set
 from mfsc_jax import config as config_lib
@@ -36,26 +37,30 @@ from mfsc_jax import config as config_lib
 NATIVE_CAMERAS = ("corner", "corner2", "topview")  # cameras of metaworld's own XML
 
 
-def _timeit(fn, repeats: int) -> float:
+def _timeit(fn, repeats: int) -> Tuple[float, float]:
+  """(median seconds of ``repeats`` warm calls, seconds of the first call: compile + one run)."""
   import jax
+  t0 = time.perf_counter()
   jax.block_until_ready(fn())           # compile + warm up
+  first = time.perf_counter() - t0
   ts = []
   for _ in range(repeats):
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
     ts.append(time.perf_counter() - t0)
-  return statistics.median(ts)
+  return statistics.median(ts), first
 
 
-def _time_fused(trainer, ts, cfg, repeats: int) -> float:
-  """Seconds per training iteration of ``train_chunk`` (rollout + learner in one program),
-  chained from ``ts`` (which is donated)."""
+def _time_fused(trainer, ts, cfg, repeats: int) -> Tuple[float, float]:
+  """(seconds per training iteration of ``train_chunk``: rollout + learner in one program,
+  chained from ``ts``, which is donated; seconds of the first chunk: compile + one chunk)."""
   state = {"ts": ts}
 
   def fused():
     state["ts"], m = trainer.train_chunk(state["ts"])
     return m
-  return _timeit(fused, repeats) / cfg.iters_per_chunk
+  median, first = _timeit(fused, repeats)
+  return median / cfg.iters_per_chunk, first
 
 
 PIECES = ("physics", "render", "collect", "learn", "fused", "baseline")
@@ -103,9 +108,11 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
               "rollout_steps": T, "steps_per_iteration": steps})
   key = jax.random.PRNGKey(0)
 
-  def record(piece: str, seconds: float):
+  def record(piece: str, timing: Tuple[float, float]):
+    seconds, first = timing
     out[f"{piece}_s"] = seconds
     out[f"{piece}_sps"] = steps / seconds
+    out[f"{piece}_first_s"] = first     # compile included: what a first call on a machine costs
     save()
 
   if cfg.devices != 1:
