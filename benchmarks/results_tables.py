@@ -50,8 +50,8 @@ def physics_table(r: dict) -> List[str]:
 def train_table(r: dict) -> List[str]:
   rows = [f"device: {r.get('device')}, {r.get('cpus')} host cores", "",
           "| preset | worlds x steps | physics | render | collect | learn | fused | "
-          "conventional (workers) | fused / conventional | 4M steps at fused |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
+          "conventional (workers) | fused / conventional | 4M steps at fused | fused first call s |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
   for p in r["presets"]:
     b = p.get("baseline") or {}
     fused = p.get("fused_sps")
@@ -61,9 +61,11 @@ def train_table(r: dict) -> List[str]:
     rows.append(f"| {p['preset']} | {p['world_batch']} x {p['rollout_steps']} | "
                 + " | ".join(_f(p.get(f"{k}_sps"), 0) for k in
                              ("physics", "render", "collect", "learn", "fused"))
-                + f" | {_f(conv, 0)} ({b.get('workers', '-')}) | {ratio} | {t4m} |")
+                + f" | {_f(conv, 0)} ({b.get('workers', '-')}) | {ratio} | {t4m} | "
+                + f"{_f(p.get('fused_first_s'), 0)} |")
   rows.append("")
-  rows.append("(env-steps/s of every piece, all worlds counted; 4M steps per seed)")
+  rows.append("(env-steps/s of every piece, all worlds counted; 4M steps per seed; first call: "
+              "compile + one chunk, s)")
   return rows
 
 

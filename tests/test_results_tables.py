@@ -19,9 +19,9 @@ def test_render_physics_train_tables():
   assert cells[0] == "drawer-close" and cells[4:] == ["90,000", "200,000", "100.0×", "10.0×"]
   train = {"device": "gpu", "cpus": 16, "presets": [{
       "preset": "fast", "world_batch": 1024, "rollout_steps": 32, "config": {"num_seeds": 1},
-      "fused_sps": 40000.0, "baseline": {"sps": 2000.0, "workers": 16}}]}
+      "fused_sps": 40000.0, "fused_first_s": 95.4, "baseline": {"sps": 2000.0, "workers": 16}}]}
   cells = _cells(rt.tables(train)[4])
-  assert cells[6:] == ["40,000", "2,000 (16)", "20.0×", "1.7 min"]
+  assert cells[6:] == ["40,000", "2,000 (16)", "20.0×", "1.7 min", "95"]
 
 
 def test_learning_table_reads_a_run_dir(tmp_path):
