@@ -9,8 +9,8 @@ never do. This measures how many rows worlds ask for under three action distribu
 - ``pushing``: a per-episode mean of magnitude U(0.5, 1) and random sign plus N(0, 0.1) noise:
   the hand keeps pressing one way (into the table, the object, its mocap bounds).
 
-Native metaworld (C MuJoCo) records every physics substep; MJX-Warp (one batched env) the last
-substep of each control step. Each prints one JSON line: maximum, 99.9th percentile, and how many
+Native metaworld (C MuJoCo) records every physics substep; MJX-Warp (one batched env, one
+compiled scan per episode) the last substep of each control step (its ``max_nefc`` metric). Each prints one JSON line: maximum, 99.9th percentile, and how many
 samples exceed 96 / 160 / the env's ``njmax``.
 
     python -m benchmarks.constraint_rows --task drawer-close --policy pushing \
@@ -85,15 +85,22 @@ def run_warp(task: str, policy: str, worlds: int, episodes: int, steps: int, see
   import jax.numpy as jnp
   from envs.metaworld.env import MetaWorldEnv
   env = MetaWorldEnv(task, worlds, render=False, episode_length=steps)
-  reset, step = jax.jit(env.reset), jax.jit(env.step)
+
+  @jax.jit
+  def episode(s, actions):
+    """One episode of (steps, worlds, 4) actions -> (state, (steps, worlds) rows per step)."""
+    def body(s, a):
+      s = env.step(s, a)
+      return s, s.metrics["max_nefc"]   # this step's physics, before the episode-end reset
+    return jax.lax.scan(body, s, actions)
+
   rng = np.random.default_rng(seed)
-  s = reset(jax.random.PRNGKey(seed))
+  s = jax.jit(env.reset)(jax.random.PRNGKey(seed))
   hist = np.zeros(4096, np.int64)
   t0 = time.perf_counter()
   for ep in range(episodes):
-    for a in episode_actions(policy, rng, worlds, steps):
-      s = step(s, jnp.asarray(a))
-      np.add.at(hist, np.minimum(np.asarray(s.data._impl.nefc), hist.size - 1), 1)
+    s, rows = episode(s, jnp.asarray(episode_actions(policy, rng, worlds, steps)))
+    np.add.at(hist, np.minimum(np.asarray(rows).astype(np.int64), hist.size - 1), 1)
     print(f"  warp episode {ep + 1}/{episodes}: max so far {int(np.nonzero(hist)[0].max())}",
           flush=True)
   return summary(hist, env.njmax, backend=f"mjx-warp ({jax.devices()[0].platform}, last substep)",
