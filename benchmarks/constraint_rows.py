@@ -10,8 +10,9 @@ never do. This measures how many rows worlds ask for under three action distribu
   the hand keeps pressing one way (into the table, the object, its mocap bounds).
 
 Native metaworld (C MuJoCo) records every physics substep; MJX-Warp (one batched env, one
-compiled scan per episode) the last substep of each control step (its ``max_nefc`` metric). Each prints one JSON line: maximum, 99.9th percentile, and how many
-samples exceed 96 / 160 / the env's ``njmax``.
+compiled scan per episode) the last substep of each control step (its ``max_nefc`` metric).
+Each prints one JSON line: maximum, 99.9th percentile, and how many samples exceed 96 / 160 /
+the env's ``njmax``.
 
     python -m benchmarks.constraint_rows --task drawer-close --policy pushing \
         --native-episodes 600 --warp-worlds 16 --warp-episodes 6

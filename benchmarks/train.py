@@ -68,12 +68,15 @@ PIECES = ("physics", "render", "collect", "learn", "fused", "baseline")
 
 def _profile_fused(trainer, ts, log_dir: str, top: int = 25):
   """One ``train_chunk`` under jax.profiler (after a warm-up one; ``ts`` is donated, so the
-  chained state comes back). Returns (state, text): the per-thread busy time and top ops of
-  benchmarks.profile_summary, also written to ``log_dir/summary.txt``."""
+  chained state comes back). Returns (state, text, first_s): the per-thread busy time and top ops
+  of benchmarks.profile_summary, also written to ``log_dir/summary.txt``, and the seconds of the
+  warm-up chunk (the fused loop's first call: compile + one chunk)."""
   import jax
   from benchmarks import profile_summary
+  t0 = time.perf_counter()
   ts, m = trainer.train_chunk(ts)             # compiled and warm before the trace
   jax.block_until_ready(m)
+  first_s = time.perf_counter() - t0
   with jax.profiler.trace(log_dir, create_perfetto_trace=True):
     ts, m = trainer.train_chunk(ts)
     jax.block_until_ready(m)
@@ -81,7 +84,7 @@ def _profile_fused(trainer, ts, log_dir: str, top: int = 25):
       profile_summary.load_events(profile_summary.find_trace(log_dir))), top)
   with open(os.path.join(log_dir, "summary.txt"), "w") as f:
     f.write(text + "\n")
-  return ts, text
+  return ts, text, first_s
 
 
 def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dict[str, Any]:
@@ -112,7 +115,8 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
     seconds, first = timing
     out[f"{piece}_s"] = seconds
     out[f"{piece}_sps"] = steps / seconds
-    out[f"{piece}_first_s"] = first     # compile included: what a first call on a machine costs
+    # compile included: what a first call on a machine costs (kept if the profile took it)
+    out.setdefault(f"{piece}_first_s", first)
     save()
 
   if cfg.devices != 1:
@@ -168,7 +172,7 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
   if args.profile:
     # before the fused timing, which donates ts
     log_dir = os.path.join(args.profile, name)
-    ts, text = _profile_fused(trainer, ts, log_dir)
+    ts, text, out["fused_first_s"] = _profile_fused(trainer, ts, log_dir)
     print(text, flush=True)
     out["profile"] = log_dir
   if "fused" in pieces:
