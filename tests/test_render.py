@@ -72,7 +72,12 @@ def _baseline(m, datas, views, h=H, w=W):
     try:
         ren = mujoco.Renderer(m, h, w)
     except Exception as e:  # pragma: no cover
-        pytest.skip(f"mujoco.Renderer unavailable (set MUJOCO_GL=osmesa before importing mujoco): {e}")
+        # a backend asked for by name (the README's command sets MUJOCO_GL=osmesa) must work:
+        # skipping then would let the whole reference comparison pass unseen
+        msg = f"mujoco.Renderer unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): {e}"
+        if os.environ.get("MUJOCO_GL"):
+            pytest.fail(msg + "; install libosmesa6 (osmesa) or unset MUJOCO_GL to skip")
+        pytest.skip(msg)
     opt = mujoco.MjvOption()
     opt.sitegroup[:] = 0  # Warp draws no sites
     rgb, dep, seg = [], [], []
