@@ -21,7 +21,8 @@
 #            LEARN_FLAGS: extra flags of a fresh run (a resumed run keeps its own config)
 #   pickdtype  adds `--compute-dtype bfloat16` to LEARN_FLAGS if train_s2bf16.json's fused
 #            iteration was >= 15% faster than train_s2.json's (both from `train` steps of this call);
-#            also writes them to /tmp/learn_flags
+#            also writes them to /tmp/learn_flags. PICK_F32_S=S stands in for a missing train_s2.json
+#            (float32 seconds per iteration from an earlier machine, when the call has no time for both)
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
@@ -104,8 +105,11 @@ for s in $steps; do
     learn)   learn_runs "${LEARN_TASK:-drawer-close}" ;;
     pickdtype) LEARN_FLAGS="${LEARN_FLAGS:-} $(python3 - "$out/train_s2.json" "$out/train_s2bf16.json" <<'EOF'
 import json, sys
+import os
 try:
-  f32, bf16 = (json.load(open(p))["presets"][0]["fused_s"] for p in sys.argv[1:])
+  f32, bf16 = (json.load(open(p))["presets"][0]["fused_s"]
+               if os.path.exists(p) or "PICK_F32_S" not in os.environ else float(os.environ["PICK_F32_S"])
+               for p in sys.argv[1:])
 except (OSError, KeyError, IndexError, ValueError) as e:   # a bench that did not finish
   sys.exit(print(f"pickdtype: float32 ({e!r})", file=sys.stderr))
 print(f"pickdtype: float32 {f32:.2f} s, bfloat16 {bf16:.2f} s per iteration", file=sys.stderr)
