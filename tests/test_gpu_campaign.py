@@ -1,0 +1,38 @@
+"""benchmarks/gpu_campaign.sh's `pickdtype` step: which compute dtype a GPU learning run gets
+from the two-seed fused benchmarks of the same call (bash + python3, no GPU)."""
+import json
+import os
+import pathlib
+import subprocess
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _pick(tmp_path, f32=None, bf16=None, **env):
+  for name, s in (("train_s2.json", f32), ("train_s2bf16.json", bf16)):
+    if s is not None:
+      (tmp_path / name).write_text(json.dumps({"presets": [{"fused_s": s}]}))
+  flags = pathlib.Path("/tmp/learn_flags")
+  flags.unlink(missing_ok=True)
+  r = subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "pickdtype"], cwd=tmp_path,
+                     env={**os.environ, "OUT": str(tmp_path), "LEARN_FLAGS": "--iters-per-chunk 1",
+                          **env}, capture_output=True, text=True, timeout=60)
+  assert r.returncode == 0, r.stderr
+  return flags.read_text().split(), r.stderr
+
+
+@pytest.mark.parametrize("f32,bf16,picked", [(10.0, 7.0, True), (10.0, 9.0, False)])
+def test_bfloat16_only_when_at_least_15_percent_faster(tmp_path, f32, bf16, picked):
+  flags, log = _pick(tmp_path, f32, bf16)
+  assert flags[:2] == ["--iters-per-chunk", "1"]          # the caller's flags are kept
+  assert ("--compute-dtype" in flags) == picked
+  assert f"float32 {f32:.2f} s, bfloat16 {bf16:.2f} s" in log
+
+
+def test_pick_f32_s_stands_in_for_a_missing_float32_benchmark(tmp_path):
+  flags, log = _pick(tmp_path, None, 7.0, PICK_F32_S="10.0")
+  assert flags[-2:] == ["--compute-dtype", "bfloat16"]
+  flags, log = _pick(tmp_path, None, 7.0)                  # neither: float32, and it says why
+  assert "--compute-dtype" not in flags and "FileNotFoundError" in log
