@@ -21,7 +21,7 @@
 #            LEARN_FLAGS: extra flags of a fresh run (a resumed run keeps its own config)
 #   pickdtype  adds `--compute-dtype bfloat16` to LEARN_FLAGS if train_s2bf16.json's fused
 #            iteration was >= 15% faster than train_s2.json's (both from `train` steps of this call);
-#            also writes them to /tmp/learn_flags. PICK_F32_S=S stands in for a missing train_s2.json
+#            also writes them to $LEARN_FLAGS_FILE (/tmp/learn_flags). PICK_F32_S=S stands in for a missing train_s2.json
 #            (float32 seconds per iteration from an earlier machine, when the call has no time for both)
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
@@ -104,19 +104,20 @@ for s in $steps; do
                --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
     learn)   learn_runs "${LEARN_TASK:-drawer-close}" ;;
     pickdtype) LEARN_FLAGS="${LEARN_FLAGS:-} $(python3 - "$out/train_s2.json" "$out/train_s2bf16.json" <<'EOF'
-import json, sys
-import os
+import json, os, sys
+fused_s = lambda p: json.load(open(p))["presets"][0]["fused_s"]
+f32_json, bf16_json = sys.argv[1:]
 try:
-  f32, bf16 = (json.load(open(p))["presets"][0]["fused_s"]
-               if os.path.exists(p) or "PICK_F32_S" not in os.environ else float(os.environ["PICK_F32_S"])
-               for p in sys.argv[1:])
+  stand_in = "PICK_F32_S" in os.environ and not os.path.exists(f32_json)
+  f32 = float(os.environ["PICK_F32_S"]) if stand_in else fused_s(f32_json)
+  bf16 = fused_s(bf16_json)
 except (OSError, KeyError, IndexError, ValueError) as e:   # a bench that did not finish
   sys.exit(print(f"pickdtype: float32 ({e!r})", file=sys.stderr))
 print(f"pickdtype: float32 {f32:.2f} s, bfloat16 {bf16:.2f} s per iteration", file=sys.stderr)
 if bf16 < 0.85 * f32:
   print("--compute-dtype bfloat16")
 EOF
-)"; echo "$LEARN_FLAGS" > /tmp/learn_flags ;;   # for later calls on this machine
+)"; echo "$LEARN_FLAGS" > "${LEARN_FLAGS_FILE:-/tmp/learn_flags}" ;;   # for later calls on this machine
     profile) # one fused chunk of the fast preset under jax.profiler; its busiest ops come back as text
              timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets ${PROFILE_PRESET:-fast} \
                --pieces fused --repeats 2 --profile /tmp/profile ${TRAIN_SET:-} --out "$out/profile.json" 2>&1 \

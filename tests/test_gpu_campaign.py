@@ -14,11 +14,12 @@ def _pick(tmp_path, f32=None, bf16=None, **env):
   for name, s in (("train_s2.json", f32), ("train_s2bf16.json", bf16)):
     if s is not None:
       (tmp_path / name).write_text(json.dumps({"presets": [{"fused_s": s}]}))
-  flags = pathlib.Path("/tmp/learn_flags")
+  flags = tmp_path / "learn_flags"
   flags.unlink(missing_ok=True)
   r = subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "pickdtype"], cwd=tmp_path,
                      env={**os.environ, "OUT": str(tmp_path), "LEARN_FLAGS": "--iters-per-chunk 1",
-                          **env}, capture_output=True, text=True, timeout=60)
+                          "LEARN_FLAGS_FILE": str(flags), **env},
+                     capture_output=True, text=True, timeout=60)
   assert r.returncode == 0, r.stderr
   return flags.read_text().split(), r.stderr
 
