@@ -6,7 +6,8 @@
 
 Curves: one figure per task (``config.env``), one panel per metric (success rate, episode
 return, and the mean reward per env step where the runs log it: the one dense signal while
-episodes are long), one line per algorithm (label ``algo`` plus ablation flags), x = env steps per seed.
+episodes are long; ``--metrics`` picks others, e.g. ``success_rate,fused_spread``), one line per
+algorithm (label ``algo`` plus ablation flags), x = env steps per seed.
 Seeds are pooled over every run of a (task, label) group: a run with ``--seeds N`` contributes
 N seeds. ``metrics.csv`` is read in any of three layouts: one row per iteration and seed (a
 ``seed`` column, what ``experiments.common`` writes), per-seed columns (``<metric>_seed<k>``
@@ -32,7 +33,8 @@ import numpy as np
 
 METRICS = ("success_rate", "episode_return")
 LABELS = {"success_rate": "success rate", "episode_return": "episode return",
-          "step_reward": "reward per env step"}
+          "step_reward": "reward per env step",
+          "fused_spread": "fused-state spread (1 - |mean z|^2)"}
 DENSE = ("step_reward",)   # drawn as a third panel when a run logs it
 
 
@@ -113,7 +115,7 @@ def run_info(run_dir: str) -> Dict[str, str]:
   algo = c.get("algo", "?")
   tags = []
   if algo == "mfsc":
-    for field, tag in (("bisim", "w/o Bis"), ("mlr", "w/o MLR")):
+    for field, tag in (("bisim", "w/o Bis"), ("mlr", "w/o MLR"), ("dyn", "w/o Dyn")):
       if c.get(field) is False:
         tags.append(tag)
     if c.get("fusion") == "mean":
@@ -193,11 +195,26 @@ def curve_points(x: np.ndarray, values: np.ndarray, confidence: float = 0.95):
   return x[ok], mean[ok], lo[ok], hi[ok], n[ok]
 
 
+def _check_metrics_logged(run_dirs: Sequence[str], metrics: Sequence[str]) -> None:
+  """A requested metric that no run's metrics.csv has a column for is a typo: say so."""
+  cols = set()
+  for d in run_dirs:
+    path = os.path.join(d, "metrics.csv")
+    if os.path.exists(path):
+      with open(path, newline="") as f:
+        cols.update(re.sub(r"(_seed|/seed|\[)\d+\]?$", "", c) for c in next(csv.reader(f), []))
+  missing = [m for m in metrics if m not in METRICS and m not in cols]
+  if cols and missing:
+    raise ValueError(f"metric(s) {', '.join(missing)} not in any metrics.csv; logged columns: "
+                     f"{', '.join(sorted(cols))}")
+
+
 def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
                          metrics: Sequence[str] = METRICS, smooth: int = 1,
                          confidence: float = 0.95) -> List[str]:
   """One PNG per task (``curves_<task>.png``); returns the paths."""
   plt = _plt()
+  _check_metrics_logged(run_dirs, metrics)
   os.makedirs(out_dir, exist_ok=True)
   paths = []
   for task, by_label in sorted(group_runs(run_dirs, tuple(metrics) + DENSE).items()):
@@ -212,7 +229,8 @@ def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
         if np.any(~np.isnan(lo)):
           ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
       if not logged(m):
-        ax.text(0.5, 0.5, "no value logged yet\n(no episode has ended)", ha="center",
+        why = "(no episode has ended)" if m in METRICS else "(not in these runs' metrics.csv)"
+        ax.text(0.5, 0.5, "no value logged yet\n" + why, ha="center",
                 va="center", transform=ax.transAxes, color="0.4")
       ax.set_xlabel("env steps (per seed)")
       ax.set_ylabel(LABELS.get(m, m))
@@ -414,6 +432,9 @@ def main(argv=None) -> int:
   c = sub.add_parser("curves", help="learning curves from runs/*/metrics.csv")
   c.add_argument("runs", nargs="+")
   c.add_argument("--smooth", type=int, default=1, help="moving average over N iterations")
+  c.add_argument("--metrics", type=lambda v: tuple(m for m in v.split(",") if m),
+                 default=METRICS, help="comma-separated metrics.csv columns, one panel each "
+                 f"(default {','.join(METRICS)}; e.g. add fused_spread, loss_fus)")
   b = sub.add_parser("bars", help="condition bars from eval_sweep CSVs")
   b.add_argument("csvs", nargs="+")
   b.add_argument("--metric", default="success_rate", choices=("success_rate", "episode_return"))
@@ -429,7 +450,7 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   try:
     if args.cmd == "curves":
-      paths = plot_learning_curves(args.runs, args.out, smooth=args.smooth)
+      paths = plot_learning_curves(args.runs, args.out, metrics=args.metrics, smooth=args.smooth)
     elif args.cmd == "bars":
       paths = plot_condition_bars(args.csvs, args.out, args.metric, args.mode)
     else:

@@ -31,10 +31,10 @@ def _run(root, name, algo, layout, seeds=2, iters=6, env="toy/reach", **cfg):
     w = csv.writer(f)
     if layout == "long":   # what experiments.common writes
       w.writerow(["iteration", "env_steps", "seed", "sps", "episode_return", "loss",
-                  "success_rate"])
+                  "success_rate", "fused_spread"])
       for it, st, per in rows:
         for s, p in enumerate(per):
-          w.writerow([it, st, s, 1.0, p["episode_return"], 0.1, p["success_rate"]])
+          w.writerow([it, st, s, 1.0, p["episode_return"], 0.1, p["success_rate"], 0.5 / it])
     elif layout == "wide":
       w.writerow(["iteration", "env_steps"] + [f"{m}_seed{s}" for m in plot.METRICS
                                                for s in range(seeds)])
@@ -55,6 +55,7 @@ def runs(tmp_path):
           _run(root, "b-mfsc", "mfsc", "wide", seeds=2),          # pooled with a: 5 seeds
           _run(root, "c-ppo", "ppo", "mean", seeds=4),
           _run(root, "d-nobis", "mfsc", "long", bisim=False),
+          _run(root, "f-nodyn", "mfsc", "long", dyn=False),
           _run(root, "e-mw", "rad", "long", env="metaworld/drawer-close", iters=4)]
 
 
@@ -66,7 +67,7 @@ def test_load_metrics_layouts(runs):
   assert plot.load_metrics(runs[2])["episode_return"].shape == (1, 6)
   g = plot.group_runs(runs)
   assert set(g) == {"toy/reach", "metaworld/drawer-close"}
-  assert set(g["toy/reach"]) == {"MFSC", "PPO", "MFSC (w/o Bis)"}
+  assert set(g["toy/reach"]) == {"MFSC", "PPO", "MFSC (w/o Bis)", "MFSC (w/o Dyn)"}
   assert g["toy/reach"]["MFSC"]["success_rate"].shape == (5, 6)
 
 
@@ -91,6 +92,17 @@ def test_learning_curve_pngs(runs, tmp_path):
   for p in paths:
     assert os.path.getsize(p) > 5000
   assert plot.main(["curves", *runs, "--out", str(tmp_path / "cli")]) == 0
+
+
+def test_extra_metric_panels(runs, tmp_path, capsys):
+  g = plot.group_runs(runs, ("fused_spread",))
+  np.testing.assert_allclose(g["toy/reach"]["MFSC (w/o Dyn)"]["fused_spread"][0],
+                             [0.5 / it for it in range(1, 7)])
+  assert np.isnan(g["toy/reach"]["PPO"]["fused_spread"]).all()   # a column that run lacks
+  assert plot.main(["curves", *runs, "--metrics", "success_rate,fused_spread",
+                    "--out", str(tmp_path / "fig")]) == 0
+  assert plot.main(["curves", *runs, "--metrics", "fused_sprad", "--out", str(tmp_path)]) == 2
+  assert "fused_sprad not in any metrics.csv" in capsys.readouterr().err
 
 
 def _eval_rows(run, algo, env, conds, rng, seeds=3):
