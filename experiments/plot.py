@@ -65,6 +65,12 @@ def mean_ci(values: np.ndarray, confidence: float = 0.95) -> Tuple[np.ndarray, .
 # --------------------------------------------------------------------------- runs
 
 
+def _seed_columns(cols: Sequence[str], metric: str) -> List[Tuple[int, str]]:
+  """``(seed, column)`` of ``metric``'s per-seed columns (wide layout), by seed."""
+  pat = re.compile(rf"^{re.escape(metric)}(?:_seed|/seed|\[)(\d+)\]?$")
+  return sorted((int(pat.match(c).group(1)), c) for c in cols if pat.match(c))
+
+
 def load_metrics(run_dir: str, metrics: Sequence[str] = METRICS) -> Dict[str, np.ndarray]:
   """``{"env_steps": (T,), metric: (S, T)}`` from a run's ``metrics.csv`` (three layouts)."""
   path = os.path.join(run_dir, "metrics.csv")
@@ -95,8 +101,7 @@ def load_metrics(run_dir: str, metrics: Sequence[str] = METRICS) -> Dict[str, np
   else:
     steps = [num(r[step_col]) for r in rows]
     for m in metrics:
-      pat = re.compile(rf"^{re.escape(m)}(?:_seed|/seed|\[)(\d+)\]?$")
-      per = sorted(((int(pat.match(c).group(1)), c) for c in cols if pat.match(c)))
+      per = _seed_columns(cols, m)
       if per:                                                  # wide: per-seed columns
         out[m] = np.array([[num(r[c]) for r in rows] for _, c in per])
       elif m in cols:                                          # means only: one "seed"
@@ -197,13 +202,15 @@ def curve_points(x: np.ndarray, values: np.ndarray, confidence: float = 0.95):
 
 def _check_metrics_logged(run_dirs: Sequence[str], metrics: Sequence[str]) -> None:
   """A requested metric that no run's metrics.csv has a column for is a typo: say so."""
-  cols = set()
+  headers = []
   for d in run_dirs:
     path = os.path.join(d, "metrics.csv")
     if os.path.exists(path):
       with open(path, newline="") as f:
-        cols.update(re.sub(r"(_seed|/seed|\[)\d+\]?$", "", c) for c in next(csv.reader(f), []))
-  missing = [m for m in metrics if m not in METRICS and m not in cols]
+        headers.append(next(csv.reader(f), []))
+  logs = lambda cols, m: m in cols or bool(_seed_columns(cols, m))
+  missing = [m for m in metrics if m not in METRICS and not any(logs(h, m) for h in headers)]
+  cols = {c for h in headers for c in h}
   if cols and missing:
     raise ValueError(f"metric(s) {', '.join(missing)} not in any metrics.csv; logged columns: "
                      f"{', '.join(sorted(cols))}")
