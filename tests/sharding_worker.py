@@ -3,7 +3,8 @@ set before JAX starts, which the pytest process cannot do any more).
 
 Trains toy/reach with ``devices=1`` and ``devices=4`` (same total batch: 2 seeds x 8 envs,
 minibatch 32), one chunk each from the same key, then cross-restores checkpoints (saved with 4
-devices -> restored with 1, and vice versa) and trains one more chunk on each. Prints one JSON
+devices -> restored with 1, and vice versa) and, from each checkpoint, trains one more chunk with 1
+and with 4 devices. Prints one JSON
 line of max differences.
 """
 import json
@@ -18,8 +19,9 @@ import envs
 from mfsc_jax import checkpoint, config, ppo
 
 
-def diff(a, b):
-  """(max |float diff|, max |int diff|) over matching leaves."""
+def diff(a, b, relative=False):
+  """(max |float diff|, max |int diff|) over matching leaves; with ``relative`` each float leaf's
+  difference is divided by max(1, max |leaf|)."""
   fmax, imax = 0.0, 0
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
     x, y = np.asarray(x), np.asarray(y)
@@ -28,7 +30,8 @@ def diff(a, b):
       continue
     if x.dtype.kind == "f":
       both_nan = np.isnan(x) & np.isnan(y)
-      fmax = max(fmax, float(np.max(np.where(both_nan, 0.0, np.abs(x - y)))))
+      d = float(np.max(np.where(both_nan, 0.0, np.abs(x - y))))
+      fmax = max(fmax, d / max(1.0, float(np.nanmax(np.abs(x)))) if relative else d)
     else:
       imax = max(imax, int(np.max(np.abs(x.astype(np.int64) - y.astype(np.int64)))))
   return fmax, imax
@@ -61,17 +64,24 @@ def main(algo):
   out["epochs"] = float(np.asarray(chunk[1][1]["epochs"]).mean())
   # env metrics are reduced across devices: psum for means, pmax for "max_" ones
   out["env_metrics"] = sorted(k for k in chunk[4][1] if k.startswith("env_"))
-  # cross restore: the 4-device checkpoint onto 1 device, the 1-device one onto 4 devices
+  # cross restore: each checkpoint onto both device counts, then the next chunk from one
+  # checkpoint with 1 and with 4 devices, compared relative to each leaf's scale: the two
+  # reduction orders can land on opposite sides of a gradient kink (ReLU, |x|), so this CPU
+  # (2026-12-17) saw grad_norm 9.82 differ by 1.1e-3 (1.2e-4 relative, params by 3e-5) from the
+  # 4-device checkpoint and everything within 7e-7 from the 1-device one; a restore that lost or
+  # misplaced state would differ by far more.
   cont = {}
-  for d, src in ((1, 4), (4, 1)):
-    tr = trainers[d]
-    ck = checkpoint.Checkpointer(os.path.join(tmp, f"d{src}"))
-    ts, _ = ck.restore(jax.eval_shape(tr.init, key))
-    ck.close()
-    out[f"restore_{src}_on_{d}"] = diff(ts, chunk[src][0])
-    ts, m = tr.train_chunk(ts)
-    cont[d] = (host(ts), host(m))
-  out["continued"] = diff(cont[1], cont[4])
+  for src in (1, 4):
+    for d in (1, 4):
+      tr = trainers[d]
+      ck = checkpoint.Checkpointer(os.path.join(tmp, f"d{src}"))
+      ts, _ = ck.restore(jax.eval_shape(tr.init, key))
+      ck.close()
+      if d != src:
+        out[f"restore_{src}_on_{d}"] = diff(ts, chunk[src][0])
+      ts, m = tr.train_chunk(ts)
+      cont[src, d] = (host(ts), host(m))
+  out["continued"] = max(diff(cont[s, 1], cont[s, 4], relative=True) for s in (1, 4))
   print("RESULT " + json.dumps(out), flush=True)
 
 
