@@ -4,8 +4,7 @@ set before JAX starts, which the pytest process cannot do any more).
 Trains toy/reach with ``devices=1`` and ``devices=4`` (same total batch: 2 seeds x 8 envs,
 minibatch 32), one chunk each from the same key, then cross-restores checkpoints (saved with 4
 devices -> restored with 1, and vice versa) and, from each checkpoint, trains one more chunk with 1
-and with 4 devices. Prints one JSON
-line of max differences.
+and with 4 devices. Prints one JSON line of max differences.
 """
 import json
 import os
@@ -70,18 +69,20 @@ def main(algo):
   # (2026-12-17) saw grad_norm 9.82 differ by 1.1e-3 (1.2e-4 relative, params by 3e-5) from the
   # 4-device checkpoint and everything within 7e-7 from the 1-device one; a restore that lost or
   # misplaced state would differ by far more.
-  cont = {}
+  continued = []
   for src in (1, 4):
-    for d in (1, 4):
-      tr = trainers[d]
-      ck = checkpoint.Checkpointer(os.path.join(tmp, f"d{src}"))
+    ck = checkpoint.Checkpointer(os.path.join(tmp, f"d{src}"))
+    cont = {}
+    for d, tr in trainers.items():
       ts, _ = ck.restore(jax.eval_shape(tr.init, key))
-      ck.close()
       if d != src:
         out[f"restore_{src}_on_{d}"] = diff(ts, chunk[src][0])
       ts, m = tr.train_chunk(ts)
-      cont[src, d] = (host(ts), host(m))
-  out["continued"] = max(diff(cont[s, 1], cont[s, 4], relative=True) for s in (1, 4))
+      cont[d] = (host(ts), host(m))
+    ck.close()
+    continued.append(diff(cont[1], cont[4], relative=True))
+  # float and int maxima separately (a max over the tuples would hide the other's int diff)
+  out["continued"] = [max(c[0] for c in continued), max(c[1] for c in continued)]
   print("RESULT " + json.dumps(out), flush=True)
 
 

@@ -6,8 +6,9 @@
   of pmean / psum_scatter vs one device), integer / uint8 leaves (pixels, keys, step counts)
   exactly; a checkpoint saved with 4 devices restores bitwise onto 1 device and vice versa, and
   the next iteration from one checkpoint with 1 and with 4 devices agrees to 1e-3 of each leaf's
-  scale (observed 1.2e-4: the two reduction orders can fall on either side of a ReLU kink). Runs in a subprocess (tests/sharding_worker.py)
-  because XLA_FLAGS must be set before JAX starts.
+  scale (observed 1.2e-4: the two reduction orders can fall on either side of a ReLU kink).
+  Runs in a subprocess (tests/sharding_worker.py) because XLA_FLAGS must be set before JAX
+  starts.
 * MJX-Warp env state (drawer-close physics, 4 worlds) checkpointed from 2 shards restores onto
   1 device and vice versa: strict restore names the per-device contact counter whose shape
   differs, restore with ``envs.is_scratch_leaf`` gives qpos bitwise and 8 more steps that equal
