@@ -1,8 +1,10 @@
-"""Figures from runs: learning curves, condition bars, attention and Grad-CAM maps (PNGs).
+"""Figures from runs: learning curves, condition bars, attention and Grad-CAM maps, and how
+much the policy depends on its observations (PNGs).
 
   python -m experiments.plot curves runs/* --out figures/            # mean +- 95% CI over seeds
   python -m experiments.plot bars runs/*/eval.csv --out figures/     # full vs missing vs noisy
-  python -m experiments.plot interpret runs/<mfsc run> --out figures/  # attention + Grad-CAM
+  python -m experiments.plot interpret runs/<mfsc run> --out figures/  # attention, Grad-CAM,
+                                                                      # policy mean per obs
 
 Curves: one figure per task (``config.env``), one panel per metric (success rate, episode
 return, and the mean reward per env step where the runs log it: the one dense signal while
@@ -394,11 +396,34 @@ def plot_gradcam(images: np.ndarray, cams: np.ndarray, view_names: Sequence[str]
   return out_path
 
 
+def plot_action_dependence(bias: np.ndarray, spread: np.ndarray, out_path: str,
+                           title: str = "") -> str:
+  """Policy mean per action dimension over a set of observations: bars at the mean (``bias``,
+  ``(A,)``), whiskers +- its std over the observations (``spread``, ``(A,)``). Whiskers that
+  vanish next to the bars mark a policy that ignores its observations."""
+  plt = _plt()
+  bias, spread = np.asarray(bias, np.float64), np.asarray(spread, np.float64)
+  x = np.arange(bias.shape[0])
+  fig, ax = plt.subplots(figsize=(max(3.5, 0.9 * len(x) + 1.5), 3.2))
+  ax.bar(x, bias, yerr=spread, capsize=4, color="tab:blue", alpha=0.8, ecolor="black")
+  ax.axhline(0.0, color="grey", lw=0.8)
+  ax.set_xticks(x)
+  ax.set_xticklabels([f"a[{i}]" for i in x])
+  ax.set_ylabel("policy mean action")
+  ratio = spread.mean() / max(np.abs(bias).mean(), 1e-12)
+  ax.set_title(f"std over obs / |mean|: {ratio:.3g}", fontsize=9)
+  fig.suptitle(title or "policy mean action over observations", fontsize=9)
+  fig.tight_layout()
+  fig.savefig(out_path, dpi=110)
+  plt.close(fig)
+  return out_path
+
+
 def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
                   steps: int = 16, samples: int = 3, target: str = "value",
                   step: Optional[int] = None, params=None, config=None) -> List[str]:
-  """Attention and Grad-CAM PNGs for seed ``seed`` of an MFSC run, on observations of its own
-  policy (``num_envs`` worlds x ``steps`` steps); returns the paths. ``params`` / ``config``
+  """Attention, Grad-CAM and action-dependence PNGs for seed ``seed`` of an MFSC run, on
+  observations of its own policy (``num_envs`` worlds x ``steps`` steps); returns the paths. ``params`` / ``config``
   may be given instead of reading ``run_dir``'s checkpoint."""
   import jax
   import jax.numpy as jnp
@@ -426,6 +451,10 @@ def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
   paths.append(plot_gradcam(crop[idx], np.asarray(cams)[idx], env.views,
                             os.path.join(out_dir, f"gradcam_{name}.png"),
                             f"{name} seed {seed}: Grad-CAM of {target}"))
+  bias, spread = ev.action_dependence(p, config, flat_pix, flat_prop)
+  paths.append(plot_action_dependence(bias, spread, os.path.join(out_dir, f"policy_{name}.png"),
+                                      f"{name} seed {seed}: policy mean over "
+                                      f"{flat_pix.shape[0]} observations"))
   return paths
 
 
@@ -446,7 +475,7 @@ def main(argv=None) -> int:
   b.add_argument("csvs", nargs="+")
   b.add_argument("--metric", default="success_rate", choices=("success_rate", "episode_return"))
   b.add_argument("--mode", default="deterministic", choices=("deterministic", "stochastic"))
-  i = sub.add_parser("interpret", help="attention + Grad-CAM of an MFSC run")
+  i = sub.add_parser("interpret", help="attention, Grad-CAM and policy mean over observations of an MFSC run")
   i.add_argument("run")
   i.add_argument("--seed", type=int, default=0)
   i.add_argument("--target", default="value", help="value | action:<i>")

@@ -491,6 +491,23 @@ def collect_observations(params_seed, config: TrainConfig, env, steps: int, key,
   return go(k_reset, k_run)
 
 
+def action_dependence(params_seed, config: TrainConfig, pixels, proprio) -> Tuple[np.ndarray, ...]:
+  """How much one seed's policy mean depends on what it sees: ``(bias (A,), spread (A,))``.
+
+  ``pixels (N, V, H, W, C)`` uint8 and ``proprio (N, P)``: N observations, e.g. those of
+  :func:`collect_observations` flattened over (steps, worlds). ``bias`` is the mean over the N
+  observations of the policy mean ``mu(o)`` (action units, before clipping to [-1, 1]),
+  ``spread`` its std over them. ``spread`` far below ``|bias|`` is a policy acting open-loop, the
+  same action whatever it sees: what a collapsed fused state leaves it (``fused_spread`` ~ 0).
+  """
+  action_size = params_seed["params"]["actor_critic"]["actor"]["kernel"].shape[-1]
+  agent = make_agent(config, action_size)
+  mean = jax.jit(lambda p, x, q: policy_outputs(agent, config, p, x, q)[0])(
+      params_seed, pixels, proprio)
+  mean = np.asarray(mean, np.float64)
+  return mean.mean(axis=0), mean.std(axis=0)
+
+
 def grad_cam(params_seed, config: TrainConfig, pixels, proprio, target: str = "value",
              view_mask=None):
   """Grad-CAM per view of an MFSC agent: ``(cams (B, V, h, w) in [0, 1], attention, features)``.

@@ -299,10 +299,33 @@ def test_eval_sweep_end_to_end(trained_run, tmp_path):
   assert eval_sweep.main([str(tmp_path), "--episodes", "1"]) == 2   # not a run dir
 
 
+def test_action_dependence_separates_open_loop_from_closed_loop(trained_run):
+  """The trained policy's mean varies over the observations it visits (spread > 0). With the
+  actor's kernel zeroed it acts open-loop: spread exactly 0 and bias = the actor's bias."""
+  config, params, _ = ev.load_run(trained_run)
+  p = jax.tree.map(lambda x: x[0], params)
+  env = ev.make_eval_env(config, 2)
+  pix, prop = ev.collect_observations(p, config, env, 4, jax.random.PRNGKey(0),
+                                      deterministic=False)
+  pix, prop = pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:])
+  bias, spread = ev.action_dependence(p, config, pix, prop)
+  assert bias.shape == spread.shape == (env.action_size,)
+  assert np.all(spread > 1e-7), spread
+  actor = p["params"]["actor_critic"]["actor"]
+  b = np.linspace(-0.3, 0.4, env.action_size).astype(np.float32)
+  open_loop = jax.tree.map(lambda x: x, p)
+  open_loop["params"]["actor_critic"]["actor"] = {"kernel": jnp.zeros_like(actor["kernel"]),
+                                                  "bias": jnp.asarray(b)}
+  bias0, spread0 = ev.action_dependence(open_loop, config, pix, prop)
+  np.testing.assert_array_equal(spread0, 0.0)
+  np.testing.assert_allclose(bias0, b, rtol=1e-6)
+
+
 def test_interpret_run_pngs(trained_run, tmp_path):
   from experiments import plot
   paths = plot.interpret_run(trained_run, str(tmp_path), steps=4, num_envs=2, samples=2)
-  assert [os.path.basename(p) for p in paths] == ["attention_e2e.png", "gradcam_e2e.png"]
+  assert [os.path.basename(p) for p in paths] == ["attention_e2e.png", "gradcam_e2e.png",
+                                                  "policy_e2e.png"]
   for p in paths:
     assert os.path.getsize(p) > 1000
 
