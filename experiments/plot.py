@@ -332,6 +332,15 @@ def _rgb(img: np.ndarray) -> np.ndarray:
   return np.asarray(img)[..., -3:]
 
 
+def _save(fig, out_path: str, title: str) -> str:
+  """Suptitle, tight layout, PNG at 110 dpi, figure closed; returns ``out_path``."""
+  fig.suptitle(title, fontsize=9)
+  fig.tight_layout()
+  fig.savefig(out_path, dpi=110)
+  _plt().close(fig)
+  return out_path
+
+
 def _upsample(cam: np.ndarray, size: int) -> np.ndarray:
   from PIL import Image
   im = Image.fromarray(np.uint8(np.clip(cam, 0, 1) * 255))
@@ -365,11 +374,7 @@ def plot_attention(images: np.ndarray, attention: np.ndarray, view_names: Sequen
   ax.set_xticks(x)
   ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
   ax.set_title(f"mean over {att.shape[0]} obs, dots: heads", fontsize=8)
-  fig.suptitle(title or "attention of the [state] token (last block)", fontsize=9)
-  fig.tight_layout()
-  fig.savefig(out_path, dpi=110)
-  plt.close(fig)
-  return out_path
+  return _save(fig, out_path, title or "attention of the [state] token (last block)")
 
 
 def plot_gradcam(images: np.ndarray, cams: np.ndarray, view_names: Sequence[str],
@@ -389,11 +394,7 @@ def plot_gradcam(images: np.ndarray, cams: np.ndarray, view_names: Sequence[str]
       ax.axis("off")
       if i == 0:
         ax.set_title(view_names[j], fontsize=9)
-  fig.suptitle(title or "Grad-CAM of the last conv layer per view", fontsize=9)
-  fig.tight_layout()
-  fig.savefig(out_path, dpi=110)
-  plt.close(fig)
-  return out_path
+  return _save(fig, out_path, title or "Grad-CAM of the last conv layer per view")
 
 
 def plot_action_dependence(bias: np.ndarray, spread: np.ndarray, out_path: str,
@@ -412,11 +413,7 @@ def plot_action_dependence(bias: np.ndarray, spread: np.ndarray, out_path: str,
   ax.set_ylabel("policy mean action")
   ratio = spread.mean() / max(np.abs(bias).mean(), 1e-12)
   ax.set_title(f"std over obs / |mean|: {ratio:.3g}", fontsize=9)
-  fig.suptitle(title or "policy mean action over observations", fontsize=9)
-  fig.tight_layout()
-  fig.savefig(out_path, dpi=110)
-  plt.close(fig)
-  return out_path
+  return _save(fig, out_path, title or "policy mean action over observations")
 
 
 def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
