@@ -420,8 +420,8 @@ def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
                   steps: int = 16, samples: int = 3, target: str = "value",
                   step: Optional[int] = None, params=None, config=None) -> List[str]:
   """Attention, Grad-CAM and action-dependence PNGs for seed ``seed`` of an MFSC run, on
-  observations of its own policy (``num_envs`` worlds x ``steps`` steps); returns the paths. ``params`` / ``config``
-  may be given instead of reading ``run_dir``'s checkpoint."""
+  observations of its own policy (``num_envs`` worlds x ``steps`` steps); returns the paths.
+  ``params`` / ``config`` may be given instead of reading ``run_dir``'s checkpoint."""
   import jax
   import jax.numpy as jnp
   from mfsc_jax import evaluate as ev
@@ -472,7 +472,8 @@ def main(argv=None) -> int:
   b.add_argument("csvs", nargs="+")
   b.add_argument("--metric", default="success_rate", choices=("success_rate", "episode_return"))
   b.add_argument("--mode", default="deterministic", choices=("deterministic", "stochastic"))
-  i = sub.add_parser("interpret", help="attention, Grad-CAM and policy mean over observations of an MFSC run")
+  i = sub.add_parser("interpret", help="attention, Grad-CAM and the policy's mean action over "
+                     "observations, of an MFSC run")
   i.add_argument("run")
   i.add_argument("--seed", type=int, default=0)
   i.add_argument("--target", default="value", help="value | action:<i>")
