@@ -42,6 +42,7 @@ for fewer than 2 seeds.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -143,6 +144,11 @@ def make_agent(config: TrainConfig, action_size: int):
   from mfsc_jax import ppo
   return ppo.Agent(ppo.encoder_config(config), action_size, config.algo == "mfsc",
                    config.dyn_members)
+
+
+def agent_of(params_seed, config: TrainConfig):
+  """The agent of one seed's ``params_seed`` (its action size read off the actor's kernel)."""
+  return make_agent(config, params_seed["params"]["actor_critic"]["actor"]["kernel"].shape[-1])
 
 
 def network_input(config: TrainConfig, pixels, view_mask=None):
@@ -500,12 +506,14 @@ def action_dependence(params_seed, config: TrainConfig, pixels, proprio) -> Tupl
   ``spread`` its std over them. ``spread`` far below ``|bias|`` is a policy acting open-loop, the
   same action whatever it sees: what a collapsed fused state leaves it (``fused_spread`` ~ 0).
   """
-  action_size = params_seed["params"]["actor_critic"]["actor"]["kernel"].shape[-1]
-  agent = make_agent(config, action_size)
-  mean = jax.jit(lambda p, x, q: policy_outputs(agent, config, p, x, q)[0])(
-      params_seed, pixels, proprio)
-  mean = np.asarray(mean, np.float64)
+  mean = np.asarray(_policy_mean(agent_of(params_seed, config), config, params_seed, pixels,
+                                 proprio), np.float64)
   return mean.mean(axis=0), mean.std(axis=0)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _policy_mean(agent, config: TrainConfig, params_seed, pixels, proprio):
+  return policy_outputs(agent, config, params_seed, pixels, proprio)[0]
 
 
 def grad_cam(params_seed, config: TrainConfig, pixels, proprio, target: str = "value",
@@ -522,8 +530,7 @@ def grad_cam(params_seed, config: TrainConfig, pixels, proprio, target: str = "v
   import flax.linen as nn
   if config.algo != "mfsc":
     raise ValueError("grad_cam needs an MFSC agent (per-view CNN); ppo/rad stack views")
-  action_size = params_seed["params"]["actor_critic"]["actor"]["kernel"].shape[-1]
-  agent = make_agent(config, action_size)
+  agent = agent_of(params_seed, config)
   x, m = network_input(config, pixels, view_mask)
   b, v = x.shape[:2]
   from mfsc_jax import ppo
