@@ -35,7 +35,7 @@ def _flatten(state) -> Dict[str, Any]:
           for i, x in enumerate(leaves) if not _empty(x)}
 
 
-def _abstract(template) -> Tuple[Dict[str, Any], Any, list]:
+def _abstract(template) -> Tuple[Dict[str, Any], Any, list, Any]:
   leaves, treedef = jax.tree.flatten(template)
   # This process's own first device: under jax.distributed, jax.devices()[0] belongs to process
   # 0 and is not addressable elsewhere, so the other processes could not read the restore.
@@ -49,7 +49,7 @@ def _abstract(template) -> Tuple[Dict[str, Any], Any, list]:
       flat[f"leaf_{i:05d}"] = jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=sharding)
     else:
       flat[f"leaf_{i:05d}"] = jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
-  return flat, treedef, leaves
+  return flat, treedef, leaves, sharding
 
 
 class Checkpointer:
@@ -104,7 +104,7 @@ class Checkpointer:
     step = self.latest_step() if step is None else step
     if step is None:
       raise FileNotFoundError(f"no checkpoint in {self.directory}")
-    flat, treedef, leaves = _abstract(template)
+    flat, treedef, leaves, here = _abstract(template)
     host = {}
     path = os.path.join(self.directory, f"host_{step}.json")
     if os.path.exists(path):
@@ -131,7 +131,7 @@ class Checkpointer:
     out = []
     for i, x in enumerate(leaves):
       if _empty(x) or i in rebuilt:
-        out.append(jnp.zeros(x.shape, x.dtype))
+        out.append(jax.device_put(jnp.zeros(x.shape, x.dtype), here))  # committed, as the rest
         continue
       v = restored[f"leaf_{i:05d}"]
       if _is_key(x):
