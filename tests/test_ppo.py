@@ -3,7 +3,8 @@
 Covers: every algorithm trains end to end with finite losses; interrupt + checkpoint + resume
 is bitwise identical to an uninterrupted run; two seeds in one program equal each seed run
 alone, without grouped convolutions; MFSC's losses reach the encoder and stop-gradients hold;
-the target-KL stop masks epochs; the toy env's contract; one tiny Meta-World run.
+the target-KL stop masks epochs; the toy env's contract. (A tiny Meta-World run trains, logs
+its env metrics and resumes in tests/test_checkpoint.py.)
 """
 from __future__ import annotations
 
@@ -90,7 +91,10 @@ def test_resume_is_bitwise_identical(mfsc2, tmp_path):
   restored, host = ck.restore(template)
   ck.close()
   assert host["env_steps"] == 1 and int(restored.iteration) == 1
+  compiled = trainer.train_chunk._cache_size()  # noqa: SLF001
   resumed, _ = run(trainer, restored, 2)
+  # a restored state looks to jit like init's (both committed to the device): no recompile
+  assert trainer.train_chunk._cache_size() == compiled  # noqa: SLF001
   assert leaves_equal(resumed.params, straight.params)
   assert leaves_equal(resumed, straight)  # whole state: opt, normaliser, env, keys
 
@@ -285,27 +289,3 @@ def _random_batch(trainer):
                    next_proprio=f(ks[2], mb, 1), action=f(ks[3], mb, env.action_size),
                    log_prob=f(ks[4], mb) - 5.0, value=f(ks[5], mb), advantage=f(ks[4], mb),
                    target=f(ks[5], mb), reward=f(ks[3], mb), done=jnp.zeros((mb,)))
-
-
-@pytest.fixture(scope="module")
-def metaworld_run():
-  if "metaworld/drawer-close" not in envs.registered():
-    pytest.skip("metaworld envs not available")
-  cfg = config_lib.preset("tiny", env="metaworld/drawer-close", num_envs=2, num_steps=4,
-                          minibatch_size=4, update_epochs=1, total_timesteps=8,
-                          image_size=64, crop_size=56, mask_grid=14)
-  config_lib.validate(cfg)
-  env = envs.make(cfg.env, num_envs=cfg.world_batch, image_size=cfg.image_size)
-  trainer = ppo.make_train(cfg, env)
-  return (*run(trainer, trainer.init(KEY), 1), env)
-
-
-def test_metaworld_drawer_close_tiny(metaworld_run):
-  state, m, env = metaworld_run
-  for k in ("loss", "loss_ppo", "loss_fus", "loss_rec", "loss_dyn"):
-    assert np.all(np.isfinite(m[k])), (k, m[k])
-  assert int(state.iteration) == 1
-  # the constraint-row high-water mark reaches the log: the mocap weld alone gives rows; none
-  # overflowed here
-  assert np.all(m["env_max_nefc"] > 0) and np.all(m["env_max_nefc"] <= env.njmax), m
-  assert "env_near_object" in m
