@@ -1,6 +1,7 @@
 """mfsc_jax.checkpoint: what a train state holds round-trips, mismatches fail loudly, and a real
 Meta-World run (MJX-Warp ``mjx.Data`` in the state, with zero-size leaves orbax cannot save)
 checkpoints and resumes through the CLI."""
+import csv
 import json
 import os
 
@@ -51,6 +52,9 @@ def test_shape_mismatch_raises_unless_scratch(tmp_path):
 
 
 def test_metaworld_run_checkpoints_and_resumes(tmp_path):
+  """A tiny MFSC drawer-close run from the CLI: every loss finite and the env's metrics logged,
+  then resumed from its checkpoint."""
+  import envs
   from experiments import ppo_metaworld
   argv = ["--task", "drawer-close", "--preset", "tiny", "--runs-dir", str(tmp_path),
           "--name", "mw", "--no-progress", "--num-envs", "2", "--num-steps", "4",
@@ -66,7 +70,15 @@ def test_metaworld_run_checkpoints_and_resumes(tmp_path):
   steps = sorted(int(s) for s in os.listdir(run / "checkpoints") if s.isdigit())
   assert steps[-1] == 2, steps
   with open(run / "metrics.csv") as f:
-    rows = f.read().strip().splitlines()
-  assert len(rows) == 1 + 2, rows             # header + one row per iteration, none repeated
+    rows = list(csv.DictReader(f))
+  assert [r["iteration"] for r in rows] == ["1", "2"], rows   # one row per iteration, no repeats
+  njmax = envs.make("metaworld/drawer-close", num_envs=2).njmax
+  for row in rows:
+    for k in ("loss", "loss_ppo", "loss_fus", "loss_rec", "loss_dyn"):
+      assert np.isfinite(float(row[k])), (k, row)
+    # the constraint-row high-water mark reaches the log: the mocap weld alone gives rows; none
+    # overflowed here
+    assert 0 < float(row["env_max_nefc"]) <= njmax, row
+    assert "env_near_object" in row
   with open(run / "config.json") as f:
     assert json.load(f)["config"]["env"] == "metaworld/drawer-close"
