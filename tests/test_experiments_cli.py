@@ -33,24 +33,30 @@ def cli(*args, timeout=120):
     (["--task", "drawer-close", "--env", "toy/reach"], ["either --task or --env"]),
     (["--preset", "tiny", "--set", "crop_size=40"], ["crop_size=40", "image_size=32"]),
 ])
-def test_bad_input_fails_fast_without_traceback(args, expect):
-  r = cli(*args)
-  out = r.stdout + r.stderr
-  assert r.returncode == 2, out
-  assert "Traceback" not in out, out
-  assert "error:" in r.stderr
+def test_bad_input_fails_fast_without_traceback(args, expect, capsys):
+  # In-process (the subprocess tests below cover the real entry point): an exception other than
+  # argparse's exit would fail this test with its traceback.
+  from experiments import ppo_metaworld
+  try:
+    code = ppo_metaworld.main(args)
+  except SystemExit as e:           # argparse's usage errors
+    code = e.code
+  err = capsys.readouterr().err
+  assert code == 2, err
+  assert "error:" in err
   for e in expect:
-    assert e in r.stderr, (e, r.stderr)
+    assert e in err, (e, err)
 
 
-def test_unknown_task_and_view_name_the_valid_ones(tmp_path):
-  r = cli("--task", "drawer-open-wide", "--runs-dir", str(tmp_path))
+def test_unknown_task_and_view_name_the_valid_ones(tmp_path, capsys):
+  r = cli("--task", "drawer-open-wide", "--runs-dir", str(tmp_path))   # the real entry point
   assert r.returncode == 2 and "Traceback" not in r.stdout + r.stderr
   assert "unknown task 'drawer-open-wide'" in r.stderr and "valid tasks:" in r.stderr
-  r = cli("--env", "toy/reach", "--preset", "tiny", "--views", "view1,top",
-          "--runs-dir", str(tmp_path), "--name", "v")
-  assert r.returncode == 2 and "Traceback" not in r.stdout + r.stderr
-  assert "top" in r.stderr and "view1, view2, view3" in r.stderr
+  from experiments import ppo_metaworld
+  assert ppo_metaworld.main(["--env", "toy/reach", "--preset", "tiny", "--views", "view1,top",
+                             "--runs-dir", str(tmp_path), "--name", "v"]) == 2
+  err = capsys.readouterr().err
+  assert "top" in err and "view1, view2, view3" in err
   assert not os.path.exists(tmp_path / "v" / "config.json")  # nothing created before the env
 
 

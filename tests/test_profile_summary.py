@@ -45,11 +45,11 @@ def test_train_benchmark_profiles_the_fused_loop_and_keeps_partial_results(tmp_p
   import json
   from benchmarks import train
   out = tmp_path / "b.json"
-  assert train.main(["--env", "toy/reach", "--presets", "fast", "--tiny", "--repeats", "1",
+  assert train.main(["--env", "toy/reach", "--presets", "tiny", "--tiny", "--repeats", "1",
                      "--pieces", "fused", "--profile", str(tmp_path / "prof"),
                      "--out", str(out)]) == 0
   r = json.loads(out.read_text())["presets"][0]
   assert r["fused_sps"] > 0 and r["fused_first_s"] > 0
   assert "physics_s" not in r and "learn_s" not in r    # only the pieces asked for
-  text = (tmp_path / "prof" / "fast" / "summary.txt").read_text()
+  text = (tmp_path / "prof" / "tiny" / "summary.txt").read_text()
   assert "busy" in text and "top ops" in text
