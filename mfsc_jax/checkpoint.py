@@ -18,6 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from mfsc_jax import distributed
+
 
 def _is_key(x) -> bool:
   return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
@@ -35,11 +37,9 @@ def _flatten(state) -> Dict[str, Any]:
           for i, x in enumerate(leaves) if not _empty(x)}
 
 
-def _abstract(template) -> Tuple[Dict[str, Any], Any, list, Any]:
+def _abstract(template) -> Tuple[Dict[str, Any], Any, list]:
   leaves, treedef = jax.tree.flatten(template)
-  # This process's own first device: under jax.distributed, jax.devices()[0] belongs to process
-  # 0 and is not addressable elsewhere, so the other processes could not read the restore.
-  sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+  sharding = distributed.home_sharding()
   flat = {}
   for i, x in enumerate(leaves):
     if _empty(x):
@@ -49,7 +49,7 @@ def _abstract(template) -> Tuple[Dict[str, Any], Any, list, Any]:
       flat[f"leaf_{i:05d}"] = jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=sharding)
     else:
       flat[f"leaf_{i:05d}"] = jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
-  return flat, treedef, leaves, sharding
+  return flat, treedef, leaves
 
 
 class Checkpointer:
@@ -104,7 +104,7 @@ class Checkpointer:
     step = self.latest_step() if step is None else step
     if step is None:
       raise FileNotFoundError(f"no checkpoint in {self.directory}")
-    flat, treedef, leaves, here = _abstract(template)
+    flat, treedef, leaves = _abstract(template)
     host = {}
     path = os.path.join(self.directory, f"host_{step}.json")
     if os.path.exists(path):
@@ -131,7 +131,8 @@ class Checkpointer:
     out = []
     for i, x in enumerate(leaves):
       if _empty(x) or i in rebuilt:
-        out.append(jax.device_put(jnp.zeros(x.shape, x.dtype), here))  # committed, as the rest
+        # committed to the device like the restored leaves (jit keys its cache on that)
+        out.append(jax.device_put(jnp.zeros(x.shape, x.dtype), distributed.home_sharding()))
         continue
       v = restored[f"leaf_{i:05d}"]
       if _is_key(x):

@@ -66,6 +66,15 @@ def initialize(coordinator: str, num_processes: int, process_id: int,
                              process_id=process_id, local_device_ids=local_device_ids)
 
 
+def home_sharding() -> jax.sharding.SingleDeviceSharding:
+  """This process's first device, where one-device train states (init's and restored ones) live.
+
+  Not ``jax.devices()[0]``: under jax.distributed that belongs to process 0 and is not
+  addressable from the other processes.
+  """
+  return jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+
 def resolve_devices(requested: int) -> int:
   """``requested`` devices (0 = all of ``jax.devices()``), checked against what exists."""
   n = jax.device_count()

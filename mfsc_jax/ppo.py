@@ -517,11 +517,11 @@ def make_train(config: TrainConfig, env) -> Trainer:
   def train_chunk(ts: TrainState):
     return jax.lax.scan(iteration, ts, None, length=cfg.iters_per_chunk)
 
-  # Committed to this process's first device, like a checkpoint restore's arrays: jit keys its
-  # cache on committedness, so uncommitted init states would make a resumed state recompile.
-  here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-  init_j = jax.jit(init_from_seed_keys, out_shardings=here)
-  init = jax.jit(lambda key: init_from_seed_keys(seed_keys(key, S)), out_shardings=here)
+  # Committed to the device a checkpoint restores onto: jit keys its cache on committedness, so
+  # uncommitted init states would make a restored state compile train_chunk again.
+  home = distributed.home_sharding()
+  init_j = jax.jit(init_from_seed_keys, out_shardings=home)
+  init = jax.jit(lambda key: init_from_seed_keys(seed_keys(key, S)), out_shardings=home)
   chunk_j = jax.jit(train_chunk, donate_argnums=0)
   if D > 1:  # shard_map over the device mesh; states keep the one-device layout
     init_j, init, chunk_j = distributed.shard_trainer(

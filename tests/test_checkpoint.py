@@ -54,7 +54,7 @@ def test_shape_mismatch_raises_unless_scratch(tmp_path):
 def test_metaworld_run_checkpoints_and_resumes(tmp_path):
   """A tiny MFSC drawer-close run from the CLI: every loss finite and the env's metrics logged,
   then resumed from its checkpoint."""
-  import envs
+  from envs.metaworld import tasks
   from experiments import ppo_metaworld
   argv = ["--task", "drawer-close", "--preset", "tiny", "--runs-dir", str(tmp_path),
           "--name", "mw", "--no-progress", "--num-envs", "2", "--num-steps", "4",
@@ -72,7 +72,7 @@ def test_metaworld_run_checkpoints_and_resumes(tmp_path):
   with open(run / "metrics.csv") as f:
     rows = list(csv.DictReader(f))
   assert [r["iteration"] for r in rows] == ["1", "2"], rows   # one row per iteration, no repeats
-  njmax = envs.make("metaworld/drawer-close", num_envs=2).njmax
+  njmax = tasks.spec("drawer-close").njmax        # the env's buffer (the CLI sets no other)
   for row in rows:
     for k in ("loss", "loss_ppo", "loss_fus", "loss_rec", "loss_dyn"):
       assert np.isfinite(float(row[k])), (k, row)
