@@ -29,8 +29,9 @@
 #   train    benchmarks.train of $TRAIN_PRESETS (fast,paper), extra args $TRAIN_SET, -> train$TRAIN_TAG.json
 #   profile  one fused chunk of $PROFILE_PRESET (fast) under jax.profiler -> profile_<preset>.txt
 #            (busy time per GPU stream and its top ops: benchmarks.profile_summary)
-#   ant      ant-nocolor (issue 6): antbench (fast-preset throughput with rendering), then
-#            antlearn (a fast 2-seed run)
+#   ant      ant-nocolor (issue 6): antbench (fast-preset throughput with rendering; extra args
+#            $ANT_BENCH_ARGS, e.g. "--pieces physics,render" for the env alone), then antlearn
+#            (a fast 2-seed run)
 # learn / antlearn continue a run of the same name left by an earlier call on the warm machine.
 # RENDER_ARGS / PHYSICS_ARGS replace those benchmarks' arguments (sizes, batches, tasks).
 # Each step has its own time limit (T_RENDER T_PHYSICS T_TRAIN T_LEARN seconds, overridable), so
@@ -79,7 +80,7 @@ learn_runs() {
 }
 # ant-nocolor's fast-preset throughput with rendering (the physics / render / learner split)
 ant_bench() { timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor --presets fast \
-                --set frame_stack=2 --repeats 2 --out "$out/train_ant.json" 2>&1 | quiet | tail -20; }
+                --set frame_stack=2 --repeats 2 ${ANT_BENCH_ARGS:-} --out "$out/train_ant.json" 2>&1 | quiet | tail -20; }
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 for s in $steps; do
