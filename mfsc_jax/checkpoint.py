@@ -37,9 +37,8 @@ def _flatten(state) -> Dict[str, Any]:
           for i, x in enumerate(leaves) if not _empty(x)}
 
 
-def _abstract(template) -> Tuple[Dict[str, Any], Any, list]:
+def _abstract(template, sharding) -> Tuple[Dict[str, Any], Any, list]:
   leaves, treedef = jax.tree.flatten(template)
-  sharding = distributed.home_sharding()
   flat = {}
   for i, x in enumerate(leaves):
     if _empty(x):
@@ -104,7 +103,8 @@ class Checkpointer:
     step = self.latest_step() if step is None else step
     if step is None:
       raise FileNotFoundError(f"no checkpoint in {self.directory}")
-    flat, treedef, leaves = _abstract(template)
+    home = distributed.home_sharding()   # where init's states live too (jit keys on it)
+    flat, treedef, leaves = _abstract(template, home)
     host = {}
     path = os.path.join(self.directory, f"host_{step}.json")
     if os.path.exists(path):
@@ -131,8 +131,7 @@ class Checkpointer:
     out = []
     for i, x in enumerate(leaves):
       if _empty(x) or i in rebuilt:
-        # committed to the device like the restored leaves (jit keys its cache on that)
-        out.append(jax.device_put(jnp.zeros(x.shape, x.dtype), distributed.home_sharding()))
+        out.append(jnp.zeros(x.shape, x.dtype, device=home))   # committed, as the rest
         continue
       v = restored[f"leaf_{i:05d}"]
       if _is_key(x):
