@@ -29,9 +29,12 @@ TOL = 1e-5
 CONTINUED_RTOL = 1e-3
 
 
-def _env(**extra):
-  env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-  env.update(JAX_PLATFORMS="cpu", PYTHONPATH=ROOT, **extra)
+def _env(devices=None):
+  """This process's environment on the CPU backend, with `devices` forced host devices."""
+  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
+  if devices:  # keeps the session's other XLA flags (tests/conftest.py)
+    env["XLA_FLAGS"] = (f"{env.get('XLA_FLAGS', '')} "
+                        f"--xla_force_host_platform_device_count={devices}").strip()
   return env
 
 
@@ -39,7 +42,7 @@ def test_sharded_equals_one_device_and_checkpoints_cross_restore():
   proc = subprocess.run(
       [sys.executable, "-m", "tests.sharding_worker", "mfsc"], cwd=ROOT, capture_output=True,
       text=True, timeout=300,
-      env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4"))
+      env=_env(devices=4))
   lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
   assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
   r = json.loads(lines[-1][len("RESULT "):])
@@ -56,7 +59,7 @@ def test_mjx_state_restores_across_device_counts():
   proc = subprocess.run(
       [sys.executable, "-m", "tests.mjx_sharding_worker"], cwd=ROOT, capture_output=True,
       text=True, timeout=600,
-      env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+      env=_env(devices=2))
   lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
   assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
   r = json.loads(lines[-1][len("RESULT "):])

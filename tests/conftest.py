@@ -1,0 +1,18 @@
+"""Test-session setup: XLA's CPU backend compiles at its cheapest optimisation level.
+
+The suite is compile-bound: each tiny training program is compiled once and run for a few
+iterations, so XLA's optimisation passes cost more than they save. Level 0 took
+tests/test_ppo.py from 222 s to 156 s on a 2-core CPU machine (2026-12-17). It changes fusion
+and float summation order, not what is computed: tests compare against references within
+tolerances, or one program against itself bitwise. MJX-Warp's kernels are Warp's own (not XLA's)
+and are unaffected. Benchmarks and training runs keep XLA's default.
+
+Runs before any test module imports JAX, so the flag is in place when the backend starts, and
+subprocesses started by tests inherit it through the environment.
+"""
+import os
+
+FAST_COMPILE = "--xla_backend_optimization_level=0"
+
+if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
