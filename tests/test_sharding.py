@@ -29,13 +29,19 @@ TOL = 1e-5
 CONTINUED_RTOL = 1e-3
 
 
+DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
+
+
 def _env(devices=None):
-  """This process's environment on the CPU backend, with `devices` forced host devices."""
-  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
-  if devices:  # keeps the session's other XLA flags (tests/conftest.py)
-    env["XLA_FLAGS"] = (f"{env.get('XLA_FLAGS', '')} "
-                        f"--xla_force_host_platform_device_count={devices}").strip()
-  return env
+  """This process's environment on the CPU backend, with `devices` forced host devices.
+
+  Keeps the session's XLA flags (tests/conftest.py) but not a device count set outside.
+  """
+  flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
+           if not f.startswith(DEVICE_COUNT_FLAG)]
+  if devices:
+    flags.append(f"{DEVICE_COUNT_FLAG}={devices}")
+  return dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT, XLA_FLAGS=" ".join(flags))
 
 
 def test_sharded_equals_one_device_and_checkpoints_cross_restore():
