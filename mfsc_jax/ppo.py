@@ -316,10 +316,34 @@ def make_train(config: TrainConfig, env) -> Trainer:
                       ep_return=zeros, ep_length=zeros, ep_success=zeros, ep_counted=counted)
 
   # ---- losses (one seed, one minibatch)
+  def encode_clean_and_masked(params, x, xm, vmask, proprio):
+    """The clean (B, V, h, w, C) uint8 and masked (B, V, h, w, C) float minibatch through ONE
+    encoder call of 2B samples -> (clean EncoderOutput, masked EncoderOutput). The same values
+    as two calls (every layer acts per sample); one convolution per layer over twice the batch
+    instead of two (``joint_encoder_pass``: a throughput knob, benchmarks/train.py)."""
+    b = x.shape[0]
+    both = agent.apply(
+        params, jnp.concatenate([networks.scale_pixels(x), xm]),
+        jnp.concatenate([jnp.ones_like(vmask), vmask]),
+        None if proprio is None else jnp.concatenate([proprio, proprio]),
+        method=Agent.encode)
+    return jax.tree.map(lambda a: a[:b], both), jax.tree.map(lambda a: a[b:], both)
+
   def loss_terms(params, target_params, batch: Batch, key):
     k_crop, k_crop_next, k_mask, k_int, k_drop, k_member = jax.random.split(key, 6)
     x = train_view(k_crop, batch.pixels)
-    out = agent.apply(params, x, None, batch.proprio, method=Agent.encode)
+    if use_mlr:  # L_rec's input: masked, intensity-jittered pixels, some views dropped
+      xm = masking.apply_patch_mask(networks.scale_pixels(x), dp.draw(
+          lambda k, n: masking.cube_mask(k, n, cfg.mask_grid, cfg.mask_ratio,
+                                         cfg.mask_per_sample), k_mask, mb_l))
+      xm = xm * dp.draw(lambda k, n: masking.intensity_factors(k, n, xm.ndim, dtype=xm.dtype),
+                        k_int, mb_l)
+      vmask = dp.draw(lambda k, n: masking.view_dropout(k, n, x.shape[1], cfg.view_dropout),
+                      k_drop, mb_l)
+    if use_mlr and cfg.joint_encoder_pass:
+      out, out_m = encode_clean_and_masked(params, x, xm, vmask, batch.proprio)
+    else:
+      out = agent.apply(params, x, None, batch.proprio, method=Agent.encode)
     mean, log_std, value = agent.apply(params, out.fused, method=Agent.policy)
     log_prob = losses.gaussian_log_prob(mean, log_std, batch.action)
     entropy = losses.gaussian_entropy(log_std, log_prob.shape)
@@ -343,14 +367,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
     if use_mlr or use_dyn:
       tgt_params = target_params if use_target else params
     if use_mlr:
-      xm = masking.apply_patch_mask(networks.scale_pixels(x), dp.draw(
-          lambda k, n: masking.cube_mask(k, n, cfg.mask_grid, cfg.mask_ratio,
-                                         cfg.mask_per_sample), k_mask, mb_l))
-      xm = xm * dp.draw(lambda k, n: masking.intensity_factors(k, n, xm.ndim, dtype=xm.dtype),
-                        k_int, mb_l)
-      vmask = dp.draw(lambda k, n: masking.view_dropout(k, n, x.shape[1], cfg.view_dropout),
-                      k_drop, mb_l)
-      out_m = agent.apply(params, xm, vmask, batch.proprio, method=Agent.encode)
+      if not cfg.joint_encoder_pass:
+        out_m = agent.apply(params, xm, vmask, batch.proprio, method=Agent.encode)
       pred = agent.apply(params, out_m.tokens, method=Agent.predict)
       if use_target:
         target_tokens = agent.apply(tgt_params, x, None, batch.proprio,

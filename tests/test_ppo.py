@@ -163,6 +163,32 @@ def test_mfsc_losses_reach_encoder_and_stop_gradients_hold():
   assert norm(p["predictor"], ppo_) == 0.0 and norm(p["dynamics_model"], ppo_) == 0.0
 
 
+def test_joint_encoder_pass_gives_the_same_losses_and_gradients():
+  # joint_encoder_pass sends the clean and masked minibatch through one encoder call of twice
+  # the batch; every layer acts per sample, so losses and gradients equal the two-call path's
+  # (up to float summation order in the weight gradients).
+  separate, joint = make(tiny()), make(tiny(joint_encoder_pass=True))
+  state = separate.init(KEY)
+  params = jax.tree.map(lambda x: x[0], state.params)
+  target = jax.tree.map(lambda x: x[0], state.target_params)
+  batch = _random_batch(separate)
+
+  def loss_and_grads(trainer):
+    f = jax.jit(jax.grad(trainer.loss_terms, has_aux=True))
+    g, m = f(params, target, batch, KEY)
+    return jax.tree.map(np.asarray, g), jax.tree.map(np.asarray, m)
+
+  (g_sep, m_sep), (g_joint, m_joint) = loss_and_grads(separate), loss_and_grads(joint)
+  assert set(m_sep) == set(m_joint) and {"loss_rec", "loss_fus", "loss_dyn"} <= set(m_sep)
+  for k in m_sep:
+    np.testing.assert_allclose(m_joint[k], m_sep[k], rtol=1e-5, atol=1e-6, err_msg=k)
+  assert m_sep["loss_rec"] > 0  # the masked branch did run
+  flat_sep = jax.tree_util.tree_leaves_with_path(g_sep)
+  for (path, a), b in zip(flat_sep, jax.tree.leaves(g_joint)):
+    np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6, err_msg=jax.tree_util.keystr(path))
+  assert sum(float(np.abs(a).sum()) for _, a in flat_sep) > 0
+
+
 @pytest.mark.parametrize("algo", ["ppo"])  # rad trains end to end in test_experiments_cli
 def test_baseline_algorithms_train(algo):
   # Also exercises the target-KL stop: a tiny target stops after the first epoch.
