@@ -317,30 +317,31 @@ def make_train(config: TrainConfig, env) -> Trainer:
 
   # ---- losses (one seed, one minibatch)
   def encode_clean_and_masked(params, x, xm, vmask, proprio):
-    """The clean (B, V, h, w, C) uint8 and masked (B, V, h, w, C) float minibatch through ONE
-    encoder call of 2B samples -> (clean EncoderOutput, masked EncoderOutput). The same values
-    as two calls (every layer acts per sample); one convolution per layer over twice the batch
-    instead of two (``joint_encoder_pass``: a throughput knob, benchmarks/train.py)."""
+    """The clean (B, V, h, w, C) and masked (B, V, h, w, C) minibatch -> (clean EncoderOutput,
+    masked EncoderOutput). With ``joint_encoder_pass`` both go through ONE encoder call of 2B
+    samples: the same values as two calls (every layer acts per sample), one convolution per
+    layer over twice the batch instead of two (a throughput knob, benchmarks/train.py)."""
+    if not cfg.joint_encoder_pass:
+      return (agent.apply(params, x, None, proprio, method=Agent.encode),
+              agent.apply(params, xm, vmask, proprio, method=Agent.encode))
     b = x.shape[0]
     both = agent.apply(
-        params, jnp.concatenate([networks.scale_pixels(x), xm]),
-        jnp.concatenate([jnp.ones_like(vmask), vmask]),
-        None if proprio is None else jnp.concatenate([proprio, proprio]),
-        method=Agent.encode)
+        params, jnp.concatenate([x, xm]), jnp.concatenate([jnp.ones_like(vmask), vmask]),
+        None if proprio is None else jnp.concatenate([proprio, proprio]), method=Agent.encode)
     return jax.tree.map(lambda a: a[:b], both), jax.tree.map(lambda a: a[b:], both)
 
   def loss_terms(params, target_params, batch: Batch, key):
     k_crop, k_crop_next, k_mask, k_int, k_drop, k_member = jax.random.split(key, 6)
     x = train_view(k_crop, batch.pixels)
     if use_mlr:  # L_rec's input: masked, intensity-jittered pixels, some views dropped
-      xm = masking.apply_patch_mask(networks.scale_pixels(x), dp.draw(
+      x = networks.scale_pixels(x)  # uint8 -> [-1, 1], as the encoder would
+      xm = masking.apply_patch_mask(x, dp.draw(
           lambda k, n: masking.cube_mask(k, n, cfg.mask_grid, cfg.mask_ratio,
                                          cfg.mask_per_sample), k_mask, mb_l))
       xm = xm * dp.draw(lambda k, n: masking.intensity_factors(k, n, xm.ndim, dtype=xm.dtype),
                         k_int, mb_l)
       vmask = dp.draw(lambda k, n: masking.view_dropout(k, n, x.shape[1], cfg.view_dropout),
                       k_drop, mb_l)
-    if use_mlr and cfg.joint_encoder_pass:
       out, out_m = encode_clean_and_masked(params, x, xm, vmask, batch.proprio)
     else:
       out = agent.apply(params, x, None, batch.proprio, method=Agent.encode)
@@ -367,8 +368,6 @@ def make_train(config: TrainConfig, env) -> Trainer:
     if use_mlr or use_dyn:
       tgt_params = target_params if use_target else params
     if use_mlr:
-      if not cfg.joint_encoder_pass:
-        out_m = agent.apply(params, xm, vmask, batch.proprio, method=Agent.encode)
       pred = agent.apply(params, out_m.tokens, method=Agent.predict)
       if use_target:
         target_tokens = agent.apply(tgt_params, x, None, batch.proprio,
