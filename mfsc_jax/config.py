@@ -106,8 +106,8 @@ class TrainConfig:
   fusion_layers: int = 2
   fusion_heads: int = 4
   compute_dtype: str = "float32"      # float32 | bfloat16 (encoder convs/matmuls; params f32)
-  joint_encoder_pass: bool = False     # mfsc: clean + masked minibatch in one encoder call of 2x
-                                       # the batch (same values; fewer, larger convolutions)
+  joint_encoder_pass: bool = True      # mfsc: clean + masked minibatch in one encoder call of 2x
+                                       # the batch (same values, ~5% faster: benchmarks/RESULTS.md)
   # ---- host loop
   iters_per_chunk: int = 1             # training iterations per compiled call
   checkpoint_every: int = 10           # iterations (rounded up to whole chunks); 0 = only at end

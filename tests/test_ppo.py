@@ -167,7 +167,7 @@ def test_joint_encoder_pass_gives_the_same_losses_and_gradients():
   # joint_encoder_pass sends the clean and masked minibatch through one encoder call of twice
   # the batch; every layer acts per sample, so losses and gradients equal the two-call path's
   # (up to float summation order in the weight gradients).
-  separate, joint = make(tiny()), make(tiny(joint_encoder_pass=True))
+  separate, joint = make(tiny(joint_encoder_pass=False)), make(tiny(joint_encoder_pass=True))
   state = separate.init(KEY)
   params = jax.tree.map(lambda x: x[0], state.params)
   target = jax.tree.map(lambda x: x[0], state.target_params)
