@@ -8,7 +8,7 @@
 # $OUT (or ./out): render.json physics.json train.json, and runs/<run>/ (config.json, metrics.csv)
 # of each learning run.
 # Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [profile] [learn]
-#          [pickdtype] [antbench] [antlearn] [ant] [savecache]
+#          [pickdtype] [antbench] [antlearn] [ant] [analyse] [savecache]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
@@ -32,6 +32,11 @@
 #   ant      ant-nocolor (issue 6): antbench (fast-preset throughput with rendering; extra args
 #            $ANT_BENCH_ARGS, e.g. "--pieces physics,render" for the env alone), then antlearn
 #            (a fast 2-seed run)
+#   analyse  for each run of $ANALYSE_RUNS (default $LEARN_TASK) left by `learn` on this machine:
+#            `experiments.plot interpret` (attention, Grad-CAM, the policy's mean action) and
+#            `experiments.eval_sweep` (every view condition, $EVAL_EPISODES episodes, default 10)
+#            -> $OUT/analysis_<run>.tgz, one small file per run (the checkpoints themselves are
+#            too large to bring back, and they go with the machine)
 # learn / antlearn continue a run of the same name left by an earlier call on the warm machine.
 # RENDER_ARGS / PHYSICS_ARGS replace those benchmarks' arguments (sizes, batches, tasks).
 # Each step has its own time limit (T_RENDER T_PHYSICS T_TRAIN T_LEARN seconds, overridable), so
@@ -39,6 +44,7 @@
 # measurement, so a step cut short keeps what it measured.
 set -u
 out=${OUT:-out}; mkdir -p "$out"
+py=${PYTHON:-python3}   # the interpreter with jax and the wheels (tests point it at theirs)
 steps=${*:-render physics train learn}
 # drop Warp's module-load chatter and repeats (MJX-Warp prints an overflow warning per step)
 quiet() { grep -v -e '^Module ' -e 'load on device' | awk '!seen[$0]++' ; }
@@ -79,6 +85,22 @@ learn_runs() {
   wait $pids
 }
 # ant-nocolor's fast-preset throughput with rendering (the physics / render / learner split)
+# interpretation PNGs and the view-condition eval of each learning run in $1 (names as learn's)
+analyse_runs() {
+  local run d rc
+  for run in $1; do
+    d=/tmp/analysis_$run; rm -rf "$d"; mkdir -p "$d"
+    if ! ls "runs/gpu_$run/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then
+      echo "analyse: $run: no checkpoint in runs/gpu_$run (run learn first, on this machine)"; continue
+    fi
+    echo "== analyse $run"
+    timeout "${T_ANALYSE:-240}" $py -m experiments.plot interpret "runs/gpu_$run" --out "$d" 2>&1 | quiet | tail -5
+    timeout "${T_ANALYSE:-240}" $py -m experiments.eval_sweep "runs/gpu_$run" --episodes "${EVAL_EPISODES:-10}" \
+      --conditions all --out "$d" 2>&1 | quiet | tail -"${LOG_LINES:-12}"
+    rc=$(ls "$d" | wc -l); tar -czf "$out/analysis_$run.tgz" -C /tmp "analysis_$run"
+    echo "analyse: $run: $rc files -> $out/analysis_$run.tgz"
+  done
+}
 ant_bench() { timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor --presets fast \
                 --set frame_stack=2 --repeats 2 ${ANT_BENCH_ARGS:-} --out "$out/train_ant.json" 2>&1 | quiet | tail -20; }
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
@@ -124,6 +146,7 @@ EOF
                --pieces fused --repeats 2 --profile /tmp/profile ${TRAIN_SET:-} --out "$out/profile.json" 2>&1 \
                | quiet | grep -v '^ *[0-9.]* ms  *0\.[0-9]%' | head -${PROFILE_LINES:-150}
              for f in /tmp/profile/*/summary.txt; do [ -f "$f" ] && cp "$f" "$out/profile_$(basename "$(dirname "$f")").txt"; done ;;
+    analyse) analyse_runs "${ANALYSE_RUNS:-${LEARN_TASK:-drawer-close}}" ;;
     antbench) ant_bench ;;
     antlearn) learn_runs ant-nocolor ;;
     ant)     ant_bench; learn_runs ant-nocolor ;;
@@ -131,6 +154,6 @@ EOF
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
                | split -b 15m -d -a 1 - "$out/gpucache.tgz."; ls -la "$out"/gpucache.tgz.* ;;
-    *) echo "unknown step $s (unpack render physics train profile learn pickdtype antbench antlearn ant savecache)"; exit 2 ;;
+    *) echo "unknown step $s (unpack render physics train profile learn pickdtype antbench antlearn ant analyse savecache)"; exit 2 ;;
   esac
 done

@@ -12,7 +12,23 @@ subprocesses started by tests inherit it through the environment.
 """
 import os
 
+import pytest
+
 FAST_COMPILE = "--xla_backend_optimization_level=0"
 
 if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory):
+  """A 2-seed toy/reach MFSC run trained for one iteration by the real CLI."""
+  from experiments import ppo_metaworld
+  runs = tmp_path_factory.mktemp("runs")
+  argv = ["--env", "toy/reach", "--preset", "tiny", "--seeds", "2", "--runs-dir", str(runs),
+          "--name", "e2e", "--no-progress", "--num-envs", "2", "--num-steps", "8",
+          "--minibatch-size", "16", "--update-epochs", "1", "--episode-length", "4",
+          "--image-size", "16", "--crop-size", "16", "--mask-grid", "4", "--cnn-layers", "1",
+          "--cnn-channels", "4", "--latent-dim", "16", "--total-timesteps", "16"]
+  assert ppo_metaworld.main(argv) == 0
+  return os.path.join(str(runs), "e2e")

@@ -250,18 +250,7 @@ def test_grad_cam_shapes():
 # --------------------------------------------------------------------------- end to end
 
 
-@pytest.fixture(scope="module")
-def trained_run(tmp_path_factory):
-  """A 2-seed toy/reach MFSC run trained for one iteration by the real CLI."""
-  from experiments import ppo_metaworld
-  runs = tmp_path_factory.mktemp("runs")
-  argv = ["--env", "toy/reach", "--preset", "tiny", "--seeds", "2", "--runs-dir", str(runs),
-          "--name", "e2e", "--no-progress", "--num-envs", "2", "--num-steps", "8",
-          "--minibatch-size", "16", "--update-epochs", "1", "--episode-length", "4",
-          "--image-size", "16", "--crop-size", "16", "--mask-grid", "4", "--cnn-layers", "1",
-          "--cnn-channels", "4", "--latent-dim", "16", "--total-timesteps", "16"]
-  assert ppo_metaworld.main(argv) == 0
-  return os.path.join(str(runs), "e2e")
+# trained_run: tests/conftest.py (shared with test_gpu_campaign.py's analyse step)
 
 
 def test_load_run_params_match_checkpoint(trained_run):

@@ -1,5 +1,6 @@
-"""benchmarks/gpu_campaign.sh's `pickdtype` step: which compute dtype a GPU learning run gets
-from the two-seed fused benchmarks of the same call (bash + python3, no GPU)."""
+"""benchmarks/gpu_campaign.sh without a GPU: the `pickdtype` step (which compute dtype a GPU
+learning run gets from the two-seed fused benchmarks of the same call) and the `analyse` step
+(interpretation and view-condition eval of a learning run, packed for $OUT)."""
 import json
 import os
 import pathlib
@@ -37,3 +38,30 @@ def test_pick_f32_s_stands_in_for_a_missing_float32_benchmark(tmp_path):
   assert flags[-2:] == ["--compute-dtype", "bfloat16"]
   flags, log = _pick(tmp_path, None, 7.0)                  # neither: float32, and it says why
   assert "--compute-dtype" not in flags and "FileNotFoundError" in log
+
+
+def test_analyse_brings_back_interpretation_and_eval_of_each_learning_run(tmp_path, trained_run):
+  # `analyse` runs the real experiments.plot interpret + experiments.eval_sweep CLIs on the
+  # learn step's runs/gpu_<run> and packs their outputs into one file per run for $OUT.
+  import csv
+  import sys
+  import tarfile
+  (tmp_path / "runs").mkdir()
+  (tmp_path / "runs" / "gpu_e2e").symlink_to(trained_run)
+  out = tmp_path / "out"
+  r = subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "analyse"], cwd=tmp_path,
+                     env={**os.environ, "OUT": str(out), "ANALYSE_RUNS": "e2e missing",
+                          "PYTHON": sys.executable, "EVAL_EPISODES": "2", "JAX_PLATFORMS": "cpu"},
+                     capture_output=True, text=True, timeout=600)
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert "analyse: missing: no checkpoint in runs/gpu_missing" in r.stdout
+  assert sorted(p.name for p in out.iterdir()) == ["analysis_e2e.tgz"]
+  with tarfile.open(out / "analysis_e2e.tgz") as tar:
+    names = {os.path.basename(n) for n in tar.getnames()}
+    assert {"attention_gpu_e2e.png", "gradcam_gpu_e2e.png", "policy_gpu_e2e.png",
+            "eval_gpu_e2e.csv", "eval_gpu_e2e.md"} <= names, (names, r.stdout, r.stderr)
+    f = tar.extractfile(next(m for m in tar.getmembers() if m.name.endswith("eval_gpu_e2e.csv")))
+    rows = list(csv.DictReader(line.decode() for line in f))
+  assert {row["condition"] for row in rows} == {
+      "full", "missing:view1", "missing:view2", "missing:view3", "missing:random"}
+  assert {row["episodes"] for row in rows} == {"2"} and {row["n_seeds"] for row in rows} == {"2"}
