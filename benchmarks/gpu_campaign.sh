@@ -56,17 +56,18 @@ keep_copying() { while sleep 15; do copy_run "$1" "$2"; done; }
 # a run of that name from an earlier call on this warm machine continues from its checkpoint
 # (a finished step directory, runs/<run>/checkpoints/<N>); one stopped before its first
 # checkpoint starts again
-run_args() { if ls "runs/$1/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then echo "--resume runs/$1"
+has_checkpoint() { ls "runs/$1/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; }
+run_args() { if has_checkpoint "$1"; then echo "--resume runs/$1"
              else rm -rf "runs/$1"; echo "$2 --name $1"; fi; }
 # the run's constraint-row high-water mark (metrics.csv env_max_nefc; compare with the task's njmax)
-nefc_peak() { python3 -c "import csv,sys; r=list(csv.DictReader(open(sys.argv[1]))); v=[(float(x['env_max_nefc']), x['iteration']) for x in r if x.get('env_max_nefc')]; print('env_max_nefc: peak %g at iteration %s of' % max(v), r[-1]['iteration']) if v else None" "runs/$1/metrics.csv" 2>/dev/null; true; }
+nefc_peak() { $py -c "import csv,sys; r=list(csv.DictReader(open(sys.argv[1]))); v=[(float(x['env_max_nefc']), x['iteration']) for x in r if x.get('env_max_nefc')]; print('env_max_nefc: peak %g at iteration %s of' % max(v), r[-1]['iteration']) if v else None" "runs/$1/metrics.csv" 2>/dev/null; true; }
 # fast-preset learning runs (2 seeds each) of the tasks in $1 side by side on the one GPU, each
 # with 1/n of its memory; ant* tasks go to experiments.ppo_ant, the rest to ppo_metaworld. Each
 # gets SIGINT at $T_LEARN (it checkpoints and writes its metrics before it stops, within
 # $LEARN_GRACE s).
 learn_runs() {
   set -- $1; local n=$# pids="" run task flags mod
-  local frac; frac=$(python3 -c "print(round(0.8 / $n, 3))")
+  local frac; frac=$($py -c "print(round(0.8 / $n, 3))")
   local t_learn=${T_LEARN:-420}; [ -n "${LEARN_UNTIL:-}" ] && t_learn=$(( LEARN_UNTIL - SECONDS ))
   [ "$t_learn" -lt 60 ] && { echo "learn: only ${t_learn} s left, not started"; return; }
   echo "learn: $* for $t_learn s (+ ${LEARN_GRACE:-90} s grace) ${LEARN_FLAGS:-}"
@@ -76,7 +77,7 @@ learn_runs() {
     [ "$run" != "$task" ] && flags="--${run#*.}" && flags=${flags//./ --}
     case $task in ant*) mod=experiments.ppo_ant ;; *) mod=experiments.ppo_metaworld ;; esac
     ( keep_copying "gpu_$run" "$run" & c=$!
-      XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k "${LEARN_GRACE:-90}" "$t_learn" python3 -m $mod \
+      XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k "${LEARN_GRACE:-90}" "$t_learn" $py -m $mod \
         $(run_args "gpu_$run" "--task $task --preset fast --seeds 2 $flags ${LEARN_FLAGS:-}") --no-progress > "/tmp/log_$run.txt" 2>&1
       kill $c; copy_run "gpu_$run" "$run"
       echo "== $run"; quiet < "/tmp/log_$run.txt" | tail -"${LOG_LINES:-12}"; nefc_peak "gpu_$run" ) &
@@ -84,30 +85,30 @@ learn_runs() {
   done
   wait $pids
 }
-# ant-nocolor's fast-preset throughput with rendering (the physics / render / learner split)
 # interpretation PNGs and the view-condition eval of each learning run in $1 (names as learn's)
 analyse_runs() {
-  local run d rc
+  local run d
   for run in $1; do
-    d=/tmp/analysis_$run; rm -rf "$d"; mkdir -p "$d"
-    if ! ls "runs/gpu_$run/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then
+    if ! has_checkpoint "gpu_$run"; then
       echo "analyse: $run: no checkpoint in runs/gpu_$run (run learn first, on this machine)"; continue
     fi
+    d=/tmp/analysis_$run; rm -rf "$d"; mkdir -p "$d"
     echo "== analyse $run"
     timeout "${T_ANALYSE:-240}" $py -m experiments.plot interpret "runs/gpu_$run" --out "$d" 2>&1 | quiet | tail -5
     timeout "${T_ANALYSE:-240}" $py -m experiments.eval_sweep "runs/gpu_$run" --episodes "${EVAL_EPISODES:-10}" \
       --conditions all --out "$d" 2>&1 | quiet | tail -"${LOG_LINES:-12}"
-    rc=$(ls "$d" | wc -l); tar -czf "$out/analysis_$run.tgz" -C /tmp "analysis_$run"
-    echo "analyse: $run: $rc files -> $out/analysis_$run.tgz"
+    tar -czf "$out/analysis_$run.tgz" -C /tmp "analysis_$run"
+    echo "analyse: $run: $(ls "$d" | wc -l) files -> $out/analysis_$run.tgz"
   done
 }
-ant_bench() { timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --env ant-nocolor --presets fast \
+# ant-nocolor's fast-preset throughput with rendering (the physics / render / learner split)
+ant_bench() { timeout "${T_TRAIN:-200}" $py -m benchmarks.train --env ant-nocolor --presets fast \
                 --set frame_stack=2 --repeats 2 ${ANT_BENCH_ARGS:-} --out "$out/train_ant.json" 2>&1 | quiet | tail -20; }
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 for s in $steps; do
   case $s in
-    unpack)  mkdir -p /tmp/site && cat /tmp/carry/piece.* | python3 -c "import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.stdin.buffer), sys.stdout.buffer)" | tar -x -C /tmp/site || exit 3
+    unpack)  mkdir -p /tmp/site && cat /tmp/carry/piece.* | $py -c "import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.stdin.buffer), sys.stdout.buffer)" | tar -x -C /tmp/site || exit 3
              # compile caches from an earlier machine (carry .warpcache): Warp's CUDA kernels and
              # XLA executables, which otherwise take minutes on a fresh machine
              # (.warpcache/<name>.tgz.N: pieces of one archive, cache.tgz.N from benchmarks.warp_aot,
@@ -119,14 +120,14 @@ for s in $steps; do
              echo "compile caches: $(ls /root/.cache/warp/*/ 2>/dev/null | wc -l) warp entries, $(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1) jax"
              for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
              nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/device.txt" ;;
-    render)  timeout "${T_RENDER:-150}" python3 -m benchmarks.render ${RENDER_ARGS:---batch 1024 4096 --size 64 128} \
+    render)  timeout "${T_RENDER:-150}" $py -m benchmarks.render ${RENDER_ARGS:---batch 1024 4096 --size 64 128} \
                --out "$out/render.json" 2>&1 | quiet | tail -20 ;;
-    physics) timeout "${T_PHYSICS:-200}" python3 -m benchmarks.physics ${PHYSICS_ARGS:---num-envs 4096 --native-steps 500} \
+    physics) timeout "${T_PHYSICS:-200}" $py -m benchmarks.physics ${PHYSICS_ARGS:---num-envs 4096 --native-steps 500} \
                --out "$out/physics.json" 2>&1 | quiet | tail -20 ;;
-    train)   timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets ${TRAIN_PRESETS:-fast,paper} \
+    train)   timeout "${T_TRAIN:-200}" $py -m benchmarks.train --presets ${TRAIN_PRESETS:-fast,paper} \
                --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
     learn)   learn_runs "${LEARN_TASK:-drawer-close}" ;;
-    pickdtype) LEARN_FLAGS="${LEARN_FLAGS:-} $(python3 - "$out/train_s2.json" "$out/train_s2bf16.json" <<'EOF'
+    pickdtype) LEARN_FLAGS="${LEARN_FLAGS:-} $($py - "$out/train_s2.json" "$out/train_s2bf16.json" <<'EOF'
 import json, os, sys
 fused_s = lambda p: json.load(open(p))["presets"][0]["fused_s"]
 f32_json, bf16_json = sys.argv[1:]
@@ -142,7 +143,7 @@ if bf16 < 0.85 * f32:
 EOF
 )"; echo "$LEARN_FLAGS" > "${LEARN_FLAGS_FILE:-/tmp/learn_flags}" ;;   # for later calls on this machine
     profile) # one fused chunk of the fast preset under jax.profiler; its busiest ops come back as text
-             timeout "${T_TRAIN:-200}" python3 -m benchmarks.train --presets ${PROFILE_PRESET:-fast} \
+             timeout "${T_TRAIN:-200}" $py -m benchmarks.train --presets ${PROFILE_PRESET:-fast} \
                --pieces fused --repeats 2 --profile /tmp/profile ${TRAIN_SET:-} --out "$out/profile.json" 2>&1 \
                | quiet | grep -v '^ *[0-9.]* ms  *0\.[0-9]%' | head -${PROFILE_LINES:-150}
              for f in /tmp/profile/*/summary.txt; do [ -f "$f" ] && cp "$f" "$out/profile_$(basename "$(dirname "$f")").txt"; done ;;
