@@ -129,12 +129,13 @@ class ViewEncoder(nn.Module):
     k = (cfg.kernel_size, cfg.kernel_size)
     for i in range(cfg.num_layers):
       stride = cfg.first_stride if i == 0 else 1
-      promote = promote_dtype
+      extra = {}   # (only when used: older flax has no promote_dtype field)
       if i == 0 and cfg.pad_channels_to > 0 and x.shape[-1] % cfg.pad_channels_to:
         # pad C here so it fuses into the pixel scaling instead of cuDNN's own padding kernels
-        promote = functools.partial(_promote_and_pad_channels, multiple=cfg.pad_channels_to)
+        extra["promote_dtype"] = functools.partial(_promote_and_pad_channels,
+                                                   multiple=cfg.pad_channels_to)
       x = nn.Conv(cfg.channels, k, strides=(stride, stride), padding="VALID",
-                  dtype=cfg.dtype, promote_dtype=promote, name=f"conv{i}")(x)
+                  dtype=cfg.dtype, name=f"conv{i}", **extra)(x)
       x = nn.relu(x)
     x = x.reshape((x.shape[0], -1))
     x = nn.Dense(cfg.embed_dim, dtype=cfg.dtype, name="proj")(x)
