@@ -245,3 +245,16 @@ def test_pixels_and_auto_reset(pix):
   assert not np.array_equal(np.asarray(s3.info["key"]), np.asarray(s2.info["key"]))
   s4 = step(s3, a)
   assert np.all(np.asarray(s4.done) == 0) and np.all(np.asarray(s4.info["steps"]) == 1)
+
+
+def test_reset_frame_is_rendered_with_the_cameras_in_place(pix):
+  # mjx.make_data leaves cam_xpos / light_xpos at 0 and kinematics does not set them: a reset
+  # frame rendered from that looks out of the world origin (one flat colour, session 31's
+  # Grad-CAM figure). The first step barely moves anything, so its frame must look the same.
+  _, reset, step = pix
+  s0 = reset(jax.random.PRNGKey(3))
+  s1 = step(s0, jnp.zeros((B, 4)))
+  p0 = np.asarray(s0.obs["pixels"], np.float32)
+  p1 = np.asarray(s1.obs["pixels"], np.float32)
+  assert p0.std(axis=(2, 3)).min() > 10     # each view shows a scene, not one colour
+  assert np.abs(p0 - p1).mean(axis=(0, 2, 3, 4)).max() < 8

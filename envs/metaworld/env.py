@@ -13,6 +13,7 @@ from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from mujoco import mjx
 
@@ -102,6 +103,11 @@ class MetaWorldEnv:
     self._renderer = None
     if self.render_pixels:
       from envs.render.renderer import BatchRenderer
+      # reset() poses cameras and lights once; a reset inside step() keeps the step's poses
+      fixed = mujoco.mjtCamLight.mjCAMLIGHT_FIXED
+      if (any(m.cam_bodyid[m.camera(v).id] or m.cam_mode[m.camera(v).id] != fixed for v in views)
+          or np.any(m.light_bodyid)):
+        raise ValueError("metaworld env: every view camera and light must be fixed in the world")
       self._renderer = BatchRenderer(m, views, self.num_envs, self.image_size, self.image_size)
 
   @property
@@ -208,8 +214,13 @@ class MetaWorldEnv:
     d = self._make_data()
     done = jnp.ones((B,), bool)
     d, keys, episode = self._reset_where(done, d, keys, self._empty_episode())
+    mxb = self.model.batched_model(episode["body_pos"])
+    # as metaworld's reset (mj_forward): kinematics alone leave fresh data's camera and light
+    # poses at 0, and the first frame would be rendered from the world origin. Later resets
+    # (in step) keep the poses of the step before: the rig's cameras and lights do not move.
+    d = jax.vmap(mjx.forward, in_axes=(self._axes, 0))(mxb, d)
     obs_state = self._obs(d, None, episode["target_pos"]).astype(jnp.float32)
-    d, pixels = self._pixels(self.model.batched_model(episode["body_pos"]), d)
+    d, pixels = self._pixels(mxb, d)
     zeros = jnp.zeros((B,), jnp.float32)
     metrics = self._metric_template(d, obs_state, episode)
     info = dict(success=zeros, truncation=zeros, steps=jnp.zeros((B,), jnp.int32), key=keys,
