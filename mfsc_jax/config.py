@@ -108,8 +108,6 @@ class TrainConfig:
   compute_dtype: str = "float32"      # float32 | bfloat16 (encoder convs/matmuls; params f32)
   joint_encoder_pass: bool = True      # mfsc: clean + masked minibatch in one encoder call of 2x
                                        # the batch (same values, ~5% faster: benchmarks/RESULTS.md)
-  pad_input_channels: int = 0          # 0 = off; N: zero-pad the first conv's input channels to a
-                                       # multiple of N in-program (8: no cuDNN bf16 padding kernels)
   # ---- host loop
   iters_per_chunk: int = 1             # training iterations per compiled call
   checkpoint_every: int = 10           # iterations (rounded up to whole chunks); 0 = only at end
@@ -228,8 +226,6 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
                "cnn_channels", "cnn_layers", "dyn_members", "mask_grid", "fusion_heads"):
     if getattr(cfg, name) < 1:
       err(f"{name} must be >= 1 (got {getattr(cfg, name)})")
-  if cfg.pad_input_channels < 0:
-    err(f"pad_input_channels must be >= 0 (0 = off; got {cfg.pad_input_channels})")
   if cfg.devices < 0:
     err(f"devices must be >= 1, or 0 / 'all' for every device (got {cfg.devices})")
   if cfg.devices > 1 and (cfg.num_envs % cfg.devices or cfg.minibatch_size % cfg.devices):

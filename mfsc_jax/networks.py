@@ -26,13 +26,11 @@ attention weights, head outputs (so losses and the Gaussian log-prob are compute
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
-from flax.linen.dtypes import promote_dtype
 
 
 F32 = jnp.float32
@@ -84,10 +82,6 @@ class ViewEncoderConfig:
     embed_dim: output embedding size ``d`` (128).
     layer_norm: LayerNorm after the Dense projection (True).
     dtype: computation dtype of the convs and the projection (params and output: float32).
-    pad_channels_to: 0 = off; N > 0 zero-pads the first conv's input channels and its kernel's
-      input-channel dim to a multiple of N inside the program (e.g. 8, so cuDNN's bf16
-      tensor-core convs need no padding kernels of their own). The parameters keep their shape
-      ``(kh, kw, C, F)``, so checkpoints, init values and the maths are unchanged.
   """
 
   channels: int = 64
@@ -97,17 +91,6 @@ class ViewEncoderConfig:
   embed_dim: int = 128
   layer_norm: bool = True
   dtype: Any = F32
-  pad_channels_to: int = 0
-
-
-def _promote_and_pad_channels(inputs, kernel, bias, dtype=None, multiple=8):
-  """``nn.Conv``'s ``promote_dtype`` hook, then zero-pads the input channels (NHWC) and the
-  kernel's input-channel dim (HWIO) to a multiple of ``multiple``; the conv's result is the same."""
-  inputs, kernel, bias = promote_dtype(inputs, kernel, bias, dtype=dtype)
-  pad = -inputs.shape[-1] % multiple
-  inputs = jnp.pad(inputs, [(0, 0)] * (inputs.ndim - 1) + [(0, pad)])
-  kernel = jnp.pad(kernel, [(0, 0)] * (kernel.ndim - 2) + [(0, pad), (0, 0)])
-  return inputs, kernel, bias
 
 
 class ViewEncoder(nn.Module):
@@ -129,13 +112,8 @@ class ViewEncoder(nn.Module):
     k = (cfg.kernel_size, cfg.kernel_size)
     for i in range(cfg.num_layers):
       stride = cfg.first_stride if i == 0 else 1
-      extra = {}   # (only when used: older flax has no promote_dtype field)
-      if i == 0 and cfg.pad_channels_to > 0 and x.shape[-1] % cfg.pad_channels_to:
-        # pad C here so it fuses into the pixel scaling instead of cuDNN's own padding kernels
-        extra["promote_dtype"] = functools.partial(_promote_and_pad_channels,
-                                                   multiple=cfg.pad_channels_to)
       x = nn.Conv(cfg.channels, k, strides=(stride, stride), padding="VALID",
-                  dtype=cfg.dtype, name=f"conv{i}", **extra)(x)
+                  dtype=cfg.dtype, name=f"conv{i}")(x)
       x = nn.relu(x)
     x = x.reshape((x.shape[0], -1))
     x = nn.Dense(cfg.embed_dim, dtype=cfg.dtype, name="proj")(x)

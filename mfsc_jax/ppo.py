@@ -88,8 +88,7 @@ def encoder_config(config: TrainConfig) -> networks.EncoderConfig:
   return networks.EncoderConfig(
       view=networks.ViewEncoderConfig(channels=config.cnn_channels,
                                       num_layers=config.cnn_layers,
-                                      embed_dim=config.latent_dim, dtype=dtype,
-                                      pad_channels_to=config.pad_input_channels),
+                                      embed_dim=config.latent_dim, dtype=dtype),
       transformer=networks.FusionConfig(num_layers=config.fusion_layers,
                                         num_heads=config.fusion_heads,
                                         mlp_dim=2 * config.latent_dim, dtype=dtype),

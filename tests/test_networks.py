@@ -4,7 +4,6 @@ CPU compile time dominates here, so modules are initialised once per config (mod
 fixtures) and applied through one jitted function per config.
 """
 import dataclasses
-import re
 
 import jax
 import jax.numpy as jnp
@@ -347,44 +346,3 @@ def test_bfloat16_compute_close_to_float32(att):
     assert {x.dtype for x in jax.tree.leaves(p)} == {jnp.dtype(jnp.float32)}
     for y in jax.tree.leaves(jax.eval_shape(mod.apply, p, *args)):
       assert y.dtype == jnp.float32, mod
-
-
-def _view_encoder(pad, dtype=jnp.float32):
-  return N.ViewEncoder(N.ViewEncoderConfig(channels=8, num_layers=2, dtype=dtype,
-                                           pad_channels_to=pad))
-
-
-def test_pad_channels_keeps_params_outputs_and_gradients():
-  """pad_channels_to=8 pads the first conv's 3 input channels inside the program only: same
-  param tree and init values, same outputs and parameter gradients as no padding."""
-  x = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (2, 2, 12, 12, 3)), jnp.float32)
-  p0 = jax.jit(_view_encoder(0).init)(_key(0), x)
-  p8 = jax.jit(_view_encoder(8).init)(_key(0), x)
-  assert jax.tree.structure(p8) == jax.tree.structure(p0)
-  assert p8["params"]["conv0"]["kernel"].shape == (3, 3, 3, 8)
-  jax.tree.map(np.testing.assert_array_equal, p8, p0)
-  for dtype, tol in ((jnp.float32, 1e-5), (jnp.bfloat16, 1e-2)):
-    def loss(p, pad):
-      return jnp.sum(jnp.sin(_view_encoder(pad, dtype).apply(p, x)))
-    (l0, g0), (l8, g8) = (jax.jit(jax.value_and_grad(loss), static_argnums=1)(p0, pad)
-                          for pad in (0, 8))
-    out0, out8 = (jax.jit(_view_encoder(pad, dtype).apply)(p0, x) for pad in (0, 8))
-    np.testing.assert_allclose(out8, out0, rtol=tol, atol=tol)
-    np.testing.assert_allclose(l8, l0, rtol=tol)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=tol, atol=tol), g8, g0)
-
-
-def test_pad_channels_gives_every_conv_a_multiple_of_8_input_features():
-  """The lowered bf16 program's convolutions all see a multiple of 8 input channels with
-  pad_channels_to=8 (the first one 3 without it), so cuDNN has nothing left to pad."""
-  x = jnp.zeros((2, 12, 12, 3), jnp.float32)
-  params = jax.eval_shape(_view_encoder(0).init, _key(0), x)
-
-  def conv_in_features(pad):
-    text = jax.jit(_view_encoder(pad, jnp.bfloat16).apply).lower(params, x).as_text()
-    convs = [l for l in text.splitlines() if "stablehlo.convolution" in l]
-    # operand types: "(tensor<2x12x12x8xbf16>, tensor<3x3x8x8xbf16>) -> ..."; NHWC lhs
-    return [int(re.search(r"\(tensor<(?:\d+x)*(\d+)x\w+>", l).group(1)) for l in convs]
-
-  assert conv_in_features(0) == [3, 8]
-  assert conv_in_features(8) == [8, 8]
