@@ -258,3 +258,31 @@ def test_reset_frame_is_rendered_with_the_cameras_in_place(pix):
   p1 = np.asarray(s1.obs["pixels"], np.float32)
   assert p0.std(axis=(2, 3)).min() > 10     # each view shows a scene, not one colour
   assert np.abs(p0 - p1).mean(axis=(0, 2, 3, 4)).max() < 8
+
+
+def test_pixels_show_each_worlds_placement(pix):
+  # Each world's randomised object (here the drawer, placed by the batched model's body_pos) must
+  # be drawn where C MuJoCo puts it: geom-id segmentation vs mujoco.Renderer on that world's model.
+  from envs.render.renderer import BatchRenderer
+  from tests.test_render import _baseline
+  env, reset, step = pix
+  s = step(reset(jax.random.PRNGKey(1)), jnp.zeros((B, 4)))
+  size = env.image_size
+  seg_r = BatchRenderer(env.mj_model, env.views, B, size, size, segmentation=True)
+  mxb = env.model.batched_model(s.info["episode"]["body_pos"])
+  seg = np.asarray(seg_r.render(mxb, s.data, env.model.model_in_axes())[-1])
+  bid = env.model.moved_body_id
+  for w in range(B):
+    agree = {}
+    for name, body_pos in (("placed", np.asarray(s.info["episode"]["body_pos"][w])),
+                           ("xml", env.mj_model.body_pos[bid])):
+      mm = copy.copy(env.mj_model)
+      mm.body_pos[bid] = body_pos
+      d = mujoco.MjData(mm)
+      d.qpos[:] = np.asarray(s.data.qpos[w])
+      d.mocap_pos[:] = np.asarray(s.data.mocap_pos[w])
+      mujoco.mj_forward(mm, d)
+      ref = _baseline(mm, [d], env.views, size, size)[2][0]
+      agree[name] = (ref == seg[w]).mean(axis=(1, 2))
+    assert agree["placed"].min() > 0.99, agree
+    assert agree["xml"].min() < 0.98, agree   # the placement is visible: the check can fail
