@@ -28,7 +28,8 @@
 #            over a minute for the renderer alone, 2026-12-15, H100)
 #   train    benchmarks.train of $TRAIN_PRESETS (fast,paper), extra args $TRAIN_SET, -> train$TRAIN_TAG.json
 #   profile  one fused chunk of $PROFILE_PRESET (fast) under jax.profiler -> profile_<preset>.txt
-#            (busy time per GPU stream and its top ops: benchmarks.profile_summary)
+#            (busy time per GPU stream and its top ops: benchmarks.profile_summary) and
+#            profile_<preset>_ops.csv (every op with its call count)
 #   ant      ant-nocolor (issue 6): antbench (fast-preset throughput with rendering; extra args
 #            $ANT_BENCH_ARGS, e.g. "--pieces physics,render" for the env alone), then antlearn
 #            (a fast 2-seed run)
@@ -146,7 +147,8 @@ EOF
              timeout "${T_TRAIN:-200}" $py -m benchmarks.train --presets ${PROFILE_PRESET:-fast} \
                --pieces fused --repeats 2 --profile /tmp/profile ${TRAIN_SET:-} --out "$out/profile.json" 2>&1 \
                | quiet | grep -v '^ *[0-9.]* ms  *0\.[0-9]%' | head -${PROFILE_LINES:-150}
-             for f in /tmp/profile/*/summary.txt; do [ -f "$f" ] && cp "$f" "$out/profile_$(basename "$(dirname "$f")").txt"; done ;;
+             for f in /tmp/profile/*/summary.txt; do [ -f "$f" ] && cp "$f" "$out/profile_$(basename "$(dirname "$f")").txt"; done
+             for f in /tmp/profile/*/ops.csv; do [ -f "$f" ] && cp "$f" "$out/profile_$(basename "$(dirname "$f")")_ops.csv"; done ;;
     analyse) analyse_runs "${ANALYSE_RUNS:-${LEARN_TASK:-drawer-close}}" ;;
     antbench) ant_bench ;;
     antlearn) learn_runs ant-nocolor ;;

@@ -9,14 +9,16 @@ instead of a trace viewer session. Op names are also grouped with their numeric 
 every instance.
 
   python -m benchmarks.profile_summary runs/profile            # newest trace under it
-  python -m benchmarks.profile_summary trace.json.gz --top 40 --all-processes
+  python -m benchmarks.profile_summary trace.json.gz --top 40 --all-processes --csv ops.csv
 """
 from __future__ import annotations
 
 import argparse
 import collections
+import csv
 import glob
 import gzip
+import io
 import json
 import os
 import re
@@ -92,16 +94,34 @@ def report(summary: Dict[Tuple[str, str], dict], top: int = 25) -> str:
   return "\n".join(lines)
 
 
+def ops_csv(summary: Dict[Tuple[str, str], dict]) -> str:
+  """Every op of every thread as CSV (process, thread, group, op, calls, ms), busiest first: the
+  whole table behind :func:`report`'s top lists, e.g. to count the kernels of one loop body
+  (ops whose ``calls`` are a multiple of its trip count)."""
+  buf = io.StringIO()
+  w = csv.writer(buf, lineterminator="\n")
+  w.writerow(["process", "thread", "group", "op", "calls", "ms"])
+  for (proc, thread), s in sorted(summary.items(), key=lambda kv: -kv[1]["busy_us"]):
+    for name, us in s["ops"].most_common():
+      w.writerow([proc, thread, _SUFFIX.sub("", name), name, s["count"][name], f"{us / 1e3:.4f}"])
+  return buf.getvalue()
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m benchmarks.profile_summary", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("trace", help="a trace .json.gz, or a jax.profiler log dir")
   p.add_argument("--top", type=int, default=25)
   p.add_argument("--all-processes", action="store_true", help="host threads too")
+  p.add_argument("--csv", default=None, metavar="FILE", help="also write every op (ops_csv)")
   args = p.parse_args(argv)
   path = find_trace(args.trace)
   print(f"trace: {path}")
-  print(report(summarise(load_events(path), device_only=not args.all_processes), args.top))
+  summary = summarise(load_events(path), device_only=not args.all_processes)
+  print(report(summary, args.top))
+  if args.csv:
+    with open(args.csv, "w") as f:
+      f.write(ops_csv(summary))
   return 0
 
 

@@ -69,8 +69,9 @@ PIECES = ("physics", "render", "collect", "learn", "fused", "baseline")
 def _profile_fused(trainer, ts, log_dir: str, top: int = 25):
   """One ``train_chunk`` under jax.profiler (after a warm-up one; ``ts`` is donated, so the
   chained state comes back). Returns (state, text, first_s): the per-thread busy time and top ops
-  of benchmarks.profile_summary, also written to ``log_dir/summary.txt``, and the seconds of the
-  warm-up chunk (the fused loop's first call: compile + one chunk)."""
+  of benchmarks.profile_summary, also written to ``log_dir/summary.txt`` (every op with its call
+  count to ``log_dir/ops.csv``), and the seconds of the warm-up chunk (the fused loop's first
+  call: compile + one chunk)."""
   import jax
   from benchmarks import profile_summary
   t0 = time.perf_counter()
@@ -80,10 +81,13 @@ def _profile_fused(trainer, ts, log_dir: str, top: int = 25):
   with jax.profiler.trace(log_dir, create_perfetto_trace=True):
     ts, m = trainer.train_chunk(ts)
     jax.block_until_ready(m)
-  text = profile_summary.report(profile_summary.summarise(
-      profile_summary.load_events(profile_summary.find_trace(log_dir))), top)
+  summary = profile_summary.summarise(
+      profile_summary.load_events(profile_summary.find_trace(log_dir)))
+  text = profile_summary.report(summary, top)
   with open(os.path.join(log_dir, "summary.txt"), "w") as f:
     f.write(text + "\n")
+  with open(os.path.join(log_dir, "ops.csv"), "w") as f:
+    f.write(profile_summary.ops_csv(summary))
   return ts, text, first_s
 
 

@@ -1,5 +1,6 @@
 """benchmarks.profile_summary on a real jax.profiler trace (CPU) and on hand-made events."""
 import jax
+import pytest
 import jax.numpy as jnp
 
 from benchmarks import profile_summary as ps
@@ -39,6 +40,11 @@ def test_device_threads_are_kept_and_numbered_ops_grouped():
   assert t["busy_us"] == 100 and t["span_us"] == 120
   assert t["groups"]["fusion"] == 80 and t["groups"]["render_megakernel"] == 20
   assert len(ps.summarise(ev, device_only=False)) == 2
+  rows = [r.split(",") for r in ps.ops_csv(s).strip().split("\n")]
+  assert rows[0] == ["process", "thread", "group", "op", "calls", "ms"]
+  assert [r[2:5] for r in rows[1:]] == [["fusion", "fusion.3", "1"], ["fusion", "fusion.12", "1"],
+                                        ["render_megakernel", "render_megakernel", "1"]]
+  assert sum(float(r[5]) for r in rows[1:]) == pytest.approx(0.1)   # ms: every op is there
 
 
 def test_train_benchmark_profiles_the_fused_loop_and_keeps_partial_results(tmp_path):
@@ -53,3 +59,5 @@ def test_train_benchmark_profiles_the_fused_loop_and_keeps_partial_results(tmp_p
   assert "physics_s" not in r and "learn_s" not in r    # only the pieces asked for
   text = (tmp_path / "prof" / "tiny" / "summary.txt").read_text()
   assert "busy" in text and "top ops" in text
+  ops = (tmp_path / "prof" / "tiny" / "ops.csv").read_text().strip().split("\n")
+  assert ops[0] == "process,thread,group,op,calls,ms" and len(ops) > 2
