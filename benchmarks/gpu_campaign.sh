@@ -147,8 +147,9 @@ EOF
              timeout "${T_TRAIN:-200}" $py -m benchmarks.train --presets ${PROFILE_PRESET:-fast} \
                --pieces fused --repeats 2 --profile /tmp/profile ${TRAIN_SET:-} --out "$out/profile.json" 2>&1 \
                | quiet | grep -v '^ *[0-9.]* ms  *0\.[0-9]%' | head -${PROFILE_LINES:-150}
-             for f in /tmp/profile/*/summary.txt; do [ -f "$f" ] && cp "$f" "$out/profile_$(basename "$(dirname "$f")").txt"; done
-             for f in /tmp/profile/*/ops.csv; do [ -f "$f" ] && cp "$f" "$out/profile_$(basename "$(dirname "$f")")_ops.csv"; done ;;
+             for d in /tmp/profile/*/; do n=$(basename "$d")
+               cp "$d/summary.txt" "$out/profile_$n.txt" 2>/dev/null; cp "$d/ops.csv" "$out/profile_${n}_ops.csv" 2>/dev/null
+             done ;;
     analyse) analyse_runs "${ANALYSE_RUNS:-${LEARN_TASK:-drawer-close}}" ;;
     antbench) ant_bench ;;
     antlearn) learn_runs ant-nocolor ;;

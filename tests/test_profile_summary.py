@@ -1,7 +1,7 @@
 """benchmarks.profile_summary on a real jax.profiler trace (CPU) and on hand-made events."""
 import jax
-import pytest
 import jax.numpy as jnp
+import pytest
 
 from benchmarks import profile_summary as ps
 
