@@ -77,6 +77,8 @@ class TrainConfig:
   lr: float = 2e-4
   adam_eps: float = 1e-5
   max_grad_norm: float = 0.5
+  flatten_optimizer: bool = False      # clip + Adam on one flat vector (optax.flatten) instead of
+                                       # per-parameter leaves: fewer, larger kernels per update
   gamma: float = 0.99
   gae_lambda: float = 0.95
   clip_eps: float = 0.2

@@ -235,6 +235,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
   agent = Agent(encoder_config(cfg), A, aux, cfg.dyn_members)
   tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
                    optax.adam(cfg.lr, eps=cfg.adam_eps))
+  if cfg.flatten_optimizer:
+    tx = optax.flatten(tx)
 
   # ---- observation preprocessing (uint8 in, uint8 out: the encoder scales to [-1, 1])
   def to_network(pixels):

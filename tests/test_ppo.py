@@ -189,6 +189,27 @@ def test_joint_encoder_pass_gives_the_same_losses_and_gradients():
   assert sum(float(np.abs(a).sum()) for _, a in flat_sep) > 0
 
 
+def test_flatten_optimizer_takes_the_same_steps():
+  # flatten_optimizer runs clip + Adam on one concatenated vector (optax.flatten); the global
+  # norm and Adam's per-element moments are the same numbers, so two iterations of training
+  # land on the same parameters (up to float summation order in the norm).
+  per_leaf, flat = make(tiny()), make(tiny(flatten_optimizer=True))
+  s_leaf, m_leaf = run(per_leaf, per_leaf.init(KEY), 2)
+  s_flat, m_flat = run(flat, flat.init(KEY), 2)
+  assert jax.tree.structure(s_flat.params) == jax.tree.structure(s_leaf.params)
+  # Adam's moments are one vector each (plus the step count), not one array per parameter
+  assert len(jax.tree.leaves(s_flat.opt_state)) < len(jax.tree.leaves(s_leaf.opt_state)) // 4
+  moved = 0.0
+  init = per_leaf.init(KEY).params
+  for (path, a), b, a0 in zip(jax.tree_util.tree_leaves_with_path(s_leaf.params),
+                              jax.tree.leaves(s_flat.params), jax.tree.leaves(init)):
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5,
+                               err_msg=jax.tree_util.keystr(path))
+    moved += float(np.abs(np.asarray(a) - np.asarray(a0)).sum())
+  assert moved > 0  # the comparison is between trained parameters, not two copies of init
+  np.testing.assert_allclose(m_flat["grad_norm"], m_leaf["grad_norm"], rtol=1e-4)
+
+
 @pytest.mark.parametrize("algo", ["ppo"])  # rad trains end to end in test_experiments_cli
 def test_baseline_algorithms_train(algo):
   # Also exercises the target-KL stop: a tiny target stops after the first epoch.
