@@ -18,6 +18,10 @@ scaling run of mfsc_jax/distributed.py); run it for N = 1, 2, 4, 8 for parallel 
 ``--tiny`` shrinks every preset's rollout/batch (2 worlds, 4 steps, minibatch 4, 1 epoch;
 image sizes kept) so the whole thing runs on a CPU; steps/s are then only a smoke test.
 All steps/s count env steps of all worlds (seeds x envs).
+Each preset also records the learner's arithmetic: ``update_gflop``, XLA's count of one
+minibatch update's loss + gradient (its HLO cost analysis, before any GPU), and from it
+``learn_tflop_per_iteration`` and the rate the timed pieces reach (``learn_tflops``,
+``fused_tflops``: learner FLOPs over that piece's seconds).
 """
 from __future__ import annotations
 
@@ -61,6 +65,35 @@ def _time_fused(trainer, ts, cfg, repeats: int) -> Tuple[float, float]:
     return m
   median, first = _timeit(fused, repeats)
   return median / cfg.iters_per_chunk, first
+
+
+def update_flops(trainer) -> float:
+  """FLOPs of one minibatch update's loss and gradient (``jax.grad(loss_terms)`` on a
+  ``(minibatch_size, V, H, H, C)`` batch), from XLA's cost analysis of the lowered HLO.
+
+  Counted outside the training scan because XLA's cost analysis counts a loop body once, not
+  once per trip. The optimizer step and the minibatch gather are left out (elementwise)."""
+  import jax
+  import jax.numpy as jnp
+  from mfsc_jax import ppo
+  cfg, env = trainer.config, trainer.env
+  spec = env.observation_spec()
+  mb, A = cfg.minibatch_size, env.action_size
+  seed_state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+  one_seed = lambda t: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), t)
+  pix = jax.ShapeDtypeStruct((mb,) + spec["pixels"][0][1:], spec["pixels"][1])
+  prop = jax.ShapeDtypeStruct((mb,) + spec["proprio"][0][1:], spec["proprio"][1])
+  vec = lambda *s: jax.ShapeDtypeStruct((mb,) + s, jnp.float32)
+  uses_next = cfg.algo == "mfsc" and cfg.dyn
+  batch = ppo.Batch(pixels=pix, next_pixels=pix if uses_next else jnp.zeros((0,), jnp.uint8),
+                    proprio=prop, next_proprio=prop if uses_next else jnp.zeros((0,)),
+                    action=vec(A), log_prob=vec(), value=vec(), advantage=vec(), target=vec(),
+                    reward=vec(), done=vec())
+  grad = jax.jit(jax.grad(trainer.loss_terms, has_aux=True))
+  cost = grad.lower(one_seed(seed_state.params), one_seed(seed_state.target_params), batch,
+                    jax.random.PRNGKey(0)).cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  return float(cost["flops"])
 
 
 PIECES = ("physics", "render", "collect", "learn", "fused", "baseline")
@@ -162,6 +195,10 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
     record("render", _timeit(env_loop(env), args.repeats))
 
   trainer = ppo.make_train(cfg, env)
+  flops = update_flops(trainer)
+  updates = S * cfg.update_epochs * cfg.num_minibatches   # per iteration, all seeds
+  out.update(update_gflop=flops / 1e9, updates_per_iteration=updates,
+             learn_tflop_per_iteration=flops * updates / 1e12)
   ts = trainer.init(key)
   if "collect" in pieces:
     record("collect", _timeit(lambda: trainer.collect(ts), args.repeats))
@@ -184,6 +221,10 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
   if "baseline" in pieces and args.baseline and cfg.env.startswith("metaworld/"):
     out["baseline"] = bench_baseline(cfg, trainer, args)
     save()
+  for piece in ("learn", "fused"):
+    if f"{piece}_s" in out:
+      out[f"{piece}_tflops"] = out["learn_tflop_per_iteration"] / out[f"{piece}_s"]
+  save()
   return out
 
 
@@ -374,7 +415,7 @@ def main(argv=None) -> int:
     results["presets"].append(r)
     bench_preset(name, args, out=r, save=save)
     show = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()
-            if k.endswith(("_s", "_sps")) or k == "baseline"}
+            if k.endswith(("_s", "_sps", "_tflops", "_gflop")) or k == "baseline"}
     print(name, json.dumps(show, default=str), flush=True)
     save()
   return 0

@@ -57,6 +57,17 @@ def test_train_benchmark_profiles_the_fused_loop_and_keeps_partial_results(tmp_p
   r = json.loads(out.read_text())["presets"][0]
   assert r["fused_sps"] > 0 and r["fused_first_s"] > 0
   assert "physics_s" not in r and "learn_s" not in r    # only the pieces asked for
+  # XLA's count of one update is at least the encoder convolutions' multiply-adds, counted by
+  # hand: the tiny preset's 2 convs (3x3, 8 channels, VALID; stride 2 then 1) on 28^2 crops,
+  # for the 2B clean + masked images with gradients (forward + 2 backward) and B next
+  # observations without (forward, for L_dyn's target), B = minibatch 4 x 3 views
+  h1 = (28 - 3) // 2 + 1; h2 = h1 - 2
+  conv_fwd = 2 * 9 * (h1 * h1 * 3 * 8 + h2 * h2 * 8 * 8)
+  images = 4 * 3
+  assert r["update_gflop"] * 1e9 >= conv_fwd * images * (2 * 3 + 1)
+  assert r["updates_per_iteration"] == 2   # --tiny: 2 worlds x 4 steps in minibatches of 4, 1 epoch
+  assert r["learn_tflop_per_iteration"] == pytest.approx(2 * r["update_gflop"] * 1e-3)
+  assert r["fused_tflops"] == pytest.approx(r["learn_tflop_per_iteration"] / r["fused_s"])
   text = (tmp_path / "prof" / "tiny" / "summary.txt").read_text()
   assert "busy" in text and "top ops" in text
   ops = (tmp_path / "prof" / "tiny" / "ops.csv").read_text().strip().split("\n")
