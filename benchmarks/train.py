@@ -72,27 +72,34 @@ def update_flops(trainer) -> float:
   ``(minibatch_size, V, H, H, C)`` batch), from XLA's cost analysis of the lowered HLO.
 
   Counted outside the training scan because XLA's cost analysis counts a loop body once, not
-  once per trip. The optimizer step and the minibatch gather are left out (elementwise)."""
+  once per trip. The optimizer step and the minibatch gather are left out (elementwise). The
+  HLO is lowered for the CPU backend, whatever the default device: GPU plugins do not offer
+  cost analysis before compiling (jax 0.10: ``Lowered.cost_analysis`` is None there), and the
+  count of the same HLO does not depend on the device."""
   import jax
   import jax.numpy as jnp
   from mfsc_jax import ppo
   cfg, env = trainer.config, trainer.env
+  cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
   spec = env.observation_spec()
   mb, A = cfg.minibatch_size, env.action_size
+  arg = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype, sharding=cpu)
   seed_state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
-  one_seed = lambda t: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), t)
-  pix = jax.ShapeDtypeStruct((mb,) + spec["pixels"][0][1:], spec["pixels"][1])
-  prop = jax.ShapeDtypeStruct((mb,) + spec["proprio"][0][1:], spec["proprio"][1])
-  vec = lambda *s: jax.ShapeDtypeStruct((mb,) + s, jnp.float32)
+  one_seed = lambda t: jax.tree.map(lambda x: arg(x.shape[1:], x.dtype), t)
+  pix = arg((mb,) + spec["pixels"][0][1:], spec["pixels"][1])
+  prop = arg((mb,) + spec["proprio"][0][1:], spec["proprio"][1])
+  vec = lambda *s: arg((mb,) + s, jnp.float32)
   uses_next = cfg.algo == "mfsc" and cfg.dyn
-  batch = ppo.Batch(pixels=pix, next_pixels=pix if uses_next else jnp.zeros((0,), jnp.uint8),
-                    proprio=prop, next_proprio=prop if uses_next else jnp.zeros((0,)),
+  batch = ppo.Batch(pixels=pix, next_pixels=pix if uses_next else arg((0,), jnp.uint8),
+                    proprio=prop, next_proprio=prop if uses_next else arg((0,), jnp.float32),
                     action=vec(A), log_prob=vec(), value=vec(), advantage=vec(), target=vec(),
                     reward=vec(), done=vec())
   grad = jax.jit(jax.grad(trainer.loss_terms, has_aux=True))
   cost = grad.lower(one_seed(seed_state.params), one_seed(seed_state.target_params), batch,
-                    jax.random.PRNGKey(0)).cost_analysis()
+                    arg((2,), jnp.uint32)).cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  if not cost or "flops" not in cost:
+    raise RuntimeError(f"XLA gave no cost analysis ({cost!r})")
   return float(cost["flops"])
 
 
@@ -195,10 +202,14 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
     record("render", _timeit(env_loop(env), args.repeats))
 
   trainer = ppo.make_train(cfg, env)
-  flops = update_flops(trainer)
-  updates = S * cfg.update_epochs * cfg.num_minibatches   # per iteration, all seeds
-  out.update(update_gflop=flops / 1e9, updates_per_iteration=updates,
-             learn_tflop_per_iteration=flops * updates / 1e12)
+  try:  # bookkeeping: it must never cost the timings (session 32 lost an A/B to it)
+    flops = update_flops(trainer)
+    updates = S * cfg.update_epochs * cfg.num_minibatches   # per iteration, all seeds
+    out.update(update_gflop=flops / 1e9, updates_per_iteration=updates,
+               learn_tflop_per_iteration=flops * updates / 1e12)
+  except Exception as e:  # noqa: BLE001
+    out["update_flops_error"] = f"{type(e).__name__}: {e}"
+    print(f"{name}: no FLOP count ({out['update_flops_error']})", flush=True)
   ts = trainer.init(key)
   if "collect" in pieces:
     record("collect", _timeit(lambda: trainer.collect(ts), args.repeats))
@@ -222,7 +233,7 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
     out["baseline"] = bench_baseline(cfg, trainer, args)
     save()
   for piece in ("learn", "fused"):
-    if f"{piece}_s" in out:
+    if f"{piece}_s" in out and "learn_tflop_per_iteration" in out:
       out[f"{piece}_tflops"] = out["learn_tflop_per_iteration"] / out[f"{piece}_s"]
   save()
   return out

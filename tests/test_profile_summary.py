@@ -72,3 +72,20 @@ def test_train_benchmark_profiles_the_fused_loop_and_keeps_partial_results(tmp_p
   assert "busy" in text and "top ops" in text
   ops = (tmp_path / "prof" / "tiny" / "ops.csv").read_text().strip().split("\n")
   assert ops[0] == "process,thread,group,op,calls,ms" and len(ops) > 2
+
+
+def test_train_benchmark_keeps_its_timings_when_the_flop_count_fails(tmp_path, monkeypatch):
+  # The FLOP count is bookkeeping: on a GPU machine its first version raised (no pre-compile
+  # cost analysis there) and took the timings of three runs with it.
+  import json
+  from benchmarks import train
+
+  def no_count(trainer):
+    raise RuntimeError("XLA gave no cost analysis (None)")
+  monkeypatch.setattr(train, "update_flops", no_count)
+  out = tmp_path / "b.json"
+  assert train.main(["--env", "toy/reach", "--presets", "tiny", "--tiny", "--repeats", "1",
+                     "--pieces", "learn", "--out", str(out)]) == 0
+  r = json.loads(out.read_text())["presets"][0]
+  assert r["learn_sps"] > 0
+  assert "no cost analysis" in r["update_flops_error"] and "learn_tflops" not in r
