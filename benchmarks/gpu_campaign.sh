@@ -38,6 +38,7 @@
 #            `experiments.eval_sweep` (every view condition, $EVAL_EPISODES episodes, default 10)
 #            -> $OUT/analysis_<run>.tgz, one small file per run (the checkpoints themselves are
 #            too large to bring back, and they go with the machine)
+# (a run named with characters outside [A-Za-z0-9._-] comes back with "-" for each)
 # learn / antlearn continue a run of the same name left by an earlier call on the warm machine.
 # RENDER_ARGS / PHYSICS_ARGS replace those benchmarks' arguments (sizes, batches, tasks).
 # Each step has its own time limit (T_RENDER T_PHYSICS T_TRAIN T_LEARN seconds, overridable), so
@@ -52,7 +53,11 @@ quiet() { grep -v -e '^Module ' -e 'load on device' | awk '!seen[$0]++' ; }
 # a learning run's config.json + metrics.csv into $out/runs/<run>/ (a run dir for
 # `python -m experiments.plot curves`), now and every 15 s while it runs (so the curve so far
 # comes back even if the whole device call is stopped)
-copy_run() { mkdir -p "$out/runs/$2"; cp "runs/$1/metrics.csv" "runs/$1/config.json" "$out/runs/$2/" 2>/dev/null; true; }
+# (named with only [A-Za-z0-9._-]: the device tool does not bring back a file whose path has
+# other characters, e.g. the "=" of a run "window-open.lr=6e-4", which became "window-open.lr-6e-4")
+safe_name() { echo "$1" | sed 's/[^A-Za-z0-9._-]/-/g'; }
+copy_run() { local to; to="$out/runs/$(safe_name "$2")"; mkdir -p "$to"
+             cp "runs/$1/metrics.csv" "runs/$1/config.json" "$to/" 2>/dev/null; true; }
 keep_copying() { while sleep 15; do copy_run "$1" "$2"; done; }
 # a run of that name from an earlier call on this warm machine continues from its checkpoint
 # (a finished step directory, runs/<run>/checkpoints/<N>); one stopped before its first
@@ -98,8 +103,8 @@ analyse_runs() {
     timeout "${T_ANALYSE:-240}" $py -m experiments.plot interpret "runs/gpu_$run" --out "$d" 2>&1 | quiet | tail -5
     timeout "${T_ANALYSE:-240}" $py -m experiments.eval_sweep "runs/gpu_$run" --episodes "${EVAL_EPISODES:-10}" \
       --conditions all --out "$d" 2>&1 | quiet | tail -"${LOG_LINES:-12}"
-    tar -czf "$out/analysis_$run.tgz" -C /tmp "analysis_$run"
-    echo "analyse: $run: $(ls "$d" | wc -l) files -> $out/analysis_$run.tgz"
+    tar -czf "$out/analysis_$(safe_name "$run").tgz" -C /tmp "analysis_$run"
+    echo "analyse: $run: $(ls "$d" | wc -l) files -> $out/analysis_$(safe_name "$run").tgz"
   done
 }
 # ant-nocolor's fast-preset throughput with rendering (the physics / render / learner split)
