@@ -114,6 +114,44 @@ def load_metrics(run_dir: str, metrics: Sequence[str] = METRICS) -> Dict[str, np
   return out
 
 
+# config fields that change speed or bookkeeping rather than what is learned (or that the
+# label already names in words): never shown as "field=value" in a label
+_NOT_IN_LABEL = frozenset({
+    "seed", "num_seeds", "total_timesteps", "iters_per_chunk", "checkpoint_every",
+    "keep_checkpoints", "devices", "compute_dtype", "joint_encoder_pass", "flatten_optimizer",
+    "env", "algo", "bisim", "mlr", "dyn", "fusion", "momentum_target", "noisy_view"})
+
+
+def _config(run_dir: str) -> Dict:
+  with open(os.path.join(run_dir, "config.json")) as f:
+    return json.load(f).get("config", {})
+
+
+def _hashable(v):
+  return tuple(v) if isinstance(v, list) else v
+
+
+def distinguishing_labels(run_dirs: Sequence[str]) -> Dict[str, str]:
+  """``{run_dir: label}``: :func:`run_info`'s label, plus ``field=value`` for every config
+  field in which runs of the same task and label differ (e.g. ``lr=0.0006`` against
+  ``lr=0.0002``), so that runs of different hyperparameters are not pooled as seeds."""
+  info = {d: run_info(d) for d in run_dirs}
+  cfg = {d: _config(d) for d in run_dirs}
+  out = {}
+  for d in run_dirs:
+    peers = [e for e in run_dirs if info[e]["task"] == info[d]["task"]
+             and info[e]["label"] == info[d]["label"]]
+    keys = set.intersection(*(set(cfg[e]) for e in peers)) - _NOT_IN_LABEL
+    tags = [k for k in sorted(keys) if len({repr(_hashable(cfg[e][k])) for e in peers}) > 1]
+    fmt = lambda v: f"{v:g}" if isinstance(v, float) else str(_hashable(v))
+    extra = ", ".join(f"{k}={fmt(cfg[d][k])}" for k in tags)
+    label = info[d]["label"]
+    if extra:
+      label = label[:-1] + ", " + extra + ")" if label.endswith(")") else f"{label} ({extra})"
+    out[d] = label
+  return out
+
+
 def run_info(run_dir: str) -> Dict[str, str]:
   """``task`` (the env name) and ``label`` (algo + ablations) of a run, from config.json."""
   with open(os.path.join(run_dir, "config.json")) as f:
@@ -138,17 +176,18 @@ def run_info(run_dir: str) -> Dict[str, str]:
 
 
 def group_runs(run_dirs: Sequence[str], metrics: Sequence[str] = METRICS):
-  """``{task: {label: {"env_steps": (T,), metric: (S_total, T)}}}``, seeds pooled.
+  """``{task: {label: {"env_steps": (T,), metric: (S_total, T)}}}``, seeds pooled (runs whose
+  configs differ in a hyperparameter get labels of their own: :func:`distinguishing_labels`).
 
   Runs of one group are put on the env-step grid of the group's longest run (linear
   interpolation inside each run's range, NaN outside).
   """
   groups: Dict[str, Dict[str, List[Dict]]] = {}
+  run_dirs = [d for d in run_dirs if os.path.exists(os.path.join(d, "metrics.csv"))]
+  labels = distinguishing_labels(run_dirs)
   for d in run_dirs:
-    if not os.path.exists(os.path.join(d, "metrics.csv")):
-      continue
-    info = run_info(d)
-    groups.setdefault(info["task"], {}).setdefault(info["label"], []).append(load_metrics(d, metrics))
+    groups.setdefault(run_info(d)["task"], {}).setdefault(labels[d], []).append(
+        load_metrics(d, metrics))
   out: Dict[str, Dict[str, Dict[str, np.ndarray]]] = {}
   for task, by_label in groups.items():
     for label, runs in by_label.items():

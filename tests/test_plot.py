@@ -163,3 +163,21 @@ def test_sparse_success_points_are_kept_and_joined():
   assert px.tolist() == (x[15::16]).tolist() and n.tolist() == [2, 2, 2, 2]
   np.testing.assert_allclose(mean, [0.15, 0.55, 0.75, 0.95])
   assert np.all(lo < mean) and np.all(hi > mean)
+
+
+def test_runs_of_different_hyperparameters_are_not_pooled(tmp_path):
+  # Two MFSC runs on one task that differ in lr (and in num_seeds / compute_dtype, which say
+  # nothing about what is learned) are two curves, each named by the field that differs; a
+  # third run with the first's lr pools with it.
+  root = str(tmp_path)
+  a = _run(root, "a", "mfsc", "long", seeds=2, lr=2e-4, compute_dtype="float32")
+  b = _run(root, "b", "mfsc", "long", seeds=3, lr=6e-4, compute_dtype="bfloat16")
+  c = _run(root, "c", "mfsc", "long", seeds=1, lr=2e-4, compute_dtype="bfloat16")
+  nodyn = _run(root, "d", "mfsc", "long", seeds=2, lr=2e-4, dyn=False)
+  labels = plot.distinguishing_labels([a, b, c, nodyn])
+  assert labels == {a: "MFSC (lr=0.0002)", b: "MFSC (lr=0.0006)", c: "MFSC (lr=0.0002)",
+                    nodyn: "MFSC (w/o Dyn)"}
+  g = plot.group_runs([a, b, c, nodyn])["toy/reach"]
+  assert sorted(g) == ["MFSC (lr=0.0002)", "MFSC (lr=0.0006)", "MFSC (w/o Dyn)"]
+  assert g["MFSC (lr=0.0002)"]["episode_return"].shape[0] == 3     # a's 2 seeds + c's 1
+  assert g["MFSC (lr=0.0006)"]["episode_return"].shape[0] == 3
