@@ -19,8 +19,8 @@ scaling run of mfsc_jax/distributed.py); run it for N = 1, 2, 4, 8 for parallel 
 image sizes kept) so the whole thing runs on a CPU; steps/s are then only a smoke test.
 All steps/s count env steps of all worlds (seeds x envs).
 Each preset also records the learner's arithmetic: ``update_gflop``, XLA's count of one
-minibatch update's loss + gradient (its HLO cost analysis, before any GPU), and from it
-``learn_tflop_per_iteration`` and the rate the timed pieces reach (``learn_tflops``,
+minibatch update's loss + gradient (the cost analysis of its HLO, lowered for the CPU), and
+from it ``learn_tflop_per_iteration`` and the rate the timed pieces reach (``learn_tflops``,
 ``fused_tflops``: learner FLOPs over that piece's seconds).
 """
 from __future__ import annotations
