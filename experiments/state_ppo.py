@@ -1,0 +1,433 @@
+"""State-based PPO on native Meta-World: a task-difficulty check without pixels.
+
+  PYTHONPATH=. python -m experiments.state_ppo --task window-open --total-steps 1000000 \\
+      --out /tmp/state_ppo/window-open
+
+What it is for: the pixel MFSC/PPO agent (mfsc_jax/ppo.py) never learns window-open-v3 while
+drawer-close learns. This entry point asks whether the TASK is learnable by PPO with the
+project's PPO maths and hyperparameters at all, with pixels (and MJX, the renderer, the
+encoder) taken out: the policy sees metaworld's own 39-D state observation of a native
+(CPU, C MuJoCo) MT1 env.
+
+Reused from the project, not rewritten: ``mfsc_jax.losses.ppo_loss`` / ``gae`` /
+``gaussian_log_prob`` / ``gaussian_entropy`` and ``mfsc_jax.normalize.update_reward_norm``
+(rewards divided by the running std of the discounted return, clipped to +-10). The update
+follows ``mfsc_jax.ppo.make_train``: GAE with ``truncations = 0`` (time limit treated as
+terminal, the project default ``bootstrap_truncation=False``), ``epochs x minibatches`` Adam
+steps (clip 0.5 global norm, lr 2e-4, eps 1e-5) in one ``lax.scan``, target-KL early stop
+(once an epoch's mean approx_kl > 1.5 * target_kl, later epochs' updates are masked out),
+advantages standardised per minibatch, actions = unclipped Gaussian samples (their log-prob is
+stored and trained on) clipped to [-1, 1] only when sent to the env.
+
+Shapes / units:
+  * N envs (``--num-envs``) stepped in one process, one metaworld env object per slot; at each
+    episode end a slot is reset to a uniformly random one of the 50 MT1 task configurations.
+  * obs (N, 39) float: hand xyz, gripper, object poses, previous frame, goal (metres); with
+    ``--obs-norm`` (default on) standardised by a running mean/std (clipped to +-10).
+  * action (N, 4) in [-1, 1]: hand dx, dy, dz (mocap, scaled by metaworld's action_scale
+    1/100 m per step) and gripper torque.
+  * reward: metaworld v3 reward per step (0..10); episodes are ``--episode-length`` = 200 steps
+    (the paper's; metaworld's own max_path_length 500 never triggers).
+  * one iteration = N x T env steps (``--num-steps`` T), then the jitted learner.
+
+Outputs in ``--out DIR``: ``config.json`` (``{"config": {"algo": "state_ppo", "env":
+"metaworld/<task>", ...}}``, what ``experiments.plot`` reads) and ``metrics.csv``, one row per
+iteration, written and flushed every iteration: iteration, env_steps, seed, episodes,
+episode_return (mean raw undiscounted return of the episodes that ended in this iteration; NaN
+if none), success_rate (fraction of them with ``info['success']`` at any step), episode_length,
+step_reward (mean raw reward per env step), the learner's losses / entropy / approx_kl /
+clip_fraction / epochs run, mean_action_<i> (mean clipped env action per dimension),
+std_<i> (policy std per dimension), reward_std (normaliser's return std), steps_per_s.
+Ctrl-C stops after the current step, keeping metrics.csv.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+# --------------------------------------------------------------------------- host env side
+
+
+def full_task_name(task: str) -> str:
+  return task if task.endswith("-v3") else task + "-v3"
+
+
+class EpisodeTracker:
+  """Per-slot running raw return / length / success -> statistics of finished episodes.
+
+  ``update(reward (N,), success (N,), done (N,))`` adds one step and returns the list of
+  ``(return, success 0/1, length)`` of the episodes that ended at this step (then restarts
+  those slots).
+  """
+
+  def __init__(self, n: int):
+    self.ret = np.zeros(n, np.float64)
+    self.len = np.zeros(n, np.int64)
+    self.succ = np.zeros(n, bool)
+
+  def update(self, reward, success, done) -> List[Tuple[float, float, int]]:
+    self.ret += np.asarray(reward, np.float64)
+    self.len += 1
+    self.succ |= np.asarray(success, bool)
+    done = np.asarray(done, bool)
+    out = [(float(self.ret[i]), float(self.succ[i]), int(self.len[i]))
+           for i in np.flatnonzero(done)]
+    self.ret[done], self.len[done], self.succ[done] = 0.0, 0, False
+    return out
+
+
+def summarise_episodes(episodes: Sequence[Tuple[float, float, int]]) -> Dict[str, float]:
+  """Mean return / success / length of finished episodes (NaN when there are none)."""
+  if not episodes:
+    return {"episodes": 0, "episode_return": math.nan, "success_rate": math.nan,
+            "episode_length": math.nan}
+  a = np.asarray(episodes, np.float64)
+  return {"episodes": len(episodes), "episode_return": float(a[:, 0].mean()),
+          "success_rate": float(a[:, 1].mean()), "episode_length": float(a[:, 2].mean())}
+
+
+class NativeVecEnv:
+  """N native metaworld MT1 envs of one task, stepped sequentially, own time limit.
+
+  ``reset() -> obs (N, 39)``; ``step(action (N, 4)) -> (obs, reward, done, success, info)``:
+  ``done[i]`` is 1 at the ``episode_length``-th step of slot ``i``'s episode, and then ``obs[i]``
+  is already the first observation of its next episode (auto reset to a random MT1 task;
+  ``task_index[i]`` tells which). ``episode_length`` must be <= metaworld's 500.
+  """
+
+  def __init__(self, task: str, num_envs: int, seed: int = 0, episode_length: int = 200):
+    from tests import metaworld_native  # patches metaworld for mujoco 3.17 on import
+    self.task = full_task_name(task)
+    self.mt1 = metaworld_native._mt1(self.task, seed)
+    self.tasks = self.mt1.train_tasks
+    self.n = num_envs
+    self.episode_length = episode_length
+    self.rng = np.random.default_rng(seed)
+    self.envs = []
+    for i in range(num_envs):
+      env = self.mt1.train_classes[self.task]()
+      env.seed(seed * 1000 + i)
+      if episode_length > env.max_path_length:
+        raise ValueError(f"episode_length {episode_length} > metaworld's {env.max_path_length}")
+      self.envs.append(env)
+    self.task_index = np.zeros(num_envs, np.int64)
+    self.steps = np.zeros(num_envs, np.int64)
+
+  def _reset_slot(self, i: int) -> np.ndarray:
+    k = int(self.rng.integers(len(self.tasks)))
+    self.task_index[i] = k
+    self.envs[i].set_task(self.tasks[k])
+    self.steps[i] = 0
+    obs, _ = self.envs[i].reset()
+    return np.asarray(obs, np.float64)
+
+  def reset(self) -> np.ndarray:
+    return np.stack([self._reset_slot(i) for i in range(self.n)])
+
+  def step(self, action: np.ndarray):
+    obs = np.zeros((self.n, 39), np.float64)
+    reward = np.zeros(self.n, np.float64)
+    done = np.zeros(self.n, np.float64)
+    success = np.zeros(self.n, np.float64)
+    for i, env in enumerate(self.envs):
+      o, r, _term, _trunc, info = env.step(np.asarray(action[i], np.float64))
+      self.steps[i] += 1
+      reward[i] = r
+      success[i] = float(info.get("success", 0.0))
+      if self.steps[i] >= self.episode_length:
+        done[i] = 1.0
+        o = self._reset_slot(i)
+      obs[i] = o
+    return obs, reward, done, success
+
+
+class RunningMeanStd:
+  """Running mean/var of observations (Chan's parallel update, count starts at 1e-4)."""
+
+  def __init__(self, shape):
+    self.mean = np.zeros(shape, np.float64)
+    self.var = np.ones(shape, np.float64)
+    self.count = 1e-4
+
+  def update(self, x: np.ndarray):
+    b_mean, b_var, b_count = x.mean(0), x.var(0), x.shape[0]
+    delta = b_mean - self.mean
+    tot = self.count + b_count
+    self.mean = self.mean + delta * b_count / tot
+    m2 = self.var * self.count + b_var * b_count + delta ** 2 * self.count * b_count / tot
+    self.var, self.count = m2 / tot, tot
+
+  def normalise(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
+    return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip)
+
+
+# --------------------------------------------------------------------------- config
+
+
+@dataclasses.dataclass
+class StatePPOConfig:
+  task: str = "window-open"
+  seed: int = 0
+  num_envs: int = 16
+  num_steps: int = 256
+  episode_length: int = 200
+  total_steps: int = 1_000_000
+  epochs: int = 4
+  minibatch_size: int = 512
+  lr: float = 2e-4
+  adam_eps: float = 1e-5
+  max_grad_norm: float = 0.5
+  gamma: float = 0.99
+  gae_lambda: float = 0.95
+  clip_eps: float = 0.2
+  vf_coef: float = 0.5
+  ent_coef: float = 0.0
+  target_kl: Optional[float] = 0.12   # the project default; 0 / None = no early stop
+  normalize_rewards: bool = True
+  reward_clip: float = 10.0
+  obs_norm: bool = True
+  hidden: int = 256
+  layers: int = 2
+  log_std_init: float = 0.0
+
+
+# --------------------------------------------------------------------------- networks + learner
+
+
+def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
+  import flax.linen as nn
+  import jax
+  import jax.numpy as jnp
+  import optax
+
+  from mfsc_jax import losses, normalize
+
+  class MLP(nn.Module):
+    out: int
+    out_scale: float
+
+    @nn.compact
+    def __call__(self, x):
+      for _ in range(cfg.layers):
+        x = nn.tanh(nn.Dense(cfg.hidden, kernel_init=nn.initializers.orthogonal(math.sqrt(2)),
+                             bias_init=nn.initializers.zeros)(x))
+      return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale),
+                      bias_init=nn.initializers.zeros)(x)
+
+  class ActorCritic(nn.Module):
+    """obs (B, D) -> (mean (B, A), log_std (A,), value (B,)); separate actor / critic MLPs."""
+
+    @nn.compact
+    def __call__(self, obs):
+      mean = MLP(act_dim, 0.01, name="actor")(obs)
+      log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (act_dim,))
+      value = MLP(1, 1.0, name="critic")(obs)[..., 0]
+      return mean, log_std, value
+
+  net = ActorCritic()
+  tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                   optax.adam(cfg.lr, eps=cfg.adam_eps))
+  T, N = cfg.num_steps, cfg.num_envs
+  n = T * N
+  mb = cfg.minibatch_size
+  if n % mb:
+    raise ValueError(f"num_envs*num_steps={n} not divisible by minibatch_size={mb}")
+  num_mb = n // mb
+  kl_limit = 1.5 * cfg.target_kl if cfg.target_kl else jnp.inf
+
+  def init(key):
+    params = net.init(key, jnp.zeros((1, obs_dim)))
+    return params, tx.init(params)
+
+  @jax.jit
+  def act(params, obs, key):
+    """(N, D) -> unclipped action (N, A), its log-prob (N,), value (N,) (as ppo.policy_step)."""
+    mean, log_std, value = net.apply(params, obs)
+    action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    return action, losses.gaussian_log_prob(mean, log_std, action), value
+
+  @jax.jit
+  def value_fn(params, obs):
+    return net.apply(params, obs)[2]
+
+  @jax.jit
+  def normalise(norm, reward, done):
+    """One step of the project's reward normaliser: (N,) raw -> (norm, normalised (N,))."""
+    if not cfg.normalize_rewards:
+      return norm, reward.astype(jnp.float32)
+    return normalize.update_reward_norm(norm, reward, done, cfg.gamma, cfg.reward_clip)
+
+  def loss_fn(params, b):
+    mean, log_std, value = net.apply(params, b["obs"])
+    log_prob = losses.gaussian_log_prob(mean, log_std, b["action"])
+    entropy = losses.gaussian_entropy(log_std, log_prob.shape)
+    return losses.ppo_loss(log_prob, b["log_prob"], b["adv"], value, b["target"], entropy,
+                           cfg.clip_eps, cfg.vf_coef, cfg.ent_coef, True)
+
+  @jax.jit
+  def learn(params, opt_state, traj, last_value, key):
+    """traj: dict of (T, N, ...) arrays obs/action/log_prob/value/reward (normalised)/done."""
+    adv, targets = losses.gae(traj["reward"], traj["value"], traj["done"],
+                              jnp.zeros_like(traj["done"]), last_value, cfg.gamma,
+                              cfg.gae_lambda)
+    flat = {"obs": traj["obs"].reshape(n, -1), "action": traj["action"].reshape(n, -1),
+            "log_prob": traj["log_prob"].reshape(n), "adv": adv.reshape(n),
+            "target": targets.reshape(n)}
+
+    def mb_step(carry, idx):
+      params, opt_state, active = carry
+      b = jax.tree.map(lambda x: x[idx], flat)
+      grads, metrics = jax.grad(loss_fn, has_aux=True)(params, b)
+      updates, new_opt = tx.update(grads, opt_state, params)
+      new_params = optax.apply_updates(params, updates)
+      metrics["grad_norm"] = optax.tree.norm(grads)
+      sel = lambda a, b_: jax.tree.map(lambda x, y: jnp.where(active, x, y), a, b_)
+      return (sel(new_params, params), sel(new_opt, opt_state), active), metrics
+
+    def epoch_step(carry, k):
+      perm = jax.random.permutation(k, n).reshape(num_mb, mb)
+      carry, metrics = jax.lax.scan(mb_step, carry, perm)
+      params, opt_state, active = carry
+      metrics = jax.tree.map(jnp.mean, metrics)
+      metrics["active"] = active.astype(jnp.float32)
+      active = active & (metrics["approx_kl"] <= kl_limit)
+      return (params, opt_state, active), metrics
+
+    (params, opt_state, _), metrics = jax.lax.scan(
+        epoch_step, (params, opt_state, jnp.ones((), bool)),
+        jax.random.split(key, cfg.epochs))
+    w = metrics.pop("active")
+    metrics = jax.tree.map(lambda m: jnp.sum(m * w) / jnp.maximum(jnp.sum(w), 1.0), metrics)
+    metrics["epochs"] = jnp.sum(w)
+    metrics["value_mean"] = jnp.mean(traj["value"])
+    metrics["adv_std_raw"] = jnp.std(adv)
+    return params, opt_state, metrics
+
+  return {"net": net, "init": init, "act": act, "value": value_fn, "normalise": normalise,
+          "learn": learn, "init_norm": lambda: normalize.init_reward_norm(N)}
+
+
+# --------------------------------------------------------------------------- main loop
+
+
+def parse_args(argv=None) -> Tuple[StatePPOConfig, str]:
+  p = argparse.ArgumentParser(prog="python -m experiments.state_ppo", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  defaults = StatePPOConfig()
+  for f in dataclasses.fields(StatePPOConfig):
+    flag = "--" + f.name.replace("_", "-")
+    d = getattr(defaults, f.name)
+    if isinstance(d, bool):
+      p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=d)
+    elif f.name == "target_kl":
+      p.add_argument(flag, dest=f.name, type=float, default=d, help="0 = no early stop")
+    else:
+      p.add_argument(flag, dest=f.name, type=type(d), default=d)
+  p.add_argument("--out", required=True, help="run directory (config.json, metrics.csv)")
+  a = vars(p.parse_args(argv))
+  out = a.pop("out")
+  return StatePPOConfig(**a), out
+
+
+def main(argv=None) -> int:
+  cfg, out = parse_args(argv)
+  import jax
+  import jax.numpy as jnp
+
+  os.makedirs(out, exist_ok=True)
+  task = full_task_name(cfg.task)
+  with open(os.path.join(out, "config.json"), "w") as f:
+    json.dump({"config": {**dataclasses.asdict(cfg), "algo": "state_ppo",
+                          "env": f"metaworld/{cfg.task.removesuffix('-v3')}"}}, f, indent=1)
+  envs = NativeVecEnv(task, cfg.num_envs, cfg.seed, cfg.episode_length)
+  obs = envs.reset()
+  obs_dim, act_dim = obs.shape[1], 4
+  L = make_learner(cfg, obs_dim, act_dim)
+  key = jax.random.PRNGKey(cfg.seed)
+  key, k_init = jax.random.split(key)
+  params, opt_state = L["init"](k_init)
+  norm = L["init_norm"]()
+  obs_rms = RunningMeanStd(obs_dim)
+  tracker = EpisodeTracker(cfg.num_envs)
+  T, N = cfg.num_steps, cfg.num_envs
+  iters = max(1, cfg.total_steps // (T * N))
+
+  def prep(o):
+    if cfg.obs_norm:
+      obs_rms.update(o)
+      return obs_rms.normalise(o).astype(np.float32)
+    return o.astype(np.float32)
+
+  csv_path = os.path.join(out, "metrics.csv")
+  f_csv, writer = open(csv_path, "w", newline=""), None
+  obs_n = prep(obs)
+  env_steps = 0
+  t_start = time.time()
+  print(f"state_ppo {task}: {N} envs x {T} steps, {iters} iterations, obs {obs_dim}-D, "
+        f"out {out}", flush=True)
+  try:
+    for it in range(1, iters + 1):
+      t0 = time.time()
+      buf = {k: np.zeros((T, N) + s, np.float32) for k, s in
+             (("obs", (obs_dim,)), ("action", (act_dim,)), ("log_prob", ()), ("value", ()),
+              ("reward", ()), ("done", ()))}
+      episodes, raw_sum, act_sum = [], 0.0, np.zeros(act_dim)
+      for t in range(T):
+        key, k = jax.random.split(key)
+        action, log_prob, value = L["act"](params, jnp.asarray(obs_n), k)
+        action = np.asarray(action)
+        env_action = np.clip(action, -1.0, 1.0)
+        obs, reward, done, success = envs.step(env_action)
+        norm, r_norm = L["normalise"](norm, jnp.asarray(reward, jnp.float32),
+                                      jnp.asarray(done, jnp.float32))
+        episodes += tracker.update(reward, success, done)
+        buf["obs"][t], buf["action"][t] = obs_n, action
+        buf["log_prob"][t], buf["value"][t] = np.asarray(log_prob), np.asarray(value)
+        buf["reward"][t], buf["done"][t] = np.asarray(r_norm), done
+        raw_sum += reward.sum()
+        act_sum += env_action.sum(0)
+        obs_n = prep(obs)
+      env_steps += T * N
+      t_roll = time.time() - t0
+      last_value = L["value"](params, jnp.asarray(obs_n))
+      key, k = jax.random.split(key)
+      params, opt_state, m = L["learn"](params, opt_state,
+                                        {k_: jnp.asarray(v) for k_, v in buf.items()},
+                                        last_value, k)
+      m = {k_: float(v) for k_, v in m.items()}
+      dt = time.time() - t0
+      log_std = np.asarray(params["params"]["log_std"])
+      row = {"iteration": it, "env_steps": env_steps, "seed": cfg.seed,
+             **summarise_episodes(episodes), "step_reward": raw_sum / (T * N), **m,
+             **{f"mean_action_{i}": act_sum[i] / (T * N) for i in range(act_dim)},
+             **{f"std_{i}": float(np.exp(log_std[i])) for i in range(act_dim)},
+             "reward_std": float(np.sqrt(norm.var)), "steps_per_s": T * N / dt,
+             "rollout_steps_per_s": T * N / t_roll, "wall_s": time.time() - t_start}
+      if writer is None:
+        writer = csv.DictWriter(f_csv, fieldnames=list(row))
+        writer.writeheader()
+      writer.writerow(row)
+      f_csv.flush()
+      print(f"it {it:4d} steps {env_steps:8d} | ret {row['episode_return']:7.1f} "
+            f"succ {row['success_rate']:.2f} (n={row['episodes']}) | ent {m['entropy']:.2f} "
+            f"kl {m['approx_kl']:.4f} ep {m['epochs']:.0f} vloss {m['value_loss']:.3f} | act "
+            + " ".join(f"{row[f'mean_action_{i}']:+.2f}" for i in range(act_dim))
+            + f" | {row['steps_per_s']:.0f} sps", flush=True)
+  except KeyboardInterrupt:
+    print(f"interrupted at {env_steps} env steps; {csv_path} kept", flush=True)
+  finally:
+    f_csv.close()
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,70 @@
+"""experiments.state_ppo: the native state-PPO diagnostic (CPU, a few seconds)."""
+import csv
+import math
+import os
+
+import numpy as np
+
+from experiments import plot, state_ppo
+
+
+def test_episode_tracker_aggregates_finished_episodes():
+  tr = state_ppo.EpisodeTracker(2)
+  assert tr.update([1.0, 2.0], [0, 0], [0, 0]) == []
+  assert tr.update([3.0, 4.0], [1, 0], [1, 0]) == [(4.0, 1.0, 2)]
+  # slot 0 restarted: its success flag and return are reset
+  assert tr.update([5.0, 6.0], [0, 0], [1, 1]) == [(5.0, 0.0, 1), (12.0, 0.0, 3)]
+  s = state_ppo.summarise_episodes([(4.0, 1.0, 2), (5.0, 0.0, 1)])
+  assert s == {"episodes": 2, "episode_return": 4.5, "success_rate": 0.5, "episode_length": 1.5}
+  assert math.isnan(state_ppo.summarise_episodes([])["episode_return"])
+
+
+def test_vec_env_returns_match_native_metaworld_episodes():
+  """Zero actions, 6-step episodes, 2 episodes per slot (the slot env is reused for a new random
+  MT1 task): every finished episode's return equals the sum of rewards of a FRESH native env of
+  that task index stepped the same way, and done fires at our limit, not metaworld's 500."""
+  from tests.metaworld_native import make_native
+  L, task = 6, "window-open"
+  venv = state_ppo.NativeVecEnv(task, 2, seed=3, episode_length=L)
+  venv.reset()
+  tr = state_ppo.EpisodeTracker(2)
+  finished = []
+  for t in range(2 * L):
+    idx = venv.task_index.copy()
+    _, r, d, s = venv.step(np.zeros((2, 4)))
+    assert d.tolist() == ([1.0, 1.0] if (t + 1) % L == 0 else [0.0, 0.0])
+    for (ret, _, n), i in zip(tr.update(r, s, d), np.flatnonzero(d)):
+      finished.append((ret, n, int(idx[i])))
+  assert len(finished) == 4
+  for ret, n, k in finished:
+    env = make_native("window-open-v3", seed=3, task_index=k)
+    env.reset()
+    ref = sum(env.step(np.zeros(4))[1] for _ in range(L))
+    assert n == L
+    np.testing.assert_allclose(ret, ref, rtol=1e-9)
+
+
+def test_cli_tiny_run_writes_metrics_and_plots(tmp_path):
+  out = str(tmp_path / "run")
+  rc = state_ppo.main(["--task", "drawer-close", "--num-envs", "2", "--num-steps", "16",
+                       "--minibatch-size", "16", "--total-steps", "64", "--episode-length", "8",
+                       "--hidden", "32", "--out", out])
+  assert rc == 0
+  with open(os.path.join(out, "metrics.csv")) as f:
+    rows = list(csv.DictReader(f))
+  assert len(rows) == 2
+  for col in ("iteration", "env_steps", "seed", "episode_return", "success_rate", "entropy",
+              "approx_kl", "value_loss", "policy_loss", "steps_per_s",
+              *(f"mean_action_{i}" for i in range(4))):
+    assert col in rows[0], col
+  for r in rows:
+    assert float(r["episodes"]) == 4 and float(r["episode_length"]) == 8
+    for col in ("value_loss", "policy_loss", "approx_kl", "entropy", "episode_return"):
+      assert math.isfinite(float(r[col])), (col, r[col])
+    assert 0.0 <= float(r["success_rate"]) <= 1.0
+  assert [int(r["env_steps"]) for r in rows] == [32, 64]
+  # initial entropy of a 4-D Gaussian with log_std 0
+  assert abs(float(rows[0]["entropy"]) - 4 * (0.5 + 0.5 * math.log(2 * math.pi))) < 0.05
+  paths = plot.plot_learning_curves([out], str(tmp_path / "plots"),
+                                    metrics=("success_rate", "episode_return"))
+  assert paths and all(os.path.exists(p) for p in paths)
