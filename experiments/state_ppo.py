@@ -54,6 +54,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from mfsc_jax import config as config_lib
+
 # --------------------------------------------------------------------------- host env side
 
 
@@ -173,27 +175,32 @@ class RunningMeanStd:
 # --------------------------------------------------------------------------- config
 
 
-@dataclasses.dataclass
+_FAST = config_lib.preset("fast")  # the PPO hyperparameters below default to its, to stay in step
+
+
+@dataclasses.dataclass(frozen=True)
 class StatePPOConfig:
   task: str = "window-open"
   seed: int = 0
+  # 16 x 256 env steps per iteration, minibatch 512, 4 epochs: the fast preset's Adam steps
+  # per env step (its 1024 x 32 per seed and iteration)
   num_envs: int = 16
   num_steps: int = 256
   episode_length: int = 200
   total_steps: int = 1_000_000
-  epochs: int = 4
-  minibatch_size: int = 512
-  lr: float = 2e-4
-  adam_eps: float = 1e-5
-  max_grad_norm: float = 0.5
-  gamma: float = 0.99
-  gae_lambda: float = 0.95
-  clip_eps: float = 0.2
-  vf_coef: float = 0.5
-  ent_coef: float = 0.0
-  target_kl: Optional[float] = 0.12   # the project default; 0 / None = no early stop
-  normalize_rewards: bool = True
-  reward_clip: float = 10.0
+  epochs: int = _FAST.update_epochs
+  minibatch_size: int = _FAST.minibatch_size
+  lr: float = _FAST.lr
+  adam_eps: float = _FAST.adam_eps
+  max_grad_norm: float = _FAST.max_grad_norm
+  gamma: float = _FAST.gamma
+  gae_lambda: float = _FAST.gae_lambda
+  clip_eps: float = _FAST.clip_eps
+  vf_coef: float = _FAST.vf_coef
+  ent_coef: float = _FAST.ent_coef
+  target_kl: Optional[float] = _FAST.target_kl   # 0 / None = no early stop
+  normalize_rewards: bool = _FAST.normalize_rewards
+  reward_clip: float = _FAST.reward_clip
   obs_norm: bool = True
   hidden: int = 256
   layers: int = 2
