@@ -89,9 +89,8 @@ def update_flops(trainer) -> float:
   pix = arg((mb,) + spec["pixels"][0][1:], spec["pixels"][1])
   prop = arg((mb,) + spec["proprio"][0][1:], spec["proprio"][1])
   vec = lambda *s: arg((mb,) + s, jnp.float32)
-  uses_next = cfg.algo == "mfsc" and cfg.dyn
-  batch = ppo.Batch(pixels=pix, next_pixels=pix if uses_next else arg((0,), jnp.uint8),
-                    proprio=prop, next_proprio=prop if uses_next else arg((0,), jnp.float32),
+  # next_pixels at full size: loss_terms reads them only when L_dyn is on, else they drop out
+  batch = ppo.Batch(pixels=pix, next_pixels=pix, proprio=prop, next_proprio=prop,
                     action=vec(A), log_prob=vec(), value=vec(), advantage=vec(), target=vec(),
                     reward=vec(), done=vec())
   grad = jax.jit(jax.grad(trainer.loss_terms, has_aux=True))

@@ -152,24 +152,23 @@ class NativeVecEnv:
     return obs, reward, done, success
 
 
-class RunningMeanStd:
-  """Running mean/var of observations (Chan's parallel update, count starts at 1e-4)."""
+def make_obs_norm(obs_dim: int):
+  """Running per-feature standardisation of observations ``(N, D)``, with the moments update
+  of the reward normaliser (``mfsc_jax.normalize.update_moments``): ``update_and_apply(stats,
+  obs) -> (stats, clip((obs - mean) / sqrt(var + 1e-8), -10, 10))``."""
+  import jax
+  import jax.numpy as jnp
+  from mfsc_jax import normalize
 
-  def __init__(self, shape):
-    self.mean = np.zeros(shape, np.float64)
-    self.var = np.ones(shape, np.float64)
-    self.count = 1e-4
+  stats = (jnp.zeros(obs_dim), jnp.ones(obs_dim), jnp.asarray(normalize.COUNT_INIT))
 
-  def update(self, x: np.ndarray):
-    b_mean, b_var, b_count = x.mean(0), x.var(0), x.shape[0]
-    delta = b_mean - self.mean
-    tot = self.count + b_count
-    self.mean = self.mean + delta * b_count / tot
-    m2 = self.var * self.count + b_var * b_count + delta ** 2 * self.count * b_count / tot
-    self.var, self.count = m2 / tot, tot
+  @jax.jit
+  def update_and_apply(stats, obs):
+    stats = normalize.update_moments(*stats, obs)
+    z = (obs - stats[0]) / jnp.sqrt(stats[1] + normalize.EPSILON)
+    return stats, jnp.clip(z, -normalize.CLIP, normalize.CLIP)
 
-  def normalise(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
-    return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip)
+  return stats, update_and_apply
 
 
 # --------------------------------------------------------------------------- config
@@ -363,16 +362,16 @@ def main(argv=None) -> int:
   key, k_init = jax.random.split(key)
   params, opt_state = L["init"](k_init)
   norm = L["init_norm"]()
-  obs_rms = RunningMeanStd(obs_dim)
+  obs_stats, update_obs_norm = make_obs_norm(obs_dim)
   tracker = EpisodeTracker(cfg.num_envs)
   T, N = cfg.num_steps, cfg.num_envs
   iters = max(1, cfg.total_steps // (T * N))
 
   def prep(o):
+    nonlocal obs_stats
     if cfg.obs_norm:
-      obs_rms.update(o)
-      return obs_rms.normalise(o).astype(np.float32)
-    return o.astype(np.float32)
+      obs_stats, o = update_obs_norm(obs_stats, jnp.asarray(o, jnp.float32))
+    return np.asarray(o, np.float32)
 
   csv_path = os.path.join(out, "metrics.csv")
   f_csv, writer = open(csv_path, "w", newline=""), None

@@ -52,16 +52,18 @@ def init_reward_norm(num_envs: int) -> RewardNormState:
   )
 
 
-def _update_moments(mean, var, count, x, axis_name=None):
-  """Parallel mean/variance update with the samples ``x (B,)`` (with ``axis_name``: the
-  samples of all devices along that mapped axis, ``x`` being this device's equal share)."""
+def update_moments(mean, var, count, x, axis_name=None):
+  """Parallel mean/variance update with the samples ``x (B, ...)``, reduced over axis 0 (so
+  ``(B,)`` returns give scalars, ``(B, D)`` observations per-feature moments); with
+  ``axis_name``: the samples of all devices along that mapped axis, ``x`` being this device's
+  equal share. Returns ``(mean, var, count)``."""
   if axis_name is None:
-    b_mean = jnp.mean(x)
-    b_var = jnp.var(x)
+    b_mean = jnp.mean(x, axis=0)
+    b_var = jnp.var(x, axis=0)
     b_count = jnp.asarray(x.shape[0], jnp.float32)
   else:
-    b_mean = jax.lax.pmean(jnp.mean(x), axis_name)
-    b_var = jax.lax.pmean(jnp.mean(jnp.square(x - b_mean)), axis_name)
+    b_mean = jax.lax.pmean(jnp.mean(x, axis=0), axis_name)
+    b_var = jax.lax.pmean(jnp.mean(jnp.square(x - b_mean), axis=0), axis_name)
     b_count = jnp.asarray(x.shape[0], jnp.float32) * jax.lax.psum(1, axis_name)
   delta = b_mean - mean
   tot = count + b_count
@@ -96,7 +98,7 @@ def update_reward_norm(state: RewardNormState, rewards: jax.Array, dones: jax.Ar
   """
   rewards = rewards.astype(jnp.float32)
   returns = state.returns * gamma + rewards
-  mean, var, count = _update_moments(state.mean, state.var, state.count, returns, axis_name)
+  mean, var, count = update_moments(state.mean, state.var, state.count, returns, axis_name)
   new = RewardNormState(mean=mean, var=var, count=count,
                         returns=jnp.where(dones.astype(bool), 0.0, returns))
   return new, normalize_rewards(new, rewards, clip, epsilon)

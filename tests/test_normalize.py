@@ -80,3 +80,19 @@ def test_init_state():
   assert s.returns.shape == (4,) and s.returns.dtype == jnp.float32
   assert float(s.var) == 1.0 and float(s.mean) == 0.0
   np.testing.assert_allclose(float(s.count), 1e-4)
+
+
+def test_moments_per_feature_match_numpy_over_all_batches():
+  # (B, D) samples (experiments.state_ppo's observations): per-feature running moments over
+  # three batches equal numpy's mean / population variance of all 3B rows, up to the prior
+  # (mean 0, var 1 at count 1e-4), which adds count * mean^2 / 48 ~ 5e-5 to the variance of
+  # the feature at 5.0.
+  rng = np.random.default_rng(0)
+  xs = [rng.normal(loc=[0.0, 5.0, -2.0], scale=[1.0, 0.01, 3.0], size=(16, 3)) for _ in range(3)]
+  stats = (jnp.zeros(3), jnp.ones(3), jnp.asarray(R.COUNT_INIT))
+  for x in xs:
+    stats = R.update_moments(*stats, jnp.asarray(x, jnp.float32))
+  allx = np.concatenate(xs)
+  np.testing.assert_allclose(stats[0], allx.mean(0), rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(stats[1], allx.var(0), rtol=1e-3, atol=1e-4)
+  assert float(stats[2]) == np.float32(48 + R.COUNT_INIT)
