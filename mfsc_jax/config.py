@@ -108,6 +108,9 @@ class TrainConfig:
   fusion_layers: int = 2
   fusion_heads: int = 4
   compute_dtype: str = "float32"      # float32 | bfloat16 (encoder convs/matmuls; params f32)
+  standardize_fused: bool = False     # actor/critic read the fused state standardised per
+                                       # feature by running statistics (not in the paper;
+                                       # networks.ActorCriticConfig.standardize_input)
   joint_encoder_pass: bool = True      # mfsc: clean + masked minibatch in one encoder call of 2x
                                        # the batch (same values, ~5% faster: benchmarks/RESULTS.md)
   # ---- host loop

@@ -142,8 +142,7 @@ def condition_masks(conditions: Sequence[str], input_views: Sequence[str]):
 def make_agent(config: TrainConfig, action_size: int):
   """The :class:`mfsc_jax.ppo.Agent` a run of ``config`` trained."""
   from mfsc_jax import ppo
-  return ppo.Agent(ppo.encoder_config(config), action_size, config.algo == "mfsc",
-                   config.dyn_members)
+  return ppo.make_agent(config, action_size)
 
 
 def agent_of(params_seed, config: TrainConfig):

@@ -32,6 +32,8 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from mfsc_jax import normalize
+
 
 F32 = jnp.float32
 
@@ -464,20 +466,56 @@ class ActorCriticConfig:
       choice: near-zero initial mean).
     critic_init_scale: orthogonal init scale of the critic (1.0).
     log_std_init: initial state-independent log-std (0.0).
+    standardize_input: feed the heads ``clip((fused - mean) / sqrt(var + 1e-8), +-10)`` with a
+      per-feature running mean / var held in the ``"head_norm"`` variable collection (not
+      trained: the heads see them through ``stop_gradient``; ``update_head_norm`` moves them).
+      Off in the paper; the observation standardisation of state PPO, applied to the fused state.
     dtype: computation dtype of the two Dense layers (outputs and log-std: float32).
   """
 
   actor_init_scale: float = 0.01
   critic_init_scale: float = 1.0
   log_std_init: float = 0.0
+  standardize_input: bool = False
   dtype: Any = F32
+
+
+HEAD_NORM = "head_norm"   # variable collection of ActorCritic's input statistics
+# The statistics' sample count is capped at this many samples, so they follow the encoder as it
+# trains (an exponential window of about this many fused states) instead of averaging all history.
+HEAD_NORM_MAX_COUNT = 262_144.0
+
+
+def update_head_norm(variables, fused: jax.Array, axis_name: Optional[str] = None):
+  """``variables`` (an ActorCritic's, or a model's holding one) with the ``"head_norm"`` moments
+  moved by the fused states ``(N, d)`` the policy acted on (``normalize.update_moments``, count
+  capped at ``HEAD_NORM_MAX_COUNT``); ``variables`` unchanged if it has no such collection.
+  ``axis_name``: the samples of all devices along that mapped axis."""
+  if HEAD_NORM not in variables:
+    return variables
+
+  def update(stats):
+    count = jnp.minimum(stats["count"], HEAD_NORM_MAX_COUNT)
+    mean, var, count = normalize.update_moments(stats["mean"], stats["var"], count,
+                                                fused.astype(F32), axis_name)
+    return {"mean": mean, "var": var, "count": count}
+
+  return {**variables, HEAD_NORM: _map_stats(variables[HEAD_NORM], update)}
+
+
+def _map_stats(tree, fn):
+  """Applies ``fn`` to every ``{"mean", "var", "count"}`` dict in ``tree``."""
+  if isinstance(tree, dict) and "count" in tree and "mean" in tree:
+    return fn(tree)
+  return {k: _map_stats(v, fn) for k, v in tree.items()}
 
 
 class ActorCritic(nn.Module):
   """Fused state ``(B, d)`` -> ``(mean (B, A), log_std (A,), value (B,))``.
 
   Gaussian policy with a state-independent log-std parameter; no tanh (actions are clipped
-  only when sent to the env).
+  only when sent to the env). With ``standardize_input`` the heads read the standardised fused
+  state (statistics in the ``"head_norm"`` collection, see :func:`update_head_norm`).
   """
 
   action_size: int
@@ -486,6 +524,13 @@ class ActorCritic(nn.Module):
   @nn.compact
   def __call__(self, fused: jax.Array):
     cfg = self.config
+    if cfg.standardize_input:
+      m0, v0, c0 = normalize.init_moments(fused.shape[-1:])
+      mean = self.variable(HEAD_NORM, "mean", lambda: m0).value
+      var = self.variable(HEAD_NORM, "var", lambda: v0).value
+      self.variable(HEAD_NORM, "count", lambda: c0)
+      fused = normalize.standardize(fused.astype(F32), jax.lax.stop_gradient(mean),
+                                    jax.lax.stop_gradient(var))
     mean = nn.Dense(self.action_size, kernel_init=nn.initializers.orthogonal(cfg.actor_init_scale),
                     bias_init=nn.initializers.zeros, dtype=cfg.dtype, name="actor")(fused)
     log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init),

@@ -44,12 +44,22 @@ class RewardNormState:
 
 def init_reward_norm(num_envs: int) -> RewardNormState:
   """Fresh statistics for ``num_envs`` parallel envs."""
-  return RewardNormState(
-      mean=jnp.zeros((), jnp.float32),
-      var=jnp.ones((), jnp.float32),
-      count=jnp.full((), COUNT_INIT, jnp.float32),
-      returns=jnp.zeros((num_envs,), jnp.float32),
-  )
+  mean, var, count = init_moments()
+  return RewardNormState(mean=mean, var=var, count=count,
+                         returns=jnp.zeros((num_envs,), jnp.float32))
+
+
+def init_moments(shape: Tuple[int, ...] = ()) -> Tuple[jax.Array, jax.Array, jax.Array]:
+  """``(mean 0, var 1, count 1e-4)`` float32 running moments of features of ``shape``."""
+  return (jnp.zeros(shape, jnp.float32), jnp.ones(shape, jnp.float32),
+          jnp.full((), COUNT_INIT, jnp.float32))
+
+
+def standardize(x: jax.Array, mean: jax.Array, var: jax.Array, clip: float = CLIP,
+                epsilon: float = EPSILON) -> jax.Array:
+  """``clip((x - mean) / sqrt(var + eps), -clip, clip)``: features standardised by running
+  moments (observations, the fused state), unlike rewards, which are only scaled."""
+  return jnp.clip((x - mean) / jnp.sqrt(var + epsilon), -clip, clip)
 
 
 def update_moments(mean, var, count, x, axis_name=None):

@@ -51,10 +51,11 @@ class Agent(nn.Module):
   action_size: int
   aux: bool
   dyn_members: int = 5
+  actor_critic_config: networks.ActorCriticConfig = networks.ActorCriticConfig()
 
   def setup(self):
     self.encoder = networks.MFSCEncoder(self.encoder_config)
-    self.actor_critic = networks.ActorCritic(self.action_size)
+    self.actor_critic = networks.ActorCritic(self.action_size, self.actor_critic_config)
     if self.aux:
       self.predictor = networks.PredictionHead()
       self.dynamics_model = networks.DynamicsEnsemble(num_members=self.dyn_members)
@@ -96,6 +97,12 @@ def encoder_config(config: TrainConfig) -> networks.EncoderConfig:
       fusion=fusion)
 
 
+def make_agent(config: TrainConfig, action_size: int) -> Agent:
+  """The agent of ``config`` (encoder, heads, and MFSC's prediction head and dynamics)."""
+  return Agent(encoder_config(config), action_size, config.algo == "mfsc", config.dyn_members,
+               networks.ActorCriticConfig(standardize_input=config.standardize_fused))
+
+
 # --------------------------------------------------------------------------- state
 
 
@@ -126,6 +133,7 @@ class Transition(NamedTuple):
   reward: jax.Array        # (E,) normalised reward (raw if normalize_rewards=False)
   done: jax.Array          # (E,)
   truncation: jax.Array    # (E,)
+  fused: Any = None        # (E, d) fused state acted on; kept only with standardize_fused
 
 
 class Rollout(NamedTuple):
@@ -232,7 +240,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
   num_mb = cfg.num_minibatches
   kl_limit = 1.5 * cfg.target_kl if cfg.target_kl else jnp.inf
 
-  agent = Agent(encoder_config(cfg), A, aux, cfg.dyn_members)
+  agent = make_agent(cfg, A)
   tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
                    optax.adam(cfg.lr, eps=cfg.adam_eps))
   if cfg.flatten_optimizer:
@@ -258,11 +266,15 @@ def make_train(config: TrainConfig, env) -> Trainer:
 
   # ---- acting
   def policy_step(params, pixels, proprio, key):
+    """-> (unclipped action, its log-prob, value, fused state)."""
     out = agent.apply(params, act_view(pixels), None, proprio, method=Agent.encode)
     mean, log_std, value = agent.apply(params, out.fused, method=Agent.policy)
     noise = dp.draw(lambda k, n: jax.random.normal(k, (n,) + mean.shape[1:]), key, mean.shape[0])
     action = mean + jnp.exp(log_std) * noise
-    return action, losses.gaussian_log_prob(mean, log_std, action), value
+    return action, losses.gaussian_log_prob(mean, log_std, action), value, out.fused
+
+  def act(params, pixels, proprio, key):
+    return policy_step(params, pixels, proprio, key)[:3]
 
   def value_fn(params, pixels, proprio):
     out = agent.apply(params, act_view(pixels), None, proprio, method=Agent.encode)
@@ -460,8 +472,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
       keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
       pixels = per_seed(env_state.obs["pixels"])
       proprio = per_seed(env_state.obs["proprio"])
-      action, log_prob, value = networks.seed_map(policy_step)(ts.params, pixels, proprio,
-                                                               k_act)
+      action, log_prob, value, fused = networks.seed_map(policy_step)(ts.params, pixels,
+                                                                      proprio, k_act)
       env_state = env.step(env_state, action.reshape(S * E_l, A))
       reward = per_seed(env_state.reward)
       done = per_seed(env_state.done)
@@ -481,7 +493,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
       carry = (env_state, norm, keys, ep_ret * keep, ep_len * keep, ep_succ * keep,
                jnp.maximum(ep_cnt, done), stats)
       trans = Transition(pixels=pixels, proprio=proprio, action=action, log_prob=log_prob,
-                         value=value, reward=train_reward, done=done, truncation=trunc)
+                         value=value, reward=train_reward, done=done, truncation=trunc,
+                         fused=fused if cfg.standardize_fused else None)
       return carry, trans
 
     carry = (ts.env_state, ts.norm, ts.key, ts.ep_return, ts.ep_length, ts.ep_success,
@@ -508,6 +521,13 @@ def make_train(config: TrainConfig, env) -> Trainer:
     params, target_params, opt_state, metrics = networks.seed_map(update_seed)(
         ts.params, ts.target_params, ts.opt_state, traj, ro.last_pixels, ro.last_proprio,
         advantages, targets, k_upd)
+    if cfg.standardize_fused:
+      # The heads' input statistics move only here, between iterations: the rollout's log-probs
+      # and the update's ratios see the same standardisation.
+      if traj.fused is None:
+        raise ValueError("standardize_fused needs the rollout's fused states (Transition.fused)")
+      params = jax.vmap(lambda p, z: networks.update_head_norm(
+          p, z.reshape(-1, z.shape[-1]), dp.axis_name))(params, traj.fused)
     maxima = {k: v for k, v in ro.stats.items()
               if k.startswith("env_") and _is_max_metric(k[len("env_"):])}
     stats = {**dp.psum({k: v for k, v in ro.stats.items() if k not in maxima}),
@@ -557,7 +577,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
 
   return Trainer(init=init, init_from_seed_keys=init_j, train_chunk=chunk_j, train=train,
                  loss_terms=loss_terms, collect=jax.jit(collect), learn=jax.jit(learn),
-                 act=jax.jit(networks.seed_map(policy_step)), normalise=jax.jit(normalise),
+                 act=jax.jit(networks.seed_map(act)), normalise=jax.jit(normalise),
                  agent=agent, config=cfg, env=env)
 
 

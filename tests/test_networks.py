@@ -346,3 +346,49 @@ def test_bfloat16_compute_close_to_float32(att):
     assert {x.dtype for x in jax.tree.leaves(p)} == {jnp.dtype(jnp.float32)}
     for y in jax.tree.leaves(jax.eval_shape(mod.apply, p, *args)):
       assert y.dtype == jnp.float32, mod
+
+
+def test_standardized_heads_read_running_statistics_and_do_not_train_them():
+  # ActorCriticConfig.standardize_input: the heads see clip((z - mean) / sqrt(var + 1e-8), +-10)
+  # with per-feature statistics in the "head_norm" collection; update_head_norm moves them by
+  # the parallel-moments update (count capped), and the loss's gradient leaves them alone.
+  rng = np.random.default_rng(3)
+  d, n = 8, 64
+  mod = N.ActorCritic(A, N.ActorCriticConfig(standardize_input=True))
+  z0 = jnp.asarray(rng.normal(size=(n, d)) * 0.05 + 0.3, jnp.float32)  # small spread, offset
+  v = mod.init(_key(0), z0)
+  assert set(v["head_norm"]) == {"mean", "var", "count"}
+  v = N.update_head_norm(v, z0)
+  hn = v["head_norm"]
+  # numpy restatement: the prior (mean 0, var 1, count 1e-4) merged with the batch's moments
+  c0, b = 1e-4, float(n)
+  bm, bv = np.asarray(z0).mean(0), np.asarray(z0).var(0)
+  m_ref = bm * b / (c0 + b)
+  v_ref = (1.0 * c0 + bv * b + bm ** 2 * c0 * b / (c0 + b)) / (c0 + b)
+  np.testing.assert_allclose(np.asarray(hn["mean"]), m_ref, rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(hn["var"]), v_ref, rtol=1e-4)
+  assert float(hn["count"]) == pytest.approx(c0 + b)
+
+  z = jnp.asarray(np.asarray(z0) + rng.normal(size=(n, d)) * np.r_[[0.05] * (d - 1), [5.0]],
+                  jnp.float32)  # the last feature far outside the statistics: clipped
+  mean, log_std, value = mod.apply(v, z)
+  x = np.clip((np.asarray(z) - m_ref) / np.sqrt(v_ref + 1e-8), -10, 10)
+  assert np.abs(x).max() == 10.0
+  p = v["params"]
+  np.testing.assert_allclose(np.asarray(mean), x @ np.asarray(p["actor"]["kernel"])
+                             + np.asarray(p["actor"]["bias"]), rtol=1e-4, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(value), (x @ np.asarray(p["critic"]["kernel"]))[:, 0]
+                             + np.asarray(p["critic"]["bias"])[0], rtol=1e-4, atol=1e-5)
+
+  g = jax.grad(lambda v_: sum(jnp.sum(o) for o in mod.apply(v_, z)))(v)
+  assert all(float(jnp.abs(x_).max()) == 0.0 for x_ in jax.tree.leaves(g["head_norm"]))
+  assert float(jnp.abs(g["params"]["actor"]["kernel"]).max()) > 0
+
+  # the count stops at HEAD_NORM_MAX_COUNT: a new batch keeps a weight of n / (cap + n)
+  capped = N.update_head_norm({**v, "head_norm": {**hn, "count": jnp.float32(1e9)}}, z0 + 1.0)
+  w = b / (N.HEAD_NORM_MAX_COUNT + b)
+  np.testing.assert_allclose(np.asarray(capped["head_norm"]["mean"]),
+                             m_ref + w * (bm + 1.0 - m_ref), rtol=1e-4)
+  # without the option there is no collection and the update is the identity
+  plain = N.ActorCritic(A).init(_key(0), z0)
+  assert "head_norm" not in plain and N.update_head_norm(plain, z0) is plain

@@ -336,3 +336,36 @@ def _random_batch(trainer):
                    next_proprio=f(ks[2], mb, 1), action=f(ks[3], mb, env.action_size),
                    log_prob=f(ks[4], mb) - 5.0, value=f(ks[5], mb), advantage=f(ks[4], mb),
                    target=f(ks[5], mb), reward=f(ks[3], mb), done=jnp.zeros((mb,)))
+
+
+def test_standardized_fused_heads_act_on_the_last_rollouts_statistics():
+  # standardize_fused: the heads' input statistics (params["head_norm"]) stay fixed through a
+  # rollout and its update and then move by that rollout's fused states, so the next rollout's
+  # actions / log-probs / values come from the heads on the re-standardised fused state.
+  from mfsc_jax import losses
+  trainer = make(tiny(standardize_fused=True))
+  ts = trainer.init(KEY)
+  hn0 = jax.tree.map(np.asarray, ts.params["head_norm"]["actor_critic"])
+  assert hn0["mean"].shape == (1, trainer.config.latent_dim) and not hn0["mean"].any()
+  ts, ro = trainer.collect(ts)
+  ts, m = trainer.learn(ts, ro)
+  assert np.all(np.isfinite(m["loss"]))
+  fused = np.asarray(ro.traj.fused[0]).reshape(-1, trainer.config.latent_dim)
+  hn = jax.tree.map(lambda x: np.asarray(x[0]), ts.params["head_norm"]["actor_critic"])
+  np.testing.assert_allclose(hn["mean"], fused.mean(0), rtol=1e-4, atol=1e-7)
+  c0, n = 1e-4, fused.shape[0]  # merged with the prior var 1 of count 1e-4 (normalize.py)
+  var = (c0 + n * fused.var(0) + fused.mean(0) ** 2 * c0 * n / (c0 + n)) / (c0 + n)
+  np.testing.assert_allclose(hn["var"], var, rtol=1e-4, atol=1e-9)
+  assert float(hn["count"]) == pytest.approx(fused.shape[0], abs=1e-3)
+
+  _, ro2 = trainer.collect(ts)
+  p = jax.tree.map(lambda x: np.asarray(x[0]), ts.params)["params"]["actor_critic"]
+  z = np.asarray(ro2.traj.fused[0])
+  x = np.clip((z - hn["mean"]) / np.sqrt(hn["var"] + 1e-8), -10, 10)
+  value = (x @ p["critic"]["kernel"])[..., 0] + p["critic"]["bias"][0]
+  np.testing.assert_allclose(np.asarray(ro2.traj.value[0]), value, rtol=1e-4, atol=1e-4)
+  mean = x @ p["actor"]["kernel"] + p["actor"]["bias"]
+  log_prob = losses.gaussian_log_prob(jnp.asarray(mean), jnp.asarray(p["log_std"]),
+                                      ro2.traj.action[0])
+  np.testing.assert_allclose(np.asarray(ro2.traj.log_prob[0]), np.asarray(log_prob),
+                             rtol=1e-4, atol=1e-4)
