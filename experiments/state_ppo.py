@@ -9,6 +9,13 @@ project's PPO maths and hyperparameters at all, with pixels (and MJX, the render
 encoder) taken out: the policy sees metaworld's own 39-D state observation of a native
 (CPU, C MuJoCo) MT1 env.
 
+``--heads fused`` gives it the pixel agent's head shape instead of two MLPs: a shared trunk ends
+in an L2-normalised ``latent_dim`` vector read by ``mfsc_jax.networks.ActorCritic``'s linear
+actor / critic (``--standardize-fused``: that vector standardised per feature by running
+statistics first, ``TrainConfig.standardize_fused`` of the pixel agent; ``--fused-scale``: that
+vector multiplied by a constant instead). It asks whether that
+head shape, not the pixels, is what PPO cannot learn window-open through.
+
 Reused from the project, not rewritten: ``mfsc_jax.losses.ppo_loss`` / ``gae`` /
 ``gaussian_log_prob`` / ``gaussian_entropy`` and ``mfsc_jax.normalize.update_reward_norm``
 (rewards divided by the running std of the discounted return, clipped to +-10). The update
@@ -37,6 +44,7 @@ episode_return (mean raw undiscounted return of the episodes that ended in this 
 if none), success_rate (fraction of them with ``info['success']`` at any step), episode_length,
 step_reward (mean raw reward per env step), the learner's losses / entropy / approx_kl /
 clip_fraction / epochs run, mean_action_<i> (mean clipped env action per dimension),
+fused_spread (``--heads fused``: 1 - |mean fused state|^2 over the rollout, as in ppo's metrics),
 std_<i> (policy std per dimension), reward_std (normaliser's return std), steps_per_s.
 Ctrl-C stops after the current step, keeping metrics.csv.
 """
@@ -157,18 +165,14 @@ def make_obs_norm(obs_dim: int):
   of the reward normaliser (``mfsc_jax.normalize.update_moments``): ``update_and_apply(stats,
   obs) -> (stats, clip((obs - mean) / sqrt(var + 1e-8), -10, 10))``."""
   import jax
-  import jax.numpy as jnp
   from mfsc_jax import normalize
-
-  stats = (jnp.zeros(obs_dim), jnp.ones(obs_dim), jnp.asarray(normalize.COUNT_INIT))
 
   @jax.jit
   def update_and_apply(stats, obs):
     stats = normalize.update_moments(*stats, obs)
-    z = (obs - stats[0]) / jnp.sqrt(stats[1] + normalize.EPSILON)
-    return stats, jnp.clip(z, -normalize.CLIP, normalize.CLIP)
+    return stats, normalize.standardize(obs, stats[0], stats[1])
 
-  return stats, update_and_apply
+  return normalize.init_moments((obs_dim,)), update_and_apply
 
 
 # --------------------------------------------------------------------------- config
@@ -204,6 +208,21 @@ class StatePPOConfig:
   hidden: int = 256
   layers: int = 2
   log_std_init: float = 0.0
+  # "mlp": separate tanh MLPs for actor and critic. "fused": the pixel agent's head shape, a
+  # shared tanh MLP trunk -> Dense(latent_dim) -> L2-normalise -> mfsc_jax.networks.ActorCritic
+  # (linear actor / critic on the unit-norm "fused state"), trained by PPO alone
+  heads: str = "mlp"
+  latent_dim: int = 128
+  standardize_fused: bool = False  # heads=fused: ActorCriticConfig.standardize_input, its
+                                   # statistics moved after each iteration (as mfsc_jax.ppo)
+  fused_scale: float = 1.0         # heads=fused: the unit-norm vector times this before the
+                                   # heads (sqrt(latent_dim): entries ~ +-1; a stateless rescale)
+
+  def __post_init__(self):
+    if self.heads not in ("mlp", "fused"):
+      raise ValueError(f"heads must be 'mlp' or 'fused', got {self.heads!r}")
+    if (self.standardize_fused or self.fused_scale != 1.0) and self.heads != "fused":
+      raise ValueError("standardize_fused / fused_scale apply to heads='fused' only")
 
 
 # --------------------------------------------------------------------------- networks + learner
@@ -215,7 +234,7 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
   import jax.numpy as jnp
   import optax
 
-  from mfsc_jax import losses, normalize
+  from mfsc_jax import losses, networks, normalize
 
   class MLP(nn.Module):
     out: int
@@ -230,14 +249,21 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
                       bias_init=nn.initializers.zeros)(x)
 
   class ActorCritic(nn.Module):
-    """obs (B, D) -> (mean (B, A), log_std (A,), value (B,)); separate actor / critic MLPs."""
+    """obs (B, D) -> (mean (B, A), log_std (A,), value (B,), fused (B, latent_dim) or (B, 0))."""
 
     @nn.compact
     def __call__(self, obs):
+      if cfg.heads == "fused":
+        fused = networks.l2_normalize(MLP(cfg.latent_dim, 1.0, name="trunk")(obs))
+        fused = fused * cfg.fused_scale
+        head_cfg = networks.ActorCriticConfig(log_std_init=cfg.log_std_init,
+                                              standardize_input=cfg.standardize_fused)
+        mean, log_std, value = networks.ActorCritic(act_dim, head_cfg, name="heads")(fused)
+        return mean, log_std, value, fused
       mean = MLP(act_dim, 0.01, name="actor")(obs)
       log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (act_dim,))
       value = MLP(1, 1.0, name="critic")(obs)[..., 0]
-      return mean, log_std, value
+      return mean, log_std, value, jnp.zeros(obs.shape[:-1] + (0,))
 
   net = ActorCritic()
   tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
@@ -256,14 +282,24 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
 
   @jax.jit
   def act(params, obs, key):
-    """(N, D) -> unclipped action (N, A), its log-prob (N,), value (N,) (as ppo.policy_step)."""
-    mean, log_std, value = net.apply(params, obs)
+    """(N, D) -> unclipped action (N, A), its log-prob (N,), value (N,), fused state (N, F)
+    (as ppo.policy_step; F = 0 with heads=mlp)."""
+    mean, log_std, value, fused = net.apply(params, obs)
     action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
-    return action, losses.gaussian_log_prob(mean, log_std, action), value
+    return action, losses.gaussian_log_prob(mean, log_std, action), value, fused
 
   @jax.jit
   def value_fn(params, obs):
     return net.apply(params, obs)[2]
+
+  @jax.jit
+  def update_head_norm(params, fused):
+    """The heads' input statistics moved by a rollout's fused states (T, N, F)."""
+    return networks.update_head_norm(params, fused.reshape(-1, fused.shape[-1]))
+
+  def log_std(params):
+    p = params["params"]
+    return np.asarray(p["heads"]["log_std"] if cfg.heads == "fused" else p["log_std"])
 
   @jax.jit
   def normalise(norm, reward, done):
@@ -273,7 +309,7 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
     return normalize.update_reward_norm(norm, reward, done, cfg.gamma, cfg.reward_clip)
 
   def loss_fn(params, b):
-    mean, log_std, value = net.apply(params, b["obs"])
+    mean, log_std, value, _ = net.apply(params, b["obs"])
     log_prob = losses.gaussian_log_prob(mean, log_std, b["action"])
     entropy = losses.gaussian_entropy(log_std, log_prob.shape)
     return losses.ppo_loss(log_prob, b["log_prob"], b["adv"], value, b["target"], entropy,
@@ -319,7 +355,8 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
     return params, opt_state, metrics
 
   return {"net": net, "init": init, "act": act, "value": value_fn, "normalise": normalise,
-          "learn": learn, "init_norm": lambda: normalize.init_reward_norm(N)}
+          "learn": learn, "init_norm": lambda: normalize.init_reward_norm(N),
+          "update_head_norm": update_head_norm, "log_std": log_std}
 
 
 # --------------------------------------------------------------------------- main loop
@@ -386,10 +423,11 @@ def main(argv=None) -> int:
       buf = {k: np.zeros((T, N) + s, np.float32) for k, s in
              (("obs", (obs_dim,)), ("action", (act_dim,)), ("log_prob", ()), ("value", ()),
               ("reward", ()), ("done", ()))}
-      episodes, raw_sum, act_sum = [], 0.0, np.zeros(act_dim)
+      episodes, raw_sum, act_sum, fused_buf = [], 0.0, np.zeros(act_dim), []
       for t in range(T):
         key, k = jax.random.split(key)
-        action, log_prob, value = L["act"](params, jnp.asarray(obs_n), k)
+        action, log_prob, value, fused = L["act"](params, jnp.asarray(obs_n), k)
+        fused_buf.append(fused)
         action = np.asarray(action)
         env_action = np.clip(action, -1.0, 1.0)
         obs, reward, done, success = envs.step(env_action)
@@ -409,11 +447,19 @@ def main(argv=None) -> int:
       params, opt_state, m = L["learn"](params, opt_state,
                                         {k_: jnp.asarray(v) for k_, v in buf.items()},
                                         last_value, k)
+      extra = {}
+      if cfg.heads == "fused":
+        fused = jnp.stack(fused_buf)  # (T, N, latent_dim)
+        # mean G(z_i, z_j) over the rollout, as ppo's fused_spread
+        zbar = np.asarray(fused.reshape(-1, cfg.latent_dim).mean(0)) / cfg.fused_scale
+        extra["fused_spread"] = 1.0 - float(np.sum(zbar ** 2))
+        if cfg.standardize_fused:  # after the update, as mfsc_jax.ppo's learn
+          params = L["update_head_norm"](params, fused)
       m = {k_: float(v) for k_, v in m.items()}
       dt = time.time() - t0
-      log_std = np.asarray(params["params"]["log_std"])
+      log_std = L["log_std"](params)
       row = {"iteration": it, "env_steps": env_steps, "seed": cfg.seed,
-             **summarise_episodes(episodes), "step_reward": raw_sum / (T * N), **m,
+             **summarise_episodes(episodes), "step_reward": raw_sum / (T * N), **m, **extra,
              **{f"mean_action_{i}": act_sum[i] / (T * N) for i in range(act_dim)},
              **{f"std_{i}": float(np.exp(log_std[i])) for i in range(act_dim)},
              "reward_std": float(np.sqrt(norm.var)), "steps_per_s": T * N / dt,

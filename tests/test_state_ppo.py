@@ -4,6 +4,7 @@ import math
 import os
 
 import numpy as np
+import pytest
 
 from experiments import plot, state_ppo
 
@@ -68,3 +69,23 @@ def test_cli_tiny_run_writes_metrics_and_plots(tmp_path):
   paths = plot.plot_learning_curves([out], str(tmp_path / "plots"),
                                     metrics=("success_rate", "episode_return"))
   assert paths and all(os.path.exists(p) for p in paths)
+
+
+def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path):
+  # heads=fused: the pixel agent's head shape (L2-normalised trunk -> networks.ActorCritic),
+  # with the heads' input standardised by running statistics
+  out = str(tmp_path / "run")
+  rc = state_ppo.main(["--task", "drawer-close", "--num-envs", "2", "--num-steps", "16",
+                       "--minibatch-size", "16", "--total-steps", "64", "--episode-length", "8",
+                       "--hidden", "32", "--heads", "fused", "--latent-dim", "8",
+                       "--standardize-fused", "--out", out])
+  assert rc == 0
+  with open(os.path.join(out, "metrics.csv")) as f:
+    rows = list(csv.DictReader(f))
+  assert len(rows) == 2
+  for r in rows:
+    assert 0.0 <= float(r["fused_spread"]) <= 1.0
+    for col in ("value_loss", "policy_loss", "approx_kl", "entropy", "std_0"):
+      assert math.isfinite(float(r[col])), (col, r[col])
+  with pytest.raises(ValueError, match="heads='fused'"):
+    state_ppo.main(["--task", "drawer-close", "--standardize-fused", "--out", str(tmp_path / "x")])
