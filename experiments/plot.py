@@ -127,22 +127,53 @@ def _config(run_dir: str) -> Dict:
     return json.load(f).get("config", {})
 
 
+def _config_defaults(algo: str) -> Dict:
+  """The defaults of the config class that wrote a run of ``algo``: a field added after a run
+  was written is absent from its config.json, and the run behaved as that field's default."""
+  import dataclasses
+
+  from mfsc_jax import config as config_lib
+  if algo == "state_ppo":
+    from experiments.state_ppo import StatePPOConfig as cls
+  elif algo in config_lib.ALGOS:
+    cls = config_lib.TrainConfig
+  else:
+    return {}
+  return {k: _hashable(v) for k, v in dataclasses.asdict(cls()).items()}
+
+
 def _hashable(v):
   return tuple(v) if isinstance(v, list) else v
 
 
+def _differs_from_most(key: str, cfg: Dict, peers: Sequence[Dict]) -> bool:
+  """Whether ``cfg[key]`` is not the one value most of ``peers`` share (with a tie for the most
+  common value, no value is the baseline, so every run names its own)."""
+  counts: Dict[str, int] = {}
+  for c in peers:
+    r = repr(_hashable(c[key]))
+    counts[r] = counts.get(r, 0) + 1
+  if len(counts) < 2:
+    return False
+  top = max(counts.values())
+  modes = [r for r, n in counts.items() if n == top]
+  return len(modes) > 1 or repr(_hashable(cfg[key])) != modes[0]
+
+
 def distinguishing_labels(run_dirs: Sequence[str]) -> Dict[str, str]:
   """``{run_dir: label}``: :func:`run_info`'s label, plus ``field=value`` for every config
-  field in which runs of the same task and label differ (e.g. ``lr=0.0006`` against
-  ``lr=0.0002``), so that runs of different hyperparameters are not pooled as seeds."""
+  field in which a run differs from most runs of the same task and label (e.g. ``lr=0.0006``
+  among runs at 0.0002; with a tie, every run names its value), so that runs of different
+  hyperparameters are not pooled as seeds, while the common setting stays unlabelled."""
   info = {d: run_info(d) for d in run_dirs}
-  cfg = {d: _config(d) for d in run_dirs}
+  cfg = {d: {**_config_defaults(c.get("algo", "")), **c}
+         for d, c in ((d, _config(d)) for d in run_dirs)}
   out = {}
   for d in run_dirs:
     peers = [e for e in run_dirs if info[e]["task"] == info[d]["task"]
              and info[e]["label"] == info[d]["label"]]
     keys = set.intersection(*(set(cfg[e]) for e in peers)) - _NOT_IN_LABEL
-    tags = [k for k in sorted(keys) if len({repr(_hashable(cfg[e][k])) for e in peers}) > 1]
+    tags = [k for k in sorted(keys) if _differs_from_most(k, cfg[d], [cfg[e] for e in peers])]
     fmt = lambda v: f"{v:g}" if isinstance(v, float) else str(_hashable(v))
     extra = ", ".join(f"{k}={fmt(cfg[d][k])}" for k in tags)
     label = info[d]["label"]

@@ -167,17 +167,33 @@ def test_sparse_success_points_are_kept_and_joined():
 
 def test_runs_of_different_hyperparameters_are_not_pooled(tmp_path):
   # Two MFSC runs on one task that differ in lr (and in num_seeds / compute_dtype, which say
-  # nothing about what is learned) are two curves, each named by the field that differs; a
-  # third run with the first's lr pools with it.
+  # nothing about what is learned) are two curves; a third run with the first's lr pools with
+  # it, and the run off the common lr is named by it.
   root = str(tmp_path)
   a = _run(root, "a", "mfsc", "long", seeds=2, lr=2e-4, compute_dtype="float32")
   b = _run(root, "b", "mfsc", "long", seeds=3, lr=6e-4, compute_dtype="bfloat16")
   c = _run(root, "c", "mfsc", "long", seeds=1, lr=2e-4, compute_dtype="bfloat16")
   nodyn = _run(root, "d", "mfsc", "long", seeds=2, lr=2e-4, dyn=False)
   labels = plot.distinguishing_labels([a, b, c, nodyn])
-  assert labels == {a: "MFSC (lr=0.0002)", b: "MFSC (lr=0.0006)", c: "MFSC (lr=0.0002)",
-                    nodyn: "MFSC (w/o Dyn)"}
+  # (the lr most of them share is left unnamed)
+  assert labels == {a: "MFSC", b: "MFSC (lr=0.0006)", c: "MFSC", nodyn: "MFSC (w/o Dyn)"}
   g = plot.group_runs([a, b, c, nodyn])["toy/reach"]
-  assert sorted(g) == ["MFSC (lr=0.0002)", "MFSC (lr=0.0006)", "MFSC (w/o Dyn)"]
-  assert g["MFSC (lr=0.0002)"]["episode_return"].shape[0] == 3     # a's 2 seeds + c's 1
+  assert sorted(g) == ["MFSC", "MFSC (lr=0.0006)", "MFSC (w/o Dyn)"]
+  assert g["MFSC"]["episode_return"].shape[0] == 3     # a's 2 seeds + c's 1
   assert g["MFSC (lr=0.0006)"]["episode_return"].shape[0] == 3
+
+
+def test_runs_from_before_a_field_existed_pool_with_its_default(tmp_path):
+  # A config.json written before a field was added lacks it; that run behaved as the field's
+  # default, so it pools with newer runs at the default and is told apart from runs that set it.
+  root = str(tmp_path)
+  old = _run(root, "old", "mfsc", "long", seeds=2)                        # no standardize_fused
+  new = _run(root, "new", "mfsc", "long", seeds=2, standardize_fused=False)
+  std = _run(root, "std", "mfsc", "long", seeds=2, standardize_fused=True)
+  labels = plot.distinguishing_labels([old, new, std])
+  assert labels == {old: "MFSC", new: "MFSC", std: "MFSC (standardize_fused=True)"}
+  # the same for experiments.state_ppo's config (its heads field came later)
+  s_old = _run(root, "s_old", "state_ppo", "long", seeds=1)
+  s_new = _run(root, "s_new", "state_ppo", "long", seeds=1, heads="fused")
+  labels = plot.distinguishing_labels([s_old, s_new])
+  assert labels == {s_old: "STATE_PPO (heads=mlp)", s_new: "STATE_PPO (heads=fused)"}
