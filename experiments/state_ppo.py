@@ -12,8 +12,9 @@ encoder) taken out: the policy sees metaworld's own 39-D state observation of a 
 ``--heads fused`` gives it the pixel agent's head shape instead of two MLPs: a shared trunk ends
 in an L2-normalised ``latent_dim`` vector read by ``mfsc_jax.networks.ActorCritic``'s linear
 actor / critic (``--standardize-fused``: that vector standardised per feature by running
-statistics first, ``TrainConfig.standardize_fused`` of the pixel agent; ``--fused-scale``: that
-vector multiplied by a constant instead). It asks whether that
+statistics first, ``TrainConfig.standardize_fused`` of the pixel agent, or with
+``--center-fused-only`` only centred by the running mean; ``--fused-scale``: that vector
+multiplied by a constant instead). It asks whether that
 head shape, not the pixels, is what PPO cannot learn window-open through.
 
 Reused from the project, not rewritten: ``mfsc_jax.losses.ppo_loss`` / ``gae`` /
@@ -217,12 +218,17 @@ class StatePPOConfig:
                                    # statistics moved after each iteration (as mfsc_jax.ppo)
   fused_scale: float = 1.0         # heads=fused: the unit-norm vector times this before the
                                    # heads (sqrt(latent_dim): entries ~ +-1; a stateless rescale)
+  center_fused_only: bool = False  # standardize_fused: subtract the running mean only, no
+                                   # division by the std (ActorCriticConfig.standardize_scale)
 
   def __post_init__(self):
     if self.heads not in ("mlp", "fused"):
       raise ValueError(f"heads must be 'mlp' or 'fused', got {self.heads!r}")
     if (self.standardize_fused or self.fused_scale != 1.0) and self.heads != "fused":
       raise ValueError("standardize_fused / fused_scale apply to heads='fused' only")
+    if self.center_fused_only and not self.standardize_fused:
+      raise ValueError("center_fused_only needs standardize_fused (it changes how the fused "
+                       "state is standardised)")
 
 
 # --------------------------------------------------------------------------- networks + learner
@@ -257,7 +263,8 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
         fused = networks.l2_normalize(MLP(cfg.latent_dim, 1.0, name="trunk")(obs))
         fused = fused * cfg.fused_scale
         head_cfg = networks.ActorCriticConfig(log_std_init=cfg.log_std_init,
-                                              standardize_input=cfg.standardize_fused)
+                                              standardize_input=cfg.standardize_fused,
+                                              standardize_scale=not cfg.center_fused_only)
         mean, log_std, value = networks.ActorCritic(act_dim, head_cfg, name="heads")(fused)
         return mean, log_std, value, fused
       mean = MLP(act_dim, 0.01, name="actor")(obs)

@@ -470,6 +470,8 @@ class ActorCriticConfig:
       per-feature running mean / var held in the ``"head_norm"`` variable collection (not
       trained: the heads see them through ``stop_gradient``; ``update_head_norm`` moves them).
       Off in the paper; the observation standardisation of state PPO, applied to the fused state.
+    standardize_scale: with ``standardize_input``, divide by the running std (True); False only
+      centres, ``fused - mean`` (separates centring from scaling; the variance is still tracked).
     dtype: computation dtype of the two Dense layers (outputs and log-std: float32).
   """
 
@@ -477,7 +479,12 @@ class ActorCriticConfig:
   critic_init_scale: float = 1.0
   log_std_init: float = 0.0
   standardize_input: bool = False
+  standardize_scale: bool = True
   dtype: Any = F32
+
+  def __post_init__(self):
+    if not self.standardize_scale and not self.standardize_input:
+      raise ValueError("standardize_scale=False (centre only) needs standardize_input=True")
 
 
 HEAD_NORM = "head_norm"   # variable collection of ActorCritic's input statistics
@@ -529,8 +536,9 @@ class ActorCritic(nn.Module):
       mean = self.variable(HEAD_NORM, "mean", lambda: m0).value
       var = self.variable(HEAD_NORM, "var", lambda: v0).value
       self.variable(HEAD_NORM, "count", lambda: c0)
-      fused = normalize.standardize(fused.astype(F32), jax.lax.stop_gradient(mean),
-                                    jax.lax.stop_gradient(var))
+      mean, var = jax.lax.stop_gradient(mean), jax.lax.stop_gradient(var)
+      fused = (normalize.standardize(fused.astype(F32), mean, var) if cfg.standardize_scale
+               else fused.astype(F32) - mean)
     mean = nn.Dense(self.action_size, kernel_init=nn.initializers.orthogonal(cfg.actor_init_scale),
                     bias_init=nn.initializers.zeros, dtype=cfg.dtype, name="actor")(fused)
     log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init),

@@ -392,3 +392,25 @@ def test_standardized_heads_read_running_statistics_and_do_not_train_them():
   # without the option there is no collection and the update is the identity
   plain = N.ActorCritic(A).init(_key(0), z0)
   assert "head_norm" not in plain and N.update_head_norm(plain, z0) is plain
+
+
+def test_centred_heads_subtract_the_running_mean_only():
+  # standardize_scale=False: the heads read z - mean (no division by the running std), so
+  # centring can be told apart from scaling; asking for it without statistics is an error.
+  rng = np.random.default_rng(4)
+  d, n = 8, 32
+  mod = N.ActorCritic(A, N.ActorCriticConfig(standardize_input=True, standardize_scale=False))
+  z0 = jnp.asarray(rng.normal(size=(n, d)) * 0.05 + 0.3, jnp.float32)
+  v = N.update_head_norm(mod.init(_key(0), z0), z0)
+  mean_hn = np.asarray(v["head_norm"]["mean"])
+  assert np.all(np.abs(mean_hn - 0.3) < 0.05)      # the statistics moved to the batch's mean
+  assert not np.allclose(np.asarray(v["head_norm"]["var"]), 1.0)  # variance still tracked
+  mean, _, value = mod.apply(v, z0)
+  x = np.asarray(z0) - mean_hn
+  p = v["params"]
+  np.testing.assert_allclose(np.asarray(mean), x @ np.asarray(p["actor"]["kernel"])
+                             + np.asarray(p["actor"]["bias"]), rtol=1e-4, atol=1e-7)
+  np.testing.assert_allclose(np.asarray(value), (x @ np.asarray(p["critic"]["kernel"]))[:, 0]
+                             + np.asarray(p["critic"]["bias"])[0], rtol=1e-4, atol=1e-6)
+  with pytest.raises(ValueError, match="standardize_input"):
+    N.ActorCriticConfig(standardize_scale=False)

@@ -1,5 +1,6 @@
 """experiments.state_ppo: the native state-PPO diagnostic (CPU, a few seconds)."""
 import csv
+import json
 import math
 import os
 
@@ -71,15 +72,19 @@ def test_cli_tiny_run_writes_metrics_and_plots(tmp_path):
   assert paths and all(os.path.exists(p) for p in paths)
 
 
-def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path):
+@pytest.mark.parametrize("centre_only", [False, True])
+def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path, centre_only):
   # heads=fused: the pixel agent's head shape (L2-normalised trunk -> networks.ActorCritic),
-  # with the heads' input standardised by running statistics
+  # with the heads' input standardised (or only centred) by running statistics
   out = str(tmp_path / "run")
   rc = state_ppo.main(["--task", "drawer-close", "--num-envs", "2", "--num-steps", "16",
                        "--minibatch-size", "16", "--total-steps", "64", "--episode-length", "8",
                        "--hidden", "32", "--heads", "fused", "--latent-dim", "8",
-                       "--standardize-fused", "--out", out])
+                       "--standardize-fused", "--out", out]
+                      + (["--center-fused-only"] if centre_only else []))
   assert rc == 0
+  with open(os.path.join(out, "config.json")) as f:
+    assert json.load(f)["config"]["center_fused_only"] is centre_only
   with open(os.path.join(out, "metrics.csv")) as f:
     rows = list(csv.DictReader(f))
   assert len(rows) == 2
@@ -89,3 +94,6 @@ def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path):
       assert math.isfinite(float(r[col])), (col, r[col])
   with pytest.raises(ValueError, match="heads='fused'"):
     state_ppo.main(["--task", "drawer-close", "--standardize-fused", "--out", str(tmp_path / "x")])
+  with pytest.raises(ValueError, match="needs standardize_fused"):
+    state_ppo.main(["--task", "drawer-close", "--heads", "fused", "--center-fused-only",
+                    "--out", str(tmp_path / "y")])
