@@ -533,12 +533,11 @@ class ActorCritic(nn.Module):
     cfg = self.config
     if cfg.standardize_input:
       m0, v0, c0 = normalize.init_moments(fused.shape[-1:])
-      mean = self.variable(HEAD_NORM, "mean", lambda: m0).value
-      var = self.variable(HEAD_NORM, "var", lambda: v0).value
+      mu = jax.lax.stop_gradient(self.variable(HEAD_NORM, "mean", lambda: m0).value)
+      var = jax.lax.stop_gradient(self.variable(HEAD_NORM, "var", lambda: v0).value)
       self.variable(HEAD_NORM, "count", lambda: c0)
-      mean, var = jax.lax.stop_gradient(mean), jax.lax.stop_gradient(var)
-      fused = (normalize.standardize(fused.astype(F32), mean, var) if cfg.standardize_scale
-               else fused.astype(F32) - mean)
+      fused = fused.astype(F32)
+      fused = normalize.standardize(fused, mu, var) if cfg.standardize_scale else fused - mu
     mean = nn.Dense(self.action_size, kernel_init=nn.initializers.orthogonal(cfg.actor_init_scale),
                     bias_init=nn.initializers.zeros, dtype=cfg.dtype, name="actor")(fused)
     log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init),

@@ -348,6 +348,13 @@ def test_bfloat16_compute_close_to_float32(att):
       assert y.dtype == jnp.float32, mod
 
 
+def _linear_heads_ref(p, x):
+  """numpy ActorCritic heads on its input ``x (B, d)``: (actor mean (B, A), value (B,))."""
+  mean = x @ np.asarray(p["actor"]["kernel"]) + np.asarray(p["actor"]["bias"])
+  value = (x @ np.asarray(p["critic"]["kernel"]))[:, 0] + np.asarray(p["critic"]["bias"])[0]
+  return mean, value
+
+
 def test_standardized_heads_read_running_statistics_and_do_not_train_them():
   # ActorCriticConfig.standardize_input: the heads see clip((z - mean) / sqrt(var + 1e-8), +-10)
   # with per-feature statistics in the "head_norm" collection; update_head_norm moves them by
@@ -374,11 +381,9 @@ def test_standardized_heads_read_running_statistics_and_do_not_train_them():
   mean, log_std, value = mod.apply(v, z)
   x = np.clip((np.asarray(z) - m_ref) / np.sqrt(v_ref + 1e-8), -10, 10)
   assert np.abs(x).max() == 10.0
-  p = v["params"]
-  np.testing.assert_allclose(np.asarray(mean), x @ np.asarray(p["actor"]["kernel"])
-                             + np.asarray(p["actor"]["bias"]), rtol=1e-4, atol=1e-6)
-  np.testing.assert_allclose(np.asarray(value), (x @ np.asarray(p["critic"]["kernel"]))[:, 0]
-                             + np.asarray(p["critic"]["bias"])[0], rtol=1e-4, atol=1e-5)
+  mean_ref, value_ref = _linear_heads_ref(v["params"], x)
+  np.testing.assert_allclose(np.asarray(mean), mean_ref, rtol=1e-4, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(value), value_ref, rtol=1e-4, atol=1e-5)
 
   g = jax.grad(lambda v_: sum(jnp.sum(o) for o in mod.apply(v_, z)))(v)
   assert all(float(jnp.abs(x_).max()) == 0.0 for x_ in jax.tree.leaves(g["head_norm"]))
@@ -407,10 +412,8 @@ def test_centred_heads_subtract_the_running_mean_only():
   assert not np.allclose(np.asarray(v["head_norm"]["var"]), 1.0)  # variance still tracked
   mean, _, value = mod.apply(v, z0)
   x = np.asarray(z0) - mean_hn
-  p = v["params"]
-  np.testing.assert_allclose(np.asarray(mean), x @ np.asarray(p["actor"]["kernel"])
-                             + np.asarray(p["actor"]["bias"]), rtol=1e-4, atol=1e-7)
-  np.testing.assert_allclose(np.asarray(value), (x @ np.asarray(p["critic"]["kernel"]))[:, 0]
-                             + np.asarray(p["critic"]["bias"])[0], rtol=1e-4, atol=1e-6)
+  mean_ref, value_ref = _linear_heads_ref(v["params"], x)
+  np.testing.assert_allclose(np.asarray(mean), mean_ref, rtol=1e-4, atol=1e-7)
+  np.testing.assert_allclose(np.asarray(value), value_ref, rtol=1e-4, atol=1e-6)
   with pytest.raises(ValueError, match="standardize_input"):
     N.ActorCriticConfig(standardize_scale=False)
