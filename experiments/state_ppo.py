@@ -78,12 +78,16 @@ class EpisodeTracker:
   ``update(reward (N,), success (N,), done (N,))`` adds one step and returns the list of
   ``(return, success 0/1, length)`` of the episodes that ended at this step (then restarts
   those slots).
+
+  ``skip_first[i]``: slot ``i``'s first episode is not reported (a first episode shortened by
+  ``NativeVecEnv``'s staggered start).
   """
 
-  def __init__(self, n: int):
+  def __init__(self, n: int, skip_first: Optional[np.ndarray] = None):
     self.ret = np.zeros(n, np.float64)
     self.len = np.zeros(n, np.int64)
     self.succ = np.zeros(n, bool)
+    self.skip = np.zeros(n, bool) if skip_first is None else np.asarray(skip_first, bool).copy()
 
   def update(self, reward, success, done) -> List[Tuple[float, float, int]]:
     self.ret += np.asarray(reward, np.float64)
@@ -91,8 +95,8 @@ class EpisodeTracker:
     self.succ |= np.asarray(success, bool)
     done = np.asarray(done, bool)
     out = [(float(self.ret[i]), float(self.succ[i]), int(self.len[i]))
-           for i in np.flatnonzero(done)]
-    self.ret[done], self.len[done], self.succ[done] = 0.0, 0, False
+           for i in np.flatnonzero(done) if not self.skip[i]]
+    self.ret[done], self.len[done], self.succ[done], self.skip[done] = 0.0, 0, False, False
     return out
 
 
@@ -113,9 +117,15 @@ class NativeVecEnv:
   ``done[i]`` is 1 at the ``episode_length``-th step of slot ``i``'s episode, and then ``obs[i]``
   is already the first observation of its next episode (auto reset to a random MT1 task;
   ``task_index[i]`` tells which). ``episode_length`` must be <= metaworld's 500.
+
+  ``stagger``: ``reset`` starts slot ``i``'s episode clock at a random step in
+  ``[0, episode_length)`` (``first_offset[i]``), so its first episode is that much shorter and
+  episodes end in every rollout, as ``TrainConfig.stagger_episodes`` does for the pixel agent
+  (without it, N slots reset together spend each short rollout in one phase of the episode).
   """
 
-  def __init__(self, task: str, num_envs: int, seed: int = 0, episode_length: int = 200):
+  def __init__(self, task: str, num_envs: int, seed: int = 0, episode_length: int = 200,
+               stagger: bool = False):
     from tests import metaworld_native  # patches metaworld for mujoco 3.17 on import
     self.task = full_task_name(task)
     self.mt1 = metaworld_native._mt1(self.task, seed)
@@ -132,6 +142,8 @@ class NativeVecEnv:
       self.envs.append(env)
     self.task_index = np.zeros(num_envs, np.int64)
     self.steps = np.zeros(num_envs, np.int64)
+    self.stagger = stagger
+    self.first_offset = np.zeros(num_envs, np.int64)
 
   def _reset_slot(self, i: int) -> np.ndarray:
     k = int(self.rng.integers(len(self.tasks)))
@@ -142,7 +154,11 @@ class NativeVecEnv:
     return np.asarray(obs, np.float64)
 
   def reset(self) -> np.ndarray:
-    return np.stack([self._reset_slot(i) for i in range(self.n)])
+    obs = np.stack([self._reset_slot(i) for i in range(self.n)])
+    if self.stagger:
+      self.first_offset = self.rng.integers(0, self.episode_length, self.n)
+      self.steps[:] = self.first_offset
+    return obs
 
   def step(self, action: np.ndarray):
     obs = np.zeros((self.n, 39), np.float64)
@@ -191,6 +207,7 @@ class StatePPOConfig:
   num_envs: int = 16
   num_steps: int = 256
   episode_length: int = 200
+  stagger_episodes: bool = False   # random first-episode clocks (the fast preset's setting)
   total_steps: int = 1_000_000
   epochs: int = _FAST.update_epochs
   minibatch_size: int = _FAST.minibatch_size
@@ -398,7 +415,7 @@ def main(argv=None) -> int:
   with open(os.path.join(out, "config.json"), "w") as f:
     json.dump({"config": {**dataclasses.asdict(cfg), "algo": "state_ppo",
                           "env": f"metaworld/{cfg.task.removesuffix('-v3')}"}}, f, indent=1)
-  envs = NativeVecEnv(task, cfg.num_envs, cfg.seed, cfg.episode_length)
+  envs = NativeVecEnv(task, cfg.num_envs, cfg.seed, cfg.episode_length, cfg.stagger_episodes)
   obs = envs.reset()
   obs_dim, act_dim = obs.shape[1], 4
   L = make_learner(cfg, obs_dim, act_dim)
@@ -407,7 +424,7 @@ def main(argv=None) -> int:
   params, opt_state = L["init"](k_init)
   norm = L["init_norm"]()
   obs_stats, update_obs_norm = make_obs_norm(obs_dim)
-  tracker = EpisodeTracker(cfg.num_envs)
+  tracker = EpisodeTracker(cfg.num_envs, skip_first=envs.first_offset > 0)
   T, N = cfg.num_steps, cfg.num_envs
   iters = max(1, cfg.total_steps // (T * N))
 

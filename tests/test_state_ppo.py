@@ -46,6 +46,34 @@ def test_vec_env_returns_match_native_metaworld_episodes():
     np.testing.assert_allclose(ret, ref, rtol=1e-9)
 
 
+def test_staggered_clocks_end_first_episodes_early_and_are_not_counted():
+  """stagger: slot i's first episode lasts episode_length - first_offset[i] steps and is not
+  reported; from then on every episode lasts episode_length and is; episodes end in different
+  steps (the point of staggering); without stagger all offsets are 0."""
+  L, n = 6, 8
+  venv = state_ppo.NativeVecEnv("drawer-close", n, seed=1, episode_length=L, stagger=True)
+  venv.reset()
+  off = venv.first_offset.copy()
+  assert off.shape == (n,) and off.min() >= 0 and off.max() < L and len(set(off.tolist())) > 1
+  tr = state_ppo.EpisodeTracker(n, skip_first=off > 0)
+  ends = {i: [] for i in range(n)}
+  reported = []
+  for t in range(1, 3 * L + 1):
+    _, r, d, s = venv.step(np.zeros((n, 4)))
+    for i in np.flatnonzero(d):
+      ends[i].append(t)
+    reported += tr.update(r, s, d)
+  for i in range(n):
+    first = L - off[i]
+    assert ends[i] == list(range(first, 3 * L + 1, L)), (i, off[i], ends[i])
+  # reported: every episode but the shortened first ones, each of full length
+  expected = sum(len(ends[i]) - (off[i] > 0) for i in range(n))
+  assert len(reported) == expected and all(length == L for _, _, length in reported)
+  plain = state_ppo.NativeVecEnv("drawer-close", 2, seed=1, episode_length=L)
+  plain.reset()
+  assert plain.first_offset.tolist() == [0, 0]
+
+
 def test_cli_tiny_run_writes_metrics_and_plots(tmp_path):
   out = str(tmp_path / "run")
   rc = state_ppo.main(["--task", "drawer-close", "--num-envs", "2", "--num-steps", "16",
@@ -81,14 +109,17 @@ def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path, 
                        "--minibatch-size", "16", "--total-steps", "64", "--episode-length", "8",
                        "--hidden", "32", "--heads", "fused", "--latent-dim", "8",
                        "--standardize-fused", "--out", out]
-                      + (["--center-fused-only"] if centre_only else []))
+                      + (["--center-fused-only"] if centre_only else ["--stagger-episodes"]))
   assert rc == 0
   with open(os.path.join(out, "config.json")) as f:
-    assert json.load(f)["config"]["center_fused_only"] is centre_only
+    cfg = json.load(f)["config"]
+  assert cfg["center_fused_only"] is centre_only and cfg["stagger_episodes"] is not centre_only
   with open(os.path.join(out, "metrics.csv")) as f:
     rows = list(csv.DictReader(f))
   assert len(rows) == 2
   for r in rows:
+    # staggered or not, only full 8-step episodes are reported
+    assert float(r["episodes"]) == 0 or float(r["episode_length"]) == 8
     assert 0.0 <= float(r["fused_spread"]) <= 1.0
     for col in ("value_loss", "policy_loss", "approx_kl", "entropy", "std_0"):
       assert math.isfinite(float(r[col])), (col, r[col])
