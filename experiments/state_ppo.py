@@ -24,8 +24,10 @@ follows ``mfsc_jax.ppo.make_train``: GAE with ``truncations = 0`` (time limit tr
 terminal, the project default ``bootstrap_truncation=False``), ``epochs x minibatches`` Adam
 steps (clip 0.5 global norm, lr 2e-4, eps 1e-5) in one ``lax.scan``, target-KL early stop
 (once an epoch's mean approx_kl > 1.5 * target_kl, later epochs' updates are masked out),
-advantages standardised per minibatch, actions = unclipped Gaussian samples (their log-prob is
-stored and trained on) clipped to [-1, 1] only when sent to the env.
+advantages standardised per minibatch (``--recompute-advantages``: GAE from the current critic
+at the start of every epoch instead of once from the rollout's values), actions = unclipped
+Gaussian samples (their log-prob is stored and trained on) clipped to [-1, 1] only when sent to
+the env.
 
 Shapes / units:
   * N envs (``--num-envs``) stepped in one process, one metaworld env object per slot; at each
@@ -54,6 +56,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -237,6 +240,10 @@ class StatePPOConfig:
                                    # heads (sqrt(latent_dim): entries ~ +-1; a stateless rescale)
   center_fused_only: bool = False  # standardize_fused: subtract the running mean only, no
                                    # division by the std (ActorCriticConfig.standardize_scale)
+  # GAE from the current critic at the start of every epoch (values of the rollout's
+  # observations and of the one after it), not once from the rollout's values: a test of
+  # whether stale bootstrap targets slow short-rollout, few-iteration shapes
+  recompute_advantages: bool = False
 
   def __post_init__(self):
     if self.heads not in ("mlp", "fused"):
@@ -339,19 +346,24 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
     return losses.ppo_loss(log_prob, b["log_prob"], b["adv"], value, b["target"], entropy,
                            cfg.clip_eps, cfg.vf_coef, cfg.ent_coef, True)
 
-  @jax.jit
-  def learn(params, opt_state, traj, last_value, key):
-    """traj: dict of (T, N, ...) arrays obs/action/log_prob/value/reward (normalised)/done."""
-    adv, targets = losses.gae(traj["reward"], traj["value"], traj["done"],
+  def advantages(values, last_value, traj):
+    """GAE over the rollout: (T, N) values, (N,) last value -> flat (T*N,) adv and targets."""
+    adv, targets = losses.gae(traj["reward"], values, traj["done"],
                               jnp.zeros_like(traj["done"]), last_value, cfg.gamma,
                               cfg.gae_lambda)
-    flat = {"obs": traj["obs"].reshape(n, -1), "action": traj["action"].reshape(n, -1),
-            "log_prob": traj["log_prob"].reshape(n), "adv": adv.reshape(n),
-            "target": targets.reshape(n)}
+    return adv.reshape(n), targets.reshape(n)
 
-    def mb_step(carry, idx):
+  @jax.jit
+  def learn(params, opt_state, traj, last_obs, key):
+    """traj: dict of (T, N, ...) arrays obs/action/log_prob/value/reward (normalised)/done;
+    last_obs (N, D): the observation after the rollout's last step."""
+    adv, targets = advantages(traj["value"], value_fn(params, last_obs), traj)
+    flat = {"obs": traj["obs"].reshape(n, -1), "action": traj["action"].reshape(n, -1),
+            "log_prob": traj["log_prob"].reshape(n), "adv": adv, "target": targets}
+
+    def mb_step(carry, idx, data):
       params, opt_state, active = carry
-      b = jax.tree.map(lambda x: x[idx], flat)
+      b = jax.tree.map(lambda x: x[idx], data)
       grads, metrics = jax.grad(loss_fn, has_aux=True)(params, b)
       updates, new_opt = tx.update(grads, opt_state, params)
       new_params = optax.apply_updates(params, updates)
@@ -361,7 +373,14 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
 
     def epoch_step(carry, k):
       perm = jax.random.permutation(k, n).reshape(num_mb, mb)
-      carry, metrics = jax.lax.scan(mb_step, carry, perm)
+      if cfg.recompute_advantages:
+        params = carry[0]
+        values = value_fn(params, flat["obs"]).reshape(T, N)
+        adv_e, targets_e = advantages(values, value_fn(params, last_obs), traj)
+        step = functools.partial(mb_step, data={**flat, "adv": adv_e, "target": targets_e})
+      else:
+        step = functools.partial(mb_step, data=flat)
+      carry, metrics = jax.lax.scan(step, carry, perm)
       params, opt_state, active = carry
       metrics = jax.tree.map(jnp.mean, metrics)
       metrics["active"] = active.astype(jnp.float32)
@@ -466,11 +485,10 @@ def main(argv=None) -> int:
         obs_n = prep(obs)
       env_steps += T * N
       t_roll = time.time() - t0
-      last_value = L["value"](params, jnp.asarray(obs_n))
       key, k = jax.random.split(key)
       params, opt_state, m = L["learn"](params, opt_state,
                                         {k_: jnp.asarray(v) for k_, v in buf.items()},
-                                        last_value, k)
+                                        jnp.asarray(obs_n), k)
       extra = {}
       if cfg.heads == "fused":
         fused = jnp.stack(fused_buf)  # (T, N, latent_dim)

@@ -128,3 +128,35 @@ def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path, 
   with pytest.raises(ValueError, match="needs standardize_fused"):
     state_ppo.main(["--task", "drawer-close", "--heads", "fused", "--center-fused-only",
                     "--out", str(tmp_path / "y")])
+
+
+def test_recompute_advantages_is_one_epoch_at_a_time_from_the_current_critic():
+  # --recompute-advantages with 2 epochs == 2 one-epoch updates, the second on GAE from the
+  # critic the first left (one minibatch, so the epochs' shuffles do not matter; no KL stop)
+  import jax
+  import jax.numpy as jnp
+  T, N, D, A = 8, 4, 5, 4
+  kw = dict(num_envs=N, num_steps=T, minibatch_size=T * N, hidden=16, target_kl=0.0)
+  once = state_ppo.make_learner(state_ppo.StatePPOConfig(epochs=1, **kw), D, A)
+  twice = state_ppo.make_learner(
+      state_ppo.StatePPOConfig(epochs=2, recompute_advantages=True, **kw), D, A)
+  stale = state_ppo.make_learner(state_ppo.StatePPOConfig(epochs=2, **kw), D, A)
+  rng = np.random.default_rng(0)
+  params, opt = once["init"](jax.random.PRNGKey(0))
+  obs = jnp.asarray(rng.normal(size=(T, N, D)), jnp.float32)
+  last_obs = jnp.asarray(rng.normal(size=(N, D)), jnp.float32)
+  values = lambda p: once["value"](p, obs.reshape(T * N, D)).reshape(T, N)
+  traj = {"obs": obs, "action": jnp.asarray(rng.normal(size=(T, N, A)), jnp.float32),
+          "log_prob": jnp.asarray(rng.normal(size=(T, N)), jnp.float32),
+          "reward": jnp.asarray(rng.normal(size=(T, N)), jnp.float32),
+          "done": jnp.asarray(rng.random((T, N)) < 0.1, jnp.float32), "value": values(params)}
+  key = jax.random.PRNGKey(1)
+  p1, o1, _ = once["learn"](params, opt, traj, last_obs, key)
+  p2, _, _ = once["learn"](p1, o1, {**traj, "value": values(p1)}, last_obs, key)
+  got, _, _ = twice["learn"](params, opt, traj, last_obs, key)
+  for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(p2)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+  # and it is not what the default (advantages fixed for the whole update) does
+  fixed, _, _ = stale["learn"](params, opt, traj, last_obs, key)
+  assert max(float(jnp.max(jnp.abs(a - b)))
+             for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(fixed))) > 1e-5
