@@ -373,14 +373,12 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
 
     def epoch_step(carry, k):
       perm = jax.random.permutation(k, n).reshape(num_mb, mb)
-      if cfg.recompute_advantages:
-        params = carry[0]
-        values = value_fn(params, flat["obs"]).reshape(T, N)
-        adv_e, targets_e = advantages(values, value_fn(params, last_obs), traj)
-        step = functools.partial(mb_step, data={**flat, "adv": adv_e, "target": targets_e})
-      else:
-        step = functools.partial(mb_step, data=flat)
-      carry, metrics = jax.lax.scan(step, carry, perm)
+      data = flat
+      if cfg.recompute_advantages:  # from the critic as this epoch starts
+        values = value_fn(carry[0], flat["obs"]).reshape(T, N)
+        adv_e, targets_e = advantages(values, value_fn(carry[0], last_obs), traj)
+        data = {**flat, "adv": adv_e, "target": targets_e}
+      carry, metrics = jax.lax.scan(functools.partial(mb_step, data=data), carry, perm)
       params, opt_state, active = carry
       metrics = jax.tree.map(jnp.mean, metrics)
       metrics["active"] = active.astype(jnp.float32)
