@@ -1,6 +1,7 @@
 """Markdown tables for benchmarks/RESULTS.md from the benchmarks' JSON (no transcription by hand).
 
   python -m benchmarks.results_tables render.json physics.json train.json runs/<run>
+  python -m benchmarks.results_tables --around 100000 runs/<run>   # episode-weighted, +-100k steps
 
 Each file is recognised by its content: benchmarks.render (``mjx`` + ``mujoco_renderer``),
 benchmarks.physics (``tasks``), benchmarks.train (``presets``); a directory is a learning run
@@ -72,34 +73,64 @@ def train_table(r: dict) -> List[str]:
 LEARN_MARKS = (0.5e6, 1e6, 2e6, 3e6, 4e6)   # env steps per seed
 
 
-def learning_table(run_dir: str, window: int = 5) -> List[str]:
+def episode_weighted_around(value, episodes, steps, at: float, half_width: float):
+  """Per seed, the mean of ``value`` (S, T) over the iterations whose ``steps`` (T,) lie within
+  ``at`` +- ``half_width`` env steps, each iteration weighted by its ``episodes`` (S, T), the
+  episodes that ended in it (so the figure is the mean over those episodes); NaN where none ended."""
+  import numpy as np
+  sel = np.abs(np.asarray(steps) - at) <= half_width
+  v, w = value[:, sel], np.where(np.isnan(value[:, sel]), 0.0, episodes[:, sel])
+  w = np.nan_to_num(w)
+  total = w.sum(axis=1)
+  with np.errstate(invalid="ignore", divide="ignore"):
+    return np.where(total > 0, (np.nan_to_num(v) * w).sum(axis=1) / total, np.nan)
+
+
+def learning_table(run_dir: str, window: int = 5, around: float = None) -> List[str]:
   """A learning run at 0.5M / 1M / 2M / 3M / 4M env steps per seed (those it reached) and its
   last iteration: each seed's success rate and episode return, NaN-mean over the ``window``
   logged iterations up to that point (an iteration's figure covers only the episodes that ended
-  in it), the mean step reward, and the run's env-steps/s (all seeds) and wall time."""
+  in it), the mean step reward, and the run's env-steps/s (all seeds) and wall time.
+
+  With ``around`` (env steps), success and return are instead the mean over the episodes that
+  ended within +- ``around`` of each mark (``episode_weighted_around``; needs the ``episodes``
+  column), the measure of RESULTS' state-PPO tables from session 36 on."""
   import numpy as np
   from experiments import plot
   m = plot.load_metrics(run_dir, ("success_rate", "episode_return", "step_reward", "sps",
-                                  "wall_time"))
+                                  "wall_time", "episodes", "steps_per_s", "wall_s"))
+  for name, alias in (("sps", "steps_per_s"), ("wall_time", "wall_s")):   # experiments.state_ppo's
+    if np.all(np.isnan(m[name])):
+      m[name] = m[alias]
   steps = m["env_steps"]
   info = plot.run_info(run_dir)
   S = m["success_rate"].shape[0]
   marks = [int(np.searchsorted(steps, x, side="right")) - 1 for x in LEARN_MARKS if x <= steps[-1]]
   marks = sorted(set(i for i in marks if i >= 0) | {len(steps) - 1})
 
-  succ = plot.trailing_mean(m["success_rate"], window)    # (S, T)
-  ret = plot.trailing_mean(m["episode_return"], window)
   def seeds(v, nd):
     return " / ".join("-" if np.isnan(x) else f"{x:.{nd}f}" for x in v)
 
-  rows = [f"{info['task']} {info['label']}, {S} seeds, {run_dir}; success / return: NaN-mean "
-          f"over the last {window} logged iterations, per seed", "",
+  if around is None:
+    succ = plot.trailing_mean(m["success_rate"], window)    # (S, T)
+    ret = plot.trailing_mean(m["episode_return"], window)
+    at = lambda a, i: a[:, i]
+    how = f"NaN-mean over the last {window} logged iterations"
+  else:
+    if np.all(np.isnan(m["episodes"])):
+      raise ValueError(f"{run_dir}: --around needs an 'episodes' column in metrics.csv")
+    succ, ret = m["success_rate"], m["episode_return"]
+    at = lambda a, i: episode_weighted_around(a, m["episodes"], steps, steps[i], around)
+    how = f"mean over the episodes that ended within +-{around:,.0f} env steps"
+
+  rows = [f"{info['task']} {info['label']}, {S} seeds, {run_dir}; success / return: {how}, "
+          f"per seed", "",
           "| env steps / seed | wall s | env-steps/s (all seeds) | success rate | episode return "
           "| step reward |", "|---|---|---|---|---|---|"]
   for i in marks:
     rows.append(f"| {steps[i] / 1e6:.2f}M | {_f(np.nanmax(m['wall_time'][:, i]), 0)} | "
                 f"{_f(float(np.nanmean(m['sps'][:, : i + 1])), 0)} | "
-                f"{seeds(succ[:, i], 2)} | {seeds(ret[:, i], 1)} | "
+                f"{seeds(at(succ, i), 2)} | {seeds(at(ret, i), 1)} | "
                 f"{float(np.nanmean(m['step_reward'][:, i])):.3f} |")
   return rows
 
@@ -115,10 +146,19 @@ def tables(doc: dict) -> List[str]:
 
 
 def main(argv=None) -> int:
+  import argparse
   import os
-  for path in (argv if argv is not None else sys.argv[1:]):
+  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ap.add_argument("paths", nargs="+", help="benchmark JSON files and learning-run directories")
+  ap.add_argument("--around", type=float, default=None, metavar="STEPS",
+                  help="learning runs: success / return as the mean over the episodes that ended "
+                       "within +-STEPS env steps of each mark (default: the last 5 iterations)")
+  args = ap.parse_args(argv)
+  if args.around is not None and args.around <= 0:
+    ap.error(f"--around must be > 0 env steps, got {args.around}")
+  for path in args.paths:
     if os.path.isdir(path):
-      rows = learning_table(path)
+      rows = learning_table(path, around=args.around)
     else:
       with open(path) as f:
         rows = tables(json.load(f))

@@ -43,3 +43,37 @@ def test_learning_table_reads_a_run_dir(tmp_path):
   assert body[1][3] == "0.28 / 0.78" and body[1][4] == "28.0 / 28.0" and body[1][5] == "0.300"
   # 0.49M is iteration 15: no episode had ended, so no success figure
   assert body[0][3] == "- / -"
+
+
+def test_learning_table_around_weights_each_iteration_by_its_episodes(tmp_path):
+  import json
+  import math
+  import pytest
+  (tmp_path / "config.json").write_text(json.dumps({"config": {"env": "metaworld/window-open",
+                                                                "algo": "state_ppo"}}))
+  # experiments.state_ppo's layout: one seed, steps_per_s / wall_s, an episodes column
+  lines = ["iteration,env_steps,seed,episodes,success_rate,episode_return,step_reward,"
+           "steps_per_s,wall_s"]
+  rows = []
+  for it in range(1, 41):             # 25,000 env steps an iteration: 1M at iteration 40
+    eps = 0 if it < 5 else it % 3 + 1
+    succ = (it % 4) / 4
+    rows.append((it * 25000, eps, succ))
+    s = "nan" if eps == 0 else str(succ)
+    lines.append(f"{it},{it * 25000},0,{eps},{s},{100 * succ if eps else 'nan'},0.5,2000,"
+                 f"{it * 12.5}")
+  (tmp_path / "metrics.csv").write_text("\n".join(lines) + "\n")
+  body = [_cells(r) for r in rt.learning_table(str(tmp_path), around=100000)[4:]]
+  assert [b[0] for b in body] == ["0.50M", "1.00M"]
+
+  def expected(at):   # the mean over episodes, by hand
+    near = [(e, v) for x, e, v in rows if abs(x - at) <= 100000 and e > 0]
+    return sum(e * v for e, v in near) / sum(e for e, _ in near)
+  assert body[0][3] == f"{expected(500000):.2f}" and body[1][3] == f"{expected(1e6):.2f}"
+  assert body[1][4] == f"{100 * expected(1e6):.1f}"
+  assert body[1][1] == "500" and body[1][2] == "2,000"     # state_ppo's wall_s / steps_per_s
+  # the unweighted mean over the same window differs, so the weights are what is tested
+  near = [v for x, e, v in rows if abs(x - 1e6) <= 100000 and e > 0]
+  assert not math.isclose(sum(near) / len(near), expected(1e6), abs_tol=0.005)
+  with pytest.raises(SystemExit):
+    rt.main(["--around", "0", str(tmp_path)])
