@@ -79,8 +79,8 @@ def episode_weighted_around(value, episodes, steps, at: float, half_width: float
   episodes that ended in it (so the figure is the mean over those episodes); NaN where none ended."""
   import numpy as np
   sel = np.abs(np.asarray(steps) - at) <= half_width
-  v, w = value[:, sel], np.where(np.isnan(value[:, sel]), 0.0, episodes[:, sel])
-  w = np.nan_to_num(w)
+  v, e = value[:, sel], episodes[:, sel]
+  w = np.where(np.isnan(v) | np.isnan(e), 0.0, e)      # an iteration without a figure weighs 0
   total = w.sum(axis=1)
   with np.errstate(invalid="ignore", divide="ignore"):
     return np.where(total > 0, (np.nan_to_num(v) * w).sum(axis=1) / total, np.nan)
