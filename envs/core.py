@@ -79,18 +79,28 @@ def registered() -> list[str]:
 
 
 def make(name: str, **options) -> Any:
-  """Builds the environment registered as ``name`` (e.g. ``"metaworld/drawer-close"``)."""
-  _load_builtin()
+  """Builds the environment registered as ``name`` (e.g. ``"metaworld/drawer-close"``).
+
+  Only the family that ``name`` names is imported first, so ``make("toy/reach")`` works where
+  mujoco is not installed (the learner benchmarked alone on a bare GPU machine)."""
+  family = _FAMILIES.get(name.split("/")[0].split("-")[0])
+  if family is not None and name not in _REGISTRY:
+    _load_builtin((family,))
+  if name not in _REGISTRY:
+    _load_builtin()
   if name not in _REGISTRY:
     raise ValueError(
         f"unknown environment {name!r}; known: {', '.join(sorted(_REGISTRY))}")
   return _REGISTRY[name](**options)
 
 
-def _load_builtin() -> None:
+_FAMILIES = {"metaworld": "envs.metaworld", "ant": "envs.ant", "toy": "envs.toy"}
+
+
+def _load_builtin(modules=tuple(_FAMILIES.values())) -> None:
   # Imported lazily: building the registry must not import mujoco-warp for users of one env.
   import importlib
-  for module in ("envs.metaworld", "envs.ant", "envs.toy"):
+  for module in modules:
     try:
       importlib.import_module(module)
     except ModuleNotFoundError as e:  # an env family not written yet

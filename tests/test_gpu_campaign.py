@@ -5,6 +5,7 @@ import json
 import os
 import pathlib
 import subprocess
+import sys
 
 import pytest
 
@@ -66,3 +67,27 @@ def test_analyse_brings_back_interpretation_and_eval_of_each_learning_run(tmp_pa
   assert {row["condition"] for row in rows} == {
       "full", "missing:view1", "missing:view2", "missing:view3", "missing:random"}
   assert {row["episodes"] for row in rows} == {"2"} and {row["n_seeds"] for row in rows} == {"2"}
+
+
+_WITHOUT_MUJOCO = """
+import importlib.abc, sys
+class Absent(importlib.abc.MetaPathFinder):
+  def find_spec(self, name, path, target=None):
+    if name.split('.')[0] in ('mujoco', 'warp', 'metaworld', 'brax', 'dm_control'):
+      raise ModuleNotFoundError(f'No module named {name!r}', name=name)
+sys.meta_path.insert(0, Absent())
+import envs
+from mfsc_jax import ppo
+env = envs.make('toy/reach', num_envs=2, image_size=32)
+print(type(env).__name__, sorted(m for m in sys.modules if m.split('.')[0] == 'mujoco'))
+"""
+
+
+def test_learner_and_toy_env_import_where_mujoco_is_absent():
+  # The campaign's wheel-free call benchmarks the learner on toy/reach on a device machine that
+  # has jax but none of mujoco, warp or metaworld until their wheels arrive.
+  r = subprocess.run([sys.executable, "-c", _WITHOUT_MUJOCO], cwd=ROOT, capture_output=True, text=True,
+                     env={**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"},
+                     timeout=120)
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert r.stdout.split() == ["ToyReach", "[]"]

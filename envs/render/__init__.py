@@ -2,14 +2,24 @@
 
 This package is the project's only path to pixels (``mujoco.Renderer`` is used only as a test
 and benchmark baseline).
-"""
-from envs.render.image import center_crop, random_crop, stack_frames, to_float
-from envs.render.renderer import BatchRenderer, near_clearance
-from envs.render.rig import ANT_CAMERAS, METAWORLD_CAMERAS, Camera, add_cameras, ant_cameras, lookat_quat, pinned_z
 
-__all__ = [
-    "Camera", "add_cameras", "ant_cameras", "lookat_quat", "pinned_z",
-    "METAWORLD_CAMERAS", "ANT_CAMERAS",
-    "BatchRenderer", "near_clearance",
-    "center_crop", "random_crop", "stack_frames", "to_float",
-]
+The names are resolved on first use (PEP 562), so that ``envs.render.image`` -- pure JAX, which
+the learner needs -- imports on a machine without mujoco (the device machine before its wheels
+arrive, where the learner alone is benchmarked on toy/reach).
+"""
+import importlib
+
+_SOURCE = {
+    "center_crop": "image", "random_crop": "image", "stack_frames": "image", "to_float": "image",
+    "BatchRenderer": "renderer", "near_clearance": "renderer",
+    "Camera": "rig", "add_cameras": "rig", "ant_cameras": "rig", "lookat_quat": "rig",
+    "pinned_z": "rig", "METAWORLD_CAMERAS": "rig", "ANT_CAMERAS": "rig",
+}
+
+__all__ = list(_SOURCE)
+
+
+def __getattr__(name):
+    if name not in _SOURCE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_SOURCE[name]}"), name)
