@@ -7,7 +7,7 @@
 # the steps (no unpack). Writes under
 # $OUT (or ./out): render.json physics.json train.json, and runs/<run>/ (config.json, metrics.csv)
 # of each learning run.
-# Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [profile] [learn]
+# Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learnab] [profile] [learn]
 #          [pickdtype] [antbench] [antlearn] [ant] [analyse] [savecache]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
@@ -27,6 +27,10 @@
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
 #   train    benchmarks.train of $TRAIN_PRESETS (fast,paper), extra args $TRAIN_SET, -> train$TRAIN_TAG.json
+#   learnab  the learner alone ($LEARNAB_PRESET, default paper; bfloat16) on toy/reach, which needs
+#            no wheels, so no unpack: as it is, with --set flatten_optimizer=true, and with XLA's
+#            command buffers off; $T_LEARNAB s each (default 100) -> learn_ab_<variant>.json
+#            ($LEARNAB_VARIANTS picks some of "base flat nocb"; $TRAIN_SET adds arguments)
 #   profile  one fused chunk of $PROFILE_PRESET (fast) under jax.profiler -> profile_<preset>.txt
 #            (busy time per GPU stream and its top ops: benchmarks.profile_summary) and
 #            profile_<preset>_ops.csv (every op with its call count)
@@ -133,6 +137,15 @@ for s in $steps; do
     train)   timeout "${T_TRAIN:-200}" $py -m benchmarks.train --presets ${TRAIN_PRESETS:-fast,paper} \
                --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
     learn)   learn_runs "${LEARN_TASK:-drawer-close}" ;;
+    learnab) for v in ${LEARNAB_VARIANTS:-base flat nocb}; do
+               case $v in base) set_v="" xla="" ;; flat) set_v="--set flatten_optimizer=true" xla="" ;;
+                 nocb) set_v="" xla="--xla_gpu_enable_command_buffer=" ;;
+                 *) echo "learnab: unknown variant $v (base flat nocb)"; exit 2 ;; esac
+               echo "== learnab $v"
+               XLA_FLAGS="$xla" timeout "${T_LEARNAB:-100}" $py -m benchmarks.train --env toy/reach \
+                 --presets "${LEARNAB_PRESET:-paper}" --pieces learn --repeats 2 --set compute_dtype=bfloat16 \
+                 $set_v ${TRAIN_SET:-} --out "$out/learn_ab_$v.json" 2>&1 | quiet | tail -3
+             done ;;
     pickdtype) LEARN_FLAGS="${LEARN_FLAGS:-} $($py - "$out/train_s2.json" "$out/train_s2bf16.json" <<'EOF'
 import json, os, sys
 fused_s = lambda p: json.load(open(p))["presets"][0]["fused_s"]
@@ -163,6 +176,6 @@ EOF
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
                | split -b 15m -d -a 1 - "$out/gpucache.tgz."; ls -la "$out"/gpucache.tgz.* ;;
-    *) echo "unknown step $s (unpack render physics train profile learn pickdtype antbench antlearn ant analyse savecache)"; exit 2 ;;
+    *) echo "unknown step $s (unpack render physics train learnab profile learn pickdtype antbench antlearn ant analyse savecache)"; exit 2 ;;
   esac
 done

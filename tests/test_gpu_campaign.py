@@ -91,3 +91,22 @@ def test_learner_and_toy_env_import_where_mujoco_is_absent():
                      timeout=120)
   assert r.returncode == 0, r.stderr[-3000:]
   assert r.stdout.split() == ["ToyReach", "[]"]
+
+
+def _learnab(tmp_path, variants):
+  return subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "learnab"], cwd=ROOT,
+                        env={**os.environ, "OUT": str(tmp_path), "PYTHON": sys.executable,
+                             "JAX_PLATFORMS": "cpu", "LEARNAB_PRESET": "tiny", "TRAIN_SET": "--tiny",
+                             "LEARNAB_VARIANTS": variants},
+                        capture_output=True, text=True, timeout=300)
+
+
+def test_learnab_times_the_learner_with_each_variants_setting(tmp_path):
+  r = _learnab(tmp_path, "flat")
+  assert r.returncode == 0, r.stderr[-3000:]
+  bench = json.loads((tmp_path / "learn_ab_flat.json").read_text())
+  argv = " ".join(bench["argv"])
+  assert "flatten_optimizer=true" in argv and "compute_dtype=bfloat16" in argv and "toy/reach" in argv
+  assert bench["presets"][0]["learn_s"] > 0
+  r = _learnab(tmp_path, "fast")
+  assert r.returncode == 2 and "unknown variant fast" in r.stdout
