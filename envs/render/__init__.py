@@ -23,3 +23,7 @@ def __getattr__(name):
     if name not in _SOURCE:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     return getattr(importlib.import_module(f"{__name__}.{_SOURCE[name]}"), name)
+
+
+def __dir__():
+  return sorted(set(globals()) | set(_SOURCE))
