@@ -138,8 +138,9 @@ for s in $steps; do
                --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
     learn)   learn_runs "${LEARN_TASK:-drawer-close}" ;;
     learnab) for v in ${LEARNAB_VARIANTS:-base flat nocb}; do
-               case $v in base) set_v="" xla="" ;; flat) set_v="--set flatten_optimizer=true" xla="" ;;
-                 nocb) set_v="" xla="--xla_gpu_enable_command_buffer=" ;;
+               set_v="" xla=""
+               case $v in base) ;; flat) set_v="--set flatten_optimizer=true" ;;
+                 nocb) xla="--xla_gpu_enable_command_buffer=" ;;
                  *) echo "learnab: unknown variant $v (base flat nocb)"; exit 2 ;; esac
                echo "== learnab $v"
                XLA_FLAGS="$xla" timeout "${T_LEARNAB:-100}" $py -m benchmarks.train --env toy/reach \

@@ -83,12 +83,11 @@ def make(name: str, **options) -> Any:
 
   Only the family that ``name`` names is imported first, so ``make("toy/reach")`` works where
   mujoco is not installed (the learner benchmarked alone on a bare GPU machine)."""
-  family = _FAMILIES.get(name.split("/")[0].split("-")[0])
-  if family is not None and name not in _REGISTRY:
-    _load_builtin((family,))
+  family = _FAMILIES.get(name.split("/")[0].split("-")[0])    # "ant-nocolor" -> "ant"
   if name not in _REGISTRY:
-    _load_builtin()
+    _load_builtin((family,) if family else tuple(_FAMILIES.values()))
   if name not in _REGISTRY:
+    _load_builtin()                # every family, for the error's list of known names
     raise ValueError(
         f"unknown environment {name!r}; known: {', '.join(sorted(_REGISTRY))}")
   return _REGISTRY[name](**options)
