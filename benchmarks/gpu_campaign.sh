@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The GPU measurement campaign, for a device machine (../shared/device/README.md). Here, once:
-# `bash benchmarks/pack_wheels.sh` (.carry/1..4) and `python -m benchmarks.warp_aot --out .warpcache`
-# (Warp CUDA kernels, built without a GPU). Then back to back: .carry/1 .. .carry/3 (cp to
-# /tmp/carry), then carry [.carry/4, .gl, .warpcache] with `cp .carry/4/* /tmp/carry/ && bash
+# `bash benchmarks/pack_wheels.sh` (.carry/1..3) and `python -m benchmarks.warp_aot --out .warpcache`
+# (Warp CUDA kernels, built without a GPU). Then back to back: .carry/1 .. .carry/2 (cp to
+# /tmp/carry), then carry [.carry/3, .gl, .warpcache] with `cp .carry/3/* /tmp/carry/ && bash
 # benchmarks/gpu_campaign.sh unpack render physics ...`; later calls on the warm machine name only
 # the steps (no unpack). Writes under
 # $OUT (or ./out): render.json physics.json train.json, and runs/<run>/ (config.json, metrics.csv)

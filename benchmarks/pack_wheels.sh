@@ -1,23 +1,39 @@
 #!/usr/bin/env bash
-# The device machine's missing packages as xz pieces: runs ../shared/device/make_wheels.sh
-# (wheels as .carry/1..4 + .gl), then repacks them as ONE xz tar of the unpacked wheels (warp's
-# examples dropped, 153 MiB), split into .carry/1..4 of <= 40 MiB: one call carries 64 MiB with
-# the working tree (8 MiB since session 35's result folders), so a 56 MiB piece no longer fits.
-# benchmarks/gpu_campaign.sh's `unpack` step reads that format. Calls: .carry/1 .. .carry/N-1
+# The device machine's missing packages as xz pieces: ONE xz tar of the unpacked wheels, split into
+# .carry/1..N of $PIECE_MIB (default 50) MiB, N = 3 for the pinned set (138 MiB). Source: the
+# wheels of ../shared/device/make_wheels.sh (run when .carry is empty), or .carry's own xz pieces
+# (repacked, so a change here needs no download). Dropped, as the device never runs them: warp's
+# examples, MuJoCo's Studio viewer (mujoco/experimental) and MJX's test models (mujoco/mjx/test_data),
+# 12 MB of xz together; xz -9 saves 3 MB more on warp.so. That makes 3 calls instead of 4: a call
+# carries 64 MiB with the working tree (11 MiB), so 3 x 40 MiB did not hold the 152 MiB of before.
+# benchmarks/gpu_campaign.sh's `unpack` step reads this format. Calls: .carry/1 .. .carry/N-1
 # with `mkdir -p /tmp/carry && cp .carry/K/* /tmp/carry/`, then the last piece + .gl + .warpcache
 # with `cp .carry/N/* /tmp/carry/ && bash benchmarks/gpu_campaign.sh unpack ...`.
 set -euo pipefail
 root=$(git rev-parse --show-toplevel); cd "$root"
-[ -d .carry ] && ls .carry/*/piece.* >/dev/null 2>&1 || bash ../shared/device/make_wheels.sh tensorboardx==2.6.5
-work=$(mktemp -d); mkdir -p "$work/whl" "$work/site"
-if ! cat .carry/*/piece.* | tar -x -C "$work/whl" 2>/dev/null; then
-  echo ".carry already holds xz pieces (or is broken): rerun after rm -rf .carry"; exit 1
+piece_mib=${PIECE_MIB:-50}
+work=$(mktemp -d); trap 'rm -rf "$work"' EXIT; mkdir -p "$work/whl" "$work/site"
+if ls .carry/*/piece.* >/dev/null 2>&1 && cat .carry/*/piece.* | xz -t 2>/dev/null; then
+  echo "repacking .carry's xz pieces"
+  cat .carry/*/piece.* | xz -d | tar -x -C "$work/site"
+else
+  ls .carry/*/piece.* >/dev/null 2>&1 || bash ../shared/device/make_wheels.sh tensorboardx==2.6.5
+  if ! cat .carry/*/piece.* | tar -x -C "$work/whl" 2>/dev/null; then
+    echo ".carry holds neither wheel pieces nor xz pieces: rm -rf .carry and rerun"; exit 1
+  fi
+  for w in "$work"/whl/*.whl; do unzip -q -o "$w" -d "$work/site"; done
 fi
-for w in "$work"/whl/*.whl; do unzip -q -o "$w" -d "$work/site"; done
-rm -rf "$work/site/warp/examples"
-tar -C "$work/site" -cf - . | xz -T0 -6 > "$work/site.tar.xz"
+rm -rf "$work/site/warp/examples" "$work/site/mujoco/experimental" "$work/site/mujoco/mjx/test_data"
+tar -C "$work/site" -cf - . | xz -T0 -9 > "$work/site.tar.xz"
 rm -rf .carry && mkdir -p .carry
-split -b 40m -d -a 1 "$work/site.tar.xz" .carry/piece.
+split -b "${piece_mib}m" -d -a 1 "$work/site.tar.xz" .carry/piece.
 n=0; for p in .carry/piece.*; do n=$((n+1)); mkdir -p ".carry/$n"; mv "$p" ".carry/$n/"; done
-rm -rf "$work"; du -sh .carry/*
+du -sh .carry/*
+# what each call would carry: the working tree (tracked + untracked, not ignored) and its pieces
+mib() { du -cb "$@" 2>/dev/null | tail -1 | awk '{printf "%.1f", $1 / 1048576}'; }
+tree=$( (git ls-files -z; git ls-files -z --others --exclude-standard) | xargs -0 du -cb 2>/dev/null | awk '$2 == "total" {s += $1} END {printf "%.1f", s / 1048576}')
+first=$(mib .carry/1); last=$(mib ".carry/$n" .gl .warpcache)
+awk -v t="$tree" -v f="$first" -v l="$last" -v n="$n" 'BEGIN {
+  printf "working tree %s MiB; call 1 carries %.1f MiB, call %d %.1f MiB (limit 64)\n", t, t + f, n, t + l
+  if (t + f > 63 || t + l > 63) { print "a call would pass 64 MiB: rerun with a smaller PIECE_MIB"; exit 1 } }'
 echo "$n pieces (xz): send .carry/1 .. .carry/$((n-1)) by cp, then .carry/$n with gpu_campaign.sh unpack"
