@@ -71,6 +71,9 @@ run_args() { if has_checkpoint "$1"; then echo "--resume runs/$1"
              else rm -rf "runs/$1"; echo "$2 --name $1"; fi; }
 # the run's constraint-row high-water mark (metrics.csv env_max_nefc; compare with the task's njmax)
 nefc_peak() { $py -c "import csv,sys; r=list(csv.DictReader(open(sys.argv[1]))); v=[(float(x['env_max_nefc']), x['iteration']) for x in r if x.get('env_max_nefc')]; print('env_max_nefc: peak %g at iteration %s of' % max(v), r[-1]['iteration']) if v else None" "runs/$1/metrics.csv" 2>/dev/null; true; }
+# when each seed's success first reached 0.5 and 0.8 (+-100k env steps), and how many seeds had by
+# 0.5M / 1M: the counts RESULTS' verdicts are stated in
+first_at() { $py -m benchmarks.results_tables --first-at 0.5,0.8 "runs/$1" 2>/dev/null | grep '^|' | grep -v '^|---'; true; }
 # fast-preset learning runs (2 seeds each) of the tasks in $1 side by side on the one GPU, each
 # with 1/n of its memory; ant* tasks go to experiments.ppo_ant, the rest to ppo_metaworld. Each
 # gets SIGINT at $T_LEARN (it checkpoints and writes its metrics before it stops, within
@@ -90,7 +93,8 @@ learn_runs() {
       XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k "${LEARN_GRACE:-90}" "$t_learn" $py -m $mod \
         $(run_args "gpu_$run" "--task $task --preset fast --seeds 2 $flags ${LEARN_FLAGS:-}") --no-progress > "/tmp/log_$run.txt" 2>&1
       kill $c; copy_run "gpu_$run" "$run"
-      echo "== $run"; quiet < "/tmp/log_$run.txt" | tail -"${LOG_LINES:-12}"; nefc_peak "gpu_$run" ) &
+      echo "== $run"; quiet < "/tmp/log_$run.txt" | tail -"${LOG_LINES:-12}"; nefc_peak "gpu_$run"
+      first_at "gpu_$run" ) &
     pids="$pids $!"
   done
   wait $pids

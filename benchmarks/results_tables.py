@@ -2,6 +2,7 @@
 
   python -m benchmarks.results_tables render.json physics.json train.json runs/<run>
   python -m benchmarks.results_tables --around 100000 runs/<run>   # episode-weighted, +-100k steps
+  python -m benchmarks.results_tables --first-at 0.5,0.8 runs/<run>  # when each seed got there
 
 Each file is recognised by its content: benchmarks.render (``mjx`` + ``mujoco_renderer``),
 benchmarks.physics (``tasks``), benchmarks.train (``presets``); a directory is a learning run
@@ -135,6 +136,45 @@ def learning_table(run_dir: str, window: int = 5, around: float = None) -> List[
   return rows
 
 
+def first_reached(value, episodes, steps, level: float, half_width: float):
+  """Per seed, the first logged env step (``steps`` (T,)) at which ``episode_weighted_around``
+  of ``value`` (S, T) over +- ``half_width`` reaches ``level``; NaN for a seed that never does.
+  (S,) env steps. The window looks ahead by ``half_width``, so a mark can come before the
+  iteration whose episodes lift it."""
+  import numpy as np
+  steps = np.asarray(steps, dtype=float)
+  first = np.full(value.shape[0], np.nan)
+  for x in steps:
+    hit = episode_weighted_around(value, episodes, steps, x, half_width) >= level
+    first = np.where(np.isnan(first) & hit, x, first)
+  return first
+
+
+def first_at_table(run_dir: str, levels, around: float = 1e5) -> List[str]:
+  """For each success ``level``: the env step (per seed) at which the mean success over the
+  episodes that ended within +- ``around`` steps first reached it, and how many seeds had by each
+  of ``LEARN_MARKS`` the run reached: the count RESULTS' verdicts are stated in."""
+  import numpy as np
+  from experiments import plot
+  m = plot.load_metrics(run_dir, ("success_rate", "episodes"))
+  if np.all(np.isnan(m["episodes"])):
+    raise ValueError(f"{run_dir}: --first-at needs an 'episodes' column in metrics.csv")
+  steps, S = m["env_steps"], m["success_rate"].shape[0]
+  marks = [x for x in LEARN_MARKS if x <= steps[-1]]
+  info = plot.run_info(run_dir)
+  rows = [f"{info['task']} {info['label']}, {S} seeds, {run_dir}; success: mean over the episodes "
+          f"that ended within +-{around:,.0f} env steps; last logged step {steps[-1] / 1e6:.2f}M",
+          "", "| success >= | first at, per seed (M env steps) | "
+          + " | ".join(f"seeds by {x / 1e6:g}M" for x in marks) + " | seeds by the last step |",
+          "|---|---|" + "---|" * (len(marks) + 1)]
+  for level in levels:
+    first = first_reached(m["success_rate"], m["episodes"], steps, level, around)
+    cells = " / ".join("-" if np.isnan(x) else f"{x / 1e6:.2f}" for x in first)
+    counts = [f"{int(np.sum(first <= x))} of {S}" for x in marks + [steps[-1]]]
+    rows.append(f"| {level:g} | {cells} | " + " | ".join(counts) + " |")
+  return rows
+
+
 def tables(doc: dict) -> List[str]:
   if "mjx" in doc and "mujoco_renderer" in doc:
     return render_table(doc)
@@ -145,6 +185,10 @@ def tables(doc: dict) -> List[str]:
   raise ValueError("not a benchmarks.render / physics / train JSON")
 
 
+def _levels(text: str) -> List[float]:
+  return [float(x) for x in text.split(",")]
+
+
 def main(argv=None) -> int:
   import argparse
   import os
@@ -153,11 +197,18 @@ def main(argv=None) -> int:
   ap.add_argument("--around", type=float, default=None, metavar="STEPS",
                   help="learning runs: success / return as the mean over the episodes that ended "
                        "within +-STEPS env steps of each mark (default: the last 5 iterations)")
+  ap.add_argument("--first-at", type=_levels, default=None, metavar="LEVEL[,LEVEL...]",
+                  help="learning runs: instead, when each seed's success (episode-weighted over "
+                       "+-STEPS of --around, default 100,000) first reached each LEVEL in [0, 1]")
   args = ap.parse_args(argv)
   if args.around is not None and args.around <= 0:
     ap.error(f"--around must be > 0 env steps, got {args.around}")
+  if args.first_at is not None and not all(0 <= x <= 1 for x in args.first_at):
+    ap.error(f"--first-at levels are success rates in [0, 1], got {args.first_at}")
   for path in args.paths:
-    if os.path.isdir(path):
+    if os.path.isdir(path) and args.first_at is not None:
+      rows = first_at_table(path, args.first_at, around=args.around or 1e5)
+    elif os.path.isdir(path):
       rows = learning_table(path, around=args.around)
     else:
       with open(path) as f:

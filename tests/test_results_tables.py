@@ -77,3 +77,31 @@ def test_learning_table_around_weights_each_iteration_by_its_episodes(tmp_path):
   assert not math.isclose(sum(near) / len(near), expected(1e6), abs_tol=0.005)
   with pytest.raises(SystemExit):
     rt.main(["--around", "0", str(tmp_path)])
+
+
+def test_first_at_gives_each_seeds_first_step_at_a_success_level(tmp_path, capsys):
+  import json
+  import math
+  import pytest
+  (tmp_path / "config.json").write_text(json.dumps({"config": {"env": "metaworld/window-open",
+                                                                "algo": "mfsc"}}))
+  # 40 iterations of 25,000 steps per seed, 2 episodes ending in each; seed 0 succeeds in every
+  # episode from iteration 20 (500k) on, seed 1 never. Within +-100k (iterations k-4..k+4) seed 0's
+  # mean is (k - 15) / 9: >= 0.5 first at k = 20 (500k), >= 0.8 first at k = 23 (575k).
+  lines = ["iteration,env_steps,seed,episodes,success_rate"]
+  for it in range(1, 41):
+    lines += [f"{it},{it * 25000},0,2,{float(it >= 20)}", f"{it},{it * 25000},1,2,0.0"]
+  (tmp_path / "metrics.csv").write_text("\n".join(lines) + "\n")
+  rows = rt.first_at_table(str(tmp_path), [0.5, 0.8], around=100000)
+  assert "window-open MFSC, 2 seeds" in rows[0]
+  assert _cells(rows[2])[2:] == ["seeds by 0.5M", "seeds by 1M", "seeds by the last step"]
+  assert _cells(rows[4]) == ["0.5", "0.50 / -", "1 of 2", "1 of 2", "1 of 2"]
+  assert _cells(rows[5])[2:] == ["0 of 2", "1 of 2", "1 of 2"]
+  import numpy as np
+  m = np.array([[float(it >= 20) for it in range(1, 41)], [0.0] * 40])
+  first = rt.first_reached(m, np.full((2, 40), 2.0), np.arange(1, 41) * 25000, 0.8, 100000)
+  assert first[0] == 575000 and math.isnan(first[1])
+  rt.main(["--first-at", "0.5,0.8", str(tmp_path)])
+  assert f"| 0.8 | {575000 / 1e6:.2f} / - |" in capsys.readouterr().out
+  with pytest.raises(SystemExit):
+    rt.main(["--first-at", "80", str(tmp_path)])
