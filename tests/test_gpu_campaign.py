@@ -110,3 +110,37 @@ def test_learnab_times_the_learner_with_each_variants_setting(tmp_path):
   assert bench["presets"][0]["learn_s"] > 0
   r = _learnab(tmp_path, "fast")
   assert r.returncode == 2 and "unknown variant fast" in r.stdout
+
+
+def test_pack_wheels_repacks_its_pieces_without_what_the_device_never_runs(tmp_path):
+  # benchmarks/pack_wheels.sh on .carry's own xz pieces (no download): drops MuJoCo's Studio viewer
+  # and MJX's test models, keeps the rest, and splits into pieces that concatenate back to one
+  # xz tar (what gpu_campaign.sh's unpack step reads).
+  import io
+  import lzma
+  import tarfile
+  repo = tmp_path / "repo"
+  (repo / "benchmarks").mkdir(parents=True)
+  (repo / "benchmarks/pack_wheels.sh").write_bytes((ROOT / "benchmarks/pack_wheels.sh").read_bytes())
+  subprocess.run(["git", "init", "-q", str(repo)], check=True)
+  site = tmp_path / "site"
+  keep = ["mujoco/__init__.py", "mujoco/mjx/__init__.py", "warp/bin/warp.so", "metaworld/x.xml"]
+  drop = ["mujoco/experimental/studio/web.wasm", "mujoco/mjx/test_data/a.xml", "warp/examples/e.py"]
+  for name in keep + drop:
+    (site / name).parent.mkdir(parents=True, exist_ok=True)
+    (site / name).write_bytes(os.urandom(300_000))       # incompressible: 2.1 MB of xz
+  buf = io.BytesIO()
+  with tarfile.open(fileobj=buf, mode="w") as t:
+    t.add(site, arcname=".")
+  (repo / ".carry/1").mkdir(parents=True)
+  (repo / ".carry/1/piece.0").write_bytes(lzma.compress(buf.getvalue()))
+  (repo / ".gl").mkdir(); (repo / ".warpcache").mkdir()
+  r = subprocess.run(["bash", "benchmarks/pack_wheels.sh"], cwd=repo, capture_output=True,
+                     text=True, env={**os.environ, "PIECE_MIB": "1"}, timeout=120)
+  assert r.returncode == 0, r.stdout + r.stderr
+  pieces = sorted(repo.glob(".carry/*/piece.*"), key=lambda p: int(p.parent.name))
+  assert len(pieces) == 2 and "2 pieces (xz)" in r.stdout      # 1.2 MB of xz in 1 MiB pieces
+  with tarfile.open(fileobj=io.BytesIO(lzma.decompress(b"".join(p.read_bytes() for p in pieces)))) as t:
+    names = {n[2:] for n in t.getnames()}
+  assert set(keep) <= names and not any(n in names for n in drop)
+  assert "call 1 carries" in r.stdout
