@@ -2,7 +2,8 @@
 
   python -m benchmarks.results_tables render.json physics.json train.json runs/<run>
   python -m benchmarks.results_tables --around 100000 runs/<run>   # episode-weighted, +-100k steps
-  python -m benchmarks.results_tables --first-at 0.5,0.8 runs/<run>  # when each seed got there
+  python -m benchmarks.results_tables --first-at 0.5,0.8 runs/<a> runs/<b>  # when each seed got
+                                                                # there (the runs' seeds pooled)
 
 Each file is recognised by its content: benchmarks.render (``mjx`` + ``mujoco_renderer``),
 benchmarks.physics (``tasks``), benchmarks.train (``presets``); a directory is a learning run
@@ -150,28 +151,39 @@ def first_reached(value, episodes, steps, level: float, half_width: float):
   return first
 
 
-def first_at_table(run_dir: str, levels, around: float = 1e5) -> List[str]:
+def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
   """For each success ``level``: the env step (per seed) at which the mean success over the
   episodes that ended within +- ``around`` steps first reached it, and how many seeds had by each
-  of ``LEARN_MARKS`` the run reached: the count RESULTS' verdicts are stated in."""
+  of ``LEARN_MARKS`` that every run reached: the count RESULTS' verdicts are stated in. Several
+  run directories (e.g. one seed each) are pooled into one table, seeds in the order given."""
   import numpy as np
   from experiments import plot
-  m = plot.load_metrics(run_dir, ("success_rate", "episodes"))
-  if np.all(np.isnan(m["episodes"])):
-    raise ValueError(f"{run_dir}: --first-at needs an 'episodes' column in metrics.csv")
-  steps, S = m["env_steps"], m["success_rate"].shape[0]
-  marks = [x for x in LEARN_MARKS if x <= steps[-1]]
-  info = plot.run_info(run_dir)
-  rows = [f"{info['task']} {info['label']}, {S} seeds, {run_dir}; success: mean over the episodes "
-          f"that ended within +-{around:,.0f} env steps; last logged step {steps[-1] / 1e6:.2f}M",
+  run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
+  firsts, lasts, labels = {lv: [] for lv in levels}, [], set()
+  for d in run_dirs:
+    m = plot.load_metrics(d, ("success_rate", "episodes"))
+    if np.all(np.isnan(m["episodes"])):
+      raise ValueError(f"{d}: --first-at needs an 'episodes' column in metrics.csv")
+    for lv in levels:
+      firsts[lv].append(first_reached(m["success_rate"], m["episodes"], m["env_steps"], lv, around))
+    lasts += [m["env_steps"][-1]] * m["success_rate"].shape[0]
+    info = plot.run_info(d)
+    labels.add(f"{info['task']} {info['label']}")
+  lasts = np.asarray(lasts)
+  marks = [x for x in LEARN_MARKS if x <= 1.01 * lasts.min()]   # a run stopped at 999,424 reached 1M
+  S = len(lasts)
+  rows = [f"{', '.join(sorted(labels))}, {S} seeds, {', '.join(run_dirs)}; success: mean over the "
+          f"episodes that ended within +-{around:,.0f} env steps; last logged step "
+          f"{lasts.min() / 1e6:.2f}M" + ("" if lasts.min() == lasts.max() else
+                                         f"-{lasts.max() / 1e6:.2f}M"),
           "", "| success >= | first at, per seed (M env steps) | "
           + " | ".join(f"seeds by {x / 1e6:g}M" for x in marks) + " | seeds by the last step |",
           "|---|---|" + "---|" * (len(marks) + 1)]
-  for level in levels:
-    first = first_reached(m["success_rate"], m["episodes"], steps, level, around)
+  for lv in levels:
+    first = np.concatenate(firsts[lv])
     cells = " / ".join("-" if np.isnan(x) else f"{x / 1e6:.2f}" for x in first)
-    counts = [f"{int(np.sum(first <= x))} of {S}" for x in marks + [steps[-1]]]
-    rows.append(f"| {level:g} | {cells} | " + " | ".join(counts) + " |")
+    counts = [f"{int(np.sum(first <= x))} of {S}" for x in marks] + [f"{int(np.sum(first <= lasts))} of {S}"]
+    rows.append(f"| {lv:g} | {cells} | " + " | ".join(counts) + " |")
   return rows
 
 
@@ -205,10 +217,14 @@ def main(argv=None) -> int:
     ap.error(f"--around must be > 0 env steps, got {args.around}")
   if args.first_at is not None and not all(0 <= x <= 1 for x in args.first_at):
     ap.error(f"--first-at levels are success rates in [0, 1], got {args.first_at}")
-  for path in args.paths:
-    if os.path.isdir(path) and args.first_at is not None:
-      rows = first_at_table(path, args.first_at, around=args.around or 1e5)
-    elif os.path.isdir(path):
+  paths = args.paths
+  if args.first_at is not None:          # the run directories pooled into one table
+    runs = [p for p in paths if os.path.isdir(p)]
+    paths = [p for p in paths if not os.path.isdir(p)]
+    if runs:
+      print("\n".join(first_at_table(runs, args.first_at, around=args.around or 1e5)) + "\n")
+  for path in paths:
+    if os.path.isdir(path):
       rows = learning_table(path, around=args.around)
     else:
       with open(path) as f:

@@ -103,5 +103,14 @@ def test_first_at_gives_each_seeds_first_step_at_a_success_level(tmp_path, capsy
   assert first[0] == 575000 and math.isnan(first[1])
   rt.main(["--first-at", "0.5,0.8", str(tmp_path)])
   assert f"| 0.8 | {575000 / 1e6:.2f} / - |" in capsys.readouterr().out
+  # a second run (one seed, successful from the start, stopped one step short of 1M) pools in
+  other = tmp_path / "other"
+  other.mkdir()
+  (other / "config.json").write_text((tmp_path / "config.json").read_text())
+  (other / "metrics.csv").write_text("iteration,env_steps,seed,episodes,success_rate\n" + "".join(
+      f"{it},{it * 25000 - (it == 40)},0,2,1.0\n" for it in range(1, 41)))
+  rows = rt.first_at_table([str(tmp_path), str(other)], [0.5], around=100000)
+  assert "3 seeds" in rows[0] and "seeds by 1M" in rows[2]
+  assert _cells(rows[4])[2:] == ["2 of 3", "2 of 3", "2 of 3"]
   with pytest.raises(SystemExit):
     rt.main(["--first-at", "80", str(tmp_path)])
