@@ -1,17 +1,17 @@
 #!/usr/bin/env bash
 # The device machine's missing packages as xz pieces: ONE xz tar of the unpacked wheels, split into
-# .carry/1..N of $PIECE_MIB (default 50) MiB, N = 3 for the pinned set (138 MiB). Source: the
+# .carry/1..N of $PIECE_MIB (default 48) MiB, N = 3 for the pinned set (138 MiB). Source: the
 # wheels of ../shared/device/make_wheels.sh (run when .carry is empty), or .carry's own xz pieces
 # (repacked, so a change here needs no download). Dropped, as the device never runs them: warp's
 # examples, MuJoCo's Studio viewer (mujoco/experimental) and MJX's test models (mujoco/mjx/test_data),
 # 12 MB of xz together; xz -9 saves 3 MB more on warp.so. That makes 3 calls instead of 4: a call
-# carries 64 MiB with the working tree (11 MiB), so 3 x 40 MiB did not hold the 152 MiB of before.
+# carries 64 MiB with the working tree (12.6 MiB in session 40), so 3 x 40 MiB did not hold the 152 MiB of before.
 # benchmarks/gpu_campaign.sh's `unpack` step reads this format. Calls: .carry/1 .. .carry/N-1
 # with `mkdir -p /tmp/carry && cp .carry/K/* /tmp/carry/`, then the last piece + .gl + .warpcache
 # with `cp .carry/N/* /tmp/carry/ && bash benchmarks/gpu_campaign.sh unpack ...`.
 set -euo pipefail
 root=$(git rev-parse --show-toplevel); cd "$root"
-piece_mib=${PIECE_MIB:-50}
+piece_mib=${PIECE_MIB:-48}
 work=$(mktemp -d); trap 'rm -rf "$work"' EXIT; mkdir -p "$work/whl" "$work/site"
 if ls .carry/*/piece.* >/dev/null 2>&1 && cat .carry/*/piece.* | xz -t 2>/dev/null; then
   echo "repacking .carry's xz pieces"
