@@ -13,11 +13,12 @@ set -euo pipefail
 root=$(git rev-parse --show-toplevel); cd "$root"
 piece_mib=${PIECE_MIB:-48}
 work=$(mktemp -d); trap 'rm -rf "$work"' EXIT; mkdir -p "$work/whl" "$work/site"
-if ls .carry/*/piece.* >/dev/null 2>&1 && cat .carry/*/piece.* | xz -t 2>/dev/null; then
+first_piece=$(ls .carry/*/piece.* 2>/dev/null | head -1)
+if [ -n "$first_piece" ] && [ "$(head -c 6 "$first_piece" | od -An -tx1 | tr -d ' \n')" = fd377a585a00 ]; then
   echo "repacking .carry's xz pieces"
   cat .carry/*/piece.* | xz -d | tar -x -C "$work/site"
 else
-  ls .carry/*/piece.* >/dev/null 2>&1 || bash ../shared/device/make_wheels.sh tensorboardx==2.6.5
+  [ -n "$first_piece" ] || bash ../shared/device/make_wheels.sh tensorboardx==2.6.5
   if ! cat .carry/*/piece.* | tar -x -C "$work/whl" 2>/dev/null; then
     echo ".carry holds neither wheel pieces nor xz pieces: rm -rf .carry and rerun"; exit 1
   fi
@@ -30,9 +31,9 @@ split -b "${piece_mib}m" -d -a 1 "$work/site.tar.xz" .carry/piece.
 n=0; for p in .carry/piece.*; do n=$((n+1)); mkdir -p ".carry/$n"; mv "$p" ".carry/$n/"; done
 du -sh .carry/*
 # what each call would carry: the working tree (tracked + untracked, not ignored) and its pieces
-mib() { du -cb "$@" 2>/dev/null | tail -1 | awk '{printf "%.1f", $1 / 1048576}'; }
-tree=$( (git ls-files -z; git ls-files -z --others --exclude-standard) | xargs -0 du -cb 2>/dev/null | awk '$2 == "total" {s += $1} END {printf "%.1f", s / 1048576}')
-first=$(mib .carry/1); last=$(mib ".carry/$n" .gl .warpcache)
+mib() { awk '$2 == "total" {s += $1} END {printf "%.1f", s / 1048576}'; }   # du -cb's totals
+tree=$( (git ls-files -z; git ls-files -z --others --exclude-standard) | xargs -0 du -cb 2>/dev/null | mib)
+first=$(du -cb .carry/1 | mib); last=$(du -cb ".carry/$n" .gl .warpcache 2>/dev/null | mib)
 awk -v t="$tree" -v f="$first" -v l="$last" -v n="$n" 'BEGIN {
   printf "working tree %s MiB; call 1 carries %.1f MiB, call %d %.1f MiB (limit 64)\n", t, t + f, n, t + l
   if (t + f > 63 || t + l > 63) { print "a call would pass 64 MiB: rerun with a smaller PIECE_MIB"; exit 1 } }'

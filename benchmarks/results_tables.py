@@ -137,18 +137,18 @@ def learning_table(run_dir: str, window: int = 5, around: float = None) -> List[
   return rows
 
 
-def first_reached(value, episodes, steps, level: float, half_width: float):
+def first_reached(value, episodes, steps, levels, half_width: float):
   """Per seed, the first logged env step (``steps`` (T,)) at which ``episode_weighted_around``
-  of ``value`` (S, T) over +- ``half_width`` reaches ``level``; NaN for a seed that never does.
-  (S,) env steps. The window looks ahead by ``half_width``, so a mark can come before the
-  iteration whose episodes lift it."""
+  of ``value`` (S, T) over +- ``half_width`` reaches each of ``levels`` (a number or (L,)); NaN
+  for a seed that never does. levels.shape + (S,) env steps. The window looks ahead by
+  ``half_width``, so a mark can come before the iteration whose episodes lift it."""
   import numpy as np
   steps = np.asarray(steps, dtype=float)
-  first = np.full(value.shape[0], np.nan)
-  for x in steps:
-    hit = episode_weighted_around(value, episodes, steps, x, half_width) >= level
-    first = np.where(np.isnan(first) & hit, x, first)
-  return first
+  levels = np.asarray(levels, dtype=float)
+  near = np.stack([episode_weighted_around(value, episodes, steps, x, half_width)
+                   for x in steps], axis=-1)                        # (S, T), NaN where none ended
+  hit = np.nan_to_num(near, nan=-np.inf) >= levels[..., None, None]  # levels.shape + (S, T)
+  return np.where(hit.any(-1), steps[hit.argmax(-1)], np.nan)
 
 
 def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
@@ -159,13 +159,12 @@ def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
   import numpy as np
   from experiments import plot
   run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
-  firsts, lasts, labels = {lv: [] for lv in levels}, [], set()
+  firsts, lasts, labels = [], [], set()
   for d in run_dirs:
     m = plot.load_metrics(d, ("success_rate", "episodes"))
     if np.all(np.isnan(m["episodes"])):
       raise ValueError(f"{d}: --first-at needs an 'episodes' column in metrics.csv")
-    for lv in levels:
-      firsts[lv].append(first_reached(m["success_rate"], m["episodes"], m["env_steps"], lv, around))
+    firsts.append(first_reached(m["success_rate"], m["episodes"], m["env_steps"], levels, around))
     lasts += [m["env_steps"][-1]] * m["success_rate"].shape[0]
     info = plot.run_info(d)
     labels.add(f"{info['task']} {info['label']}")
@@ -179,8 +178,7 @@ def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
           "", "| success >= | first at, per seed (M env steps) | "
           + " | ".join(f"seeds by {x / 1e6:g}M" for x in marks) + " | seeds by the last step |",
           "|---|---|" + "---|" * (len(marks) + 1)]
-  for lv in levels:
-    first = np.concatenate(firsts[lv])
+  for lv, first in zip(levels, np.concatenate(firsts, axis=-1)):   # first: (S,) of all runs
     cells = " / ".join("-" if np.isnan(x) else f"{x / 1e6:.2f}" for x in first)
     counts = [f"{int(np.sum(first <= x))} of {S}" for x in marks] + [f"{int(np.sum(first <= lasts))} of {S}"]
     rows.append(f"| {lv:g} | {cells} | " + " | ".join(counts) + " |")
