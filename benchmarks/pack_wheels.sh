@@ -13,7 +13,7 @@ set -euo pipefail
 root=$(git rev-parse --show-toplevel); cd "$root"
 piece_mib=${PIECE_MIB:-48}
 work=$(mktemp -d); trap 'rm -rf "$work"' EXIT; mkdir -p "$work/whl" "$work/site"
-first_piece=$(ls .carry/*/piece.* 2>/dev/null | head -1)
+first_piece=$(ls .carry/*/piece.* 2>/dev/null | head -1 || true)   # || true: no .carry yet is not an error
 if [ -n "$first_piece" ] && [ "$(head -c 6 "$first_piece" | od -An -tx1 | tr -d ' \n')" = fd377a585a00 ]; then
   echo "repacking .carry's xz pieces"
   cat .carry/*/piece.* | xz -d | tar -x -C "$work/site"
@@ -33,7 +33,7 @@ du -sh .carry/*
 # what each call would carry: the working tree (tracked + untracked, not ignored) and its pieces
 mib() { awk '$2 == "total" {s += $1} END {printf "%.1f", s / 1048576}'; }   # du -cb's totals
 tree=$( (git ls-files -z; git ls-files -z --others --exclude-standard) | xargs -0 du -cb 2>/dev/null | mib)
-first=$(du -cb .carry/1 | mib); last=$(du -cb ".carry/$n" .gl .warpcache 2>/dev/null | mib)
+first=$(du -cb .carry/1 | mib); last=$(du -cb ".carry/$n" .gl .warpcache 2>/dev/null | mib || true)   # .warpcache may not exist yet
 awk -v t="$tree" -v f="$first" -v l="$last" -v n="$n" 'BEGIN {
   printf "working tree %s MiB; call 1 carries %.1f MiB, call %d %.1f MiB (limit 64)\n", t, t + f, n, t + l
   if (t + f > 63 || t + l > 63) { print "a call would pass 64 MiB: rerun with a smaller PIECE_MIB"; exit 1 } }'
