@@ -33,7 +33,10 @@ du -sh .carry/*
 # what each call would carry: the working tree (tracked + untracked, not ignored) and its pieces
 mib() { awk '$2 == "total" {s += $1} END {printf "%.1f", s / 1048576}'; }   # du -cb's totals
 tree=$( (git ls-files -z; git ls-files -z --others --exclude-standard) | xargs -0 du -cb 2>/dev/null | mib)
-first=$(du -cb .carry/1 | mib); last=$(du -cb ".carry/$n" .gl .warpcache 2>/dev/null | mib || true)   # .warpcache may not exist yet
+last_paths=(".carry/$n" .gl)
+if [ -d .warpcache ]; then last_paths+=(.warpcache)
+else echo "note: no .warpcache yet, so call $n's size below leaves it out (~9 MiB): build it with benchmarks.warp_aot and check again"; fi
+first=$(du -cb .carry/1 | mib); last=$(du -cb "${last_paths[@]}" | mib)
 awk -v t="$tree" -v f="$first" -v l="$last" -v n="$n" 'BEGIN {
   printf "working tree %s MiB; call 1 carries %.1f MiB, call %d %.1f MiB (limit 64)\n", t, t + f, n, t + l
   if (t + f > 63 || t + l > 63) { print "a call would pass 64 MiB: rerun with a smaller PIECE_MIB"; exit 1 } }'
