@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The device machine's missing packages as xz pieces: ONE xz tar of the unpacked wheels, split into
-# .carry/1..N of $PIECE_MIB (default 48) MiB, N = 3 for the pinned set (138 MiB). Source: the
+# .carry/1..N, N = 3 for the pinned set (137 MiB of xz). The pieces are sized so that every call fits
+# $CALL_MIB (default 63, 1 under the device tool's 64) with the working tree, the last one with .gl and
+# .warpcache too: the fewest calls, the last piece that much smaller ($PIECE_MIB MiB forces one size). Source: the
 # wheels of ../shared/device/make_wheels.sh (run when .carry is empty), or .carry's own xz pieces
 # (repacked, so a change here needs no download). Dropped, as the device never runs them: warp's
 # examples, MuJoCo's Studio viewer (mujoco/experimental) and MJX's test models (mujoco/mjx/test_data),
@@ -11,7 +13,7 @@
 # with `cp .carry/N/* /tmp/carry/ && bash benchmarks/gpu_campaign.sh unpack ...`.
 set -euo pipefail
 root=$(git rev-parse --show-toplevel); cd "$root"
-piece_mib=${PIECE_MIB:-48}
+call_mib=${CALL_MIB:-63}
 work=$(mktemp -d); trap 'rm -rf "$work"' EXIT; mkdir -p "$work/whl" "$work/site"
 first_piece=$(ls .carry/*/piece.* 2>/dev/null | head -1 || true)   # || true: no .carry yet is not an error
 if [ -n "$first_piece" ] && [ "$(head -c 6 "$first_piece" | od -An -tx1 | tr -d ' \n')" = fd377a585a00 ]; then
@@ -26,18 +28,30 @@ else
 fi
 rm -rf "$work/site/warp/examples" "$work/site/mujoco/experimental" "$work/site/mujoco/mjx/test_data"
 tar -C "$work/site" -cf - . | xz -T0 -9 > "$work/site.tar.xz"
+# what each call carries besides its piece: the working tree (tracked + untracked, not ignored), and
+# in the last call .gl and .warpcache
+bytes() { awk '$2 == "total" {s += $1} END {printf "%d", s}'; }   # du -cb's totals
+tree=$( (git ls-files -z; git ls-files -z --others --exclude-standard) | xargs -0 du -cb 2>/dev/null | bytes)
+extra_paths=()
+for d in .gl .warpcache; do [ -d "$d" ] && extra_paths+=("$d"); done
+extra=0; [ ${#extra_paths[@]} -gt 0 ] && extra=$(du -cb "${extra_paths[@]}" | bytes)
+if [ ! -d .warpcache ]; then
+  echo "note: no .warpcache yet: sizing the last piece for 10 MiB of it (benchmarks.warp_aot builds it; rerun this after)"
+  extra=$((extra + 10 * 1048576))
+fi
+xz_bytes=$(stat -c %s "$work/site.tar.xz")
+room=$((call_mib * 1048576 - tree))
+[ "$room" -gt 0 ] || { echo "the working tree alone ($((tree / 1048576)) MiB) fills a ${call_mib}-MiB call"; exit 1; }
+if [ -n "${PIECE_MIB:-}" ]; then piece=$((PIECE_MIB * 1048576))
+else   # the fewest calls that hold xz + extra, then equal shares of them
+  calls=$(( (xz_bytes + extra + room - 1) / room )); piece=$(( (xz_bytes + extra + calls - 1) / calls ))
+fi
 rm -rf .carry && mkdir -p .carry
-split -b "${piece_mib}m" -d -a 1 "$work/site.tar.xz" .carry/piece.
+split -b "$piece" -d -a 1 "$work/site.tar.xz" .carry/piece.
 n=0; for p in .carry/piece.*; do n=$((n+1)); mkdir -p ".carry/$n"; mv "$p" ".carry/$n/"; done
 du -sh .carry/*
-# what each call would carry: the working tree (tracked + untracked, not ignored) and its pieces
-mib() { awk '$2 == "total" {s += $1} END {printf "%.1f", s / 1048576}'; }   # du -cb's totals
-tree=$( (git ls-files -z; git ls-files -z --others --exclude-standard) | xargs -0 du -cb 2>/dev/null | mib)
-last_paths=(".carry/$n" .gl)
-if [ -d .warpcache ]; then last_paths+=(.warpcache)
-else echo "note: no .warpcache yet, so call $n's size below leaves it out (~9 MiB): build it with benchmarks.warp_aot and check again"; fi
-first=$(du -cb .carry/1 | mib); last=$(du -cb "${last_paths[@]}" | mib)
-awk -v t="$tree" -v f="$first" -v l="$last" -v n="$n" 'BEGIN {
-  printf "working tree %s MiB; call 1 carries %.1f MiB, call %d %.1f MiB (limit 64)\n", t, t + f, n, t + l
-  if (t + f > 63 || t + l > 63) { print "a call would pass 64 MiB: rerun with a smaller PIECE_MIB"; exit 1 } }'
+first=$(du -cb .carry/1 | bytes); last=$(( $(du -cb ".carry/$n" | bytes) + extra ))
+awk -v t="$tree" -v f="$first" -v l="$last" -v n="$n" -v c="$call_mib" 'BEGIN { m = 1048576
+  printf "working tree %.1f MiB; call 1 carries %.1f MiB, call %d %.1f MiB (limit %d)\n", t / m, (t + f) / m, n, (t + l) / m, c
+  if (t + f > c * m || t + l > c * m) { print "a call would pass " c " MiB: rerun without PIECE_MIB (or a smaller one)"; exit 1 } }'
 echo "$n pieces (xz): send .carry/1 .. .carry/$((n-1)) by cp, then .carry/$n with gpu_campaign.sh unpack"

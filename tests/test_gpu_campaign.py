@@ -144,3 +144,38 @@ def test_pack_wheels_repacks_its_pieces_without_what_the_device_never_runs(tmp_p
     names = {n[2:] for n in t.getnames()}
   assert set(keep) <= names and not any(n in names for n in drop)
   assert "call 1 carries" in r.stdout
+
+
+def test_pack_wheels_sizes_its_pieces_so_each_call_fits(tmp_path):
+  # Without PIECE_MIB the script picks the fewest calls of at most CALL_MIB each (working tree
+  # included) and leaves the last piece room for .gl and .warpcache, which travel with it.
+  import io
+  import lzma
+  import tarfile
+  repo = tmp_path / "repo"
+  (repo / "benchmarks").mkdir(parents=True)
+  (repo / "benchmarks/pack_wheels.sh").write_bytes((ROOT / "benchmarks/pack_wheels.sh").read_bytes())
+  subprocess.run(["git", "init", "-q", str(repo)], check=True)
+  (repo / ".gitignore").write_text(".carry/\n.gl/\n.warpcache/\n")   # as the repo's: not the tree
+  buf = io.BytesIO()
+  with tarfile.open(fileobj=buf, mode="w") as t:
+    data = os.urandom(1_500_000)
+    info = tarfile.TarInfo("warp/bin/warp.so"); info.size = len(data)
+    t.addfile(info, io.BytesIO(data))
+  (repo / ".carry/1").mkdir(parents=True)
+  (repo / ".carry/1/piece.0").write_bytes(lzma.compress(buf.getvalue()))
+  (repo / ".gl").mkdir(); (repo / ".warpcache").mkdir()
+  (repo / ".warpcache/k.bin").write_bytes(os.urandom(1_000_000))
+  env = {k: v for k, v in os.environ.items() if k != "PIECE_MIB"}
+  r = subprocess.run(["bash", "benchmarks/pack_wheels.sh"], cwd=repo, capture_output=True,
+                     text=True, env={**env, "CALL_MIB": "2"}, timeout=120)
+  assert r.returncode == 0, r.stdout + r.stderr
+  pieces = sorted(repo.glob(".carry/*/piece.*"), key=lambda p: int(p.parent.name))
+  sizes = [p.stat().st_size for p in pieces]
+  extra = 1_000_000 + 2 * 4096                                # .warpcache's file and the two folders
+  assert len(pieces) == 2                                     # 1.5 MB of xz + 1 MB of extra in 2 MiB calls
+  assert sizes[0] <= 2 * 2**20 and sizes[1] + extra <= 2 * 2**20
+  assert sizes[1] < sizes[0]                                  # the last piece leaves the cache its room
+  r = subprocess.run(["bash", "benchmarks/pack_wheels.sh"], cwd=repo, capture_output=True,
+                     text=True, env={**env, "CALL_MIB": "2", "PIECE_MIB": "2"}, timeout=120)
+  assert r.returncode == 1 and "would pass 2 MiB" in r.stdout   # a forced size is still checked
