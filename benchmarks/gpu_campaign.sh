@@ -40,6 +40,7 @@
 #   analyse  for each run of $ANALYSE_RUNS (default $LEARN_TASK) left by `learn` on this machine:
 #            `experiments.plot interpret` (attention, Grad-CAM, the policy's mean action) and
 #            `experiments.eval_sweep` (every view condition, $EVAL_EPISODES episodes, default 10)
+#            and `experiments.fused_spread` (where along the encoder the features draw together)
 #            -> $OUT/analysis_<run>.tgz, one small file per run (the checkpoints themselves are
 #            too large to bring back, and they go with the machine)
 # (a run named with characters outside [A-Za-z0-9._-] comes back with "-" for each)
@@ -111,6 +112,8 @@ analyse_runs() {
     timeout "${T_ANALYSE:-240}" $py -m experiments.plot interpret "runs/gpu_$run" --out "$d" 2>&1 | quiet | tail -5
     timeout "${T_ANALYSE:-240}" $py -m experiments.eval_sweep "runs/gpu_$run" --episodes "${EVAL_EPISODES:-10}" \
       --conditions all --out "$d" 2>&1 | quiet | tail -"${LOG_LINES:-12}"
+    timeout "${T_ANALYSE:-240}" $py -m experiments.fused_spread "runs/gpu_$run" --worlds "${SPREAD_WORLDS:-16}" \
+      --steps "${SPREAD_STEPS:-50}" --out "$d" 2>&1 | quiet | grep -e '^|' -e 'fused_spread:'
     tar -czf "$out/analysis_$(safe_name "$run").tgz" -C /tmp "analysis_$run"
     echo "analyse: $run: $(ls "$d" | wc -l) files -> $out/analysis_$(safe_name "$run").tgz"
   done

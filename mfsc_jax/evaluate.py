@@ -412,19 +412,32 @@ def run_uses_noisy_view(meta: Dict[str, Any]) -> bool:
               or NOISE_VIEW in (meta.get("env_views") or ()))
 
 
+def _init_fn(config: TrainConfig, num_views: int, action_size: int, image_size: int,
+             channels: int, proprio_size: int):
+  """``key -> params`` of one seed's agent (as ``ppo.make_train`` initialises)."""
+  agent = make_agent(config, action_size)
+
+  def init(k):
+    pix, _ = network_input(config, jnp.zeros((1, num_views, image_size, image_size, channels),
+                                             jnp.uint8))
+    return agent.init(k, pix, jnp.zeros((1, proprio_size)), jnp.zeros((1, action_size)))
+  return init
+
+
 def params_template(config: TrainConfig, env_views: Sequence[str], action_size: int,
                     image_size: int, channels: int, proprio_size: int):
   """Abstract params ``(S, ...)`` of a run (shapes only; as ``ppo.make_train`` initialises)."""
-  agent = make_agent(config, action_size)
-  v = len(env_views)
-
-  def init(k):
-    pix, _ = network_input(config, jnp.zeros((1, v, image_size, image_size, channels),
-                                             jnp.uint8))
-    return agent.init(k, pix, jnp.zeros((1, proprio_size)), jnp.zeros((1, action_size)))
-
+  init = _init_fn(config, len(env_views), action_size, image_size, channels, proprio_size)
   keys = jax.ShapeDtypeStruct((config.num_seeds, 2), jnp.uint32)
   return jax.eval_shape(jax.vmap(init), keys)
+
+
+def init_params(config: TrainConfig, env, keys):
+  """Freshly initialised params ``(S, ...)`` for ``env``, one seed per key of ``keys (S, 2)``."""
+  spec = env.observation_spec()
+  init = _init_fn(config, len(env.views), env.action_size, env.image_size,
+                  spec["pixels"][0][-1], spec["proprio"][0][-1])
+  return jax.jit(jax.vmap(init))(keys)
 
 
 def load_params(run_dir: str, template, step: Optional[int] = None):
@@ -508,6 +521,49 @@ def action_dependence(params_seed, config: TrainConfig, pixels, proprio) -> Tupl
   mean = np.asarray(_policy_mean(agent_of(params_seed, config), config, params_seed, pixels,
                                  proprio), np.float64)
   return mean.mean(axis=0), mean.std(axis=0)
+
+
+def unit_spread(x) -> float:
+  """``1 - |mean of x's rows, each scaled to unit length|^2`` for ``x (N, d)``: the mean over all
+  pairs (i, j) of ``1 - cos(x_i, x_j)``. 0 when every row points the same way, ~1 for rows spread
+  over the sphere. For ``x`` = fused states this is training's ``fused_spread`` metric."""
+  x = np.asarray(x, np.float64)
+  u = x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+  return float(1.0 - np.sum(np.square(u.mean(axis=0))))
+
+
+SPREAD_STAGES = ("views", "per_view", "state_token", "fused")
+
+
+def feature_spreads(params_seed, config: TrainConfig, pixels, proprio) -> Dict[str, float]:
+  """Where along the encoder the observations' features draw together: ``unit_spread`` of
+
+  * ``views``: the per-view CNN embeddings ``(N, V, d)``, all views pooled (N*V rows),
+  * ``per_view``: the same, per view, averaged over the V views,
+  * ``state_token``: the fusion's [state] token ``(N, d)`` (before the fused-state head),
+  * ``fused``: the fused state ``(N, d)`` the heads read (L2-normalised).
+
+  ``pixels (N, V, H, W, C)`` uint8 and ``proprio (N, P)``: e.g. :func:`collect_observations`
+  flattened over (steps, worlds); centre-cropped as when acting. ppo / rad stack the views into
+  one image, so their V is 1.
+  """
+  views, tokens, fused = _encoder_features(agent_of(params_seed, config), config, params_seed,
+                                           pixels, proprio)
+  views = np.asarray(views)
+  return {"views": unit_spread(views.reshape(-1, views.shape[-1])),
+          "per_view": float(np.mean([unit_spread(views[:, i]) for i in range(views.shape[1])])),
+          "state_token": unit_spread(tokens[:, 0]), "fused": unit_spread(fused)}
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _encoder_features(agent, config: TrainConfig, params_seed, pixels, proprio):
+  from mfsc_jax import ppo
+  x, m = network_input(config, pixels)
+  out, inter = agent.apply(params_seed, x, m, proprio, method=ppo.Agent.encode,
+                           capture_intermediates=lambda mdl, _: mdl.name == "view_encoder",
+                           mutable=["intermediates"])
+  views = inter["intermediates"]["encoder"]["view_encoder"]["__call__"][0]   # (N, V, d)
+  return views, out.tokens, out.fused
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))

@@ -42,7 +42,7 @@ def test_pick_f32_s_stands_in_for_a_missing_float32_benchmark(tmp_path):
 
 
 def test_analyse_brings_back_interpretation_and_eval_of_each_learning_run(tmp_path, trained_run):
-  # `analyse` runs the real experiments.plot interpret + experiments.eval_sweep CLIs on the
+  # `analyse` runs the real experiments.plot interpret, eval_sweep and fused_spread CLIs on the
   # learn step's runs/gpu_<run> and packs their outputs into one file per run for $OUT, named
   # with only [A-Za-z0-9._-] (the device tool leaves other names behind: "=" -> "-").
   import csv
@@ -53,7 +53,8 @@ def test_analyse_brings_back_interpretation_and_eval_of_each_learning_run(tmp_pa
   out = tmp_path / "out"
   r = subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "analyse"], cwd=tmp_path,
                      env={**os.environ, "OUT": str(out), "ANALYSE_RUNS": "e2e.lr=1 missing",
-                          "PYTHON": sys.executable, "EVAL_EPISODES": "2", "JAX_PLATFORMS": "cpu"},
+                          "PYTHON": sys.executable, "EVAL_EPISODES": "2", "JAX_PLATFORMS": "cpu",
+                          "SPREAD_WORLDS": "2", "SPREAD_STEPS": "2"},
                      capture_output=True, text=True, timeout=600)
   assert r.returncode == 0, r.stdout + r.stderr
   assert "analyse: missing: no checkpoint in runs/gpu_missing" in r.stdout
@@ -61,7 +62,8 @@ def test_analyse_brings_back_interpretation_and_eval_of_each_learning_run(tmp_pa
   with tarfile.open(out / "analysis_e2e.lr-1.tgz") as tar:
     names = {os.path.basename(n) for n in tar.getnames()}
     assert {"attention_gpu_e2e.lr=1.png", "gradcam_gpu_e2e.lr=1.png", "policy_gpu_e2e.lr=1.png",
-            "eval_gpu_e2e.lr=1.csv", "eval_gpu_e2e.lr=1.md"} <= names, (names, r.stdout, r.stderr)
+            "eval_gpu_e2e.lr=1.csv", "eval_gpu_e2e.lr=1.md", "fused_spread.csv"} <= names, (
+                names, r.stdout, r.stderr)
     f = tar.extractfile(next(m for m in tar.getmembers() if m.name.endswith("eval_gpu_e2e.lr=1.csv")))
     rows = list(csv.DictReader(line.decode() for line in f))
   assert {row["condition"] for row in rows} == {

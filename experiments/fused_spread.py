@@ -1,0 +1,121 @@
+"""Where an agent's features draw together: the spread of its encoder's outputs over observations.
+
+  python -m experiments.fused_spread runs/<run> [runs/<b> ...] --worlds 16 --steps 50
+  python -m experiments.fused_spread --task window-open --preset fast --inits 3    # fresh inits
+
+Spread = ``1 - |mean of the unit vectors|^2`` (``mfsc_jax.evaluate.unit_spread``; training logs it
+for the fused state as ``fused_spread``): 0 when all observations map to one direction, ~1 when
+they are spread over the sphere. It is measured at four places: the per-view CNN embeddings (all
+views pooled, and per view), the fusion's [state] token and the fused state. Comparing them shows
+which stage loses the differences between observations. Observations come from ``--worlds``
+worlds x ``--steps`` steps of each seed's own policy, with sampled actions (for fresh inits,
+seed 0's policy, so that every init sees the same observations). Prints a markdown table;
+``--out`` also writes it as CSV.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+from typing import Dict, List, Optional
+
+COLUMNS = ("source", "seed", "observations", "views", "per_view", "state_token", "fused")
+
+
+def spreads_of(config, params, env, seeds, steps: int, key_seed: int = 0,
+               shared_observations: bool = False) -> List[Dict[str, float]]:
+  """One row per seed index in ``seeds``: :func:`mfsc_jax.evaluate.feature_spreads` on
+  observations of that seed's policy (or of the first seed's, ``shared_observations``)."""
+  import jax
+  from mfsc_jax import evaluate as ev
+  rows, obs = [], None
+  for s in seeds:
+    p = jax.tree.map(lambda x: x[s], params)
+    if obs is None or not shared_observations:
+      pix, prop = ev.collect_observations(p, config, env, steps, jax.random.PRNGKey(key_seed),
+                                          deterministic=False)
+      obs = (pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:]))
+    rows.append({"seed": s, "observations": obs[0].shape[0],
+                 **ev.feature_spreads(p, config, *obs)})
+  return rows
+
+
+def markdown(rows: List[Dict]) -> List[str]:
+  lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+  for r in rows:
+    lines.append("| " + " | ".join(f"{r[c]:.4f}" if isinstance(r[c], float) else str(r[c])
+                                   for c in COLUMNS) + " |")
+  return lines
+
+
+def build_parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(prog="python -m experiments.fused_spread", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("runs", nargs="*", help="run directories (their latest checkpoint)")
+  p.add_argument("--task", default=None, help="fresh inits on metaworld/<task> (instead of runs)")
+  p.add_argument("--env", default=None, help="fresh inits on this env (e.g. toy/reach)")
+  p.add_argument("--preset", default="fast", help="config preset of the fresh inits")
+  p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                 help="config overrides of the fresh inits (repeatable)")
+  p.add_argument("--inits", type=int, default=3, help="fresh inits (keys 0 .. N-1)")
+  p.add_argument("--seeds", default=None, help="a run's seed indices, e.g. 0,1 (default all)")
+  p.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
+  p.add_argument("--worlds", type=int, default=16)
+  p.add_argument("--steps", type=int, default=50)
+  p.add_argument("--out", default=None, help="directory for fused_spread.csv")
+  return p
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+  args = build_parser().parse_args(argv)
+  fresh = args.task is not None or args.env is not None
+  if fresh == bool(args.runs):
+    print("give run directories, or --task / --env for fresh inits (not both)", file=sys.stderr)
+    return 2
+  if min(args.worlds, args.steps, args.inits) < 1:
+    print("--worlds, --steps and --inits must be >= 1", file=sys.stderr)
+    return 2
+  import jax
+  from experiments import common
+  from mfsc_jax import config as config_lib
+  from mfsc_jax import evaluate as ev
+  rows: List[Dict] = []
+  try:
+    if fresh:
+      env_name = args.env or f"metaworld/{args.task}"
+      overrides = common.parse_set(args.set)
+      config = config_lib.preset(args.preset, env=env_name, num_seeds=args.inits, **overrides)
+      env = ev.make_eval_env(config, args.worlds)
+      params = ev.init_params(config, env, jax.random.split(jax.random.PRNGKey(0), args.inits))
+      for r in spreads_of(config, params, env, range(args.inits), args.steps,
+                          shared_observations=True):
+        rows.append({"source": f"{env_name} {args.preset} init", **r})
+    for run in args.runs:
+      config, params, info = ev.load_run(run, args.step)
+      env = ev.make_eval_env(config, args.worlds, info["noisy_view"])
+      seeds = (range(config.num_seeds) if args.seeds is None
+               else [int(x) for x in args.seeds.split(",")])
+      bad = [s for s in seeds if not 0 <= s < config.num_seeds]
+      if bad:
+        raise ValueError(f"{run}: seed(s) {bad} out of range (the run has {config.num_seeds})")
+      for r in spreads_of(config, params, env, seeds, args.steps):
+        rows.append({"source": f"{os.path.basename(os.path.normpath(run))} step {info['step']}",
+                     **r})
+  except (ValueError, FileNotFoundError, config_lib.ConfigError) as e:
+    print(f"fused_spread: {e}", file=sys.stderr)
+    return 2
+  print("\n".join(markdown(rows)))
+  if args.out:
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, "fused_spread.csv")
+    with open(path, "w", newline="") as f:
+      w = csv.DictWriter(f, fieldnames=COLUMNS)
+      w.writeheader()
+      w.writerows(rows)
+    print(f"wrote {path}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
