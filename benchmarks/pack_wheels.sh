@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # The device machine's missing packages as xz pieces: ONE xz tar of the unpacked wheels, split into
-# .carry/1..N, N = 3 for the pinned set (137 MiB of xz). The pieces are sized so that every call fits
-# $CALL_MIB (default 63, 1 under the device tool's 64) with the working tree, the last one with .gl and
-# .warpcache too: the fewest calls, the last piece that much smaller ($PIECE_MIB MiB forces one size). Source: the
-# wheels of ../shared/device/make_wheels.sh (run when .carry is empty), or .carry's own xz pieces
-# (repacked, so a change here needs no download). Dropped, as the device never runs them: warp's
-# examples, MuJoCo's Studio viewer (mujoco/experimental) and MJX's test models (mujoco/mjx/test_data),
-# 12 MB of xz together; xz -9 saves 3 MB more on warp.so. That makes 3 calls instead of 4: a call
-# carries 64 MiB with the working tree (12.6 MiB in session 40), so 3 x 40 MiB did not hold the 152 MiB of before.
+# .carry/1..N (N = 3 for the pinned set, 137 MiB of xz). Each call carries the working tree too, and
+# the last one .gl and .warpcache as well, so the pieces are sized for the fewest calls of at most
+# $CALL_MIB (default 63, 1 under the device tool's 64): equal shares of wheels + .gl + .warpcache,
+# the last piece that much smaller. $PIECE_MIB forces one size (still checked).
+# Source: the wheels of ../shared/device/make_wheels.sh (run when .carry is empty), or .carry's own
+# xz pieces (repacked, so a change here needs no download). Dropped, as the device never runs them:
+# warp's examples, MuJoCo's Studio viewer (mujoco/experimental) and MJX's test models
+# (mujoco/mjx/test_data), 12 MB of xz together; xz -9 saves 3 MB more on warp.so.
 # benchmarks/gpu_campaign.sh's `unpack` step reads this format. Calls: .carry/1 .. .carry/N-1
 # with `mkdir -p /tmp/carry && cp .carry/K/* /tmp/carry/`, then the last piece + .gl + .warpcache
 # with `cp .carry/N/* /tmp/carry/ && bash benchmarks/gpu_campaign.sh unpack ...`.
@@ -41,7 +41,7 @@ if [ ! -d .warpcache ]; then
 fi
 xz_bytes=$(stat -c %s "$work/site.tar.xz")
 room=$((call_mib * 1048576 - tree))
-[ "$room" -gt 0 ] || { echo "the working tree alone ($((tree / 1048576)) MiB) fills a ${call_mib}-MiB call"; exit 1; }
+[ "$room" -gt "$extra" ] || { echo "the working tree and .gl + .warpcache alone ($(( (tree + extra) / 1048576 )) MiB) fill a ${call_mib}-MiB call"; exit 1; }
 if [ -n "${PIECE_MIB:-}" ]; then piece=$((PIECE_MIB * 1048576))
 else   # the fewest calls that hold xz + extra, then equal shares of them
   calls=$(( (xz_bytes + extra + room - 1) / room )); piece=$(( (xz_bytes + extra + calls - 1) / calls ))
@@ -51,7 +51,10 @@ split -b "$piece" -d -a 1 "$work/site.tar.xz" .carry/piece.
 n=0; for p in .carry/piece.*; do n=$((n+1)); mkdir -p ".carry/$n"; mv "$p" ".carry/$n/"; done
 du -sh .carry/*
 first=$(du -cb .carry/1 | bytes); last=$(( $(du -cb ".carry/$n" | bytes) + extra ))
-awk -v t="$tree" -v f="$first" -v l="$last" -v n="$n" -v c="$call_mib" 'BEGIN { m = 1048576
+awk -v t="$tree" -v f="$first" -v l="$last" -v n="$n" -v c="$call_mib" -v forced="${PIECE_MIB:+1}" 'BEGIN { m = 1048576
   printf "working tree %.1f MiB; call 1 carries %.1f MiB, call %d %.1f MiB (limit %d)\n", t / m, (t + f) / m, n, (t + l) / m, c
-  if (t + f > c * m || t + l > c * m) { print "a call would pass " c " MiB: rerun without PIECE_MIB (or a smaller one)"; exit 1 } }'
+  if (t + f <= c * m && t + l <= c * m) exit 0
+  why = "the wheels are smaller than .gl + .warpcache, which equal shares cannot split round: set a small PIECE_MIB"
+  if (forced) why = "rerun without PIECE_MIB"
+  print "a call would pass " c " MiB: " why; exit 1 }'
 echo "$n pieces (xz): send .carry/1 .. .carry/$((n-1)) by cp, then .carry/$n with gpu_campaign.sh unpack"
