@@ -85,7 +85,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     if fresh:
       env_name = args.env or f"metaworld/{args.task}"
       overrides = common.parse_set(args.set)
-      config = config_lib.preset(args.preset, env=env_name, num_seeds=args.inits, **overrides)
+      config = config_lib.preset(args.preset, **{**overrides, "env": env_name,
+                                                 "num_seeds": args.inits})
       env = ev.make_eval_env(config, args.worlds)
       params = ev.init_params(config, env, jax.random.split(jax.random.PRNGKey(0), args.inits))
       for r in spreads_of(config, params, env, range(args.inits), args.steps,

@@ -532,9 +532,6 @@ def unit_spread(x) -> float:
   return float(1.0 - np.sum(np.square(u.mean(axis=0))))
 
 
-SPREAD_STAGES = ("views", "per_view", "state_token", "fused")
-
-
 def feature_spreads(params_seed, config: TrainConfig, pixels, proprio) -> Dict[str, float]:
   """Where along the encoder the observations' features draw together: ``unit_spread`` of
 
