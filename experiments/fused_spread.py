@@ -95,11 +95,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     for run in args.runs:
       config, params, info = ev.load_run(run, args.step)
       env = ev.make_eval_env(config, args.worlds, info["noisy_view"])
-      seeds = (range(config.num_seeds) if args.seeds is None
-               else [int(x) for x in args.seeds.split(",")])
-      bad = [s for s in seeds if not 0 <= s < config.num_seeds]
-      if bad:
-        raise ValueError(f"{run}: seed(s) {bad} out of range (the run has {config.num_seeds})")
+      try:
+        seeds = ev.seed_indices(params, None if args.seeds is None
+                                else [int(x) for x in args.seeds.split(",")])
+      except ValueError as e:
+        raise ValueError(f"{run}: {e}") from None
       for r in spreads_of(config, params, env, seeds, args.steps):
         rows.append({"source": f"{os.path.basename(os.path.normpath(run))} step {info['step']}",
                      **r})

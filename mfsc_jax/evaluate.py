@@ -329,6 +329,20 @@ def make_evaluator(config: TrainConfig, env, conditions: Sequence[str], num_seed
   return run_j
 
 
+def seed_indices(params, seeds=None) -> Tuple[int, ...]:
+  """Seed indices into ``params``' leading seed axis: None = all, an int n = the first n (at
+  most all), or the indices themselves; ValueError for an index the run does not have."""
+  total = jax.tree.leaves(params)[0].shape[0]
+  if seeds is None:
+    seeds = tuple(range(total))
+  elif isinstance(seeds, int):
+    seeds = tuple(range(min(seeds, total)))
+  seeds = tuple(int(s) for s in seeds)
+  if any(s < 0 or s >= total for s in seeds):
+    raise ValueError(f"seeds {seeds} out of range for {total} trained seeds")
+  return seeds
+
+
 def evaluate(params, config: TrainConfig, env=None, conditions: Union[str, Sequence[str]] = "all",
              seeds: Union[None, int, Sequence[int]] = None, episodes: int = 10,
              parallel_episodes: Optional[int] = None,
@@ -350,14 +364,7 @@ def evaluate(params, config: TrainConfig, env=None, conditions: Union[str, Seque
     noisy_view: the agent was trained with the noisy view; None = ``env.views`` ends with
       "noise" when ``env`` is given, else ``config.noisy_view``.
   """
-  total = jax.tree.leaves(params)[0].shape[0]
-  if seeds is None:
-    seeds = tuple(range(total))
-  elif isinstance(seeds, int):
-    seeds = tuple(range(min(seeds, total)))
-  seeds = tuple(int(s) for s in seeds)
-  if any(s < 0 or s >= total for s in seeds):
-    raise ValueError(f"seeds {seeds} out of range for {total} trained seeds")
+  seeds = seed_indices(params, seeds)
   if isinstance(modes, str):
     modes = MODES if modes == "both" else (modes,)
   if noisy_view is None:
