@@ -7,7 +7,10 @@ Spread = ``1 - |mean of the unit vectors|^2`` (``mfsc_jax.evaluate.unit_spread``
 for the fused state as ``fused_spread``): 0 when all observations map to one direction, ~1 when
 they are spread over the sphere. It is measured at four places: the per-view CNN embeddings (all
 views pooled, and per view), the fusion's [state] token and the fused state. Comparing them shows
-which stage loses the differences between observations. Observations come from ``--worlds``
+which stage loses the differences between observations. ``transition`` is the same spread of the
+dynamics ensemble's predictions ``P(z, a)`` (MFSC): L_fus's transition target, the term that keeps
+the fused states apart when rewards differ little. Near 0 with a near-0 ``fused`` is the fixed
+point where L_fus and L_dyn both hold the collapse (see ``mfsc_jax.evaluate.feature_spreads``). Observations come from ``--worlds``
 worlds x ``--steps`` steps of each seed's own policy, with sampled actions (for fresh inits,
 seed 0's policy, so that every init sees the same observations). Prints a markdown table;
 ``--out`` also writes it as CSV.
@@ -20,7 +23,8 @@ import os
 import sys
 from typing import Dict, List, Optional
 
-COLUMNS = ("source", "seed", "observations", "views", "per_view", "state_token", "fused")
+COLUMNS = ("source", "seed", "observations", "views", "per_view", "state_token", "fused",
+           "transition")
 
 
 def spreads_of(config, params, env, seeds, steps: int, key_seed: int = 0,

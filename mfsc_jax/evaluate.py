@@ -539,35 +539,52 @@ def unit_spread(x) -> float:
   return float(1.0 - np.sum(np.square(u.mean(axis=0))))
 
 
-def feature_spreads(params_seed, config: TrainConfig, pixels, proprio) -> Dict[str, float]:
+def feature_spreads(params_seed, config: TrainConfig, pixels, proprio,
+                    key=None) -> Dict[str, float]:
   """Where along the encoder the observations' features draw together: ``unit_spread`` of
 
   * ``views``: the per-view CNN embeddings ``(N, V, d)``, all views pooled (N*V rows),
   * ``per_view``: the same, per view, averaged over the V views,
   * ``state_token``: the fusion's [state] token ``(N, d)`` (before the fused-state head),
-  * ``fused``: the fused state ``(N, d)`` the heads read (L2-normalised).
+  * ``fused``: the fused state ``(N, d)`` the heads read (L2-normalised),
+  * ``transition``: the dynamics ensemble's predictions ``P_k(z, a) (K, N, d)``, per member,
+    averaged over the K members: the mean over pairs of ``G(P(z_i, a_i), P(z_j, a_j))``, L_fus's
+    transition term before its ``c_t``, with actions ``a`` sampled from the policy (``key``;
+    default ``PRNGKey(0)``), as in the rollouts L_fus trains on. NaN without an ensemble
+    (ppo / rad). Near 0 alongside a near-0 ``fused``, L_fus's target has nothing left to keep
+    the fused states apart (a trained ensemble that predicts one point); an untrained one, fed
+    the same collapsed states, still spreads its predictions by their actions.
 
   ``pixels (N, V, H, W, C)`` uint8 and ``proprio (N, P)``: e.g. :func:`collect_observations`
   flattened over (steps, worlds); centre-cropped as when acting. ppo / rad stack the views into
   one image, so their V is 1.
   """
-  views, tokens, fused = _encoder_features(agent_of(params_seed, config), config, params_seed,
-                                           pixels, proprio)
+  key = jax.random.PRNGKey(0) if key is None else key
+  views, tokens, fused, preds = _encoder_features(agent_of(params_seed, config), config,
+                                                  params_seed, pixels, proprio, key)
   views = np.asarray(views)
+  transition = (float(np.mean([unit_spread(p) for p in np.asarray(preds)]))
+                if preds is not None else float("nan"))
   return {"views": unit_spread(views.reshape(-1, views.shape[-1])),
           "per_view": float(np.mean([unit_spread(views[:, i]) for i in range(views.shape[1])])),
-          "state_token": unit_spread(tokens[:, 0]), "fused": unit_spread(fused)}
+          "state_token": unit_spread(tokens[:, 0]), "fused": unit_spread(fused),
+          "transition": transition}
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def _encoder_features(agent, config: TrainConfig, params_seed, pixels, proprio):
+def _encoder_features(agent, config: TrainConfig, params_seed, pixels, proprio, key):
   from mfsc_jax import ppo
   x, m = network_input(config, pixels)
   out, inter = agent.apply(params_seed, x, m, proprio, method=ppo.Agent.encode,
                            capture_intermediates=lambda mdl, _: mdl.name == "view_encoder",
                            mutable=["intermediates"])
   views = inter["intermediates"]["encoder"]["view_encoder"]["__call__"][0]   # (N, V, d)
-  return views, out.tokens, out.fused
+  preds = None
+  if agent.aux:
+    mean, log_std, _ = agent.apply(params_seed, out.fused, method=ppo.Agent.policy)
+    action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    preds = agent.apply(params_seed, out.fused, action, method=ppo.Agent.dynamics)  # (K, N, d)
+  return views, out.tokens, out.fused, preds
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))

@@ -44,9 +44,20 @@ def test_run_rows_match_the_encoder_computed_stage_by_stage(trained_run, tmp_pat
         {"params": p["params"]["encoder"]["view_encoder"]}, networks.scale_pixels(x))
     _, _, _, out = ev.policy_outputs(ev.agent_of(p, config), config, p, pix, prop)
     views = np.asarray(views)
+    # transition: each member's predictions for the policy's sampled actions (PRNGKey(0)),
+    # mean over all pairs of 1 - cos, written out pairwise here; then the mean over members.
+    mean, log_std, _ = ev.agent_of(p, config).apply(p, out.fused, method=ppo.Agent.policy)
+    action = mean + jax.numpy.exp(log_std) * jax.random.normal(jax.random.PRNGKey(0), mean.shape)
+    preds = networks.DynamicsEnsemble(num_members=config.dyn_members).apply(
+        {"params": p["params"]["dynamics_model"]}, out.fused, action)
+    pairwise = []
+    for pk in np.asarray(preds, np.float64):
+      u = pk / np.linalg.norm(pk, axis=1, keepdims=True)
+      pairwise.append(np.mean(1.0 - u @ u.T))
     want = {"views": ev.unit_spread(views.reshape(-1, views.shape[-1])),
             "per_view": np.mean([ev.unit_spread(views[:, i]) for i in range(views.shape[1])]),
-            "state_token": ev.unit_spread(out.tokens[:, 0]), "fused": ev.unit_spread(out.fused)}
+            "state_token": ev.unit_spread(out.tokens[:, 0]), "fused": ev.unit_spread(out.fused),
+            "transition": np.mean(pairwise)}
     for k, v in want.items():
       assert np.isclose(float(r[k]), v, rtol=1e-4, atol=1e-6), (k, r[k], v)
       assert 0.0 <= float(r[k]) <= 1.0 + 1e-6
