@@ -36,7 +36,8 @@ import numpy as np
 METRICS = ("success_rate", "episode_return")
 LABELS = {"success_rate": "success rate", "episode_return": "episode return",
           "step_reward": "reward per env step",
-          "fused_spread": "fused-state spread (1 - |mean z|^2)"}
+          "fused_spread": "fused-state spread (1 - |mean z|^2)",
+          "transition_spread": "dynamics predictions' spread (1 - |mean P(z, a)|^2)"}
 DENSE = ("step_reward",)   # drawn as a third panel when a run logs it
 
 

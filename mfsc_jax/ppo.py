@@ -376,6 +376,10 @@ def make_train(config: TrainConfig, env) -> Trainer:
       preds = agent.apply(params, out.fused, batch.action, method=Agent.dynamics)  # (K, B, d)
     if use_bisim:
       next_pred = jax.lax.stop_gradient(networks.sample_member(k_member, preds))
+      # the same spread of L_fus's transition term: ~0 with a ~0 fused_spread is the fixed
+      # point a trained ensemble can hold (nothing in L_fus's target keeps the states apart)
+      pbar = dp.pmean(jnp.mean(next_pred.astype(jnp.float32), axis=0))
+      metrics = {**metrics, "transition_spread": 1.0 - jnp.sum(jnp.square(pbar))}
       cols = None if D == 1 else tuple(map(dp.all_gather, (out.fused, batch.reward, next_pred)))
       terms["fus"] = losses.bisimulation_loss(out.fused, batch.reward, next_pred, cfg.gamma,
                                               columns=cols)

@@ -69,6 +69,9 @@ def test_mfsc_trains_with_finite_losses(mfsc2):
   assert np.all(m["loss_rec"] > 0) and np.all(m["loss_dyn"] > 0) and np.all(m["loss_fus"] > 0)
   # mean pairwise cosine distance of L2-normalised fused states: in (0, 2], not collapsed here
   assert np.all(m["fused_spread"] > 1e-3) and np.all(m["fused_spread"] <= 2.0), m["fused_spread"]
+  # the dynamics member's predictions (L_fus's transition term), the same statistic
+  assert np.all(m["transition_spread"] > 1e-3) and np.all(m["transition_spread"] <= 2.0), (
+      m["transition_spread"])
   assert np.all(m["epochs"] == 2)
   # toy's per-step metric reaches the log as its rollout mean (exact sums: the stagger test)
   assert m["env_distance"].shape == (3, 2) and np.all(m["env_distance"] > 0), m["env_distance"]
