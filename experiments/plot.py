@@ -322,13 +322,26 @@ def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
     fig.suptitle(f"mean and {int(confidence * 100)}% CI over seeds", fontsize=9)
     fig.tight_layout()
     path = os.path.join(out_dir, f"curves_{task.replace('/', '_')}.png")
-    fig.savefig(path, dpi=110)
+    _save_chart(fig, path)
     plt.close(fig)
     paths.append(path)
   return paths
 
 
 # --------------------------------------------------------------------------- condition bars
+
+
+def _save_chart(fig, path: str) -> None:
+  """A chart (curves, bars) as a 256-colour palette PNG at 110 dpi, optimised: about 2.5x
+  smaller than matplotlib's RGBA, nothing visible lost (the repo and every device call carry
+  these). Figures with rendered observations keep their exact pixels (:func:`_save`)."""
+  import io
+  from PIL import Image
+  buf = io.BytesIO()
+  fig.savefig(buf, dpi=110, format="png")
+  buf.seek(0)
+  with Image.open(buf) as im:
+    im.convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
 
 
 def _condition_order(c: str) -> Tuple[int, str]:
@@ -389,7 +402,7 @@ def plot_condition_bars(csv_paths: Sequence[str], out_dir: str, metric: str = "s
     ax.legend(fontsize=8)
     fig.tight_layout()
     path = os.path.join(out_dir, f"bars_{task.replace('/', '_')}_{metric}.png")
-    fig.savefig(path, dpi=110)
+    _save_chart(fig, path)
     plt.close(fig)
     paths.append(path)
   return paths

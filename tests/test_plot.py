@@ -6,6 +6,7 @@ import json
 import os
 
 import numpy as np
+from PIL import Image
 import pytest
 from scipy import stats
 
@@ -91,6 +92,8 @@ def test_learning_curve_pngs(runs, tmp_path):
       "curves_metaworld_drawer-close.png", "curves_toy_reach.png"]
   for p in paths:
     assert os.path.getsize(p) > 5000
+    with Image.open(p) as im:   # charts are stored as palette PNGs (small in the repo)
+      assert im.mode == "P" and min(im.size) > 300, (im.mode, im.size)
   assert plot.main(["curves", *runs, "--out", str(tmp_path / "cli")]) == 0
 
 
