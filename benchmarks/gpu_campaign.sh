@@ -38,11 +38,12 @@
 #            $ANT_BENCH_ARGS, e.g. "--pieces physics,render" for the env alone), then antlearn
 #            (a fast 2-seed run)
 #   analyse  for each run of $ANALYSE_RUNS (default $LEARN_TASK) left by `learn` on this machine:
-#            `experiments.plot interpret` (attention, Grad-CAM, the policy's mean action) and
+#            `experiments.fused_spread` (where along the encoder the features draw together),
 #            `experiments.eval_sweep` (every view condition, $EVAL_EPISODES episodes, default 10)
-#            and `experiments.fused_spread` (where along the encoder the features draw together)
+#            and `experiments.plot interpret` (attention, Grad-CAM, the policy's mean action)
 #            -> $OUT/analysis_<run>.tgz, one small file per run (the checkpoints themselves are
-#            too large to bring back, and they go with the machine)
+#            too large to bring back, and they go with the machine), rewritten after each of the
+#            three, so a call cut off by its time limit keeps what had finished
 # (a run named with characters outside [A-Za-z0-9._-] comes back with "-" for each)
 # learn / antlearn continue a run of the same name left by an earlier call on the warm machine.
 # RENDER_ARGS / PHYSICS_ARGS replace those benchmarks' arguments (sizes, batches, tasks).
@@ -100,24 +101,31 @@ learn_runs() {
   done
   wait $pids
 }
-# interpretation PNGs and the view-condition eval of each learning run in $1 (names as learn's)
+# fused_spread, the view-condition eval and the interpretation PNGs of each learning run in $1
+# (names as learn's), cheapest first; the run's tgz in $out is rewritten after each step, so a call
+# that reaches its time limit mid-analysis still brings back the steps that finished
 analyse_runs() {
-  local run d
+  local run d tgz
   for run in $1; do
     if ! has_checkpoint "gpu_$run"; then
       echo "analyse: $run: no checkpoint in runs/gpu_$run (run learn first, on this machine)"; continue
     fi
     d=/tmp/analysis_$run; rm -rf "$d"; mkdir -p "$d"
+    tgz="$out/analysis_$(safe_name "$run").tgz"
     echo "== analyse $run"
-    timeout "${T_ANALYSE:-240}" $py -m experiments.plot interpret "runs/gpu_$run" --out "$d" 2>&1 | quiet | tail -5
-    timeout "${T_ANALYSE:-240}" $py -m experiments.eval_sweep "runs/gpu_$run" --episodes "${EVAL_EPISODES:-10}" \
-      --conditions all --out "$d" 2>&1 | quiet | tail -"${LOG_LINES:-12}"
     timeout "${T_ANALYSE:-240}" $py -m experiments.fused_spread "runs/gpu_$run" --worlds "${SPREAD_WORLDS:-16}" \
       --steps "${SPREAD_STEPS:-50}" --out "$d" 2>&1 | quiet | grep -e '^|' -e 'fused_spread:'
-    tar -czf "$out/analysis_$(safe_name "$run").tgz" -C /tmp "analysis_$run"
-    echo "analyse: $run: $(ls "$d" | wc -l) files -> $out/analysis_$(safe_name "$run").tgz"
+    pack_analysis "$run" "$tgz"
+    timeout "${T_ANALYSE:-240}" $py -m experiments.eval_sweep "runs/gpu_$run" --episodes "${EVAL_EPISODES:-10}" \
+      --conditions all --out "$d" 2>&1 | quiet | tail -"${LOG_LINES:-12}"
+    pack_analysis "$run" "$tgz"
+    timeout "${T_ANALYSE:-240}" $py -m experiments.plot interpret "runs/gpu_$run" --out "$d" 2>&1 | quiet | tail -5
+    pack_analysis "$run" "$tgz"
+    echo "analyse: $run: $(ls "$d" | wc -l) files -> $tgz"
   done
 }
+# /tmp/analysis_$1 -> $2, written beside and renamed, so a kill mid-write leaves the last whole one
+pack_analysis() { tar -czf "$2.part" -C /tmp "analysis_$1" && mv -f "$2.part" "$2"; }
 # ant-nocolor's fast-preset throughput with rendering (the physics / render / learner split)
 ant_bench() { timeout "${T_TRAIN:-200}" $py -m benchmarks.train --env ant-nocolor --presets fast \
                 --set frame_stack=2 --repeats 2 ${ANT_BENCH_ARGS:-} --out "$out/train_ant.json" 2>&1 | quiet | tail -20; }
