@@ -10,10 +10,10 @@ views pooled, and per view), the fusion's [state] token and the fused state. Com
 which stage loses the differences between observations. ``transition`` is the same spread of the
 dynamics ensemble's predictions ``P(z, a)`` (MFSC): L_fus's transition target, the term that keeps
 the fused states apart when rewards differ little. Near 0 with a near-0 ``fused`` is the fixed
-point where L_fus and L_dyn both hold the collapse (see ``mfsc_jax.evaluate.feature_spreads``). Observations come from ``--worlds``
-worlds x ``--steps`` steps of each seed's own policy, with sampled actions (for fresh inits,
-seed 0's policy, so that every init sees the same observations). Prints a markdown table;
-``--out`` also writes it as CSV.
+point where L_fus and L_dyn both hold the collapse (``mfsc_jax.evaluate.feature_spreads``).
+Observations come from ``--worlds`` worlds x ``--steps`` steps of each seed's own policy, with
+sampled actions (for fresh inits, seed 0's policy, so that every init sees the same observations).
+Prints a markdown table; ``--out`` also writes it as CSV.
 """
 from __future__ import annotations
 

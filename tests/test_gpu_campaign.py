@@ -71,20 +71,19 @@ def test_analyse_brings_back_interpretation_and_eval_of_each_learning_run(tmp_pa
   assert {row["episodes"] for row in rows} == {"2"} and {row["n_seeds"] for row in rows} == {"2"}
 
 
-
 def test_analyse_cut_off_midway_still_brings_back_the_steps_that_finished(tmp_path, trained_run):
   # The device call's time limit kills the script during the interpretation PNGs (the last and
   # slowest step): the run's tgz in $OUT must already hold fused_spread's and eval_sweep's files.
   import sys
   import tarfile
-  import time
   (tmp_path / "runs").mkdir()
   (tmp_path / "runs" / "gpu_e2e").symlink_to(trained_run)
   pidfile, out = tmp_path / "campaign.pid", tmp_path / "out"
   wrapper = tmp_path / "py"
   wrapper.write_text("#!/bin/bash\n"
                      'if [ "$2" = experiments.plot ]; then\n'
-                     f'  while [ ! -s {pidfile} ]; do sleep 0.1; done; kill -9 "$(cat {pidfile})"; exit 1\n'
+                     f'  while [ ! -s {pidfile} ]; do sleep 0.1; done\n'
+                     f'  kill -9 "$(cat {pidfile})"; exit 1\n'
                      "fi\n"
                      f'exec {sys.executable} "$@"\n')
   wrapper.chmod(0o755)
@@ -97,12 +96,12 @@ def test_analyse_cut_off_midway_still_brings_back_the_steps_that_finished(tmp_pa
   pidfile.write_text(str(p.pid))
   log, _ = p.communicate(timeout=600)
   assert p.returncode == -9, log                                  # killed, as by the limit
-  time.sleep(0.5)
   assert sorted(x.name for x in out.iterdir()) == ["analysis_e2e.tgz"], log
   with tarfile.open(out / "analysis_e2e.tgz") as tar:
     names = {os.path.basename(n) for n in tar.getnames()}
   assert {"fused_spread.csv", "eval_gpu_e2e.csv", "eval_gpu_e2e.md"} <= names, (names, log)
   assert not any(n.endswith(".png") for n in names), names      # interpret never finished
+
 
 _WITHOUT_MUJOCO = """
 import importlib.abc, sys
