@@ -316,7 +316,7 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
     """(N, D) -> unclipped action (N, A), its log-prob (N,), value (N,), fused state (N, F)
     (as ppo.policy_step; F = 0 with heads=mlp)."""
     mean, log_std, value, fused = net.apply(params, obs)
-    action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    action = losses.gaussian_sample(key, mean, log_std)
     return action, losses.gaussian_log_prob(mean, log_std, action), value, fused
 
   @jax.jit

@@ -53,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.render import image as image_ops
-from mfsc_jax import networks
+from mfsc_jax import losses, networks
 from mfsc_jax.config import TrainConfig, env_options
 
 FULL = "full"
@@ -280,8 +280,7 @@ def make_evaluator(config: TrainConfig, env, conditions: Sequence[str], num_seed
 
   def act(params, pixels, proprio, mask, key, det_w):
     mean, log_std, value, _ = policy_outputs(agent, config, params, pixels, proprio, mask)
-    noise = jax.random.normal(key, mean.shape) * jnp.exp(log_std)
-    return jnp.where(det_w[:, None], mean, mean + noise)
+    return jnp.where(det_w[:, None], mean, losses.gaussian_sample(key, mean, log_std))
 
   def run(params, key):
     k_env, k_mask, k_act = jax.random.split(key, 3)
@@ -502,7 +501,7 @@ def collect_observations(params_seed, config: TrainConfig, env, steps: int, key,
   def body(state, k):
     mean, log_std, _, _ = policy_outputs(agent, config, params_seed, state.obs["pixels"],
                                          state.obs["proprio"])
-    a = mean if deterministic else mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
+    a = mean if deterministic else losses.gaussian_sample(k, mean, log_std)
     return env.step(state, a), (state.obs["pixels"], state.obs["proprio"])
 
   k_reset, k_run = jax.random.split(key)
@@ -582,7 +581,7 @@ def _encoder_features(agent, config: TrainConfig, params_seed, pixels, proprio, 
   preds = None
   if agent.aux:
     mean, log_std, _ = agent.apply(params_seed, out.fused, method=ppo.Agent.policy)
-    action = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    action = losses.gaussian_sample(key, mean, log_std)
     preds = agent.apply(params_seed, out.fused, action, method=ppo.Agent.dynamics)  # (K, N, d)
   return views, out.tokens, out.fused, preds
 

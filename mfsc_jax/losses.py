@@ -94,6 +94,11 @@ def dynamics_loss(pred: jax.Array, target_next: jax.Array) -> jax.Array:
 # --------------------------------------------------------------------------- policy
 
 
+def gaussian_sample(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+  """An action ``mean + exp(log_std) * N(0, 1)`` of ``mean``'s shape ``(..., A)`` (unclipped)."""
+  return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+
+
 def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
   """Diagonal Gaussian log-density summed over the last (action) axis: ``(..., A) -> (...)``.
 

@@ -344,6 +344,10 @@ def make_train(config: TrainConfig, env) -> Trainer:
         None if proprio is None else jnp.concatenate([proprio, proprio]), method=Agent.encode)
     return jax.tree.map(lambda a: a[:b], both), jax.tree.map(lambda a: a[b:], both)
 
+  def spread(z):  # (B, d) unit rows -> 1 - |mean z|^2 over the whole (all devices') batch, no grad
+    zbar = dp.pmean(jnp.mean(jax.lax.stop_gradient(z).astype(jnp.float32), axis=0))
+    return 1.0 - jnp.sum(jnp.square(zbar))
+
   def loss_terms(params, target_params, batch: Batch, key):
     k_crop, k_crop_next, k_mask, k_int, k_drop, k_member = jax.random.split(key, 6)
     x = train_view(k_crop, batch.pixels)
@@ -370,16 +374,14 @@ def make_train(config: TrainConfig, env) -> Trainer:
                                      cfg.ent_coef, norm_adv)
     terms = {"ppo": l_ppo}
     if aux:  # mean G(z_i, z_j) over all pairs = 1 - |mean z|^2: near 0 = fused states collapsed
-      zbar = dp.pmean(jnp.mean(jax.lax.stop_gradient(out.fused).astype(jnp.float32), axis=0))
-      metrics = {**metrics, "fused_spread": 1.0 - jnp.sum(jnp.square(zbar))}
+      metrics = {**metrics, "fused_spread": spread(out.fused)}
     if use_bisim or use_dyn:
       preds = agent.apply(params, out.fused, batch.action, method=Agent.dynamics)  # (K, B, d)
     if use_bisim:
       next_pred = jax.lax.stop_gradient(networks.sample_member(k_member, preds))
       # the same spread of L_fus's transition term: ~0 with a ~0 fused_spread is the fixed
       # point a trained ensemble can hold (nothing in L_fus's target keeps the states apart)
-      pbar = dp.pmean(jnp.mean(next_pred.astype(jnp.float32), axis=0))
-      metrics = {**metrics, "transition_spread": 1.0 - jnp.sum(jnp.square(pbar))}
+      metrics = {**metrics, "transition_spread": spread(next_pred)}
       cols = None if D == 1 else tuple(map(dp.all_gather, (out.fused, batch.reward, next_pred)))
       terms["fus"] = losses.bisimulation_loss(out.fused, batch.reward, next_pred, cfg.gamma,
                                               columns=cols)
