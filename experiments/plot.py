@@ -289,6 +289,33 @@ def _check_metrics_logged(run_dirs: Sequence[str], metrics: Sequence[str]) -> No
                      f"{', '.join(sorted(cols))}")
 
 
+def curve_colors(by_label: Dict[str, dict]) -> Dict[str, str]:
+  """One colour per label, the same in every panel of a figure (labels in sorted order)."""
+  return {label: f"C{i % 10}" for i, label in enumerate(sorted(by_label))}
+
+
+def draw_curve_panel(ax, by_label: Dict[str, dict], metric: str, colors: Dict[str, str],
+                     smooth: int = 1, confidence: float = 0.95) -> None:
+  """Mean and CI band of ``metric`` for each label onto ``ax``. A label whose runs do not log
+  the metric (e.g. RAD's fused_spread) is left out of this panel and its legend, not drawn as an
+  empty "n=0" line."""
+  for label, d in sorted(by_label.items()):
+    x, mean, lo, hi, n = curve_points(d["env_steps"], trailing_mean(d[metric], smooth), confidence)
+    if not x.size:
+      continue
+    ax.plot(x, mean, marker="o" if len(x) <= 40 else None, markersize=3, color=colors[label],
+            label=f"{label} (n={int(np.max(n))})")
+    if np.any(~np.isnan(lo)):
+      ax.fill_between(x, lo, hi, color=colors[label], alpha=0.2, linewidth=0)
+  ax.set_xlabel("env steps (per seed)")
+  ax.set_ylabel(LABELS.get(metric, metric))
+  if metric == "success_rate":
+    ax.set_ylim(-0.05, 1.05)
+  ax.grid(alpha=0.3)
+  if ax.get_legend_handles_labels()[0]:
+    ax.legend(fontsize=8)
+
+
 def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
                          metrics: Sequence[str] = METRICS, smooth: int = 1,
                          confidence: float = 0.95) -> List[str]:
@@ -301,24 +328,14 @@ def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
     logged = lambda m: any(np.any(~np.isnan(d[m])) for d in by_label.values())
     shown = list(metrics) + [m for m in DENSE if m not in metrics and logged(m)]
     fig, axes = plt.subplots(1, len(shown), figsize=(5.2 * len(shown), 3.8), squeeze=False)
+    colors = curve_colors(by_label)
     for ax, m in zip(axes[0], shown):
-      for label, d in sorted(by_label.items()):
-        x, mean, lo, hi, n = curve_points(d["env_steps"], trailing_mean(d[m], smooth), confidence)
-        (line,) = ax.plot(x, mean, marker="o" if 0 < len(x) <= 40 else None, markersize=3,
-                          label=f"{label} (n={int(np.max(n)) if n.size else 0})")
-        if np.any(~np.isnan(lo)):
-          ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+      draw_curve_panel(ax, by_label, m, colors, smooth, confidence)
       if not logged(m):
         why = "(no episode has ended)" if m in METRICS else "(not in these runs' metrics.csv)"
         ax.text(0.5, 0.5, "no value logged yet\n" + why, ha="center",
                 va="center", transform=ax.transAxes, color="0.4")
-      ax.set_xlabel("env steps (per seed)")
-      ax.set_ylabel(LABELS.get(m, m))
-      if m == "success_rate":
-        ax.set_ylim(-0.05, 1.05)
-      ax.grid(alpha=0.3)
       ax.set_title(f"{task}: {LABELS.get(m, m)}")
-      ax.legend(fontsize=8)
     fig.suptitle(f"mean and {int(confidence * 100)}% CI over seeds", fontsize=9)
     fig.tight_layout()
     path = os.path.join(out_dir, f"curves_{task.replace('/', '_')}.png")

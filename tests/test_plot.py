@@ -108,6 +108,24 @@ def test_extra_metric_panels(runs, tmp_path, capsys):
   assert "fused_sprad not in any metrics.csv" in capsys.readouterr().err
 
 
+def test_a_panel_leaves_out_labels_without_the_metric_and_keeps_colours(runs):
+  plt = plot._plt()
+  by_label = plot.group_runs(runs, tuple(plot.METRICS) + ("fused_spread",))["toy/reach"]
+  colors = plot.curve_colors(by_label)
+  fig, (a, b) = plt.subplots(1, 2)
+  plot.draw_curve_panel(a, by_label, "success_rate", colors)
+  plot.draw_curve_panel(b, by_label, "fused_spread", colors)
+  drawn = {ax: {ln.get_label().split(" (n=")[0]: ln.get_color() for ln in ax.get_lines()}
+           for ax in (a, b)}
+  assert set(drawn[a]) == set(by_label)
+  assert "PPO" not in drawn[b] and "MFSC (w/o Dyn)" in drawn[b]    # the ppo run logs no spread
+  assert all(drawn[a][k] == c for k, c in drawn[b].items())         # a label keeps its colour
+  # n counts the seeds that log it: MFSC's wide-layout run (2 of its 5 seeds) has no spread column
+  assert [t.get_text() for t in b.get_legend().get_texts()] == [
+      "MFSC (n=3)", "MFSC (w/o Bis) (n=2)", "MFSC (w/o Dyn) (n=2)"]
+  plt.close(fig)
+
+
 def _eval_rows(run, algo, env, conds, rng, seeds=3):
   rows = []
   for c in conds:
