@@ -4,6 +4,8 @@
   python -m benchmarks.results_tables --around 100000 runs/<run>   # episode-weighted, +-100k steps
   python -m benchmarks.results_tables --first-at 0.5,0.8 runs/<a> runs/<b>  # when each seed got
                                                                 # there (the runs' seeds pooled)
+  python -m benchmarks.results_tables --first-at 0.5 --compare 1e6 runs/*  # arms (runs pooled by
+                                    # config) against each other: seeds there by 1M, Fisher's test
 
 Each file is recognised by its content: benchmarks.render (``mjx`` + ``mujoco_renderer``),
 benchmarks.physics (``tasks``), benchmarks.train (``presets``); a directory is a learning run
@@ -185,6 +187,59 @@ def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
   return rows
 
 
+def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> List[str]:
+  """Arms against each other at one budget: for each arm (runs pooled as in
+  ``experiments.plot``: same task, label and hyperparameters, seeds differing), how many seeds
+  reached success ``level`` (the episode-weighted mean over +- ``around`` env steps) within
+  ``by`` env steps per seed, and for each pair of arms of a task Fisher's exact test, one-sided
+  (the arm with more seeds there against the other): the verdicts RESULTS gives. An arm whose
+  runs stopped before ``by`` (1% slack) is listed but left out of the tests, since a seed that
+  had not reached the level yet would count as failed."""
+  import itertools
+  import numpy as np
+  from scipy import stats
+  from experiments import plot
+  run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
+  labels = plot.distinguishing_labels(run_dirs)
+  arms: dict = {}
+  for d in run_dirs:
+    m = plot.load_metrics(d, ("success_rate", "episodes"))
+    if np.all(np.isnan(m["episodes"])):
+      raise ValueError(f"{d}: --compare needs an 'episodes' column in metrics.csv")
+    a = arms.setdefault((plot.run_info(d)["task"], labels[d]), {"runs": 0, "first": [], "last": []})
+    a["runs"] += 1
+    a["first"] += list(first_reached(m["success_rate"], m["episodes"], m["env_steps"], level, around))
+    a["last"] += [m["env_steps"][-1]] * m["success_rate"].shape[0]
+  rows = [f"success >= {level:g} by {by / 1e6:g}M env steps per seed (success: mean over the "
+          f"episodes that ended within +-{around:,.0f} env steps)", "",
+          "| task | arm | runs | seeds | reached by " f"{by / 1e6:g}M | first at, per seed (M env steps) |",
+          "|---|---|---|---|---|---|"]
+  counted = {}
+  for (task, label), a in sorted(arms.items()):
+    first, n = np.asarray(a["first"]), len(a["first"])
+    k = int(np.sum(first <= by))
+    cells = " / ".join("-" if np.isnan(x) else f"{x / 1e6:.2f}" for x in first)
+    if min(a["last"]) < 0.99 * by:
+      reached = f"n/a: stopped at {min(a['last']) / 1e6:.2f}M"
+    else:
+      reached = f"{k} of {n}"
+      counted[(task, label)] = (k, n)
+    rows.append(f"| {task} | {label} | {a['runs']} | {n} | {reached} | {cells} |")
+  pairs = []
+  for (ta, la), (tb, lb) in itertools.combinations(sorted(counted), 2):
+    if ta != tb:
+      continue
+    (ka, na), (kb, nb) = counted[(ta, la)], counted[(tb, lb)]
+    if kb / nb > ka / na:
+      (la, ka, na), (lb, kb, nb) = (lb, kb, nb), (la, ka, na)
+    p = stats.fisher_exact([[ka, na - ka], [kb, nb - kb]], alternative="greater").pvalue
+    pairs.append(f"| {ta} | {la} | {lb} | {ka} of {na} vs {kb} of {nb} | {p:.2g} |")
+  if pairs:
+    rows += ["", "| task | arm | against | reached | Fisher's exact test, one-sided p |",
+             "|---|---|---|---|---|"] + pairs
+  return rows
+
+
 def tables(doc: dict) -> List[str]:
   if "mjx" in doc and "mujoco_renderer" in doc:
     return render_table(doc)
@@ -210,7 +265,13 @@ def main(argv=None) -> int:
   ap.add_argument("--first-at", type=_levels, default=None, metavar="LEVEL[,LEVEL...]",
                   help="learning runs: instead, when each seed's success (episode-weighted over "
                        "+-STEPS of --around, default 100,000) first reached each LEVEL in [0, 1]")
+  ap.add_argument("--compare", type=float, default=None, metavar="STEPS",
+                  help="with --first-at: the runs pooled into arms by config, each arm's seeds "
+                       "that reached each LEVEL within STEPS env steps, and Fisher's exact test "
+                       "between every two arms of a task")
   args = ap.parse_args(argv)
+  if args.compare is not None and (args.first_at is None or args.compare <= 0):
+    ap.error("--compare STEPS needs --first-at LEVEL and STEPS > 0")
   if args.around is not None and args.around <= 0:
     ap.error(f"--around must be > 0 env steps, got {args.around}")
   if args.first_at is not None and not all(0 <= x <= 1 for x in args.first_at):
@@ -219,7 +280,10 @@ def main(argv=None) -> int:
   if args.first_at is not None:          # the run directories pooled into one table
     runs = [p for p in paths if os.path.isdir(p)]
     paths = [p for p in paths if not os.path.isdir(p)]
-    if runs:
+    if runs and args.compare is not None:
+      for level in args.first_at:
+        print("\n".join(compare_table(runs, level, args.compare, around=args.around or 1e5)) + "\n")
+    elif runs:
       print("\n".join(first_at_table(runs, args.first_at, around=args.around or 1e5)) + "\n")
   for path in paths:
     if os.path.isdir(path):

@@ -114,3 +114,45 @@ def test_first_at_gives_each_seeds_first_step_at_a_success_level(tmp_path, capsy
   assert _cells(rows[4])[2:] == ["2 of 3", "2 of 3", "2 of 3"]
   with pytest.raises(SystemExit):
     rt.main(["--first-at", "80", str(tmp_path)])
+
+
+def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
+  import json
+  import math
+  import pytest
+
+  def run(name, successes, iters=40, **cfg):
+    """One run, one seed per entry of ``successes``: the iteration from which that seed
+    succeeds in every episode (None: never); 25,000 env steps per iteration."""
+    d = tmp_path / name
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({"config": {
+        "env": "metaworld/window-open", "algo": "mfsc", "lr": 2e-4, **cfg}}))
+    lines = ["iteration,env_steps,seed,episodes,success_rate"]
+    for it in range(1, iters + 1):
+      lines += [f"{it},{it * 25000},{s},2,{float(k is not None and it >= k)}"
+                for s, k in enumerate(successes)]
+    (d / "metrics.csv").write_text("\n".join(lines) + "\n")
+    return str(d)
+
+  # the +-100k mean reaches 0.5 at the switch's own iteration (5 of its 9 iterations succeed), so
+  # full-a's third seed gets there at 1.1M: after the budget, though within the run
+  runs = [run("full-a", [None, None, 44], iters=48, seed=0), run("full-b", [None, None], seed=1),
+          run("nodyn", [8, 12, 20, None], dyn=False),
+          run("short", [5, 5], iters=20, algo="rad")]   # an arm stopped at 0.5M
+  rows = rt.compare_table(runs, 0.5, 1e6)
+  body = {tuple(_cells(r)[1:2]): _cells(r) for r in rows
+          if r.startswith("| metaworld") and " vs " not in r}
+  assert body[("MFSC",)][2:5] == ["2", "5", "0 of 5"]                 # two runs pooled: 5 seeds
+  assert body[("MFSC (w/o Dyn)",)][2:5] == ["1", "4", "3 of 4"]
+  assert body[("RAD",)][4] == "n/a: stopped at 0.50M"
+  tests = [_cells(r) for r in rows if r.startswith("| metaworld") and " vs " in r]
+  assert len(tests) == 1                                              # the short arm is left out
+  assert tests[0][1:4] == ["MFSC (w/o Dyn)", "MFSC", "3 of 4 vs 0 of 5"]
+  # one-sided Fisher: P(X >= 3) for X ~ Hypergeometric(9 seeds, 3 reached, 4 drawn)
+  p = sum(math.comb(3, x) * math.comb(6, 4 - x) for x in range(3, 4)) / math.comb(9, 4)
+  assert float(tests[0][4]) == pytest.approx(p, rel=1e-2)
+  rt.main(["--first-at", "0.5", "--compare", "1e6", *runs])
+  assert "3 of 4 vs 0 of 5" in capsys.readouterr().out
+  with pytest.raises(SystemExit):
+    rt.main(["--compare", "1e6", *runs])                              # needs --first-at
