@@ -53,6 +53,11 @@ class TrainConfig:
   algo: str = "mfsc"                   # mfsc | ppo (views stacked in channels) | rad (ppo + crop)
   num_seeds: int = 1                   # agents trained in one program (folded into the world batch)
   seed: int = 0
+  first_seed: int = 0                  # this program's seeds are seeds first_seed ..
+                                       # first_seed + num_seeds - 1 of base key ``seed`` (agent and
+                                       # worlds as in one larger program), so a seed set can be
+                                       # split over runs; metrics.csv's "seed" stays the index in
+                                       # this program
   views: Optional[Tuple[str, ...]] = None  # None = all views of the env
   noisy_view: bool = False             # append the 4th view of moving natural images (paper's
                                        # robustness run; envs/noisy_view.py, view "noise")
@@ -231,6 +236,8 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
                "cnn_channels", "cnn_layers", "dyn_members", "mask_grid", "fusion_heads"):
     if getattr(cfg, name) < 1:
       err(f"{name} must be >= 1 (got {getattr(cfg, name)})")
+  if cfg.first_seed < 0:
+    err(f"first_seed must be >= 0 (got {cfg.first_seed})")
   if cfg.devices < 0:
     err(f"devices must be >= 1, or 0 / 'all' for every device (got {cfg.devices})")
   if cfg.devices > 1 and (cfg.num_envs % cfg.devices or cfg.minibatch_size % cfg.devices):

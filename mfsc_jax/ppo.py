@@ -186,9 +186,10 @@ class Trainer(NamedTuple):
   env: Any
 
 
-def seed_keys(key: jax.Array, num_seeds: int) -> jax.Array:
-  """Per-seed keys ``fold_in(key, s)``: seed ``s`` gets the same key whatever ``num_seeds``."""
-  return jax.vmap(lambda s: jax.random.fold_in(key, s))(jnp.arange(num_seeds))
+def seed_keys(key: jax.Array, num_seeds: int, first: int = 0) -> jax.Array:
+  """Per-seed keys ``fold_in(key, s)`` for ``s`` in ``first .. first + num_seeds - 1``: seed ``s``
+  gets the same key whatever ``num_seeds`` and whichever program it is in."""
+  return jax.vmap(lambda s: jax.random.fold_in(key, s))(first + jnp.arange(num_seeds))
 
 
 def _is_max_metric(name: str) -> bool:
@@ -566,11 +567,13 @@ def make_train(config: TrainConfig, env) -> Trainer:
   # uncommitted init states would make a restored state compile train_chunk again.
   home = distributed.home_sharding()
   init_j = jax.jit(init_from_seed_keys, out_shardings=home)
-  init = jax.jit(lambda key: init_from_seed_keys(seed_keys(key, S)), out_shardings=home)
+  init = jax.jit(lambda key: init_from_seed_keys(seed_keys(key, S, cfg.first_seed)),
+                 out_shardings=home)
   chunk_j = jax.jit(train_chunk, donate_argnums=0)
   if D > 1:  # shard_map over the device mesh; states keep the one-device layout
     init_j, init, chunk_j = distributed.shard_trainer(
-        init_from_seed_keys, train_chunk, seed_keys, TrainState, normalize.RewardNormState, S, D)
+        init_from_seed_keys, train_chunk, functools.partial(seed_keys, first=cfg.first_seed),
+        TrainState, normalize.RewardNormState, S, D)
 
   def train(key):
     ts = init(key)

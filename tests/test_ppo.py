@@ -115,6 +115,10 @@ def test_two_seeds_in_one_program_equal_each_seed_alone(mfsc2):
     diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in zip(la, lb))
     assert diff < 1e-5, diff
     np.testing.assert_allclose(m1["loss"][:, 0], m2["loss"][:, s], rtol=1e-4)
+  # --first-seed 1 --seeds 1 starts seed 1 of the two: the same agent and the same worlds
+  second = make(tiny(num_seeds=1, first_seed=1)).init(KEY)
+  assert leaves_equal(second, trainer1.init_from_seed_keys(keys[1:2]))
+  assert not leaves_equal(second.params, trainer1.init(KEY).params)
 
 
 def test_seeds_do_not_share_grouped_convolutions(mfsc2):
