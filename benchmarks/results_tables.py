@@ -206,13 +206,16 @@ def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> Lis
     m = plot.load_metrics(d, ("success_rate", "episodes"))
     if np.all(np.isnan(m["episodes"])):
       raise ValueError(f"{d}: --compare needs an 'episodes' column in metrics.csv")
-    a = arms.setdefault((plot.run_info(d)["task"], labels[d]), {"runs": 0, "first": [], "last": []})
+    arm = (plot.run_info(d)["task"], labels[d])
+    a = arms.setdefault(arm, {"runs": 0, "first": [], "last": []})
     a["runs"] += 1
-    a["first"] += list(first_reached(m["success_rate"], m["episodes"], m["env_steps"], level, around))
+    a["first"] += list(first_reached(m["success_rate"], m["episodes"], m["env_steps"], level,
+                                     around))
     a["last"] += [m["env_steps"][-1]] * m["success_rate"].shape[0]
   rows = [f"success >= {level:g} by {by / 1e6:g}M env steps per seed (success: mean over the "
           f"episodes that ended within +-{around:,.0f} env steps)", "",
-          "| task | arm | runs | seeds | reached by " f"{by / 1e6:g}M | first at, per seed (M env steps) |",
+          f"| task | arm | runs | seeds | reached by {by / 1e6:g}M | first at, per seed (M env "
+          "steps) |",
           "|---|---|---|---|---|---|"]
   counted = {}
   for (task, label), a in sorted(arms.items()):
