@@ -153,6 +153,18 @@ def first_reached(value, episodes, steps, levels, half_width: float):
   return np.where(hit.any(-1), steps[hit.argmax(-1)], np.nan)
 
 
+def _run_firsts(run_dir: str, levels, around: float, option: str):
+  """:func:`first_reached` of a run's seeds (``levels.shape + (S,)`` env steps) and its last
+  logged env step; ValueError naming ``option`` when the run logs no episode counts."""
+  import numpy as np
+  from experiments import plot
+  m = plot.load_metrics(run_dir, ("success_rate", "episodes"))
+  if np.all(np.isnan(m["episodes"])):
+    raise ValueError(f"{run_dir}: {option} needs an 'episodes' column in metrics.csv")
+  return (first_reached(m["success_rate"], m["episodes"], m["env_steps"], levels, around),
+          m["env_steps"][-1])
+
+
 def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
   """For each success ``level``: the env step (per seed) at which the mean success over the
   episodes that ended within +- ``around`` steps first reached it, and how many seeds had by each
@@ -163,11 +175,9 @@ def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
   run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
   firsts, lasts, labels = [], [], set()
   for d in run_dirs:
-    m = plot.load_metrics(d, ("success_rate", "episodes"))
-    if np.all(np.isnan(m["episodes"])):
-      raise ValueError(f"{d}: --first-at needs an 'episodes' column in metrics.csv")
-    firsts.append(first_reached(m["success_rate"], m["episodes"], m["env_steps"], levels, around))
-    lasts += [m["env_steps"][-1]] * m["success_rate"].shape[0]
+    first, last = _run_firsts(d, levels, around, "--first-at")
+    firsts.append(first)
+    lasts += [last] * first.shape[-1]
     info = plot.run_info(d)
     labels.add(f"{info['task']} {info['label']}")
   lasts = np.asarray(lasts)
@@ -203,15 +213,11 @@ def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> Lis
   labels = plot.distinguishing_labels(run_dirs)
   arms: dict = {}
   for d in run_dirs:
-    m = plot.load_metrics(d, ("success_rate", "episodes"))
-    if np.all(np.isnan(m["episodes"])):
-      raise ValueError(f"{d}: --compare needs an 'episodes' column in metrics.csv")
-    arm = (plot.run_info(d)["task"], labels[d])
-    a = arms.setdefault(arm, {"runs": 0, "first": [], "last": []})
+    first, last = _run_firsts(d, level, around, "--compare")
+    a = arms.setdefault((plot.run_info(d)["task"], labels[d]), {"runs": 0, "first": [], "last": []})
     a["runs"] += 1
-    a["first"] += list(first_reached(m["success_rate"], m["episodes"], m["env_steps"], level,
-                                     around))
-    a["last"] += [m["env_steps"][-1]] * m["success_rate"].shape[0]
+    a["first"] += list(first)
+    a["last"] += [last] * len(first)
   rows = [f"success >= {level:g} by {by / 1e6:g}M env steps per seed (success: mean over the "
           f"episodes that ended within +-{around:,.0f} env steps)", "",
           f"| task | arm | runs | seeds | reached by {by / 1e6:g}M | first at, per seed (M env "
