@@ -165,6 +165,17 @@ def _run_firsts(run_dir: str, levels, around: float, option: str):
           m["env_steps"][-1])
 
 
+def arms(run_dirs) -> dict:
+  """Run directories grouped into arms as ``experiments.plot`` pools them (same task, label and
+  hyperparameters; seeds may differ): {(task, label): [run_dir, ...]}, runs in the order given."""
+  from experiments import plot
+  labels = plot.distinguishing_labels(run_dirs)
+  grouped: dict = {}
+  for d in run_dirs:
+    grouped.setdefault((plot.run_info(d)["task"], labels[d]), []).append(d)
+  return grouped
+
+
 def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
   """For each success ``level``: the env step (per seed) at which the mean success over the
   episodes that ended within +- ``around`` steps first reached it, and how many seeds had by each
@@ -208,23 +219,21 @@ def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> Lis
   import itertools
   import numpy as np
   from scipy import stats
-  from experiments import plot
   run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
-  labels = plot.distinguishing_labels(run_dirs)
-  arms: dict = {}
-  for d in run_dirs:
-    first, last = _run_firsts(d, level, around, "--compare")
-    a = arms.setdefault((plot.run_info(d)["task"], labels[d]), {"runs": 0, "first": [], "last": []})
-    a["runs"] += 1
-    a["first"] += list(first)
-    a["last"] += [last] * len(first)
+  pooled: dict = {}
+  for arm, dirs in arms(run_dirs).items():
+    a = pooled[arm] = {"runs": len(dirs), "first": [], "last": []}
+    for d in dirs:
+      first, last = _run_firsts(d, level, around, "--compare")
+      a["first"] += list(first)
+      a["last"] += [last] * len(first)
   rows = [f"success >= {level:g} by {by / 1e6:g}M env steps per seed (success: mean over the "
           f"episodes that ended within +-{around:,.0f} env steps)", "",
           f"| task | arm | runs | seeds | reached by {by / 1e6:g}M | first at, per seed (M env "
           "steps) |",
           "|---|---|---|---|---|---|"]
   counted = {}
-  for (task, label), a in sorted(arms.items()):
+  for (task, label), a in sorted(pooled.items()):
     first, n = np.asarray(a["first"]), len(a["first"])
     k = int(np.sum(first <= by))
     cells = " / ".join("-" if np.isnan(x) else f"{x / 1e6:.2f}" for x in first)
@@ -286,14 +295,15 @@ def main(argv=None) -> int:
   if args.first_at is not None and not all(0 <= x <= 1 for x in args.first_at):
     ap.error(f"--first-at levels are success rates in [0, 1], got {args.first_at}")
   paths = args.paths
-  if args.first_at is not None:          # the run directories pooled into one table
+  if args.first_at is not None:          # the run directories, by arm
     runs = [p for p in paths if os.path.isdir(p)]
     paths = [p for p in paths if not os.path.isdir(p)]
     if runs and args.compare is not None:
       for level in args.first_at:
         print("\n".join(compare_table(runs, level, args.compare, around=args.around or 1e5)) + "\n")
-    elif runs:
-      print("\n".join(first_at_table(runs, args.first_at, around=args.around or 1e5)) + "\n")
+    elif runs:                           # one table per arm: runs of one config pool
+      for dirs in arms(runs).values():
+        print("\n".join(first_at_table(dirs, args.first_at, around=args.around or 1e5)) + "\n")
   for path in paths:
     if os.path.isdir(path):
       rows = learning_table(path, around=args.around)

@@ -154,5 +154,10 @@ def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
   assert float(tests[0][4]) == pytest.approx(p, rel=1e-2)
   rt.main(["--first-at", "0.5", "--compare", "1e6", *runs])
   assert "3 of 4 vs 0 of 5" in capsys.readouterr().out
+  # --first-at alone: one table per arm, the two MFSC runs pooled, not all runs in one table
+  rt.main(["--first-at", "0.5", *runs])
+  out = capsys.readouterr().out
+  heads = [line for line in out.splitlines() if line.startswith("metaworld/window-open")]
+  assert len(heads) == 3 and [h.split(", ")[1] for h in heads] == ["5 seeds", "4 seeds", "2 seeds"]
   with pytest.raises(SystemExit):
     rt.main(["--compare", "1e6", *runs])                              # needs --first-at
