@@ -6,6 +6,8 @@
                                                                 # there (the runs' seeds pooled)
   python -m benchmarks.results_tables --first-at 0.5 --compare 1e6 runs/*  # arms (runs pooled by
                                     # config) against each other: seeds there by 1M, Fisher's test
+  python -m benchmarks.results_tables --first-at 0.5 --compare 1e6 --chart first_at.png runs/*
+                                    # the same seeds as a strip chart, one row per arm
 
 Each file is recognised by its content: benchmarks.render (``mjx`` + ``mujoco_renderer``),
 benchmarks.physics (``tasks``), benchmarks.train (``presets``); a directory is a learning run
@@ -208,6 +210,74 @@ def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
   return rows
 
 
+def pooled_firsts(run_dirs, level: float, around: float = 1e5) -> dict:
+  """Per arm (:func:`arms`), the env step at which each seed first reached success ``level``
+  (NaN: not by its last step) and each seed's last logged step: {(task, label): {"runs": int,
+  "first": [S floats], "last": [S floats]}}, seeds in the order of the runs given."""
+  run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
+  pooled: dict = {}
+  for arm, dirs in arms(run_dirs).items():
+    a = pooled[arm] = {"runs": len(dirs), "first": [], "last": []}
+    for d in dirs:
+      first, last = _run_firsts(d, level, around, "--compare")
+      a["first"] += list(first)
+      a["last"] += [last] * len(first)
+  return pooled
+
+
+def draw_first_at_panel(ax, pooled: dict, task: str, level: float, by: float) -> None:
+  """One row per arm of ``task`` (``pooled`` as :func:`pooled_firsts` gives it): a filled dot at
+  each seed's first step at success >= ``level``, an open one at the last logged step of a seed
+  that had not got there, and a dashed line at the budget ``by``; the row's label counts the
+  seeds there by ``by``. Seeds of a row are spread a little in y so equal steps stay visible."""
+  import numpy as np
+  labels = sorted(label for t, label in pooled if t == task)
+  for row, label in enumerate(labels):
+    a = pooled[(task, label)]
+    first, last = np.asarray(a["first"], float), np.asarray(a["last"], float)
+    y = row + np.linspace(-0.2, 0.2, len(first)) if len(first) > 1 else np.full(len(first), row)
+    got = ~np.isnan(first)
+    ax.scatter(first[got] / 1e6, y[got], color=f"C{row % 10}", zorder=3)
+    ax.scatter(last[~got] / 1e6, y[~got], facecolors="none", edgecolors=f"C{row % 10}", zorder=3)
+  ax.axvline(by / 1e6, color="0.3", linestyle="--", linewidth=1)
+  counts = [f"{label}\n{int(np.sum(np.asarray(pooled[(task, label)]['first']) <= by))} of "
+            f"{len(pooled[(task, label)]['first'])} by {by / 1e6:g}M" for label in labels]
+  ax.set_yticks(range(len(labels)))
+  ax.set_yticklabels(counts, fontsize=8)
+  ax.set_ylim(-0.5, len(labels) - 0.5)
+  ax.set_xlim(left=0)
+  ax.set_xlabel("env steps per seed (M)")
+  from matplotlib.lines import Line2D
+  ax.legend(handles=[Line2D([], [], marker="o", linestyle="", color="0.3",
+                            label=f"first at success >= {level:g}"),
+                     Line2D([], [], marker="o", linestyle="", markerfacecolor="none",
+                            color="0.3", label="not by its last logged step")],
+            loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=2, fontsize=8, frameon=False)
+  ax.set_title(f"{task}: when each seed first reached success {level:g}", fontsize=9)
+  ax.grid(axis="x", alpha=0.3)
+
+
+def first_at_chart(run_dirs, levels, by: float, out_path: str, around: float = 1e5) -> str:
+  """:func:`draw_first_at_panel` for every task (rows) and level (columns) of the runs, as one
+  PNG at ``out_path``; returns the path."""
+  import os
+  from experiments import plot
+  plt = plot._plt()
+  per_level = [pooled_firsts(run_dirs, lv, around) for lv in levels]
+  tasks = sorted({t for t, _ in per_level[0]})
+  n_arms = max(sum(1 for t, _ in per_level[0] if t == task) for task in tasks)
+  fig, axes = plt.subplots(len(tasks), len(levels), squeeze=False,
+                           figsize=(6.5 * len(levels), (0.55 * n_arms + 1.3) * len(tasks)))
+  for i, task in enumerate(tasks):
+    for j, (lv, pooled) in enumerate(zip(levels, per_level)):
+      draw_first_at_panel(axes[i][j], pooled, task, lv, by)
+  fig.tight_layout()
+  os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
+  plot._save_chart(fig, out_path)
+  plt.close(fig)
+  return out_path
+
+
 def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> List[str]:
   """Arms against each other at one budget: for each arm (runs pooled as in
   ``experiments.plot``: same task, label and hyperparameters, seeds differing), how many seeds
@@ -219,14 +289,7 @@ def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> Lis
   import itertools
   import numpy as np
   from scipy import stats
-  run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
-  pooled: dict = {}
-  for arm, dirs in arms(run_dirs).items():
-    a = pooled[arm] = {"runs": len(dirs), "first": [], "last": []}
-    for d in dirs:
-      first, last = _run_firsts(d, level, around, "--compare")
-      a["first"] += list(first)
-      a["last"] += [last] * len(first)
+  pooled = pooled_firsts(run_dirs, level, around)
   rows = [f"success >= {level:g} by {by / 1e6:g}M env steps per seed (success: mean over the "
           f"episodes that ended within +-{around:,.0f} env steps)", "",
           f"| task | arm | runs | seeds | reached by {by / 1e6:g}M | first at, per seed (M env "
@@ -287,9 +350,14 @@ def main(argv=None) -> int:
                   help="with --first-at: the runs pooled into arms by config, each arm's seeds "
                        "that reached each LEVEL within STEPS env steps, and Fisher's exact test "
                        "between every two arms of a task")
+  ap.add_argument("--chart", default=None, metavar="PNG",
+                  help="with --compare: also draw each arm's seeds (when they reached each "
+                       "LEVEL) as a strip chart into PNG")
   args = ap.parse_args(argv)
   if args.compare is not None and (args.first_at is None or args.compare <= 0):
     ap.error("--compare STEPS needs --first-at LEVEL and STEPS > 0")
+  if args.chart is not None and args.compare is None:
+    ap.error("--chart PNG needs --first-at LEVEL --compare STEPS")
   if args.around is not None and args.around <= 0:
     ap.error(f"--around must be > 0 env steps, got {args.around}")
   if args.first_at is not None and not all(0 <= x <= 1 for x in args.first_at):
@@ -301,6 +369,9 @@ def main(argv=None) -> int:
     if runs and args.compare is not None:
       for level in args.first_at:
         print("\n".join(compare_table(runs, level, args.compare, around=args.around or 1e5)) + "\n")
+      if args.chart:
+        print(first_at_chart(runs, args.first_at, args.compare, args.chart,
+                             around=args.around or 1e5) + "\n")
     elif runs:                           # one table per arm: runs of one config pool
       for dirs in arms(runs).values():
         print("\n".join(first_at_table(dirs, args.first_at, around=args.around or 1e5)) + "\n")

@@ -161,3 +161,21 @@ def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
   assert len(heads) == 3 and [h.split(", ")[1] for h in heads] == ["5 seeds", "4 seeds", "2 seeds"]
   with pytest.raises(SystemExit):
     rt.main(["--compare", "1e6", *runs])                              # needs --first-at
+  # the strip chart: per arm (sorted), a filled dot at each seed's first step, an open one at the
+  # last logged step of a seed that never got there
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  fig, ax = plt.subplots()
+  rt.draw_first_at_panel(ax, rt.pooled_firsts(runs, 0.5), "metaworld/window-open", 0.5, 1e6)
+  xs = [sorted(c.get_offsets()[:, 0].tolist()) for c in ax.collections]
+  assert xs[:4] == [[1.1], [1.0, 1.0, 1.2, 1.2],          # MFSC: full-a's third seed, the rest
+                    [0.2, 0.3, 0.5], [1.0]]                # MFSC (w/o Dyn)
+  assert ax.collections[1].get_facecolors().size == 0      # open markers: no face
+  assert [tk.get_text() for tk in ax.get_yticklabels()][1] == "MFSC (w/o Dyn)\n3 of 4 by 1M"
+  plt.close(fig)
+  png = tmp_path / "chart" / "first_at.png"
+  rt.main(["--first-at", "0.5,0.8", "--compare", "1e6", "--chart", str(png), *runs])
+  assert png.stat().st_size > 0
+  with pytest.raises(SystemExit):
+    rt.main(["--first-at", "0.5", "--chart", str(png), *runs])         # needs --compare
