@@ -8,7 +8,7 @@
 # $OUT (or ./out): render.json physics.json train.json, and runs/<run>/ (config.json, metrics.csv)
 # of each learning run.
 # Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learnab] [profile] [learn]
-#          [pickdtype] [antbench] [antlearn] [ant] [analyse] [savecache]
+#          [pickdtype] [antbench] [antlearn] [ant] [analyse] [ship] [stow] [land] [savecache]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
@@ -41,9 +41,24 @@
 #            `experiments.fused_spread` (where along the encoder the features draw together),
 #            `experiments.eval_sweep` (every view condition, $EVAL_EPISODES episodes, default 10)
 #            and `experiments.plot interpret` (attention, Grad-CAM, the policy's mean action)
-#            -> $OUT/analysis_<run>.tgz, one small file per run (the checkpoints themselves are
-#            too large to bring back, and they go with the machine), rewritten after each of the
+#            -> $OUT/analysis_<run>.tgz, one small file per run (the checkpoints go with the machine
+#            unless `ship` brings them back in pieces), rewritten after each of the
 #            three, so a call cut off by its time limit keeps what had finished
+#   ship     a learning run to the next session's machine (a 4-seed checkpoint is ~260 MiB; a call
+#            brings back 8 files of at most 16 MiB, 64 MiB in all, and carries 64 MiB with the
+#            working tree): the newest checkpoint of each run of $SHIP_RUNS (default $LEARN_TASK)
+#            with its config.json and metrics.csv, as one tar in pieces of $SHIP_SIZE (split -b;
+#            default 15m). Call $SHIP_CALL (default 0) brings back pieces $SHIP_PER_CALL*k ..
+#            (default 4 a call) into $OUT/ship/, with ship.sha256 (every piece's checksum);
+#            SHIP_CALL=0 makes the tar from the checkpoints as they are then, and the calls after
+#            it (back to back, on the warm machine) bring the rest: it prints how many calls.
+#   stow     HERE, not on the device: the pieces those calls brought back (their ship/ folders,
+#            $STOW_FROM) checked and regrouped into .ckpt/00, .ckpt/01 ... (ignored by git),
+#            $STOW_PER_CALL (default 3) pieces and ship.sha256 each, so each fits one call's carry
+#   land     next session, after carrying each .ckpt/NN in a call of its own (`mkdir -p
+#            /tmp/landing && cp .ckpt/NN/* /tmp/landing/`, like the wheels): checks the pieces
+#            in /tmp/landing ($LAND_DIR) against ship.sha256 and unpacks the runs into runs/, so
+#            `learn` of the same LEARN_TASK resumes them; a missing or damaged piece stops the call
 # (a run named with characters outside [A-Za-z0-9._-] comes back with "-" for each)
 # learn / antlearn continue a run of the same name left by an earlier call on the warm machine.
 # RENDER_ARGS / PHYSICS_ARGS replace those benchmarks' arguments (sizes, batches, tasks).
@@ -51,9 +66,10 @@
 # one slow compile cannot eat the whole call; the benchmarks write their JSON after every
 # measurement, so a step cut short keeps what it measured.
 set -u
-out=${OUT:-out}; mkdir -p "$out"
+out=${OUT:-out}
 py=${PYTHON:-python3}   # the interpreter with jax and the wheels (tests point it at theirs)
 steps=${*:-render physics train learn}
+[ "$steps" = stow ] || mkdir -p "$out"   # stow runs here, in the checkout, and writes only .ckpt/
 # drop Warp's module-load chatter and repeats (MJX-Warp prints an overflow warning per step)
 quiet() { grep -v -e '^Module ' -e 'load on device' | awk '!seen[$0]++' ; }
 # a learning run's config.json + metrics.csv into $out/runs/<run>/ (a run dir for
@@ -124,6 +140,55 @@ analyse_runs() {
     echo "analyse: $run: $(ls "$d" | wc -l) files -> $tgz"
   done
 }
+# the newest checkpoint (+ config.json, metrics.csv) of each run in $1 as pieces of one tar in
+# /tmp/ship (SHIP_CALL=0 makes them), and call $SHIP_CALL's share of them with ship.sha256 -> $out/ship/
+ship_runs() {
+  local dir=/tmp/ship call=${SHIP_CALL:-0} per=${SHIP_PER_CALL:-4} run ck step files=() n i
+  if [ "$call" = 0 ]; then
+    for run in $1; do
+      ck="runs/gpu_$run/checkpoints"
+      step=$(ls "$ck" 2>/dev/null | grep -x '[0-9][0-9]*' | sort -n | tail -1)
+      if [ -z "$step" ]; then echo "ship: $run: no checkpoint in $ck"; continue; fi
+      files+=("runs/gpu_$run/config.json" "runs/gpu_$run/metrics.csv" "$ck/$step")
+      [ -f "$ck/host_$step.json" ] && files+=("$ck/host_$step.json")
+      echo "ship: $run: checkpoint $step, $(du -sh "$ck/$step" | cut -f1)"
+    done
+    [ ${#files[@]} -gt 0 ] || { echo "ship: no checkpoint to ship"; return 1; }
+    rm -rf "$dir"; mkdir -p "$dir"
+    tar -cf - "${files[@]}" | split -b "${SHIP_SIZE:-15m}" -d -a 2 - "$dir/ship.tar." || return 1
+    (cd "$dir" && sha256sum ship.tar.* > ship.sha256)
+  fi
+  [ -f "$dir/ship.sha256" ] || { echo "ship: nothing packed in $dir (SHIP_CALL=0 first, on this machine)"; return 1; }
+  n=$(wc -l < "$dir/ship.sha256")
+  [ $((call * per)) -lt "$n" ] || { echo "ship: call $call: no pieces left ($n pieces)"; return 1; }
+  mkdir -p "$out/ship" && cp "$dir/ship.sha256" "$out/ship/"
+  for ((i = call * per; i < (call + 1) * per && i < n; i++)); do
+    cp "$(printf "%s/ship.tar.%02d" "$dir" "$i")" "$out/ship/"; done
+  echo "ship: call $call of $(( (n + per - 1) / per )) (SHIP_CALL 0..$(( (n + per - 1) / per - 1 ))): pieces $((call * per))-$((i - 1)) of $n -> $out/ship/"
+}
+# here: the ship/ folders in $1 -> .ckpt/NN/ of $STOW_PER_CALL pieces each, every piece checked
+stow_pieces() {
+  local per=${STOW_PER_CALL:-3} sha="" d f src i=0
+  for d in $1; do [ -f "$d/ship.sha256" ] && sha="$d/ship.sha256"; done
+  [ -n "$sha" ] || { echo "stow: no ship.sha256 in $1"; return 1; }
+  rm -rf .ckpt/[0-9][0-9]
+  for f in $(awk '{print $2}' "$sha"); do
+    src=""; for d in $1; do [ -f "$d/$f" ] && src="$d/$f"; done
+    [ -n "$src" ] || { echo "stow: $f is in none of $1 (a ship call missed?)"; return 1; }
+    [ "$(sha256sum < "$src" | cut -d' ' -f1)" = "$(awk -v f="$f" '$2 == f {print $1}' "$sha")" ] \
+      || { echo "stow: $src is damaged"; return 1; }
+    d=$(printf ".ckpt/%02d" $((i / per))); mkdir -p "$d"; cp "$src" "$sha" "$d/"; i=$((i + 1))
+  done
+  echo "stow: $i pieces -> $(ls -d .ckpt/[0-9][0-9] | tr '\n' ' ')(carry one per call, then land)"
+}
+# the pieces in $LAND_DIR, checked against its ship.sha256, unpacked into runs/
+land_runs() {
+  local dir=${LAND_DIR:-/tmp/landing}
+  [ -f "$dir/ship.sha256" ] || { echo "land: no ship.sha256 in $dir"; return 1; }
+  (cd "$dir" && sha256sum -c --quiet ship.sha256) || { echo "land: pieces missing or damaged; nothing unpacked"; return 1; }
+  (cd "$dir" && cat $(awk '{print $2}' ship.sha256)) | tar -x || return 1
+  echo "land: $(cd "$dir" && cat $(awk '{print $2}' ship.sha256) | tar -t | cut -d/ -f1-2 | sort -u | tr '\n' ' ')"
+}
 # /tmp/analysis_$1 -> $2, written beside and renamed, so a kill mid-write leaves the last whole one
 pack_analysis() { tar -czf "$2.part" -C /tmp "analysis_$1" && mv -f "$2.part" "$2"; }
 # ant-nocolor's fast-preset throughput with rendering (the physics / render / learner split)
@@ -185,6 +250,9 @@ EOF
                cp "$d/summary.txt" "$out/profile_$n.txt" 2>/dev/null; cp "$d/ops.csv" "$out/profile_${n}_ops.csv" 2>/dev/null
              done ;;
     analyse) analyse_runs "${ANALYSE_RUNS:-${LEARN_TASK:-drawer-close}}" ;;
+    ship)    ship_runs "${SHIP_RUNS:-${LEARN_TASK:-drawer-close}}" || exit 4 ;;
+    land)    land_runs || exit 4 ;;
+    stow)    stow_pieces "${STOW_FROM:?STOW_FROM: the ship/ folders the ship calls brought back}" || exit 4 ;;
     antbench) ant_bench ;;
     antlearn) learn_runs ant-nocolor ;;
     ant)     ant_bench; learn_runs ant-nocolor ;;
@@ -192,6 +260,6 @@ EOF
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
                | split -b 15m -d -a 1 - "$out/gpucache.tgz."; ls -la "$out"/gpucache.tgz.* ;;
-    *) echo "unknown step $s (unpack render physics train learnab profile learn pickdtype antbench antlearn ant analyse savecache)"; exit 2 ;;
+    *) echo "unknown step $s (unpack render physics train learnab profile learn pickdtype antbench antlearn ant analyse ship stow land savecache)"; exit 2 ;;
   esac
 done

@@ -213,3 +213,74 @@ def test_pack_wheels_sizes_its_pieces_so_each_call_fits(tmp_path):
   r = subprocess.run(["bash", "benchmarks/pack_wheels.sh"], cwd=repo, capture_output=True,
                      text=True, env={**env, "CALL_MIB": "2", "PIECE_MIB": "2"}, timeout=120)
   assert r.returncode == 1 and "would pass 2 MiB" in r.stdout   # a forced size is still checked
+
+
+def _campaign(steps, cwd, **env):
+  return subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), *steps], cwd=cwd,
+                        env={**os.environ, "PYTHON": sys.executable, **env},
+                        capture_output=True, text=True, timeout=120)
+
+
+def test_ship_stow_land_carry_a_run_to_another_machine_where_it_resumes(tmp_path, trained_run):
+  # `ship` brings a run's newest checkpoint back in pieces, a few per device call (the tool returns
+  # 8 files of <= 16 MiB); `stow` (here) checks them and regroups them into .ckpt/NN/ to carry one
+  # group per call; `land` on the next machine checks and unpacks them, and the run resumes there.
+  import shutil
+  from experiments import ppo_metaworld
+  src = tmp_path / "gpu1"
+  run = src / "runs" / "gpu_e2e.lr=1"
+  shutil.copytree(trained_run, run)
+  ck = run / "checkpoints"
+  shutil.copytree(ck / "1", ck / "0")                       # an older checkpoint: left behind
+  shutil.copy(ck / "host_1.json", ck / "host_0.json")
+  ship = dict(SHIP_RUNS="e2e.lr=1 missing", SHIP_SIZE="256k", SHIP_PER_CALL="2")
+  backs, call, calls = [], 0, None
+  while calls is None or call < calls:
+    out = tmp_path / f"out{call}"
+    r = _campaign(["ship"], src, OUT=str(out), SHIP_CALL=str(call), **ship)
+    assert r.returncode == 0, r.stdout + r.stderr
+    if call == 0:
+      assert "ship: missing: no checkpoint" in r.stdout and "checkpoint 1," in r.stdout, r.stdout
+      calls = int(r.stdout.split(f"call 0 of ")[1].split()[0])
+      pieces = len((out / "ship" / "ship.sha256").read_text().splitlines())
+      assert calls == -(-pieces // 2) and calls > 1, r.stdout
+    got = sorted(p.name for p in (out / "ship").iterdir())
+    assert got == ["ship.sha256"] + [f"ship.tar.{i:02d}" for i in
+                                     range(2 * call, min(2 * call + 2, pieces))], got
+    assert max(p.stat().st_size for p in (out / "ship").iterdir()) <= 256 * 1024
+    backs.append(str(out / "ship"))
+    call += 1
+  r = _campaign(["ship"], src, OUT=str(tmp_path / "outx"), SHIP_CALL=str(calls), **ship)
+  assert r.returncode == 4 and "no pieces left" in r.stdout
+  # stow, here: all pieces checked, 3 to a carry group; a call that did not come back is named
+  here = tmp_path / "checkout"
+  here.mkdir()
+  r = _campaign(["stow"], here, STOW_FROM=" ".join(backs[:-1]))
+  assert r.returncode == 4 and "is in none of" in r.stdout and not (here / "out").exists()
+  r = _campaign(["stow"], here, STOW_FROM=" ".join(backs), STOW_PER_CALL="3")
+  assert r.returncode == 0, r.stdout + r.stderr
+  groups = sorted((here / ".ckpt").iterdir())
+  assert [len(list(g.glob("ship.tar.*"))) for g in groups] == [3] * (pieces // 3) + (
+      [pieces % 3] if pieces % 3 else [])
+  landing = tmp_path / "landing"                        # each group's call: cp .ckpt/NN/* there
+  landing.mkdir()
+  for g in groups:
+    for p in g.iterdir():
+      shutil.copy(p, landing / p.name)
+  # a piece lost on the way: nothing is unpacked, and the call stops before `learn`
+  dst = tmp_path / "gpu2"
+  dst.mkdir()
+  partial = tmp_path / "partial"
+  shutil.copytree(landing, partial)
+  (partial / "ship.tar.01").unlink()
+  r = _campaign(["land", "learn"], dst, LAND_DIR=str(partial), LEARN_TASK="e2e.lr=1")
+  assert r.returncode == 4 and "nothing unpacked" in r.stdout and not (dst / "runs").exists()
+  r = _campaign(["land"], dst, LAND_DIR=str(landing))
+  assert r.returncode == 0 and "runs/gpu_e2e.lr=1" in r.stdout, r.stdout + r.stderr
+  got = dst / "runs" / "gpu_e2e.lr=1"
+  assert sorted(p.name for p in (got / "checkpoints").iterdir()) == ["1", "host_1.json"]
+  for f in ["config.json", "metrics.csv", "checkpoints/1/_CHECKPOINT_METADATA"]:
+    assert (got / f).read_bytes() == (run / f).read_bytes(), f
+  assert ppo_metaworld.main(["--resume", str(got), "--total-timesteps", "32", "--no-progress"]) == 0
+  rows = (got / "metrics.csv").read_text().splitlines()
+  assert rows[-1].split(",")[0] == "2" and (got / "checkpoints" / "2").is_dir()
