@@ -229,7 +229,8 @@ def draw_first_at_panel(ax, pooled: dict, task: str, level: float, by: float) ->
   """One row per arm of ``task`` (``pooled`` as :func:`pooled_firsts` gives it): a filled dot at
   each seed's first step at success >= ``level``, an open one at the last logged step of a seed
   that had not got there, and a dashed line at the budget ``by``; the row's label counts the
-  seeds there by ``by``. Seeds of a row are spread a little in y so equal steps stay visible."""
+  seeds there by ``by`` (or says where an arm stopped short of it). Seeds of a row are spread a
+  little in y so equal steps stay visible."""
   import numpy as np
   labels = sorted(label for t, label in pooled if t == task)
   for row, label in enumerate(labels):
@@ -240,8 +241,13 @@ def draw_first_at_panel(ax, pooled: dict, task: str, level: float, by: float) ->
     ax.scatter(first[got] / 1e6, y[got], color=f"C{row % 10}", zorder=3)
     ax.scatter(last[~got] / 1e6, y[~got], facecolors="none", edgecolors=f"C{row % 10}", zorder=3)
   ax.axvline(by / 1e6, color="0.3", linestyle="--", linewidth=1)
-  counts = [f"{label}\n{int(np.sum(np.asarray(pooled[(task, label)]['first']) <= by))} of "
-            f"{len(pooled[(task, label)]['first'])} by {by / 1e6:g}M" for label in labels]
+  counts = []
+  for label in labels:
+    a = pooled[(task, label)]
+    counts.append(f"{label}\n" + (f"stopped at {min(a['last']) / 1e6:.2f}M"
+                                   if min(a["last"]) < 0.99 * by else   # as compare_table's n/a
+                                   f"{int(np.sum(np.asarray(a['first']) <= by))} of "
+                                   f"{len(a['first'])} by {by / 1e6:g}M"))
   ax.set_yticks(range(len(labels)))
   ax.set_yticklabels(counts, fontsize=8)
   ax.set_ylim(-0.5, len(labels) - 0.5)

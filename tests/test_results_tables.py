@@ -172,7 +172,8 @@ def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
   assert xs[:4] == [[1.1], [1.0, 1.0, 1.2, 1.2],          # MFSC: full-a's third seed, the rest
                     [0.2, 0.3, 0.5], [1.0]]                # MFSC (w/o Dyn)
   assert ax.collections[1].get_facecolors().size == 0      # open markers: no face
-  assert [tk.get_text() for tk in ax.get_yticklabels()][1] == "MFSC (w/o Dyn)\n3 of 4 by 1M"
+  assert [tk.get_text() for tk in ax.get_yticklabels()] == [
+      "MFSC\n0 of 5 by 1M", "MFSC (w/o Dyn)\n3 of 4 by 1M", "RAD\nstopped at 0.50M"]
   plt.close(fig)
   png = tmp_path / "chart" / "first_at.png"
   rt.main(["--first-at", "0.5,0.8", "--compare", "1e6", "--chart", str(png), *runs])
