@@ -186,8 +186,9 @@ land_runs() {
   local dir=${LAND_DIR:-/tmp/landing}
   [ -f "$dir/ship.sha256" ] || { echo "land: no ship.sha256 in $dir"; return 1; }
   (cd "$dir" && sha256sum -c --quiet ship.sha256) || { echo "land: pieces missing or damaged; nothing unpacked"; return 1; }
-  (cd "$dir" && cat $(awk '{print $2}' ship.sha256)) | tar -x || return 1
-  echo "land: $(cd "$dir" && cat $(awk '{print $2}' ship.sha256) | tar -t | cut -d/ -f1-2 | sort -u | tr '\n' ' ')"
+  local names   # tar's status is the pipeline's; -v lists what it unpacked, so one read of the pieces
+  names=$( (cd "$dir" && cat $(awk '{print $2}' ship.sha256)) | tar -xv) || return 1
+  echo "land: $(echo "$names" | cut -d/ -f1-2 | sort -u | tr '\n' ' ')"
 }
 # /tmp/analysis_$1 -> $2, written beside and renamed, so a kill mid-write leaves the last whole one
 pack_analysis() { tar -czf "$2.part" -C /tmp "analysis_$1" && mv -f "$2.part" "$2"; }

@@ -225,6 +225,12 @@ def pooled_firsts(run_dirs, level: float, around: float = 1e5) -> dict:
   return pooled
 
 
+def _stopped_short(arm: dict, by: float) -> bool:
+  """An arm of :func:`pooled_firsts` whose runs stopped before ``by`` env steps (1% slack: a run
+  stopped at 999,424 reached 1M): its seeds that had not reached a level may still have."""
+  return min(arm["last"]) < 0.99 * by
+
+
 def draw_first_at_panel(ax, pooled: dict, task: str, level: float, by: float) -> None:
   """One row per arm of ``task`` (``pooled`` as :func:`pooled_firsts` gives it): a filled dot at
   each seed's first step at success >= ``level``, an open one at the last logged step of a seed
@@ -233,6 +239,7 @@ def draw_first_at_panel(ax, pooled: dict, task: str, level: float, by: float) ->
   little in y so equal steps stay visible."""
   import numpy as np
   labels = sorted(label for t, label in pooled if t == task)
+  ticks = []
   for row, label in enumerate(labels):
     a = pooled[(task, label)]
     first, last = np.asarray(a["first"], float), np.asarray(a["last"], float)
@@ -240,16 +247,12 @@ def draw_first_at_panel(ax, pooled: dict, task: str, level: float, by: float) ->
     got = ~np.isnan(first)
     ax.scatter(first[got] / 1e6, y[got], color=f"C{row % 10}", zorder=3)
     ax.scatter(last[~got] / 1e6, y[~got], facecolors="none", edgecolors=f"C{row % 10}", zorder=3)
+    ticks.append(f"{label}\n" + (f"stopped at {last.min() / 1e6:.2f}M" if _stopped_short(a, by)
+                                  else f"{int(np.sum(first <= by))} of {len(first)} by "
+                                       f"{by / 1e6:g}M"))
   ax.axvline(by / 1e6, color="0.3", linestyle="--", linewidth=1)
-  counts = []
-  for label in labels:
-    a = pooled[(task, label)]
-    counts.append(f"{label}\n" + (f"stopped at {min(a['last']) / 1e6:.2f}M"
-                                   if min(a["last"]) < 0.99 * by else   # as compare_table's n/a
-                                   f"{int(np.sum(np.asarray(a['first']) <= by))} of "
-                                   f"{len(a['first'])} by {by / 1e6:g}M"))
   ax.set_yticks(range(len(labels)))
-  ax.set_yticklabels(counts, fontsize=8)
+  ax.set_yticklabels(ticks, fontsize=8)
   ax.set_ylim(-0.5, len(labels) - 0.5)
   ax.set_xlim(left=0)
   ax.set_xlabel("env steps per seed (M)")
@@ -306,7 +309,7 @@ def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> Lis
     first, n = np.asarray(a["first"]), len(a["first"])
     k = int(np.sum(first <= by))
     cells = " / ".join("-" if np.isnan(x) else f"{x / 1e6:.2f}" for x in first)
-    if min(a["last"]) < 0.99 * by:
+    if _stopped_short(a, by):
       reached = f"n/a: stopped at {min(a['last']) / 1e6:.2f}M"
     else:
       reached = f"{k} of {n}"
