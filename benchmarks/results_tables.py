@@ -200,8 +200,9 @@ def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
           f"episodes that ended within +-{around:,.0f} env steps; last logged step "
           f"{lasts.min() / 1e6:.2f}M" + ("" if lasts.min() == lasts.max() else
                                          f"-{lasts.max() / 1e6:.2f}M"),
-          "", "| success >= | first at, per seed (M env steps) | "
-          + " | ".join(f"seeds by {x / 1e6:g}M" for x in marks) + " | seeds by the last step |",
+          "", "| " + " | ".join(["success >=", "first at, per seed (M env steps)"]
+                                + [f"seeds by {x / 1e6:g}M" for x in marks]
+                                + ["seeds by the last step"]) + " |",
           "|---|---|" + "---|" * (len(marks) + 1)]
   for lv, first in zip(levels, np.concatenate(firsts, axis=-1)):   # first: (S,) of all runs
     cells = " / ".join("-" if np.isnan(x) else f"{x / 1e6:.2f}" for x in first)

@@ -112,6 +112,15 @@ def test_first_at_gives_each_seeds_first_step_at_a_success_level(tmp_path, capsy
   rows = rt.first_at_table([str(tmp_path), str(other)], [0.5], around=100000)
   assert "3 seeds" in rows[0] and "seeds by 1M" in rows[2]
   assert _cells(rows[4])[2:] == ["2 of 3", "2 of 3", "2 of 3"]
+  # a run shorter than the first mark (0.5M) has no "seeds by" columns, and no empty one either
+  short = tmp_path / "short"
+  short.mkdir()
+  (short / "config.json").write_text((tmp_path / "config.json").read_text())
+  (short / "metrics.csv").write_text("iteration,env_steps,seed,episodes,success_rate\n" + "".join(
+      f"{it},{it * 25000},0,2,1.0\n" for it in range(1, 9)))
+  rows = rt.first_at_table(str(short), [0.5], around=100000)
+  assert _cells(rows[2]) == ["success >=", "first at, per seed (M env steps)", "seeds by the last step"]
+  assert len(_cells(rows[3])) == len(_cells(rows[4])) == 3
   with pytest.raises(SystemExit):
     rt.main(["--first-at", "80", str(tmp_path)])
 
