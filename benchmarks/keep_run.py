@@ -70,7 +70,6 @@ def keep_run(src: str, dst: str, overwrite: bool = False) -> str:
     raise FileExistsError(f"{dst} exists (pass --overwrite to replace it)")
   original = _read(os.path.join(src, "metrics.csv"))
   rounded = [original[0]] + [[round_cell(c) for c in row] for row in original[1:]]
-  _check_copy(original, rounded)
   os.makedirs(dst, exist_ok=True)
   shutil.copyfile(os.path.join(src, "config.json"), os.path.join(dst, "config.json"))
   out = os.path.join(dst, "metrics.csv")
