@@ -116,10 +116,11 @@ def load_metrics(run_dir: str, metrics: Sequence[str] = METRICS) -> Dict[str, np
 
 
 # config fields that change speed or bookkeeping rather than what is learned (or that the
-# label already names in words): never shown as "field=value" in a label
+# label already names in words): never shown as "field=value" in a label. compute_dtype is not
+# one of them: bfloat16 changes the arithmetic, and may change what is learned (RESULTS, session 53)
 _NOT_IN_LABEL = frozenset({
     "seed", "first_seed", "num_seeds", "total_timesteps", "total_steps", "iters_per_chunk",
-    "checkpoint_every", "keep_checkpoints", "devices", "compute_dtype", "joint_encoder_pass",
+    "checkpoint_every", "keep_checkpoints", "devices", "joint_encoder_pass",
     "flatten_optimizer", "env", "algo", "bisim", "mlr", "dyn", "fusion", "momentum_target",
     "noisy_view"})
 

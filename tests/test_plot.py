@@ -187,13 +187,13 @@ def test_sparse_success_points_are_kept_and_joined():
 
 
 def test_runs_of_different_hyperparameters_are_not_pooled(tmp_path):
-  # Two MFSC runs on one task that differ in lr (and in num_seeds / compute_dtype, which say
+  # Two MFSC runs on one task that differ in lr (and in num_seeds / iters_per_chunk, which say
   # nothing about what is learned) are two curves; a third run with the first's lr pools with
   # it, and the run off the common lr is named by it.
   root = str(tmp_path)
-  a = _run(root, "a", "mfsc", "long", seeds=2, lr=2e-4, compute_dtype="float32")
-  b = _run(root, "b", "mfsc", "long", seeds=3, lr=6e-4, compute_dtype="bfloat16")
-  c = _run(root, "c", "mfsc", "long", seeds=1, lr=2e-4, compute_dtype="bfloat16")
+  a = _run(root, "a", "mfsc", "long", seeds=2, lr=2e-4, iters_per_chunk=4)
+  b = _run(root, "b", "mfsc", "long", seeds=3, lr=6e-4, iters_per_chunk=1)
+  c = _run(root, "c", "mfsc", "long", seeds=1, lr=2e-4, iters_per_chunk=1)
   nodyn = _run(root, "d", "mfsc", "long", seeds=2, lr=2e-4, dyn=False)
   labels = plot.distinguishing_labels([a, b, c, nodyn])
   # (the lr most of them share is left unnamed)
@@ -202,6 +202,19 @@ def test_runs_of_different_hyperparameters_are_not_pooled(tmp_path):
   assert sorted(g) == ["MFSC", "MFSC (lr=0.0006)", "MFSC (w/o Dyn)"]
   assert g["MFSC"]["episode_return"].shape[0] == 3     # a's 2 seeds + c's 1
   assert g["MFSC (lr=0.0006)"]["episode_return"].shape[0] == 3
+
+
+def test_runs_of_different_compute_dtypes_are_not_pooled(tmp_path):
+  # bfloat16 compute changes the arithmetic of every matmul and convolution, so a float32 set of
+  # seeds is its own arm (two 4-seed w/o SAFM sets, one of each, learned very differently)
+  root = str(tmp_path)
+  bf = _run(root, "bf", "mfsc", "long", seeds=4, fusion="mean", compute_dtype="bfloat16")
+  f32 = _run(root, "f32", "mfsc", "long", seeds=4, fusion="mean", compute_dtype="float32",
+             first_seed=4)
+  labels = plot.distinguishing_labels([bf, f32])
+  assert labels == {bf: "MFSC (w/o SAFM, compute_dtype=bfloat16)",
+                    f32: "MFSC (w/o SAFM, compute_dtype=float32)"}
+  assert sorted(plot.group_runs([bf, f32])["toy/reach"]) == sorted(labels.values())
 
 
 def test_runs_from_before_a_field_existed_pool_with_its_default(tmp_path):
