@@ -263,7 +263,7 @@ def draw_first_at_panel(ax, pooled: dict, task: str, level: float, by: float) ->
                      Line2D([], [], marker="o", linestyle="", markerfacecolor="none",
                             color="0.3", label="not by its last logged step")],
             loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=2, fontsize=8, frameon=False)
-  ax.set_title(f"{task}: when each seed first reached success {level:g}", fontsize=9)
+  ax.set_title(f"{task}:\nwhen each seed first reached success {level:g}", fontsize=9)
   ax.grid(axis="x", alpha=0.3)
 
 
@@ -276,8 +276,12 @@ def first_at_chart(run_dirs, levels, by: float, out_path: str, around: float = 1
   per_level = [pooled_firsts(run_dirs, lv, around) for lv in levels]
   tasks = sorted({t for t, _ in per_level[0]})
   n_arms = max(sum(1 for t, _ in per_level[0] if t == task) for task in tasks)
+  # each panel's arm labels sit left of its axes: room for the longest (~0.065 in a character
+  # at fontsize 8), so a long "field=value" label does not run into the panel beside it
+  longest = max(len(label) for _, label in per_level[0])
   fig, axes = plt.subplots(len(tasks), len(levels), squeeze=False,
-                           figsize=(6.5 * len(levels), (0.55 * n_arms + 1.3) * len(tasks)))
+                           figsize=((3.8 + 0.065 * longest) * len(levels),
+                                    (0.55 * n_arms + 1.3) * len(tasks)))
   for i, task in enumerate(tasks):
     for j, (lv, pooled) in enumerate(zip(levels, per_level)):
       draw_first_at_panel(axes[i][j], pooled, task, lv, by)
