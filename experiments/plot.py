@@ -543,9 +543,11 @@ def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
   cams, attn, _ = jax.jit(lambda a, b: ev.grad_cam(p, config, a, b, target))(flat_pix, flat_prop)
   name = os.path.basename(os.path.normpath(run_dir))
   crop = np.asarray(ev.network_input(config, flat_pix)[0])
+  what = ("[state]-token attention (last block)" if config.fusion == "attention" else
+          f"{config.fusion} fusion's fixed weights (w/o SAFM: no attention)")
   paths = [plot_attention(crop[0], np.asarray(attn), env.views,
                           os.path.join(out_dir, f"attention_{name}.png"),
-                          f"{name} seed {seed}: [state]-token attention (last block)")]
+                          f"{name} seed {seed}: {what}")]
   t_idx = np.linspace(0, steps - 1, samples).astype(int)     # spread over time and worlds
   idx = t_idx * num_envs + np.arange(samples) % num_envs
   paths.append(plot_gradcam(crop[idx], np.asarray(cams)[idx], env.views,
