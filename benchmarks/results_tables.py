@@ -335,6 +335,115 @@ def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> Lis
   return rows
 
 
+def _seed_firsts_by_key(run_dirs, field: str, level: float, around: float) -> dict:
+  """The seeds of ``run_dirs`` grouped for pairing on ``field``: {(task, label, rest of the
+  config): {value of field: {(base seed, seed index): (first step at success >= level or NaN,
+  last logged step)}}}. A seed's index is its program's ``first_seed`` plus its place in the run,
+  so seed 5 of base key 0 is the same agent and env key (``mfsc_jax.ppo.seed_keys``) in any run.
+  ValueError when one seed of one arm and value appears in two runs."""
+  from experiments import plot
+  out: dict = {}
+  for d in run_dirs:
+    c = plot._config(d)
+    cfg = {**plot._config_defaults(c.get("algo", "")), **c}
+    if field not in cfg:
+      raise ValueError(f"{d}: no config field {field!r} to pair on")
+    info = plot.run_info(d)
+    rest = tuple(sorted((k, repr(plot._hashable(v))) for k, v in cfg.items()
+                        if k != field and k not in plot.SEED_OR_SPEED_FIELDS))
+    first, last = _run_firsts(d, level, around, "--paired")
+    seeds = out.setdefault((info["task"], info["label"], rest), {}).setdefault(
+        str(plot._hashable(cfg[field])), {})
+    for i, f in enumerate(first):
+      key = (cfg.get("seed", 0), cfg.get("first_seed", 0) + i)
+      if key in seeds:
+        raise ValueError(f"{d}: seed {key[1]} of base key {key[0]} is in two runs of "
+                         f"{info['label']} with {field}={cfg[field]}: keep one of them")
+      seeds[key] = (float(f), float(last))
+  return out
+
+
+def _order(a, b):
+  """Which of two seeds (each ``(first step or NaN, last logged step)``) reached a level first:
+  "a", "b", "tie" (the same step), "neither", or "undecided" (one got there after the other's
+  run had stopped, so the other might have been first)."""
+  import math
+  (fa, la), (fb, lb) = a, b
+  if math.isnan(fa) and math.isnan(fb):
+    return "neither"
+  if math.isnan(fb):
+    return "a" if fa <= lb else "undecided"
+  if math.isnan(fa):
+    return "b" if fb <= la else "undecided"
+  return "tie" if fa == fb else ("a" if fa < fb else "b")
+
+
+def _pair_summary(task: str, arm: str, va: str, vb: str, pairs) -> str:
+  """One summary row of :func:`paired_table` for ``pairs``: [(order from :func:`_order`, first
+  step of va's seed, first step of vb's seed)]."""
+  import numpy as np
+  from scipy import stats
+  count = lambda o: sum(p[0] == o for p in pairs)
+  (win, lose), sign = ((va, vb), 1) if count("a") >= count("b") else ((vb, va), -1)
+  nw, nl = max(count("a"), count("b")), min(count("a"), count("b"))
+  sign_p = stats.binomtest(nw, nw + nl, 0.5, alternative="greater").pvalue if nw + nl else 1.0
+  lag = np.array([sign * (fb - fa) for _, fa, fb in pairs if not (np.isnan(fa) or np.isnan(fb))])
+  row = (f"| {task} | {arm} | {win} first in {nw} of {nw + nl} ordered pairs (against {lose}; "
+         f"{count('neither')} neither, {count('undecided')} undecided, {count('tie')} tied) | "
+         f"{sign_p:.2g} | {len(lag)} | ")
+  if np.any(lag != 0):
+    w = stats.wilcoxon(lag, alternative="greater", method="exact")
+    return row + f"{np.median(lag) / 1e6:+.2f} | {w.pvalue:.2g} |"
+  return row + "- | - |"
+
+
+def paired_table(run_dirs, field: str, level: float, around: float = 1e5) -> List[str]:
+  """Seeds paired across runs that differ only in config ``field`` (and in seed or speed
+  fields): the same task, label, rest of the config, base seed and seed index, so each pair
+  starts from the same agent and env key. Per pair, the env step at which each first reached
+  success ``level`` (:func:`first_reached`); per arm and two values of ``field`` (and over all
+  arms of a task, where several pair up), how many pairs one value got there first (a seed that
+  never did counts as later only where it ran past the other's step), the sign test on those
+  pairs and the exact Wilcoxon signed-rank test on the step differences of the pairs where both
+  got there, both one-sided in the direction seen."""
+  import itertools
+  import numpy as np
+  run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
+  groups = _seed_firsts_by_key(run_dirs, field, level, around)
+  cell = lambda s: "-" if np.isnan(s[0]) else f"{s[0] / 1e6:.2f}"
+  rows, summary, per_task = [], [], {}
+  for (task, label, _), by_value in sorted(groups.items(), key=lambda kv: kv[0][:2]):
+    for va, vb in itertools.combinations(sorted(by_value), 2):
+      keys = sorted(set(by_value[va]) & set(by_value[vb]))
+      if not keys:
+        continue
+      pairs = []
+      for k in keys:
+        a, b = by_value[va][k], by_value[vb][k]
+        order = _order(a, b)
+        pairs.append((order, a[0], b[0]))
+        rows.append(f"| {task} | {label} | {k[0]}, {k[1]} | {cell(a)} / {cell(b)} | "
+                    f"{ {'a': va, 'b': vb}.get(order, order)} |")
+      summary.append(_pair_summary(task, label, va, vb, pairs))
+      per_task.setdefault((task, va, vb), []).append(pairs)
+  if not rows:
+    return [f"success >= {level:g}: no seeds pair up on {field} (same task, arm, rest of the "
+            "config, base key and seed index)"]
+  for (task, va, vb), arms_pairs in sorted(per_task.items()):
+    if len(arms_pairs) > 1:
+      summary.append(_pair_summary(task, f"all {len(arms_pairs)} arms", va, vb,
+                                   [p for pairs in arms_pairs for p in pairs]))
+  values = sorted({v for by_value in groups.values() for v in by_value})
+  return ([f"success >= {level:g}: seeds of the same base key and index, in runs that differ only "
+           f"in {field} (success: mean over the episodes that ended within +-{around:,.0f} env "
+           "steps; -: not by the run's last logged step)", "",
+           f"| task | arm | seed (base key, index) | first at (M env steps), {field} "
+           f"{' / '.join(values)} | first |", "|---|---|---|---|---|"] + rows +
+          ["", f"| task | arm | which {field} got there first | sign test, one-sided p | pairs "
+           "where both did | median lag of the other (M env steps) | Wilcoxon signed-rank, "
+           "one-sided p |", "|---|---|---|---|---|---|---|"] + summary)
+
+
 def tables(doc: dict) -> List[str]:
   if "mjx" in doc and "mujoco_renderer" in doc:
     return render_table(doc)
@@ -367,7 +476,13 @@ def main(argv=None) -> int:
   ap.add_argument("--chart", default=None, metavar="PNG",
                   help="with --compare: also draw each arm's seeds (when they reached each "
                        "LEVEL) as a strip chart into PNG")
+  ap.add_argument("--paired", default=None, metavar="FIELD",
+                  help="with --first-at: seeds of the same base key and index in runs that "
+                       "differ only in config FIELD (e.g. compute_dtype), paired, with a sign "
+                       "test and Wilcoxon's signed-rank test on when each reached each LEVEL")
   args = ap.parse_args(argv)
+  if args.paired is not None and args.first_at is None:
+    ap.error("--paired FIELD needs --first-at LEVEL")
   if args.compare is not None and (args.first_at is None or args.compare <= 0):
     ap.error("--compare STEPS needs --first-at LEVEL and STEPS > 0")
   if args.chart is not None and args.compare is None:
@@ -380,13 +495,20 @@ def main(argv=None) -> int:
   if args.first_at is not None:          # the run directories, by arm
     runs = [p for p in paths if os.path.isdir(p)]
     paths = [p for p in paths if not os.path.isdir(p)]
+    if runs and args.paired is not None:
+      for level in args.first_at:
+        try:
+          rows = paired_table(runs, args.paired, level, around=args.around or 1e5)
+        except ValueError as e:
+          ap.error(str(e))
+        print("\n".join(rows) + "\n")
     if runs and args.compare is not None:
       for level in args.first_at:
         print("\n".join(compare_table(runs, level, args.compare, around=args.around or 1e5)) + "\n")
       if args.chart:
         print(first_at_chart(runs, args.first_at, args.compare, args.chart,
                              around=args.around or 1e5) + "\n")
-    elif runs:                           # one table per arm: runs of one config pool
+    elif runs and args.paired is None:   # one table per arm: runs of one config pool
       for dirs in arms(runs).values():
         print("\n".join(first_at_table(dirs, args.first_at, around=args.around or 1e5)) + "\n")
   for path in paths:

@@ -115,14 +115,15 @@ def load_metrics(run_dir: str, metrics: Sequence[str] = METRICS) -> Dict[str, np
   return out
 
 
-# config fields that change speed or bookkeeping rather than what is learned (or that the
-# label already names in words): never shown as "field=value" in a label. compute_dtype is not
-# one of them: bfloat16 changes the arithmetic, and may change what is learned (RESULTS, session 53)
-_NOT_IN_LABEL = frozenset({
+# config fields that name a seed or change only speed and bookkeeping, not what is learned.
+# compute_dtype is not one of them: bfloat16 changes the arithmetic (RESULTS, sessions 53-54)
+SEED_OR_SPEED_FIELDS = frozenset({
     "seed", "first_seed", "num_seeds", "total_timesteps", "total_steps", "iters_per_chunk",
     "checkpoint_every", "keep_checkpoints", "devices", "joint_encoder_pass",
-    "flatten_optimizer", "env", "algo", "bisim", "mlr", "dyn", "fusion", "momentum_target",
-    "noisy_view"})
+    "flatten_optimizer"})
+# ... never shown as "field=value" in a label, nor the fields the label already names in words
+_NOT_IN_LABEL = SEED_OR_SPEED_FIELDS | {
+    "env", "algo", "bisim", "mlr", "dyn", "fusion", "momentum_target", "noisy_view"}
 
 
 def _config(run_dir: str) -> Dict:

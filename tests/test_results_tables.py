@@ -189,3 +189,56 @@ def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
   assert png.stat().st_size > 0
   with pytest.raises(SystemExit):
     rt.main(["--first-at", "0.5", "--chart", str(png), *runs])         # needs --compare
+
+
+def test_paired_matches_seeds_by_key_across_one_field_and_tests_who_got_there_first(tmp_path):
+  import json
+  import pytest
+
+  def run(name, successes, iters=48, **cfg):
+    """One run, one seed per entry of ``successes``: the iteration from which that seed
+    succeeds in every episode (None: never); 25,000 env steps per iteration, so the +-100k mean
+    first reaches 0.5 at the switch's own iteration."""
+    d = tmp_path / name
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({"config": {
+        "env": "metaworld/window-open", "algo": "mfsc", "lr": 2e-4, "seed": 0, **cfg}}))
+    lines = ["iteration,env_steps,seed,episodes,success_rate"]
+    for it in range(1, iters + 1):
+      lines += [f"{it},{it * 25000},{s},2,{float(k is not None and it >= k)}"
+                for s, k in enumerate(successes)]
+    (d / "metrics.csv").write_text("\n".join(lines) + "\n")
+    return str(d)
+
+  bf = dict(compute_dtype="bfloat16")
+  f32 = dict(compute_dtype="float32", iters_per_chunk=4)    # a speed field: still pairs
+  runs = [run("nodyn-bf16", [10, 20, None, 30], dyn=False, **bf),
+          run("nodyn-f32-a", [8, 14], dyn=False, **f32),   # seeds 0, 1: float32 first in both
+          run("nodyn-f32-b", [None, None], iters=20, dyn=False, first_seed=2, **f32),
+          run("full-bf16", [13], **bf), run("full-f32", [6], **f32),
+          run("full-f32-lr", [1], **{**f32, "lr": 6e-4})]  # another lr: pairs with nothing
+  rows = rt.paired_table(runs, "compute_dtype", 0.5)
+  assert "bfloat16 / float32" in rows[2]
+  pairs = [_cells(r)[1:] for r in rows if r.startswith("| metaworld") and "ordered" not in r]
+  assert pairs == [
+      ["MFSC", "0, 0", "0.33 / 0.15", "float32"],
+      ["MFSC (w/o Dyn)", "0, 0", "0.25 / 0.20", "float32"],
+      ["MFSC (w/o Dyn)", "0, 1", "0.50 / 0.35", "float32"],
+      ["MFSC (w/o Dyn)", "0, 2", "- / -", "neither"],
+      ["MFSC (w/o Dyn)", "0, 3", "0.75 / -", "undecided"]]   # float32's run stopped at 0.5M
+  summary = {_cells(r)[1]: _cells(r)[2:] for r in rows if "ordered" in r}
+  # sign test: P(X >= k) for X ~ Binomial(n, 1/2); Wilcoxon, all lags positive: 2^-n
+  assert summary["MFSC (w/o Dyn)"][0].startswith("float32 first in 2 of 2 ordered pairs")
+  assert "1 neither, 1 undecided, 0 tied" in summary["MFSC (w/o Dyn)"][0]
+  assert [float(x) for x in summary["MFSC (w/o Dyn)"][1:]] == pytest.approx([0.25, 2, 0.1, 0.25])
+  assert [float(x) for x in summary["all 2 arms"][1:]] == pytest.approx(
+      [0.125, 3, 0.15, 0.125], rel=0.05)               # p printed to 2 significant digits
+  # a seed in two runs of one arm and value is an error, not a silent pick of one
+  runs.append(run("nodyn-f32-again", [9], dyn=False, **f32))
+  with pytest.raises(ValueError, match="seed 0 of base key 0 is in two runs"):
+    rt.paired_table(runs, "compute_dtype", 0.5)
+  with pytest.raises(SystemExit):
+    rt.main(["--first-at", "0.5", "--paired", "no_such_field", *runs[:2]])
+  with pytest.raises(SystemExit):
+    rt.main(["--paired", "compute_dtype", *runs[:2]])          # needs --first-at
+  assert "no seeds pair up" in rt.paired_table(runs[3:4], "compute_dtype", 0.5)[0]
