@@ -444,6 +444,61 @@ def paired_table(run_dirs, field: str, level: float, around: float = 1e5) -> Lis
            "one-sided p |", "|---|---|---|---|---|---|---|"] + summary)
 
 
+def paired_chart(run_dirs, field: str, levels, out_path: str, around: float = 1e5) -> str:
+  """:func:`paired_table`'s pairs as a dumbbell chart at ``out_path``, one panel per success
+  level: one row per pair of seeds (arm, base key, index), a dot per value of ``field`` where that
+  seed first reached the level (an open one at its last logged step where it never did), and a
+  line between the two, so a lag shows as the line's length and its side. Returns the path."""
+  import itertools
+  import os
+  import numpy as np
+  from experiments import plot
+  plt = plot._plt()
+  run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
+  per_level = [_seed_firsts_by_key(run_dirs, field, lv, around) for lv in levels]
+  values = sorted({v for by_value in per_level[0].values() for v in by_value})
+  rows = []                              # (row label, [(value, (first, last)) per level])
+  for group in sorted(per_level[0], key=lambda g: g[:2]):
+    task, label, _ = group
+    for va, vb in itertools.combinations(sorted(per_level[0][group]), 2):
+      for k in sorted(set(per_level[0][group][va]) & set(per_level[0][group][vb])):
+        rows.append((f"{label}, seed {k[0]}/{k[1]}",
+                     [{v: g[group][v][k] for v in (va, vb)} for g in per_level]))
+  if not rows:
+    raise ValueError(f"no seeds pair up on {field}")
+  fig, axes = plt.subplots(1, len(levels), squeeze=False, sharey=True,
+                           figsize=(3.5 + 4.2 * len(levels), 0.32 * len(rows) + 1.8))
+  colors = {v: f"C{i % 10}" for i, v in enumerate(values)}
+  for j, lv in enumerate(levels):
+    ax = axes[0][j]
+    for y, (_, per) in enumerate(rows):
+      seeds = per[j]
+      xs = [(s[0] if not np.isnan(s[0]) else s[1]) / 1e6 for s in seeds.values()]
+      ax.plot(xs, [y] * len(xs), color="0.75", linewidth=2, zorder=1)
+      for v, s in seeds.items():
+        got = not np.isnan(s[0])
+        ax.scatter([(s[0] if got else s[1]) / 1e6], [y], zorder=3, edgecolors=colors[v],
+                   facecolors=colors[v] if got else "none")
+    ax.set_yticks(range(len(rows)))
+    ax.set_yticklabels([r[0] for r in rows], fontsize=8)
+    ax.set_ylim(len(rows) - 0.5, -0.5)
+    ax.set_xlim(left=0)
+    ax.set_xlabel("env steps per seed (M)")
+    ax.set_title(f"{', '.join(sorted({t for t, _, _ in per_level[0]}))}:\nwhen each seed first "
+                 f"reached success {lv:g}, paired on {field}", fontsize=9)
+    ax.grid(axis="x", alpha=0.3)
+  from matplotlib.lines import Line2D
+  handles = [Line2D([], [], marker="o", linestyle="", color=colors[v], label=f"{field}={v}")
+             for v in values] + [Line2D([], [], marker="o", linestyle="", color="0.3",
+                                        markerfacecolor="none", label="not by its last logged step")]
+  fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
+  fig.tight_layout(rect=(0, 0.06, 1, 1))
+  os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
+  plot._save_chart(fig, out_path)
+  plt.close(fig)
+  return out_path
+
+
 def tables(doc: dict) -> List[str]:
   if "mjx" in doc and "mujoco_renderer" in doc:
     return render_table(doc)
@@ -480,9 +535,13 @@ def main(argv=None) -> int:
                   help="with --first-at: seeds of the same base key and index in runs that "
                        "differ only in config FIELD (e.g. compute_dtype), paired, with a sign "
                        "test and Wilcoxon's signed-rank test on when each reached each LEVEL")
+  ap.add_argument("--paired-chart", default=None, metavar="PNG",
+                  help="with --paired: also draw the pairs as a dumbbell chart into PNG")
   args = ap.parse_args(argv)
   if args.paired is not None and args.first_at is None:
     ap.error("--paired FIELD needs --first-at LEVEL")
+  if args.paired_chart is not None and args.paired is None:
+    ap.error("--paired-chart PNG needs --first-at LEVEL --paired FIELD")
   if args.compare is not None and (args.first_at is None or args.compare <= 0):
     ap.error("--compare STEPS needs --first-at LEVEL and STEPS > 0")
   if args.chart is not None and args.compare is None:
@@ -502,6 +561,12 @@ def main(argv=None) -> int:
         except ValueError as e:
           ap.error(str(e))
         print("\n".join(rows) + "\n")
+      if args.paired_chart:
+        try:
+          print(paired_chart(runs, args.paired, args.first_at, args.paired_chart,
+                             around=args.around or 1e5) + "\n")
+        except ValueError as e:
+          ap.error(str(e))
     if runs and args.compare is not None:
       for level in args.first_at:
         print("\n".join(compare_table(runs, level, args.compare, around=args.around or 1e5)) + "\n")

@@ -191,7 +191,8 @@ def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
     rt.main(["--first-at", "0.5", "--chart", str(png), *runs])         # needs --compare
 
 
-def test_paired_matches_seeds_by_key_across_one_field_and_tests_who_got_there_first(tmp_path):
+def test_paired_matches_seeds_by_key_across_one_field_and_tests_who_got_there_first(tmp_path,
+                                                                                    monkeypatch):
   import json
   import pytest
 
@@ -242,3 +243,19 @@ def test_paired_matches_seeds_by_key_across_one_field_and_tests_who_got_there_fi
   with pytest.raises(SystemExit):
     rt.main(["--paired", "compute_dtype", *runs[:2]])          # needs --first-at
   assert "no seeds pair up" in rt.paired_table(runs[3:4], "compute_dtype", 0.5)[0]
+  # the dumbbell chart: a row per pair, filled where the seed got there, open at its last step
+  import matplotlib
+  matplotlib.use("Agg")
+  from experiments import plot
+  drawn = []
+  monkeypatch.setattr(plot, "_save_chart", lambda fig, path: drawn.append(fig))
+  rt.paired_chart(runs[:5], "compute_dtype", [0.5], str(tmp_path / "pairs.png"))
+  ax = drawn[0].axes[0]
+  assert [t.get_text() for t in ax.get_yticklabels()] == [
+      "MFSC, seed 0/0", "MFSC (w/o Dyn), seed 0/0", "MFSC (w/o Dyn), seed 0/1",
+      "MFSC (w/o Dyn), seed 0/2", "MFSC (w/o Dyn), seed 0/3"]
+  dots = [(tuple(c.get_offsets()[0]), c.get_facecolors().size > 0) for c in ax.collections]
+  assert dots[:2] == [((13 * 25000 / 1e6, 0), True), ((6 * 25000 / 1e6, 0), True)]
+  assert dots[-2:] == [((0.75, 4), True), ((0.5, 4), False)]  # float32 stopped at 0.5M
+  with pytest.raises(SystemExit):
+    rt.main(["--first-at", "0.5", "--paired-chart", str(tmp_path / "p.png"), *runs[:2]])
