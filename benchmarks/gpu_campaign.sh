@@ -23,6 +23,7 @@
 #            iteration was >= 15% faster than train_s2.json's (both from `train` steps of this call);
 #            also writes them to $LEARN_FLAGS_FILE (/tmp/learn_flags). PICK_F32_S=S stands in for a missing train_s2.json
 #            (float32 seconds per iteration from an earlier machine, when the call has no time for both)
+#            It picks by speed alone: bfloat16 also costs env steps to learn (RESULTS, session 54)
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
