@@ -196,6 +196,32 @@ def check_env(exp: Experiment, cfg: TrainConfig) -> None:
       f"{', '.join(n for n in known if n.startswith(prefixes)) or '(none registered)'}")
 
 
+# --------------------------------------------------------------------------- tables
+
+def markdown_rows(rows: Sequence[Dict[str, Any]], columns: Sequence[str]) -> List[str]:
+  """``rows`` (dicts) as a markdown table of ``columns``; floats to 4 decimals."""
+  lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+  for r in rows:
+    lines.append("| " + " | ".join(f"{r[c]:.4f}" if isinstance(r[c], float) else str(r[c])
+                                   for c in columns) + " |")
+  return lines
+
+
+def report_rows(rows: Sequence[Dict[str, Any]], columns: Sequence[str], out_dir: Optional[str],
+                filename: str) -> None:
+  """Prints :func:`markdown_rows`; with ``out_dir``, also writes the rows as CSV
+  ``out_dir/filename`` (the directory made if missing) and says where."""
+  print("\n".join(markdown_rows(rows, columns)))
+  if out_dir:
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, filename)
+    with open(path, "w", newline="") as f:
+      w = csv.DictWriter(f, fieldnames=list(columns))
+      w.writeheader()
+      w.writerows(rows)
+    print(f"wrote {path}")
+
+
 # --------------------------------------------------------------------------- logging
 
 

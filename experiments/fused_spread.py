@@ -18,7 +18,6 @@ Prints a markdown table; ``--out`` also writes it as CSV.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import sys
 from typing import Dict, List, Optional
@@ -43,14 +42,6 @@ def spreads_of(config, params, env, seeds, steps: int, key_seed: int = 0,
     rows.append({"seed": s, "observations": obs[0].shape[0],
                  **ev.feature_spreads(p, config, *obs)})
   return rows
-
-
-def markdown(rows: List[Dict]) -> List[str]:
-  lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-  for r in rows:
-    lines.append("| " + " | ".join(f"{r[c]:.4f}" if isinstance(r[c], float) else str(r[c])
-                                   for c in COLUMNS) + " |")
-  return lines
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -110,15 +101,7 @@ def main(argv: Optional[List[str]] = None) -> int:
   except (ValueError, FileNotFoundError, config_lib.ConfigError) as e:
     print(f"fused_spread: {e}", file=sys.stderr)
     return 2
-  print("\n".join(markdown(rows)))
-  if args.out:
-    os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, "fused_spread.csv")
-    with open(path, "w", newline="") as f:
-      w = csv.DictWriter(f, fieldnames=COLUMNS)
-      w.writeheader()
-      w.writerows(rows)
-    print(f"wrote {path}")
+  common.report_rows(rows, COLUMNS, args.out, "fused_spread.csv")
   return 0
 
 

@@ -570,6 +570,14 @@ def feature_spreads(params_seed, config: TrainConfig, pixels, proprio,
           "transition": transition}
 
 
+def fused_states(params_seed, config: TrainConfig, pixels, proprio) -> np.ndarray:
+  """The fused states ``(N, d)`` the heads read, in ``config``'s compute dtype, for ``pixels
+  (N, V, H, W, C)`` uint8 (centre-cropped as when acting) and ``proprio (N, P)``."""
+  _, _, fused, _ = _encoder_features(agent_of(params_seed, config), config, params_seed, pixels,
+                                     proprio, jax.random.PRNGKey(0))
+  return np.asarray(fused)
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _encoder_features(agent, config: TrainConfig, params_seed, pixels, proprio, key):
   from mfsc_jax import ppo
