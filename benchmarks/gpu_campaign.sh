@@ -8,7 +8,7 @@
 # $OUT (or ./out): render.json physics.json train.json, and runs/<run>/ (config.json, metrics.csv)
 # of each learning run.
 # Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learnab] [profile] [learn]
-#          [pickdtype] [antbench] [antlearn] [ant] [analyse] [ship] [stow] [land] [savecache]
+#          [pickdtype] [antbench] [antlearn] [ant] [analyse] [drift] [ship] [stow] [land] [savecache]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
@@ -45,6 +45,8 @@
 #            -> $OUT/analysis_<run>.tgz, one small file per run (the checkpoints go with the machine
 #            unless `ship` brings them back in pieces), rewritten after each of the
 #            three, so a call cut off by its time limit keeps what had finished
+#   drift    experiments.dtype_drift on $DRIFT_TASK (window-open) at the fast preset, 32 worlds,
+#            $DRIFT_ITERS (6) iterations: bfloat16's gradient error against float32's -> $OUT/drift/
 #   ship     a learning run to the next session's machine (a 4-seed checkpoint is ~260 MiB; a call
 #            brings back 8 files of at most 16 MiB, 64 MiB in all, and carries 64 MiB with the
 #            working tree): the newest checkpoint of each run of $SHIP_RUNS (default $LEARN_TASK)
@@ -219,6 +221,10 @@ for s in $steps; do
     train)   timeout "${T_TRAIN:-200}" $py -m benchmarks.train --presets ${TRAIN_PRESETS:-fast,paper} \
                --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
     learn)   learn_runs "${LEARN_TASK:-drawer-close}" ;;
+    drift)   # experiments.dtype_drift at the fast preset: bfloat16's gradients against float32's
+             timeout "${T_DRIFT:-300}" $py -m experiments.dtype_drift --task "${DRIFT_TASK:-window-open}" \
+               --num-envs 32 --no-dyn --standardize-fused true --iterations "${DRIFT_ITERS:-6}" \
+               --out "$out/drift" 2>&1 | quiet | grep -E '^iteration|\| all \||wrote' ;;
     learnab) for v in ${LEARNAB_VARIANTS:-base flat nocb}; do
                set_v="" xla=""
                case $v in base) ;; flat) set_v="--set flatten_optimizer=true" ;;
@@ -262,6 +268,6 @@ EOF
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
                | split -b 15m -d -a 1 - "$out/gpucache.tgz."; ls -la "$out"/gpucache.tgz.* ;;
-    *) echo "unknown step $s (unpack render physics train learnab profile learn pickdtype antbench antlearn ant analyse ship stow land savecache)"; exit 2 ;;
+    *) echo "unknown step $s (unpack render physics train learnab profile learn drift pickdtype antbench antlearn ant analyse ship stow land savecache)"; exit 2 ;;
   esac
 done

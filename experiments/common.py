@@ -213,13 +213,20 @@ def report_rows(rows: Sequence[Dict[str, Any]], columns: Sequence[str], out_dir:
   ``out_dir/filename`` (the directory made if missing) and says where."""
   print("\n".join(markdown_rows(rows, columns)))
   if out_dir:
-    os.makedirs(out_dir, exist_ok=True)
-    path = os.path.join(out_dir, filename)
-    with open(path, "w", newline="") as f:
-      w = csv.DictWriter(f, fieldnames=list(columns))
-      w.writeheader()
-      w.writerows(rows)
+    path = write_rows_csv(rows, columns, os.path.join(out_dir, filename))
     print(f"wrote {path}")
+
+
+def write_rows_csv(rows: Sequence[Dict[str, Any]], columns: Sequence[str], path: str) -> str:
+  """``rows`` as CSV at ``path`` (its directory made if missing), whole: written to a temporary
+  file and moved into place, so an interruption leaves the previous file. Returns ``path``."""
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  with open(path + ".tmp", "w", newline="") as f:
+    w = csv.DictWriter(f, fieldnames=list(columns))
+    w.writeheader()
+    w.writerows(rows)
+  os.replace(path + ".tmp", path)
+  return path
 
 
 # --------------------------------------------------------------------------- logging

@@ -28,12 +28,14 @@ params, batch and key:
   updates like sampling noise; well above 0 it is a bias, which adds up over them.
 
 Then float32's ``learn`` takes the rollout, and the next iteration collects with the new params.
-Prints markdown tables; ``--out`` also writes ``dtype_drift.csv``.
+Prints a markdown table per iteration as it is measured; ``--out`` also keeps all rows so far
+in ``dtype_drift.csv``.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from typing import Dict, List, Optional
 
@@ -218,11 +220,16 @@ def main(argv: Optional[List[str]] = None) -> int:
     new = rows_for_rollout(grads32, grads16, cfg, cfg16, one(ts.params), one(ts.target_params),
                            a, b, jax.random.fold_in(jax.random.PRNGKey(cfg.seed), it), it)
     rows += new
+    # each iteration's table as soon as it is measured (on CPU at the fast preset, ~20 min
+    # apart), and the CSV rewritten with all rows so far: an interrupted run keeps them
     print(f"iteration {it}: fused_err {new[0]['fused_err']:.4f}, fused_spread "
           f"{new[0]['fused_spread']:.4f}", flush=True)
+    common.report_rows(new, COLUMNS, None, "")
+    if args.out:
+      common.write_rows_csv(rows, COLUMNS, os.path.join(args.out, "dtype_drift.csv"))
+    sys.stdout.flush()
     if it + 1 < args.iterations:
       ts, _ = t32.learn(ts, ro)
-  common.report_rows(rows, COLUMNS, args.out, "dtype_drift.csv")
   return 0
 
 

@@ -62,3 +62,15 @@ def test_bfloat16_moves_gradients_less_than_another_minibatch_does():
   # ... by less than drawing another minibatch does, at this scale
   assert r["rel_err_dtype"] < r["rel_err_batch"] and r["cos_dtype"] > r["cos_batch"]
   assert 0.0 < r["fused_err"] < 1.0 and 0.0 < r["fused_spread"] < 1.0
+
+
+def test_main_prints_and_keeps_each_iterations_rows(tmp_path, capsys):
+  import csv
+  assert dd.main(["--env", "toy/reach", "--preset", "tiny", "--num-envs", "4", "--num-steps",
+                  "16", "--no-dyn", "--iterations", "1", "--out", str(tmp_path)]) == 0
+  out = capsys.readouterr().out
+  assert "iteration 0: fused_err" in out and "| 0 | total | all |" in out
+  with open(tmp_path / "dtype_drift.csv") as f:
+    rows = list(csv.DictReader(f))
+  assert {r["term"] for r in rows} == {"total", "ppo", "fus", "rec"}        # --no-dyn: no dyn
+  assert all(float(r["cos_dtype"]) > 0.99 for r in rows if r["group"] == "all")
