@@ -125,24 +125,30 @@ def test_first_at_gives_each_seeds_first_step_at_a_success_level(tmp_path, capsy
     rt.main(["--first-at", "80", str(tmp_path)])
 
 
-def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
+def _switch_run(root, name, successes, iters=40, **cfg):
+  """A window-open MFSC run dir ``root/name`` with one seed per entry of ``successes``: the
+  iteration from which that seed succeeds in every episode (None: never); 2 episodes end in each
+  of ``iters`` iterations of 25,000 env steps, so the +-100k mean first reaches 0.5 at the
+  switch's own iteration. ``cfg``: config fields over lr 2e-4."""
   import json
+  d = root / name
+  d.mkdir()
+  (d / "config.json").write_text(json.dumps({"config": {
+      "env": "metaworld/window-open", "algo": "mfsc", "lr": 2e-4, **cfg}}))
+  lines = ["iteration,env_steps,seed,episodes,success_rate"]
+  for it in range(1, iters + 1):
+    lines += [f"{it},{it * 25000},{s},2,{float(k is not None and it >= k)}"
+              for s, k in enumerate(successes)]
+  (d / "metrics.csv").write_text("\n".join(lines) + "\n")
+  return str(d)
+
+
+def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
   import math
   import pytest
 
-  def run(name, successes, iters=40, **cfg):
-    """One run, one seed per entry of ``successes``: the iteration from which that seed
-    succeeds in every episode (None: never); 25,000 env steps per iteration."""
-    d = tmp_path / name
-    d.mkdir()
-    (d / "config.json").write_text(json.dumps({"config": {
-        "env": "metaworld/window-open", "algo": "mfsc", "lr": 2e-4, **cfg}}))
-    lines = ["iteration,env_steps,seed,episodes,success_rate"]
-    for it in range(1, iters + 1):
-      lines += [f"{it},{it * 25000},{s},2,{float(k is not None and it >= k)}"
-                for s, k in enumerate(successes)]
-    (d / "metrics.csv").write_text("\n".join(lines) + "\n")
-    return str(d)
+  run = lambda name, successes, iters=40, **cfg: _switch_run(tmp_path, name, successes, iters,
+                                                             **cfg)
 
   # the +-100k mean reaches 0.5 at the switch's own iteration (5 of its 9 iterations succeed), so
   # full-a's third seed gets there at 1.1M: after the budget, though within the run
@@ -193,23 +199,10 @@ def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
 
 def test_paired_matches_seeds_by_key_across_one_field_and_tests_who_got_there_first(tmp_path,
                                                                                     monkeypatch):
-  import json
   import pytest
 
-  def run(name, successes, iters=48, **cfg):
-    """One run, one seed per entry of ``successes``: the iteration from which that seed
-    succeeds in every episode (None: never); 25,000 env steps per iteration, so the +-100k mean
-    first reaches 0.5 at the switch's own iteration."""
-    d = tmp_path / name
-    d.mkdir()
-    (d / "config.json").write_text(json.dumps({"config": {
-        "env": "metaworld/window-open", "algo": "mfsc", "lr": 2e-4, "seed": 0, **cfg}}))
-    lines = ["iteration,env_steps,seed,episodes,success_rate"]
-    for it in range(1, iters + 1):
-      lines += [f"{it},{it * 25000},{s},2,{float(k is not None and it >= k)}"
-                for s, k in enumerate(successes)]
-    (d / "metrics.csv").write_text("\n".join(lines) + "\n")
-    return str(d)
+  run = lambda name, successes, iters=48, **cfg: _switch_run(tmp_path, name, successes, iters,
+                                                             **{"seed": 0, **cfg})
 
   bf = dict(compute_dtype="bfloat16")
   f32 = dict(compute_dtype="float32", iters_per_chunk=4)    # a speed field: still pairs
