@@ -116,18 +116,15 @@ def term_gradients(trainer):
 
 
 def rollout_minibatches(trainer, ts, ro, rng):
-  """One seed's rollout ``ro`` (of train state ``ts``) as two disjoint minibatches A and B of
-  ``minibatch_size`` samples (``loss_terms`` draws its masks for that many) (``mfsc_jax.ppo.Batch``), with GAE advantages and targets as ``learn``
-  computes them; ``rng`` (numpy Generator) draws the split."""
+  """One seed's rollout ``ro`` (of train state ``ts``) as two disjoint minibatches A and B
+  (``mfsc_jax.ppo.Batch``) of ``minibatch_size`` samples, as many as ``loss_terms`` draws masks
+  for, with ``learn``'s GAE advantages and targets; ``rng`` (numpy Generator) draws the split."""
   import jax
   import jax.numpy as jnp
-  from mfsc_jax import losses, ppo
+  from mfsc_jax import ppo
   cfg = trainer.config
   traj = jax.tree.map(lambda x: x[0], ro.traj)                       # (T, E, ...)
-  _, _, last_value = trainer.act(ts.params, ro.last_pixels, ro.last_proprio, ts.key)
-  trunc = traj.truncation if cfg.bootstrap_truncation else jnp.zeros_like(traj.truncation)
-  adv, target = losses.gae(traj.reward, traj.value, traj.done, trunc, last_value[0], cfg.gamma,
-                           cfg.gae_lambda)
+  adv, target = (x[0] for x in trainer.advantages(ts.params, ro))
   T, E = traj.reward.shape
   # the next observation of step t is step t+1's (the last one's: the rollout's last); across
   # an episode end it is the reset, as in learn (L_dyn masks those samples out)
@@ -224,7 +221,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     # apart), and the CSV rewritten with all rows so far: an interrupted run keeps them
     print(f"iteration {it}: fused_err {new[0]['fused_err']:.4f}, fused_spread "
           f"{new[0]['fused_spread']:.4f}", flush=True)
-    common.report_rows(new, COLUMNS, None, "")
+    print("\n".join(common.markdown_rows(new, COLUMNS)))
     if args.out:
       common.write_rows_csv(rows, COLUMNS, os.path.join(args.out, "dtype_drift.csv"))
     sys.stdout.flush()

@@ -167,7 +167,8 @@ class Trainer(NamedTuple):
   ``init_from_seed_keys(keys (S, 2))`` starts from explicit per-seed keys (``seed_keys``).
   ``loss_terms(params, target_params, batch, key)`` exposes the per-seed loss (tests).
   Pieces for benchmarks / external rollouts (all jitted): ``collect(state) -> (state,
-  Rollout)``, ``learn(state, Rollout) -> (state, metrics)``, ``act(params, pixels (S, E, ...),
+  Rollout)``, ``learn(state, Rollout) -> (state, metrics)``, ``advantages(params, Rollout) ->
+  (advantages, targets) (S, T, E)`` (learn's GAE), ``act(params, pixels (S, E, ...),
   proprio (S, E, P), keys (S, 2)) -> (action, log_prob, value)`` and ``normalise(norm,
   reward (S, E), done (S, E)) -> (norm, normalised reward)``.
   """
@@ -179,6 +180,7 @@ class Trainer(NamedTuple):
   loss_terms: Callable
   collect: Callable
   learn: Callable
+  advantages: Callable
   act: Callable
   normalise: Callable
   agent: Agent
@@ -516,14 +518,19 @@ def make_train(config: TrainConfig, env) -> Trainer:
                     ep_length=ep_len, ep_success=ep_succ, ep_counted=ep_cnt)
     return ts, ro
 
+  def advantages_of(params, ro: "Rollout"):
+    """GAE of a rollout under each seed's ``params`` -> (advantages, value targets), (S, T, E)."""
+    traj = ro.traj
+    last_value = networks.seed_map(value_fn)(params, ro.last_pixels, ro.last_proprio)
+    truncs = traj.truncation if cfg.bootstrap_truncation else jnp.zeros_like(traj.truncation)
+    return jax.vmap(
+        lambda r, v, d, tr, lv: losses.gae(r, v, d, tr, lv, cfg.gamma, cfg.gae_lambda)
+    )(traj.reward, traj.value, traj.done, truncs, last_value)
+
   def learn(ts: TrainState, ro: "Rollout"):
     """GAE + epochs of minibatch updates, seed after seed -> (ts, metrics (S,))."""
     traj = ro.traj
-    last_value = networks.seed_map(value_fn)(ts.params, ro.last_pixels, ro.last_proprio)
-    truncs = traj.truncation if cfg.bootstrap_truncation else jnp.zeros_like(traj.truncation)
-    advantages, targets = jax.vmap(
-        lambda r, v, d, tr, lv: losses.gae(r, v, d, tr, lv, cfg.gamma, cfg.gae_lambda)
-    )(traj.reward, traj.value, traj.done, truncs, last_value)
+    advantages, targets = advantages_of(ts.params, ro)
     keys, k_upd = jax.vmap(lambda k: tuple(jax.random.split(k)))(ts.key)
     params, target_params, opt_state, metrics = networks.seed_map(update_seed)(
         ts.params, ts.target_params, ts.opt_state, traj, ro.last_pixels, ro.last_proprio,
@@ -586,6 +593,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
 
   return Trainer(init=init, init_from_seed_keys=init_j, train_chunk=chunk_j, train=train,
                  loss_terms=loss_terms, collect=jax.jit(collect), learn=jax.jit(learn),
+                 advantages=jax.jit(advantages_of),
                  act=jax.jit(networks.seed_map(act)), normalise=jax.jit(normalise),
                  agent=agent, config=cfg, env=env)
 
