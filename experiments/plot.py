@@ -29,6 +29,7 @@ import math
 import os
 import re
 import sys
+import textwrap
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -297,6 +298,12 @@ def curve_colors(by_label: Dict[str, dict]) -> Dict[str, str]:
   return {label: f"C{i % 10}" for i, label in enumerate(sorted(by_label))}
 
 
+def _wrapped(label: str, width: int = 36) -> str:
+  """A panel's title or axis label on lines of at most ``width`` characters, so the long ones
+  (e.g. transition_spread's) stay inside their panel."""
+  return textwrap.fill(label, width)
+
+
 def draw_curve_panel(ax, by_label: Dict[str, dict], metric: str, colors: Dict[str, str],
                      smooth: int = 1, confidence: float = 0.95) -> None:
   """Mean and CI band of ``metric`` for each label onto ``ax``. A label whose runs do not log
@@ -311,7 +318,7 @@ def draw_curve_panel(ax, by_label: Dict[str, dict], metric: str, colors: Dict[st
     if np.any(~np.isnan(lo)):
       ax.fill_between(x, lo, hi, color=colors[label], alpha=0.2, linewidth=0)
   ax.set_xlabel("env steps (per seed)")
-  ax.set_ylabel(LABELS.get(metric, metric))
+  ax.set_ylabel(_wrapped(LABELS.get(metric, metric)))
   if metric == "success_rate":
     ax.set_ylim(-0.05, 1.05)
   ax.grid(alpha=0.3)
@@ -338,8 +345,9 @@ def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
         why = "(no episode has ended)" if m in METRICS else "(not in these runs' metrics.csv)"
         ax.text(0.5, 0.5, "no value logged yet\n" + why, ha="center",
                 va="center", transform=ax.transAxes, color="0.4")
-      ax.set_title(f"{task}: {LABELS.get(m, m)}")
-    fig.suptitle(f"mean and {int(confidence * 100)}% CI over seeds", fontsize=9)
+      ax.set_title(_wrapped(LABELS.get(m, m)))
+    # the task once, above the panels: per-panel "task: label" titles ran into each other
+    fig.suptitle(f"{task}: mean and {int(confidence * 100)}% CI over seeds", fontsize=10)
     fig.tight_layout()
     path = os.path.join(out_dir, f"curves_{task.replace('/', '_')}.png")
     _save_chart(fig, path)
