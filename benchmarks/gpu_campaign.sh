@@ -58,6 +58,8 @@
 #   stow     HERE, not on the device: the pieces those calls brought back (their ship/ folders,
 #            $STOW_FROM) checked and regrouped into .ckpt/00, .ckpt/01 ... (ignored by git),
 #            $STOW_PER_CALL (default 3) pieces and ship.sha256 each, so each fits one call's carry
+#            (git ignores .ckpt/: a next session that starts from a new checkout has lost them,
+#            as session 55's did .carry/ .gl/ .warpcache/; so far no run has spanned two sessions)
 #   land     next session, after carrying each .ckpt/NN in a call of its own (`mkdir -p
 #            /tmp/landing && cp .ckpt/NN/* /tmp/landing/`, like the wheels): checks the pieces
 #            in /tmp/landing ($LAND_DIR) against ship.sha256 and unpacks the runs into runs/, so
