@@ -231,3 +231,31 @@ def test_runs_from_before_a_field_existed_pool_with_its_default(tmp_path):
   s_new = _run(root, "s_new", "state_ppo", "long", seeds=1, heads="fused")
   labels = plot.distinguishing_labels([s_old, s_new])
   assert labels == {s_old: "STATE_PPO (heads=mlp)", s_new: "STATE_PPO (heads=fused)"}
+
+
+def test_curve_panel_titles_do_not_run_into_each_other(tmp_path, monkeypatch):
+  """Long metric names (the two spreads) of a long task name side by side: each title stays
+  clear of its neighbour's, and the task is named once, above the panels."""
+  run = _run(str(tmp_path), "wo", "mfsc", "long", env="metaworld/window-open")
+  path = os.path.join(run, "metrics.csv")   # add transition_spread
+  with open(path) as f:
+    rows = list(csv.DictReader(f))
+  with open(path, "w", newline="") as f:
+    w = csv.DictWriter(f, fieldnames=list(rows[0]) + ["transition_spread"])
+    w.writeheader()
+    w.writerows({**r, "transition_spread": 0.5} for r in rows)
+  figs = []
+  monkeypatch.setattr(plot, "_save_chart", lambda fig, p: figs.append(fig))
+  monkeypatch.setattr(plot._plt(), "close", lambda fig: None)
+  plot.plot_learning_curves([run], str(tmp_path / "fig"),
+                            metrics=("success_rate", "fused_spread", "transition_spread"))
+  (fig,) = figs
+  fig.canvas.draw()
+  renderer = fig.canvas.get_renderer()
+  titles = [ax.title for ax in fig.axes]
+  boxes = [t.get_window_extent(renderer) for t in titles]
+  for left, right in zip(boxes, boxes[1:]):
+    assert left.x1 < right.x0, (left, right)
+  assert [t.get_text().replace("\n", " ") for t in titles] == [
+      plot.LABELS[m] for m in ("success_rate", "fused_spread", "transition_spread")]
+  assert fig._suptitle.get_text().startswith("metaworld/window-open: ")
