@@ -8,7 +8,8 @@
 # $OUT (or ./out): render.json physics.json train.json, and runs/<run>/ (config.json, metrics.csv)
 # of each learning run.
 # Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learnab] [profile] [learn]
-#          [pickdtype] [antbench] [antlearn] [ant] [analyse] [drift] [ship] [stow] [land] [savecache]
+#          [learnbg] [follow] [stopbg] [pickdtype] [antbench] [antlearn] [ant] [analyse] [drift] [ship]
+#          [stow] [land] [savecache]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
@@ -19,6 +20,15 @@
 #            give the device call T_LEARN + LEARN_GRACE + ~30 s). LEARN_UNTIL=S instead sends SIGINT
 #            S seconds after this script started (so earlier steps of the same call count).
 #            LEARN_FLAGS: extra flags of a fresh run (a resumed run keeps its own config)
+#   learnbg  learn's runs of $LEARN_TASK started in a process session of their own (setsid), so
+#            they go on training after this call returns, for as long as the machine stays warm:
+#            the device tool ends a call's other processes, and gives an idle machine back after
+#            ~30 s. So follow with back-to-back `follow` calls. One process for the whole run: no
+#            compile or checkpoint restore per call. At most $T_LEARN_BG s (1750), then SIGINT
+#   follow   waits for learnbg's runs until they end or $FOLLOW_UNTIL s (540) after this script
+#            started, copying their metrics into $OUT/runs/ every 15 s; then each one's log tail
+#   stopbg   SIGINT to learnbg's runs (each finishes its chunk and checkpoints), then follow
+#            them until they end
 #   pickdtype  adds `--compute-dtype bfloat16` to LEARN_FLAGS if train_s2bf16.json's fused
 #            iteration was >= 15% faster than train_s2.json's (both from `train` steps of this call);
 #            also writes them to $LEARN_FLAGS_FILE (/tmp/learn_flags). PICK_F32_S=S stands in for a missing train_s2.json
@@ -102,25 +112,75 @@ first_at() { $py -m benchmarks.results_tables --first-at 0.5,0.8 "runs/$1" 2>/de
 # gets SIGINT at $T_LEARN (it checkpoints and writes its metrics before it stops, within
 # $LEARN_GRACE s).
 learn_runs() {
-  set -- $1; local n=$# pids="" run task flags mod
+  set -- $1; local n=$# pids="" run
   local frac; frac=$($py -c "print(round(0.8 / $n, 3))")
   local t_learn=${T_LEARN:-420}; [ -n "${LEARN_UNTIL:-}" ] && t_learn=$(( LEARN_UNTIL - SECONDS ))
   [ "$t_learn" -lt 60 ] && { echo "learn: only ${t_learn} s left, not started"; return; }
   echo "learn: $* for $t_learn s (+ ${LEARN_GRACE:-90} s grace) ${LEARN_FLAGS:-}"
   for run in "$@"; do
-    # "task.flag1.flag2" runs task with --flag1 --flag2 (e.g. drawer-close.no-dyn), named after the whole
-    task=${run%%.*}; flags=""
-    [ "$run" != "$task" ] && flags="--${run#*.}" && flags=${flags//./ --}
-    case $task in ant*) mod=experiments.ppo_ant ;; *) mod=experiments.ppo_metaworld ;; esac
+    learn_cmd "$run"
     ( keep_copying "gpu_$run" "$run" & c=$!
       XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout -s INT -k "${LEARN_GRACE:-90}" "$t_learn" $py -m $mod \
-        $(run_args "gpu_$run" "--task $task --preset fast --seeds 2 $flags ${LEARN_FLAGS:-}") --no-progress > "/tmp/log_$run.txt" 2>&1
-      kill $c; copy_run "gpu_$run" "$run"
-      echo "== $run"; quiet < "/tmp/log_$run.txt" | tail -"${LOG_LINES:-12}"; nefc_peak "gpu_$run"
-      first_at "gpu_$run" ) &
+        $args > "/tmp/log_$run.txt" 2>&1
+      kill $c; copy_run "gpu_$run" "$run"; report_run "$run" ) &
     pids="$pids $!"
   done
   wait $pids
+}
+# run $1's module and arguments -> $mod, $args: "task.flag1.flag2" runs task with --flag1
+# --flag2 (e.g. drawer-close.no-dyn), named after the whole; ant* tasks go to
+# experiments.ppo_ant, the rest to ppo_metaworld
+learn_cmd() {
+  local task=${1%%.*} flags=""
+  [ "$1" != "$task" ] && flags="--${1#*.}" && flags=${flags//./ --}
+  case $task in ant*) mod=experiments.ppo_ant ;; *) mod=experiments.ppo_metaworld ;; esac
+  args="$(run_args "gpu_$1" "--task $task --preset fast --seeds 2 $flags ${LEARN_FLAGS:-}") --no-progress"
+}
+report_run() { echo "== $1"; quiet < "/tmp/log_$1.txt" | tail -"${LOG_LINES:-12}"; nefc_peak "gpu_$1"
+               first_at "gpu_$1"; }
+# learn's runs, each in a process session of its own (setsid): the device tool ends a call's
+# processes when it returns, except such ones, which run on while the machine stays warm. So one
+# process trains across back-to-back calls (`follow`), with no compile or restore per call.
+bg_pid() { cat "/tmp/learnbg_$1.pid" 2>/dev/null; }
+bg_alive() {   # running, not a zombie (where no init reaps the orphaned learner)
+  local p st; p=$(bg_pid "$1"); [ -n "$p" ] || return 1
+  st=$(awk '{print $3}' "/proc/$p/stat" 2>/dev/null); [ -n "$st" ] && [ "$st" != Z ]; }
+learn_bg() {
+  set -- $1; local n=$# run frac
+  frac=$($py -c "print(round(0.8 / $n, 3))")
+  for run in "$@"; do
+    if bg_alive "$run"; then echo "learnbg: $run is already running (pid $(bg_pid "$run"))"; continue; fi
+    learn_cmd "$run"; rm -f "/tmp/learnbg_$run.pid"
+    # the pid written is timeout's, which passes one SIGINT on to the learner (`stopbg`)
+    XLA_PYTHON_CLIENT_MEM_FRACTION=$frac setsid bash -c 'echo $$ > "$1"; shift; exec "$@"' _ \
+      "/tmp/learnbg_$run.pid" timeout -s INT -k "${LEARN_GRACE:-90}" "${T_LEARN_BG:-1750}" \
+      $py -m $mod $args > "/tmp/log_$run.txt" 2>&1 < /dev/null &
+    for _ in $(seq 50); do [ -s "/tmp/learnbg_$run.pid" ] && break; sleep 0.1; done
+    echo "learnbg: $run started (pid $(bg_pid "$run"), at most ${T_LEARN_BG:-1750} s) ${LEARN_FLAGS:-}"
+  done
+}
+# waits for learnbg's runs of $1 until all have ended or $2 s after this script started, copying
+# their metrics into $out every 15 s (each call's $out starts empty); then each one's report
+follow_runs() {
+  local until=${2:-540} run alive
+  set -- $1
+  for run in "$@"; do bg_pid "$run" > /dev/null || echo "follow: $run was not started by learnbg here"; done
+  while :; do
+    alive=0
+    for run in "$@"; do copy_run "gpu_$run" "$run"; bg_alive "$run" && alive=1; done
+    [ $alive = 0 ] || [ "$SECONDS" -ge "$until" ] && break
+    sleep "${FOLLOW_EVERY:-15}"
+  done
+  for run in "$@"; do
+    if bg_alive "$run"; then echo "follow: $run still running at ${SECONDS} s"; else echo "follow: $run has ended"; fi
+    report_run "$run"
+  done
+}
+# SIGINT to each of learnbg's runs of $1 (it finishes its chunk and checkpoints), then follow
+# them until they end (LEARN_GRACE + 30 s at most)
+stop_bg() {
+  local run; for run in $1; do bg_alive "$run" && kill -INT "$(bg_pid "$run")" && echo "stopbg: $run: SIGINT"; done
+  follow_runs "$1" $(( SECONDS + ${LEARN_GRACE:-90} + 30 ))
 }
 # fused_spread, the view-condition eval and the interpretation PNGs of each learning run in $1
 # (names as learn's), cheapest first; the run's tgz in $out is rewritten after each step, so a call
@@ -223,6 +283,9 @@ for s in $steps; do
     train)   timeout "${T_TRAIN:-200}" $py -m benchmarks.train --presets ${TRAIN_PRESETS:-fast,paper} \
                --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
     learn)   learn_runs "${LEARN_TASK:-drawer-close}" ;;
+    learnbg) learn_bg "${LEARN_TASK:-drawer-close}" ;;
+    follow)  follow_runs "${LEARN_TASK:-drawer-close}" "${FOLLOW_UNTIL:-540}" ;;
+    stopbg)  stop_bg "${LEARN_TASK:-drawer-close}" ;;
     drift)   # experiments.dtype_drift at the fast preset: bfloat16's gradients against float32's
              timeout "${T_DRIFT:-300}" $py -m experiments.dtype_drift --task "${DRIFT_TASK:-window-open}" \
                --num-envs 32 --no-dyn --standardize-fused true --iterations "${DRIFT_ITERS:-6}" \
@@ -270,6 +333,6 @@ EOF
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
                | split -b 15m -d -a 1 - "$out/gpucache.tgz."; ls -la "$out"/gpucache.tgz.* ;;
-    *) echo "unknown step $s (unpack render physics train learnab profile learn drift pickdtype antbench antlearn ant analyse ship stow land savecache)"; exit 2 ;;
+    *) echo "unknown step $s (unpack render physics train learnab profile learn learnbg follow stopbg drift pickdtype antbench antlearn ant analyse ship stow land savecache)"; exit 2 ;;
   esac
 done

@@ -284,3 +284,87 @@ def test_ship_stow_land_carry_a_run_to_another_machine_where_it_resumes(tmp_path
   assert ppo_metaworld.main(["--resume", str(got), "--total-timesteps", "32", "--no-progress"]) == 0
   rows = (got / "metrics.csv").read_text().splitlines()
   assert rows[-1].split(",")[0] == "2" and (got / "checkpoints" / "2").is_dir()
+
+
+FAKE_LEARNER = r'''
+import json, os, signal, sys, time
+args = sys.argv[1:]
+name = args[args.index("--name") + 1] if "--name" in args else None
+run = os.path.join("runs", name) if name else args[args.index("--resume") + 1]
+os.makedirs(run, exist_ok=True)
+json.dump({"argv": args}, open(os.path.join(run, "config.json"), "w"))
+interrupts = []
+signal.signal(signal.SIGINT, lambda *_: interrupts.append(1))
+with open(os.path.join(run, "metrics.csv"), "w") as f:
+  f.write("iteration,env_steps,seed\n")
+  for i in range(1, int(os.environ["FAKE_ROWS"]) + 1):
+    f.write(f"{i},{i * 64},0\n"); f.flush()
+    if interrupts:
+      break
+    time.sleep(0.1)
+time.sleep(0.3)   # a second SIGINT (learn's "abort without saving") would arrive in here
+print(f"saved checkpoint after {len(interrupts)} SIGINT" if interrupts else "done", flush=True)
+'''
+
+
+def _bg_setup(tmp_path):
+  """A stand-in learner (rows of metrics every 0.1 s; on SIGINT it stops and says how many it
+  got) behind a PYTHON wrapper, and a run name of its own (/tmp holds learnbg's pid and log)."""
+  import uuid
+  (tmp_path / "fake_learner.py").write_text(FAKE_LEARNER)
+  wrapper = tmp_path / "py"
+  wrapper.write_text("#!/bin/bash\n"
+                     'if [ "$2" = experiments.ppo_metaworld ]; then shift 2\n'
+                     f'  exec {sys.executable} {tmp_path / "fake_learner.py"} "$@"; fi\n'
+                     f'exec {sys.executable} "$@"\n')
+  wrapper.chmod(0o755)
+  return str(wrapper), "bg" + uuid.uuid4().hex[:8]
+
+
+def test_learnbg_trains_on_after_its_call_and_follow_and_stopbg_report_it(tmp_path):
+  py, run = _bg_setup(tmp_path)
+  env = dict(PYTHON=py, LEARN_TASK=run, FAKE_ROWS="100000", LEARN_GRACE="5", FOLLOW_EVERY="0.2")
+  r = _campaign(["learnbg"], tmp_path, OUT=str(tmp_path / "o1"), **env)
+  assert r.returncode == 0 and f"learnbg: {run} started (pid" in r.stdout, r.stdout + r.stderr
+  pid = int(open(f"/tmp/learnbg_{run}.pid").read())
+  assert os.getsid(pid) == pid != os.getsid(0)          # a session of its own, as setsid makes
+  os.kill(pid, 0)                                        # still running after the script returned
+  r = _campaign(["learnbg"], tmp_path, OUT=str(tmp_path / "o2"), **env)
+  assert "is already running" in r.stdout, r.stdout      # a second call does not start another
+  r = _campaign(["follow"], tmp_path, OUT=str(tmp_path / "o3"), FOLLOW_UNTIL="2", **env)
+  assert f"follow: {run} still running" in r.stdout, r.stdout + r.stderr
+  rows = (tmp_path / "o3" / "runs" / run / "metrics.csv").read_text().splitlines()
+  assert len(rows) > 5 and "--no-progress" in (tmp_path / "o3/runs" / run / "config.json").read_text()
+  r = _campaign(["stopbg"], tmp_path, OUT=str(tmp_path / "o4"), **env)
+  assert f"stopbg: {run}: SIGINT" in r.stdout and f"follow: {run} has ended" in r.stdout, r.stdout
+  assert "saved checkpoint after 1 SIGINT" in r.stdout, r.stdout   # exactly one reached it
+  later = (tmp_path / "o4" / "runs" / run / "metrics.csv").read_text().splitlines()
+  assert len(later) > len(rows)
+  with pytest.raises(ProcessLookupError):
+    os.kill(pid, 0)
+
+
+def test_follow_returns_when_the_run_ends_before_its_deadline(tmp_path):
+  import time
+  py, run = _bg_setup(tmp_path)
+  env = dict(PYTHON=py, LEARN_TASK=run, FAKE_ROWS="10", FOLLOW_EVERY="0.2")
+  assert _campaign(["learnbg"], tmp_path, OUT=str(tmp_path / "o1"), **env).returncode == 0
+  t = time.time()
+  r = _campaign(["follow"], tmp_path, OUT=str(tmp_path / "o2"), FOLLOW_UNTIL="60", **env)
+  assert time.time() - t < 30 and f"follow: {run} has ended" in r.stdout, r.stdout
+  assert "done" in r.stdout
+  assert len((tmp_path / "o2/runs" / run / "metrics.csv").read_text().splitlines()) == 11
+  r = _campaign(["follow"], tmp_path, OUT=str(tmp_path / "o3"), LEARN_TASK="nosuchrun",
+                PYTHON=py, FOLLOW_UNTIL="1")
+  assert "follow: nosuchrun was not started by learnbg here" in r.stdout, r.stdout
+
+
+def test_learn_runs_each_task_with_its_flags_and_brings_back_its_metrics(tmp_path):
+  py, run = _bg_setup(tmp_path)
+  task = f"{run}.no-dyn.seeds=4"      # "task.flag1.flag2=v": --flag1 --flag2=v, named after all
+  r = _campaign(["learn"], tmp_path, OUT=str(tmp_path / "o"), PYTHON=py, LEARN_TASK=task,
+                FAKE_ROWS="3", T_LEARN="60")
+  assert r.returncode == 0 and f"== {task}" in r.stdout and "done" in r.stdout, r.stdout + r.stderr
+  argv = json.loads((tmp_path / "o/runs" / f"{run}.no-dyn.seeds-4" / "config.json").read_text())["argv"]
+  assert argv == ["--task", run, "--preset", "fast", "--seeds", "2", "--no-dyn", "--seeds=4",
+                  "--name", f"gpu_{task}", "--no-progress"], argv
