@@ -151,9 +151,11 @@ learn_bg() {
   for run in "$@"; do
     if bg_alive "$run"; then echo "learnbg: $run is already running (pid $(bg_pid "$run"))"; continue; fi
     learn_cmd "$run"; rm -f "/tmp/learnbg_$run.pid"
-    # the pid written is timeout's, which passes one SIGINT on to the learner (`stopbg`)
+    # the pid written is timeout's, which passes a SIGINT on to the learner (`stopbg`);
+    # --foreground: to the learner only, not again to the process group, so it gets one, not
+    # two ("Ctrl-C again" aborts without saving)
     XLA_PYTHON_CLIENT_MEM_FRACTION=$frac setsid bash -c 'echo $$ > "$1"; shift; exec "$@"' _ \
-      "/tmp/learnbg_$run.pid" timeout -s INT -k "${LEARN_GRACE:-90}" "${T_LEARN_BG:-1750}" \
+      "/tmp/learnbg_$run.pid" timeout --foreground -s INT -k "${LEARN_GRACE:-90}" "${T_LEARN_BG:-1750}" \
       $py -m $mod $args > "/tmp/log_$run.txt" 2>&1 < /dev/null &
     for _ in $(seq 50); do [ -s "/tmp/learnbg_$run.pid" ] && break; sleep 0.1; done
     echo "learnbg: $run started (pid $(bg_pid "$run"), at most ${T_LEARN_BG:-1750} s) ${LEARN_FLAGS:-}"
