@@ -174,6 +174,7 @@ follow_runs() {
     sleep "${FOLLOW_EVERY:-15}"
   done
   for run in "$@"; do
+    bg_pid "$run" > /dev/null || continue   # said above (e.g. a fresh machine: the run is gone)
     if bg_alive "$run"; then echo "follow: $run still running at ${SECONDS} s"; else echo "follow: $run has ended"; fi
     report_run "$run"
   done

@@ -357,6 +357,7 @@ def test_follow_returns_when_the_run_ends_before_its_deadline(tmp_path):
   r = _campaign(["follow"], tmp_path, OUT=str(tmp_path / "o3"), LEARN_TASK="nosuchrun",
                 PYTHON=py, FOLLOW_UNTIL="1")
   assert "follow: nosuchrun was not started by learnbg here" in r.stdout, r.stdout
+  assert "has ended" not in r.stdout and "No such file" not in r.stdout + r.stderr, r.stdout
 
 
 def test_learn_runs_each_task_with_its_flags_and_brings_back_its_metrics(tmp_path):
