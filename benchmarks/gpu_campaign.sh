@@ -111,9 +111,10 @@ first_at() { $py -m benchmarks.results_tables --first-at 0.5,0.8 "runs/$1" 2>/de
 # with 1/n of its memory; ant* tasks go to experiments.ppo_ant, the rest to ppo_metaworld. Each
 # gets SIGINT at $T_LEARN (it checkpoints and writes its metrics before it stops, within
 # $LEARN_GRACE s).
+mem_fraction() { $py -c "print(round(0.8 / $1, 3))"; }   # each of $1 runs side by side on the GPU
 learn_runs() {
-  set -- $1; local n=$# pids="" run
-  local frac; frac=$($py -c "print(round(0.8 / $n, 3))")
+  set -- $1; local pids="" run frac
+  frac=$(mem_fraction $#)
   local t_learn=${T_LEARN:-420}; [ -n "${LEARN_UNTIL:-}" ] && t_learn=$(( LEARN_UNTIL - SECONDS ))
   [ "$t_learn" -lt 60 ] && { echo "learn: only ${t_learn} s left, not started"; return; }
   echo "learn: $* for $t_learn s (+ ${LEARN_GRACE:-90} s grace) ${LEARN_FLAGS:-}"
@@ -146,8 +147,8 @@ bg_alive() {   # running, not a zombie (where no init reaps the orphaned learner
   local p st; p=$(bg_pid "$1"); [ -n "$p" ] || return 1
   st=$(awk '{print $3}' "/proc/$p/stat" 2>/dev/null); [ -n "$st" ] && [ "$st" != Z ]; }
 learn_bg() {
-  set -- $1; local n=$# run frac
-  frac=$($py -c "print(round(0.8 / $n, 3))")
+  set -- $1; local run frac
+  frac=$(mem_fraction $#)
   for run in "$@"; do
     if bg_alive "$run"; then echo "learnbg: $run is already running (pid $(bg_pid "$run"))"; continue; fi
     learn_cmd "$run"; rm -f "/tmp/learnbg_$run.pid"
@@ -164,17 +165,19 @@ learn_bg() {
 # waits for learnbg's runs of $1 until all have ended or $2 s after this script started, copying
 # their metrics into $out every 15 s (each call's $out starts empty); then each one's report
 follow_runs() {
-  local until=${2:-540} run alive
-  set -- $1
-  for run in "$@"; do bg_pid "$run" > /dev/null || echo "follow: $run was not started by learnbg here"; done
-  while :; do
+  local until=${2:-540} run alive started=""
+  for run in $1; do
+    if bg_pid "$run" > /dev/null; then started="$started $run"
+    else echo "follow: $run was not started by learnbg here"; fi   # e.g. a fresh machine
+  done
+  set -- $started
+  while [ $# -gt 0 ]; do
     alive=0
     for run in "$@"; do copy_run "gpu_$run" "$run"; bg_alive "$run" && alive=1; done
     [ $alive = 0 ] || [ "$SECONDS" -ge "$until" ] && break
     sleep "${FOLLOW_EVERY:-15}"
   done
   for run in "$@"; do
-    bg_pid "$run" > /dev/null || continue   # said above (e.g. a fresh machine: the run is gone)
     if bg_alive "$run"; then echo "follow: $run still running at ${SECONDS} s"; else echo "follow: $run has ended"; fi
     report_run "$run"
   done
