@@ -293,6 +293,9 @@ def _check_metrics_logged(run_dirs: Sequence[str], metrics: Sequence[str]) -> No
                      f"{', '.join(sorted(cols))}")
 
 
+FEW_SEEDS = 3   # a label of this many seeds or fewer is drawn seed by seed, without a CI band
+
+
 def curve_colors(by_label: Dict[str, dict]) -> Dict[str, str]:
   """One colour per label, the same in every panel of a figure (labels in sorted order)."""
   return {label: f"C{i % 10}" for i, label in enumerate(sorted(by_label))}
@@ -306,16 +309,25 @@ def _wrapped(label: str, width: int = 36) -> str:
 
 def draw_curve_panel(ax, by_label: Dict[str, dict], metric: str, colors: Dict[str, str],
                      smooth: int = 1, confidence: float = 0.95) -> None:
-  """Mean and CI band of ``metric`` for each label onto ``ax``. A label whose runs do not log
-  the metric (e.g. RAD's fused_spread) is left out of this panel and its legend, not drawn as an
-  empty "n=0" line."""
+  """Mean and CI band of ``metric`` for each label onto ``ax``; a label of at most
+  ``FEW_SEEDS`` seeds gets each seed's curve, thin, instead of the band. A label whose runs do not
+  log the metric (e.g. RAD's fused_spread) is left out of this panel and its legend, not drawn as
+  an empty "n=0" line."""
   for label, d in sorted(by_label.items()):
-    x, mean, lo, hi, n = curve_points(d["env_steps"], trailing_mean(d[metric], smooth), confidence)
+    values = trailing_mean(d[metric], smooth)
+    x, mean, lo, hi, n = curve_points(d["env_steps"], values, confidence)
     if not x.size:
       continue
     ax.plot(x, mean, marker="o" if len(x) <= 40 else None, markersize=3, color=colors[label],
             label=f"{label} (n={int(np.max(n))})")
-    if np.any(~np.isnan(lo)):
+    if np.max(n) <= FEW_SEEDS:
+      # Student t over 2-3 seeds spans most of the axis (x12.7 the sd at n = 2): the seeds
+      # themselves say more
+      for row in values:
+        ok = ~np.isnan(row)
+        ax.plot(d["env_steps"][ok], row[ok], color=colors[label], alpha=0.45, linewidth=0.8,
+                label="_seed")
+    elif np.any(~np.isnan(lo)):
       ax.fill_between(x, lo, hi, color=colors[label], alpha=0.2, linewidth=0)
   ax.set_xlabel("env steps (per seed)")
   ax.set_ylabel(_wrapped(LABELS.get(metric, metric)))
@@ -446,7 +458,8 @@ def _rgb(img: np.ndarray) -> np.ndarray:
 
 def _save(fig, out_path: str, title: str) -> str:
   """Suptitle, tight layout, PNG at 110 dpi, figure closed; returns ``out_path``."""
-  fig.suptitle(title, fontsize=9)
+  # ~13 characters of 9-pt text per inch: a long run name wraps instead of running off the edge
+  fig.suptitle(_wrapped(title, max(40, int(13 * fig.get_figwidth()))), fontsize=9)
   fig.tight_layout()
   fig.savefig(out_path, dpi=110)
   _plt().close(fig)

@@ -115,8 +115,8 @@ def test_a_panel_leaves_out_labels_without_the_metric_and_keeps_colours(runs):
   fig, (a, b) = plt.subplots(1, 2)
   plot.draw_curve_panel(a, by_label, "success_rate", colors)
   plot.draw_curve_panel(b, by_label, "fused_spread", colors)
-  drawn = {ax: {ln.get_label().split(" (n=")[0]: ln.get_color() for ln in ax.get_lines()}
-           for ax in (a, b)}
+  drawn = {ax: {ln.get_label().split(" (n=")[0]: ln.get_color() for ln in ax.get_lines()
+                if not ln.get_label().startswith("_")} for ax in (a, b)}
   assert set(drawn[a]) == set(by_label)
   assert "PPO" not in drawn[b] and "MFSC (w/o Dyn)" in drawn[b]    # the ppo run logs no spread
   assert all(drawn[a][k] == c for k, c in drawn[b].items())         # a label keeps its colour
@@ -259,3 +259,42 @@ def test_curve_panel_titles_do_not_run_into_each_other(tmp_path, monkeypatch):
   assert [t.get_text().replace("\n", " ") for t in titles] == [
       plot.LABELS[m] for m in ("success_rate", "fused_spread", "transition_spread")]
   assert fig._suptitle.get_text().startswith("metaworld/window-open: ")
+
+
+def test_a_label_of_few_seeds_is_drawn_seed_by_seed_without_a_band(runs):
+  """Two seeds' t-interval spans most of the axis; their own curves are drawn instead. A label
+  of more seeds keeps its band and no per-seed lines."""
+  plt = plot._plt()
+  by_label = plot.group_runs(runs)["toy/reach"]
+  fig, ax = plt.subplots()
+  plot.draw_curve_panel(ax, by_label, "episode_return", plot.curve_colors(by_label))
+  seed_lines = {}
+  for ln in ax.get_lines():
+    if ln.get_label() == "_seed":
+      seed_lines.setdefault(ln.get_color(), []).append(ln)
+  colors = plot.curve_colors(by_label)
+  assert len(seed_lines[colors["MFSC (w/o Dyn)"]]) == 2             # f-nodyn: 2 seeds
+  np.testing.assert_allclose(seed_lines[colors["MFSC (w/o Dyn)"]][1].get_ydata(),
+                             by_label["MFSC (w/o Dyn)"]["episode_return"][1])
+  assert colors["MFSC"] not in seed_lines                             # 5 seeds: a band
+  bands = [c for c in ax.collections if c.get_facecolor().size]
+  assert len(bands) == 1                                              # MFSC's only (PPO: 1 'seed')
+  plt.close(fig)
+
+
+def test_interpret_titles_wrap_to_the_figure(tmp_path, monkeypatch):
+  rng = np.random.default_rng(3)
+  att = rng.random((5, 2, 4, 4))
+  att /= att.sum(-1, keepdims=True)
+  saved = []
+  monkeypatch.setattr(plot._plt().Figure, "savefig", lambda fig, *a, **k: saved.append(fig))
+  monkeypatch.setattr(plot._plt(), "close", lambda fig: None)
+  title = "gpu_" + ".".join(["window-open", "standardize-fused=true", "seeds=2"] * 8) + " seed 0"
+  plot.plot_attention(rng.integers(0, 256, (3, 28, 28, 3), dtype=np.uint8), att,
+                      ("view1", "view2", "view3"), str(tmp_path / "att.png"), title=title)
+  (fig,) = saved
+  fig.canvas.draw()
+  box = fig._suptitle.get_window_extent(fig.canvas.get_renderer())
+  assert 0 <= box.x0 and box.x1 <= fig.bbox.width
+  text = fig._suptitle.get_text()
+  assert "\n" in text and "".join(text.split()) == "".join(title.split())
