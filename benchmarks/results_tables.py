@@ -335,30 +335,40 @@ def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> Lis
   return rows
 
 
+# --paired run: not a config field but the run itself, so a seed pairs with the same seed key of
+# the same config in another run (a replicate): how far apart one key lands on a rerun
+REPLICATES = "run"
+
+
 def _seed_firsts_by_key(run_dirs, field: str, level: float, around: float) -> dict:
   """The seeds of ``run_dirs`` grouped for pairing on ``field``: {(task, label, rest of the
   config): {value of field: {(base seed, seed index): (first step at success >= level or NaN,
   last logged step)}}}. A seed's index is its program's ``first_seed`` plus its place in the run,
   so seed 5 of base key 0 is the same agent and env key (``mfsc_jax.ppo.seed_keys``) in any run.
-  ValueError when one seed of one arm and value appears in two runs."""
+  ``field`` ``REPLICATES`` pairs on the run directory: runs of one config. ValueError when one
+  seed of one arm and value appears in two runs."""
   from experiments import plot
   out: dict = {}
   for d in run_dirs:
     c = plot._config(d)
     cfg = {**plot._config_defaults(c.get("algo", "")), **c}
-    if field not in cfg:
-      raise ValueError(f"{d}: no config field {field!r} to pair on")
+    if field == REPLICATES:
+      value = d
+    elif field in cfg:
+      value = str(plot._hashable(cfg[field]))
+    else:
+      raise ValueError(f"{d}: no config field {field!r} to pair on ('{REPLICATES}': the runs "
+                       "themselves, for reruns of one config)")
     info = plot.run_info(d)
     rest = tuple(sorted((k, repr(plot._hashable(v))) for k, v in cfg.items()
                         if k != field and k not in plot.SEED_OR_SPEED_FIELDS))
     first, last = _run_firsts(d, level, around, "--paired")
-    seeds = out.setdefault((info["task"], info["label"], rest), {}).setdefault(
-        str(plot._hashable(cfg[field])), {})
+    seeds = out.setdefault((info["task"], info["label"], rest), {}).setdefault(value, {})
     for i, f in enumerate(first):
       key = (cfg.get("seed", 0), cfg.get("first_seed", 0) + i)
       if key in seeds:
         raise ValueError(f"{d}: seed {key[1]} of base key {key[0]} is in two runs of "
-                         f"{info['label']} with {field}={cfg[field]}: keep one of them")
+                         f"{info['label']} with {field}={value}: keep one of them")
       seeds[key] = (float(f), float(last))
   return out
 
@@ -434,9 +444,11 @@ def paired_table(run_dirs, field: str, level: float, around: float = 1e5) -> Lis
       summary.append(_pair_summary(task, f"all {len(arms_pairs)} arms", va, vb,
                                    [p for pairs in arms_pairs for p in pairs]))
   values = sorted({v for by_value in groups.values() for v in by_value})
-  return ([f"success >= {level:g}: seeds of the same base key and index, in runs that differ only "
-           f"in {field} (success: mean over the episodes that ended within +-{around:,.0f} env "
-           "steps; -: not by the run's last logged step)", "",
+  runs_of = ("reruns of one config (runs that differ only in seed or speed fields)"
+             if field == REPLICATES else f"runs that differ only in {field}")
+  return ([f"success >= {level:g}: seeds of the same base key and index, in {runs_of} (success: "
+           f"mean over the episodes that ended within +-{around:,.0f} env steps; -: not by the "
+           "run's last logged step)", "",
            f"| task | arm | seed (base key, index) | first at (M env steps), {field} "
            f"{' / '.join(values)} | first |", "|---|---|---|---|---|"] + rows +
           ["", f"| task | arm | which {field} got there first | sign test, one-sided p | pairs "
@@ -534,7 +546,8 @@ def main(argv=None) -> int:
   ap.add_argument("--paired", default=None, metavar="FIELD",
                   help="with --first-at: seeds of the same base key and index in runs that "
                        "differ only in config FIELD (e.g. compute_dtype), paired, with a sign "
-                       "test and Wilcoxon's signed-rank test on when each reached each LEVEL")
+                       "test and Wilcoxon's signed-rank test on when each reached each LEVEL; "
+                       "FIELD 'run': reruns of one config, how far apart one seed key lands")
   ap.add_argument("--paired-chart", default=None, metavar="PNG",
                   help="with --paired: also draw the pairs as a dumbbell chart into PNG")
   args = ap.parse_args(argv)

@@ -252,3 +252,24 @@ def test_paired_matches_seeds_by_key_across_one_field_and_tests_who_got_there_fi
   assert dots[-2:] == [((0.75, 4), True), ((0.5, 4), False)]  # float32 stopped at 0.5M
   with pytest.raises(SystemExit):
     rt.main(["--first-at", "0.5", "--paired-chart", str(tmp_path / "p.png"), *runs[:2]])
+
+
+def test_paired_on_run_pairs_reruns_of_one_config_by_seed_key(tmp_path):
+  """`--paired run`: the same seed key of the same config in two runs (here a 4-seed run and a
+  2-seed rerun of its first two keys to more steps) pairs up; another config does not."""
+  run = lambda name, successes, iters=48, **cfg: _switch_run(tmp_path, name, successes, iters,
+                                                             **{"seed": 0, "dyn": False, **cfg})
+  first = run("s46", [10, 12, 8, 9], num_seeds=4)
+  rerun = run("s56", [11, 30], iters=160, num_seeds=2, total_timesteps=4_000_000)
+  other = run("lr", [4, 5], lr=6e-4)
+  rows = rt.paired_table([first, rerun, other], rt.REPLICATES, 0.5)
+  pairs = [_cells(r)[1:] for r in rows if r.startswith("| metaworld") and "ordered" not in r]
+  assert pairs == [["MFSC (w/o Dyn)", "0, 0", "0.25 / 0.28", first],
+                   ["MFSC (w/o Dyn)", "0, 1", "0.30 / 0.75", first]]
+  assert f"run {other} / {first} / {rerun}" in rows[2]     # every value, sorted
+  (summary,) = [_cells(r) for r in rows if "ordered" in r]
+  assert summary[2].startswith(f"{first} first in 2 of 2 ordered pairs")
+  import pytest
+  assert float(summary[5]) == pytest.approx((0.025 + 0.45) / 2, abs=0.005)  # median lag, M steps
+  with pytest.raises(ValueError, match="no config field 'rnu'"):
+    rt.paired_table([first, rerun], "rnu", 0.5)
