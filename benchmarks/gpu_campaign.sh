@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # The GPU measurement campaign, for a device machine (../shared/device/README.md). Here, once:
-# `bash benchmarks/pack_wheels.sh` (.carry/1..3) and `python -m benchmarks.warp_aot --out .warpcache`
-# (Warp CUDA kernels, built without a GPU). Then back to back: .carry/1 .. .carry/2 (cp to
-# /tmp/carry), then carry [.carry/3, .gl, .warpcache] with `cp .carry/3/* /tmp/carry/ && bash
-# benchmarks/gpu_campaign.sh unpack render physics ...`; later calls on the warm machine name only
-# the steps (no unpack). Writes under
+# `bash benchmarks/pack_wheels.sh` (.carry/1..N; its last line says N, 4 in session 56) and
+# `python -m benchmarks.warp_aot --out .warpcache` (Warp CUDA kernels, built without a GPU). Then
+# back to back: .carry/1 .. .carry/N-1 (cp to /tmp/carry), then carry [.carry/N, .gl, .warpcache]
+# with `cp .carry/N/* /tmp/carry/ && bash benchmarks/gpu_campaign.sh unpack render physics ...`;
+# later calls on the warm machine name only the steps (no unpack). Writes under
 # $OUT (or ./out): render.json physics.json train.json, and runs/<run>/ (config.json, metrics.csv)
 # of each learning run.
 # Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learnab] [profile] [learn]
