@@ -13,7 +13,14 @@ the fused states apart when rewards differ little. Near 0 with a near-0 ``fused`
 point where L_fus and L_dyn both hold the collapse (``mfsc_jax.evaluate.feature_spreads``).
 Observations come from ``--worlds`` worlds x ``--steps`` steps of each seed's own policy, with
 sampled actions (for fresh inits, seed 0's policy, so that every init sees the same observations).
-Prints a markdown table; ``--out`` also writes it as CSV.
+
+A second table, ``missing_shift``, asks whether the agent copes with a missing view: per view,
+how far the fused state and the policy's mean action move when that view is missing (MFSC: the
+mask token takes its place), in units of the median distance between two observations' own
+(``mfsc_jax.evaluate.missing_view_shifts``). Near 0 the mask token stands in for the view; near 1
+losing it is like seeing another observation, and the eval's ``missing:<view>`` success drops.
+
+Prints markdown tables; ``--out`` also writes them as fused_spread.csv and missing_shift.csv.
 """
 from __future__ import annotations
 
@@ -24,15 +31,18 @@ from typing import Dict, List, Optional
 
 COLUMNS = ("source", "seed", "observations", "views", "per_view", "state_token", "fused",
            "transition")
+SHIFT_COLUMNS = ("source", "seed", "view", "fused_shift", "action_shift")
 
 
 def spreads_of(config, params, env, seeds, steps: int, key_seed: int = 0,
-               shared_observations: bool = False) -> List[Dict[str, float]]:
-  """One row per seed index in ``seeds``: :func:`mfsc_jax.evaluate.feature_spreads` on
-  observations of that seed's policy (or of the first seed's, ``shared_observations``)."""
+               shared_observations: bool = False):
+  """``(spread rows, shift rows)``: per seed index in ``seeds``, one row of
+  :func:`mfsc_jax.evaluate.feature_spreads` and one per view of
+  :func:`mfsc_jax.evaluate.missing_view_shifts`, on observations of that seed's policy (or of
+  the first seed's, ``shared_observations``)."""
   import jax
   from mfsc_jax import evaluate as ev
-  rows, obs = [], None
+  rows, shifts, obs = [], [], None
   for s in seeds:
     p = jax.tree.map(lambda x: x[s], params)
     if obs is None or not shared_observations:
@@ -41,7 +51,8 @@ def spreads_of(config, params, env, seeds, steps: int, key_seed: int = 0,
       obs = (pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:]))
     rows.append({"seed": s, "observations": obs[0].shape[0],
                  **ev.feature_spreads(p, config, *obs)})
-  return rows
+    shifts += [{"seed": s, **r} for r in ev.missing_view_shifts(p, config, *obs, env.views)]
+  return rows, shifts
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,7 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
   p.add_argument("--worlds", type=int, default=16)
   p.add_argument("--steps", type=int, default=50)
-  p.add_argument("--out", default=None, help="directory for fused_spread.csv")
+  p.add_argument("--out", default=None,
+                 help="directory for fused_spread.csv and missing_shift.csv")
   return p
 
 
@@ -76,6 +88,7 @@ def main(argv: Optional[List[str]] = None) -> int:
   from mfsc_jax import config as config_lib
   from mfsc_jax import evaluate as ev
   rows: List[Dict] = []
+  shifts: List[Dict] = []
   try:
     if fresh:
       env_name = args.env or f"metaworld/{args.task}"
@@ -84,9 +97,11 @@ def main(argv: Optional[List[str]] = None) -> int:
                                                  "num_seeds": args.inits})
       env = ev.make_eval_env(config, args.worlds)
       params = ev.init_params(config, env, jax.random.split(jax.random.PRNGKey(0), args.inits))
-      for r in spreads_of(config, params, env, range(args.inits), args.steps,
-                          shared_observations=True):
-        rows.append({"source": f"{env_name} {args.preset} init", **r})
+      source = f"{env_name} {args.preset} init"
+      spread, shift = spreads_of(config, params, env, range(args.inits), args.steps,
+                                 shared_observations=True)
+      rows += [{"source": source, **r} for r in spread]
+      shifts += [{"source": source, **r} for r in shift]
     for run in args.runs:
       config, params, info = ev.load_run(run, args.step)
       env = ev.make_eval_env(config, args.worlds, info["noisy_view"])
@@ -95,13 +110,16 @@ def main(argv: Optional[List[str]] = None) -> int:
                                 else [int(x) for x in args.seeds.split(",")])
       except ValueError as e:
         raise ValueError(f"{run}: {e}") from None
-      for r in spreads_of(config, params, env, seeds, args.steps):
-        rows.append({"source": f"{os.path.basename(os.path.normpath(run))} step {info['step']}",
-                     **r})
+      source = f"{os.path.basename(os.path.normpath(run))} step {info['step']}"
+      spread, shift = spreads_of(config, params, env, seeds, args.steps)
+      rows += [{"source": source, **r} for r in spread]
+      shifts += [{"source": source, **r} for r in shift]
   except (ValueError, FileNotFoundError, config_lib.ConfigError) as e:
     print(f"fused_spread: {e}", file=sys.stderr)
     return 2
   common.report_rows(rows, COLUMNS, args.out, "fused_spread.csv")
+  print()
+  common.report_rows(shifts, SHIFT_COLUMNS, args.out, "missing_shift.csv")
   return 0
 
 

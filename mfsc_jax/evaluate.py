@@ -570,6 +570,58 @@ def feature_spreads(params_seed, config: TrainConfig, pixels, proprio,
           "transition": transition}
 
 
+def relative_shift(a, b) -> float:
+  """How far ``b (N, k)`` moved from ``a (N, k)``, row by row, in units of ``a``'s own
+  differences: the median over rows of ``|a_i - b_i|`` divided by the median over pairs
+  ``i < j`` of ``|a_i - a_j|``. ~0: b is a; ~1: each row moved as far as one observation is from
+  another. NaN with fewer than 2 rows or all rows of ``a`` equal."""
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  n = a.shape[0]
+  if n < 2:
+    return float("nan")
+  i, j = np.triu_indices(n, k=1)
+  scale = np.median(np.linalg.norm(a[i] - a[j], axis=-1))
+  if scale == 0:
+    return float("nan")
+  return float(np.median(np.linalg.norm(a - b, axis=-1)) / scale)
+
+
+def missing_view_shifts(params_seed, config: TrainConfig, pixels, proprio,
+                        views: Sequence[str]) -> List[Dict[str, float]]:
+  """What losing one view does to what the heads read, one row per view in ``views`` (the
+  agent's input views, in order): the view is missing as in :func:`make_evaluator`'s
+  ``missing:<view>`` (MFSC: its embedding -> the learnt mask token; ppo / rad: its pixels -> 0),
+  and :func:`relative_shift` measures, against the full views,
+
+  * ``fused_shift``: the fused state ``(N, d)`` (the encoder output for ppo / rad),
+  * ``action_shift``: the policy's mean action ``(N, A)``.
+
+  Near 0, the mask token stands in for the view (what L_rec's masked branch trains it to do);
+  near 1 or above, losing that view moves the state as far as another observation would.
+  ``pixels (N, V, H, W, C)`` uint8 and ``proprio (N, P)``, e.g. :func:`collect_observations`
+  flattened over (steps, worlds)."""
+  agent = agent_of(params_seed, config)
+  n, v = pixels.shape[:2]
+  if len(views) != v:
+    raise ValueError(f"{len(views)} view names for {v} views in the pixels")
+  full_mean, full_z = _mean_and_fused(agent, config, params_seed, pixels, proprio,
+                                      np.ones((n, v), bool))
+  rows = []
+  for k, name in enumerate(views):
+    mask = np.ones((n, v), bool)
+    mask[:, k] = False
+    mean, z = _mean_and_fused(agent, config, params_seed, pixels, proprio, mask)
+    rows.append({"view": name, "fused_shift": relative_shift(full_z, z),
+                 "action_shift": relative_shift(full_mean, mean)})
+  return rows
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _mean_and_fused(agent, config: TrainConfig, params_seed, pixels, proprio, view_mask):
+  mean, _, _, out = policy_outputs(agent, config, params_seed, pixels, proprio, view_mask)
+  return mean, out.fused
+
+
 def fused_states(params_seed, config: TrainConfig, pixels, proprio) -> np.ndarray:
   """The fused states ``(N, d)`` the heads read, in ``config``'s compute dtype, for ``pixels
   (N, V, H, W, C)`` uint8 (centre-cropped as when acting) and ``proprio (N, P)``."""

@@ -67,10 +67,59 @@ def test_fresh_inits_and_bad_arguments(trained_run, capsys):
   assert fused_spread.main(["--env", "toy/reach", "--preset", "tiny", "--inits", "2",
                             "--worlds", "2", "--steps", "2", "--set", "image_size=16",
                             "--set", "crop_size=16", "--set", "mask_grid=4"]) == 0
-  table = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| toy/reach")]
+  spread, shift = capsys.readouterr().out.split("\n\n")[:2]
+  table = [l for l in spread.splitlines() if l.startswith("| toy/reach")]
   assert len(table) == 2 and all("tiny init" in l for l in table)
+  shifts = [l for l in shift.splitlines() if l.startswith("| toy/reach")]
+  assert [l.split(" | ")[1:3] for l in shifts] == [[s, v] for s in "01"
+                                                   for v in ("view1", "view2", "view3")]
   assert fused_spread.main([]) == 2                                     # neither
   assert fused_spread.main([trained_run, "--task", "window-open"]) == 2  # both
   assert fused_spread.main([trained_run, "--seeds", "5"]) == 2           # no such seed
   assert "out of range" in capsys.readouterr().err
   assert fused_spread.main([os.path.join(trained_run, "missing")]) == 2
+
+
+def test_relative_shift_is_row_distance_over_the_median_pairwise_distance():
+  rng = np.random.default_rng(1)
+  a = rng.normal(size=(30, 5))
+  b = a + 0.1 * rng.normal(size=a.shape)
+  pairwise = [np.linalg.norm(a[i] - a[j]) for i in range(30) for j in range(i + 1, 30)]
+  want = np.median(np.linalg.norm(a - b, axis=1)) / np.median(pairwise)
+  assert np.isclose(ev.relative_shift(a, b), want, rtol=1e-12)
+  assert ev.relative_shift(a, a) == 0.0
+  assert 0.8 < ev.relative_shift(a, a[::-1]) < 1.6       # another observation's: ~1
+  assert np.isnan(ev.relative_shift(a[:1], b[:1]))       # one row: no pairs
+  assert np.isnan(ev.relative_shift(np.ones((4, 2)), b[:4]))
+
+
+def test_missing_shift_rows_match_the_heads_with_each_view_masked(trained_run, tmp_path):
+  """The CLI's missing_shift.csv: one row per seed and view, each the fused state's and the
+  policy mean's shift when that view's embedding is the mask token, recomputed here."""
+  assert fused_spread.main([trained_run, "--worlds", "2", "--steps", "3", "--out",
+                            str(tmp_path)]) == 0
+  with open(tmp_path / "missing_shift.csv") as f:
+    rows = list(csv.DictReader(f))
+  config, params, _ = ev.load_run(trained_run)
+  env = ev.make_eval_env(config, 2)
+  views = tuple(env.views)
+  assert [(int(r["seed"]), r["view"]) for r in rows] == [
+      (s, v) for s in range(config.num_seeds) for v in views]
+  for r in rows:
+    p = jax.tree.map(lambda x: x[int(r["seed"])], params)
+    pix, prop = ev.collect_observations(p, config, env, 3, jax.random.PRNGKey(0),
+                                        deterministic=False)
+    pix, prop = pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:])
+    agent = ev.agent_of(p, config)
+    mean, _, _, out = ev.policy_outputs(agent, config, p, pix, prop)
+    mask = np.ones(pix.shape[:2], bool)
+    mask[:, views.index(r["view"])] = False
+    mean_m, _, _, out_m = ev.policy_outputs(agent, config, p, pix, prop, mask)
+    for col, full, missing in (("fused_shift", out.fused, out_m.fused),
+                               ("action_shift", mean, mean_m)):
+      full, missing = np.asarray(full, np.float64), np.asarray(missing, np.float64)
+      n = full.shape[0]
+      pairs = [np.linalg.norm(full[i] - full[j]) for i in range(n) for j in range(i + 1, n)]
+      want = np.median(np.linalg.norm(full - missing, axis=1)) / np.median(pairs)
+      assert np.isclose(float(r[col]), want, rtol=1e-4), (col, r, want)
+      assert float(r[col]) > 0.0          # the mask token is not the view's embedding
