@@ -579,8 +579,8 @@ def relative_shift(a, b) -> float:
   n = a.shape[0]
   if n < 2:
     return float("nan")
-  i, j = np.triu_indices(n, k=1)
-  scale = np.median(np.linalg.norm(a[i] - a[j], axis=-1))
+  from scipy.spatial import distance
+  scale = np.median(distance.pdist(a))          # the N(N-1)/2 distances, no (pairs, k) temporary
   if scale == 0:
     return float("nan")
   return float(np.median(np.linalg.norm(a - b, axis=-1)) / scale)

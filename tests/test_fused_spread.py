@@ -91,6 +91,7 @@ def test_relative_shift_is_row_distance_over_the_median_pairwise_distance():
   assert 0.8 < ev.relative_shift(a, a[::-1]) < 1.6       # another observation's: ~1
   assert np.isnan(ev.relative_shift(a[:1], b[:1]))       # one row: no pairs
   assert np.isnan(ev.relative_shift(np.ones((4, 2)), b[:4]))
+  assert np.isnan(ev.relative_shift(np.tile(a[:1] * 1e3, (4, 1)), b[:4]))   # all rows equal
 
 
 def test_missing_shift_rows_match_the_heads_with_each_view_masked(trained_run, tmp_path):
