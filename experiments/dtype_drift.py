@@ -76,12 +76,10 @@ def parameter_groups(grads) -> Dict[str, object]:
 
 
 def fused_error(z16, z32) -> float:
-  """median |z16_i - z32_i| / median |z32_i - z32_j| (i != j) for fused states (N, d)."""
-  import numpy as np
-  z16, z32 = np.asarray(z16, np.float64), np.asarray(z32, np.float64)
-  err = np.median(np.linalg.norm(z16 - z32, axis=-1))
-  d = np.linalg.norm(z32[:, None] - z32[None], axis=-1)
-  return float(err / np.median(d[~np.eye(len(z32), dtype=bool)]))
+  """median |z16_i - z32_i| / median |z32_i - z32_j| (i != j) for fused states (N, d):
+  ``mfsc_jax.evaluate.relative_shift`` of bfloat16's states from float32's."""
+  from mfsc_jax import evaluate as ev
+  return ev.relative_shift(z32, z16)
 
 
 def _terms(cfg) -> List[str]:
