@@ -107,6 +107,9 @@ class TrainConfig:
   mask_ratio: float = 0.8
   mask_per_sample: bool = True
   view_dropout: float = 0.2            # prob. a view of the masked branch -> mask token
+  act_view_dropout: float = 0.0        # prob. that a world acts, at a rollout step, with one view
+                                       # (uniform) missing (mask token); the update sees the same
+                                       # mask. Not in the paper (it trains the policy on full views)
   dyn_members: int = 5
   # ---- network
   latent_dim: int = 128
@@ -227,7 +230,8 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
                  "fusion": "--fusion", "momentum_target": "--momentum-target",
                  "rec_coef": "rec_coef", "mask_ratio": "mask_ratio", "mask_grid": "mask_grid",
                  "view_dropout": "view_dropout", "momentum_tau": "momentum_tau",
-                 "dyn_members": "dyn_members", "mask_per_sample": "mask_per_sample"}
+                 "dyn_members": "dyn_members", "mask_per_sample": "mask_per_sample",
+                 "act_view_dropout": "act_view_dropout"}
     bad = [flag for f, flag in mfsc_only.items() if f in explicit]
     if bad:
       err(f"option(s) {', '.join(bad)} apply only to --algo mfsc, not {cfg.algo!r}")
@@ -261,6 +265,8 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
     err(f"mask_ratio must be in [0, 1] (got {cfg.mask_ratio})")
   if not 0.0 <= cfg.view_dropout < 1.0:
     err(f"view_dropout must be in [0, 1) (got {cfg.view_dropout})")
+  if not 0.0 <= cfg.act_view_dropout <= 1.0:
+    err(f"act_view_dropout must be in [0, 1] (got {cfg.act_view_dropout})")
   if not 0.0 <= cfg.momentum_tau <= 1.0:
     err(f"momentum_tau must be in [0, 1] (got {cfg.momentum_tau})")
   if cfg.target_kl is not None and cfg.target_kl < 0:

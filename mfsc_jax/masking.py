@@ -107,3 +107,16 @@ def drop_one_view(key: jax.Array, batch: int, num_views: int) -> jax.Array:
   """
   missing = jax.random.randint(key, (batch,), 0, num_views)
   return ~jax.nn.one_hot(missing, num_views, dtype=bool)
+
+
+def sometimes_one_view_missing(key: jax.Array, batch: int, num_views: int,
+                               p: float) -> jax.Array:
+  """Acting with a view missing (``TrainConfig.act_view_dropout``): each sample, with
+  probability ``p``, loses one view drawn uniformly (:func:`drop_one_view`), else keeps all.
+
+  Returns bool ``(B, V)``, True = present.
+  """
+  k_which, k_when = jax.random.split(key)
+  dropped = drop_one_view(k_which, batch, num_views)
+  when = jax.random.uniform(k_when, (batch, 1)) < p
+  return jnp.where(when, dropped, True)

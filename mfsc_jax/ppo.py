@@ -134,6 +134,7 @@ class Transition(NamedTuple):
   done: jax.Array          # (E,)
   truncation: jax.Array    # (E,)
   fused: Any = None        # (E, d) fused state acted on; kept only with standardize_fused
+  view_mask: Any = None    # bool (E, V) views the policy acted on; only with act_view_dropout
 
 
 class Rollout(NamedTuple):
@@ -157,6 +158,7 @@ class Batch(NamedTuple):
   target: jax.Array
   reward: jax.Array
   done: jax.Array
+  view_mask: Any = None    # bool (B, V) the rollout's acting mask; None = every view
 
 
 class Trainer(NamedTuple):
@@ -238,6 +240,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
   aux = cfg.algo == "mfsc"
   use_bisim, use_mlr, use_dyn = aux and cfg.bisim, aux and cfg.mlr, aux and cfg.dyn
   use_target = aux and cfg.momentum_target and (use_mlr or use_dyn)
+  act_drop = aux and cfg.act_view_dropout > 0
   mb = cfg.minibatch_size
   mb_l = mb // D                  # this device's rows of each minibatch
   num_mb = cfg.num_minibatches
@@ -268,16 +271,27 @@ def make_train(config: TrainConfig, env) -> Trainer:
     return act_view(pixels)
 
   # ---- acting
-  def policy_step(params, pixels, proprio, key):
+  def sample_action(params, pixels, proprio, key, view_mask=None):
     """-> (unclipped action, its log-prob, value, fused state)."""
-    out = agent.apply(params, act_view(pixels), None, proprio, method=Agent.encode)
+    out = agent.apply(params, act_view(pixels), view_mask, proprio, method=Agent.encode)
     mean, log_std, value = agent.apply(params, out.fused, method=Agent.policy)
     noise = dp.draw(lambda k, n: jax.random.normal(k, (n,) + mean.shape[1:]), key, mean.shape[0])
     action = mean + jnp.exp(log_std) * noise
     return action, losses.gaussian_log_prob(mean, log_std, action), value, out.fused
 
+  def policy_step(params, pixels, proprio, key):
+    """The rollout's step -> (action, log-prob, value, fused state, acting view mask or None):
+    with ``act_view_dropout``, some worlds act with one view missing."""
+    if not act_drop:
+      return (*sample_action(params, pixels, proprio, key), None)
+    key, k_view = jax.random.split(key)
+    mask = dp.draw(lambda k, n: masking.sometimes_one_view_missing(k, n, V, cfg.act_view_dropout),
+                   k_view, pixels.shape[0])
+    return (*sample_action(params, pixels, proprio, key, mask), mask)
+
   def act(params, pixels, proprio, key):
-    return policy_step(params, pixels, proprio, key)[:3]
+    """Every view present (benchmarks' host-driven loop)."""
+    return sample_action(params, pixels, proprio, key)[:3]
 
   def value_fn(params, pixels, proprio):
     out = agent.apply(params, act_view(pixels), None, proprio, method=Agent.encode)
@@ -333,17 +347,19 @@ def make_train(config: TrainConfig, env) -> Trainer:
                       ep_return=zeros, ep_length=zeros, ep_success=zeros, ep_counted=counted)
 
   # ---- losses (one seed, one minibatch)
-  def encode_clean_and_masked(params, x, xm, vmask, proprio):
+  def encode_clean_and_masked(params, x, xm, vmask, proprio, clean_mask=None):
     """The clean (B, V, h, w, C) and masked (B, V, h, w, C) minibatch -> (clean EncoderOutput,
-    masked EncoderOutput). With ``joint_encoder_pass`` both go through ONE encoder call of 2B
-    samples: the same values as two calls (every layer acts per sample), one convolution per
-    layer over twice the batch instead of two (a throughput knob, benchmarks/train.py)."""
+    masked EncoderOutput); ``clean_mask`` (B, V): the clean branch's views (None: all). With
+    ``joint_encoder_pass`` both go through ONE encoder call of 2B samples: the same values as
+    two calls (every layer acts per sample), one convolution per layer over twice the batch
+    instead of two (a throughput knob, benchmarks/train.py)."""
     if not cfg.joint_encoder_pass:
-      return (agent.apply(params, x, None, proprio, method=Agent.encode),
+      return (agent.apply(params, x, clean_mask, proprio, method=Agent.encode),
               agent.apply(params, xm, vmask, proprio, method=Agent.encode))
     b = x.shape[0]
+    clean_mask = jnp.ones_like(vmask) if clean_mask is None else clean_mask
     both = agent.apply(
-        params, jnp.concatenate([x, xm]), jnp.concatenate([jnp.ones_like(vmask), vmask]),
+        params, jnp.concatenate([x, xm]), jnp.concatenate([clean_mask, vmask]),
         None if proprio is None else jnp.concatenate([proprio, proprio]), method=Agent.encode)
     return jax.tree.map(lambda a: a[:b], both), jax.tree.map(lambda a: a[b:], both)
 
@@ -363,9 +379,12 @@ def make_train(config: TrainConfig, env) -> Trainer:
                         k_int, mb_l)
       vmask = dp.draw(lambda k, n: masking.view_dropout(k, n, x.shape[1], cfg.view_dropout),
                       k_drop, mb_l)
-      out, out_m = encode_clean_and_masked(params, x, xm, vmask, batch.proprio)
+      if batch.view_mask is not None:  # a view the policy lacked is missing here too, but never
+        both = vmask & batch.view_mask  # all of them: then only the acting one is
+        vmask = jnp.where(jnp.any(both, axis=-1, keepdims=True), both, batch.view_mask)
+      out, out_m = encode_clean_and_masked(params, x, xm, vmask, batch.proprio, batch.view_mask)
     else:
-      out = agent.apply(params, x, None, batch.proprio, method=Agent.encode)
+      out = agent.apply(params, x, batch.view_mask, batch.proprio, method=Agent.encode)
     mean, log_std, value = agent.apply(params, out.fused, method=Agent.policy)
     log_prob = losses.gaussian_log_prob(mean, log_std, batch.action)
     entropy = losses.gaussian_entropy(log_std, log_prob.shape)
@@ -432,7 +451,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
                    next_proprio=nxt_p, action=traj.action[t, e],
                    log_prob=traj.log_prob[t, e], value=traj.value[t, e],
                    advantage=advantages[t, e], target=targets[t, e],
-                   reward=traj.reward[t, e], done=traj.done[t, e])
+                   reward=traj.reward[t, e], done=traj.done[t, e],
+                   view_mask=None if traj.view_mask is None else traj.view_mask[t, e])
 
     def minibatch_step(carry, xs):
       params, target_params, opt_state, active = carry
@@ -481,8 +501,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
       keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
       pixels = per_seed(env_state.obs["pixels"])
       proprio = per_seed(env_state.obs["proprio"])
-      action, log_prob, value, fused = networks.seed_map(policy_step)(ts.params, pixels,
-                                                                      proprio, k_act)
+      action, log_prob, value, fused, view_mask = networks.seed_map(policy_step)(
+          ts.params, pixels, proprio, k_act)
       env_state = env.step(env_state, action.reshape(S * E_l, A))
       reward = per_seed(env_state.reward)
       done = per_seed(env_state.done)
@@ -503,7 +523,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
                jnp.maximum(ep_cnt, done), stats)
       trans = Transition(pixels=pixels, proprio=proprio, action=action, log_prob=log_prob,
                          value=value, reward=train_reward, done=done, truncation=trunc,
-                         fused=fused if cfg.standardize_fused else None)
+                         fused=fused if cfg.standardize_fused else None, view_mask=view_mask)
       return carry, trans
 
     carry = (ts.env_state, ts.norm, ts.key, ts.ep_return, ts.ep_length, ts.ep_success,

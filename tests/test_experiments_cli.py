@@ -33,6 +33,8 @@ def cli(*args, timeout=120):
     (["--task", "drawer-close", "--env", "toy/reach"], ["either --task or --env"]),
     (["--preset", "tiny", "--set", "crop_size=40"], ["crop_size=40", "image_size=32"]),
     (["--first-seed", "-4"], ["first_seed must be >= 0"]),
+    (["--act-view-dropout", "1.5"], ["act_view_dropout must be in [0, 1]"]),
+    (["--algo", "rad", "--act-view-dropout", "0.2"], ["act_view_dropout", "mfsc"]),
 ])
 def test_bad_input_fails_fast_without_traceback(args, expect, capsys):
   # In-process (the subprocess tests below cover the real entry point): an exception other than

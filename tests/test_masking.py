@@ -98,3 +98,15 @@ def test_drop_one_view():
   present = np.asarray(M.drop_one_view(jax.random.PRNGKey(8), 300, 3))
   np.testing.assert_array_equal(present.sum(axis=1), 2)
   assert set(np.argmin(present, axis=1)) == {0, 1, 2}
+
+
+def test_sometimes_one_view_missing():
+  present = np.asarray(M.sometimes_one_view_missing(jax.random.PRNGKey(9), 2000, 3, 0.3))
+  lost = 3 - present.sum(axis=1)
+  assert set(lost.tolist()) == {0, 1}
+  np.testing.assert_allclose(lost.mean(), 0.3, atol=0.04)
+  np.testing.assert_allclose(np.bincount(np.argmin(present[lost == 1], axis=1)) / (lost == 1).sum(),
+                             1 / 3, atol=0.06)
+  assert np.asarray(M.sometimes_one_view_missing(jax.random.PRNGKey(9), 50, 3, 0.0)).all()
+  assert (np.asarray(M.sometimes_one_view_missing(jax.random.PRNGKey(9), 50, 3, 1.0))
+          .sum(axis=1) == 2).all()

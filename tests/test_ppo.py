@@ -376,3 +376,43 @@ def test_standardized_fused_heads_act_on_the_last_rollouts_statistics():
                                       ro2.traj.action[0])
   np.testing.assert_allclose(np.asarray(ro2.traj.log_prob[0]), np.asarray(log_prob),
                              rtol=1e-4, atol=1e-4)
+
+
+def test_acting_with_a_view_missing_is_what_the_update_sees():
+  """act_view_dropout: some rollout steps act with one view missing (the mask token); the
+  stored log-probs are the policy's under that mask, and the update's loss, given the stored
+  mask, reproduces them (approx KL 0 before any step), which it does not without it."""
+  from mfsc_jax import evaluate as ev
+  from mfsc_jax import losses
+  trainer = make(tiny(act_view_dropout=0.5, augment="none"))
+  cfg = trainer.config
+  ts, ro = trainer.collect(trainer.init(KEY))
+  masks = np.asarray(ro.traj.view_mask[0]).reshape(-1, len(trainer.env.views))  # (T*E, V)
+  missing = (~masks).sum(axis=1)
+  assert set(missing.tolist()) == {0, 1} and 0.2 < np.mean(missing) < 0.8
+  assert len(set(np.argmin(masks[missing == 1], axis=1).tolist())) > 1   # not always one view
+  p = jax.tree.map(lambda x: x[0], ts.params)
+  flat = lambda x: np.asarray(x[0]).reshape((-1,) + x.shape[3:])
+  pix, prop, action, stored = (flat(ro.traj.pixels), flat(ro.traj.proprio),
+                               flat(ro.traj.action), flat(ro.traj.log_prob))
+  agent = ev.agent_of(p, cfg)
+  mean, log_std, _, _ = ev.policy_outputs(agent, cfg, p, pix, prop, masks)
+  np.testing.assert_allclose(losses.gaussian_log_prob(mean, log_std, action), stored,
+                             rtol=1e-4, atol=1e-4)
+  mean, log_std, _, _ = ev.policy_outputs(agent, cfg, p, pix, prop)
+  full = np.asarray(losses.gaussian_log_prob(mean, log_std, action))
+  assert np.max(np.abs(full - stored)[missing == 1]) > 1e-3            # the mask mattered
+  np.testing.assert_allclose(full[missing == 0], stored[missing == 0], rtol=1e-4, atol=1e-4)
+
+  mb = cfg.minibatch_size
+  rows = slice(0, mb)
+  zeros = jnp.zeros((mb,))
+  batch = ppo.Batch(pixels=pix[rows], next_pixels=pix[rows], proprio=prop[rows],
+                    next_proprio=prop[rows], action=action[rows], log_prob=stored[rows],
+                    value=zeros, advantage=zeros, target=zeros, reward=zeros, done=zeros,
+                    view_mask=masks[rows])
+  target = jax.tree.map(lambda x: x[0], ts.target_params)
+  kl = lambda b: float(trainer.loss_terms(p, target, b, jax.random.PRNGKey(0))[1]["approx_kl"])
+  assert np.any(missing[rows] == 1)
+  assert abs(kl(batch)) < 1e-9                                 # 0.0 here
+  assert kl(batch._replace(view_mask=None)) > 1e-7             # 1.3e-6: log-probs ~1e-3 apart
