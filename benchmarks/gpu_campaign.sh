@@ -8,7 +8,7 @@
 # $OUT (or ./out): render.json physics.json train.json, and runs/<run>/ (config.json, metrics.csv)
 # of each learning run.
 # Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learnab] [profile] [learn]
-#          [learnbg] [follow] [stopbg] [pickdtype] [antbench] [antlearn] [ant] [analyse] [drift] [ship]
+#          [learnbg] [follow] [stopbg] [pickdtype] [antbench] [antlearn] [ant] [analyse] [drift] [rerun] [ship]
 #          [stow] [land] [savecache]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
@@ -57,6 +57,9 @@
 #            three, so a call cut off by its time limit keeps what had finished
 #   drift    experiments.dtype_drift on $DRIFT_TASK (window-open) at the fast preset, 32 worlds,
 #            $DRIFT_ITERS (6) iterations: bfloat16's gradient error against float32's -> $OUT/drift/
+#   rerun    experiments.rerun_check ($RERUN_ARGS; default the 4M program of session 56) for
+#            $RERUN_ITERS (5) iterations, twice from one key, as it is and with
+#            --xla_gpu_deterministic_ops ($RERUN_VARIANTS "plain det") -> $OUT/rerun_<variant>/
 #   ship     a learning run to the next session's machine (a 4-seed checkpoint is ~260 MiB; a call
 #            brings back 8 files of at most 16 MiB, 64 MiB in all, and carries 64 MiB with the
 #            working tree): the newest checkpoint of each run of $SHIP_RUNS (default $LEARN_TASK)
@@ -296,6 +299,17 @@ for s in $steps; do
              timeout "${T_DRIFT:-300}" $py -m experiments.dtype_drift --task "${DRIFT_TASK:-window-open}" \
                --num-envs 32 --no-dyn --standardize-fused true --iterations "${DRIFT_ITERS:-6}" \
                --out "$out/drift" 2>&1 | quiet | grep -E '^iteration|\| all \||wrote' ;;
+    rerun)   # experiments.rerun_check: one program (default: session 56's 4M one) run twice from
+             # one key in one process, as it is and with XLA's deterministic GPU ops
+             for v in ${RERUN_VARIANTS:-plain det}; do
+               xla=""
+               case $v in plain) ;; det) xla="--xla_gpu_deterministic_ops=true" ;;
+                 *) echo "rerun: unknown variant $v (plain det)"; exit 2 ;; esac
+               echo "== rerun $v"
+               XLA_FLAGS="$xla" timeout "${T_RERUN:-180}" $py -m experiments.rerun_check \
+                 ${RERUN_ARGS:---task window-open --preset fast --seeds 2 --num-envs 128 --no-dyn --standardize-fused true --compute-dtype bfloat16} \
+                 --iterations "${RERUN_ITERS:-5}" --out "$out/rerun_$v" 2>&1 | quiet | grep -E '^\||identical|difference|seed'
+             done ;;
     learnab) for v in ${LEARNAB_VARIANTS:-base flat nocb}; do
                set_v="" xla=""
                case $v in base) ;; flat) set_v="--set flatten_optimizer=true" ;;
@@ -339,6 +353,6 @@ EOF
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
                | split -b 15m -d -a 1 - "$out/gpucache.tgz."; ls -la "$out"/gpucache.tgz.* ;;
-    *) echo "unknown step $s (unpack render physics train learnab profile learn learnbg follow stopbg drift pickdtype antbench antlearn ant analyse ship stow land savecache)"; exit 2 ;;
+    *) echo "unknown step $s (unpack render physics train learnab profile learn learnbg follow stopbg drift rerun pickdtype antbench antlearn ant analyse ship stow land savecache)"; exit 2 ;;
   esac
 done

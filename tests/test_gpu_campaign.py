@@ -369,3 +369,18 @@ def test_learn_runs_each_task_with_its_flags_and_brings_back_its_metrics(tmp_pat
   argv = json.loads((tmp_path / "o/runs" / f"{run}.no-dyn.seeds-4" / "config.json").read_text())["argv"]
   assert argv == ["--task", run, "--preset", "fast", "--seeds", "2", "--no-dyn", "--seeds=4",
                   "--name", f"gpu_{task}", "--no-progress"], argv
+
+
+def test_rerun_runs_the_program_twice_as_it_is_and_with_deterministic_ops(tmp_path):
+  r = subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "rerun"], cwd=ROOT,
+                     env={**os.environ, "OUT": str(tmp_path), "PYTHON": sys.executable,
+                          "JAX_PLATFORMS": "cpu", "RERUN_ITERS": "1",
+                          "RERUN_ARGS": "--env toy/reach --preset tiny --num-envs 4 --num-steps 8 "
+                                        "--set minibatch_size=16 --set update_epochs=1"},
+                     capture_output=True, text=True, timeout=300)
+  assert r.returncode == 0, r.stderr[-3000:]
+  for v in ("plain", "det"):
+    rows = (tmp_path / f"rerun_{v}" / "rerun_check.csv").read_text().splitlines()
+    assert rows[0].startswith("iteration,repeat,identical") and len(rows) == 2
+  assert r.stdout.count("bitwise identical through iteration 1") == 2
+  assert "XLA_FLAGS=--xla_gpu_deterministic_ops=true" in r.stdout
