@@ -132,11 +132,11 @@ learn_runs() {
   wait $pids
 }
 # run $1's module and arguments -> $mod, $args: "task.flag1.flag2" runs task with --flag1
-# --flag2 (e.g. drawer-close.no-dyn), named after the whole; ant* tasks go to
-# experiments.ppo_ant, the rest to ppo_metaworld
+# --flag2 (e.g. drawer-close.no-dyn), named after the whole; a dot before a digit stays in its
+# value (act-view-dropout=0.25); ant* tasks go to experiments.ppo_ant, the rest to ppo_metaworld
 learn_cmd() {
   local task=${1%%.*} flags=""
-  [ "$1" != "$task" ] && flags="--${1#*.}" && flags=${flags//./ --}
+  [ "$1" != "$task" ] && flags=$(printf '%s' "--${1#*.}" | sed 's/\.\([A-Za-z]\)/ --\1/g')
   case $task in ant*) mod=experiments.ppo_ant ;; *) mod=experiments.ppo_metaworld ;; esac
   args="$(run_args "gpu_$1" "--task $task --preset fast --seeds 2 $flags ${LEARN_FLAGS:-}") --no-progress"
 }

@@ -362,13 +362,15 @@ def test_follow_returns_when_the_run_ends_before_its_deadline(tmp_path):
 
 def test_learn_runs_each_task_with_its_flags_and_brings_back_its_metrics(tmp_path):
   py, run = _bg_setup(tmp_path)
-  task = f"{run}.no-dyn.seeds=4"      # "task.flag1.flag2=v": --flag1 --flag2=v, named after all
+  # "task.flag1.flag2=v": --flag1 --flag2=v, named after all; a dot in a number stays in it
+  task = f"{run}.no-dyn.seeds=4.act-view-dropout=0.25"
   r = _campaign(["learn"], tmp_path, OUT=str(tmp_path / "o"), PYTHON=py, LEARN_TASK=task,
                 FAKE_ROWS="3", T_LEARN="60")
   assert r.returncode == 0 and f"== {task}" in r.stdout and "done" in r.stdout, r.stdout + r.stderr
-  argv = json.loads((tmp_path / "o/runs" / f"{run}.no-dyn.seeds-4" / "config.json").read_text())["argv"]
+  kept = tmp_path / "o/runs" / f"{run}.no-dyn.seeds-4.act-view-dropout-0.25"
+  argv = json.loads((kept / "config.json").read_text())["argv"]
   assert argv == ["--task", run, "--preset", "fast", "--seeds", "2", "--no-dyn", "--seeds=4",
-                  "--name", f"gpu_{task}", "--no-progress"], argv
+                  "--act-view-dropout=0.25", "--name", f"gpu_{task}", "--no-progress"], argv
 
 
 def test_rerun_runs_the_program_twice_as_it_is_and_with_deterministic_ops(tmp_path):
