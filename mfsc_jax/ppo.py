@@ -414,7 +414,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
       if use_target:
         target_tokens = agent.apply(tgt_params, x, None, batch.proprio,
                                     method=Agent.encode).tokens
-      else:
+      else:  # with act_view_dropout, under the acting mask (a dropped view's is the mask token's)
         target_tokens = out.tokens
       terms["rec"] = losses.latent_reconstruction_loss(pred, jax.lax.stop_gradient(target_tokens))
     if use_dyn:
