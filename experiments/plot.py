@@ -321,8 +321,8 @@ def draw_curve_panel(ax, by_label: Dict[str, dict], metric: str, colors: Dict[st
     ax.plot(x, mean, marker="o" if len(x) <= 40 else None, markersize=3, color=colors[label],
             label=f"{label} (n={int(np.max(n))})")
     if np.max(n) <= FEW_SEEDS:
-      # Student t over 2-3 seeds spans most of the axis (a half-width of 12.7 standard errors at n = 2): the seeds
-      # themselves say more
+      # Student t over 2-3 seeds spans most of the axis (a half-width of 12.7 standard errors
+      # at n = 2): the seeds themselves say more
       for row in values:
         ok = ~np.isnan(row)
         ax.plot(d["env_steps"][ok], row[ok], color=colors[label], alpha=0.45, linewidth=0.8,
