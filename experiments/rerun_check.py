@@ -44,11 +44,9 @@ def metric_difference(a: Dict, b: Dict) -> Tuple[float, str]:
   worst, name = 0.0, ""
   for k in sorted(a):
     x, y = np.asarray(a[k], np.float64), np.asarray(b[k], np.float64)
-    both_nan = np.isnan(x) & np.isnan(y)
+    same = (x == y) | (np.isnan(x) & np.isnan(y))
     with np.errstate(divide="ignore", invalid="ignore"):
-      rel = np.where(both_nan, 0.0, np.abs(y - x) / np.abs(x))
-    rel = np.where(np.isnan(rel), np.inf, rel)          # NaN in one only; 0 / 0 is x == y == 0
-    rel = np.where((x == y) | both_nan, 0.0, rel)
+      rel = np.where(same, 0.0, np.nan_to_num(np.abs(y - x) / np.abs(x), nan=np.inf, posinf=np.inf))
     top = float(rel.max()) if rel.size else 0.0
     if top > worst:
       worst, name = top, k
@@ -59,11 +57,10 @@ def params_difference(a, b) -> float:
   """``|b - a| / |a|`` over every leaf of two parameter pytrees, as one flat float64 vector."""
   import jax
   import numpy as np
-  la = [np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(a)]
-  lb = [np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(b)]
-  if [x.shape for x in la] != [x.shape for x in lb]:
+  from jax.flatten_util import ravel_pytree
+  if jax.tree.map(np.shape, a) != jax.tree.map(np.shape, b):
     raise ValueError("the two parameter trees differ in shape")
-  fa, fb = np.concatenate(la), np.concatenate(lb)
+  fa, fb = (np.asarray(ravel_pytree(t)[0], np.float64) for t in (a, b))
   na = np.linalg.norm(fa)
   return float(np.linalg.norm(fb - fa) / na) if na else float(np.linalg.norm(fb))
 
@@ -97,7 +94,6 @@ def main(argv: Optional[List[str]] = None) -> int:
   trainer = ppo.make_train(cfg, env)
   states = [trainer.init(jax.random.PRNGKey(cfg.seed)) for _ in range(args.repeats)]
   rows: List[Dict] = []
-  first_diff = None
   flags = os.environ.get("XLA_FLAGS", "")
   print(f"{cfg.env}, {cfg.num_seeds} seed(s) x {cfg.num_envs} worlds x {cfg.num_steps} steps, "
         f"{cfg.compute_dtype}, {args.repeats} repeats on {jax.devices()[0].device_kind}"
@@ -109,10 +105,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     for r in range(1, args.repeats):
       m_rel, m_name = metric_difference(metrics[0], metrics[r])
       p_rel = params_difference(states[0].params, states[r].params)
-      same = m_rel == 0.0 and p_rel == 0.0
-      if not same and first_diff is None:
-        first_diff = it
-      rows.append({"iteration": it, "repeat": r, "identical": same,
+      rows.append({"iteration": it, "repeat": r, "identical": m_rel == 0.0 and p_rel == 0.0,
                    "params_rel_diff": p_rel, "metric_rel_diff": m_rel, "metric": m_name})
       shown = {**rows[-1], **{k: f"{rows[-1][k]:.3g}" for k in ("params_rel_diff",
                                                                  "metric_rel_diff")}}
@@ -120,6 +113,7 @@ def main(argv: Optional[List[str]] = None) -> int:
       print("\n".join(table if len(rows) == 1 else table[-1:]), flush=True)
     if args.out:
       common.write_rows_csv(rows, COLUMNS, os.path.join(args.out, "rerun_check.csv"))
+  first_diff = next((row["iteration"] for row in rows if not row["identical"]), None)
   print(f"bitwise identical through iteration {args.iterations}" if first_diff is None
         else f"first difference at iteration {first_diff}")
   return 0
