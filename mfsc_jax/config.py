@@ -42,6 +42,7 @@ ALGOS = ("mfsc", "ppo", "rad")
 AUGMENTS = ("crop", "none")
 FUSIONS = ("attention", "mean")
 DTYPES = ("float32", "bfloat16")
+ACT_DROPOUT_UNITS = ("step", "episode")
 
 
 class ConfigError(ValueError):
@@ -110,6 +111,9 @@ class TrainConfig:
   act_view_dropout: float = 0.0        # prob. that a world acts, at a rollout step, with one view
                                        # (uniform) missing (mask token); the update sees the same
                                        # mask. Not in the paper (it trains the policy on full views)
+  act_view_dropout_unit: str = "step"  # step: the draw is redone every rollout step; episode: a
+                                       # world draws at each episode start and keeps its mask
+                                       # to the episode's end (the test-time missing view's shape)
   dyn_members: int = 5
   # ---- network
   latent_dim: int = 128
@@ -231,7 +235,8 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
                  "rec_coef": "rec_coef", "mask_ratio": "mask_ratio", "mask_grid": "mask_grid",
                  "view_dropout": "view_dropout", "momentum_tau": "momentum_tau",
                  "dyn_members": "dyn_members", "mask_per_sample": "mask_per_sample",
-                 "act_view_dropout": "act_view_dropout"}
+                 "act_view_dropout": "act_view_dropout",
+                 "act_view_dropout_unit": "act_view_dropout_unit"}
     bad = [flag for f, flag in mfsc_only.items() if f in explicit]
     if bad:
       err(f"option(s) {', '.join(bad)} apply only to --algo mfsc, not {cfg.algo!r}")
@@ -267,6 +272,11 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
     err(f"view_dropout must be in [0, 1) (got {cfg.view_dropout})")
   if not 0.0 <= cfg.act_view_dropout <= 1.0:
     err(f"act_view_dropout must be in [0, 1] (got {cfg.act_view_dropout})")
+  if cfg.act_view_dropout_unit not in ACT_DROPOUT_UNITS:
+    err(f"unknown act_view_dropout_unit {cfg.act_view_dropout_unit!r}; valid: "
+        f"{', '.join(ACT_DROPOUT_UNITS)}")
+  if "act_view_dropout_unit" in explicit and cfg.act_view_dropout == 0:
+    err("act_view_dropout_unit applies only with act_view_dropout > 0")
   if not 0.0 <= cfg.momentum_tau <= 1.0:
     err(f"momentum_tau must be in [0, 1] (got {cfg.momentum_tau})")
   if cfg.target_kl is not None and cfg.target_kl < 0:

@@ -234,7 +234,7 @@ def _spec_prefix(state_cls, norm_cls):
   return state_cls(params=P(), target_params=P(), opt_state=P(),
                    norm=norm_cls(mean=P(), var=P(), count=P(), returns=split),
                    env_state=P(AXIS), key=P(), iteration=P(), ep_return=split,
-                   ep_length=split, ep_success=split, ep_counted=split)
+                   ep_length=split, ep_success=split, ep_counted=split, act_mask=split)
 
 
 def _full(prefix, tree):

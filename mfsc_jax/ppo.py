@@ -122,6 +122,8 @@ class TrainState:
   ep_success: jax.Array    # (S, E) 1 once the current episode has succeeded
   ep_counted: jax.Array    # (S, E) 1 if the current episode enters the episode statistics (0 for
                            # a first episode shortened by ``stagger_episodes``)
+  act_mask: Any = None     # bool (S, E, V) the views each world acts on for the rest of its
+                           # episode; only with act_view_dropout_unit = "episode"
 
 
 class Transition(NamedTuple):
@@ -241,6 +243,7 @@ def make_train(config: TrainConfig, env) -> Trainer:
   use_bisim, use_mlr, use_dyn = aux and cfg.bisim, aux and cfg.mlr, aux and cfg.dyn
   use_target = aux and cfg.momentum_target and (use_mlr or use_dyn)
   act_drop = aux and cfg.act_view_dropout > 0
+  per_episode = act_drop and cfg.act_view_dropout_unit == "episode"
   mb = cfg.minibatch_size
   mb_l = mb // D                  # this device's rows of each minibatch
   num_mb = cfg.num_minibatches
@@ -279,14 +282,23 @@ def make_train(config: TrainConfig, env) -> Trainer:
     action = mean + jnp.exp(log_std) * noise
     return action, losses.gaussian_log_prob(mean, log_std, action), value, out.fused
 
-  def policy_step(params, pixels, proprio, key):
+  def draw_act_mask(key):
+    """-> bool (E_l, V): each of this device's worlds, with prob. ``act_view_dropout``, lacks
+    one view (uniform)."""
+    return dp.draw(lambda k, n: masking.sometimes_one_view_missing(k, n, V, cfg.act_view_dropout),
+                   key, E_l)
+
+  def policy_step(params, pixels, proprio, key, episode_mask=None):
     """The rollout's step -> (action, log-prob, value, fused state, acting view mask or None):
-    with ``act_view_dropout``, some worlds act with one view missing."""
+    with ``act_view_dropout``, some worlds act with one view missing: drawn here per step, or
+    ``episode_mask`` (E_l, V), held over each world's episode (``act_view_dropout_unit``)."""
     if not act_drop:
       return (*sample_action(params, pixels, proprio, key), None)
-    key, k_view = jax.random.split(key)
-    mask = dp.draw(lambda k, n: masking.sometimes_one_view_missing(k, n, V, cfg.act_view_dropout),
-                   k_view, pixels.shape[0])
+    if per_episode:
+      mask = episode_mask
+    else:
+      key, k_view = jax.random.split(key)
+      mask = draw_act_mask(k_view)
     return (*sample_action(params, pixels, proprio, key, mask), mask)
 
   def act(params, pixels, proprio, key):
@@ -341,10 +353,14 @@ def make_train(config: TrainConfig, env) -> Trainer:
     counted = jnp.ones((S, E_l), jnp.float32)
     if cfg.stagger_episodes:
       env_state, counted = _stagger(env, env_state, keys, E_l, dp)
+    act_mask = None
+    if per_episode:  # the first episodes' masks, from a stream apart from the run keys'
+      act_mask = jax.vmap(lambda k: draw_act_mask(jax.random.fold_in(k, 0xA5C7)))(keys)
     return TrainState(params=params, target_params=target, opt_state=opt_state,
                       norm=jax.vmap(lambda _: normalize.init_reward_norm(E_l))(jnp.arange(S)),
                       env_state=env_state, key=run_keys, iteration=jnp.zeros((), jnp.int32),
-                      ep_return=zeros, ep_length=zeros, ep_success=zeros, ep_counted=counted)
+                      ep_return=zeros, ep_length=zeros, ep_success=zeros, ep_counted=counted,
+                      act_mask=act_mask)
 
   # ---- losses (one seed, one minibatch)
   def encode_clean_and_masked(params, x, xm, vmask, proprio, clean_mask=None):
@@ -497,12 +513,17 @@ def make_train(config: TrainConfig, env) -> Trainer:
   def collect(ts: TrainState):
     """T env steps of the world batch with each seed's policy -> (ts, Rollout)."""
     def env_step(carry, _):
-      env_state, norm, keys, ep_ret, ep_len, ep_succ, ep_cnt, stats = carry
+      env_state, norm, keys, ep_ret, ep_len, ep_succ, ep_cnt, act_mask, stats = carry
       keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
       pixels = per_seed(env_state.obs["pixels"])
       proprio = per_seed(env_state.obs["proprio"])
-      action, log_prob, value, fused, view_mask = networks.seed_map(policy_step)(
-          ts.params, pixels, proprio, k_act)
+      if per_episode:
+        k_act, k_mask = jax.vmap(lambda k: tuple(jax.random.split(k)))(k_act)
+        action, log_prob, value, fused, view_mask = networks.seed_map(policy_step)(
+            ts.params, pixels, proprio, k_act, act_mask)
+      else:
+        action, log_prob, value, fused, view_mask = networks.seed_map(policy_step)(
+            ts.params, pixels, proprio, k_act)
       env_state = env.step(env_state, action.reshape(S * E_l, A))
       reward = per_seed(env_state.reward)
       done = per_seed(env_state.done)
@@ -519,23 +540,25 @@ def make_train(config: TrainConfig, env) -> Trainer:
                "reward_sum": stats["reward_sum"] + reward.sum(-1),
                **add_env_metrics(stats, env_state.metrics)}
       keep = 1.0 - done
+      if per_episode:  # a world whose episode ended acts on its next one with a fresh draw
+        act_mask = jnp.where(done[..., None] > 0, jax.vmap(draw_act_mask)(k_mask), act_mask)
       carry = (env_state, norm, keys, ep_ret * keep, ep_len * keep, ep_succ * keep,
-               jnp.maximum(ep_cnt, done), stats)
+               jnp.maximum(ep_cnt, done), act_mask, stats)
       trans = Transition(pixels=pixels, proprio=proprio, action=action, log_prob=log_prob,
                          value=value, reward=train_reward, done=done, truncation=trunc,
                          fused=fused if cfg.standardize_fused else None, view_mask=view_mask)
       return carry, trans
 
     carry = (ts.env_state, ts.norm, ts.key, ts.ep_return, ts.ep_length, ts.ep_success,
-             ts.ep_counted, empty_stats(ts.env_state.metrics))
+             ts.ep_counted, ts.act_mask, empty_stats(ts.env_state.metrics))
     carry, traj = jax.lax.scan(env_step, carry, None, length=T)
-    env_state, norm, keys, ep_ret, ep_len, ep_succ, ep_cnt, stats = carry
+    env_state, norm, keys, ep_ret, ep_len, ep_succ, ep_cnt, act_mask, stats = carry
     # traj leaves: (T, S, E, ...) -> learner layout (S, T, E, ...)
     traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)
     ro = Rollout(traj=traj, last_pixels=per_seed(env_state.obs["pixels"]),
                  last_proprio=per_seed(env_state.obs["proprio"]), stats=stats)
     ts = ts.replace(env_state=env_state, norm=norm, key=keys, ep_return=ep_ret,
-                    ep_length=ep_len, ep_success=ep_succ, ep_counted=ep_cnt)
+                    ep_length=ep_len, ep_success=ep_succ, ep_counted=ep_cnt, act_mask=act_mask)
     return ts, ro
 
   def advantages_of(params, ro: "Rollout"):

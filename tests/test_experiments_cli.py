@@ -35,6 +35,8 @@ def cli(*args, timeout=120):
     (["--first-seed", "-4"], ["first_seed must be >= 0"]),
     (["--act-view-dropout", "1.5"], ["act_view_dropout must be in [0, 1]"]),
     (["--algo", "rad", "--act-view-dropout", "0.2"], ["act_view_dropout", "mfsc"]),
+    (["--act-view-dropout", "0.2", "--act-view-dropout-unit", "world"], ["step", "episode"]),
+    (["--act-view-dropout-unit", "episode"], ["act_view_dropout > 0"]),
 ])
 def test_bad_input_fails_fast_without_traceback(args, expect, capsys):
   # In-process (the subprocess tests below cover the real entry point): an exception other than

@@ -416,3 +416,42 @@ def test_acting_with_a_view_missing_is_what_the_update_sees():
   assert np.any(missing[rows] == 1)
   assert abs(kl(batch)) < 1e-9                                 # 0.0 here
   assert kl(batch._replace(view_mask=None)) > 1e-7             # 1.3e-6: log-probs ~1e-3 apart
+
+
+def test_acting_with_a_view_missing_per_episode_holds_the_mask_to_the_episode_end(tmp_path):
+  """act_view_dropout_unit="episode": a world keeps its acting mask from one episode start to
+  the episode's end and draws afresh after each done; the stored masks are the rollout's."""
+  cfg = tiny(act_view_dropout=0.5, act_view_dropout_unit="episode", num_envs=16,
+             total_timesteps=128)
+  env = envs.make(cfg.env, num_envs=cfg.world_batch, image_size=cfg.image_size, episode_length=3)
+  trainer = ppo.make_train(cfg, env)
+  ts = trainer.init(KEY)
+  assert ts.act_mask.shape == (1, 16, len(env.views))
+  first = np.asarray(ts.act_mask[0])
+  ts, ro = trainer.collect(ts)
+  masks = np.asarray(ro.traj.view_mask[0])                   # (T, E, V)
+  done = np.asarray(ro.traj.done[0]) > 0                     # (T, E)
+  T = masks.shape[0]
+  np.testing.assert_array_equal(masks[0], first)            # the first step acts on init's draw
+  assert set((~masks).sum(-1).ravel().tolist()) <= {0, 1}
+  for t in range(1, T):
+    held = ~done[t - 1]
+    np.testing.assert_array_equal(masks[t][held], masks[t - 1][held])
+  changed = [np.any(masks[t][done[t - 1]] != masks[t - 1][done[t - 1]]) for t in range(1, T)
+             if done[t - 1].any()]
+  assert any(changed)                                        # redrawn at episode starts
+  np.testing.assert_array_equal(np.asarray(ts.act_mask[0])[~done[-1]], masks[-1][~done[-1]])
+  frac = np.mean((~masks).sum(-1))
+  assert 0.2 < frac < 0.8, frac
+  ck = ckpt_lib.Checkpointer(str(tmp_path / "ck"))             # the held masks survive a resume
+  ck.save(1, ts, host={})
+  restored, _ = ck.restore(jax.eval_shape(trainer.init, KEY))
+  ck.close()
+  assert leaves_equal(restored, ts) and restored.act_mask.dtype == bool
+
+  # per step, the same draw changes within episodes
+  step = ppo.make_train(tiny(act_view_dropout=0.5, num_envs=16, total_timesteps=128), env)
+  ts_s, ro_s = step.collect(step.init(KEY))
+  assert ts_s.act_mask is None
+  m, d = np.asarray(ro_s.traj.view_mask[0]), np.asarray(ro_s.traj.done[0]) > 0
+  assert any(np.any(m[t][~d[t - 1]] != m[t - 1][~d[t - 1]]) for t in range(1, m.shape[0]))
