@@ -9,7 +9,7 @@
 # of each learning run.
 # Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learnab] [profile] [learn]
 #          [learnbg] [follow] [stopbg] [pickdtype] [antbench] [antlearn] [ant] [analyse] [drift] [rerun] [ship]
-#          [stow] [land] [savecache]
+#          [stow] [land] [savecache] [ceiling]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
 #            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
@@ -38,6 +38,11 @@
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
 #   train    benchmarks.train of $TRAIN_PRESETS (fast,paper), extra args $TRAIN_SET, -> train$TRAIN_TAG.json
+#   ceiling  benchmarks.conv_ceiling: the view encoder's convs against a same-dtype matmul on this
+#            GPU (encoder fwd+bwd / fwd and the bare convs, TFLOP/s, and the encoder's seconds per
+#            iteration next to each preset's target budget) -> conv_ceiling.json; needs no wheels
+#            (jax/flax/optax only: mfsc_jax.ppo imports no mujoco or warp), so no unpack;
+#            $T_CEILING s (default 150), extra args $CEILING_ARGS (e.g. "--dtype float32")
 #   learnab  the learner alone ($LEARNAB_PRESET, default paper; bfloat16) on toy/reach, which needs
 #            no wheels, so no unpack: as it is, with --set flatten_optimizer=true, and with XLA's
 #            command buffers off; $T_LEARNAB s each (default 100) -> learn_ab_<variant>.json
@@ -291,6 +296,9 @@ for s in $steps; do
                --out "$out/physics.json" 2>&1 | quiet | tail -20 ;;
     train)   timeout "${T_TRAIN:-200}" $py -m benchmarks.train --presets ${TRAIN_PRESETS:-fast,paper} \
                --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
+    ceiling) # the encoder's conv rate against the chip's matmul rate (benchmarks.conv_ceiling)
+             timeout "${T_CEILING:-150}" $py -m benchmarks.conv_ceiling ${CEILING_ARGS:-} \
+               --out "$out/conv_ceiling.json" 2>&1 | tail -${CEILING_LINES:-40} ;;
     learn)   learn_runs "${LEARN_TASK:-drawer-close}" ;;
     learnbg) learn_bg "${LEARN_TASK:-drawer-close}" ;;
     follow)  follow_runs "${LEARN_TASK:-drawer-close}" "${FOLLOW_UNTIL:-540}" ;;
@@ -353,6 +361,6 @@ EOF
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
                | split -b 15m -d -a 1 - "$out/gpucache.tgz."; ls -la "$out"/gpucache.tgz.* ;;
-    *) echo "unknown step $s (unpack render physics train learnab profile learn learnbg follow stopbg drift rerun pickdtype antbench antlearn ant analyse ship stow land savecache)"; exit 2 ;;
+    *) echo "unknown step $s (unpack render physics train learnab profile learn learnbg follow stopbg drift rerun pickdtype antbench antlearn ant analyse ship stow land savecache ceiling)"; exit 2 ;;
   esac
 done
