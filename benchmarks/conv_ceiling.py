@@ -17,6 +17,8 @@ What it measures, in ONE process on one device (the default JAX device), for eac
                     HWIO, same strides, VALID, same dtype; no bias, ReLU, Dense or LayerNorm),
                     forward + VJP wrt every kernel, which takes the VJP wrt every layer's input
                     but the first's (what backprop computes): the floor of the conv part
+  convs_relu_fwd_bwd  the same with a ReLU after each conv (still no bias, Dense or LayerNorm):
+                    what the activations' elementwise passes add to the bare convs
 
 Each: median ms per call of ``--repeats`` calls after a warm-up call (compile + one run, kept
 as ``first_s``), timed with ``jax.block_until_ready``; every output (embeddings, all gradients,
@@ -68,7 +70,7 @@ from typing import Any, Callable, Dict, List, Optional
 
 from mfsc_jax import config as config_lib
 
-MEASUREMENTS = ("encoder_fwd_bwd", "encoder_fwd", "convs_only_fwd_bwd")
+MEASUREMENTS = ("encoder_fwd_bwd", "encoder_fwd", "convs_only_fwd_bwd", "convs_relu_fwd_bwd")
 # the target's env steps per second per seed: paper 4M env steps in 30 min, fast 20k/s
 TARGET_ENV_STEPS_PER_S = {"paper": 4_000_000 / 1800.0, "fast": 20_000.0}
 TARGET_TEXT = {"paper": "4M env steps in 30 min", "fast": "20,000 env steps/s"}
@@ -186,20 +188,23 @@ def bench_preset(name: str, args, out: Dict[str, Any], matmul_tflops: Optional[f
   ct = jax.random.normal(k_ct, (n_joint, oh[0], oh[1], oh[2]), jnp.float32).astype(dtype)
   xc = x.astype(dtype)
 
-  def convs(ks, x):
+  def convs(ks, x, relu=False):
     for k, s in zip(ks, strides):
       x = jax.lax.conv_general_dilated(x, k, (s, s), "VALID",
                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+      x = jax.nn.relu(x) if relu else x
     return x
 
-  def convs_fwd_bwd(ks, x, ct):  # forward + VJP wrt the kernels (and so every input but x)
-    y, vjp = jax.vjp(lambda ks: convs(ks, x), ks)
+  def convs_fwd_bwd(ks, x, ct, relu=False):  # forward + VJP wrt the kernels (and so every
+    y, vjp = jax.vjp(lambda ks: convs(ks, x, relu), ks)  # layer's input but x's)
     return y, vjp(ct)[0]
 
   cases = {
       "encoder_fwd_bwd": (enc_fwd_bwd, (params, x, w), n_joint),
       "encoder_fwd": (enc_fwd, (params, xn), n_next),
       "convs_only_fwd_bwd": (convs_fwd_bwd, (kernels, xc, ct), n_joint),
+      "convs_relu_fwd_bwd": (lambda ks, x, ct: convs_fwd_bwd(ks, x, ct, relu=True),
+                             (kernels, xc, ct), n_joint),
   }
   for m in MEASUREMENTS:
     fn, fargs, images = cases[m]
