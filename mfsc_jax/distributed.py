@@ -175,9 +175,13 @@ class Sharded(Local):
     def scatter(x):
       if x.ndim == 0 or x.shape[0] != mb:  # zero-size placeholders (unused next obs)
         return x
+      dtype = x.dtype
+      if dtype == jnp.bool_:  # a sum takes no bools (the acting view mask); one owner per row
+        x = x.astype(jnp.uint8)
       x = jnp.where(owned.reshape((mb,) + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x))
-      return jax.lax.psum_scatter(x.reshape((self.n, mb // self.n) + x.shape[1:]), AXIS,
-                                  scatter_dimension=0, tiled=False)
+      x = jax.lax.psum_scatter(x.reshape((self.n, mb // self.n) + x.shape[1:]), AXIS,
+                               scatter_dimension=0, tiled=False)
+      return x.astype(dtype)
 
     return jax.tree.map(scatter, batch)
 

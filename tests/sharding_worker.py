@@ -36,11 +36,16 @@ def diff(a, b, relative=False):
   return fmax, imax
 
 
-def main(algo):
+def main(variant):
   assert jax.device_count() == 4, jax.devices()
+  algo, _, acting = variant.partition("+")
+  # "mfsc+episode-dropout": every world acts on a per-episode view mask held in the train state
+  # (TrainState.act_mask, split over devices like the episode clocks) and redrawn at its dones
+  extra = (dict(act_view_dropout=0.5, act_view_dropout_unit="episode")
+           if acting == "episode-dropout" else {})
   cfg = config.preset("tiny", algo=algo, num_seeds=2, num_envs=8, num_steps=8,
                       minibatch_size=32, update_epochs=2, total_timesteps=64,
-                      stagger_episodes=True)  # per-device slices of the episode clocks too
+                      stagger_episodes=True, **extra)  # per-device slices of the episode clocks too
   trainers = {}
   for d in (1, 4):
     env = envs.make("toy/reach", num_envs=cfg.world_batch // d, image_size=32,
@@ -59,7 +64,9 @@ def main(algo):
     ck.save(1, ts)
     ck.close()
   out["init"] = diff(init[1], init[4])
-  out["chunk"] = diff(chunk[1], chunk[4])
+  # relative to max(1, |leaf|): with episode-held view masks grad_norm is ~16 and its two
+  # reduction orders differ by 8e-5 (5e-6 of it; the params by <= 1.4e-6)
+  out["chunk"] = diff(chunk[1], chunk[4], relative=True)
   out["epochs"] = float(np.asarray(chunk[1][1]["epochs"]).mean())
   # env metrics are reduced across devices: psum for means, pmax for "max_" ones
   out["env_metrics"] = sorted(k for k in chunk[4][1] if k.startswith("env_"))

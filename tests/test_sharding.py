@@ -1,9 +1,11 @@
 """Data parallelism (mfsc_jax/distributed.py) on CPU.
 
 * 4 forced host devices vs 1 device, same total batch (toy/reach, mfsc with every auxiliary
-  loss, 2 seeds x 8 envs, minibatch 32, one iteration): the initial states are bitwise equal,
-  after the iteration float leaves agree to 1e-5 absolute (observed ~2e-6: reduction order
-  of pmean / psum_scatter vs one device), integer / uint8 leaves (pixels, keys, step counts)
+  loss, 2 seeds x 8 envs, minibatch 32, one iteration; again with per-episode acting view
+  masks, ``act_view_dropout_unit="episode"``): the initial states are bitwise equal,
+  after the iteration float leaves agree to 1e-5 of max(1, |leaf|) (observed ~2e-6: reduction
+  order of pmean / psum_scatter vs one device), integer / bool / uint8 leaves (pixels, keys,
+  step counts, view masks)
   exactly; a checkpoint saved with 4 devices restores bitwise onto 1 device and vice versa, and
   the next iteration from one checkpoint with 1 and with 4 devices agrees to 1e-3 of each leaf's
   scale (observed 1.2e-4: the two reduction orders can fall on either side of a ReLU kink).
@@ -44,9 +46,10 @@ def _env(devices=None):
   return dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT, XLA_FLAGS=" ".join(flags))
 
 
-def test_sharded_equals_one_device_and_checkpoints_cross_restore():
+@pytest.mark.parametrize("variant", ["mfsc", "mfsc+episode-dropout"])
+def test_sharded_equals_one_device_and_checkpoints_cross_restore(variant):
   proc = subprocess.run(
-      [sys.executable, "-m", "tests.sharding_worker", "mfsc"], cwd=ROOT, capture_output=True,
+      [sys.executable, "-m", "tests.sharding_worker", variant], cwd=ROOT, capture_output=True,
       text=True, timeout=300,
       env=_env(devices=4))
   lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
