@@ -24,7 +24,7 @@ Each: median ms per call of ``--repeats`` calls after a warm-up call (compile + 
 as ``first_s``), timed with ``jax.block_until_ready``; every output (embeddings, all gradients,
 the last conv's output) is returned, so XLA can drop none of the work, and inputs are call
 arguments, so nothing is hoisted. FLOPs are XLA's count (``cost_analysis`` of the same function
-lowered for the CPU backend from ShapeDtypeStructs, as ``benchmarks/train.py::update_flops``:
+lowered for the CPU backend from ShapeDtypeStructs, ``benchmarks.train.xla_flops``:
 GPU plugins give none before compiling); TFLOP/s = FLOPs / median time, and ``vs_matmul`` = that
 rate / the matmul's. Per preset also ``elementwise_overhead`` = encoder_fwd_bwd ms - convs_only
 ms (bias, ReLU, their gradients, flatten + Dense + LayerNorm, the float32 param casts).
@@ -65,9 +65,9 @@ import os
 import statistics
 import subprocess
 import sys
-import time
 from typing import Any, Callable, Dict, List, Optional
 
+from benchmarks.train import timed_calls, xla_flops
 from mfsc_jax import config as config_lib
 
 MEASUREMENTS = ("encoder_fwd_bwd", "encoder_fwd", "convs_only_fwd_bwd", "convs_relu_fwd_bwd")
@@ -89,32 +89,11 @@ def _git_commit() -> Optional[str]:
 
 
 def time_call(fn: Callable[[], Any], repeats: int) -> Dict[str, Any]:
-  """``fn()`` once (compile + warm-up), then ``repeats`` timed calls, each to
-  ``block_until_ready`` -> {"ms": median, "times_ms": all, "first_s": the first call}."""
-  import jax
-  t0 = time.perf_counter()
-  jax.block_until_ready(fn())
-  first = time.perf_counter() - t0
-  ts = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    ts.append((time.perf_counter() - t0) * 1e3)
+  """``benchmarks.train.timed_calls`` -> {"ms": median, "times_ms": all, "first_s": the first
+  call (compile + one run)}."""
+  first, ts = timed_calls(fn, repeats)
+  ts = [t * 1e3 for t in ts]
   return {"ms": statistics.median(ts), "times_ms": ts, "first_s": first}
-
-
-def xla_flops(fn: Callable, *args) -> float:
-  """XLA's FLOP count of ``jax.jit(fn)(*args)``: the HLO lowered for the CPU backend from
-  ShapeDtypeStructs of ``args`` (the count does not depend on the device; GPU plugins give no
-  cost analysis before compiling)."""
-  import jax
-  cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
-  specs = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=cpu), args)
-  cost = jax.jit(fn).lower(*specs).cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  if not cost or "flops" not in cost:
-    raise RuntimeError(f"XLA gave no cost analysis ({cost!r})")
-  return float(cost["flops"])
 
 
 def conv_shapes(view_cfg, height: int, channels_in: int) -> List[Dict[str, Any]]:

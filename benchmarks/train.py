@@ -41,8 +41,9 @@ from mfsc_jax import config as config_lib
 NATIVE_CAMERAS = ("corner", "corner2", "topview")  # cameras of metaworld's own XML
 
 
-def _timeit(fn, repeats: int) -> Tuple[float, float]:
-  """(median seconds of ``repeats`` warm calls, seconds of the first call: compile + one run)."""
+def timed_calls(fn, repeats: int) -> Tuple[float, List[float]]:
+  """(seconds of the first call: compile + one run, seconds of each of ``repeats`` warm calls);
+  every call waits for its results (``jax.block_until_ready``)."""
   import jax
   t0 = time.perf_counter()
   jax.block_until_ready(fn())           # compile + warm up
@@ -52,6 +53,12 @@ def _timeit(fn, repeats: int) -> Tuple[float, float]:
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
     ts.append(time.perf_counter() - t0)
+  return first, ts
+
+
+def _timeit(fn, repeats: int) -> Tuple[float, float]:
+  """(median seconds of ``repeats`` warm calls, seconds of the first call: compile + one run)."""
+  first, ts = timed_calls(fn, repeats)
   return statistics.median(ts), first
 
 
@@ -67,23 +74,35 @@ def _time_fused(trainer, ts, cfg, repeats: int) -> Tuple[float, float]:
   return median / cfg.iters_per_chunk, first
 
 
+def xla_flops(fn, *args) -> float:
+  """XLA's FLOP count of ``jax.jit(fn)(*args)``, from the cost analysis of its HLO lowered for
+  the CPU backend from the shapes and dtypes of ``args`` (arrays or ShapeDtypeStructs), whatever
+  the default device: GPU plugins do not offer cost analysis before compiling (jax 0.10:
+  ``Lowered.cost_analysis`` is None there), and the count of the same HLO does not depend on
+  the device. Raises RuntimeError when XLA gives none."""
+  import jax
+  cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
+  specs = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=cpu), args)
+  cost = jax.jit(fn).lower(*specs).cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  if not cost or "flops" not in cost:
+    raise RuntimeError(f"XLA gave no cost analysis ({cost!r})")
+  return float(cost["flops"])
+
+
 def update_flops(trainer) -> float:
   """FLOPs of one minibatch update's loss and gradient (``jax.grad(loss_terms)`` on a
-  ``(minibatch_size, V, H, H, C)`` batch), from XLA's cost analysis of the lowered HLO.
+  ``(minibatch_size, V, H, H, C)`` batch), by :func:`xla_flops`.
 
   Counted outside the training scan because XLA's cost analysis counts a loop body once, not
-  once per trip. The optimizer step and the minibatch gather are left out (elementwise). The
-  HLO is lowered for the CPU backend, whatever the default device: GPU plugins do not offer
-  cost analysis before compiling (jax 0.10: ``Lowered.cost_analysis`` is None there), and the
-  count of the same HLO does not depend on the device."""
+  once per trip. The optimizer step and the minibatch gather are left out (elementwise)."""
   import jax
   import jax.numpy as jnp
   from mfsc_jax import ppo
   cfg, env = trainer.config, trainer.env
-  cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
   spec = env.observation_spec()
   mb, A = cfg.minibatch_size, env.action_size
-  arg = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype, sharding=cpu)
+  arg = jax.ShapeDtypeStruct
   seed_state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
   one_seed = lambda t: jax.tree.map(lambda x: arg(x.shape[1:], x.dtype), t)
   pix = arg((mb,) + spec["pixels"][0][1:], spec["pixels"][1])
@@ -93,13 +112,8 @@ def update_flops(trainer) -> float:
   batch = ppo.Batch(pixels=pix, next_pixels=pix, proprio=prop, next_proprio=prop,
                     action=vec(A), log_prob=vec(), value=vec(), advantage=vec(), target=vec(),
                     reward=vec(), done=vec())
-  grad = jax.jit(jax.grad(trainer.loss_terms, has_aux=True))
-  cost = grad.lower(one_seed(seed_state.params), one_seed(seed_state.target_params), batch,
-                    arg((2,), jnp.uint32)).cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  if not cost or "flops" not in cost:
-    raise RuntimeError(f"XLA gave no cost analysis ({cost!r})")
-  return float(cost["flops"])
+  return xla_flops(jax.grad(trainer.loss_terms, has_aux=True), one_seed(seed_state.params),
+                   one_seed(seed_state.target_params), batch, arg((2,), jnp.uint32))
 
 
 PIECES = ("physics", "render", "collect", "learn", "fused", "baseline")

@@ -519,11 +519,8 @@ def make_train(config: TrainConfig, env) -> Trainer:
       proprio = per_seed(env_state.obs["proprio"])
       if per_episode:
         k_act, k_mask = jax.vmap(lambda k: tuple(jax.random.split(k)))(k_act)
-        action, log_prob, value, fused, view_mask = networks.seed_map(policy_step)(
-            ts.params, pixels, proprio, k_act, act_mask)
-      else:
-        action, log_prob, value, fused, view_mask = networks.seed_map(policy_step)(
-            ts.params, pixels, proprio, k_act)
+      action, log_prob, value, fused, view_mask = networks.seed_map(policy_step)(
+          ts.params, pixels, proprio, k_act, act_mask)   # act_mask: None but per episode
       env_state = env.step(env_state, action.reshape(S * E_l, A))
       reward = per_seed(env_state.reward)
       done = per_seed(env_state.done)
