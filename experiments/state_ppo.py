@@ -49,7 +49,12 @@ step_reward (mean raw reward per env step), the learner's losses / entropy / app
 clip_fraction / epochs run, mean_action_<i> (mean clipped env action per dimension),
 fused_spread (``--heads fused``: 1 - |mean fused state|^2 over the rollout, as in ppo's metrics),
 std_<i> (policy std per dimension), reward_std (normaliser's return std), steps_per_s.
-Ctrl-C stops after the current step, keeping metrics.csv.
+window_success is the success rate over the episodes that ended in the last ``--success-window``
+env steps (the reproduction protocol's measure); ``--stop-at-success X`` ends the run once it
+reaches X. Ctrl-C stops after the current step, keeping metrics.csv; with
+``--checkpoint-every K`` a checkpoint is written every K iterations and at the end, and
+``--resume`` continues from it (rows after the checkpoint are dropped; the worlds start new
+episodes there, so a resumed run is not bitwise the uninterrupted one).
 """
 from __future__ import annotations
 
@@ -101,6 +106,35 @@ class EpisodeTracker:
            for i in np.flatnonzero(done) if not self.skip[i]]
     self.ret[done], self.len[done], self.succ[done], self.skip[done] = 0.0, 0, False, False
     return out
+
+
+class SuccessWindow:
+  """The success rate over the episodes that ended within the last ``window`` env steps.
+
+  ``add(env_steps, successes, episodes)`` records one iteration (its end in env steps, the
+  successful and all episodes that ended in it); ``rate()`` is sum(successes) / sum(episodes)
+  over the recorded iterations with ``env_steps`` in ``(last - window, last]`` (NaN when none
+  ended); ``reached(level)`` is whether a full window (``last >= window``) has that rate.
+  """
+
+  def __init__(self, window: int):
+    self.window = window
+    self.rows: List[Tuple[int, float, int]] = []
+
+  def add(self, env_steps: int, successes: float, episodes: int) -> None:
+    self.rows.append((int(env_steps), float(successes), int(episodes)))
+
+  def rate(self) -> float:
+    if not self.rows:
+      return math.nan
+    last = self.rows[-1][0]
+    s = sum(r[1] for r in self.rows if r[0] > last - self.window)
+    n = sum(r[2] for r in self.rows if r[0] > last - self.window)
+    return s / n if n else math.nan
+
+  def reached(self, level: float) -> bool:
+    rate = self.rate()
+    return bool(self.rows) and self.rows[-1][0] >= self.window and rate >= level
 
 
 def summarise_episodes(episodes: Sequence[Tuple[float, float, int]]) -> Dict[str, float]:
@@ -244,6 +278,13 @@ class StatePPOConfig:
   # observations and of the one after it), not once from the rollout's values: a test of
   # whether stale bootstrap targets slow short-rollout, few-iteration shapes
   recompute_advantages: bool = False
+  # stop once the success rate over the episodes that ended in the last ``success_window`` env
+  # steps reaches this (0 = run to total_steps): a calibration run is decided by then
+  stop_at_success: float = 0.0
+  success_window: int = 200_000
+  # write ``checkpoint.msgpack`` every this many iterations (0 = never); ``--resume`` continues
+  # a run from it (the worlds start new episodes at the resume point)
+  checkpoint_every: int = 0
 
   def __post_init__(self):
     if self.heads not in ("mlp", "fused"):
@@ -253,6 +294,14 @@ class StatePPOConfig:
     if self.center_fused_only and not self.standardize_fused:
       raise ValueError("center_fused_only needs standardize_fused (it changes how the fused "
                        "state is standardised)")
+    if not 0.0 <= self.stop_at_success <= 1.0:
+      raise ValueError(f"stop_at_success must be in [0, 1], got {self.stop_at_success}")
+    for name in ("num_envs", "num_steps", "total_steps", "epochs", "minibatch_size",
+                 "success_window"):
+      if getattr(self, name) < 1:
+        raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+    if self.checkpoint_every < 0:
+      raise ValueError(f"checkpoint_every must be >= 0, got {self.checkpoint_every}")
 
 
 # --------------------------------------------------------------------------- networks + learner
@@ -400,30 +449,85 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
           "update_head_norm": update_head_norm, "log_std": log_std}
 
 
+# --------------------------------------------------------------------------- checkpoints
+
+CHECKPOINT = "checkpoint.msgpack"
+
+
+def save_checkpoint(path: str, learner_state: Dict, host: Dict) -> None:
+  """``learner_state`` (a pytree: params, optimiser, normalisers, key) and ``host`` (JSON:
+  iteration, env steps, the vec env's RNG state) to ``path``, atomically (write, then rename)."""
+  from flax import serialization
+  blob = serialization.msgpack_serialize(
+      {"learner": serialization.to_state_dict(learner_state), "host": json.dumps(host)})
+  with open(path + ".tmp", "wb") as f:
+    f.write(blob)
+  os.replace(path + ".tmp", path)
+
+
+def load_checkpoint(path: str, template: Dict) -> Tuple[Dict, Dict]:
+  """``(learner_state shaped like template, host dict)`` written by :func:`save_checkpoint`."""
+  from flax import serialization
+  with open(path, "rb") as f:
+    d = serialization.msgpack_restore(f.read())
+  return serialization.from_state_dict(template, d["learner"]), json.loads(d["host"])
+
+
+def read_metrics(path: str, up_to_iteration: int) -> List[Dict[str, str]]:
+  """The rows of a ``metrics.csv`` up to and including ``up_to_iteration``."""
+  with open(path, newline="") as f:
+    return [r for r in csv.DictReader(f) if int(r["iteration"]) <= up_to_iteration]
+
+
 # --------------------------------------------------------------------------- main loop
 
 
-def parse_args(argv=None) -> Tuple[StatePPOConfig, str]:
+RESUME_MAY_CHANGE = ("total_steps",)
+
+
+def parse_args(argv=None) -> Tuple[StatePPOConfig, str, bool]:
+  """``(config, run directory, resume)``. With ``--resume`` the config is the run's saved one;
+  flags given with it may only extend ``total_steps`` (anything else is a ValueError)."""
   p = argparse.ArgumentParser(prog="python -m experiments.state_ppo", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+                              formatter_class=argparse.RawDescriptionHelpFormatter,
+                              argument_default=argparse.SUPPRESS)
   defaults = StatePPOConfig()
   for f in dataclasses.fields(StatePPOConfig):
     flag = "--" + f.name.replace("_", "-")
     d = getattr(defaults, f.name)
     if isinstance(d, bool):
-      p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=d)
+      p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction)
     elif f.name == "target_kl":
-      p.add_argument(flag, dest=f.name, type=float, default=d, help="0 = no early stop")
+      p.add_argument(flag, dest=f.name, type=float, help="0 = no early stop")
     else:
-      p.add_argument(flag, dest=f.name, type=type(d), default=d)
+      p.add_argument(flag, dest=f.name, type=type(d), help=f"default {d}")
   p.add_argument("--out", required=True, help="run directory (config.json, metrics.csv)")
-  a = vars(p.parse_args(argv))
-  out = a.pop("out")
-  return StatePPOConfig(**a), out
+  p.add_argument("--resume", action="store_true", default=False,
+                 help=f"continue the run in --out from its {CHECKPOINT}, with its saved config "
+                      "(only --total-steps may be given, to extend it)")
+  given = vars(p.parse_args(argv))
+  out, resume = given.pop("out"), given.pop("resume")
+  try:
+    if not resume:
+      return StatePPOConfig(**given), out, False
+    if not os.path.exists(os.path.join(out, CHECKPOINT)):
+      raise ValueError(f"--resume: no {CHECKPOINT} in {out}")
+    with open(os.path.join(out, "config.json")) as f:
+      saved = json.load(f)["config"]
+    names = {f.name for f in dataclasses.fields(StatePPOConfig)}
+    cfg = StatePPOConfig(**{k: v for k, v in saved.items() if k in names})
+    differ = [k for k, v in given.items() if k not in RESUME_MAY_CHANGE and v != getattr(cfg, k)]
+    if differ:
+      raise ValueError(f"--resume: {out} was run with "
+                       + ", ".join(f"{k}={getattr(cfg, k)!r}" for k in differ)
+                       + f"; only {', '.join(RESUME_MAY_CHANGE)} may change on resume")
+    return dataclasses.replace(cfg, **given), out, True
+  except ValueError as e:
+    p.error(str(e))
 
 
 def main(argv=None) -> int:
-  cfg, out = parse_args(argv)
+  cfg, out, resume = parse_args(argv)
   import jax
   import jax.numpy as jnp
 
@@ -433,47 +537,75 @@ def main(argv=None) -> int:
     json.dump({"config": {**dataclasses.asdict(cfg), "algo": "state_ppo",
                           "env": f"metaworld/{cfg.task.removesuffix('-v3')}"}}, f, indent=1)
   envs = NativeVecEnv(task, cfg.num_envs, cfg.seed, cfg.episode_length, cfg.stagger_episodes)
-  obs = envs.reset()
-  obs_dim, act_dim = obs.shape[1], 4
+  obs_dim, act_dim = 39, 4
   L = make_learner(cfg, obs_dim, act_dim)
   key = jax.random.PRNGKey(cfg.seed)
   key, k_init = jax.random.split(key)
   params, opt_state = L["init"](k_init)
-  norm = L["init_norm"]()
   obs_stats, update_obs_norm = make_obs_norm(obs_dim)
-  tracker = EpisodeTracker(cfg.num_envs, skip_first=envs.first_offset > 0)
+  learner = {"params": params, "opt_state": opt_state, "norm": L["init_norm"](),
+             "obs_stats": obs_stats, "key": key}
   T, N = cfg.num_steps, cfg.num_envs
   iters = max(1, cfg.total_steps // (T * N))
+  ckpt_path = os.path.join(out, CHECKPOINT)
+  csv_path = os.path.join(out, "metrics.csv")
+  window = SuccessWindow(cfg.success_window)
+  start_it, env_steps, wall_before, kept_rows = 1, 0, 0.0, []
+  if resume:
+    learner, host = load_checkpoint(ckpt_path, learner)
+    start_it, env_steps, wall_before = host["iteration"] + 1, host["env_steps"], host["wall_s"]
+    envs.rng.bit_generator.state = host["env_rng"]
+    # the worlds restart their episodes here, so the running discounted returns restart too
+    learner["norm"] = learner["norm"].replace(returns=jnp.zeros_like(learner["norm"].returns))
+    kept_rows = read_metrics(csv_path, host["iteration"])
+    for r in kept_rows:
+      n_eps = int(float(r["episodes"]))
+      window.add(int(r["env_steps"]), float(r["success_rate"]) * n_eps if n_eps else 0.0, n_eps)
+  obs = envs.reset()
+  tracker = EpisodeTracker(cfg.num_envs, skip_first=envs.first_offset > 0)
 
   def prep(o):
-    nonlocal obs_stats
     if cfg.obs_norm:
-      obs_stats, o = update_obs_norm(obs_stats, jnp.asarray(o, jnp.float32))
+      learner["obs_stats"], o = update_obs_norm(learner["obs_stats"], jnp.asarray(o, jnp.float32))
     return np.asarray(o, np.float32)
 
-  csv_path = os.path.join(out, "metrics.csv")
   f_csv, writer = open(csv_path, "w", newline=""), None
+  if kept_rows:
+    writer = csv.DictWriter(f_csv, fieldnames=list(kept_rows[0]))
+    writer.writeheader()
+    writer.writerows(kept_rows)
+    f_csv.flush()
   obs_n = prep(obs)
-  env_steps = 0
-  t_start = time.time()
+  t_start = time.time() - wall_before
   print(f"state_ppo {task}: {N} envs x {T} steps, {iters} iterations, obs {obs_dim}-D, "
-        f"out {out}", flush=True)
+        f"out {out}" + (f", resumed at iteration {start_it}" if resume else ""), flush=True)
+
+  def checkpoint(it):
+    save_checkpoint(ckpt_path, learner,
+                    {"iteration": it, "env_steps": env_steps, "wall_s": time.time() - t_start,
+                     "env_rng": envs.rng.bit_generator.state})
+
+  it, interrupted = start_it - 1, False
   try:
-    for it in range(1, iters + 1):
+    for it in range(start_it, iters + 1):
+      if window.reached(cfg.stop_at_success) and cfg.stop_at_success > 0:
+        break
       t0 = time.time()
       buf = {k: np.zeros((T, N) + s, np.float32) for k, s in
              (("obs", (obs_dim,)), ("action", (act_dim,)), ("log_prob", ()), ("value", ()),
               ("reward", ()), ("done", ()))}
       episodes, raw_sum, act_sum, fused_buf = [], 0.0, np.zeros(act_dim), []
+      params = learner["params"]
       for t in range(T):
-        key, k = jax.random.split(key)
+        learner["key"], k = jax.random.split(learner["key"])
         action, log_prob, value, fused = L["act"](params, jnp.asarray(obs_n), k)
         fused_buf.append(fused)
         action = np.asarray(action)
         env_action = np.clip(action, -1.0, 1.0)
         obs, reward, done, success = envs.step(env_action)
-        norm, r_norm = L["normalise"](norm, jnp.asarray(reward, jnp.float32),
-                                      jnp.asarray(done, jnp.float32))
+        learner["norm"], r_norm = L["normalise"](learner["norm"],
+                                                 jnp.asarray(reward, jnp.float32),
+                                                 jnp.asarray(done, jnp.float32))
         episodes += tracker.update(reward, success, done)
         buf["obs"][t], buf["action"][t] = obs_n, action
         buf["log_prob"][t], buf["value"][t] = np.asarray(log_prob), np.asarray(value)
@@ -483,10 +615,10 @@ def main(argv=None) -> int:
         obs_n = prep(obs)
       env_steps += T * N
       t_roll = time.time() - t0
-      key, k = jax.random.split(key)
-      params, opt_state, m = L["learn"](params, opt_state,
-                                        {k_: jnp.asarray(v) for k_, v in buf.items()},
-                                        jnp.asarray(obs_n), k)
+      learner["key"], k = jax.random.split(learner["key"])
+      params, learner["opt_state"], m = L["learn"](
+          params, learner["opt_state"], {k_: jnp.asarray(v) for k_, v in buf.items()},
+          jnp.asarray(obs_n), k)
       extra = {}
       if cfg.heads == "fused":
         fused = jnp.stack(fused_buf)  # (T, N, latent_dim)
@@ -495,29 +627,45 @@ def main(argv=None) -> int:
         extra["fused_spread"] = 1.0 - float(np.sum(zbar ** 2))
         if cfg.standardize_fused:  # after the update, as mfsc_jax.ppo's learn
           params = L["update_head_norm"](params, fused)
+      learner["params"] = params
       m = {k_: float(v) for k_, v in m.items()}
       dt = time.time() - t0
       log_std = L["log_std"](params)
-      row = {"iteration": it, "env_steps": env_steps, "seed": cfg.seed,
-             **summarise_episodes(episodes), "step_reward": raw_sum / (T * N), **m, **extra,
+      summary = summarise_episodes(episodes)
+      window.add(env_steps, sum(e[1] for e in episodes), len(episodes))
+      row = {"iteration": it, "env_steps": env_steps, "seed": cfg.seed, **summary,
+             "step_reward": raw_sum / (T * N), **m, **extra,
              **{f"mean_action_{i}": act_sum[i] / (T * N) for i in range(act_dim)},
              **{f"std_{i}": float(np.exp(log_std[i])) for i in range(act_dim)},
-             "reward_std": float(np.sqrt(norm.var)), "steps_per_s": T * N / dt,
-             "rollout_steps_per_s": T * N / t_roll, "wall_s": time.time() - t_start}
+             "reward_std": float(np.sqrt(learner["norm"].var)), "steps_per_s": T * N / dt,
+             "rollout_steps_per_s": T * N / t_roll, "wall_s": time.time() - t_start,
+             "window_success": window.rate()}
       if writer is None:
         writer = csv.DictWriter(f_csv, fieldnames=list(row))
         writer.writeheader()
-      writer.writerow(row)
+      writer.writerow({k_: row.get(k_, "") for k_ in writer.fieldnames})
       f_csv.flush()
       print(f"it {it:4d} steps {env_steps:8d} | ret {row['episode_return']:7.1f} "
-            f"succ {row['success_rate']:.2f} (n={row['episodes']}) | ent {m['entropy']:.2f} "
+            f"succ {row['success_rate']:.2f} (n={row['episodes']}) "
+            f"window {row['window_success']:.2f} | ent {m['entropy']:.2f} "
             f"kl {m['approx_kl']:.4f} ep {m['epochs']:.0f} vloss {m['value_loss']:.3f} | act "
             + " ".join(f"{row[f'mean_action_{i}']:+.2f}" for i in range(act_dim))
             + f" | {row['steps_per_s']:.0f} sps", flush=True)
+      if cfg.checkpoint_every and it % cfg.checkpoint_every == 0:
+        checkpoint(it)
+    else:
+      it = iters + 1
   except KeyboardInterrupt:
-    print(f"interrupted at {env_steps} env steps; {csv_path} kept", flush=True)
+    interrupted = True
+    print(f"interrupted at {env_steps} env steps; {csv_path} kept"
+          + (f", resume from the last {CHECKPOINT}" if cfg.checkpoint_every else ""), flush=True)
   finally:
     f_csv.close()
+  if cfg.checkpoint_every and not interrupted:
+    checkpoint(it - 1)
+  if cfg.stop_at_success > 0 and window.reached(cfg.stop_at_success):
+    print(f"stopped: success over the last {cfg.success_window:,} env steps "
+          f"{window.rate():.2f} >= {cfg.stop_at_success} at {env_steps:,} env steps", flush=True)
   return 0
 
 

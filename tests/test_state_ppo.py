@@ -101,7 +101,8 @@ def test_cli_tiny_run_writes_metrics_and_plots(tmp_path):
 
 
 @pytest.mark.parametrize("centre_only", [False, True])
-def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path, centre_only):
+def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path, centre_only,
+                                                                     capsys):
   # heads=fused: the pixel agent's head shape (L2-normalised trunk -> networks.ActorCritic),
   # with the heads' input standardised (or only centred) by running statistics
   out = str(tmp_path / "run")
@@ -123,11 +124,12 @@ def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path, 
     assert 0.0 <= float(r["fused_spread"]) <= 1.0
     for col in ("value_loss", "policy_loss", "approx_kl", "entropy", "std_0"):
       assert math.isfinite(float(r[col])), (col, r[col])
-  with pytest.raises(ValueError, match="heads='fused'"):
-    state_ppo.main(["--task", "drawer-close", "--standardize-fused", "--out", str(tmp_path / "x")])
-  with pytest.raises(ValueError, match="needs standardize_fused"):
-    state_ppo.main(["--task", "drawer-close", "--heads", "fused", "--center-fused-only",
-                    "--out", str(tmp_path / "y")])
+  for argv, message in ((["--standardize-fused"], "heads='fused'"),
+                        (["--heads", "fused", "--center-fused-only"], "needs standardize_fused")):
+    with pytest.raises(SystemExit) as e:
+      state_ppo.main(["--task", "drawer-close", *argv, "--out", str(tmp_path / "x")])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
 
 
 def test_recompute_advantages_is_one_epoch_at_a_time_from_the_current_critic():
@@ -160,3 +162,79 @@ def test_recompute_advantages_is_one_epoch_at_a_time_from_the_current_critic():
   fixed, _, _ = stale["learn"](params, opt, traj, last_obs, key)
   assert max(float(jnp.max(jnp.abs(a - b)))
              for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(fixed))) > 1e-5
+
+
+def test_success_window_counts_episodes_of_the_last_window_only():
+  w = state_ppo.SuccessWindow(window=300)
+  assert math.isnan(w.rate()) and not w.reached(0.0)
+  w.add(100, successes=0.0, episodes=4)
+  w.add(200, successes=3.0, episodes=4)
+  assert w.rate() == 3 / 8 and not w.reached(0.1)       # the window is not full yet
+  w.add(300, successes=0.0, episodes=0)
+  assert w.rate() == 3 / 8 and w.reached(0.375) and not w.reached(0.376)
+  w.add(400, successes=4.0, episodes=4)                 # (100, 400]: the first row drops out
+  assert w.rate() == 7 / 8
+
+
+class _AlwaysSucceeds(state_ppo.NativeVecEnv):
+  """A stand-in vec env whose every step reports success (episodes of episode_length)."""
+
+  def __init__(self, task, num_envs, seed=0, episode_length=200, stagger=False):
+    self.n, self.episode_length, self.stagger = num_envs, episode_length, stagger
+    self.rng = np.random.default_rng(seed)
+    self.steps = np.zeros(num_envs, np.int64)
+    self.first_offset = np.zeros(num_envs, np.int64)
+
+  def reset(self):
+    self.steps[:] = 0
+    return self.rng.normal(size=(self.n, 39))
+
+  def step(self, action):
+    self.steps += 1
+    done = (self.steps >= self.episode_length).astype(np.float64)
+    self.steps[done > 0] = 0
+    return self.rng.normal(size=(self.n, 39)), np.ones(self.n), done, np.ones(self.n)
+
+
+def test_stop_at_success_ends_the_run_once_a_full_window_reaches_it(tmp_path, monkeypatch):
+  monkeypatch.setattr(state_ppo, "NativeVecEnv", _AlwaysSucceeds)
+  out = str(tmp_path / "run")
+  base = ["--task", "drawer-close", "--num-envs", "2", "--num-steps", "8", "--minibatch-size",
+          "16", "--episode-length", "4", "--hidden", "16", "--total-steps", "160"]
+  assert state_ppo.main(base + ["--stop-at-success", "0.9", "--success-window", "48",
+                                "--out", out]) == 0
+  with open(os.path.join(out, "metrics.csv")) as f:
+    rows = list(csv.DictReader(f))
+  # every episode succeeds, so the run stops at the first full 48-step window: 3 iterations
+  assert [int(r["env_steps"]) for r in rows] == [16, 32, 48]
+  assert float(rows[-1]["window_success"]) == 1.0
+  full = str(tmp_path / "full")
+  assert state_ppo.main(base + ["--out", full]) == 0
+  with open(os.path.join(full, "metrics.csv")) as f:
+    assert len(list(csv.DictReader(f))) == 10
+
+
+def test_resume_continues_from_the_checkpoint_with_the_saved_config(tmp_path, capsys):
+  out = str(tmp_path / "run")
+  argv = ["--task", "drawer-close", "--num-envs", "2", "--num-steps", "8", "--minibatch-size",
+          "16", "--episode-length", "4", "--hidden", "16", "--heads", "fused", "--latent-dim",
+          "8", "--standardize-fused", "--checkpoint-every", "1", "--out", out]
+  assert state_ppo.main(argv + ["--total-steps", "32"]) == 0
+  with open(os.path.join(out, "metrics.csv")) as f:
+    first = list(csv.DictReader(f))
+  assert state_ppo.main(["--out", out, "--resume", "--total-steps", "64"]) == 0
+  with open(os.path.join(out, "metrics.csv")) as f:
+    rows = list(csv.DictReader(f))
+  assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
+  assert [int(r["env_steps"]) for r in rows] == [16, 32, 48, 64]
+  assert rows[:2] == first                                  # the kept rows are the run's own
+  # the learner went on from the checkpoint: its policy std is not back at the initial 1.0
+  assert float(rows[2]["std_0"]) != 1.0
+  with open(os.path.join(out, "config.json")) as f:
+    assert json.load(f)["config"]["total_steps"] == 64
+  with pytest.raises(SystemExit):
+    state_ppo.main(["--out", out, "--resume", "--num-envs", "4"])
+  assert "only total_steps may change" in capsys.readouterr().err
+  with pytest.raises(SystemExit):
+    state_ppo.main(["--out", str(tmp_path / "none"), "--resume"])
+  assert "no checkpoint.msgpack" in capsys.readouterr().err

@@ -1,0 +1,304 @@
+"""The reproduction protocol's calibration: state PPO on every Meta-World task at each candidate
+rollout shape, to choose the one shape (the recipe) the pixel matrix runs at.
+
+  python -m experiments.calibration run runs/calibration --shapes fast,e128 --jobs 2
+  python -m experiments.calibration status runs/calibration
+  python -m experiments.calibration decide runs/calibration
+
+docs/REPRODUCTION.md fixes the rules this module applies:
+
+* A run is ``experiments.state_ppo`` (native metaworld v3, its 39-D state, the pixel agent's
+  fused heads with standardised input) of one task, shape and seed, to 4M env steps, stopped
+  early once the success rate over the episodes of the last 200k env steps reaches 0.8.
+* A (shape, task) pair LEARNS when at least 2 of its seeds reach that windowed success >= 0.5
+  within 4M; it FAILS when at least 2 seeds end (at 4M) without. Seeds 0 and 1 run first;
+  seed 2 only where they disagree.
+* The recipe is the first shape in ``COST_ORDER`` (GPU seconds per env step, cheapest first)
+  that learns every task; if none does, the shape that learns the most tasks (ties: cheaper).
+
+``run`` keeps at most ``--jobs`` state_ppo processes going (lowered priority, one CPU thread
+each), skips finished runs, resumes interrupted ones from their checkpoints, and prints a line
+per finished run and a progress summary every ``--report-every`` seconds. Each run writes into
+``DIR/<task>.<shape>.seed<k>/`` (config.json, metrics.csv, checkpoint.msgpack, log.txt).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from typing import Dict, List, Optional, Sequence, Tuple
+
+TASKS = ("box-close", "drawer-close", "hammer", "peg-unplug-side", "push-wall", "window-open")
+# name -> (num_envs, num_steps, minibatch_size, epochs, staggered first episodes)
+SHAPES: Dict[str, Tuple[int, int, int, int, bool]] = {
+    "fast": (1024, 32, 512, 4, True),    # the fast preset's per-seed shape
+    "e128": (128, 32, 512, 4, True),     # the shape of the project's 4M-step pixel runs
+    "paper": (16, 400, 64, 8, False),    # the paper's (Keypoint3D's) PPO setting
+}
+COST_ORDER = ("fast", "e128", "paper")
+TOTAL_STEPS = 4_000_000
+WINDOW = 200_000
+STOP_AT = 0.8
+LEARNED_AT = 0.5
+SEEDS_FIRST = (0, 1)
+TIE_BREAK_SEED = 2
+CHECKPOINT_EVERY = 10
+
+
+def run_name(task: str, shape: str, seed: int) -> str:
+  return f"{task}.{shape}.seed{seed}"
+
+
+def state_ppo_argv(task: str, shape: str, seed: int, out: str) -> List[str]:
+  """The ``experiments.state_ppo`` flags of one calibration run."""
+  envs, steps, mb, epochs, stagger = SHAPES[shape]
+  return ["--task", task, "--seed", str(seed), "--num-envs", str(envs), "--num-steps",
+          str(steps), "--minibatch-size", str(mb), "--epochs", str(epochs),
+          "--stagger-episodes" if stagger else "--no-stagger-episodes", "--heads", "fused",
+          "--standardize-fused", "--total-steps", str(TOTAL_STEPS), "--stop-at-success",
+          str(STOP_AT), "--success-window", str(WINDOW), "--checkpoint-every",
+          str(CHECKPOINT_EVERY), "--out", out]
+
+
+# --------------------------------------------------------------------------- reading runs
+
+
+def windowed_success(rows: Sequence[Dict[str, str]], window: int = WINDOW) -> List[float]:
+  """Per row, the success rate over the episodes that ended in ``(steps - window, steps]``
+  (NaN where none did); rows are metrics.csv rows of one seed in order."""
+  steps = [int(r["env_steps"]) for r in rows]
+  eps = [int(float(r["episodes"] or 0)) for r in rows]
+  succ = [float(r["success_rate"]) * e if e else 0.0 for r, e in zip(rows, eps)]
+  out, lo = [], 0
+  for i, x in enumerate(steps):
+    while steps[lo] <= x - window:
+      lo += 1
+    n = sum(eps[lo:i + 1])
+    out.append(sum(succ[lo:i + 1]) / n if n else math.nan)
+  return out
+
+
+def first_at(rows: Sequence[Dict[str, str]], level: float, window: int = WINDOW) -> Optional[int]:
+  """The first env step (>= window) whose windowed success is >= level; None if never."""
+  for r, w in zip(rows, windowed_success(rows, window)):
+    if int(r["env_steps"]) >= window and w >= level:
+      return int(r["env_steps"])
+  return None
+
+
+def run_state(run_dir: str) -> Dict:
+  """What a calibration run has done: ``{"status": "not started" | "running or stopped" |
+  "done", "env_steps", "window", "first_0.5", "first_0.8", "learned": True / False / None}``.
+  ``learned`` is None until the run has decided (reached 0.5, or ended at 4M without)."""
+  path = os.path.join(run_dir, "metrics.csv")
+  if not os.path.exists(path):
+    return {"status": "not started", "env_steps": 0, "window": math.nan, "first_0.5": None,
+            "first_0.8": None, "learned": None}
+  with open(path, newline="") as f:
+    rows = list(csv.DictReader(f))
+  with open(os.path.join(run_dir, "config.json")) as f:
+    cfg = json.load(f)["config"]
+  if not rows:
+    steps, window = 0, math.nan
+  else:
+    steps, window = int(rows[-1]["env_steps"]), windowed_success(rows)[-1]
+  per_iter = cfg["num_envs"] * cfg["num_steps"]
+  f5, f8 = first_at(rows, LEARNED_AT), first_at(rows, STOP_AT)
+  ended = steps > cfg["total_steps"] - per_iter or f8 is not None
+  learned = True if f5 is not None else (False if ended else None)
+  return {"status": "done" if ended else "running or stopped", "env_steps": steps,
+          "window": window, "first_0.5": f5, "first_0.8": f8, "learned": learned}
+
+
+# --------------------------------------------------------------------------- decisions
+
+
+def pair_verdict(learned: Sequence[Optional[bool]]) -> Optional[bool]:
+  """A (shape, task) pair from its seeds' outcomes: True once 2 learned, False once 2 failed,
+  None while undecided."""
+  if sum(x is True for x in learned) >= 2:
+    return True
+  if sum(x is False for x in learned) >= 2:
+    return False
+  return None
+
+
+def decide(root: str, shapes: Sequence[str] = COST_ORDER) -> Dict:
+  """``{"pairs": {(shape, task): verdict}, "needed": [run names still to run],
+  "recipe": shape or None (undecided), "why": text}`` from the runs under ``root``."""
+  pairs, needed = {}, []
+  for shape in shapes:
+    for task in TASKS:
+      states = {s: run_state(os.path.join(root, run_name(task, shape, s)))
+                for s in (*SEEDS_FIRST, TIE_BREAK_SEED)}
+      verdict = pair_verdict([states[s]["learned"] for s in states])
+      pairs[(shape, task)] = verdict
+      if verdict is None:
+        first = [states[s]["learned"] for s in SEEDS_FIRST]
+        todo = [s for s in SEEDS_FIRST if states[s]["learned"] is None]
+        if not todo and first[0] != first[1]:
+          todo = [TIE_BREAK_SEED]
+        needed += [run_name(task, shape, s) for s in todo]
+  recipe, why = None, "undecided: some (shape, task) pairs have no verdict yet"
+  for shape in shapes:
+    verdicts = [pairs[(shape, t)] for t in TASKS]
+    if all(v is True for v in verdicts):
+      return {"pairs": pairs, "needed": needed, "recipe": shape,
+              "why": f"{shape} is the cheapest shape that learns every task"}
+    if any(v is None for v in verdicts):
+      return {"pairs": pairs, "needed": needed, "recipe": None,
+              "why": f"undecided: {shape} (cheaper than the rest) is not decided on every task"}
+  counts = {shape: sum(pairs[(shape, t)] is True for t in TASKS) for shape in shapes}
+  recipe = max(shapes, key=lambda s: (counts[s], -shapes.index(s)))
+  why = (f"no shape learns every task; {recipe} learns the most "
+         f"({counts[recipe]} of {len(TASKS)})")
+  return {"pairs": pairs, "needed": needed, "recipe": recipe, "why": why}
+
+
+# --------------------------------------------------------------------------- running
+
+
+def _child_env() -> Dict[str, str]:
+  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
+  env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
+                      "intra_op_parallelism_threads=1").strip()
+  env["PYTHONPATH"] = os.pathsep.join(
+      p for p in (os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                  env.get("PYTHONPATH")) if p)
+  return env
+
+
+def run_queue(root: str, names: Sequence[str], jobs: int, report_every: float = 300.0,
+              nice: int = 10, python: str = sys.executable) -> int:
+  """Runs the calibration runs ``names`` (``<task>.<shape>.seed<k>``) under ``root``, at most
+  ``jobs`` at a time; returns the number that exited with an error."""
+  queue = []
+  for name in names:
+    d = os.path.join(root, name)
+    st = run_state(d)
+    if st["status"] == "done":
+      continue
+    task, shape, seed = name.split(".")
+    argv = state_ppo_argv(task, shape, int(seed.removeprefix("seed")), d)
+    if os.path.exists(os.path.join(d, "checkpoint.msgpack")):
+      argv = ["--out", d, "--resume"]
+    queue.append((name, argv))
+  print(f"calibration: {len(queue)} runs to go ({len(names) - len(queue)} already done), "
+        f"{jobs} at a time, into {root}", flush=True)
+  running: Dict[str, subprocess.Popen] = {}
+  failed, last_report = 0, time.time()
+
+  def stop(signum, _frame):
+    for p in running.values():
+      p.send_signal(signal.SIGINT)
+    raise KeyboardInterrupt
+
+  old = signal.signal(signal.SIGTERM, stop)
+  try:
+    while queue or running:
+      while queue and len(running) < jobs:
+        name, argv = queue.pop(0)
+        os.makedirs(os.path.join(root, name), exist_ok=True)
+        log = open(os.path.join(root, name, "log.txt"), "a")
+        running[name] = subprocess.Popen(
+            ["nice", "-n", str(nice), python, "-m", "experiments.state_ppo", *argv],
+            stdout=log, stderr=subprocess.STDOUT, env=_child_env())
+      time.sleep(2.0)
+      for name, p in list(running.items()):
+        if p.poll() is None:
+          continue
+        del running[name]
+        st = run_state(os.path.join(root, name))
+        failed += p.returncode != 0
+        print(f"  ended {name}: rc {p.returncode}, {st['env_steps']:,} env steps, "
+              f"first 0.5 at {st['first_0.5']}, first 0.8 at {st['first_0.8']}", flush=True)
+      if time.time() - last_report >= report_every and running:
+        last_report = time.time()
+        print("  running: " + ", ".join(
+            f"{n} {run_state(os.path.join(root, n))['env_steps'] / 1e6:.2f}M"
+            for n in running), flush=True)
+  except KeyboardInterrupt:
+    for p in running.values():
+      p.send_signal(signal.SIGINT)
+    for p in running.values():
+      p.wait()
+    print("calibration: interrupted; the runs resume from their checkpoints", flush=True)
+    return 130
+  finally:
+    signal.signal(signal.SIGTERM, old)
+  return failed
+
+
+def all_names(shapes: Sequence[str], tasks: Sequence[str], seeds: Sequence[int]) -> List[str]:
+  return [run_name(t, sh, s) for sh in shapes for t in tasks for s in seeds]
+
+
+def _fmt_steps(x: Optional[int]) -> str:
+  return "never" if x is None else f"{x / 1e6:.2f}M"
+
+
+def status_table(root: str) -> List[str]:
+  rows = ["| run | status | env steps | success (last 200k) | first 0.5 | first 0.8 |",
+          "|---|---|---|---|---|---|"]
+  for name in sorted(os.listdir(root)) if os.path.isdir(root) else []:
+    if not os.path.exists(os.path.join(root, name, "config.json")):
+      continue
+    st = run_state(os.path.join(root, name))
+    rows.append(f"| {name} | {st['status']} | {st['env_steps'] / 1e6:.2f}M | "
+                f"{st['window']:.2f} | {_fmt_steps(st['first_0.5'])} | "
+                f"{_fmt_steps(st['first_0.8'])} |")
+  return rows
+
+
+def _list(text: str, valid: Sequence[str], what: str) -> List[str]:
+  items = [x for x in text.split(",") if x]
+  bad = [x for x in items if x not in valid]
+  if bad:
+    raise SystemExit(f"error: unknown {what} {', '.join(bad)}; valid: {', '.join(valid)}")
+  return items
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m experiments.calibration",
+                              description=__doc__.split("\n\n")[0])
+  sub = p.add_subparsers(dest="cmd", required=True)
+  r = sub.add_parser("run", help="run (or resume) calibration runs")
+  r.add_argument("root")
+  r.add_argument("--shapes", default=",".join(COST_ORDER))
+  r.add_argument("--tasks", default=",".join(TASKS))
+  r.add_argument("--seeds", default=",".join(map(str, SEEDS_FIRST)))
+  r.add_argument("--needed", action="store_true",
+                 help="instead of shapes x tasks x seeds, the runs `decide` still needs")
+  r.add_argument("--jobs", type=int, default=2)
+  r.add_argument("--report-every", type=float, default=300.0, help="seconds")
+  for name in ("status", "decide"):
+    sub.add_parser(name).add_argument("root")
+  a = p.parse_args(argv)
+  if a.cmd == "status":
+    print("\n".join(status_table(a.root)))
+    return 0
+  if a.cmd == "decide":
+    d = decide(a.root)
+    for (shape, task), v in d["pairs"].items():
+      print(f"{shape:6s} {task:16s} {'learns' if v else 'fails' if v is False else '-'}")
+    print(f"needed: {' '.join(d['needed']) or 'none'}")
+    print(f"recipe: {d['recipe']} ({d['why']})")
+    return 0
+  if a.jobs < 1:
+    raise SystemExit(f"error: --jobs must be >= 1, got {a.jobs}")
+  if a.needed:
+    names = decide(a.root)["needed"]
+  else:
+    seeds = [int(s) for s in _list(a.seeds, [str(i) for i in range(100)], "seed")]
+    names = all_names(_list(a.shapes, COST_ORDER, "shape"), _list(a.tasks, TASKS, "task"), seeds)
+  return min(run_queue(a.root, names, a.jobs, a.report_every), 125)
+
+
+if __name__ == "__main__":
+  sys.exit(main())

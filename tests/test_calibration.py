@@ -1,0 +1,110 @@
+"""experiments.calibration: windowed success, the protocol's verdicts and recipe rule, and the
+queue running real (tiny) state_ppo processes."""
+import csv
+import json
+import math
+import os
+
+import pytest
+
+from experiments import calibration as cal
+
+
+def _write_run(root, name, successes, episodes=10, per_iter=100_000, total=4_000_000,
+               envs=128, steps=32):
+  """A fake calibration run: one metrics row per ``per_iter`` env steps with the given success
+  rates (each row ``episodes`` episodes)."""
+  d = os.path.join(root, name)
+  os.makedirs(d, exist_ok=True)
+  with open(os.path.join(d, "config.json"), "w") as f:
+    json.dump({"config": {"num_envs": envs, "num_steps": steps, "total_steps": total}}, f)
+  with open(os.path.join(d, "metrics.csv"), "w", newline="") as f:
+    w = csv.DictWriter(f, fieldnames=["iteration", "env_steps", "episodes", "success_rate"])
+    w.writeheader()
+    for i, s in enumerate(successes):
+      w.writerow({"iteration": i + 1, "env_steps": (i + 1) * per_iter, "episodes": episodes,
+                  "success_rate": s})
+  return d
+
+
+def test_windowed_success_is_episode_weighted_over_the_trailing_window():
+  rows = [{"env_steps": 100, "episodes": 2, "success_rate": 1.0},
+          {"env_steps": 200, "episodes": 0, "success_rate": "nan"},
+          {"env_steps": 300, "episodes": 6, "success_rate": 0.5},
+          {"env_steps": 400, "episodes": 2, "success_rate": 0.0}]
+  w = cal.windowed_success(rows, window=200)
+  assert w[0] == 1.0 and w[1] == 1.0              # (-100, 100], (0, 200]
+  assert w[2] == pytest.approx(3 / 6)             # (100, 300]: the first row is out
+  assert w[3] == pytest.approx(3 / 8)             # (200, 400]
+  assert cal.first_at(rows, 0.5, window=200) == 200   # first full window at >= 0.5
+  assert cal.first_at(rows, 0.9, window=300) is None
+  assert math.isnan(cal.windowed_success([{"env_steps": 5, "episodes": 0,
+                                           "success_rate": "nan"}], 10)[0])
+
+
+def test_run_state_and_pair_verdicts(tmp_path):
+  root = str(tmp_path)
+  learned = _write_run(root, "a", [0.0] * 5 + [0.6, 0.9, 0.9])          # stopped at 0.8
+  failed = _write_run(root, "b", [0.1] * 40)                             # 4M without 0.5
+  running = _write_run(root, "c", [0.1] * 12)
+  assert cal.run_state(learned)["learned"] is True
+  assert cal.run_state(learned)["status"] == "done"
+  assert cal.run_state(learned)["first_0.5"] == 700_000   # window (500k, 700k]: (6+9)/20
+  assert cal.run_state(failed)["learned"] is False and cal.run_state(failed)["status"] == "done"
+  assert cal.run_state(running)["learned"] is None
+  assert cal.run_state(os.path.join(root, "none"))["status"] == "not started"
+  assert cal.pair_verdict([True, True, None]) is True
+  assert cal.pair_verdict([False, True, False]) is False
+  assert cal.pair_verdict([True, False, None]) is None
+
+
+def test_decide_asks_for_the_tie_break_seed_and_picks_the_cheapest_shape(tmp_path):
+  root = str(tmp_path)
+  ok, bad = [0.9] * 3, [0.0] * 40
+  for t in cal.TASKS:
+    for s in (0, 1):       # fast learns every task but hammer, where seeds 0 and 1 disagree
+      _write_run(root, cal.run_name(t, "fast", s), bad if (t, s) == ("hammer", 1) else ok)
+  d = cal.decide(root)
+  assert d["recipe"] is None and d["needed"][0] == cal.run_name("hammer", "fast", 2)
+  _write_run(root, cal.run_name("hammer", "fast", 2), ok)
+  d = cal.decide(root)
+  assert d["recipe"] == "fast" and "cheapest" in d["why"]
+  # hammer's tie-break fails instead: fast is out; e128 undecided -> no recipe yet
+  _write_run(root, cal.run_name("hammer", "fast", 2), bad)
+  d = cal.decide(root)
+  assert d["recipe"] is None and cal.run_name("box-close", "e128", 0) in d["needed"]
+  # e128 fails two tasks, paper none: paper is the cheapest that learns every task
+  for t in cal.TASKS:
+    for s in (0, 1):
+      _write_run(root, cal.run_name(t, "e128", s), bad if t in ("hammer", "box-close") else ok)
+      _write_run(root, cal.run_name(t, "paper", s), ok, envs=16, steps=400)
+  assert cal.decide(root)["recipe"] == "paper"
+  # paper fails hammer too: none learns all; fast and paper learn 5, the cheaper one wins
+  for s in (0, 1):
+    _write_run(root, cal.run_name("hammer", "paper", s), bad, envs=16, steps=400)
+  d = cal.decide(root)
+  assert d["recipe"] == "fast" and "5 of 6" in d["why"] and not d["needed"]
+
+
+def test_queue_runs_tiny_state_ppo_processes_and_resumes(tmp_path, monkeypatch, capsys):
+  monkeypatch.setitem(cal.SHAPES, "fast", (2, 8, 16, 1, False))
+  monkeypatch.setattr(cal, "TOTAL_STEPS", 32)
+  monkeypatch.setattr(cal, "CHECKPOINT_EVERY", 1)
+  root = str(tmp_path)
+  names = cal.all_names(["fast"], ["drawer-close"], [0])
+  assert cal.run_queue(root, names, jobs=1, report_every=0.0) == 0
+  d = os.path.join(root, names[0])
+  assert cal.run_state(d)["env_steps"] == 32 and cal.run_state(d)["status"] == "done"
+  with open(os.path.join(d, "config.json")) as f:
+    c = json.load(f)["config"]
+  assert (c["num_envs"], c["stop_at_success"], c["heads"]) == (2, 0.8, "fused")
+  # a finished run is skipped
+  assert cal.run_queue(root, names, jobs=1) == 0
+  assert "0 runs to go (1 already done)" in capsys.readouterr().out
+
+
+def test_cli_rejects_unknown_shapes_and_tasks(tmp_path):
+  with pytest.raises(SystemExit, match="unknown shape huge"):
+    cal.main(["run", str(tmp_path), "--shapes", "huge"])
+  with pytest.raises(SystemExit, match="unknown task"):
+    cal.main(["run", str(tmp_path), "--tasks", "reach"])
