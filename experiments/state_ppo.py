@@ -580,15 +580,16 @@ def main(argv=None) -> int:
   print(f"state_ppo {task}: {N} envs x {T} steps, {iters} iterations, obs {obs_dim}-D, "
         f"out {out}" + (f", resumed at iteration {start_it}" if resume else ""), flush=True)
 
-  def checkpoint(it):
-    save_checkpoint(ckpt_path, learner,
-                    {"iteration": it, "env_steps": env_steps, "wall_s": time.time() - t_start,
-                     "env_rng": envs.rng.bit_generator.state})
+  def snapshot(it):
+    """The state after iteration ``it`` (jax arrays are immutable: a shallow copy holds it)."""
+    return (dict(learner), {"iteration": it, "env_steps": env_steps,
+                            "wall_s": time.time() - t_start,
+                            "env_rng": envs.rng.bit_generator.state})
 
-  it, interrupted = start_it - 1, False
+  last = snapshot(start_it - 1)
   try:
     for it in range(start_it, iters + 1):
-      if window.reached(cfg.stop_at_success) and cfg.stop_at_success > 0:
+      if cfg.stop_at_success > 0 and window.reached(cfg.stop_at_success):
         break
       t0 = time.time()
       buf = {k: np.zeros((T, N) + s, np.float32) for k, s in
@@ -651,18 +652,17 @@ def main(argv=None) -> int:
             f"kl {m['approx_kl']:.4f} ep {m['epochs']:.0f} vloss {m['value_loss']:.3f} | act "
             + " ".join(f"{row[f'mean_action_{i}']:+.2f}" for i in range(act_dim))
             + f" | {row['steps_per_s']:.0f} sps", flush=True)
+      last = snapshot(it)
       if cfg.checkpoint_every and it % cfg.checkpoint_every == 0:
-        checkpoint(it)
-    else:
-      it = iters + 1
+        save_checkpoint(ckpt_path, *last)
   except KeyboardInterrupt:
-    interrupted = True
     print(f"interrupted at {env_steps} env steps; {csv_path} kept"
-          + (f", resume from the last {CHECKPOINT}" if cfg.checkpoint_every else ""), flush=True)
+          + (f", {CHECKPOINT} at iteration {last[1]['iteration']}" if cfg.checkpoint_every
+             else ""), flush=True)
   finally:
     f_csv.close()
-  if cfg.checkpoint_every and not interrupted:
-    checkpoint(it - 1)
+  if cfg.checkpoint_every:  # the last whole iteration's state (an interrupted one is dropped)
+    save_checkpoint(ckpt_path, *last)
   if cfg.stop_at_success > 0 and window.reached(cfg.stop_at_success):
     print(f"stopped: success over the last {cfg.success_window:,} env steps "
           f"{window.rate():.2f} >= {cfg.stop_at_success} at {env_steps:,} env steps", flush=True)

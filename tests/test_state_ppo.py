@@ -238,3 +238,24 @@ def test_resume_continues_from_the_checkpoint_with_the_saved_config(tmp_path, ca
   with pytest.raises(SystemExit):
     state_ppo.main(["--out", str(tmp_path / "none"), "--resume"])
   assert "no checkpoint.msgpack" in capsys.readouterr().err
+
+
+def test_interrupt_mid_rollout_checkpoints_the_last_whole_iteration(tmp_path, monkeypatch):
+  class Interrupted(_AlwaysSucceeds):
+    calls = 0
+
+    def step(self, action):
+      Interrupted.calls += 1
+      if Interrupted.calls == 8 * 2 + 3:       # 3 steps into the third 8-step rollout
+        raise KeyboardInterrupt
+      return super().step(action)
+
+  monkeypatch.setattr(state_ppo, "NativeVecEnv", Interrupted)
+  out = str(tmp_path / "run")
+  assert state_ppo.main(["--task", "drawer-close", "--num-envs", "2", "--num-steps", "8",
+                         "--minibatch-size", "16", "--episode-length", "4", "--hidden", "16",
+                         "--total-steps", "160", "--checkpoint-every", "5", "--out", out]) == 0
+  _, host = state_ppo.load_checkpoint(os.path.join(out, state_ppo.CHECKPOINT), {})
+  assert (host["iteration"], host["env_steps"]) == (2, 32)
+  with open(os.path.join(out, "metrics.csv")) as f:
+    assert [int(r["iteration"]) for r in csv.DictReader(f)] == [1, 2]
