@@ -1,0 +1,958 @@
+"""The generated results of docs/REPRODUCTION.md, from kept run data alone.
+
+  python -m benchmarks.reproduction                   # rewrite the generated block + figures
+  python -m benchmarks.reproduction --check           # exit 1 if the doc's block is stale
+  python -m benchmarks.reproduction --runs docs/reproduction/runs \\
+      --calibration docs/reproduction/calibration --doc docs/REPRODUCTION.md \\
+      --figures docs/reproduction
+
+Only the text between the lines ``<!-- BEGIN GENERATED RESULTS -->`` and
+``<!-- END GENERATED RESULTS -->`` of ``--doc`` is replaced (both markers are appended at the end
+when the doc has neither); everything outside them stays byte for byte. One PNG per task with
+runs goes into ``--figures`` (``<task>.png``). The output has no timestamps: the same runs give
+the same block, which is what ``--check`` compares.
+
+Runs: every directory under ``--runs`` (pixel runs, experiments/common.py) or ``--calibration``
+(state-PPO runs, experiments/state_ppo.py) holding ``config.json`` + ``metrics.csv``;
+``run.json`` (``device`` / ``date`` / ``commit``) and ``eval_sweep.csv``
+(experiments/eval_sweep.py) are optional. A missing directory means no runs yet. A run belongs
+to a cell (task, arm): the task from ``config.env``, the arm from ``algo`` and the ablation
+flags (``ARM_NAMES``). A seed is keyed ``(config.seed, config.first_seed + index)`` for pixel
+runs and ``(config.seed,)`` for state-PPO runs; one key twice in a cell is an error.
+
+The protocol's metric, per seed (env steps are per seed; W = 200,000):
+  * success@X: sum of success_rate * episodes over the rows with X - W < env_steps <= X,
+    divided by the sum of their episodes (rows where no episode ended add nothing; NaN when
+    none ended in the window). return@X likewise with episode_return (Ant, scored by return).
+  * a seed has reached X when its last row is at env_steps >= X - (num_envs * num_steps);
+    otherwise it is incomplete at X and left out of the mean there. A state-PPO calibration
+    run with ``stop_at_success`` > 0 whose last window reached it is "stopped" at later X.
+  * first L: the first row at env_steps X >= W whose window success is >= L, up to the horizon
+    (4M; Ant 5M); a seed past the horizon without it counts as never (+inf in the median).
+  * AUC: mean of success@X over X = W, 2W, ..., horizon (no episodes = 0), or of return@X for
+    Ant (points without episodes left out), for seeds that reached the horizon.
+  * cell: mean over the seeds with a value, Student-t 95% interval (none for one seed).
+Claims: MFSC against RAD and PPO on every task, final value and AUC: 32 two-sided Welch t-tests,
+Holm's step-down at family-wise alpha = 0.05.
+
+Exit status: 0 written (or --check: up to date), 1 --check found the block stale, 2 bad input
+(one line on stderr).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import warnings
+from typing import Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+BEGIN = "<!-- BEGIN GENERATED RESULTS -->"
+END = "<!-- END GENERATED RESULTS -->"
+WINDOW = 200_000
+ALPHA = 0.05
+CONFIDENCE = 0.95
+FIRST_LEVEL = 0.8
+CALIBRATION_LEVELS = (0.5, 0.8)
+
+METAWORLD_TASKS = ("box-close", "drawer-close", "hammer", "peg-unplug-side", "push-wall",
+                   "window-open")
+ANT_TASKS = ("ant", "ant-nocolor")
+TASKS = METAWORLD_TASKS + ANT_TASKS
+CORE_ARMS = ("MFSC", "RAD", "PPO")
+VARIANT_ARMS = ("MFSC w/o Bis", "MFSC w/o MLR", "MFSC w/o SAFM", "MFSC (L_dyn trained)")
+ABLATION_TASK = "box-close"
+ABLATION_ARMS = ("MFSC",) + VARIANT_ARMS
+MISSING_VIEW_TASKS = ("peg-unplug-side", "drawer-close", "window-open")
+CONDITIONS = (("full", "full"), ("missing:view1", "missing view1"),
+              ("missing:view2", "missing view2"), ("missing:view3", "missing view3"),
+              ("missing:random", "missing random"), ("noisy", "noisy view"))
+# MFSC ablation flags: the headline arm has all at these values (the released code's untrained
+# dynamics ensemble, dyn=False); exactly one flag off its value names an ablation arm.
+MFSC_DEFAULTS = (("dyn", False), ("bisim", True), ("mlr", True), ("fusion", "attention"))
+ARM_NAMES = {("dyn", True): "MFSC (L_dyn trained)", ("bisim", False): "MFSC w/o Bis",
+             ("mlr", False): "MFSC w/o MLR", ("fusion", "mean"): "MFSC w/o SAFM"}
+# fields that change what a run learns besides the arm: a cell pooling runs that differ in one
+# of them says so under its table
+PIXEL_SHAPE_FIELDS = ("num_envs", "num_steps", "minibatch_size", "update_epochs",
+                      "compute_dtype", "standardize_fused")
+STATE_SHAPE_FIELDS = ("heads", "standardize_fused")
+
+INCOMPLETE = "incomplete"
+STOPPED = "stopped"
+Value = Union[float, str]   # a number (NaN: no episode in the window), INCOMPLETE or STOPPED
+
+
+class InputError(Exception):
+  """Bad run data: reported as one line, no traceback."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+  """What a task is scored on: ``metric`` at ``checkpoints`` (env steps per seed)."""
+  horizon: int
+  checkpoints: Tuple[int, ...]
+  metric: str                   # "success_rate" (Meta-World) or "episode_return" (Ant)
+
+  @property
+  def name(self) -> str:
+    return "success" if self.metric == "success_rate" else "return"
+
+  @property
+  def auc_points(self) -> np.ndarray:
+    return np.arange(WINDOW, self.horizon + 1, WINDOW)
+
+
+def protocol(task: str) -> Protocol:
+  if task in ANT_TASKS:
+    return Protocol(5_000_000, (500_000, 1_000_000, 2_000_000, 5_000_000), "episode_return")
+  return Protocol(4_000_000, (500_000, 1_000_000, 2_000_000, 4_000_000), "success_rate")
+
+
+def steps_label(x: float) -> str:
+  """``3997696 -> "4.00M"``; in the first-L median ``"1.23M"``."""
+  return f"{x / 1e6:.2f}M"
+
+
+def horizon_label(x: int) -> str:
+  return f"{x / 1e6:g}M"
+
+
+# --------------------------------------------------------------------------- per seed
+
+
+@dataclasses.dataclass
+class Seed:
+  """One seed's logged rows (each array (T,), sorted by env steps, a row per iteration).
+
+  ``env_steps`` cumulative env steps of this seed; ``episodes`` episodes that ended in the
+  iteration; ``success_rate`` / ``episode_return`` their mean (NaN where none ended);
+  ``iter_steps`` env steps per iteration (num_envs * num_steps); ``stop_at`` the run's
+  ``stop_at_success`` (0 = none).
+  """
+  key: Tuple[int, ...]
+  run: str
+  env_steps: np.ndarray
+  episodes: np.ndarray
+  success_rate: np.ndarray
+  episode_return: np.ndarray
+  iter_steps: int
+  stop_at: float = 0.0
+
+  def __post_init__(self):
+    self._cum = {}
+    for m in ("success_rate", "episode_return"):
+      v = getattr(self, m)
+      ok = (self.episodes > 0) & np.isfinite(v)
+      w = np.where(ok, self.episodes, 0.0)
+      self._cum[m] = (np.concatenate([[0.0], np.cumsum(w * np.where(ok, v, 0.0))]),
+                      np.concatenate([[0.0], np.cumsum(w)]))
+
+  @property
+  def key_label(self) -> str:
+    return ":".join(str(k) for k in self.key)
+
+  @property
+  def last(self) -> float:
+    return float(self.env_steps[-1])
+
+  def window(self, x: float, metric: str = "success_rate") -> float:
+    """Episode-weighted ``metric`` over the rows with ``x - W < env_steps <= x`` (NaN: none)."""
+    num, den = self._cum[metric]
+    lo = np.searchsorted(self.env_steps, x - WINDOW, side="right")
+    hi = np.searchsorted(self.env_steps, x, side="right")
+    d = den[hi] - den[lo]
+    return float((num[hi] - num[lo]) / d) if d > 0 else math.nan
+
+  def reached(self, x: float) -> bool:
+    return self.last >= x - self.iter_steps
+
+  @property
+  def stopped(self) -> bool:
+    """Ended early by design: its last window reached the run's ``stop_at_success``."""
+    return self.stop_at > 0 and self.window(self.last) >= self.stop_at
+
+  def value_at(self, x: float, metric: str) -> Value:
+    if self.reached(x):
+      return self.window(x, metric)
+    return STOPPED if self.stopped else INCOMPLETE
+
+  def first_at(self, level: float, horizon: float) -> Optional[float]:
+    """Env steps of the first row at >= W whose window success is >= ``level``, up to
+    ``horizon``; inf if the seed ran to the horizon without; None if it is incomplete (a
+    calibration run stopped at ``stop_at`` has its crossing at its last row)."""
+    rows = self.env_steps[(self.env_steps >= WINDOW) & (self.env_steps <= horizon)]
+    for x in rows:
+      if self.window(x) >= level:
+        return float(x)
+    return math.inf if self.reached(horizon) else None
+
+  def auc(self, proto: Protocol) -> Optional[float]:
+    """Mean of the windowed metric over W, 2W, ..., horizon; None unless it reached it."""
+    if not self.reached(proto.horizon):
+      return None
+    v = np.array([self.window(x, proto.metric) for x in proto.auc_points])
+    if proto.metric == "success_rate":
+      return float(np.mean(np.where(np.isnan(v), 0.0, v)))
+    return float(np.mean(v[np.isfinite(v)])) if np.isfinite(v).any() else math.nan
+
+
+# --------------------------------------------------------------------------- runs
+
+
+@dataclasses.dataclass
+class Run:
+  path: str                           # as shown: "<root name>/<relative path>"
+  kind: str                           # "pixel" or "state"
+  config: Dict
+  task: Optional[str]                 # None: excluded (see ``excluded``)
+  arm: Optional[str]
+  excluded: str = ""
+  device: str = "?"
+  date: str = "?"
+  commit: str = "?"
+  seeds: List[Seed] = dataclasses.field(default_factory=list)
+  evals: Dict[str, List[float]] = dataclasses.field(default_factory=dict)  # condition -> seeds
+
+
+def find_run_dirs(root: str) -> List[str]:
+  """Run directories under ``root`` (sorted; a run's own subdirectories are not searched)."""
+  if not os.path.isdir(root):
+    return []
+  found, seen = [], set()
+  for d, subdirs, files in os.walk(root, followlinks=True):
+    if os.path.realpath(d) in seen:      # a link back up the tree
+      subdirs[:] = []
+      continue
+    seen.add(os.path.realpath(d))
+    subdirs.sort()
+    has_cfg, has_metrics = "config.json" in files, "metrics.csv" in files
+    if has_cfg != has_metrics:
+      raise InputError(f"{d}: has {'config.json' if has_cfg else 'metrics.csv'} but no "
+                       f"{'metrics.csv' if has_cfg else 'config.json'}")
+    if has_cfg:
+      found.append(d)
+      subdirs[:] = []
+  return found
+
+
+def _num(x) -> float:
+  try:
+    return float(x)
+  except (TypeError, ValueError):
+    return math.nan
+
+
+def _int_field(cfg: Dict, key: str, run_dir: str) -> int:
+  v = cfg.get(key)
+  if v is None:
+    return 0
+  if isinstance(v, bool) or not isinstance(v, int):
+    raise InputError(f"{run_dir}/config.json: {key} is {v!r}, not an integer")
+  return v
+
+
+def _read_json(path: str) -> Dict:
+  try:
+    with open(path) as f:
+      out = json.load(f)
+  except (OSError, ValueError) as e:
+    raise InputError(f"{path}: not readable JSON ({e})") from None
+  if not isinstance(out, dict):
+    raise InputError(f"{path}: not a JSON object")
+  return out
+
+
+def read_metrics(path: str) -> Dict[int, Dict[str, np.ndarray]]:
+  """``{seed index: {column: (T,)}}`` from a long-layout metrics.csv (a row per iteration and
+  seed; a repeated env_steps of one seed, from a resumed run, keeps its last row)."""
+  try:
+    with open(path, newline="") as f:
+      reader = csv.DictReader(f)
+      cols = reader.fieldnames or []
+      rows = list(reader)
+  except (OSError, csv.Error, UnicodeDecodeError) as e:
+    raise InputError(f"{path}: not readable ({e})") from None
+  for c in ("env_steps", "episodes"):
+    if c not in cols:
+      raise InputError(f"{path}: no {c!r} column")
+  if not rows:
+    raise InputError(f"{path}: no rows")
+  per: Dict[int, Dict[float, Dict]] = {}
+  for i, r in enumerate(rows):
+    step, seed = _num(r.get("env_steps")), _num(r.get("seed", 0))
+    if not (math.isfinite(step) and math.isfinite(seed)):
+      raise InputError(f"{path}: row {i + 2} has env_steps {r.get('env_steps')!r}, "
+                       f"seed {r.get('seed')!r}")
+    per.setdefault(int(seed), {})[step] = r
+  out = {}
+  for seed, by_step in sorted(per.items()):
+    steps = sorted(by_step)
+    out[seed] = {"env_steps": np.array(steps, np.float64)}
+    for c in ("episodes", "success_rate", "episode_return"):
+      out[seed][c] = np.array([_num(by_step[s].get(c)) for s in steps], np.float64)
+    out[seed]["episodes"] = np.where(np.isfinite(out[seed]["episodes"]),
+                                     out[seed]["episodes"], 0.0)
+  return out
+
+
+def read_eval(path: str) -> Dict[str, List[float]]:
+  """``{condition: per-seed success rates}`` of the deterministic rows of an eval_sweep.csv
+  (the latest checkpoint where it holds several)."""
+  need = ("condition", "mode", "metric", "per_seed", "checkpoint_step")
+  try:
+    with open(path, newline="") as f:
+      reader = csv.DictReader(f)
+      cols = reader.fieldnames or []
+      rows = list(reader)
+  except (OSError, csv.Error, UnicodeDecodeError) as e:
+    raise InputError(f"{path}: not readable ({e})") from None
+  missing = [c for c in need if c not in cols]
+  if missing:
+    raise InputError(f"{path}: no {', '.join(repr(c) for c in missing)} column")
+  best: Dict[str, Tuple[float, List[float]]] = {}
+  for r in rows:
+    if r["mode"] != "deterministic" or r["metric"] != "success_rate":
+      continue
+    vals = [_num(v) for v in r["per_seed"].split(";") if v.strip()]
+    step = _num(r["checkpoint_step"])
+    step = -math.inf if math.isnan(step) else step
+    if r["condition"] not in best or step >= best[r["condition"]][0]:
+      best[r["condition"]] = (step, vals)
+  return {c: v for c, (_, v) in best.items()}
+
+
+def task_of(env: str) -> Optional[str]:
+  """``"metaworld/box-close" -> "box-close"``, ``"ant"`` / ``"ant/ant-nocolor"`` -> Ant task."""
+  if env.startswith("metaworld/"):
+    t = env[len("metaworld/"):]
+    t = t[:-3] if t.endswith("-v3") else t
+    return t if t in METAWORLD_TASKS else None
+  t = env.split("/")[-1]
+  return t if t in ANT_TASKS else None
+
+
+def arm_of(cfg: Dict) -> Optional[str]:
+  """The arm a run's config belongs to (None: not a protocol algorithm)."""
+  algo = cfg.get("algo")
+  if algo == "state_ppo":
+    return (f"state PPO {cfg.get('num_envs')}x{cfg.get('num_steps')}/"
+            f"{cfg.get('minibatch_size')}/{cfg.get('epochs')}")
+  if algo == "rad":
+    arm = "RAD"
+  elif algo == "ppo":
+    arm = "PPO"
+  elif algo == "mfsc":
+    off = [(k, cfg.get(k, d)) for k, d in MFSC_DEFAULTS if cfg.get(k, d) != d]
+    if not off:
+      arm = "MFSC"
+    elif len(off) == 1 and off[0] in ARM_NAMES:
+      arm = ARM_NAMES[off[0]]
+    else:
+      arm = "MFSC (other: " + ", ".join(f"{k}={v}" for k, v in off) + ")"
+  else:
+    return None
+  return arm + " +noisy view" if cfg.get("noisy_view") else arm
+
+
+def load_run(run_dir: str, root: str, kind: str) -> Run:
+  rel = os.path.relpath(run_dir, root)
+  name = os.path.basename(os.path.normpath(root))
+  shown = name if rel == "." else f"{name}/{rel}".replace(os.sep, "/")
+  meta = _read_json(os.path.join(run_dir, "config.json"))
+  cfg = meta.get("config")
+  if not isinstance(cfg, dict):
+    raise InputError(f"{run_dir}/config.json: no \"config\" object")
+  run = Run(path=shown, kind=kind, config=cfg, task=None, arm=None)
+  info_path = os.path.join(run_dir, "run.json")
+  if os.path.exists(info_path):
+    info = _read_json(info_path)
+    run.device, run.date, run.commit = (str(info.get(k) or "?") for k in
+                                        ("device", "date", "commit"))
+  env = cfg.get("env")
+  if not isinstance(env, str):
+    raise InputError(f"{run_dir}/config.json: no \"env\" in its config")
+  algo = cfg.get("algo")
+  if kind == "state" and algo != "state_ppo":
+    run.excluded = f"algo {algo!r} under the calibration directory (state_ppo expected)"
+  elif kind == "pixel" and algo == "state_ppo":
+    run.excluded = "a state_ppo run under the pixel-run directory"
+  elif task_of(env) is None:
+    run.excluded = f"env {env!r} is not a protocol task"
+  elif arm_of(cfg) is None:
+    run.excluded = f"algo {algo!r} is not a protocol algorithm"
+  elif kind == "state" and task_of(env) not in METAWORLD_TASKS:
+    run.excluded = f"state PPO on {env!r}: calibration covers Meta-World tasks only"
+  if run.excluded:
+    return run
+  run.task, run.arm = task_of(env), arm_of(cfg)
+  metrics = read_metrics(os.path.join(run_dir, "metrics.csv"))
+  iter_steps = int(_num(cfg.get("num_envs")) * _num(cfg.get("num_steps"))) if all(
+      math.isfinite(_num(cfg.get(k))) for k in ("num_envs", "num_steps")) else None
+  stop_at = _num(cfg.get("stop_at_success", 0.0))
+  stop_at = stop_at if math.isfinite(stop_at) and stop_at > 0 else 0.0
+  if kind == "state" and len(metrics) > 1:
+    raise InputError(f"{run_dir}/metrics.csv: a state_ppo run with {len(metrics)} seeds "
+                     f"(one expected)")
+  base, first = (_int_field(cfg, k, run_dir) for k in ("seed", "first_seed"))
+  for index, cols in metrics.items():
+    key = (base,) if kind == "state" else (base, first + index)
+    steps = cols["env_steps"]
+    it = iter_steps if iter_steps else int(steps[0])
+    run.seeds.append(Seed(key=key, run=shown, env_steps=steps, episodes=cols["episodes"],
+                          success_rate=cols["success_rate"],
+                          episode_return=cols["episode_return"], iter_steps=it,
+                          stop_at=stop_at))
+  eval_path = os.path.join(run_dir, "eval_sweep.csv")
+  if kind == "pixel" and os.path.exists(eval_path):
+    run.evals = read_eval(eval_path)
+  return run
+
+
+def load_runs(runs_root: str, calibration_root: str) -> List[Run]:
+  """Every run under both roots; raises InputError on bad data or a seed key twice in a cell."""
+  runs = [load_run(d, runs_root, "pixel") for d in find_run_dirs(runs_root)]
+  runs += [load_run(d, calibration_root, "state") for d in find_run_dirs(calibration_root)]
+  owner: Dict[Tuple, str] = {}
+  for r in runs:
+    for s in r.seeds:
+      cell = (r.task, r.arm, s.key)
+      if cell in owner:
+        raise InputError(f"seed key {s.key_label} of {r.task} {r.arm} is in two run "
+                         f"directories: {owner[cell]} and {r.path}")
+      owner[cell] = r.path
+  return runs
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def t_interval(values: Sequence[float], confidence: float = CONFIDENCE
+               ) -> Tuple[float, float, float]:
+  """``(mean, low, high)`` Student-t interval (n - 1 dof; low = high = NaN for n < 2)."""
+  from scipy import stats
+  v = np.asarray(values, np.float64)
+  mean = float(np.mean(v))
+  if len(v) < 2:
+    return mean, math.nan, math.nan
+  half = float(stats.t.ppf(0.5 + confidence / 2, len(v) - 1) * np.std(v, ddof=1)
+               / math.sqrt(len(v)))
+  return mean, mean - half, mean + half
+
+
+def welch(a: Sequence[float], b: Sequence[float]) -> Tuple[float, bool]:
+  """Two-sided Welch t-test p-value, and whether both groups have zero variance (then p is 0
+  where the means differ, 1 where they are equal)."""
+  from scipy import stats
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  if np.ptp(a) == 0 and np.ptp(b) == 0:
+    return (0.0 if a[0] != b[0] else 1.0), True
+  with warnings.catch_warnings():   # one group of equal values: scipy warns, p is still right
+    warnings.simplefilter("ignore", RuntimeWarning)
+    return float(stats.ttest_ind(a, b, equal_var=False).pvalue), False
+
+
+def holm(pvalues: Sequence[float], alpha: float = ALPHA) -> Tuple[List[bool], List[float]]:
+  """Holm's step-down: per test, whether it is rejected and its threshold alpha / (m - rank)
+  (rank 0 = smallest p; ties kept in the given order)."""
+  m = len(pvalues)
+  order = sorted(range(m), key=lambda i: (pvalues[i], i))
+  rejected, thresholds = [False] * m, [0.0] * m
+  going = True
+  for rank, i in enumerate(order):
+    thresholds[i] = alpha / (m - rank)
+    going = going and pvalues[i] <= thresholds[i]
+    rejected[i] = going
+  return rejected, thresholds
+
+
+def _fmt_value(x: float, metric: str) -> str:
+  return f"{x:.2f}" if metric == "success_rate" else f"{x:.1f}"
+
+
+def summary(values: Sequence[Value], metric: str, stop_at: float = 0.0) -> str:
+  """A cell: ``"0.72 [0.51, 0.93] (3 of 4 seeds; 1 incomplete)"`` from per-seed values."""
+  nums = [v for v in values if not isinstance(v, str) and math.isfinite(v)]
+  counts = [(sum(1 for v in values if isinstance(v, str) and v == INCOMPLETE), INCOMPLETE),
+            (sum(1 for v in values if isinstance(v, str) and v == STOPPED),
+             f"stopped (reached {stop_at:g})"),
+            (sum(1 for v in values if not isinstance(v, str) and not math.isfinite(v)),
+             "no episodes")]
+  counts = [(n, what) for n, what in counts if n]
+  if not values:
+    return "not run"
+  if not nums:
+    if len(counts) == 1:
+      return counts[0][1]
+    return ", ".join(f"{n} {what}" for n, what in counts)
+  mean, lo, hi = t_interval(nums)
+  out = _fmt_value(mean, metric)
+  if len(nums) > 1:
+    out += f" [{_fmt_value(lo, metric)}, {_fmt_value(hi, metric)}]"
+  if counts:
+    out += f" ({len(nums)} of {len(values)} seeds; " + ", ".join(
+        f"{n} {what}" for n, what in counts) + ")"
+  return out
+
+
+def first_summary(firsts: Sequence[Optional[float]], horizon: int) -> str:
+  """``"3 of 4, median 1.23M (1 incomplete)"``: seeds at the level by the horizon, median
+  env steps with never = +inf, over the seeds that got there or ran to the horizon."""
+  known = [f for f in firsts if f is not None]
+  n_inc = len(firsts) - len(known)
+  if not known:
+    return INCOMPLETE if firsts else "not run"
+  med = float(np.median(known))
+  out = (f"{sum(1 for f in known if math.isfinite(f))} of {len(known)}, median "
+         + (f"> {horizon_label(horizon)}" if math.isinf(med) else steps_label(med)))
+  return out + (f" ({n_inc} incomplete)" if n_inc else "")
+
+
+# --------------------------------------------------------------------------- cells
+
+
+@dataclasses.dataclass
+class Cell:
+  task: str
+  arm: str
+  runs: List[Run]
+
+  @property
+  def seeds(self) -> List[Seed]:
+    return [s for r in self.runs for s in r.seeds]
+
+  @property
+  def proto(self) -> Protocol:
+    return protocol(self.task)
+
+  @property
+  def stop_at(self) -> float:
+    return max((s.stop_at for s in self.seeds), default=0.0)
+
+  def values_at(self, x: float) -> List[Value]:
+    return [s.value_at(x, self.proto.metric) for s in self.seeds]
+
+  def final(self) -> List[float]:
+    """Per-seed value at the horizon, complete seeds only."""
+    return [v for v in self.values_at(self.proto.horizon)
+            if not isinstance(v, str) and math.isfinite(v)]
+
+  def aucs(self) -> List[float]:
+    a = [s.auc(self.proto) for s in self.seeds]
+    return [v for v in a if v is not None and math.isfinite(v)]
+
+  def devices(self) -> str:
+    return ", ".join(sorted({r.device for r in self.runs}))
+
+  def pooled_differences(self) -> List[str]:
+    fields = STATE_SHAPE_FIELDS if self.runs[0].kind == "state" else PIXEL_SHAPE_FIELDS
+    out = []
+    for f in fields:
+      vals = sorted({json.dumps(r.config.get(f)) for r in self.runs})
+      if len(vals) > 1:
+        out.append(f"{f} ({', '.join(vals)})")
+    return out
+
+
+def _arm_order(arm: str) -> Tuple[int, str]:
+  if arm.startswith("state PPO"):
+    return 0, arm
+  fixed = CORE_ARMS + VARIANT_ARMS
+  return (1 + fixed.index(arm), "") if arm in fixed else (1 + len(fixed), arm)
+
+
+def cells_of(runs: Sequence[Run]) -> Dict[Tuple[str, str], Cell]:
+  cells: Dict[Tuple[str, str], Cell] = {}
+  for r in runs:
+    if not r.excluded:
+      cells.setdefault((r.task, r.arm), Cell(r.task, r.arm, [])).runs.append(r)
+  return cells
+
+
+# --------------------------------------------------------------------------- markdown
+
+
+def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> List[str]:
+  return (["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+          + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def _task_head(task: str) -> List[str]:
+  proto = protocol(task)
+  head = ["task", "algo", "seeds", "env steps/seed"] + [
+      f"{proto.name}@{horizon_label(x)}" for x in (1_000_000, proto.horizon)]
+  if proto.metric == "success_rate":
+    head.append(f"first {FIRST_LEVEL:g}")
+  return head + ["device"]
+
+
+def _task_row(task: str, arm: str, cell: Optional[Cell]) -> List[str]:
+  proto = protocol(task)
+  n_cols = len(_task_head(task))
+  if cell is None:
+    return [task, arm, "0", "—"] + ["not run"] * (n_cols - 5) + ["—"]
+  seeds = cell.seeds
+  row = [task, arm, str(len(seeds)),
+         steps_label(min(s.last for s in seeds)) if seeds else "—"]
+  for x in (1_000_000, proto.horizon):
+    row.append(summary(cell.values_at(x), proto.metric, cell.stop_at))
+  if proto.metric == "success_rate":
+    levels = CALIBRATION_LEVELS if arm.startswith("state PPO") else (FIRST_LEVEL,)
+    parts = {lv: first_summary([s.first_at(lv, proto.horizon) for s in seeds], proto.horizon)
+             for lv in levels}
+    row.append(parts[FIRST_LEVEL] if len(parts) == 1 else
+               "; ".join(f"{lv:g}: {p}" for lv, p in sorted(parts.items(), reverse=True)))
+  return row + [cell.devices()]
+
+
+def _per_seed_table(task: str, cells: Sequence[Cell]) -> List[str]:
+  proto = protocol(task)
+  head = ["algo", "seed key", "run", "last env steps"] + [
+      f"{proto.name}@{horizon_label(x)}" for x in proto.checkpoints] + [f"AUC {proto.name}"]
+  if proto.metric == "success_rate":
+    head.append(f"first {FIRST_LEVEL:g}")
+  rows = []
+  for cell in cells:
+    for run, s in ((r, s) for r in cell.runs for s in r.seeds):
+      where = f"`{run.path}`" + (f" ({run.date}, {run.commit})" if run.commit != "?" else "")
+      row = [cell.arm, s.key_label, where, f"{int(s.last):,}"]
+      for x in proto.checkpoints:
+        v = s.value_at(x, proto.metric)
+        row.append(v if isinstance(v, str) else
+                   "no episodes" if math.isnan(v) else _fmt_value(v, proto.metric))
+      auc = s.auc(proto)
+      row.append(INCOMPLETE if auc is None else _fmt_value(auc, proto.metric))
+      if proto.metric == "success_rate":
+        f = s.first_at(FIRST_LEVEL, proto.horizon)
+        row.append(INCOMPLETE if f is None else "never" if math.isinf(f) else f"{int(f):,}")
+      rows.append(row)
+  return _table(head, rows)
+
+
+def _figure_link(task: str, figures: str, doc: str) -> str:
+  rel = os.path.relpath(os.path.join(figures, f"{task}.png"), os.path.dirname(doc) or ".")
+  return f"![{task}]({rel.replace(os.sep, '/')})"
+
+
+def task_section(task: str, cells: Dict[Tuple[str, str], Cell], figures: str,
+                 doc: str) -> List[str]:
+  mine = sorted((c for (t, _), c in cells.items() if t == task), key=lambda c: _arm_order(c.arm))
+  arms = sorted({c.arm for c in mine} | set(CORE_ARMS), key=_arm_order)
+  lines = [f"### {task}", ""]
+  lines += _table(_task_head(task), [_task_row(task, a, cells.get((task, a))) for a in arms])
+  notes = [f"{c.arm} pools runs that differ in {'; '.join(c.pooled_differences())}."
+           for c in mine if c.pooled_differences()]
+  if notes:
+    lines += [""] + notes
+  if mine:
+    lines += ["", _figure_link(task, figures, doc), "",
+              "<details><summary>per-seed values</summary>", ""]
+    lines += _per_seed_table(task, mine)
+    lines += ["", "</details>"]
+  return lines + [""]
+
+
+@dataclasses.dataclass
+class Claim:
+  task: str
+  other: str
+  metric: str                # "final" or "AUC"
+  mfsc: List[float]
+  rest: List[float]
+  p: float = 1.0
+  degenerate: bool = False
+  runnable: bool = False
+  threshold: float = 0.0
+  verdict: str = "not run"
+
+
+def claim_tests(cells: Dict[Tuple[str, str], Cell]) -> List[Claim]:
+  """The 32 tests of the family, p-values, Holm thresholds and verdicts."""
+  claims = []
+  for task in TASKS:
+    for other in ("RAD", "PPO"):
+      for metric in ("final", "AUC"):
+        vals = []
+        for arm in ("MFSC", other):
+          cell = cells.get((task, arm))
+          vals.append([] if cell is None else cell.final() if metric == "final" else
+                      cell.aucs())
+        c = Claim(task, other, metric, vals[0], vals[1])
+        if len(c.mfsc) >= 2 and len(c.rest) >= 2:
+          c.runnable = True
+          c.p, c.degenerate = welch(c.mfsc, c.rest)
+        claims.append(c)
+  rejected, thresholds = holm([c.p for c in claims])
+  for c, rej, thr in zip(claims, rejected, thresholds):
+    c.threshold = thr
+    if not c.runnable:
+      c.verdict = "not run"
+    elif rej and np.mean(c.mfsc) > np.mean(c.rest):
+      c.verdict = "holds"
+    elif rej and np.mean(c.mfsc) < np.mean(c.rest):
+      c.verdict = "reversed"
+    else:
+      c.verdict = "undecided"
+  return claims
+
+
+def claims_section(cells: Dict[Tuple[str, str], Cell]) -> List[str]:
+  claims = claim_tests(cells)
+  rows = []
+  for c in claims:
+    proto = protocol(c.task)
+    what = (f"{proto.name}@{horizon_label(proto.horizon)}" if c.metric == "final" else
+            f"AUC {proto.name}")
+    side = [summary(v, proto.metric) + f" (n={len(v)})" if v else "no complete seeds"
+            for v in (c.mfsc, c.rest)]
+    diff = (_fmt_value(float(np.mean(c.mfsc) - np.mean(c.rest)), proto.metric)
+            if c.mfsc and c.rest else "—")
+    if diff[0] not in "-—":
+      diff = "+" + diff
+    p = f"{c.p:.3g}" + ("*" if c.degenerate else "")
+    rows.append([c.task, f"MFSC > {c.other}", what, side[0], side[1], diff, p,
+                 f"{c.threshold:.4g}", c.verdict])
+  lines = ["### Claims", "",
+           f"Two-sided Welch t-tests on the complete seeds' values, {len(claims)} tests in one "
+           f"family, Holm's step-down at family-wise alpha = {ALPHA:g}; a test with fewer than "
+           "2 complete seeds in either arm is not run (p = 1). holds / reversed: rejected with "
+           "MFSC's mean above / below the other's.", ""]
+  lines += _table(["task", "claim", "metric", "MFSC", "other", "difference", "p",
+                   "Holm threshold", "verdict"], rows)
+  if any(c.degenerate for c in claims):
+    lines += ["", "\\* both arms' per-seed values have zero variance: p = 0 where the means "
+              "differ, 1 where they are equal (no t statistic)."]
+  return lines + [""]
+
+
+def missing_view_section(cells: Dict[Tuple[str, str], Cell]) -> List[str]:
+  rows = []
+  for task in MISSING_VIEW_TASKS:
+    for arm in CORE_ARMS:
+      cell = cells.get((task, arm))
+      row = [task, arm]
+      for cond, _ in CONDITIONS:
+        vals = [v for r in (cell.runs if cell else []) for v in r.evals.get(cond, [])]
+        vals = [v for v in vals if math.isfinite(v)]
+        row.append(summary(vals, "success_rate") + f" (n={len(vals)})" if vals else "not run")
+      rows.append(row)
+  lines = ["### Missing views", "",
+           "Success rate of the deterministic policy (each run's eval_sweep.csv, latest "
+           "checkpoint; a cell's runs pooled), mean [Student-t 95%] over seeds.", ""]
+  return lines + _table(["task", "algo"] + [name for _, name in CONDITIONS], rows) + [""]
+
+
+def ablation_section(cells: Dict[Tuple[str, str], Cell]) -> List[str]:
+  lines = [f"### Ablations ({ABLATION_TASK})", ""]
+  lines += _table(_task_head(ABLATION_TASK),
+                  [_task_row(ABLATION_TASK, a, cells.get((ABLATION_TASK, a)))
+                   for a in ABLATION_ARMS])
+  return lines + [""]
+
+
+def generate(runs: Sequence[Run], figures: str, doc: str) -> str:
+  """The generated block's markdown (deterministic: no timestamps, sorted inputs)."""
+  placed = [r for r in runs if not r.excluded]
+  excluded = [r for r in runs if r.excluded]
+  cells = cells_of(runs)
+  devices: Dict[str, int] = {}
+  for r in placed:
+    devices[r.device] = devices.get(r.device, 0) + 1
+  dev = "; ".join(f"{'device unknown (no run.json)' if d == '?' else d}: {n} run"
+                  f"{'s' if n > 1 else ''}" for d, n in sorted(devices.items()))
+  lines = [f"Generated by `python -m benchmarks.reproduction` from {len(placed)} kept run"
+           f"{'' if len(placed) == 1 else 's'} ({dev or 'no runs yet'})."
+           + (f" {len(excluded)} excluded (listed at the end)." if excluded else ""), "",
+           f"{{success, return}}@X: episode-weighted over the episodes that ended in "
+           f"(X - {WINDOW / 1e6:g}M, X] env steps of each seed; mean [Student-t 95%] over the "
+           "seeds that reached X. first 0.8: seeds whose window success reached 0.8 by the "
+           "horizon, of those that did or ran to it; median with never = +inf.", ""]
+  for task in TASKS:
+    lines += task_section(task, cells, figures, doc)
+  lines += claims_section(cells)
+  lines += missing_view_section(cells)
+  lines += ablation_section(cells)
+  if excluded:
+    lines += ["### Excluded runs", ""] + [f"- `{r.path}`: {r.excluded}" for r in excluded] + [""]
+  return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- doc
+
+
+def _split(text: str, path: str) -> Optional[Tuple[str, str, str]]:
+  """``(before incl. the BEGIN line, block, from the END line on)``; None without markers."""
+  lines = text.splitlines(keepends=True)
+  begins = [i for i, l in enumerate(lines) if l.strip() == BEGIN]
+  ends = [i for i, l in enumerate(lines) if l.strip() == END]
+  if not begins and not ends:
+    return None
+  if len(begins) != 1 or len(ends) != 1 or ends[0] < begins[0]:
+    raise InputError(f"{path}: needs exactly one {BEGIN} line followed by one {END} line "
+                     f"(found {len(begins)} and {len(ends)})")
+  b, e = begins[0], ends[0]
+  return "".join(lines[:b + 1]), "".join(lines[b + 1:e]), "".join(lines[e:])
+
+
+def block_text(markdown: str) -> str:
+  return "\n" + markdown.rstrip("\n") + "\n\n"
+
+
+def render_doc(text: str, markdown: str, path: str) -> str:
+  parts = _split(text, path)
+  if parts is None:
+    sep = "" if not text or text.endswith("\n") else "\n"
+    return text + sep + "\n" + BEGIN + "\n" + block_text(markdown) + END + "\n"
+  before, _, after = parts
+  if not before.endswith(("\n", "\r")):
+    before += "\n"
+  return before + block_text(markdown) + after
+
+
+def stale_reason(text: str, markdown: str, path: str) -> Optional[str]:
+  """Why the doc's generated block is not what would be generated (None: it is)."""
+  parts = _split(text, path)
+  if parts is None:
+    return f"{path}: has no generated block ({BEGIN} ... {END})"
+  if parts[1] == block_text(markdown):
+    return None
+  have, want = parts[1].splitlines(), block_text(markdown).splitlines()
+  if have == want:
+    return f"{path}: generated results are stale (same lines, other line endings)"
+  for i, (a, b) in enumerate(zip(have, want)):
+    if a != b:
+      return f"{path}: generated results are stale (block line {i + 1}: {a[:80]!r} != {b[:80]!r})"
+  return (f"{path}: generated results are stale (block has {len(have)} lines, "
+          f"{len(want)} expected)")
+
+
+# --------------------------------------------------------------------------- figures
+
+
+_COLORS = {"MFSC": "tab:blue", "RAD": "tab:orange", "PPO": "tab:green"}
+_OTHER_COLORS = ("tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+_STATE_COLORS = ("0.25", "0.5", "0.7", "0.1")
+
+
+def plot_task(task: str, cells: Sequence[Cell], path: str) -> None:
+  """Trailing-window success (Meta-World) and episode return of each arm against env steps:
+  mean over seeds, Student-t 95% band (each seed as a thin line instead with <= 3 seeds)."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  proto = protocol(task)
+  grid = np.arange(100_000, proto.horizon + 1, 100_000, dtype=np.float64)
+  panels = ([("success_rate", "success rate")] if proto.metric == "success_rate" else []) + [
+      ("episode_return", "episode return")]
+  fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels) + 1, 4.8), dpi=110,
+                           layout="constrained", squeeze=False)
+  cells = sorted(cells, key=lambda c: _arm_order(c.arm))
+  n_state = n_other = 0
+  handles = []
+  for cell in cells:
+    if cell.arm.startswith("state PPO"):
+      color, style = _STATE_COLORS[n_state % len(_STATE_COLORS)], "--"
+      n_state += 1
+    else:
+      color, style = _COLORS.get(cell.arm), "-"
+      if color is None:
+        color = _OTHER_COLORS[n_other % len(_OTHER_COLORS)]
+        n_other += 1
+    seeds = cell.seeds
+    for ax, (metric, _) in zip(axes[0], panels):
+      v = np.array([[s.window(x, metric) if s.reached(x) else np.nan for x in grid]
+                    for s in seeds])
+      n = np.sum(np.isfinite(v), 0)
+      with np.errstate(invalid="ignore"):
+        mean = np.where(n > 0, np.nansum(v, 0) / np.maximum(n, 1), np.nan)
+      x = grid / 1e6
+      (line,) = ax.plot(x, mean, style, color=color, lw=2,
+                        label=f"{cell.arm} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
+      if len(seeds) <= 3:
+        if len(seeds) > 1:
+          for row in v:
+            ax.plot(x, row, style, color=color, lw=0.7, alpha=0.45)
+      else:
+        band = [t_interval(col[np.isfinite(col)])[1:] if k > 1 else (np.nan, np.nan)
+                for col, k in zip(v.T, n)]
+        lo, hi = np.array(band).T
+        ax.fill_between(x, lo, hi, color=color, alpha=0.18, lw=0)
+      if ax is axes[0][0]:
+        handles.append(line)
+  for ax, (metric, label) in zip(axes[0], panels):
+    ax.set_xlabel("env steps per seed (millions)")
+    ax.set_ylabel(f"{label} (trailing {WINDOW / 1e6:g}M window)")
+    ax.set_xlim(0, proto.horizon / 1e6)
+    if metric == "success_rate":
+      ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.set_title(label)
+  band = "thin lines: seeds (<= 3 seeds); band: Student-t 95%"
+  fig.suptitle(f"{task}: mean over seeds ({band})", fontsize=11)
+  if handles:
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(3, len(handles)),
+               fontsize=9, frameon=False)
+  os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+  fig.savefig(path, metadata={"Software": None})
+  plt.close(fig)
+
+
+# --------------------------------------------------------------------------- main
+
+
+def build_parser() -> argparse.ArgumentParser:
+  ap = argparse.ArgumentParser(prog="python -m benchmarks.reproduction",
+                               description=__doc__.splitlines()[0])
+  ap.add_argument("--runs", default="docs/reproduction/runs",
+                  help="kept pixel runs, searched recursively (missing: no runs yet)")
+  ap.add_argument("--calibration", default="docs/reproduction/calibration",
+                  help="kept state-PPO calibration runs, searched recursively")
+  ap.add_argument("--doc", default="docs/REPRODUCTION.md",
+                  help="the markdown file whose generated block is replaced")
+  ap.add_argument("--figures", default="docs/reproduction",
+                  help="directory for <task>.png")
+  ap.add_argument("--check", action="store_true",
+                  help="write nothing; exit 1 if the doc's generated block is stale")
+  return ap
+
+
+def main(argv=None) -> int:
+  args = build_parser().parse_args(argv)
+  try:
+    if not os.path.isfile(args.doc):
+      raise InputError(f"{args.doc}: no such file")
+    with open(args.doc, newline="", encoding="utf-8") as f:
+      text = f.read()
+    runs = load_runs(args.runs, args.calibration)
+    markdown = generate(runs, args.figures, args.doc)
+    if args.check:
+      reason = stale_reason(text, markdown, args.doc)
+      if reason:
+        print(reason, file=sys.stderr)
+        return 1
+      print(f"{args.doc}: generated results are up to date")
+      return 0
+    new = render_doc(text, markdown, args.doc)
+    cells = cells_of(runs)
+    for task in TASKS:
+      mine = [c for (t, _), c in cells.items() if t == task]
+      if mine:
+        plot_task(task, mine, os.path.join(args.figures, f"{task}.png"))
+    if new != text:
+      with open(args.doc, "w", newline="", encoding="utf-8") as f:
+        f.write(new)
+    print(f"{args.doc}: generated results from {sum(not r.excluded for r in runs)} runs")
+  except (InputError, OSError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
