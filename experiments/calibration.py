@@ -177,7 +177,8 @@ def _child_env() -> Dict[str, str]:
 def run_queue(root: str, names: Sequence[str], jobs: int, report_every: float = 300.0,
               nice: int = 10, python: str = sys.executable) -> int:
   """Runs the calibration runs ``names`` (``<task>.<shape>.seed<k>``) under ``root``, at most
-  ``jobs`` at a time; returns the number that exited with an error."""
+  ``jobs`` at a time. Returns an exit code: 0, 1 if a run exited with an error, 130 if
+  interrupted (SIGINT or SIGTERM: the runs are stopped and write their checkpoints)."""
   queue = []
   for name in names:
     d = os.path.join(root, name)
@@ -187,19 +188,19 @@ def run_queue(root: str, names: Sequence[str], jobs: int, report_every: float = 
     task, shape, seed = name.split(".")
     argv = state_ppo_argv(task, shape, int(seed.removeprefix("seed")), d)
     if os.path.exists(os.path.join(d, "checkpoint.msgpack")):
-      argv = ["--out", d, "--resume"]
+      argv = ["--out", d, "--resume", "--total-steps", str(TOTAL_STEPS)]
     queue.append((name, argv))
   print(f"calibration: {len(queue)} runs to go ({len(names) - len(queue)} already done), "
         f"{jobs} at a time, into {root}", flush=True)
   running: Dict[str, subprocess.Popen] = {}
   failed, last_report = 0, time.time()
 
-  def stop(signum, _frame):
-    for p in running.values():
-      p.send_signal(signal.SIGINT)
+  def stop(signum, _frame):  # SIGTERM (what schedulers send) as Ctrl-C
     raise KeyboardInterrupt
 
   old = signal.signal(signal.SIGTERM, stop)
+  # a background job of a shell starts with SIGINT ignored, and its children would inherit that
+  old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
   try:
     while queue or running:
       while queue and len(running) < jobs:
@@ -208,7 +209,8 @@ def run_queue(root: str, names: Sequence[str], jobs: int, report_every: float = 
         log = open(os.path.join(root, name, "log.txt"), "a")
         running[name] = subprocess.Popen(
             ["nice", "-n", str(nice), python, "-m", "experiments.state_ppo", *argv],
-            stdout=log, stderr=subprocess.STDOUT, env=_child_env())
+            stdout=log, stderr=subprocess.STDOUT, env=_child_env(),
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
       time.sleep(2.0)
       for name, p in list(running.items()):
         if p.poll() is None:
@@ -232,7 +234,8 @@ def run_queue(root: str, names: Sequence[str], jobs: int, report_every: float = 
     return 130
   finally:
     signal.signal(signal.SIGTERM, old)
-  return failed
+    signal.signal(signal.SIGINT, old_int)
+  return 1 if failed else 0
 
 
 def all_names(shapes: Sequence[str], tasks: Sequence[str], seeds: Sequence[int]) -> List[str]:
@@ -297,7 +300,7 @@ def main(argv=None) -> int:
   else:
     seeds = [int(s) for s in _list(a.seeds, [str(i) for i in range(100)], "seed")]
     names = all_names(_list(a.shapes, COST_ORDER, "shape"), _list(a.tasks, TASKS, "task"), seeds)
-  return min(run_queue(a.root, names, a.jobs, a.report_every), 125)
+  return run_queue(a.root, names, a.jobs, a.report_every)
 
 
 if __name__ == "__main__":

@@ -65,6 +65,7 @@ import functools
 import json
 import math
 import os
+import signal
 import sys
 import time
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -528,6 +529,8 @@ def parse_args(argv=None) -> Tuple[StatePPOConfig, str, bool]:
 
 def main(argv=None) -> int:
   cfg, out, resume = parse_args(argv)
+  # a background job of a shell starts with SIGINT ignored; Ctrl-C / kill -INT must stop it
+  signal.signal(signal.SIGINT, signal.default_int_handler)
   import jax
   import jax.numpy as jnp
 

@@ -108,3 +108,50 @@ def test_cli_rejects_unknown_shapes_and_tasks(tmp_path):
     cal.main(["run", str(tmp_path), "--shapes", "huge"])
   with pytest.raises(SystemExit, match="unknown task"):
     cal.main(["run", str(tmp_path), "--tasks", "reach"])
+
+
+def test_sigint_to_a_background_queue_checkpoints_its_runs_and_resume_finishes(tmp_path):
+  """The queue started as a shell's background job (SIGINT ignored, inherited by children) still
+  stops on SIGINT: its run writes a checkpoint and a later queue resumes it to the end."""
+  import signal
+  import subprocess
+  import sys
+  import time
+  root = str(tmp_path)
+  code = ("import sys; from experiments import calibration as c; "
+          "c.SHAPES['fast'] = (2, 8, 16, 1, False); c.TOTAL_STEPS = int(sys.argv[1]); "
+          "c.CHECKPOINT_EVERY = 1; "
+          "sys.exit(c.main(['run', sys.argv[2], '--shapes', 'fast', '--tasks', 'drawer-close', "
+          "'--seeds', '0', '--jobs', '1']))")
+  repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  env = dict(os.environ, PYTHONPATH=repo)
+
+  def start(total):  # in its own process group, so nothing it starts outlives the test
+    return subprocess.Popen([sys.executable, "-c", code, str(total), root], env=env, cwd=repo,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+
+  ckpt = os.path.join(root, cal.run_name("drawer-close", "fast", 0), "checkpoint.msgpack")
+  p = start(10 ** 7)
+  try:
+    deadline = time.time() + 600
+    while not os.path.exists(ckpt) and time.time() < deadline and p.poll() is None:
+      time.sleep(0.5)
+    assert os.path.exists(ckpt), p.communicate()[0].decode()[-2000:]
+    p.send_signal(signal.SIGINT)
+    out = p.communicate(timeout=600)[0].decode()
+    assert p.returncode == 130, out[-2000:]
+    d = os.path.dirname(ckpt)
+    steps = cal.run_state(d)["env_steps"]
+    assert 16 <= steps < 10 ** 7
+    with open(os.path.join(d, "log.txt")) as f:
+      assert "interrupted" in f.read()
+    # resumed with a total just past where it stopped: the run ends there
+    p = start(steps + 32)
+    out = p.communicate(timeout=600)[0].decode()
+    assert p.returncode == 0, out[-2000:]
+    assert cal.run_state(d)["env_steps"] == steps + 32
+  finally:
+    if p.poll() is None:
+      os.killpg(p.pid, signal.SIGKILL)
