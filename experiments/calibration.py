@@ -277,7 +277,8 @@ def main(argv=None) -> int:
   r.add_argument("--tasks", default=",".join(TASKS))
   r.add_argument("--seeds", default=",".join(map(str, SEEDS_FIRST)))
   r.add_argument("--needed", action="store_true",
-                 help="instead of shapes x tasks x seeds, the runs `decide` still needs")
+                 help="instead of shapes x tasks x seeds, the runs of those shapes and tasks "
+                      "that `decide` still needs")
   r.add_argument("--jobs", type=int, default=2)
   r.add_argument("--report-every", type=float, default=300.0, help="seconds")
   for name in ("status", "decide"):
@@ -295,11 +296,13 @@ def main(argv=None) -> int:
     return 0
   if a.jobs < 1:
     raise SystemExit(f"error: --jobs must be >= 1, got {a.jobs}")
-  if a.needed:
-    names = decide(a.root)["needed"]
+  shapes, tasks = _list(a.shapes, COST_ORDER, "shape"), _list(a.tasks, TASKS, "task")
+  if a.needed:  # of the given shapes and tasks
+    names = [n for n in decide(a.root)["needed"]
+             if n.split(".")[1] in shapes and n.split(".")[0] in tasks]
   else:
     seeds = [int(s) for s in _list(a.seeds, [str(i) for i in range(100)], "seed")]
-    names = all_names(_list(a.shapes, COST_ORDER, "shape"), _list(a.tasks, TASKS, "task"), seeds)
+    names = all_names(shapes, tasks, seeds)
   return run_queue(a.root, names, a.jobs, a.report_every)
 
 
