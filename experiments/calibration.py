@@ -238,6 +238,52 @@ def run_queue(root: str, names: Sequence[str], jobs: int, report_every: float = 
   return 1 if failed else 0
 
 
+KEPT_COLUMNS = ("iteration", "env_steps", "seed", "episodes", "success_rate", "episode_return",
+                "episode_length", "step_reward", "entropy", "approx_kl", "value_loss", "epochs",
+                "fused_spread", "window_success", "steps_per_s", "wall_s")
+
+
+def _round(text: str) -> str:
+  """A metrics value to 4 significant digits (integers and words unchanged)."""
+  try:
+    x = float(text)
+  except ValueError:
+    return text
+  return text if x == int(x) and "." not in text and "e" not in text else f"{x:.4g}"
+
+
+def keep(root: str, dest: str, device: str, commit: str, date: str) -> List[str]:
+  """Copies every calibration run under ``root`` that has metrics into ``dest/<name>/``:
+  config.json, metrics.csv (``KEPT_COLUMNS``, 4 significant digits) and run.json (``device``, or
+  the run's own ``device.txt`` when it has one; ``date``; ``commit``). Returns the names."""
+  kept = []
+  for name in sorted(os.listdir(root)):
+    src = os.path.join(root, name)
+    if not os.path.exists(os.path.join(src, "metrics.csv")):
+      continue
+    out = os.path.join(dest, name)
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(src, "config.json")) as f:
+      cfg = json.load(f)
+    with open(os.path.join(out, "config.json"), "w") as f:
+      json.dump(cfg, f, indent=1)
+    with open(os.path.join(src, "metrics.csv"), newline="") as f:
+      rows = list(csv.DictReader(f))
+    cols = [c for c in KEPT_COLUMNS if rows and c in rows[0]]
+    with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
+      w = csv.writer(f)
+      w.writerow(cols)
+      w.writerows([_round(r[c]) for c in cols] for r in rows)
+    where = device
+    if os.path.exists(os.path.join(src, "device.txt")):
+      with open(os.path.join(src, "device.txt")) as f:
+        where = f.read().strip()
+    with open(os.path.join(out, "run.json"), "w") as f:
+      json.dump({"device": where, "date": date, "commit": commit}, f, indent=1)
+    kept.append(name)
+  return kept
+
+
 def all_names(shapes: Sequence[str], tasks: Sequence[str], seeds: Sequence[int]) -> List[str]:
   return [run_name(t, sh, s) for sh in shapes for t in tasks for s in seeds]
 
@@ -283,7 +329,17 @@ def main(argv=None) -> int:
   r.add_argument("--report-every", type=float, default=300.0, help="seconds")
   for name in ("status", "decide"):
     sub.add_parser(name).add_argument("root")
+  k = sub.add_parser("keep", help="copy the runs' metrics into the repo's kept calibration data")
+  k.add_argument("root")
+  k.add_argument("dest", nargs="?", default="docs/reproduction/calibration")
+  k.add_argument("--device", required=True, help="where they ran (a run's device.txt wins)")
+  k.add_argument("--commit", required=True)
+  k.add_argument("--date", required=True)
   a = p.parse_args(argv)
+  if a.cmd == "keep":
+    names = keep(a.root, a.dest, a.device, a.commit, a.date)
+    print(f"kept {len(names)} runs in {a.dest}")
+    return 0
   if a.cmd == "status":
     print("\n".join(status_table(a.root)))
     return 0

@@ -155,3 +155,23 @@ def test_sigint_to_a_background_queue_checkpoints_its_runs_and_resume_finishes(t
   finally:
     if p.poll() is None:
       os.killpg(p.pid, signal.SIGKILL)
+
+
+def test_keep_copies_rounded_metrics_and_records_where_each_run_ran(tmp_path):
+  root, dest = str(tmp_path / "runs"), str(tmp_path / "kept")
+  a = _write_run(root, "a", [0.123456789, 0.5])
+  _write_run(root, "b", [0.25])
+  os.makedirs(os.path.join(root, "c"))            # a run that never wrote metrics is skipped
+  with open(os.path.join(a, "device.txt"), "w") as f:
+    f.write("CPU: a 16-core host\n")
+  assert cal.keep(root, dest, "CPU: 2 cores", "abc1234", "2026-12-24") == ["a", "b"]
+  with open(os.path.join(dest, "a", "metrics.csv"), newline="") as f:
+    rows = list(csv.DictReader(f))
+  assert rows[0]["success_rate"] == "0.1235" and rows[1]["env_steps"] == "200000"
+  with open(os.path.join(dest, "a", "run.json")) as f:
+    assert json.load(f) == {"device": "CPU: a 16-core host", "date": "2026-12-24",
+                            "commit": "abc1234"}
+  with open(os.path.join(dest, "b", "run.json")) as f:
+    assert json.load(f)["device"] == "CPU: 2 cores"
+  # the kept copy reads as the original does
+  assert cal.run_state(os.path.join(dest, "a"))["first_0.5"] == cal.run_state(a)["first_0.5"]
