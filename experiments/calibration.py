@@ -1,7 +1,7 @@
 """The reproduction protocol's calibration: state PPO on every Meta-World task at each candidate
 rollout shape, to choose the one shape (the recipe) the pixel matrix runs at.
 
-  python -m experiments.calibration run runs/calibration --shapes fast,e128 --jobs 2
+  python -m experiments.calibration run runs/calibration --shapes e128,paper --jobs 2
   python -m experiments.calibration status runs/calibration
   python -m experiments.calibration decide runs/calibration
 
@@ -15,6 +15,7 @@ docs/REPRODUCTION.md fixes the rules this module applies:
   seed 2 only where they disagree.
 * The recipe is the first shape in ``COST_ORDER`` (GPU seconds per env step, cheapest first)
   that learns every task; if none does, the shape that learns the most tasks (ties: cheaper).
+  ``SHAPES`` also holds the fast preset's shape, which runs but is not a candidate.
 
 ``run`` keeps at most ``--jobs`` state_ppo processes going (lowered priority, one CPU thread
 each), skips finished runs, resumes interrupted ones from their checkpoints, and prints a line
@@ -41,7 +42,9 @@ SHAPES: Dict[str, Tuple[int, int, int, int, bool]] = {
     "e128": (128, 32, 512, 4, True),     # the shape of the project's 4M-step pixel runs
     "paper": (16, 400, 64, 8, False),    # the paper's (Keypoint3D's) PPO setting
 }
-COST_ORDER = ("fast", "e128", "paper")
+# The shapes the recipe is chosen from, cheapest first. The fast shape is out of it (protocol
+# amendment 1): its native state runs need 20-29 GB each, more than a CPU machine here holds.
+COST_ORDER = ("e128", "paper")
 TOTAL_STEPS = 4_000_000
 WINDOW = 200_000
 STOP_AT = 0.8
@@ -319,7 +322,7 @@ def main(argv=None) -> int:
   sub = p.add_subparsers(dest="cmd", required=True)
   r = sub.add_parser("run", help="run (or resume) calibration runs")
   r.add_argument("root")
-  r.add_argument("--shapes", default=",".join(COST_ORDER))
+  r.add_argument("--shapes", default=",".join(COST_ORDER), help=f"of {', '.join(SHAPES)}")
   r.add_argument("--tasks", default=",".join(TASKS))
   r.add_argument("--seeds", default=",".join(map(str, SEEDS_FIRST)))
   r.add_argument("--needed", action="store_true",
@@ -352,7 +355,7 @@ def main(argv=None) -> int:
     return 0
   if a.jobs < 1:
     raise SystemExit(f"error: --jobs must be >= 1, got {a.jobs}")
-  shapes, tasks = _list(a.shapes, COST_ORDER, "shape"), _list(a.tasks, TASKS, "task")
+  shapes, tasks = _list(a.shapes, tuple(SHAPES), "shape"), _list(a.tasks, TASKS, "task")
   if a.needed:  # of the given shapes and tasks
     names = [n for n in decide(a.root)["needed"]
              if n.split(".")[1] in shapes and n.split(".")[0] in tasks]

@@ -64,26 +64,30 @@ def test_decide_asks_for_the_tie_break_seed_and_picks_the_cheapest_shape(tmp_pat
   for t in cal.TASKS:
     for s in (0, 1):       # fast learns every task but hammer, where seeds 0 and 1 disagree
       _write_run(root, cal.run_name(t, "fast", s), bad if (t, s) == ("hammer", 1) else ok)
-  d = cal.decide(root)
+  shapes = ("fast", "e128", "paper")          # the rule over any cost order
+  decide = lambda: cal.decide(root, shapes)
+  d = decide()
   assert d["recipe"] is None and d["needed"][0] == cal.run_name("hammer", "fast", 2)
   _write_run(root, cal.run_name("hammer", "fast", 2), ok)
-  d = cal.decide(root)
+  d = decide()
   assert d["recipe"] == "fast" and "cheapest" in d["why"]
   # hammer's tie-break fails instead: fast is out; e128 undecided -> no recipe yet
   _write_run(root, cal.run_name("hammer", "fast", 2), bad)
-  d = cal.decide(root)
+  d = decide()
   assert d["recipe"] is None and cal.run_name("box-close", "e128", 0) in d["needed"]
   # e128 fails two tasks, paper none: paper is the cheapest that learns every task
   for t in cal.TASKS:
     for s in (0, 1):
       _write_run(root, cal.run_name(t, "e128", s), bad if t in ("hammer", "box-close") else ok)
       _write_run(root, cal.run_name(t, "paper", s), ok, envs=16, steps=400)
-  assert cal.decide(root)["recipe"] == "paper"
+  assert decide()["recipe"] == "paper"
   # paper fails hammer too: none learns all; fast and paper learn 5, the cheaper one wins
   for s in (0, 1):
     _write_run(root, cal.run_name("hammer", "paper", s), bad, envs=16, steps=400)
-  d = cal.decide(root)
+  d = decide()
   assert d["recipe"] == "fast" and "5 of 6" in d["why"] and not d["needed"]
+  # the protocol's own order (amendment 1) leaves the fast shape out: e128 learns 4, paper 5
+  assert cal.COST_ORDER == ("e128", "paper") and cal.decide(root)["recipe"] == "paper"
 
 
 def test_queue_runs_tiny_state_ppo_processes_and_resumes(tmp_path, monkeypatch, capsys):
