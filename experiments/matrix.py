@@ -1,0 +1,189 @@
+"""The reproduction matrix's cells, in the protocol's order: what to run next, and keeping a run.
+
+  python -m experiments.matrix next                  # the next program to run, as a command
+  python -m experiments.matrix list                  # every program and whether it is kept
+  python -m experiments.matrix keep runs/<name> --device "NVIDIA H100 80GB HBM3" \\
+      --commit abc1234 --date 2026-12-24             # into docs/reproduction/runs/<name>/
+
+docs/REPRODUCTION.md fixes the cells. A cell (task, arm) has seed keys 0-3; a program trains
+two of them (``--seeds 2 --first-seed 0`` or ``2``), so a 4M-step program fits one device
+lease. ``next`` is the first program in the protocol's order whose seed keys are not all in the
+kept runs (``docs/reproduction/runs``, read as the report reads them), skipping tasks that the
+calibration keeps back (no candidate shape learns them from state). It needs the recipe: the
+``reproduction`` preset, which exists once the calibration has chosen it.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import shutil
+import sys
+from typing import Dict, List, Optional, Sequence, Set, Tuple
+
+from benchmarks import reproduction
+from experiments import calibration
+from mfsc_jax import config as config_lib
+
+PRESET = "reproduction"
+RUNS = "docs/reproduction/runs"
+CALIBRATION = "docs/reproduction/calibration"
+SEEDS_PER_PROGRAM = 2
+SEED_KEYS = (0, 1, 2, 3)
+ORDER = ("window-open", "drawer-close", "peg-unplug-side", "box-close", "push-wall", "hammer")
+
+
+@dataclasses.dataclass(frozen=True)
+class Arm:
+  name: str                  # as the report names it (benchmarks.reproduction.arm_of)
+  flags: Tuple[str, ...]     # experiment flags beyond --task / --seeds / --first-seed
+
+
+MFSC = Arm("MFSC", ("--algo", "mfsc", "--no-dyn"))
+RAD = Arm("RAD", ("--algo", "rad"))
+PPO = Arm("PPO", ("--algo", "ppo"))
+ABLATIONS = (Arm("MFSC w/o Bis", ("--algo", "mfsc", "--no-dyn", "--no-bisim")),
+             Arm("MFSC w/o MLR", ("--algo", "mfsc", "--no-dyn", "--no-mlr")),
+             Arm("MFSC w/o SAFM", ("--algo", "mfsc", "--no-dyn", "--fusion", "mean")))
+PAPER_AS_WRITTEN = Arm("MFSC (L_dyn trained)", ("--algo", "mfsc"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Program:
+  task: str
+  arm: Arm
+  first_seed: int
+
+  @property
+  def keys(self) -> Tuple[int, ...]:
+    return tuple(range(self.first_seed, self.first_seed + SEEDS_PER_PROGRAM))
+
+  @property
+  def name(self) -> str:
+    label = self.arm.name.lower().replace(" ", "-").replace("/", "").replace("(", "")
+    label = label.replace(")", "").replace("_", "")
+    return f"{self.task}.{label}.keys{self.keys[0]}-{self.keys[-1]}"
+
+  def argv(self) -> List[str]:
+    """The training command's arguments (``python -m <module> ...``)."""
+    module = "experiments.ppo_ant" if self.task in reproduction.ANT_TASKS else \
+        "experiments.ppo_metaworld"
+    horizon = reproduction.protocol(self.task).horizon
+    return ["-m", module, "--task", self.task, "--preset", PRESET, *self.arm.flags,
+            "--seeds", str(SEEDS_PER_PROGRAM), "--first-seed", str(self.first_seed),
+            "--total-timesteps", str(horizon), "--name", self.name]
+
+
+def programs() -> List[Program]:
+  """Every program of the matrix, in the protocol's order."""
+  cells: List[Tuple[str, Arm]] = []
+  for arm in (MFSC, RAD, PPO):
+    cells += [(task, arm) for task in ORDER]
+  cells += [("box-close", arm) for arm in ABLATIONS]
+  cells += [(task, PAPER_AS_WRITTEN) for task in ("box-close", "peg-unplug-side")]
+  cells += [(task, arm) for task in reproduction.ANT_TASKS for arm in (MFSC, RAD, PPO)]
+  return [Program(task, arm, k) for task, arm in cells
+          for k in SEED_KEYS[::SEEDS_PER_PROGRAM]]
+
+
+def kept_keys(runs_root: str = RUNS) -> Dict[Tuple[str, str], Set[int]]:
+  """(task, arm) -> the seed keys (base key 0) the kept runs hold, complete or not."""
+  out: Dict[Tuple[str, str], Set[int]] = {}
+  for run in reproduction.load_runs(runs_root, ""):
+    if run.excluded:
+      continue
+    for s in run.seeds:
+      if s.key[0] == 0:
+        out.setdefault((run.task, run.arm), set()).add(s.key[1])
+  return out
+
+
+def held_back(calibration_root: str = CALIBRATION) -> Dict[str, str]:
+  """Tasks the calibration keeps out of the matrix, with why: none of the candidate shapes
+  learns them from state (they wait for the SB3 / v1-reward check), or undecided yet."""
+  d = calibration.decide(calibration_root)
+  out = {}
+  for task in calibration.TASKS:
+    verdicts = [d["pairs"][(shape, task)] for shape in calibration.COST_ORDER]
+    if all(v is False for v in verdicts):
+      out[task] = "no candidate shape learns it from state: waits for the SB3 / v1 check"
+  return out
+
+
+def next_program(runs_root: str = RUNS, calibration_root: str = CALIBRATION
+                 ) -> Tuple[Optional[Program], str]:
+  """The first program not yet kept, or None with the reason."""
+  if PRESET not in config_lib.PRESETS:
+    d = calibration.decide(calibration_root)
+    return None, f"no '{PRESET}' preset yet: the recipe is not chosen ({d['why']})"
+  kept, held = kept_keys(runs_root), held_back(calibration_root)
+  for prog in programs():
+    if prog.task in held:
+      continue
+    if not set(prog.keys) <= kept.get((prog.task, prog.arm.name), set()):
+      return prog, ""
+  return None, "every program is kept"
+
+
+def keep(run_dir: str, dest_root: str, device: str, commit: str, date: str) -> str:
+  """Copies a finished pixel run into ``dest_root/<its name>/``: config.json, metrics.csv (to 4
+  significant digits), eval_sweep.csv if present, run.json (device, date, commit)."""
+  if not os.path.exists(os.path.join(run_dir, "metrics.csv")):
+    raise SystemExit(f"error: {run_dir} has no metrics.csv")
+  name = os.path.basename(os.path.normpath(run_dir))
+  out = os.path.join(dest_root, name)
+  os.makedirs(out, exist_ok=True)
+  shutil.copyfile(os.path.join(run_dir, "config.json"), os.path.join(out, "config.json"))
+  with open(os.path.join(run_dir, "metrics.csv"), newline="") as f:
+    rows = list(csv.reader(f))
+  with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
+    csv.writer(f).writerows([rows[0]] + [[calibration._round(v) for v in r] for r in rows[1:]])
+  for extra in ("eval_sweep.csv",):
+    if os.path.exists(os.path.join(run_dir, extra)):
+      shutil.copyfile(os.path.join(run_dir, extra), os.path.join(out, extra))
+  with open(os.path.join(out, "run.json"), "w") as f:
+    json.dump({"device": device, "date": date, "commit": commit}, f, indent=1)
+  return out
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+  p = argparse.ArgumentParser(prog="python -m experiments.matrix",
+                              description=__doc__.split("\n\n")[0])
+  p.add_argument("--runs", default=RUNS)
+  p.add_argument("--calibration", default=CALIBRATION)
+  sub = p.add_subparsers(dest="cmd", required=True)
+  sub.add_parser("next", help="print the next program's command")
+  sub.add_parser("list", help="every program and whether its seeds are kept")
+  k = sub.add_parser("keep", help="copy a finished run into the kept runs")
+  k.add_argument("run_dir")
+  k.add_argument("--device", required=True)
+  k.add_argument("--commit", required=True)
+  k.add_argument("--date", required=True)
+  a = p.parse_args(argv)
+  try:
+    if a.cmd == "keep":
+      print(keep(a.run_dir, a.runs, a.device, a.commit, a.date))
+      return 0
+    if a.cmd == "list":
+      kept, held = kept_keys(a.runs), held_back(a.calibration)
+      for prog in programs():
+        have = kept.get((prog.task, prog.arm.name), set())
+        state = ("held back: " + held[prog.task] if prog.task in held else
+                 "kept" if set(prog.keys) <= have else "to run")
+        print(f"{prog.name:48s} {state}")
+      return 0
+    prog, why = next_program(a.runs, a.calibration)
+  except reproduction.InputError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  if prog is None:
+    print(why)
+    return 1
+  print("python " + " ".join(prog.argv()))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

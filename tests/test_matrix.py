@@ -1,0 +1,100 @@
+"""experiments.matrix: the protocol's programs, what runs next, keeping a run."""
+import csv
+import json
+import os
+
+import pytest
+
+from experiments import calibration, matrix, ppo_ant, ppo_metaworld
+from mfsc_jax import config as config_lib
+
+
+def _pixel_run(root, name, task, algo, first_seed, steps=4_000_000, **cfg):
+  d = os.path.join(root, name)
+  os.makedirs(d)
+  env = task if task.startswith("ant") else f"metaworld/{task}"
+  with open(os.path.join(d, "config.json"), "w") as f:
+    json.dump({"config": {"env": env, "algo": algo, "seed": 0, "first_seed": first_seed,
+                          "num_envs": 128, "num_steps": 32, "dyn": False, **cfg}}, f)
+  with open(os.path.join(d, "metrics.csv"), "w", newline="") as f:
+    w = csv.writer(f)
+    w.writerow(["iteration", "env_steps", "seed", "episodes", "success_rate", "episode_return"])
+    for seed in (0, 1):
+      w.writerow([1, steps, seed, 10, 0.5, 100.0])
+  return d
+
+
+@pytest.fixture
+def with_preset(monkeypatch):
+  monkeypatch.setitem(config_lib.PRESETS, matrix.PRESET, dict(config_lib.PRESETS["fast"],
+                                                             num_envs=128))
+
+
+def test_programs_follow_the_protocol_order_two_seed_keys_each():
+  progs = matrix.programs()
+  names = [p.name for p in progs]
+  assert len(names) == len(set(names))
+  # mfsc first on every task (window-open first), then rad, then ppo; keys 0-1 then 2-3
+  assert names[:3] == ["window-open.mfsc.keys0-1", "window-open.mfsc.keys2-3",
+                       "drawer-close.mfsc.keys0-1"]
+  arms = [p.arm.name for p in progs]
+  assert arms.index("RAD") == 12 and arms.index("PPO") == 24
+  assert {p.task for p in progs if p.arm.name.startswith("MFSC w/o")} == {"box-close"}
+  ant = [p for p in progs if p.task.startswith("ant")]
+  assert len(ant) == 12 and "--total-timesteps" in ant[0].argv()
+  assert ant[0].argv()[ant[0].argv().index("--total-timesteps") + 1] == "5000000"
+
+
+def test_every_program_is_a_valid_command(with_preset, capsys):
+  """Each program's flags pass the real CLI's validation (--dry-run: nothing is compiled)."""
+  for prog in matrix.programs()[::2]:
+    argv = prog.argv()
+    module = ppo_ant if argv[1] == "experiments.ppo_ant" else ppo_metaworld
+    assert module.main(argv[2:] + ["--dry-run", "--runs-dir", "/nonexistent"]) == 0, prog.name
+  out = capsys.readouterr().out
+  assert "first_seed" in out
+
+
+def test_next_needs_the_recipe_then_skips_kept_and_held_back_programs(tmp_path, with_preset,
+                                                                       monkeypatch):
+  runs, cal = str(tmp_path / "runs"), str(tmp_path / "cal")
+  monkeypatch.delitem(config_lib.PRESETS, matrix.PRESET)
+  prog, why = matrix.next_program(runs, cal)
+  assert prog is None and "recipe is not chosen" in why
+  monkeypatch.setitem(config_lib.PRESETS, matrix.PRESET, config_lib.PRESETS["fast"])
+  assert matrix.next_program(runs, cal)[0].name == "window-open.mfsc.keys0-1"
+  _pixel_run(runs, "a", "window-open", "mfsc", 0)
+  assert matrix.next_program(runs, cal)[0].name == "window-open.mfsc.keys2-3"
+  # an incomplete run still holds its keys: it is resumed, not started again
+  _pixel_run(runs, "b", "window-open", "mfsc", 2, steps=1_000_000)
+  # a RAD run does not fill an MFSC cell, and an L_dyn-trained run is another arm
+  _pixel_run(runs, "c", "drawer-close", "rad", 0)
+  _pixel_run(runs, "d", "drawer-close", "mfsc", 0, dyn=True)
+  assert matrix.next_program(runs, cal)[0].name == "drawer-close.mfsc.keys0-1"
+  # a task no candidate shape learns from state is held back
+  monkeypatch.setattr(matrix, "held_back", lambda root: {"drawer-close": "no shape learns it"})
+  assert matrix.next_program(runs, cal)[0].name == "peg-unplug-side.mfsc.keys0-1"
+
+
+def test_held_back_reads_the_calibration_verdicts(tmp_path):
+  root = str(tmp_path)
+  for shape in calibration.COST_ORDER:
+    for s in (0, 1):
+      d = os.path.join(root, calibration.run_name("hammer", shape, s))
+      os.makedirs(d)
+      with open(os.path.join(d, "config.json"), "w") as f:
+        json.dump({"config": {"num_envs": 16, "num_steps": 400, "total_steps": 4_000_000}}, f)
+      with open(os.path.join(d, "metrics.csv"), "w") as f:
+        f.write("iteration,env_steps,episodes,success_rate\n")
+        f.write("".join(f"{i},{i * 400_000},10,0.0\n" for i in range(1, 11)))
+  assert list(matrix.held_back(root)) == ["hammer"]
+
+
+def test_keep_copies_config_rounded_metrics_and_run_info(tmp_path):
+  src = _pixel_run(str(tmp_path / "runs"), "window-open.mfsc.keys0-1", "window-open", "mfsc", 0)
+  out = matrix.keep(src, str(tmp_path / "kept"), "NVIDIA H100 80GB HBM3", "abc1234",
+                    "2026-12-24")
+  assert os.path.basename(out) == "window-open.mfsc.keys0-1"
+  with open(os.path.join(out, "run.json")) as f:
+    assert json.load(f)["device"] == "NVIDIA H100 80GB HBM3"
+  assert matrix.kept_keys(str(tmp_path / "kept")) == {("window-open", "MFSC"): {0, 1}}
