@@ -15,6 +15,7 @@ docs/REPRODUCTION.md fixes the rules this module applies:
   seed 2 only where they disagree.
 * The recipe is the first shape in ``COST_ORDER`` (GPU seconds per env step, cheapest first)
   that learns every task; if none does, the shape that learns the most tasks (ties: cheaper).
+  It is known as soon as no undecided pair could change it.
   ``SHAPES`` also holds the fast preset's shape, which runs but is not a candidate.
 
 ``run`` keeps at most ``--jobs`` state_ppo processes going (lowered priority, one CPU thread
@@ -148,20 +149,21 @@ def decide(root: str, shapes: Sequence[str] = COST_ORDER) -> Dict:
         if not todo and first[0] != first[1]:
           todo = [TIE_BREAK_SEED]
         needed += [run_name(task, shape, s) for s in todo]
-  recipe, why = None, "undecided: some (shape, task) pairs have no verdict yet"
-  for shape in shapes:
-    verdicts = [pairs[(shape, t)] for t in TASKS]
-    if all(v is True for v in verdicts):
-      return {"pairs": pairs, "needed": needed, "recipe": shape,
-              "why": f"{shape} is the cheapest shape that learns every task"}
-    if any(v is None for v in verdicts):
-      return {"pairs": pairs, "needed": needed, "recipe": None,
-              "why": f"undecided: {shape} (cheaper than the rest) is not decided on every task"}
-  counts = {shape: sum(pairs[(shape, t)] is True for t in TASKS) for shape in shapes}
-  recipe = max(shapes, key=lambda s: (counts[s], -shapes.index(s)))
-  why = (f"no shape learns every task; {recipe} learns the most "
-         f"({counts[recipe]} of {len(TASKS)})")
-  return {"pairs": pairs, "needed": needed, "recipe": recipe, "why": why}
+  # the rule is: most tasks learned, a tie to the cheaper shape (a shape that learns every
+  # task has the most). It is decided once no undecided pair could change the winner.
+  lo = {sh: sum(pairs[(sh, t)] is True for t in TASKS) for sh in shapes}
+  hi = {sh: lo[sh] + sum(pairs[(sh, t)] is None for t in TASKS) for sh in shapes}
+  for i, c in enumerate(shapes):
+    if all(hi[s] < lo[c] for s in shapes[:i]) and all(hi[s] <= lo[c] for s in shapes[i + 1:]):
+      if lo[c] == len(TASKS):
+        why = f"{c} is the cheapest shape that learns every task"
+      else:
+        why = f"no shape learns every task; {c} learns the most ({lo[c]} of {len(TASKS)})"
+      if any(v is None for v in pairs.values()):
+        why += "; decided before every pair is: no undecided pair can change it"
+      return {"pairs": pairs, "needed": needed, "recipe": c, "why": why}
+  return {"pairs": pairs, "needed": needed, "recipe": None,
+          "why": "undecided: an undecided (shape, task) pair can still change the choice"}
 
 
 # --------------------------------------------------------------------------- running

@@ -90,6 +90,23 @@ def test_decide_asks_for_the_tie_break_seed_and_picks_the_cheapest_shape(tmp_pat
   assert cal.COST_ORDER == ("e128", "paper") and cal.decide(root)["recipe"] == "paper"
 
 
+def test_decide_knows_the_recipe_once_no_undecided_pair_can_change_it(tmp_path):
+  root = str(tmp_path)
+  ok, bad = [0.9] * 3, [0.0] * 40
+  for t in cal.TASKS:      # e128 learns 4 of 6; paper fails box-close and hammer, rest pending
+    for s in (0, 1):
+      _write_run(root, cal.run_name(t, "e128", s), bad if t in ("box-close", "hammer") else ok)
+      if t in ("box-close", "hammer"):
+        _write_run(root, cal.run_name(t, "paper", s), bad, envs=16, steps=400)
+  d = cal.decide(root)
+  assert d["recipe"] == "e128" and "can change it" in d["why"]
+  assert cal.run_name("window-open", "paper", 0) in d["needed"]
+  # paper has failed only box-close: it may still learn 5 > 4, so nothing is known yet
+  for s in (0, 1):
+    _write_run(root, cal.run_name("hammer", "paper", s), [0.0] * 10, envs=16, steps=400)
+  assert cal.decide(root)["recipe"] is None
+
+
 def test_queue_runs_tiny_state_ppo_processes_and_resumes(tmp_path, monkeypatch, capsys):
   monkeypatch.setitem(cal.SHAPES, "fast", (2, 8, 16, 1, False))
   monkeypatch.setattr(cal, "TOTAL_STEPS", 32)
