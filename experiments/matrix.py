@@ -9,8 +9,10 @@ docs/REPRODUCTION.md fixes the cells. A cell (task, arm) has seed keys 0-3; a pr
 two of them (``--seeds 2 --first-seed 0`` or ``2``), so a 4M-step program fits one device
 lease. ``next`` is the first program in the protocol's order whose seed keys are not all in the
 kept runs (``docs/reproduction/runs``, read as the report reads them), skipping tasks that the
-calibration keeps back (no candidate shape learns them from state). It needs the recipe: the
-``reproduction`` preset, which exists once the calibration has chosen it.
+calibration keeps back (no candidate shape learns them from state). It runs at the
+``reproduction`` preset; while the calibration has not decided, a program is provisional (it
+counts only if the calibration chooses the preset's shape), and once it has decided otherwise,
+``next`` refuses until the preset follows the recipe.
 """
 from __future__ import annotations
 
@@ -115,16 +117,33 @@ def held_back(calibration_root: str = CALIBRATION) -> Dict[str, str]:
 def next_program(runs_root: str = RUNS, calibration_root: str = CALIBRATION
                  ) -> Tuple[Optional[Program], str]:
   """The first program not yet kept, or None with the reason."""
+  d = calibration.decide(calibration_root)
   if PRESET not in config_lib.PRESETS:
-    d = calibration.decide(calibration_root)
     return None, f"no '{PRESET}' preset yet: the recipe is not chosen ({d['why']})"
+  shape = preset_shape()
+  if d["recipe"] is not None and d["recipe"] != shape:
+    return None, (f"the '{PRESET}' preset has the {shape} shape but the calibration chose "
+                  f"{d['recipe']}: the preset must follow it")
+  note = "" if d["recipe"] else (
+      f"provisional: the calibration is {d['why']}; a run of the {shape} shape counts only if "
+      f"the calibration chooses it (protocol amendment 2)")
   kept, held = kept_keys(runs_root), held_back(calibration_root)
   for prog in programs():
     if prog.task in held:
       continue
     if not set(prog.keys) <= kept.get((prog.task, prog.arm.name), set()):
-      return prog, ""
+      return prog, note
   return None, "every program is kept"
+
+
+def preset_shape() -> Optional[str]:
+  """The calibration shape (``calibration.SHAPES``) the ``reproduction`` preset trains at."""
+  p = config_lib.preset(PRESET)
+  for name, (envs, steps, mb, epochs, stagger) in calibration.SHAPES.items():
+    if (p.num_envs, p.num_steps, p.minibatch_size, p.update_epochs,
+        p.stagger_episodes) == (envs, steps, mb, epochs, stagger):
+      return name
+  return None
 
 
 def keep(run_dir: str, dest_root: str, device: str, commit: str, date: str) -> str:
@@ -181,6 +200,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   if prog is None:
     print(why)
     return 1
+  if why:
+    print(why, file=sys.stderr)
   print("python " + " ".join(prog.argv()))
   return 0
 

@@ -176,6 +176,14 @@ PRESETS: Dict[str, Dict[str, Any]] = {
                  target_kl=0.12, image_size=64, crop_size=56, mask_grid=14, lr=2e-4,
                  total_timesteps=4_000_000, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
                  iters_per_chunk=4, checkpoint_every=20, stagger_episodes=True),
+    # The reproduction matrix's recipe (docs/REPRODUCTION.md): the calibration's e128 shape
+    # (128 worlds x 32 steps per seed, minibatch 512, 4 epochs, staggered first episodes) with
+    # the fast preset's images, standardised fused heads and bfloat16, for every task and algo.
+    "reproduction": dict(num_envs=128, num_steps=32, minibatch_size=512, update_epochs=4,
+                         target_kl=0.12, image_size=64, crop_size=56, mask_grid=14, lr=2e-4,
+                         total_timesteps=4_000_000, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
+                         iters_per_chunk=1, checkpoint_every=20, stagger_episodes=True,
+                         standardize_fused=True, compute_dtype="bfloat16"),
     "tiny": dict(env="toy/reach", num_envs=8, num_steps=16, minibatch_size=32, update_epochs=2,
                  target_kl=None, image_size=32, crop_size=28, mask_grid=7, total_timesteps=1024,
                  cnn_channels=8, cnn_layers=2, latent_dim=32, fusion_layers=1, fusion_heads=2,

@@ -23,7 +23,7 @@ def cli(*args, timeout=120):
 
 @pytest.mark.parametrize("args, expect", [
     (["--algo", "sac"], ["mfsc", "ppo", "rad"]),
-    (["--preset", "huge"], ["paper", "fast", "tiny"]),
+    (["--preset", "huge"], ["paper", "fast", "reproduction", "tiny"]),
     (["--algo", "ppo", "--no-bisim"], ["--no-bisim", "mfsc"]),
     (["--algo", "rad", "--fusion", "mean"], ["--fusion", "mfsc"]),
     (["--set", "minibatch_size=1000"], ["minibatch_size=1000", "must divide"]),

@@ -76,6 +76,38 @@ def test_next_needs_the_recipe_then_skips_kept_and_held_back_programs(tmp_path, 
   assert matrix.next_program(runs, cal)[0].name == "peg-unplug-side.mfsc.keys0-1"
 
 
+def _calibration_run(root, task, shape, seed, success):
+  """A calibration run of ``task`` at ``shape`` whose windowed success is ``success`` to 4M."""
+  d = os.path.join(root, calibration.run_name(task, shape, seed))
+  os.makedirs(d)
+  envs, steps = calibration.SHAPES[shape][:2]
+  with open(os.path.join(d, "config.json"), "w") as f:
+    json.dump({"config": {"num_envs": envs, "num_steps": steps, "total_steps": 4_000_000}}, f)
+  with open(os.path.join(d, "metrics.csv"), "w") as f:
+    f.write("iteration,env_steps,episodes,success_rate\n")
+    f.write("".join(f"{i},{i * 400_000},{10 * i},{success}\n" for i in range(1, 11)))
+
+
+def test_next_is_provisional_until_the_calibration_decides_and_refuses_another_recipe(
+    tmp_path, capsys):
+  runs, cal = str(tmp_path / "runs"), str(tmp_path / "cal")
+  assert matrix.preset_shape() == "e128"
+  prog, why = matrix.next_program(runs, cal)
+  assert prog.name == "window-open.mfsc.keys0-1" and why.startswith("provisional")
+  assert matrix.main(["--runs", runs, "--calibration", cal, "next"]) == 0
+  out, err = capsys.readouterr()
+  assert "--preset reproduction" in out and "provisional" in err
+  # the paper shape learns every task and e128 fails hammer: the recipe is paper, not the preset's
+  for task in calibration.TASKS:
+    for seed in (0, 1):
+      _calibration_run(cal, task, "paper", seed, 0.9)
+  for seed in (0, 1):
+    _calibration_run(cal, "hammer", "e128", seed, 0.0)
+  prog, why = matrix.next_program(runs, cal)
+  assert prog is None and "chose paper" in why
+  assert matrix.main(["--runs", runs, "--calibration", cal, "next"]) == 1
+
+
 def test_held_back_reads_the_calibration_verdicts(tmp_path):
   root = str(tmp_path)
   for shape in calibration.COST_ORDER:
