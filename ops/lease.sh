@@ -1,0 +1,97 @@
+#!/usr/bin/env bash
+# One device lease of the reproduction campaign (docs/REPRODUCTION.md): the calibration's state-PPO
+# runs on the host's CPU cores and the next matrix program on its GPU, side by side. Each runs in a
+# process session of its own (setsid), so it trains on between back-to-back device calls while the
+# machine stays warm. Run after the wheels are unpacked (gpu_campaign.sh unpack), in the repo root.
+# Usage: bash ops/lease.sh STEP...
+#   cal      `experiments.calibration run runs/calibration` for each queue of $CAL_QUEUES
+#            (space-separated "shapes/tasks/jobs", e.g. "e128/all/12 paper/box-close,hammer/4";
+#            all = every task), each in the background, skipping a queue that is still running
+#   matrix   the program `experiments.matrix next` names (or $MATRIX_ARGS), into runs/, resumed if
+#            runs/<its name> has a checkpoint; SIGINT after $MATRIX_T s (1500), then $GRACE s (90)
+#   follow   until $FOLLOW_UNTIL s after this script started (540) or until everything has ended:
+#            every 15 s the matrix run's config.json + metrics.csv into $OUT/runs/<name>/ and the
+#            calibration's status table into $OUT/calibration.txt
+#   stop     SIGINT to the matrix run and the calibration queues (each run finishes its iteration
+#            and writes its checkpoint), then waits for them ($GRACE + 30 s at most)
+#   collect  runs/calibration (config, metrics, log, checkpoint of every run) as one tar.gz in
+#            pieces of 15 MB: $OUT/cal/cal.tgz.N (cat them | tar -xz here)
+set -u
+out=${OUT:-out}; mkdir -p "$out"
+py=${PYTHON:-python3}
+export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
+cal_root=runs/calibration
+alive() {   # pid file $1 names a process that runs (a zombie, unreaped where no init is, does not)
+  local p st; p=$(cat "$1" 2>/dev/null) || return 1; [ -n "$p" ] || return 1
+  st=$(awk '{print $3}' "/proc/$p/stat" 2>/dev/null); [ -n "$st" ] && [ "$st" != Z ]; }
+# $1: pid file; the rest: the command, started in a session of its own with its output in $1.log
+start_bg() {
+  local pidf=$1; shift
+  setsid bash -c 'echo $$ > "$1"; shift; exec "$@"' _ "$pidf" "$@" > "$pidf.log" 2>&1 < /dev/null &
+  for _ in $(seq 50); do [ -s "$pidf" ] && break; sleep 0.1; done
+}
+matrix_name() { cat /tmp/lease_matrix.name 2>/dev/null; }
+cal_start() {
+  local q shapes tasks jobs i=0
+  for q in ${CAL_QUEUES:-e128/all/12}; do
+    i=$((i + 1)); IFS=/ read -r shapes tasks jobs <<< "$q"
+    [ "$tasks" = all ] && tasks=box-close,drawer-close,hammer,peg-unplug-side,push-wall,window-open
+    if alive "/tmp/lease_cal$i.pid"; then echo "cal: queue $i ($q) is still running"; continue; fi
+    start_bg "/tmp/lease_cal$i.pid" $py -m experiments.calibration run "$cal_root" --shapes "$shapes" \
+      --tasks "$tasks" --jobs "$jobs" --report-every 120
+    echo "cal: queue $i ($q) started, pid $(cat /tmp/lease_cal$i.pid)"
+  done
+}
+matrix_start() {
+  local args name
+  if alive /tmp/lease_matrix.pid; then echo "matrix: $(matrix_name) is still running"; return; fi
+  args=${MATRIX_ARGS:-$($py -m experiments.matrix next | sed -n 's/^python -m //p')}
+  [ -n "$args" ] || { echo "matrix: no program to run"; return 1; }
+  name=$(echo "$args" | sed -n 's/.*--name \([^ ]*\).*/\1/p'); echo "$name" > /tmp/lease_matrix.name
+  if ls "runs/$name/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then
+    args="$(echo "$args" | awk '{print $1}') --resume runs/$name"
+  else rm -rf "runs/$name"; fi
+  # --foreground: the SIGINT goes to the learner once (a second one aborts without saving)
+  start_bg /tmp/lease_matrix.pid timeout --foreground -s INT -k "${GRACE:-90}" "${MATRIX_T:-1500}" \
+    $py -m $args --no-progress
+  echo "matrix: $args (pid $(cat /tmp/lease_matrix.pid), at most ${MATRIX_T:-1500} s)"
+}
+snapshot() {
+  local name; name=$(matrix_name)
+  if [ -n "$name" ]; then mkdir -p "$out/runs/$name"
+    cp "runs/$name/config.json" "runs/$name/metrics.csv" "$out/runs/$name/" 2>/dev/null; fi
+  $py -m experiments.calibration status "$cal_root" > "$out/calibration.txt" 2>&1
+}
+any_alive() { local f; for f in /tmp/lease_matrix.pid /tmp/lease_cal*.pid; do alive "$f" && return 0; done; return 1; }
+follow() {
+  while any_alive && [ "$SECONDS" -lt "${FOLLOW_UNTIL:-540}" ]; do snapshot; sleep 15; done
+  snapshot
+  for f in /tmp/lease_matrix.pid /tmp/lease_cal*.pid; do
+    [ -f "$f" ] || continue
+    if alive "$f"; then echo "== $f: running at ${SECONDS} s"; else echo "== $f: ended"; fi
+    grep -v -e '^Module ' -e 'load on device' "$f.log" | awk '!seen[$0]++' | tail -"${LOG_LINES:-6}"
+  done
+  cat "$out/calibration.txt"
+}
+stop_all() {
+  local f until=$(( SECONDS + ${GRACE:-90} + 30 ))
+  for f in /tmp/lease_matrix.pid /tmp/lease_cal*.pid; do alive "$f" && kill -INT "$(cat "$f")"; done
+  while any_alive && [ "$SECONDS" -lt "$until" ]; do sleep 2; done
+  FOLLOW_UNTIL=0 follow
+}
+collect() {
+  mkdir -p "$out/cal"
+  tar -czf - "$cal_root" | split -b 15m -d -a 1 - "$out/cal/cal.tgz."
+  ls -la "$out/cal"
+}
+for s in "$@"; do
+  case $s in
+    cal) cal_start ;;
+    matrix) matrix_start ;;
+    follow) follow ;;
+    stop) stop_all ;;
+    collect) collect ;;
+    *) echo "unknown step $s (cal matrix follow stop collect)"; exit 2 ;;
+  esac
+done
