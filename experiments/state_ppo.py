@@ -72,6 +72,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from envs.metaworld import rewards_v1
 from mfsc_jax import config as config_lib
 
 # --------------------------------------------------------------------------- host env side
@@ -286,8 +287,15 @@ class StatePPOConfig:
   # write ``checkpoint.msgpack`` every this many iterations (0 = never); ``--resume`` continues
   # a run from it (the worlds start new episodes at the resume point)
   checkpoint_every: int = 0
+  # "v1": Meta-World v1's reward (envs.metaworld.rewards_v1; hammer and box-close only) on v3's
+  # models, success still v3's info["success"] (the protocol's --reward-version check)
+  reward_version: str = "v3"
 
   def __post_init__(self):
+    if self.reward_version not in ("v3", "v1"):
+      raise ValueError(f"reward_version must be 'v3' or 'v1', got {self.reward_version!r}")
+    if self.reward_version == "v1":
+      rewards_v1.full_name(self.task)  # ValueError for a task without a v1 reward here
     if self.heads not in ("mlp", "fused"):
       raise ValueError(f"heads must be 'mlp' or 'fused', got {self.heads!r}")
     if (self.standardize_fused or self.fused_scale != 1.0) and self.heads != "fused":
@@ -539,7 +547,12 @@ def main(argv=None) -> int:
   with open(os.path.join(out, "config.json"), "w") as f:
     json.dump({"config": {**dataclasses.asdict(cfg), "algo": "state_ppo",
                           "env": f"metaworld/{cfg.task.removesuffix('-v3')}"}}, f, indent=1)
-  envs = NativeVecEnv(task, cfg.num_envs, cfg.seed, cfg.episode_length, cfg.stagger_episodes)
+  vec_env = NativeVecEnv
+  if cfg.reward_version == "v1":
+    # local: experiments.v1_reward_env builds on this module's NativeVecEnv
+    from experiments.v1_reward_env import V1RewardVecEnv
+    vec_env = V1RewardVecEnv
+  envs = vec_env(task, cfg.num_envs, cfg.seed, cfg.episode_length, cfg.stagger_episodes)
   obs_dim, act_dim = 39, 4
   L = make_learner(cfg, obs_dim, act_dim)
   key = jax.random.PRNGKey(cfg.seed)

@@ -8,11 +8,7 @@ metaworld v3's ``info["success"]`` (the protocol's measure, comparable with v3 r
 step ``v1_success (N,)`` (v1's own success: hammer screwDist <= 0.05 m, box-close placingDist
 <= 0.08 m) and ``v3_reward (N,)`` hold the extras, of the step's state before any auto-reset.
 
-state_ppo's wiring (a ``reward_version: str = "v3"`` field of StatePPOConfig gives
-``--reward-version``; then where the envs are made)::
-
-    envs = (V1RewardVecEnv if cfg.reward_version == "v1" else NativeVecEnv)(
-        task, cfg.num_envs, cfg.seed, cfg.episode_length, cfg.stagger_episodes)
+``experiments.state_ppo --reward-version v1`` trains on it.
 """
 from __future__ import annotations
 

@@ -100,6 +100,28 @@ def test_cli_tiny_run_writes_metrics_and_plots(tmp_path):
   assert paths and all(os.path.exists(p) for p in paths)
 
 
+def test_reward_version_v1_trains_on_v1_reward_and_rejects_other_tasks(tmp_path, capsys):
+  """v3's rewards are in [0, 10]; v1's hammer reward is negative before a grasp (its reach term
+  is minus the hand's distance to the hammer), so short random episodes return < 0 under v1."""
+  returns = {}
+  for version in ("v3", "v1"):
+    out = str(tmp_path / version)
+    assert state_ppo.main(["--task", "hammer", "--num-envs", "2", "--num-steps", "16",
+                           "--minibatch-size", "16", "--total-steps", "32", "--episode-length",
+                           "8", "--hidden", "32", "--reward-version", version, "--out",
+                           out]) == 0
+    with open(os.path.join(out, "metrics.csv")) as f:
+      returns[version] = [float(r["episode_return"]) for r in csv.DictReader(f)]
+    with open(os.path.join(out, "config.json")) as f:
+      assert json.load(f)["config"]["reward_version"] == version
+  assert all(r >= 0 for r in returns["v3"]) and all(r < 0 for r in returns["v1"]), returns
+  for bad, msg in ((["--task", "window-open", "--reward-version", "v1"], "no v1 reward"),
+                   (["--reward-version", "v2"], "reward_version")):
+    with pytest.raises(SystemExit) as e:
+      state_ppo.parse_args(bad + ["--out", str(tmp_path / "bad")])
+    assert e.value.code == 2 and msg in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("centre_only", [False, True])
 def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path, centre_only,
                                                                      capsys):
