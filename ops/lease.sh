@@ -14,6 +14,9 @@
 #            calibration's status table into $OUT/calibration.txt
 #   stop     SIGINT to the matrix run and the calibration queues (each run finishes its iteration
 #            and writes its checkpoint), then waits for them ($GRACE + 30 s at most)
+#   eval     the missing-view study's evaluation of the ended matrix run: experiments.eval_sweep,
+#            $EVAL_EPISODES (50) deterministic episodes per seed and condition, every condition;
+#            eval_sweep.csv into $OUT/eval/ (at most $T_EVAL s, 300)
 #   collect  runs/calibration (config, metrics, log, checkpoint of every run) as one tar.gz in
 #            pieces of 15 MB: $OUT/cal/cal.tgz.N (cat them | tar -xz here)
 set -u
@@ -80,6 +83,12 @@ stop_all() {
   while any_alive && [ "$SECONDS" -lt "$until" ]; do sleep 2; done
   FOLLOW_UNTIL=0 follow
 }
+eval_run() {
+  local name; name=$(matrix_name)
+  alive /tmp/lease_matrix.pid && { echo "eval: $name is still training"; return 1; }
+  timeout "${T_EVAL:-300}" $py -m experiments.eval_sweep "runs/$name" --episodes "${EVAL_EPISODES:-50}" \
+    --conditions all --out "$out/eval" 2>&1 | grep -v -e '^Module ' -e 'load on device' | tail -20
+}
 collect() {
   mkdir -p "$out/cal"
   tar -czf - "$cal_root" | split -b 15m -d -a 1 - "$out/cal/cal.tgz."
@@ -91,7 +100,8 @@ for s in "$@"; do
     matrix) matrix_start ;;
     follow) follow ;;
     stop) stop_all ;;
+    eval) eval_run ;;
     collect) collect ;;
-    *) echo "unknown step $s (cal matrix follow stop collect)"; exit 2 ;;
+    *) echo "unknown step $s (cal matrix follow stop eval collect)"; exit 2 ;;
   esac
 done
