@@ -90,6 +90,10 @@ eval_run() {
     --conditions all --out "$out/eval" 2>&1 | grep -v -e '^Module ' -e 'load on device' | tail -20
 }
 collect() {
+  local d gpu; gpu=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
+  for d in "$cal_root"/*/; do   # where each run trained, for the kept data's run.json
+    [ -f "$d/device.txt" ] || echo "CPU: $(nproc)-core host of an ${gpu:-unknown GPU} device machine ($(date -u +%F))" > "$d/device.txt"
+  done
   mkdir -p "$out/cal"
   tar -czf - "$cal_root" | split -b 15m -d -a 1 - "$out/cal/cal.tgz."
   ls -la "$out/cal"
