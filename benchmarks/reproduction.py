@@ -52,6 +52,8 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from experiments import calibration as calibration_lib
+
 BEGIN = "<!-- BEGIN GENERATED RESULTS -->"
 END = "<!-- END GENERATED RESULTS -->"
 WINDOW = 200_000
@@ -755,8 +757,29 @@ def ablation_section(cells: Dict[Tuple[str, str], Cell]) -> List[str]:
   return lines + [""]
 
 
-def generate(runs: Sequence[Run], figures: str, doc: str) -> str:
-  """The generated block's markdown (deterministic: no timestamps, sorted inputs)."""
+def calibration_section(decision: Dict) -> List[str]:
+  """The calibration's verdict per (shape, task) and the recipe, from
+  ``experiments.calibration.decide`` of the kept calibration runs."""
+  word = {True: "learns", False: "fails", None: "undecided"}
+  shapes = calibration_lib.COST_ORDER
+  rows = [[task] + [word[decision["pairs"][(sh, task)]] for sh in shapes]
+          for task in calibration_lib.TASKS]
+  recipe = decision["recipe"]
+  said = (f"**Recipe: {recipe}** ({decision['why']})." if recipe else
+          f"**Recipe: not chosen yet** ({decision['why']}): matrix runs at the `reproduction` "
+          "preset's shape are provisional (amendment 2).")
+  todo = decision["needed"]
+  return (["### Calibration (state PPO)", "",
+           "A (shape, task) pair learns when 2 seeds reach a 200k-window success of 0.5 within "
+           "4M env steps and fails when 2 end at 4M without (protocol, step 1).", ""]
+          + _table(["task", *shapes], rows)
+          + ["", said + (f" Runs still needed: {', '.join(todo)}." if todo else ""), ""])
+
+
+def generate(runs: Sequence[Run], figures: str, doc: str,
+             decision: Optional[Dict] = None) -> str:
+  """The generated block's markdown (deterministic: no timestamps, sorted inputs);
+  ``decision``: the calibration's (``experiments.calibration.decide``), shown first."""
   placed = [r for r in runs if not r.excluded]
   excluded = [r for r in runs if r.excluded]
   cells = cells_of(runs)
@@ -772,6 +795,8 @@ def generate(runs: Sequence[Run], figures: str, doc: str) -> str:
            f"(X - {WINDOW / 1e6:g}M, X] env steps of each seed; mean [Student-t 95%] over the "
            "seeds that reached X. first 0.8: seeds whose window success reached 0.8 by the "
            "horizon, of those that did or ran to it; median with never = +inf.", ""]
+  if decision is not None:
+    lines += calibration_section(decision)
   for task in TASKS:
     lines += task_section(task, cells, figures, doc)
   lines += claims_section(cells)
@@ -930,7 +955,7 @@ def main(argv=None) -> int:
     with open(args.doc, newline="", encoding="utf-8") as f:
       text = f.read()
     runs = load_runs(args.runs, args.calibration)
-    markdown = generate(runs, args.figures, args.doc)
+    markdown = generate(runs, args.figures, args.doc, calibration_lib.decide(args.calibration))
     if args.check:
       reason = stale_reason(text, markdown, args.doc)
       if reason:

@@ -14,6 +14,7 @@ import pytest
 from scipy import stats
 
 from benchmarks import reproduction as rp
+from experiments import calibration
 
 M = 1_000_000
 ITER = 100_000
@@ -415,3 +416,33 @@ def test_png_is_written_for_tasks_with_runs(tmp_path):
   assert "![window-open](fig/window-open.png)" in doc.read_text()
   # return at 1M (not success): mean of 150 and 250 with its interval
   assert table_row(doc.read_text(), "ant", "MFSC")[4].startswith("200.0 [")
+
+
+def test_calibration_section_shows_verdicts_and_the_recipe(tmp_path):
+  cal = str(tmp_path / "cal")
+  md = rp.generate([], "fig", "doc.md", calibration.decide(cal))
+  assert "### Calibration (state PPO)" in md and "Recipe: not chosen yet" in md
+  assert "provisional" in md and "box-close.e128.seed0" in md
+  for task in calibration.TASKS:   # e128 learns every task: it is the recipe at once
+    for seed in (0, 1):
+      d = os.path.join(cal, calibration.run_name(task, "e128", seed))
+      os.makedirs(d)
+      with open(os.path.join(d, "config.json"), "w") as f:
+        json.dump({"config": {"num_envs": 128, "num_steps": 32, "total_steps": 4_000_000}}, f)
+      with open(os.path.join(d, "metrics.csv"), "w") as f:
+        f.write("iteration,env_steps,episodes,success_rate\n")
+        f.write("".join(f"{i},{i * 100_000},{10 * i},0.9\n" for i in range(1, 4)))
+  md = rp.generate([], "fig", "doc.md", calibration.decide(cal))
+  assert "**Recipe: e128** (e128 is the cheapest shape that learns every task" in md
+  assert "| box-close | learns | undecided |" in md
+
+
+def test_the_repositorys_report_is_up_to_date_with_its_kept_runs():
+  """docs/REPRODUCTION.md's generated block is what the kept runs give (regenerate it with
+  `python -m benchmarks.reproduction` after keeping runs)."""
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  argv = ["--runs", os.path.join(root, "docs/reproduction/runs"), "--calibration",
+          os.path.join(root, "docs/reproduction/calibration"), "--doc",
+          os.path.join(root, "docs/REPRODUCTION.md"), "--figures",
+          os.path.join(root, "docs/reproduction"), "--check"]
+  assert rp.main(argv) == 0
