@@ -27,6 +27,7 @@ import csv
 import dataclasses
 import json
 import os
+import shutil
 import sys
 import time
 
@@ -55,6 +56,42 @@ class SB3Config:
   episode_length: int = 200
   total_steps: int = 4_000_000
   success_window: int = 200_000
+  # save the model, its optimiser and VecNormalize's statistics into ``checkpoint/`` every this
+  # many updates (0 = never); ``--resume`` continues from there
+  checkpoint_every: int = 0
+
+
+CHECKPOINT = "checkpoint"
+METRICS_FIELDS = ["iteration", "env_steps", "seed", "episodes", "success_rate", "episode_return",
+                  "window_success", "steps_per_s", "wall_s"]
+
+
+def save_checkpoint(out: str, model, venv, iteration: int, wall_s: float) -> None:
+  """``out/checkpoint/``: model.zip (params + optimiser), vecnormalize.pkl, state.json
+  (iteration, env_steps, wall_s), written beside and swapped in, so an interrupted write leaves
+  the previous checkpoint whole."""
+  final, tmp, old = (os.path.join(out, CHECKPOINT + sfx) for sfx in ("", ".tmp", ".old"))
+  shutil.rmtree(tmp, ignore_errors=True)
+  os.makedirs(tmp)
+  model.save(os.path.join(tmp, "model.zip"))
+  venv.save(os.path.join(tmp, "vecnormalize.pkl"))
+  with open(os.path.join(tmp, "state.json"), "w") as f:
+    json.dump({"iteration": iteration, "env_steps": int(model.num_timesteps),
+               "wall_s": wall_s}, f)
+  shutil.rmtree(old, ignore_errors=True)
+  if os.path.exists(final):
+    os.rename(final, old)
+  os.rename(tmp, final)
+  shutil.rmtree(old, ignore_errors=True)
+
+
+def checkpoint_dir(out: str):
+  """The whole checkpoint directory of ``out`` (the previous one if a swap was cut short)."""
+  for sfx in ("", ".old"):
+    d = os.path.join(out, CHECKPOINT + sfx)
+    if os.path.exists(os.path.join(d, "state.json")):
+      return d
+  return None
 
 
 def make_env_class():
@@ -92,7 +129,7 @@ def make_env_class():
   return MT1Env
 
 
-def train(cfg: SB3Config, out: str) -> int:
+def train(cfg: SB3Config, out: str, resume: bool = False) -> int:
   import torch
   from stable_baselines3 import PPO
   from stable_baselines3.common.callbacks import BaseCallback
@@ -100,37 +137,65 @@ def train(cfg: SB3Config, out: str) -> int:
 
   torch.set_num_threads(1)
   os.makedirs(out, exist_ok=True)
-  with open(os.path.join(out, "config.json"), "w") as f:
-    json.dump({"config": {**dataclasses.asdict(cfg), "algo": "sb3_ppo",
-                          "env": f"metaworld/{cfg.task}"}}, f, indent=1)
   env_cls = make_env_class()
   venv = DummyVecEnv([lambda i=i: env_cls(cfg.task, cfg.seed, i, cfg.episode_length)
                       for i in range(cfg.num_envs)])
-  venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, clip_reward=10.0,
-                      gamma=cfg.gamma)
-  model = PPO("MlpPolicy", venv, learning_rate=cfg.lr, n_steps=cfg.num_steps,
-              batch_size=cfg.minibatch_size, n_epochs=cfg.epochs, gamma=cfg.gamma,
-              gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_eps, ent_coef=cfg.ent_coef,
-              vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, target_kl=cfg.target_kl,
-              policy_kwargs={"net_arch": {"pi": [cfg.hidden] * 2, "vf": [cfg.hidden] * 2},
-                             "activation_fn": torch.nn.Tanh},
-              seed=cfg.seed, device="cpu", verbose=0)
-  f_csv = open(os.path.join(out, "metrics.csv"), "w", newline="")
-  writer = csv.DictWriter(f_csv, fieldnames=["iteration", "env_steps", "seed", "episodes",
-                                             "success_rate", "episode_return",
-                                             "window_success", "steps_per_s", "wall_s"])
-  writer.writeheader()
   window = state_ppo.SuccessWindow(cfg.success_window)
-  t_start = time.time()
+  csv_path = os.path.join(out, "metrics.csv")
+  start_iteration, wall_before, rows = 0, 0.0, []
+  if resume:
+    ckpt = checkpoint_dir(out)
+    with open(os.path.join(ckpt, "state.json")) as f:
+      state = json.load(f)
+    start_iteration, wall_before = state["iteration"], state["wall_s"]
+    venv = VecNormalize.load(os.path.join(ckpt, "vecnormalize.pkl"), venv)
+    model = PPO.load(os.path.join(ckpt, "model.zip"), env=venv, device="cpu")
+    # the rows up to the checkpoint; the window is rebuilt from them
+    with open(csv_path, newline="") as f:
+      rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= start_iteration]
+    for r in rows:
+      n = int(r["episodes"])
+      window.add(int(r["env_steps"]), float(r["success_rate"]) * n if n else 0.0, n)
+    print(f"resumed {out} at update {start_iteration}, {model.num_timesteps:,} env steps",
+          flush=True)
+  else:
+    with open(os.path.join(out, "config.json"), "w") as f:
+      json.dump({"config": {**dataclasses.asdict(cfg), "algo": "sb3_ppo",
+                            "env": f"metaworld/{cfg.task}"}}, f, indent=1)
+    venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, clip_reward=10.0,
+                        gamma=cfg.gamma)
+    model = PPO("MlpPolicy", venv, learning_rate=cfg.lr, n_steps=cfg.num_steps,
+                batch_size=cfg.minibatch_size, n_epochs=cfg.epochs, gamma=cfg.gamma,
+                gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_eps, ent_coef=cfg.ent_coef,
+                vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, target_kl=cfg.target_kl,
+                policy_kwargs={"net_arch": {"pi": [cfg.hidden] * 2, "vf": [cfg.hidden] * 2},
+                               "activation_fn": torch.nn.Tanh},
+                seed=cfg.seed, device="cpu", verbose=0)
+  f_csv = open(csv_path, "w", newline="")
+  writer = csv.DictWriter(f_csv, fieldnames=METRICS_FIELDS)
+  writer.writeheader()
+  writer.writerows(rows)
+  f_csv.flush()
+  t_start = time.time() - wall_before
 
   class Log(BaseCallback):
     """Per update: the episodes that ended during its rollout, from the raw (unnormalised)
-    rewards VecNormalize keeps."""
+    rewards VecNormalize keeps; the checkpoint at the start of a rollout (after the previous
+    update), so a resumed run repeats no update and no logged rollout."""
 
     def _on_training_start(self):
       self.ret = np.zeros(cfg.num_envs)
       self.succ = np.zeros(cfg.num_envs, bool)
-      self.episodes, self.t0, self.iteration = [], time.time(), 0
+      self.episodes, self.t0, self.iteration = [], time.time(), start_iteration
+      self.saved = start_iteration
+
+    def _on_rollout_start(self):
+      if (cfg.checkpoint_every and self.iteration != self.saved
+          and self.iteration % cfg.checkpoint_every == 0):
+        save_checkpoint(out, self.model, self.training_env, self.iteration,
+                        time.time() - t_start)
+        self.saved = self.iteration
+      self.t0 = time.time()
 
     def _on_step(self):
       raw = self.training_env.get_original_reward()
@@ -155,12 +220,18 @@ def train(cfg: SB3Config, out: str) -> int:
       f_csv.flush()
       print(f"update {self.iteration:4d} steps {self.num_timesteps:8d} | episodes {n} "
             f"return {ret:7.1f} success {success:.2f} window {window.rate():.2f}", flush=True)
-      self.episodes, self.t0 = [], time.time()
+      self.episodes = []
 
   try:
-    model.learn(total_timesteps=cfg.total_steps, callback=Log())
+    model.learn(total_timesteps=cfg.total_steps - model.num_timesteps, callback=Log(),
+                reset_num_timesteps=not resume)
+    if cfg.checkpoint_every:
+      save_checkpoint(out, model, venv, cfg.total_steps // (cfg.num_envs * cfg.num_steps),
+                      time.time() - t_start)
   except KeyboardInterrupt:
-    print("interrupted; metrics.csv kept", flush=True)
+    print("interrupted; metrics.csv kept" + (", --resume continues from the last checkpoint"
+                                              if cfg.checkpoint_every else ""), flush=True)
+    return 130
   finally:
     f_csv.close()
   return 0
@@ -173,9 +244,18 @@ def main(argv=None) -> int:
     p.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=type(f.default),
                    default=f.default, help=f"default {f.default}")
   p.add_argument("--out", required=True, help="run directory (config.json, metrics.csv)")
+  p.add_argument("--resume", action="store_true",
+                 help="continue the run in --out from its checkpoint, with its saved config")
   a = vars(p.parse_args(argv))
-  out = a.pop("out")
+  out, resume = a.pop("out"), a.pop("resume")
   cfg = SB3Config(**a)
+  if resume:
+    if checkpoint_dir(out) is None:
+      p.error(f"--resume: no {CHECKPOINT}/ in {out}")
+    with open(os.path.join(out, "config.json")) as f:
+      saved = json.load(f)["config"]
+    names = {f.name for f in dataclasses.fields(SB3Config)}
+    cfg = SB3Config(**{k: v for k, v in saved.items() if k in names})
   if cfg.task not in state_ppo_tasks():
     p.error(f"unknown task {cfg.task!r}; valid: {', '.join(state_ppo_tasks())}")
   for name in ("num_envs", "num_steps", "minibatch_size", "epochs", "total_steps"):
@@ -185,7 +265,7 @@ def main(argv=None) -> int:
     import stable_baselines3  # noqa: F401
   except ImportError:
     p.error("stable-baselines3 is not installed: pip install -e '.[check]'")
-  return train(cfg, out)
+  return train(cfg, out, resume)
 
 
 def state_ppo_tasks():

@@ -37,3 +37,41 @@ def test_bad_input_is_a_usage_error(capsys):
   with pytest.raises(SystemExit):
     sb3_ppo.main(["--task", "hammer", "--epochs", "0", "--out", "x"])
   assert "epochs must be >= 1" in capsys.readouterr().err
+
+
+def test_checkpoint_and_resume_continue_the_run_without_repeating_an_update(tmp_path, capsys):
+  out = str(tmp_path / "run")
+  common = ["--task", "drawer-close", "--num-envs", "2", "--num-steps", "16",
+            "--minibatch-size", "16", "--epochs", "1", "--episode-length", "8", "--hidden", "16",
+            "--success-window", "64", "--checkpoint-every", "1", "--out", out]
+  assert sb3_ppo.main(common + ["--total-steps", "64"]) == 0
+  with open(os.path.join(out, "checkpoint", "state.json")) as f:
+    state = json.load(f)
+  assert (state["iteration"], state["env_steps"]) == (2, 64)
+  with open(os.path.join(out, "metrics.csv")) as f:
+    before = list(csv.DictReader(f))
+  # extend the run to 4 updates; --resume takes the saved config
+  path = os.path.join(out, "config.json")
+  with open(path) as f:
+    saved = json.load(f)
+  saved["config"]["total_steps"] = 128
+  with open(path, "w") as f:
+    json.dump(saved, f)
+  assert sb3_ppo.main(["--out", out, "--resume"]) == 0
+  assert "resumed" in capsys.readouterr().out
+  with open(os.path.join(out, "metrics.csv")) as f:
+    rows = list(csv.DictReader(f))
+  assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
+  assert [int(r["env_steps"]) for r in rows] == [32, 64, 96, 128]
+  assert rows[:2] == before
+  # the window (64 env steps) after update 3 holds updates 2 and 3: rebuilt from the kept rows
+  eps = [int(r["episodes"]) for r in rows]
+  wins = [float(r["success_rate"]) * e for r, e in zip(rows, eps)]
+  assert float(rows[2]["window_success"]) == pytest.approx((wins[1] + wins[2]) / (eps[1] + eps[2]))
+  assert float(rows[-1]["wall_s"]) >= float(rows[1]["wall_s"])
+
+
+def test_resume_without_a_checkpoint_is_a_usage_error(tmp_path, capsys):
+  with pytest.raises(SystemExit):
+    sb3_ppo.main(["--out", str(tmp_path), "--resume"])
+  assert "no checkpoint/" in capsys.readouterr().err
