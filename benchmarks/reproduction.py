@@ -61,6 +61,9 @@ ALPHA = 0.05
 CONFIDENCE = 0.95
 FIRST_LEVEL = 0.8
 CALIBRATION_LEVELS = (0.5, 0.8)
+# state-PPO runs under the calibration directory: ours (experiments.state_ppo) and the protocol's
+# independent check, Stable-Baselines3's PPO (experiments.sb3_ppo)
+STATE_ALGOS = ("state_ppo", "sb3_ppo")
 
 METAWORLD_TASKS = ("box-close", "drawer-close", "hammer", "peg-unplug-side", "push-wall",
                    "window-open")
@@ -342,8 +345,9 @@ def task_of(env: str) -> Optional[str]:
 def arm_of(cfg: Dict) -> Optional[str]:
   """The arm a run's config belongs to (None: not a protocol algorithm)."""
   algo = cfg.get("algo")
-  if algo == "state_ppo":
-    return (f"state PPO {cfg.get('num_envs')}x{cfg.get('num_steps')}/"
+  if algo in STATE_ALGOS:
+    who = " (SB3)" if algo == "sb3_ppo" else ""
+    return (f"state PPO{who} {cfg.get('num_envs')}x{cfg.get('num_steps')}/"
             f"{cfg.get('minibatch_size')}/{cfg.get('epochs')}")
   if algo == "rad":
     arm = "RAD"
@@ -380,10 +384,11 @@ def load_run(run_dir: str, root: str, kind: str) -> Run:
   if not isinstance(env, str):
     raise InputError(f"{run_dir}/config.json: no \"env\" in its config")
   algo = cfg.get("algo")
-  if kind == "state" and algo != "state_ppo":
-    run.excluded = f"algo {algo!r} under the calibration directory (state_ppo expected)"
-  elif kind == "pixel" and algo == "state_ppo":
-    run.excluded = "a state_ppo run under the pixel-run directory"
+  if kind == "state" and algo not in STATE_ALGOS:
+    run.excluded = (f"algo {algo!r} under the calibration directory "
+                    f"({' or '.join(STATE_ALGOS)} expected)")
+  elif kind == "pixel" and algo in STATE_ALGOS:
+    run.excluded = f"a {algo} run under the pixel-run directory"
   elif task_of(env) is None:
     run.excluded = f"env {env!r} is not a protocol task"
   elif arm_of(cfg) is None:

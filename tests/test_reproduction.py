@@ -372,6 +372,8 @@ def test_arms_from_config():
   assert rp.arm_of({"algo": "rad", "noisy_view": True}) == "RAD +noisy view"
   assert rp.arm_of({"algo": "state_ppo", "num_envs": 128, "num_steps": 32,
                     "minibatch_size": 512, "epochs": 4}) == "state PPO 128x32/512/4"
+  assert rp.arm_of({"algo": "sb3_ppo", "num_envs": 16, "num_steps": 400,
+                    "minibatch_size": 64, "epochs": 8}) == "state PPO (SB3) 16x400/64/8"
   assert rp.task_of("ant") == "ant" and rp.task_of("ant/ant-nocolor") == "ant-nocolor"
   assert rp.task_of("metaworld/box-close") == "box-close" and rp.task_of("toy/reach") is None
 
