@@ -57,10 +57,11 @@ class Program:
   task: str
   arm: Arm
   first_seed: int
+  seeds: int = SEEDS_PER_PROGRAM
 
   @property
   def keys(self) -> Tuple[int, ...]:
-    return tuple(range(self.first_seed, self.first_seed + SEEDS_PER_PROGRAM))
+    return tuple(range(self.first_seed, self.first_seed + self.seeds))
 
   @property
   def name(self) -> str:
@@ -74,7 +75,7 @@ class Program:
         "experiments.ppo_metaworld"
     horizon = reproduction.protocol(self.task).horizon
     return ["-m", module, "--task", self.task, "--preset", PRESET, *self.arm.flags,
-            "--seeds", str(SEEDS_PER_PROGRAM), "--first-seed", str(self.first_seed),
+            "--seeds", str(self.seeds), "--first-seed", str(self.first_seed),
             "--total-timesteps", str(horizon), "--name", self.name]
 
 
@@ -114,9 +115,10 @@ def held_back(calibration_root: str = CALIBRATION) -> Dict[str, str]:
   return out
 
 
-def next_program(runs_root: str = RUNS, calibration_root: str = CALIBRATION
-                 ) -> Tuple[Optional[Program], str]:
-  """The first program not yet kept, or None with the reason."""
+def next_program(runs_root: str = RUNS, calibration_root: str = CALIBRATION,
+                 seeds: Optional[int] = None) -> Tuple[Optional[Program], str]:
+  """The first program not yet kept (its keys not yet kept; at most ``seeds`` of them when
+  given, for a lease too short for two), or None with the reason."""
   d = calibration.decide(calibration_root)
   if PRESET not in config_lib.PRESETS:
     return None, f"no '{PRESET}' preset yet: the recipe is not chosen ({d['why']})"
@@ -131,8 +133,12 @@ def next_program(runs_root: str = RUNS, calibration_root: str = CALIBRATION
   for prog in programs():
     if prog.task in held:
       continue
-    if not set(prog.keys) <= kept.get((prog.task, prog.arm.name), set()):
-      return prog, note
+    missing = [k for k in prog.keys if k not in kept.get((prog.task, prog.arm.name), set())]
+    if missing:   # the keys not yet kept, from the first of them (a lease may have run one)
+      first = missing[0]
+      return dataclasses.replace(prog, first_seed=first,
+                                 seeds=prog.keys[-1] - first + 1 if seeds is None else
+                                 min(seeds, prog.keys[-1] - first + 1)), note
   return None, "every program is kept"
 
 
@@ -173,7 +179,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   p.add_argument("--runs", default=RUNS)
   p.add_argument("--calibration", default=CALIBRATION)
   sub = p.add_subparsers(dest="cmd", required=True)
-  sub.add_parser("next", help="print the next program's command")
+  n = sub.add_parser("next", help="print the next program's command")
+  n.add_argument("--seeds", type=int, choices=range(1, SEEDS_PER_PROGRAM + 1), default=None,
+                 help="at most this many seed keys (a lease too short for the whole program)")
   sub.add_parser("list", help="every program and whether its seeds are kept")
   k = sub.add_parser("keep", help="copy a finished run into the kept runs")
   k.add_argument("run_dir")
@@ -193,7 +201,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                  "kept" if set(prog.keys) <= have else "to run")
         print(f"{prog.name:48s} {state}")
       return 0
-    prog, why = next_program(a.runs, a.calibration)
+    prog, why = next_program(a.runs, a.calibration, a.seeds)
   except reproduction.InputError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

@@ -7,7 +7,8 @@
 #   cal      `experiments.calibration run runs/calibration` for each queue of $CAL_QUEUES
 #            (space-separated "shapes/tasks/jobs", e.g. "e128/all/12 paper/box-close,hammer/4";
 #            all = every task), each in the background, skipping a queue that is still running
-#   matrix   the program `experiments.matrix next` names (or $MATRIX_ARGS), into runs/, resumed if
+#   matrix   the program `experiments.matrix next` names (at most $MATRIX_SEEDS seed keys when set;
+#            or $MATRIX_ARGS), into runs/, resumed if
 #            runs/<its name> has a checkpoint; SIGINT after $MATRIX_T s (1500), then $GRACE s (90)
 #   follow   until $FOLLOW_UNTIL s after this script started (540) or until everything has ended:
 #            every 15 s the matrix run's config.json + metrics.csv into $OUT/runs/<name>/ and the
@@ -49,7 +50,7 @@ cal_start() {
 matrix_start() {
   local args name
   if alive /tmp/lease_matrix.pid; then echo "matrix: $(matrix_name) is still running"; return; fi
-  args=${MATRIX_ARGS:-$($py -m experiments.matrix next | sed -n 's/^python -m //p')}
+  args=${MATRIX_ARGS:-$($py -m experiments.matrix next ${MATRIX_SEEDS:+--seeds $MATRIX_SEEDS} | sed -n 's/^python -m //p')}
   [ -n "$args" ] || { echo "matrix: no program to run"; return 1; }
   name=$(echo "$args" | sed -n 's/.*--name \([^ ]*\).*/\1/p'); echo "$name" > /tmp/lease_matrix.name
   if ls "runs/$name/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then

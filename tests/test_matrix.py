@@ -9,7 +9,7 @@ from experiments import calibration, matrix, ppo_ant, ppo_metaworld
 from mfsc_jax import config as config_lib
 
 
-def _pixel_run(root, name, task, algo, first_seed, steps=4_000_000, **cfg):
+def _pixel_run(root, name, task, algo, first_seed, steps=4_000_000, seeds=2, **cfg):
   d = os.path.join(root, name)
   os.makedirs(d)
   env = task if task.startswith("ant") else f"metaworld/{task}"
@@ -19,7 +19,7 @@ def _pixel_run(root, name, task, algo, first_seed, steps=4_000_000, **cfg):
   with open(os.path.join(d, "metrics.csv"), "w", newline="") as f:
     w = csv.writer(f)
     w.writerow(["iteration", "env_steps", "seed", "episodes", "success_rate", "episode_return"])
-    for seed in (0, 1):
+    for seed in range(seeds):
       w.writerow([1, steps, seed, 10, 0.5, 100.0])
   return d
 
@@ -63,7 +63,13 @@ def test_next_needs_the_recipe_then_skips_kept_and_held_back_programs(tmp_path, 
   assert prog is None and "recipe is not chosen" in why
   monkeypatch.setitem(config_lib.PRESETS, matrix.PRESET, config_lib.PRESETS["fast"])
   assert matrix.next_program(runs, cal)[0].name == "window-open.mfsc.keys0-1"
-  _pixel_run(runs, "a", "window-open", "mfsc", 0)
+  assert matrix.next_program(runs, cal, seeds=1)[0].name == "window-open.mfsc.keys0-0"
+  # a one-seed run of key 0 leaves key 1 of that program
+  _pixel_run(runs, "k0", "window-open", "mfsc", 0, seeds=1)
+  prog = matrix.next_program(runs, cal)[0]
+  assert prog.name == "window-open.mfsc.keys1-1" and prog.argv()[prog.argv().index(
+      "--seeds") + 1] == "1"
+  _pixel_run(runs, "k1", "window-open", "mfsc", 1, seeds=1)
   assert matrix.next_program(runs, cal)[0].name == "window-open.mfsc.keys2-3"
   # an incomplete run still holds its keys: it is resumed, not started again
   _pixel_run(runs, "b", "window-open", "mfsc", 2, steps=1_000_000)
