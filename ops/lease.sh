@@ -10,7 +10,8 @@
 #   matrix   the program `experiments.matrix next` names (at most $MATRIX_SEEDS seed keys when set;
 #            or $MATRIX_ARGS), into runs/, resumed if
 #            runs/<its name> has a checkpoint; SIGINT after $MATRIX_T s (1500), then $GRACE s (90)
-#   follow   until $FOLLOW_UNTIL s after this script started (540) or until everything has ended:
+#   follow   until $FOLLOW_UNTIL s after this script started (540) or until everything has ended
+#            (FOLLOW_WHAT=matrix: until the matrix run has):
 #            every 15 s the matrix run's config.json + metrics.csv into $OUT/runs/<name>/ and the
 #            calibration's status table into $OUT/calibration.txt
 #   stop     SIGINT to the matrix run and the calibration queues (each run finishes its iteration
@@ -68,8 +69,9 @@ snapshot() {
   $py -m experiments.calibration status "$cal_root" > "$out/calibration.txt" 2>&1
 }
 any_alive() { local f; for f in /tmp/lease_matrix.pid /tmp/lease_cal*.pid; do alive "$f" && return 0; done; return 1; }
-follow() {
-  while any_alive && [ "$SECONDS" -lt "${FOLLOW_UNTIL:-540}" ]; do snapshot; sleep 15; done
+followed_alive() { if [ "${FOLLOW_WHAT:-all}" = matrix ]; then alive /tmp/lease_matrix.pid; else any_alive; fi; }
+follow() {   # FOLLOW_WHAT=matrix: until the matrix run ends (the calibration may run on)
+  while followed_alive && [ "$SECONDS" -lt "${FOLLOW_UNTIL:-540}" ]; do snapshot; sleep 15; done
   snapshot
   for f in /tmp/lease_matrix.pid /tmp/lease_cal*.pid; do
     [ -f "$f" ] || continue
