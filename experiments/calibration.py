@@ -254,6 +254,8 @@ def _round(text: str) -> str:
     x = float(text)
   except ValueError:
     return text
+  if not math.isfinite(x):   # nan / inf as written
+    return text
   return text if x == int(x) and "." not in text and "e" not in text else f"{x:.4g}"
 
 

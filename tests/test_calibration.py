@@ -196,3 +196,9 @@ def test_keep_copies_rounded_metrics_and_records_where_each_run_ran(tmp_path):
     assert json.load(f)["device"] == "CPU: 2 cores"
   # the kept copy reads as the original does
   assert cal.run_state(os.path.join(dest, "a"))["first_0.5"] == cal.run_state(a)["first_0.5"]
+
+
+def test_round_keeps_words_integers_and_non_finite_values_as_written():
+  assert cal._round("0.123456") == "0.1235" and cal._round("4096") == "4096"
+  assert cal._round("nan") == "nan" and cal._round("inf") == "inf"
+  assert cal._round("stopped") == "stopped"
