@@ -901,6 +901,10 @@ def plot_task(task: str, cells: Sequence[Cell], path: str) -> None:
       n = np.sum(np.isfinite(v), 0)
       with np.errstate(invalid="ignore"):
         mean = np.where(n > 0, np.nansum(v, 0) / np.maximum(n, 1), np.nan)
+      # the mean ends where a seed that ran there has stopped or not yet reached (it would
+      # turn into a mean over the others); each seed's own line goes on
+      ended = np.array([[not s.reached(x) for x in grid] for s in seeds])
+      mean[np.cumsum(ended.any(0)) > 0] = np.nan
       x = grid / 1e6
       (line,) = ax.plot(x, mean, style, color=color, lw=2,
                         label=f"{cell.arm} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
