@@ -27,6 +27,7 @@ py=${PYTHON:-python3}
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 cal_root=runs/calibration
+lt=${LEASE_TMP:-/tmp}   # where the background runs' pid files and logs go
 alive() {   # pid file $1 names a process that runs (a zombie, unreaped where no init is, does not)
   local p st; p=$(cat "$1" 2>/dev/null) || return 1; [ -n "$p" ] || return 1
   st=$(awk '{print $3}' "/proc/$p/stat" 2>/dev/null); [ -n "$st" ] && [ "$st" != Z ]; }
@@ -36,31 +37,31 @@ start_bg() {
   setsid bash -c 'echo $$ > "$1"; shift; exec "$@"' _ "$pidf" "$@" > "$pidf.log" 2>&1 < /dev/null &
   for _ in $(seq 50); do [ -s "$pidf" ] && break; sleep 0.1; done
 }
-matrix_name() { cat /tmp/lease_matrix.name 2>/dev/null; }
+matrix_name() { cat $lt/lease_matrix.name 2>/dev/null; }
 cal_start() {
   local q shapes tasks jobs i=0
   for q in ${CAL_QUEUES:-e128/all/12}; do
     i=$((i + 1)); IFS=/ read -r shapes tasks jobs <<< "$q"
     [ "$tasks" = all ] && tasks=box-close,drawer-close,hammer,peg-unplug-side,push-wall,window-open
-    if alive "/tmp/lease_cal$i.pid"; then echo "cal: queue $i ($q) is still running"; continue; fi
-    start_bg "/tmp/lease_cal$i.pid" $py -m experiments.calibration run "$cal_root" --shapes "$shapes" \
+    if alive "$lt/lease_cal$i.pid"; then echo "cal: queue $i ($q) is still running"; continue; fi
+    start_bg "$lt/lease_cal$i.pid" $py -m experiments.calibration run "$cal_root" --shapes "$shapes" \
       --tasks "$tasks" --jobs "$jobs" --report-every 120
-    echo "cal: queue $i ($q) started, pid $(cat /tmp/lease_cal$i.pid)"
+    echo "cal: queue $i ($q) started, pid $(cat $lt/lease_cal$i.pid)"
   done
 }
 matrix_start() {
   local args name
-  if alive /tmp/lease_matrix.pid; then echo "matrix: $(matrix_name) is still running"; return; fi
+  if alive $lt/lease_matrix.pid; then echo "matrix: $(matrix_name) is still running"; return; fi
   args=${MATRIX_ARGS:-$($py -m experiments.matrix next ${MATRIX_SEEDS:+--seeds $MATRIX_SEEDS} | sed -n 's/^python -m //p')}
   [ -n "$args" ] || { echo "matrix: no program to run"; return 1; }
-  name=$(echo "$args" | sed -n 's/.*--name \([^ ]*\).*/\1/p'); echo "$name" > /tmp/lease_matrix.name
+  name=$(echo "$args" | sed -n 's/.*--name \([^ ]*\).*/\1/p'); echo "$name" > $lt/lease_matrix.name
   if ls "runs/$name/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then
     args="$(echo "$args" | awk '{print $1}') --resume runs/$name"
   else rm -rf "runs/$name"; fi
   # --foreground: the SIGINT goes to the learner once (a second one aborts without saving)
-  start_bg /tmp/lease_matrix.pid timeout --foreground -s INT -k "${GRACE:-90}" "${MATRIX_T:-1500}" \
+  start_bg $lt/lease_matrix.pid timeout --foreground -s INT -k "${GRACE:-90}" "${MATRIX_T:-1500}" \
     $py -m $args --no-progress
-  echo "matrix: $args (pid $(cat /tmp/lease_matrix.pid), at most ${MATRIX_T:-1500} s)"
+  echo "matrix: $args (pid $(cat $lt/lease_matrix.pid), at most ${MATRIX_T:-1500} s)"
 }
 snapshot() {
   local name; name=$(matrix_name)
@@ -68,12 +69,12 @@ snapshot() {
     cp "runs/$name/config.json" "runs/$name/metrics.csv" "$out/runs/$name/" 2>/dev/null; fi
   $py -m experiments.calibration status "$cal_root" > "$out/calibration.txt" 2>&1
 }
-any_alive() { local f; for f in /tmp/lease_matrix.pid /tmp/lease_cal*.pid; do alive "$f" && return 0; done; return 1; }
-followed_alive() { if [ "${FOLLOW_WHAT:-all}" = matrix ]; then alive /tmp/lease_matrix.pid; else any_alive; fi; }
+any_alive() { local f; for f in $lt/lease_matrix.pid $lt/lease_cal*.pid; do alive "$f" && return 0; done; return 1; }
+followed_alive() { if [ "${FOLLOW_WHAT:-all}" = matrix ]; then alive $lt/lease_matrix.pid; else any_alive; fi; }
 follow() {   # FOLLOW_WHAT=matrix: until the matrix run ends (the calibration may run on)
   while followed_alive && [ "$SECONDS" -lt "${FOLLOW_UNTIL:-540}" ]; do snapshot; sleep 15; done
   snapshot
-  for f in /tmp/lease_matrix.pid /tmp/lease_cal*.pid; do
+  for f in $lt/lease_matrix.pid $lt/lease_cal*.pid; do
     [ -f "$f" ] || continue
     if alive "$f"; then echo "== $f: running at ${SECONDS} s"; else echo "== $f: ended"; fi
     grep -v -e '^Module ' -e 'load on device' "$f.log" | awk '!seen[$0]++' | tail -"${LOG_LINES:-6}"
@@ -82,13 +83,13 @@ follow() {   # FOLLOW_WHAT=matrix: until the matrix run ends (the calibration ma
 }
 stop_all() {
   local f until=$(( SECONDS + ${GRACE:-90} + 30 ))
-  for f in /tmp/lease_matrix.pid /tmp/lease_cal*.pid; do alive "$f" && kill -INT "$(cat "$f")"; done
+  for f in $lt/lease_matrix.pid $lt/lease_cal*.pid; do alive "$f" && kill -INT "$(cat "$f")"; done
   while any_alive && [ "$SECONDS" -lt "$until" ]; do sleep 2; done
   FOLLOW_UNTIL=0 follow
 }
 eval_run() {
   local name; name=$(matrix_name)
-  alive /tmp/lease_matrix.pid && { echo "eval: $name is still training"; return 1; }
+  alive $lt/lease_matrix.pid && { echo "eval: $name is still training"; return 1; }
   timeout "${T_EVAL:-300}" $py -m experiments.eval_sweep "runs/$name" --episodes "${EVAL_EPISODES:-50}" \
     --conditions all --out "$out/eval" 2>&1 | grep -v -e '^Module ' -e 'load on device' | tail -20
 }

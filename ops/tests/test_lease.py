@@ -1,0 +1,179 @@
+"""ops/lease.sh without a GPU or real training: a stand-in interpreter plays the calibration
+queue, the matrix program and the eval, so the tests check only the script's own work: runs
+started in sessions of their own that outlive the call, follow's copies into $OUT, SIGINT on
+stop (and the checkpoint the stand-in writes for it), resume of a checkpointed program, eval's
+refusal while training, and collect's pieces.
+
+Liveness is read from /proc (a zombie is not running) and everything is waited for by polling
+with a generous deadline, so nothing depends on the machine's speed or on how orphans are
+reaped."""
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import tarfile
+import io
+import time
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+LEASE = str(ROOT / "ops" / "lease.sh")
+
+# `python -m <module> args...` for the modules lease.sh runs; each long-running one waits for
+# SIGINT (set to a handler even though a background job starts with it ignored) and then writes
+# what the real one would: a checkpoint step dir, or an "interrupted" line
+STUB = r'''
+import json, os, signal, sys, time
+module, args = sys.argv[2], sys.argv[3:]
+with open(os.environ["STUB_LOG"], "a") as f:
+  f.write(json.dumps([module] + args) + "\n")
+def wait_for_int(on_int):
+  signal.signal(signal.SIGINT, lambda *a: (on_int(), sys.exit(130)))
+  while True:
+    time.sleep(0.05)
+if module == "experiments.calibration":
+  root = args[1]
+  if args[0] == "status":
+    print(f"| status of {root} |")
+    sys.exit(0)
+  run = os.path.join(root, "hammer.e128.seed0")
+  os.makedirs(run, exist_ok=True)
+  open(os.path.join(run, "metrics.csv"), "w").write("iteration\n1\n")
+  print("calibration: 1 runs to go", flush=True)
+  wait_for_int(lambda: print("calibration: interrupted", flush=True))
+elif module == "experiments.matrix":
+  print("python -m experiments.ppo_metaworld --task window-open --seeds 1 --name wo.keys0-0")
+elif module == "experiments.ppo_metaworld":
+  name = args[args.index("--name") + 1] if "--name" in args else \
+      os.path.basename(args[args.index("--resume") + 1])
+  run = os.path.join("runs", name)
+  os.makedirs(run, exist_ok=True)
+  json.dump({"config": {}}, open(os.path.join(run, "config.json"), "w"))
+  open(os.path.join(run, "metrics.csv"), "w").write("iteration,env_steps\n1,4096\n")
+  wait_for_int(lambda: os.makedirs(os.path.join(run, "checkpoints", "7"), exist_ok=True))
+elif module == "experiments.eval_sweep":
+  out = args[args.index("--out") + 1]
+  os.makedirs(out, exist_ok=True)
+  open(os.path.join(out, "eval_sweep.csv"), "w").write("condition\nfull\n")
+'''
+
+
+def _alive(pid: int) -> bool:
+  try:
+    with open(f"/proc/{pid}/stat") as f:
+      state = f.read().rsplit(")", 1)[1].split()[0]
+  except (OSError, IndexError):
+    return False
+  return state != "Z"
+
+
+def _poll(check, deadline_s=120.0):
+  end = time.monotonic() + deadline_s
+  while time.monotonic() < end:
+    if check():
+      return True
+    time.sleep(0.1)
+  return False
+
+
+@pytest.fixture
+def lease(tmp_path):
+  """``run(*steps, **env) -> CompletedProcess`` of lease.sh in a scratch checkout; afterwards
+  every background process it left is killed (its session)."""
+  work, lt, out = tmp_path / "work", tmp_path / "lt", tmp_path / "out"
+  for d in (work, lt, out):
+    d.mkdir()
+  stub = tmp_path / "python"
+  stub.write_text(f"#!{sys.executable}\n{STUB}")
+  stub.chmod(0o755)
+  env = {**os.environ, "PYTHON": str(stub), "LEASE_TMP": str(lt), "OUT": str(out),
+         "STUB_LOG": str(tmp_path / "calls.jsonl")}
+
+  def run(*steps, **extra):
+    return subprocess.run(["bash", LEASE, *steps], cwd=work, env={**env, **extra},
+                          capture_output=True, text=True, timeout=300)
+
+  run.work, run.lt, run.out, run.log = work, lt, out, tmp_path / "calls.jsonl"
+  yield run
+  for pid_file in lt.glob("*.pid"):
+    try:
+      os.killpg(int(pid_file.read_text()), signal.SIGKILL)
+    except (ValueError, ProcessLookupError, PermissionError):
+      pass
+
+
+def _calls(run):
+  return [json.loads(line) for line in run.log.read_text().splitlines()]
+
+
+def test_runs_outlive_the_call_follow_copies_stop_checkpoints_and_resume(lease):
+  r = lease("cal", "matrix", CAL_QUEUES="e128/hammer/1", MATRIX_SEEDS="1")
+  assert r.returncode == 0, r.stderr
+  assert "cal: queue 1 (e128/hammer/1) started" in r.stdout and "matrix:" in r.stdout
+  pids = {f.stem: int(f.read_text()) for f in lease.lt.glob("*.pid")}
+  assert set(pids) == {"lease_cal1", "lease_matrix"}
+  assert all(_alive(p) for p in pids.values())   # the call has returned; they run on
+  matrix_calls = [c for c in _calls(lease) if c[0] == "experiments.matrix"]
+  assert matrix_calls == [["experiments.matrix", "next", "--seeds", "1"]]
+  assert ["experiments.calibration", "run", "runs/calibration", "--shapes", "e128", "--tasks",
+          "hammer", "--jobs", "1", "--report-every", "120"] in _calls(lease)
+  run_dir = lease.work / "runs" / "wo.keys0-0"
+  assert _poll(lambda: (run_dir / "metrics.csv").exists())
+  # a second start while they run starts nothing
+  r = lease("cal", "matrix", CAL_QUEUES="e128/hammer/1")
+  assert "still running" in r.stdout and r.stdout.count("still running") == 2
+  # follow (the matrix run only) gives up at its limit and copies what exists into $OUT
+  r = lease("follow", FOLLOW_WHAT="matrix", FOLLOW_UNTIL="0")
+  assert (lease.out / "runs" / "wo.keys0-0" / "metrics.csv").read_text().startswith("iteration")
+  assert "status of runs/calibration" in (lease.out / "calibration.txt").read_text()
+  assert "running at" in r.stdout
+  r = lease("eval")
+  assert r.returncode != 0 and "still training" in r.stdout
+  # stop: SIGINT to both; the stand-ins write their checkpoint / line and end
+  r = lease("stop", GRACE="60")
+  assert r.returncode == 0, r.stderr
+  assert not any(_alive(p) for p in pids.values())
+  assert (run_dir / "checkpoints" / "7").is_dir()
+  assert "calibration: interrupted" in (lease.lt / "lease_cal1.pid.log").read_text()
+  # the next start resumes the checkpointed program instead of starting it again
+  r = lease("matrix", MATRIX_SEEDS="1")
+  assert "--resume runs/wo.keys0-0" in r.stdout
+  assert _poll(lambda: ["experiments.ppo_metaworld", "--resume", "runs/wo.keys0-0",
+                        "--no-progress"] in _calls(lease))
+  lease("stop", GRACE="60")
+  r = lease("eval", EVAL_EPISODES="5")
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert (lease.out / "eval" / "eval_sweep.csv").exists()
+  assert [c for c in _calls(lease) if c[0] == "experiments.eval_sweep"][-1][1:] == [
+      "runs/wo.keys0-0", "--episodes", "5", "--conditions", "all", "--out",
+      str(lease.out / "eval")]
+
+
+def test_collect_packs_the_calibration_runs_with_where_they_trained(lease):
+  run = lease.work / "runs" / "calibration" / "box-close.e128.seed1"
+  run.mkdir(parents=True)
+  (run / "metrics.csv").write_text("iteration\n1\n")
+  kept = lease.work / "runs" / "calibration" / "hammer.e128.seed0"
+  kept.mkdir()
+  (kept / "device.txt").write_text("CPU: somewhere else\n")
+  r = lease("collect")
+  assert r.returncode == 0, r.stderr
+  pieces = sorted((lease.out / "cal").glob("cal.tgz.*"))
+  assert pieces and pieces[0].name == "cal.tgz.0"
+  data = b"".join(p.read_bytes() for p in pieces)
+  with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as t:
+    names = t.getnames()
+    assert "runs/calibration/box-close.e128.seed1/metrics.csv" in names
+    written = t.extractfile("runs/calibration/box-close.e128.seed1/device.txt").read().decode()
+    assert written.startswith("CPU: ") and "-core host of an" in written
+    assert t.extractfile("runs/calibration/hammer.e128.seed0/device.txt").read() == \
+        b"CPU: somewhere else\n"
+
+
+def test_an_unknown_step_is_an_error(lease):
+  r = lease("bogus")
+  assert r.returncode == 2 and "unknown step bogus" in r.stdout
