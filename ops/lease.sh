@@ -4,7 +4,8 @@
 # process session of its own (setsid), so it trains on between back-to-back device calls while the
 # machine stays warm. Run after the wheels are unpacked (gpu_campaign.sh unpack), in the repo root.
 # Usage: bash ops/lease.sh STEP...
-#   cal      `experiments.calibration run runs/calibration` for each queue of $CAL_QUEUES
+#   cal      `experiments.calibration run runs/calibration` (seeded with ops/inflight/calibration/'s
+#            unfinished runs) for each queue of $CAL_QUEUES
 #            (space-separated "shapes/tasks/jobs", e.g. "e128/all/12 paper/box-close,hammer/4";
 #            all = every task), each in the background, skipping a queue that is still running
 #   matrix   the program `experiments.matrix next` names (at most $MATRIX_SEEDS seed keys when set;
@@ -39,7 +40,13 @@ start_bg() {
 }
 matrix_name() { cat $lt/lease_matrix.name 2>/dev/null; }
 cal_start() {
-  local q shapes tasks jobs i=0
+  local q shapes tasks jobs i=0 d
+  # runs a session could not finish travel with the working tree (ops/inflight/calibration/<run>/,
+  # committed with their checkpoints); a run not yet here starts from there
+  mkdir -p "$cal_root"
+  for d in ops/inflight/calibration/*/; do
+    [ -d "$d" ] && [ ! -e "$cal_root/$(basename "$d")" ] && cp -r "$d" "$cal_root/"
+  done
   for q in ${CAL_QUEUES:-e128/all/12}; do
     i=$((i + 1)); IFS=/ read -r shapes tasks jobs <<< "$q"
     [ "$tasks" = all ] && tasks=box-close,drawer-close,hammer,peg-unplug-side,push-wall,window-open

@@ -174,6 +174,23 @@ def test_collect_packs_the_calibration_runs_with_where_they_trained(lease):
         b"CPU: somewhere else\n"
 
 
+def test_cal_starts_from_the_inflight_runs_the_tree_carries(lease):
+  inflight = lease.work / "ops" / "inflight" / "calibration" / "hammer.paper.seed1"
+  inflight.mkdir(parents=True)
+  (inflight / "checkpoint.msgpack").write_bytes(b"ckpt")
+  here = lease.work / "runs" / "calibration" / "box-close.paper.seed0"
+  here.mkdir(parents=True)
+  (here / "checkpoint.msgpack").write_bytes(b"newer")
+  (lease.work / "ops" / "inflight" / "calibration" / "box-close.paper.seed0").mkdir()
+  (lease.work / "ops" / "inflight" / "calibration" / "box-close.paper.seed0" /
+   "checkpoint.msgpack").write_bytes(b"older")
+  assert lease("cal", CAL_QUEUES="paper/hammer/1").returncode == 0
+  cal = lease.work / "runs" / "calibration"
+  assert (cal / "hammer.paper.seed1" / "checkpoint.msgpack").read_bytes() == b"ckpt"
+  assert (cal / "box-close.paper.seed0" / "checkpoint.msgpack").read_bytes() == b"newer"
+  lease("stop", GRACE="60")
+
+
 def test_an_unknown_step_is_an_error(lease):
   r = lease("bogus")
   assert r.returncode == 2 and "unknown step bogus" in r.stdout
