@@ -1,17 +1,11 @@
 """benchmarks/conv_ceiling.py on the CPU: the --tiny run writes every measurement, its convs-only
-FLOP count is the four convolutions' forward + backward by hand, bad arguments fail clearly, and
-gpu_campaign.sh's `ceiling` step runs it."""
+FLOP count is the four convolutions' forward + backward by hand, and bad arguments fail clearly
+(ops/tests/test_gpu_campaign.py runs it through the campaign's `ceiling` step)."""
 import json
-import os
-import pathlib
-import subprocess
-import sys
 
 import pytest
 
 from benchmarks import conv_ceiling
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -84,15 +78,3 @@ def test_bad_arguments_fail_with_a_clear_error(argv, msg, capsys, tmp_path):
   assert msg in capsys.readouterr().err
   assert not out.exists()          # failed before measuring anything
 
-
-def test_gpu_campaign_ceiling_step(tmp_path):
-  r = subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "ceiling"], cwd=ROOT,
-                     env={**os.environ, "OUT": str(tmp_path), "PYTHON": sys.executable,
-                          "JAX_PLATFORMS": "cpu",
-                          "CEILING_ARGS": "--tiny --presets tiny --matmul-n 64 --repeats 1"},
-                     capture_output=True, text=True, timeout=120)
-  assert r.returncode == 0, r.stdout + r.stderr
-  assert "| tiny | convs_only_fwd_bwd |" in r.stdout
-  res = json.loads((tmp_path / "conv_ceiling.json").read_text())
-  assert [p["preset"] for p in res["presets"]] == ["tiny"]
-  assert res["presets"][0]["target"]["budget_s_per_iteration"] is None   # tiny has no target

@@ -250,7 +250,7 @@ def test_grad_cam_shapes():
 # --------------------------------------------------------------------------- end to end
 
 
-# trained_run: tests/conftest.py (shared with test_gpu_campaign.py's analyse step)
+# trained_run: tests/conftest.py (shared with ops/tests/test_gpu_campaign.py)
 
 
 def test_load_run_params_match_checkpoint(trained_run):

@@ -1,15 +1,32 @@
-"""benchmarks/gpu_campaign.sh without a GPU: the `pickdtype` step (which compute dtype a GPU
-learning run gets from the two-seed fused benchmarks of the same call) and the `analyse` step
-(interpretation and view-condition eval of a learning run, packed for $OUT)."""
+"""ops/gpu_campaign.sh and ops/pack_wheels.sh without a GPU: which compute dtype a learning run
+gets (`pickdtype`), the analysis of a learning run packed for $OUT (`analyse`), the learner-only
+and conv-ceiling benchmarks (`learnab`, `ceiling`), the wheel pieces, a run shipped to another
+machine and resumed (`ship`, `stow`, `land`), background learning across calls (`learnbg`,
+`follow`, `stopbg`) and the rerun check (`rerun`).
+
+Background runs are checked through /proc (a zombie is not running) and waited for by polling a
+file with a generous deadline, so nothing here depends on the machine's speed or on whether an
+init process reaps orphans."""
+import csv
+import io
 import json
+import lzma
 import os
 import pathlib
+import shutil
+import signal
 import subprocess
 import sys
+import tarfile
+import time
+import uuid
 
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from experiments import ppo_metaworld
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+CAMPAIGN = str(ROOT / "ops" / "gpu_campaign.sh")
 
 
 def _pick(tmp_path, f32=None, bf16=None, **env):
@@ -18,10 +35,10 @@ def _pick(tmp_path, f32=None, bf16=None, **env):
       (tmp_path / name).write_text(json.dumps({"presets": [{"fused_s": s}]}))
   flags = tmp_path / "learn_flags"
   flags.unlink(missing_ok=True)
-  r = subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "pickdtype"], cwd=tmp_path,
+  r = subprocess.run(["bash", CAMPAIGN, "pickdtype"], cwd=tmp_path,
                      env={**os.environ, "OUT": str(tmp_path), "LEARN_FLAGS": "--iters-per-chunk 1",
                           "LEARN_FLAGS_FILE": str(flags), **env},
-                     capture_output=True, text=True, timeout=60)
+                     capture_output=True, text=True, timeout=300)
   assert r.returncode == 0, r.stderr
   return flags.read_text().split(), r.stderr
 
@@ -45,13 +62,10 @@ def test_analyse_brings_back_interpretation_and_eval_of_each_learning_run(tmp_pa
   # `analyse` runs the real experiments.plot interpret, eval_sweep and fused_spread CLIs on the
   # learn step's runs/gpu_<run> and packs their outputs into one file per run for $OUT, named
   # with only [A-Za-z0-9._-] (the device tool leaves other names behind: "=" -> "-").
-  import csv
-  import sys
-  import tarfile
   (tmp_path / "runs").mkdir()
   (tmp_path / "runs" / "gpu_e2e.lr=1").symlink_to(trained_run)
   out = tmp_path / "out"
-  r = subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "analyse"], cwd=tmp_path,
+  r = subprocess.run(["bash", CAMPAIGN, "analyse"], cwd=tmp_path,
                      env={**os.environ, "OUT": str(out), "ANALYSE_RUNS": "e2e.lr=1 missing",
                           "PYTHON": sys.executable, "EVAL_EPISODES": "2", "JAX_PLATFORMS": "cpu",
                           "SPREAD_WORLDS": "2", "SPREAD_STEPS": "2"},
@@ -74,8 +88,6 @@ def test_analyse_brings_back_interpretation_and_eval_of_each_learning_run(tmp_pa
 def test_analyse_cut_off_midway_still_brings_back_the_steps_that_finished(tmp_path, trained_run):
   # The device call's time limit kills the script during the interpretation PNGs (the last and
   # slowest step): the run's tgz in $OUT must already hold fused_spread's and eval_sweep's files.
-  import sys
-  import tarfile
   (tmp_path / "runs").mkdir()
   (tmp_path / "runs" / "gpu_e2e").symlink_to(trained_run)
   pidfile, out = tmp_path / "campaign.pid", tmp_path / "out"
@@ -87,7 +99,7 @@ def test_analyse_cut_off_midway_still_brings_back_the_steps_that_finished(tmp_pa
                      "fi\n"
                      f'exec {sys.executable} "$@"\n')
   wrapper.chmod(0o755)
-  p = subprocess.Popen(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "analyse"], cwd=tmp_path,
+  p = subprocess.Popen(["bash", CAMPAIGN, "analyse"], cwd=tmp_path,
                        env={**os.environ, "OUT": str(out), "ANALYSE_RUNS": "e2e",
                             "PYTHON": str(wrapper), "EVAL_EPISODES": "1", "JAX_PLATFORMS": "cpu",
                             "SPREAD_WORLDS": "2", "SPREAD_STEPS": "2",
@@ -122,13 +134,13 @@ def test_learner_and_toy_env_import_where_mujoco_is_absent():
   # has jax but none of mujoco, warp or metaworld until their wheels arrive.
   r = subprocess.run([sys.executable, "-c", _WITHOUT_MUJOCO], cwd=ROOT, capture_output=True, text=True,
                      env={**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"},
-                     timeout=120)
+                     timeout=300)
   assert r.returncode == 0, r.stderr[-3000:]
   assert r.stdout.split() == ["ToyReach", "[]"]
 
 
 def _learnab(tmp_path, variants):
-  return subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "learnab"], cwd=ROOT,
+  return subprocess.run(["bash", CAMPAIGN, "learnab"], cwd=ROOT,
                         env={**os.environ, "OUT": str(tmp_path), "PYTHON": sys.executable,
                              "JAX_PLATFORMS": "cpu", "LEARNAB_PRESET": "tiny", "TRAIN_SET": "--tiny",
                              "LEARNAB_VARIANTS": variants},
@@ -146,16 +158,26 @@ def test_learnab_times_the_learner_with_each_variants_setting(tmp_path):
   assert r.returncode == 2 and "unknown variant fast" in r.stdout
 
 
+def test_ceiling_step_measures_the_encoder_against_a_matmul(tmp_path):
+  r = subprocess.run(["bash", CAMPAIGN, "ceiling"], cwd=ROOT,
+                     env={**os.environ, "OUT": str(tmp_path), "PYTHON": sys.executable,
+                          "JAX_PLATFORMS": "cpu",
+                          "CEILING_ARGS": "--tiny --presets tiny --matmul-n 64 --repeats 1"},
+                     capture_output=True, text=True, timeout=300)
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert "| tiny | convs_only_fwd_bwd |" in r.stdout
+  res = json.loads((tmp_path / "conv_ceiling.json").read_text())
+  assert [p["preset"] for p in res["presets"]] == ["tiny"]
+  assert res["presets"][0]["target"]["budget_s_per_iteration"] is None   # tiny has no target
+
+
 def test_pack_wheels_repacks_its_pieces_without_what_the_device_never_runs(tmp_path):
-  # benchmarks/pack_wheels.sh on .carry's own xz pieces (no download): drops MuJoCo's Studio viewer
+  # ops/pack_wheels.sh on .carry's own xz pieces (no download): drops MuJoCo's Studio viewer
   # and MJX's test models, keeps the rest, and splits into pieces that concatenate back to one
   # xz tar (what gpu_campaign.sh's unpack step reads).
-  import io
-  import lzma
-  import tarfile
   repo = tmp_path / "repo"
-  (repo / "benchmarks").mkdir(parents=True)
-  (repo / "benchmarks/pack_wheels.sh").write_bytes((ROOT / "benchmarks/pack_wheels.sh").read_bytes())
+  (repo / "ops").mkdir(parents=True)
+  (repo / "ops/pack_wheels.sh").write_bytes((ROOT / "ops/pack_wheels.sh").read_bytes())
   subprocess.run(["git", "init", "-q", str(repo)], check=True)
   site = tmp_path / "site"
   keep = ["mujoco/__init__.py", "mujoco/mjx/__init__.py", "warp/bin/warp.so", "metaworld/x.xml"]
@@ -169,8 +191,8 @@ def test_pack_wheels_repacks_its_pieces_without_what_the_device_never_runs(tmp_p
   (repo / ".carry/1").mkdir(parents=True)
   (repo / ".carry/1/piece.0").write_bytes(lzma.compress(buf.getvalue()))
   (repo / ".gl").mkdir(); (repo / ".warpcache").mkdir()
-  r = subprocess.run(["bash", "benchmarks/pack_wheels.sh"], cwd=repo, capture_output=True,
-                     text=True, env={**os.environ, "PIECE_MIB": "1"}, timeout=120)
+  r = subprocess.run(["bash", "ops/pack_wheels.sh"], cwd=repo, capture_output=True,
+                     text=True, env={**os.environ, "PIECE_MIB": "1"}, timeout=300)
   assert r.returncode == 0, r.stdout + r.stderr
   pieces = sorted(repo.glob(".carry/*/piece.*"), key=lambda p: int(p.parent.name))
   assert len(pieces) == 2 and "2 pieces (xz)" in r.stdout      # 1.2 MB of xz in 1 MiB pieces
@@ -183,12 +205,9 @@ def test_pack_wheels_repacks_its_pieces_without_what_the_device_never_runs(tmp_p
 def test_pack_wheels_sizes_its_pieces_so_each_call_fits(tmp_path):
   # Without PIECE_MIB the script picks the fewest calls of at most CALL_MIB each (working tree
   # included) and leaves the last piece room for .gl and .warpcache, which travel with it.
-  import io
-  import lzma
-  import tarfile
   repo = tmp_path / "repo"
-  (repo / "benchmarks").mkdir(parents=True)
-  (repo / "benchmarks/pack_wheels.sh").write_bytes((ROOT / "benchmarks/pack_wheels.sh").read_bytes())
+  (repo / "ops").mkdir(parents=True)
+  (repo / "ops/pack_wheels.sh").write_bytes((ROOT / "ops/pack_wheels.sh").read_bytes())
   subprocess.run(["git", "init", "-q", str(repo)], check=True)
   (repo / ".gitignore").write_text(".carry/\n.gl/\n.warpcache/\n")   # as the repo's: not the tree
   buf = io.BytesIO()
@@ -201,8 +220,8 @@ def test_pack_wheels_sizes_its_pieces_so_each_call_fits(tmp_path):
   (repo / ".gl").mkdir(); (repo / ".warpcache").mkdir()
   (repo / ".warpcache/k.bin").write_bytes(os.urandom(1_000_000))
   env = {k: v for k, v in os.environ.items() if k != "PIECE_MIB"}
-  r = subprocess.run(["bash", "benchmarks/pack_wheels.sh"], cwd=repo, capture_output=True,
-                     text=True, env={**env, "CALL_MIB": "2"}, timeout=120)
+  r = subprocess.run(["bash", "ops/pack_wheels.sh"], cwd=repo, capture_output=True,
+                     text=True, env={**env, "CALL_MIB": "2"}, timeout=300)
   assert r.returncode == 0, r.stdout + r.stderr
   pieces = sorted(repo.glob(".carry/*/piece.*"), key=lambda p: int(p.parent.name))
   sizes = [p.stat().st_size for p in pieces]
@@ -210,23 +229,22 @@ def test_pack_wheels_sizes_its_pieces_so_each_call_fits(tmp_path):
   assert len(pieces) == 2                                     # 1.5 MB of xz + 1 MB of extra in 2 MiB calls
   assert sizes[0] <= 2 * 2**20 and sizes[1] + extra <= 2 * 2**20
   assert sizes[1] < sizes[0]                                  # the last piece leaves the cache its room
-  r = subprocess.run(["bash", "benchmarks/pack_wheels.sh"], cwd=repo, capture_output=True,
-                     text=True, env={**env, "CALL_MIB": "2", "PIECE_MIB": "2"}, timeout=120)
+  r = subprocess.run(["bash", "ops/pack_wheels.sh"], cwd=repo, capture_output=True,
+                     text=True, env={**env, "CALL_MIB": "2", "PIECE_MIB": "2"}, timeout=300)
   assert r.returncode == 1 and "would pass 2 MiB" in r.stdout   # a forced size is still checked
 
 
-def _campaign(steps, cwd, **env):
-  return subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), *steps], cwd=cwd,
+def _campaign(steps, cwd, timeout=300, **env):
+  """The campaign script's steps in ``cwd``; ``timeout`` only guards against a hang."""
+  return subprocess.run(["bash", CAMPAIGN, *steps], cwd=cwd,
                         env={**os.environ, "PYTHON": sys.executable, **env},
-                        capture_output=True, text=True, timeout=120)
+                        capture_output=True, text=True, timeout=timeout)
 
 
 def test_ship_stow_land_carry_a_run_to_another_machine_where_it_resumes(tmp_path, trained_run):
   # `ship` brings a run's newest checkpoint back in pieces, a few per device call (the tool returns
   # 8 files of <= 16 MiB); `stow` (here) checks them and regroups them into .ckpt/NN/ to carry one
   # group per call; `land` on the next machine checks and unpacks them, and the run resumes there.
-  import shutil
-  from experiments import ppo_metaworld
   src = tmp_path / "gpu1"
   run = src / "runs" / "gpu_e2e.lr=1"
   shutil.copytree(trained_run, run)
@@ -241,7 +259,7 @@ def test_ship_stow_land_carry_a_run_to_another_machine_where_it_resumes(tmp_path
     assert r.returncode == 0, r.stdout + r.stderr
     if call == 0:
       assert "ship: missing: no checkpoint" in r.stdout and "checkpoint 1," in r.stdout, r.stdout
-      calls = int(r.stdout.split(f"call 0 of ")[1].split()[0])
+      calls = int(r.stdout.split("call 0 of ")[1].split()[0])
       pieces = len((out / "ship" / "ship.sha256").read_text().splitlines())
       assert calls == -(-pieces // 2) and calls > 1, r.stdout
     got = sorted(p.name for p in (out / "ship").iterdir())
@@ -307,10 +325,44 @@ print(f"saved checkpoint after {len(interrupts)} SIGINT" if interrupts else "don
 '''
 
 
-def _bg_setup(tmp_path):
+def _proc_stat(pid):
+  """(state, start time) of process ``pid`` (fields 3 and 22 of /proc/<pid>/stat), or None once
+  it is gone."""
+  try:
+    with open(f"/proc/{pid}/stat") as f:
+      fields = f.read().rsplit(")", 1)[1].split()   # after "(comm)", which may hold spaces
+  except OSError:
+    return None
+  return fields[0], fields[19]
+
+
+def _running(pid, started):
+  """Whether the process ``pid`` that started at ``started`` (its /proc start time) still runs.
+  An exited process that nobody has reaped (where no init reaps orphans, it stays so) is a
+  zombie that still answers kill(pid, 0), so its state is read instead; the start time tells a
+  reused pid apart."""
+  stat = _proc_stat(pid)
+  return stat is not None and stat[1] == started and stat[0] not in ("Z", "X")
+
+
+def _lines(path):
+  return len(path.read_text().splitlines()) if path.exists() else 0
+
+
+def _wait_for(condition, what, timeout=300):
+  """Polls ``condition`` until it holds; ``timeout`` seconds only guard against a hang."""
+  deadline = time.monotonic() + timeout
+  while not condition():
+    assert time.monotonic() < deadline, f"no {what} within {timeout} s"
+    time.sleep(0.1)
+
+
+@pytest.fixture()
+def bg(tmp_path):
   """A stand-in learner (rows of metrics every 0.1 s; on SIGINT it stops and says how many it
-  got) behind a PYTHON wrapper, and a run name of its own (/tmp holds learnbg's pid and log)."""
-  import uuid
+  got) behind a PYTHON wrapper, and a run name of its own (/tmp holds learnbg's pid and log).
+  Afterwards, a background run still going is killed (its process group, which setsid made) and
+  its /tmp files are removed, so a failed test leaves nothing behind for the next one."""
   (tmp_path / "fake_learner.py").write_text(FAKE_LEARNER)
   wrapper = tmp_path / "py"
   wrapper.write_text("#!/bin/bash\n"
@@ -318,54 +370,69 @@ def _bg_setup(tmp_path):
                      f'  exec {sys.executable} {tmp_path / "fake_learner.py"} "$@"; fi\n'
                      f'exec {sys.executable} "$@"\n')
   wrapper.chmod(0o755)
-  return str(wrapper), "bg" + uuid.uuid4().hex[:8]
+  run = "bg" + uuid.uuid4().hex[:8]
+  yield str(wrapper), run
+  pidfile = pathlib.Path(f"/tmp/learnbg_{run}.pid")
+  if pidfile.exists():
+    pid = int(pidfile.read_text())
+    try:
+      if os.getpgid(pid) == pid:     # still the group setsid made, not a reused pid's
+        os.killpg(pid, signal.SIGKILL)
+    except ProcessLookupError:
+      pass
+    pidfile.unlink()
+  for log in pathlib.Path("/tmp").glob(f"log_{run}*.txt"):
+    log.unlink()
 
 
-def test_learnbg_trains_on_after_its_call_and_follow_and_stopbg_report_it(tmp_path):
-  py, run = _bg_setup(tmp_path)
-  env = dict(PYTHON=py, LEARN_TASK=run, FAKE_ROWS="100000", LEARN_GRACE="5", FOLLOW_EVERY="0.2")
+def test_learnbg_trains_on_after_its_call_and_follow_and_stopbg_report_it(tmp_path, bg):
+  py, run = bg
+  env = dict(PYTHON=py, LEARN_TASK=run, FAKE_ROWS="100000", LEARN_GRACE="60", FOLLOW_EVERY="0.2",
+             T_LEARN_BG="600")
   r = _campaign(["learnbg"], tmp_path, OUT=str(tmp_path / "o1"), **env)
   assert r.returncode == 0 and f"learnbg: {run} started (pid" in r.stdout, r.stdout + r.stderr
   pid = int(open(f"/tmp/learnbg_{run}.pid").read())
+  stat = _proc_stat(pid)
+  assert stat is not None, r.stdout
+  started = stat[1]
   assert os.getsid(pid) == pid != os.getsid(0)          # a session of its own, as setsid makes
-  os.kill(pid, 0)                                        # still running after the script returned
+  _wait_for(lambda: _lines(tmp_path / "runs" / f"gpu_{run}" / "metrics.csv") > 5, "5 rows")
+  assert _running(pid, started)                          # still running after the script returned
   r = _campaign(["learnbg"], tmp_path, OUT=str(tmp_path / "o2"), **env)
   assert "is already running" in r.stdout, r.stdout      # a second call does not start another
-  r = _campaign(["follow"], tmp_path, OUT=str(tmp_path / "o3"), FOLLOW_UNTIL="2", **env)
+  r = _campaign(["follow"], tmp_path, OUT=str(tmp_path / "o3"), FOLLOW_UNTIL="1", **env)
   assert f"follow: {run} still running" in r.stdout, r.stdout + r.stderr
-  rows = (tmp_path / "o3" / "runs" / run / "metrics.csv").read_text().splitlines()
-  assert len(rows) > 5 and "--no-progress" in (tmp_path / "o3/runs" / run / "config.json").read_text()
+  rows = _lines(tmp_path / "o3" / "runs" / run / "metrics.csv")
+  assert rows > 5 and "--no-progress" in (tmp_path / "o3/runs" / run / "config.json").read_text()
+  # stopbg follows the run until it has ended, LEARN_GRACE + 30 s at most
   r = _campaign(["stopbg"], tmp_path, OUT=str(tmp_path / "o4"), **env)
   assert f"stopbg: {run}: SIGINT" in r.stdout and f"follow: {run} has ended" in r.stdout, r.stdout
   assert "saved checkpoint after 1 SIGINT" in r.stdout, r.stdout   # exactly one reached it
-  later = (tmp_path / "o4" / "runs" / run / "metrics.csv").read_text().splitlines()
-  assert len(later) > len(rows)
-  with pytest.raises(ProcessLookupError):
-    os.kill(pid, 0)
+  assert _lines(tmp_path / "o4" / "runs" / run / "metrics.csv") > rows   # a row after the SIGINT
+  assert not _running(pid, started)
 
 
-def test_follow_returns_when_the_run_ends_before_its_deadline(tmp_path):
-  import time
-  py, run = _bg_setup(tmp_path)
+def test_follow_returns_when_the_run_ends_before_its_deadline(tmp_path, bg):
+  py, run = bg
   env = dict(PYTHON=py, LEARN_TASK=run, FAKE_ROWS="10", FOLLOW_EVERY="0.2")
   assert _campaign(["learnbg"], tmp_path, OUT=str(tmp_path / "o1"), **env).returncode == 0
-  t = time.time()
-  r = _campaign(["follow"], tmp_path, OUT=str(tmp_path / "o2"), FOLLOW_UNTIL="60", **env)
-  assert time.time() - t < 30 and f"follow: {run} has ended" in r.stdout, r.stdout
+  # a deadline far past _campaign's timeout: follow must return because the run ended
+  r = _campaign(["follow"], tmp_path, OUT=str(tmp_path / "o2"), FOLLOW_UNTIL="100000", **env)
+  assert f"follow: {run} has ended" in r.stdout, r.stdout
   assert "done" in r.stdout
-  assert len((tmp_path / "o2/runs" / run / "metrics.csv").read_text().splitlines()) == 11
+  assert _lines(tmp_path / "o2/runs" / run / "metrics.csv") == 11
   r = _campaign(["follow"], tmp_path, OUT=str(tmp_path / "o3"), LEARN_TASK="nosuchrun",
                 PYTHON=py, FOLLOW_UNTIL="1")
   assert "follow: nosuchrun was not started by learnbg here" in r.stdout, r.stdout
   assert "has ended" not in r.stdout and "No such file" not in r.stdout + r.stderr, r.stdout
 
 
-def test_learn_runs_each_task_with_its_flags_and_brings_back_its_metrics(tmp_path):
-  py, run = _bg_setup(tmp_path)
+def test_learn_runs_each_task_with_its_flags_and_brings_back_its_metrics(tmp_path, bg):
+  py, run = bg
   # "task.flag1.flag2=v": --flag1 --flag2=v, named after all; a dot in a number stays in it
   task = f"{run}.no-dyn.seeds=4.act-view-dropout=0.25"
   r = _campaign(["learn"], tmp_path, OUT=str(tmp_path / "o"), PYTHON=py, LEARN_TASK=task,
-                FAKE_ROWS="3", T_LEARN="60")
+                FAKE_ROWS="3", T_LEARN="240")
   assert r.returncode == 0 and f"== {task}" in r.stdout and "done" in r.stdout, r.stdout + r.stderr
   kept = tmp_path / "o/runs" / f"{run}.no-dyn.seeds-4.act-view-dropout-0.25"
   argv = json.loads((kept / "config.json").read_text())["argv"]
@@ -374,7 +441,7 @@ def test_learn_runs_each_task_with_its_flags_and_brings_back_its_metrics(tmp_pat
 
 
 def test_rerun_runs_the_program_twice_as_it_is_and_with_deterministic_ops(tmp_path):
-  r = subprocess.run(["bash", str(ROOT / "benchmarks/gpu_campaign.sh"), "rerun"], cwd=ROOT,
+  r = subprocess.run(["bash", CAMPAIGN, "rerun"], cwd=ROOT,
                      env={**os.environ, "OUT": str(tmp_path), "PYTHON": sys.executable,
                           "JAX_PLATFORMS": "cpu", "RERUN_ITERS": "1",
                           "RERUN_ARGS": "--env toy/reach --preset tiny --num-envs 4 --num-steps 8 "

@@ -8,9 +8,9 @@
 # xz pieces (repacked, so a change here needs no download). Dropped, as the device never runs them:
 # warp's examples, MuJoCo's Studio viewer (mujoco/experimental) and MJX's test models
 # (mujoco/mjx/test_data), 12 MB of xz together; xz -9 saves 3 MB more on warp.so.
-# benchmarks/gpu_campaign.sh's `unpack` step reads this format. Calls: .carry/1 .. .carry/N-1
+# ops/gpu_campaign.sh's `unpack` step reads this format. Calls: .carry/1 .. .carry/N-1
 # with `mkdir -p /tmp/carry && cp .carry/K/* /tmp/carry/`, then the last piece + .gl + .warpcache
-# with `cp .carry/N/* /tmp/carry/ && bash benchmarks/gpu_campaign.sh unpack ...`.
+# with `cp .carry/N/* /tmp/carry/ && bash ops/gpu_campaign.sh unpack ...`.
 set -euo pipefail
 root=$(git rev-parse --show-toplevel); cd "$root"
 call_mib=${CALL_MIB:-63}
@@ -36,7 +36,7 @@ extra_paths=()
 for d in .gl .warpcache; do [ -d "$d" ] && extra_paths+=("$d"); done
 extra=0; [ ${#extra_paths[@]} -gt 0 ] && extra=$(du -cb "${extra_paths[@]}" | bytes)
 if [ ! -d .warpcache ]; then
-  echo "note: no .warpcache yet: sizing the last piece for 10 MiB of it (benchmarks.warp_aot builds it; rerun this after)"
+  echo "note: no .warpcache yet: sizing the last piece for 10 MiB of it (ops.warp_aot builds it; rerun this after)"
   extra=$((extra + 10 * 1048576))
 fi
 xz_bytes=$(stat -c %s "$work/site.tar.xz")

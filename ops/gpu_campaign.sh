@@ -1,17 +1,17 @@
 #!/usr/bin/env bash
 # The GPU measurement campaign, for a device machine (../shared/device/README.md). Here, once:
-# `bash benchmarks/pack_wheels.sh` (.carry/1..N; its last line says N, 4 in session 56) and
-# `python -m benchmarks.warp_aot --out .warpcache` (Warp CUDA kernels, built without a GPU). Then
+# `bash ops/pack_wheels.sh` (.carry/1..N; its last line says N) and
+# `python -m ops.warp_aot --out .warpcache` (Warp CUDA kernels, built without a GPU). Then
 # back to back: .carry/1 .. .carry/N-1 (cp to /tmp/carry), then carry [.carry/N, .gl, .warpcache]
-# with `cp .carry/N/* /tmp/carry/ && bash benchmarks/gpu_campaign.sh unpack render physics ...`;
+# with `cp .carry/N/* /tmp/carry/ && bash ops/gpu_campaign.sh unpack render physics ...`;
 # later calls on the warm machine name only the steps (no unpack). Writes under
 # $OUT (or ./out): render.json physics.json train.json, and runs/<run>/ (config.json, metrics.csv)
 # of each learning run.
-# Usage: bash benchmarks/gpu_campaign.sh [unpack] [render] [physics] [train] [learnab] [profile] [learn]
+# Usage: bash ops/gpu_campaign.sh [unpack] [render] [physics] [train] [learnab] [profile] [learn]
 #          [learnbg] [follow] [stopbg] [pickdtype] [antbench] [antlearn] [ant] [analyse] [drift] [rerun] [ship]
 #          [stow] [land] [savecache] [ceiling]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
-#            compile caches from .warpcache/ (carry it; made by benchmarks.warp_aot on any machine,
+#            compile caches from .warpcache/ (carry it; made by ops.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
 #   learn    $LEARN_TASK (default drawer-close; several: "drawer-close window-open" run side by
 #            side on the GPU; "drawer-close.no-dyn" adds --no-dyn), fast preset, 2 seeds; at its
@@ -33,7 +33,8 @@
 #            iteration was >= 15% faster than train_s2.json's (both from `train` steps of this call);
 #            also writes them to $LEARN_FLAGS_FILE (/tmp/learn_flags). PICK_F32_S=S stands in for a missing train_s2.json
 #            (float32 seconds per iteration from an earlier machine, when the call has no time for both)
-#            It picks by speed alone: bfloat16 also costs env steps to learn (RESULTS, session 54)
+#            It picks by speed alone: bfloat16 also costs env steps to learn (RESULTS.md,
+#            bfloat16 against float32)
 #   savecache  Warp's kernel cache and JAX's compilation cache -> $OUT/gpucache.tgz.N (bring them
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
@@ -62,10 +63,10 @@
 #            three, so a call cut off by its time limit keeps what had finished
 #   drift    experiments.dtype_drift on $DRIFT_TASK (window-open) at the fast preset, 32 worlds,
 #            $DRIFT_ITERS (6) iterations: bfloat16's gradient error against float32's -> $OUT/drift/
-#   rerun    experiments.rerun_check ($RERUN_ARGS; default the 4M program of session 56) for
+#   rerun    experiments.rerun_check ($RERUN_ARGS; default window-open's 4M --no-dyn program) for
 #            $RERUN_ITERS (5) iterations, twice from one key, as it is and with
 #            --xla_gpu_deterministic_ops ($RERUN_VARIANTS "plain det") -> $OUT/rerun_<variant>/
-#   ship     a learning run to the next session's machine (a 4-seed checkpoint is ~260 MiB; a call
+#   ship     a learning run to another machine (a 4-seed checkpoint is ~260 MiB; a call
 #            brings back 8 files of at most 16 MiB, 64 MiB in all, and carries 64 MiB with the
 #            working tree): the newest checkpoint of each run of $SHIP_RUNS (default $LEARN_TASK)
 #            with its config.json and metrics.csv, as one tar in pieces of $SHIP_SIZE (split -b;
@@ -76,9 +77,9 @@
 #   stow     HERE, not on the device: the pieces those calls brought back (their ship/ folders,
 #            $STOW_FROM) checked and regrouped into .ckpt/00, .ckpt/01 ... (ignored by git),
 #            $STOW_PER_CALL (default 3) pieces and ship.sha256 each, so each fits one call's carry
-#            (git ignores .ckpt/: a next session that starts from a new checkout has lost them,
-#            as session 55's did .carry/ .gl/ .warpcache/; so far no run has spanned two sessions)
-#   land     next session, after carrying each .ckpt/NN in a call of its own (`mkdir -p
+#            (git ignores .ckpt/, like .carry/ .gl/ .warpcache/: a new checkout starts without
+#            them)
+#   land     on the next machine, after carrying each .ckpt/NN in a call of its own (`mkdir -p
 #            /tmp/landing && cp .ckpt/NN/* /tmp/landing/`, like the wheels): checks the pieces
 #            in /tmp/landing ($LAND_DIR) against ship.sha256 and unpacks the runs into runs/, so
 #            `learn` of the same LEARN_TASK resumes them; a missing or damaged piece stops the call
@@ -151,9 +152,11 @@ report_run() { echo "== $1"; quiet < "/tmp/log_$1.txt" | tail -"${LOG_LINES:-12}
 # processes when it returns, except such ones, which run on while the machine stays warm. So one
 # process trains across back-to-back calls (`follow`), with no compile or restore per call.
 bg_pid() { cat "/tmp/learnbg_$1.pid" 2>/dev/null; }
-bg_alive() {   # running, not a zombie (where no init reaps the orphaned learner)
-  local p st; p=$(bg_pid "$1"); [ -n "$p" ] || return 1
-  st=$(awk '{print $3}' "/proc/$p/stat" 2>/dev/null); [ -n "$st" ] && [ "$st" != Z ]; }
+bg_alive() {   # running, not a zombie (where no init reaps the orphaned learner): the state
+  local p st    # field of /proc/<pid>/stat, read after "(comm) ", as comm may hold spaces
+  p=$(bg_pid "$1"); [ -n "$p" ] || return 1
+  st=$(sed 's/.*) //' "/proc/$p/stat" 2>/dev/null | cut -d' ' -f1)
+  [ -n "$st" ] && [ "$st" != Z ] && [ "$st" != X ]; }
 learn_bg() {
   set -- $1; local run frac
   frac=$(mem_fraction $#)
@@ -281,7 +284,7 @@ for s in $steps; do
     unpack)  mkdir -p /tmp/site && cat /tmp/carry/piece.* | $py -c "import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.stdin.buffer), sys.stdout.buffer)" | tar -x -C /tmp/site || exit 3
              # compile caches from an earlier machine (carry .warpcache): Warp's CUDA kernels and
              # XLA executables, which otherwise take minutes on a fresh machine
-             # (.warpcache/<name>.tgz.N: pieces of one archive, cache.tgz.N from benchmarks.warp_aot,
+             # (.warpcache/<name>.tgz.N: pieces of one archive, cache.tgz.N from ops.warp_aot,
              # gpucache.tgz.N from savecache; .warpcache/*.tgz: whole archives)
              mkdir -p /root/.cache "$JAX_COMPILATION_CACHE_DIR"
              for f in .warpcache/*.tgz; do [ -f "$f" ] && tar -xzf "$f" -C /; done
@@ -307,7 +310,7 @@ for s in $steps; do
              timeout "${T_DRIFT:-300}" $py -m experiments.dtype_drift --task "${DRIFT_TASK:-window-open}" \
                --num-envs 32 --no-dyn --standardize-fused true --iterations "${DRIFT_ITERS:-6}" \
                --out "$out/drift" 2>&1 | quiet | grep -E '^iteration|\| all \||wrote' ;;
-    rerun)   # experiments.rerun_check: one program (default: session 56's 4M one) run twice from
+    rerun)   # experiments.rerun_check: one program (default: window-open's 4M one) run twice from
              # one key in one process, as it is and with XLA's deterministic GPU ops
              for v in ${RERUN_VARIANTS:-plain det}; do
                xla=""

@@ -7,13 +7,13 @@ and options (block_dim), not on the machine. This script builds the envs on the 
 them once, so every Warp module they use exists (mujoco_warp generates per-model kernels on
 first use), then compiles each of those modules for ``--arch`` (90: H100 and H200) into Warp's
 kernel cache, and packs the CUDA entries as ``cache.tgz.N`` pieces (<= 15 MB) for
-``benchmarks/gpu_campaign.sh unpack`` (carry ``.warpcache``).
+``ops/gpu_campaign.sh unpack`` (carry ``.warpcache``).
 
-  python -m benchmarks.warp_aot --out .warpcache           # six tasks, ant, ant-nocolor
-  python -m benchmarks.warp_aot --envs metaworld/drawer-close --out .warpcache
+  python -m ops.warp_aot --out .warpcache           # six tasks, ant, ant-nocolor
+  python -m ops.warp_aot --envs metaworld/drawer-close --out .warpcache
 
-Checked 2026-12-15: the CPU-built module ``mujoco_warp._src.forward`` compiled here for sm_90
-gets the same cache name (``..._8f2ef84``) as the one the H100 machine built itself.
+A module compiled here for sm_90 gets the same cache name as the one an H100 machine builds
+itself (checked on ``mujoco_warp._src.forward``), so the GPU machine finds it in its cache.
 """
 from __future__ import annotations
 
@@ -23,6 +23,13 @@ import os
 import sys
 import tarfile
 import time
+
+import jax
+import jax.numpy as jnp
+import warp as wp
+from warp._src import context as ctx
+
+import envs
 
 DEFAULT_ENVS = ("metaworld/drawer-close", "metaworld/window-open", "metaworld/push-wall",
                 "metaworld/hammer", "metaworld/box-close", "metaworld/peg-unplug-side",
@@ -35,9 +42,6 @@ CHEAP_S = 10.0                    # modules that build faster than this get ever
 
 def touch_envs(names, image_sizes, num_envs: int = 2) -> None:
   """Reset + step each env (with rendering) on the CPU so its Warp modules are created."""
-  import jax
-  import jax.numpy as jnp
-  import envs
   for name in names:
     for size in image_sizes:
       t0 = time.time()
@@ -54,8 +58,6 @@ def touch_envs(names, image_sizes, num_envs: int = 2) -> None:
 def compile_modules(arch: int) -> list:
   """Compiles every Warp module that was loaded on some device, for ``arch``; returns the
   cache entries (directories) it wrote."""
-  import warp as wp
-  from warp._src import context as ctx
   entries = set()
   mods = [m for m in list(ctx.user_modules.values()) if m.execs]
   print(f"{len(mods)} loaded Warp modules -> sm_{arch}", flush=True)

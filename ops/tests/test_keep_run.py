@@ -1,12 +1,12 @@
-"""benchmarks.keep_run: a run's metrics kept to 4 significant digits, nothing else changed."""
+"""ops.keep_run: a run's metrics kept to 4 significant digits, nothing else changed."""
 import csv
 import json
 
 import numpy as np
 import pytest
 
-from benchmarks import keep_run as kr
 from benchmarks import results_tables as rt
+from ops import keep_run as kr
 
 
 @pytest.fixture()

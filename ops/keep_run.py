@@ -1,7 +1,7 @@
 """Copies a learning run's config.json and metrics.csv into benchmarks/results, metrics rounded.
 
-  python -m benchmarks.keep_run /work/.device/7/runs/<run> \\
-      benchmarks/results/<date>-<gpu>-s<session>/runs/<name>
+  python -m ops.keep_run <device call's files>/runs/<run> \\
+      benchmarks/results/<date>-<device>-<topic>/runs/<name>
 
 Every run that RESULTS.md cites is kept in the repository, and every device call carries the
 repository, so the kept metrics are rounded to 4 significant digits (a sixth smaller than full
@@ -84,7 +84,7 @@ def keep_run(src: str, dst: str, overwrite: bool = False) -> str:
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("src", help="a learning run's folder (config.json, metrics.csv)")
-  p.add_argument("dst", help="the new folder, e.g. benchmarks/results/<date>-<gpu>-s<N>/runs/<name>")
+  p.add_argument("dst", help="the new folder, e.g. benchmarks/results/<date>-<device>-<topic>/runs/<name>")
   p.add_argument("--overwrite", action="store_true", help="replace dst's two files if it exists")
   args = p.parse_args(argv)
   try:
