@@ -100,7 +100,7 @@ def learning_table(run_dir: str, window: int = 5, around: float = None) -> List[
 
   With ``around`` (env steps), success and return are instead the mean over the episodes that
   ended within +- ``around`` of each mark (``episode_weighted_around``; needs the ``episodes``
-  column), the measure of RESULTS' state-PPO tables from session 36 on."""
+  column), the measure of benchmarks/RESULTS.md's state-PPO tables."""
   import numpy as np
   from experiments import plot
   m = plot.load_metrics(run_dir, ("success_rate", "episode_return", "step_reward", "sps",

@@ -215,7 +215,7 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
     record("render", _timeit(env_loop(env), args.repeats))
 
   trainer = ppo.make_train(cfg, env)
-  try:  # bookkeeping: it must never cost the timings (session 32 lost an A/B to it)
+  try:  # the FLOP count is bookkeeping: its failure must not cost the timings
     flops = update_flops(trainer)
     updates = S * cfg.update_epochs * cfg.num_minibatches   # per iteration, all seeds
     out.update(update_gflop=flops / 1e9, updates_per_iteration=updates,

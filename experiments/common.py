@@ -94,7 +94,8 @@ def build_parser(exp: Experiment) -> argparse.ArgumentParser:
   p.add_argument("--no-mlr", action="store_true", help="w/o MLR: drop L_rec (mfsc only)")
   p.add_argument("--no-dyn", action="store_true",
                  help="do not train the dynamics ensemble (the released code's behaviour: L_fus "
-                      "then uses the ensemble at its init; benchmarks/RESULTS.md, toy ablation)")
+                      "then uses the ensemble at its init; benchmarks/RESULTS.md, L_dyn with small "
+                      "nets)")
   p.add_argument("--momentum-target", action="store_true", help="EMA target encoder (mfsc only)")
   p.add_argument("--noisy-view", action="store_true",
                  help="train with a 4th view of moving natural images (envs/noisy_view.py)")

@@ -4,9 +4,9 @@ the minibatch noise of one PPO update.
   python -m experiments.dtype_drift --task window-open --preset fast --num-envs 32 --no-dyn \\
       --standardize-fused true --iterations 2 --out benchmarks/results/<dir>
 
-Session 54 found that bfloat16 runs reach window-open's success 0.5 later than float32 runs of
-the same seed keys (benchmarks/RESULTS.md). This asks where the arithmetic differs. One seed
-trains in float32. At each of its first ``--iterations`` rollouts (iteration 0 is the init), the
+bfloat16 runs reach window-open's success 0.5 later than float32 runs of the same seed keys
+(benchmarks/RESULTS.md, bfloat16 against float32). This asks where the arithmetic differs. One
+seed trains in float32. At each of its first ``--iterations`` rollouts (iteration 0 is the init), the
 rollout gives two disjoint minibatches A and B of ``minibatch_size`` samples (so
 ``num_envs * num_steps >= 2 * minibatch_size``). On each,
 the gradients are taken as ``learn`` takes them, in float32 and in bfloat16, with the same

@@ -117,7 +117,8 @@ def load_metrics(run_dir: str, metrics: Sequence[str] = METRICS) -> Dict[str, np
 
 
 # config fields that name a seed or change only speed and bookkeeping, not what is learned.
-# compute_dtype is not one of them: bfloat16 changes the arithmetic (RESULTS, sessions 53-54)
+# compute_dtype is not one of them: bfloat16 changes the arithmetic (benchmarks/RESULTS.md,
+# bfloat16 against float32)
 SEED_OR_SPEED_FIELDS = frozenset({
     "seed", "first_seed", "num_seeds", "total_timesteps", "total_steps", "iters_per_chunk",
     "checkpoint_every", "keep_checkpoints", "devices", "joint_encoder_pass",

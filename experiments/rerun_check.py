@@ -3,10 +3,10 @@
   python -m experiments.rerun_check --task window-open --preset fast --num-envs 128 --no-dyn \\
       --standardize-fused true --seeds 2 --iterations 5 --out DIR
 
-Session 56 reran seed keys 0 and 1 of a window-open program on another H100 and found the runs
-identical at iteration 1 to 3-4 digits, then apart, with one seed reaching success 0.5 1.6M env
-steps later (benchmarks/RESULTS.md). Pairing seeds by key (``results_tables --paired``) assumes
-a key pins its run. This asks how much of the difference arises inside one process: the program
+Seed keys 0 and 1 of a window-open program, rerun on another H100, gave runs identical at
+iteration 1 to 3-4 digits, then apart, with one seed reaching success 0.5 1.6M env steps later
+(benchmarks/RESULTS.md, window-open to 4M env steps). Pairing seeds by key (``results_tables
+--paired``) assumes a key pins its run. This asks how much of the difference arises inside one process: the program
 is compiled once and run ``--repeats`` times from ``--seed``'s key, one iteration (one
 ``train_chunk``) at a time. After each iteration it reports, against the first repeat, the
 largest relative difference over the logged metrics (and which metric) and

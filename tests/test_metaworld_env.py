@@ -249,8 +249,8 @@ def test_pixels_and_auto_reset(pix):
 
 def test_reset_frame_is_rendered_with_the_cameras_in_place(pix):
   # mjx.make_data leaves cam_xpos / light_xpos at 0 and kinematics does not set them: a reset
-  # frame rendered from that looks out of the world origin (one flat colour, session 31's
-  # Grad-CAM figure). The first step barely moves anything, so its frame must look the same.
+  # frame rendered from that looks out of the world origin (one flat colour). The first step
+  # barely moves anything, so its frame must look the same.
   _, reset, step = pix
   s0 = reset(jax.random.PRNGKey(3))
   s1 = step(s0, jnp.zeros((B, 4)))

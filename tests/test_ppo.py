@@ -123,8 +123,9 @@ def test_two_seeds_in_one_program_equal_each_seed_alone(mfsc2):
 
 def test_seeds_do_not_share_grouped_convolutions(mfsc2):
   # vmap over per-seed params turns each conv into one grouped conv (feature_group_count = S),
-  # which cuDNN ran ~12x slower per seed on an H100 (benchmarks/RESULTS.md); networks.seed_map
-  # keeps every seed's convs plain, in training and in evaluation's acting.
+  # which cuDNN ran ~12x slower per seed on an H100 (docs/NOTEBOOK.md, 2026-12-15, the fast
+  # preset on an H100); networks.seed_map keeps every seed's convs plain, in training and in
+  # evaluation's acting.
   trainer, _, _ = mfsc2
   shapes = jax.eval_shape(trainer.init, KEY)
   hlo = trainer.train_chunk.lower(shapes).as_text()
