@@ -23,7 +23,13 @@ import argparse
 import json
 import time
 
+import jax
+import jax.numpy as jnp
+import mujoco
 import numpy as np
+
+from envs.metaworld.env import MetaWorldEnv
+from tests.metaworld_native import make_native
 
 POLICIES = ("random", "drifting", "pushing")
 
@@ -56,8 +62,6 @@ def summary(hist: np.ndarray, njmax: int | None, **extra) -> dict:
 
 
 def run_native(task: str, policy: str, episodes: int, steps: int, seed: int) -> dict:
-  import mujoco
-  from tests.metaworld_native import make_native
   rng = np.random.default_rng(seed)
   hist = np.zeros(4096, np.int64)
   t0 = time.perf_counter()
@@ -82,9 +86,6 @@ def run_native(task: str, policy: str, episodes: int, steps: int, seed: int) -> 
 
 
 def run_warp(task: str, policy: str, worlds: int, episodes: int, steps: int, seed: int) -> dict:
-  import jax
-  import jax.numpy as jnp
-  from envs.metaworld.env import MetaWorldEnv
   env = MetaWorldEnv(task, worlds, render=False, episode_length=steps)
 
   @jax.jit

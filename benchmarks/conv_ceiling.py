@@ -67,8 +67,13 @@ import subprocess
 import sys
 from typing import Any, Callable, Dict, List, Optional
 
+import flax
+import jax
+import jax.numpy as jnp
+
 from benchmarks.train import timed_calls, xla_flops
 from mfsc_jax import config as config_lib
+from mfsc_jax import networks, ppo
 
 MEASUREMENTS = ("encoder_fwd_bwd", "encoder_fwd", "convs_only_fwd_bwd", "convs_relu_fwd_bwd")
 # the target's env steps per second per seed: paper 4M env steps in 30 min, fast 20k/s
@@ -122,10 +127,6 @@ def make_config(name: str, dtype: str, tiny: bool) -> config_lib.TrainConfig:
 def bench_preset(name: str, args, out: Dict[str, Any], matmul_tflops: Optional[float],
                  save: Callable[[], None]) -> Dict[str, Any]:
   """Measures ``MEASUREMENTS`` of preset ``name`` into ``out``; ``save()`` after each."""
-  import jax
-  import jax.numpy as jnp
-  from mfsc_jax import networks, ppo
-
   cfg = make_config(name, args.dtype, args.tiny)
   dtype = jnp.dtype(cfg.compute_dtype)
   view_cfg = ppo.encoder_config(cfg).view
@@ -229,8 +230,6 @@ def bench_preset(name: str, args, out: Dict[str, Any], matmul_tflops: Optional[f
 
 
 def bench_matmul(n: int, dtype: str, repeats: int) -> Dict[str, Any]:
-  import jax
-  import jax.numpy as jnp
   ka, kb = jax.random.split(jax.random.PRNGKey(1))
   a = jax.random.normal(ka, (n, n), jnp.float32).astype(dtype)
   b = jax.random.normal(kb, (n, n), jnp.float32).astype(dtype)
@@ -305,7 +304,6 @@ def main(argv=None) -> int:
     p.error(f"--views must be >= 1 (got {args.views})")
   args.matmul_n = args.matmul_n or (256 if args.tiny else 8192)
   args.repeats = args.repeats or (2 if args.tiny else 20)
-  from mfsc_jax import ppo
   try:   # config errors (e.g. a crop too small for the convs) before anything compiles
     for name in presets:
       cfg = make_config(name, args.dtype, args.tiny)
@@ -313,8 +311,6 @@ def main(argv=None) -> int:
   except config_lib.ConfigError as e:
     p.error(str(e))
 
-  import flax
-  import jax
   dev = jax.devices()[0]
   results: Dict[str, Any] = {
       "benchmark": "conv_ceiling", "device": dev.device_kind, "platform": dev.platform,

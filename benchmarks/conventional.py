@@ -57,11 +57,18 @@ import subprocess
 import sys
 import time
 import traceback
+import warnings
 import weakref
 from multiprocessing import connection as mp_connection
+from multiprocessing import shared_memory
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
+
+# mujoco, and what imports it or its GL (envs, tests.metaworld_native, OpenGL), is imported in
+# the functions that use it ("GL: local"): mujoco binds its GL backend to MUJOCO_GL when first
+# imported, and the workers' MUJOCO_GL (worker_environ) is set before they start and may differ
+# from this process's, which never renders.
 
 MODES = ("full", "physics", "render")
 TRANSPORTS = ("shm", "pipe")
@@ -84,7 +91,7 @@ def default_mujoco_gl() -> str:
 
 
 def _tasks() -> tuple:
-  from envs.metaworld.tasks import TASKS
+  from envs.metaworld.tasks import TASKS  # GL: local
   return TASKS
 
 
@@ -126,7 +133,7 @@ class MetaWorldFactory:
   rig: bool = True
 
   def __call__(self, index: int):
-    from tests.metaworld_native import benchmark  # applies the mujoco 3.17 weld patch
+    from tests.metaworld_native import benchmark  # applies the mujoco 3.17 weld patch (GL: local)
     name = self.task + "-v3"
     key = (name, self.seed)
     if key not in _MT1:
@@ -148,8 +155,9 @@ def _rig_class(cls: type) -> type:
   """``cls`` whose simulation is compiled from its XML plus METAWORLD_CAMERAS (worldbody
   cameras: bodies, joints and geoms are those of metaworld's model, so physics is unchanged)."""
   if cls not in _RIG_CLASSES:
-    import mujoco
-    from envs.render.rig import METAWORLD_CAMERAS, add_cameras
+    import mujoco  # GL: local
+
+    from envs.render.rig import METAWORLD_CAMERAS, add_cameras  # GL: local
 
     def _initialize_simulation(self):
       spec = mujoco.MjSpec.from_file(self.fullpath)
@@ -166,13 +174,13 @@ def _rig_class(cls: type) -> type:
 
 def state_spec() -> int:
   """``mjSTATE_INTEGRATION``: everything a step reads (qpos, qvel, act, ctrl, mocap, ...)."""
-  import mujoco
+  import mujoco  # GL: local
   return int(mujoco.mjtState.mjSTATE_INTEGRATION)
 
 
 def get_state(env) -> np.ndarray:
   """(S,) float64 ``mj_getState(..., mjSTATE_INTEGRATION)`` of ``env.data``."""
-  import mujoco
+  import mujoco  # GL: local
   spec = state_spec()
   out = np.empty(mujoco.mj_stateSize(env.model, spec), np.float64)
   mujoco.mj_getState(env.model, env.data, out, spec)
@@ -181,7 +189,7 @@ def get_state(env) -> np.ndarray:
 
 def set_pose(env, state: np.ndarray) -> None:
   """Writes a recorded state and computes what rendering reads (kinematics, cameras, lights)."""
-  import mujoco
+  import mujoco  # GL: local
   mujoco.mj_setState(env.model, env.data, state, state_spec())
   mujoco.mj_kinematics(env.model, env.data)
   mujoco.mj_camlight(env.model, env.data)
@@ -242,11 +250,10 @@ def record_rollout(task: str, num_envs: int, steps: int = EPISODE_LENGTH, policy
   ``policy``: "scripted" (metaworld.policies' expert for the task: contact-rich, it grasps and
   moves the object) or "random" (uniform actions in [-1, 1]^4, seeded by ``seed``).
   """
-  import warnings
   check_task(task)
   if policy not in POLICIES:
     raise ConventionalError(f"unknown policy {policy!r} (choose from {', '.join(POLICIES)})")
-  from tests.metaworld_native import scripted_policy
+  from tests.metaworld_native import scripted_policy  # GL: local
   fac = MetaWorldFactory(task, seed)
   envs = [fac(i) for i in range(num_envs)]
   obs = [e.reset()[0] for e in envs]
@@ -300,7 +307,7 @@ class _WorkerSpec:
 
 def _gl_renderer_name() -> Optional[str]:
   try:
-    from OpenGL import GL
+    from OpenGL import GL  # GL: local
     return GL.glGetString(GL.GL_RENDERER).decode()
   except Exception:  # noqa: BLE001 (informative only)
     return None
@@ -321,13 +328,12 @@ def _worker(conn, spec: _WorkerSpec) -> None:
     n, V, H = spec.num_envs, len(spec.cameras), spec.image_size
     draw = spec.mode in ("full", "render")
     if draw:
-      import mujoco
+      import mujoco  # GL: local
       renderer = mujoco.Renderer(envs[0].model, H, H)
       if not spec.gl_effects:   # the batch renderer casts one ray per pixel: no shadows, no mirrors
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
       if spec.transport == "shm":
-        from multiprocessing import shared_memory
         shm = shared_memory.SharedMemory(name=spec.shm_name)
         block = np.ndarray((spec.total_envs, V, H, H, 3), np.uint8, buffer=shm.buf)
         pix = block[spec.shm_offset:spec.shm_offset + n]
@@ -610,7 +616,6 @@ class VecEnv:
     V, H = len(self.cameras), image_size
     self._shm = self._pixels = None
     if mode != "physics" and transport == "shm":
-      from multiprocessing import shared_memory
       self._shm = shared_memory.SharedMemory(create=True, size=max(1, num_envs * V * H * H * 3))
       self._pixels = np.ndarray((num_envs, V, H, H, 3), np.uint8, buffer=self._shm.buf)
     self.procs: List[Any] = []
@@ -923,7 +928,7 @@ def _device() -> Dict[str, Any]:
       gpu = subprocess.check_output(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
                                     text=True, timeout=30).strip().splitlines()
   try:
-    import mujoco
+    import mujoco  # GL: local
     mj = mujoco.__version__
   except Exception:  # noqa: BLE001
     mj = None

@@ -21,13 +21,16 @@ import os
 import platform
 import time
 
+import jax
+import mujoco
 import numpy as np
 
+from envs.metaworld.env import MetaWorldEnv
 from envs.metaworld.tasks import TASKS  # the paper's six (jax + numpy only)
+from tests.metaworld_native import make_native  # metaworld 3.0.0 + mujoco 3.17 patch
 
 
 def _native_env(task: str, seed: int = 0):
-  from tests.metaworld_native import make_native  # metaworld 3.0.0 + mujoco 3.17 patch
   env = make_native(task + "-v3", seed=seed, task_index=seed % 50)
   env.reset()
   return env
@@ -48,7 +51,6 @@ def native_steps_per_s(task: str, steps: int, seed: int = 0) -> float:
 
 
 def native_physics_steps_per_s(task: str, steps: int) -> float:
-  import mujoco
   env = _native_env(task)
   m, d = env.model, env.data
   rng = np.random.default_rng(0)
@@ -82,9 +84,6 @@ def pool_steps_per_s(task: str, steps: int, procs: int) -> float:
 
 
 def mjx_steps_per_s(task: str, num_envs: int, steps: int, solver_iterations=None) -> dict:
-  import jax
-  import jax.numpy as jnp
-  from envs.metaworld.env import MetaWorldEnv
   kw = {} if solver_iterations is None else dict(solver_iterations=solver_iterations,
                                                  ls_iterations=solver_iterations)
   t0 = time.perf_counter()
@@ -113,8 +112,8 @@ def mjx_steps_per_s(task: str, num_envs: int, steps: int, solver_iterations=None
 
 
 def main(argv=None):
-  import jax
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+      description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   gpu = jax.default_backend() == "gpu"
   p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
   p.add_argument("--num-envs", nargs="+", type=int, default=[1024, 4096] if gpu else [2, 8])
@@ -143,9 +142,10 @@ def main(argv=None):
           f"pool({a.pool}) {pool}/s")
     for n, m in r["mjx"].items():
       ratio_pool = f"{m['steps_per_s'] / r['pool']:.3g}" if r["pool"] else "-"
-      print(f"{'':16s} mjx B={n:5d} {m['steps_per_s']:10.1f}/s  x native {m['steps_per_s'] / r['native']:.3g}"
-            f"  x pool {ratio_pool}  (compile+first {m['compile_plus_first_s']:.0f}s, nacon {m['nacon_last']}/{m['naconmax']})",
-            flush=True)
+      x_native = m["steps_per_s"] / r["native"]
+      print(f"{'':16s} mjx B={n:5d} {m['steps_per_s']:10.1f}/s  x native {x_native:.3g}"
+            f"  x pool {ratio_pool}  (compile+first {m['compile_plus_first_s']:.0f}s, "
+            f"nacon {m['nacon_last']}/{m['naconmax']})", flush=True)
     if a.out:  # after every task: a run cut short by a time limit keeps what it measured
       with open(a.out, "w") as f:
         json.dump(results, f, indent=1)

@@ -83,14 +83,15 @@ def report(summary: Dict[Tuple[str, str], dict], top: int = 25) -> str:
   lines = []
   for (proc, thread), s in sorted(summary.items(), key=lambda kv: -kv[1]["busy_us"]):
     busy = s["busy_us"]
-    lines.append(f"== {proc} / {thread}: busy {busy / 1e3:.1f} ms over a {s['span_us'] / 1e3:.1f} ms "
-                 f"span, {sum(s['count'].values())} events")
+    lines.append(f"== {proc} / {thread}: busy {busy / 1e3:.1f} ms over a "
+                 f"{s['span_us'] / 1e3:.1f} ms span, {sum(s['count'].values())} events")
     for title, counter in (("groups", s["groups"]), ("ops", s["ops"])):
       lines.append(f"  top {title}:")
       for name, us in counter.most_common(top):
         n = s["count"].get(name)
         extra = f" x{n}" if n else ""
-        lines.append(f"    {us / 1e3:10.2f} ms {100 * us / max(busy, 1e-9):5.1f}%  {name[:110]}{extra}")
+        share = 100 * us / max(busy, 1e-9)
+        lines.append(f"    {us / 1e3:10.2f} ms {share:5.1f}%  {name[:110]}{extra}")
   return "\n".join(lines)
 
 

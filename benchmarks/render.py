@@ -27,17 +27,16 @@ import time
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
+import warp as wp
 from mujoco import mjx
 
+from envs.metaworld.model import xml_path
 from envs.render import METAWORLD_CAMERAS, BatchRenderer, add_cameras
 
 VIEWS = ("view1", "view2", "view3")
 
 
 def drawer_close_model() -> mujoco.MjModel:
-    from envs.metaworld.model import xml_path
-
     spec = mujoco.MjSpec.from_file(xml_path("drawer-close"))
     add_cameras(spec, METAWORLD_CAMERAS)
     return spec.compile()
@@ -45,7 +44,8 @@ def drawer_close_model() -> mujoco.MjModel:
 
 def bench_mjx(m, batch: int, size: int, steps: int, repeats: int) -> dict:
     mx = mjx.put_model(m, impl="warp")
-    data = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=32 * batch, njmax=128))(jnp.arange(batch))
+    data = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=32 * batch, njmax=128))(
+        jnp.arange(batch))
     data = jax.jit(jax.vmap(mjx.forward, in_axes=(None, 0)))(mx, data)
     r = BatchRenderer(m, VIEWS, nworld=batch, height=size, width=size)
 
@@ -97,7 +97,8 @@ def _commit() -> str:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     on_gpu = jax.default_backend() == "gpu"
     p.add_argument("--batch", type=int, nargs="+", default=[256, 1024, 4096] if on_gpu else [2, 8])
     p.add_argument("--size", type=int, nargs="+", default=[64, 128])
@@ -107,7 +108,6 @@ def main(argv=None):
     p.add_argument("--out", type=str, default=None, help="write JSON here")
     a = p.parse_args(argv)
 
-    import warp as wp
 
     wp.config.quiet = True
     m = drawer_close_model()
@@ -118,10 +118,11 @@ def main(argv=None):
             warp_dev += f" ({wp.get_device().name})"
     except Exception:
         warp_dev = "?"
-    res = dict(scene="metaworld/drawer-close", views=list(VIEWS), jax_device=device, warp_device=warp_dev,
-               mujoco_gl=os.environ.get("MUJOCO_GL"), date=datetime.date.today().isoformat(), commit=_commit(),
-               mjx=[], mujoco_renderer=[])
-    print(f"device: jax {device}, warp {warp_dev}, MUJOCO_GL={res['mujoco_gl']}, commit {res['commit']}")
+    res = dict(scene="metaworld/drawer-close", views=list(VIEWS), jax_device=device,
+               warp_device=warp_dev, mujoco_gl=os.environ.get("MUJOCO_GL"),
+               date=datetime.date.today().isoformat(), commit=_commit(), mjx=[], mujoco_renderer=[])
+    print(f"device: jax {device}, warp {warp_dev}, MUJOCO_GL={res['mujoco_gl']}, "
+          f"commit {res['commit']}")
     for size in a.size:
         base = bench_mujoco(m, size, a.baseline_images)
         res["mujoco_renderer"].append(base)
@@ -131,7 +132,8 @@ def main(argv=None):
             r["ratio_vs_mujoco_renderer"] = r["images_per_s"] / base["images_per_s"]
             res["mjx"].append(r)
             print(f"MJX-Warp {size}x{size} batch {b:5d}: {r['images_per_s']:10.1f} view-images/s "
-                  f"({r['env_steps_per_s']:.1f} world-steps/s; first call {r['first_call_s']:.1f} s) "
+                  f"({r['env_steps_per_s']:.1f} world-steps/s; "
+                  f"first call {r['first_call_s']:.1f} s) "
                   f"= {r['ratio_vs_mujoco_renderer']:.2f}x mujoco.Renderer", flush=True)
             if a.out:  # after every measurement: a run cut short keeps what it measured
                 pathlib.Path(a.out).write_text(json.dumps(res, indent=2))

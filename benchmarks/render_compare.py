@@ -11,8 +11,11 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 import jax
 import jax.numpy as jnp
+import matplotlib
+import matplotlib.pyplot as plt
 import mujoco
 import numpy as np
+import warp as wp
 from mujoco import mjx
 
 from benchmarks.render import VIEWS, drawer_close_model
@@ -24,7 +27,6 @@ def main(argv=None):
     p.add_argument("--out", default="docs/render_side_by_side.png")
     p.add_argument("--size", type=int, default=128)
     a = p.parse_args(argv)
-    import warp as wp
 
     wp.config.quiet = True
     m = drawer_close_model()
@@ -44,10 +46,8 @@ def main(argv=None):
         ren.update_scene(d, camera=v, scene_option=opt)
         ref.append(ren.render().copy())
 
-    import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(2, len(VIEWS), figsize=(3 * len(VIEWS), 6.3))
     for j, v in enumerate(VIEWS):

@@ -50,7 +50,10 @@ import sys
 import warnings
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from scipy import stats
 
 BEGIN = "<!-- BEGIN GENERATED RESULTS -->"
 END = "<!-- END GENERATED RESULTS -->"
@@ -435,7 +438,6 @@ def load_runs(runs_root: str, calibration_root: str) -> List[Run]:
 def t_interval(values: Sequence[float], confidence: float = CONFIDENCE
                ) -> Tuple[float, float, float]:
   """``(mean, low, high)`` Student-t interval (n - 1 dof; low = high = NaN for n < 2)."""
-  from scipy import stats
   v = np.asarray(values, np.float64)
   mean = float(np.mean(v))
   if len(v) < 2:
@@ -448,7 +450,6 @@ def t_interval(values: Sequence[float], confidence: float = CONFIDENCE
 def welch(a: Sequence[float], b: Sequence[float]) -> Tuple[float, bool]:
   """Two-sided Welch t-test p-value, and whether both groups have zero variance (then p is 0
   where the means differ, 1 where they are equal)."""
-  from scipy import stats
   a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
   if np.ptp(a) == 0 and np.ptp(b) == 0:
     return (0.0 if a[0] != b[0] else 1.0), True
@@ -788,8 +789,8 @@ def generate(runs: Sequence[Run], figures: str, doc: str) -> str:
 def _split(text: str, path: str) -> Optional[Tuple[str, str, str]]:
   """``(before incl. the BEGIN line, block, from the END line on)``; None without markers."""
   lines = text.splitlines(keepends=True)
-  begins = [i for i, l in enumerate(lines) if l.strip() == BEGIN]
-  ends = [i for i, l in enumerate(lines) if l.strip() == END]
+  begins = [i for i, line in enumerate(lines) if line.strip() == BEGIN]
+  ends = [i for i, line in enumerate(lines) if line.strip() == END]
   if not begins and not ends:
     return None
   if len(begins) != 1 or len(ends) != 1 or ends[0] < begins[0]:
@@ -842,9 +843,7 @@ _STATE_COLORS = ("0.25", "0.5", "0.7", "0.1")
 def plot_task(task: str, cells: Sequence[Cell], path: str) -> None:
   """Trailing-window success (Meta-World) and episode return of each arm against env steps:
   mean over seeds, Student-t 95% band (each seed as a thin line instead with <= 3 seeds)."""
-  import matplotlib
   matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
 
   proto = protocol(task)
   grid = np.arange(100_000, proto.horizon + 1, 100_000, dtype=np.float64)

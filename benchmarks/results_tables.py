@@ -15,9 +15,19 @@ benchmarks.physics (``tasks``), benchmarks.train (``presets``); a directory is a
 """
 from __future__ import annotations
 
+import argparse
+import itertools
 import json
+import math
+import os
 import sys
 from typing import List
+
+import numpy as np
+from matplotlib.lines import Line2D
+from scipy import stats
+
+from experiments import plot
 
 
 def _f(x, nd=1):
@@ -57,7 +67,8 @@ def physics_table(r: dict) -> List[str]:
 def train_table(r: dict) -> List[str]:
   rows = [f"device: {r.get('device')}, {r.get('cpus')} host cores", "",
           "| preset | worlds x steps | physics | render | collect | learn | fused | "
-          "conventional (workers) | fused / conventional | 4M steps at fused | fused first call s |",
+          "conventional (workers) | fused / conventional | 4M steps at fused | "
+          "fused first call s |",
           "|---|---|---|---|---|---|---|---|---|---|---|"]
   for p in r["presets"]:
     b = p.get("baseline") or {}
@@ -82,8 +93,8 @@ LEARN_MARKS = (0.5e6, 1e6, 2e6, 3e6, 4e6)   # env steps per seed
 def episode_weighted_around(value, episodes, steps, at: float, half_width: float):
   """Per seed, the mean of ``value`` (S, T) over the iterations whose ``steps`` (T,) lie within
   ``at`` +- ``half_width`` env steps, each iteration weighted by its ``episodes`` (S, T), the
-  episodes that ended in it (so the figure is the mean over those episodes); NaN where none ended."""
-  import numpy as np
+  episodes that ended in it (so the figure is the mean over those episodes); NaN where none
+  ended."""
   sel = np.abs(np.asarray(steps) - at) <= half_width
   v, e = value[:, sel], episodes[:, sel]
   w = np.where(np.isnan(v) | np.isnan(e), 0.0, e)      # an iteration without a figure weighs 0
@@ -101,8 +112,6 @@ def learning_table(run_dir: str, window: int = 5, around: float = None) -> List[
   With ``around`` (env steps), success and return are instead the mean over the episodes that
   ended within +- ``around`` of each mark (``episode_weighted_around``; needs the ``episodes``
   column), the measure of benchmarks/RESULTS.md's state-PPO tables."""
-  import numpy as np
-  from experiments import plot
   m = plot.load_metrics(run_dir, ("success_rate", "episode_return", "step_reward", "sps",
                                   "wall_time", "episodes", "steps_per_s", "wall_s"))
   for name, alias in (("sps", "steps_per_s"), ("wall_time", "wall_s")):   # experiments.state_ppo's
@@ -146,7 +155,6 @@ def first_reached(value, episodes, steps, levels, half_width: float):
   of ``value`` (S, T) over +- ``half_width`` reaches each of ``levels`` (a number or (L,)); NaN
   for a seed that never does. levels.shape + (S,) env steps. The window looks ahead by
   ``half_width``, so a mark can come before the iteration whose episodes lift it."""
-  import numpy as np
   steps = np.asarray(steps, dtype=float)
   levels = np.asarray(levels, dtype=float)
   near = np.stack([episode_weighted_around(value, episodes, steps, x, half_width)
@@ -158,8 +166,6 @@ def first_reached(value, episodes, steps, levels, half_width: float):
 def _run_firsts(run_dir: str, levels, around: float, option: str):
   """:func:`first_reached` of a run's seeds (``levels.shape + (S,)`` env steps) and its last
   logged env step; ValueError naming ``option`` when the run logs no episode counts."""
-  import numpy as np
-  from experiments import plot
   m = plot.load_metrics(run_dir, ("success_rate", "episodes"))
   if np.all(np.isnan(m["episodes"])):
     raise ValueError(f"{run_dir}: {option} needs an 'episodes' column in metrics.csv")
@@ -170,7 +176,6 @@ def _run_firsts(run_dir: str, levels, around: float, option: str):
 def arms(run_dirs) -> dict:
   """Run directories grouped into arms as ``experiments.plot`` pools them (same task, label and
   hyperparameters; seeds may differ): {(task, label): [run_dir, ...]}, runs in the order given."""
-  from experiments import plot
   labels = plot.distinguishing_labels(run_dirs)
   grouped: dict = {}
   for d in run_dirs:
@@ -183,8 +188,6 @@ def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
   episodes that ended within +- ``around`` steps first reached it, and how many seeds had by each
   of ``LEARN_MARKS`` that every run reached: the count RESULTS' verdicts are stated in. Several
   run directories (e.g. one seed each) are pooled into one table, seeds in the order given."""
-  import numpy as np
-  from experiments import plot
   run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
   firsts, lasts, labels = [], [], set()
   for d in run_dirs:
@@ -194,7 +197,8 @@ def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
     info = plot.run_info(d)
     labels.add(f"{info['task']} {info['label']}")
   lasts = np.asarray(lasts)
-  marks = [x for x in LEARN_MARKS if x <= 1.01 * lasts.min()]   # a run stopped at 999,424 reached 1M
+  # 1% slack: a run stopped at 999,424 env steps counts as having reached 1M
+  marks = [x for x in LEARN_MARKS if x <= 1.01 * lasts.min()]
   S = len(lasts)
   rows = [f"{', '.join(sorted(labels))}, {S} seeds, {', '.join(run_dirs)}; success: mean over the "
           f"episodes that ended within +-{around:,.0f} env steps; last logged step "
@@ -206,7 +210,8 @@ def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
           "|---|---|" + "---|" * (len(marks) + 1)]
   for lv, first in zip(levels, np.concatenate(firsts, axis=-1)):   # first: (S,) of all runs
     cells = " / ".join("-" if np.isnan(x) else f"{x / 1e6:.2f}" for x in first)
-    counts = [f"{int(np.sum(first <= x))} of {S}" for x in marks] + [f"{int(np.sum(first <= lasts))} of {S}"]
+    counts = ([f"{int(np.sum(first <= x))} of {S}" for x in marks]
+              + [f"{int(np.sum(first <= lasts))} of {S}"])
     rows.append(f"| {lv:g} | {cells} | " + " | ".join(counts) + " |")
   return rows
 
@@ -238,7 +243,6 @@ def draw_first_at_panel(ax, pooled: dict, task: str, level: float, by: float) ->
   that had not got there, and a dashed line at the budget ``by``; the row's label counts the
   seeds there by ``by`` (or says where an arm stopped short of it). Seeds of a row are spread a
   little in y so equal steps stay visible."""
-  import numpy as np
   labels = sorted(label for t, label in pooled if t == task)
   ticks = []
   for row, label in enumerate(labels):
@@ -257,7 +261,6 @@ def draw_first_at_panel(ax, pooled: dict, task: str, level: float, by: float) ->
   ax.set_ylim(-0.5, len(labels) - 0.5)
   ax.set_xlim(left=0)
   ax.set_xlabel("env steps per seed (M)")
-  from matplotlib.lines import Line2D
   ax.legend(handles=[Line2D([], [], marker="o", linestyle="", color="0.3",
                             label=f"first at success >= {level:g}"),
                      Line2D([], [], marker="o", linestyle="", markerfacecolor="none",
@@ -270,8 +273,6 @@ def draw_first_at_panel(ax, pooled: dict, task: str, level: float, by: float) ->
 def first_at_chart(run_dirs, levels, by: float, out_path: str, around: float = 1e5) -> str:
   """:func:`draw_first_at_panel` for every task (rows) and level (columns) of the runs, as one
   PNG at ``out_path``; returns the path."""
-  import os
-  from experiments import plot
   plt = plot._plt()
   per_level = [pooled_firsts(run_dirs, lv, around) for lv in levels]
   tasks = sorted({t for t, _ in per_level[0]})
@@ -300,9 +301,6 @@ def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> Lis
   (the arm with more seeds there against the other): the verdicts RESULTS gives. An arm whose
   runs stopped before ``by`` (1% slack) is listed but left out of the tests, since a seed that
   had not reached the level yet would count as failed."""
-  import itertools
-  import numpy as np
-  from scipy import stats
   pooled = pooled_firsts(run_dirs, level, around)
   rows = [f"success >= {level:g} by {by / 1e6:g}M env steps per seed (success: mean over the "
           f"episodes that ended within +-{around:,.0f} env steps)", "",
@@ -347,7 +345,6 @@ def _seed_firsts_by_key(run_dirs, field: str, level: float, around: float) -> di
   so seed 5 of base key 0 is the same agent and env key (``mfsc_jax.ppo.seed_keys``) in any run.
   ``field`` ``REPLICATES`` pairs on the run directory: runs of one config. ValueError when one
   seed of one arm and value appears in two runs."""
-  from experiments import plot
   out: dict = {}
   for d in run_dirs:
     c = plot._config(d)
@@ -377,7 +374,6 @@ def _order(a, b):
   """Which of two seeds (each ``(first step or NaN, last logged step)``) reached a level first:
   "a", "b", "tie" (the same step), "neither", or "undecided" (one got there after the other's
   run had stopped, so the other might have been first)."""
-  import math
   (fa, la), (fb, lb) = a, b
   if math.isnan(fa) and math.isnan(fb):
     return "neither"
@@ -391,8 +387,6 @@ def _order(a, b):
 def _pair_summary(task: str, arm: str, va: str, vb: str, pairs) -> str:
   """One summary row of :func:`paired_table` for ``pairs``: [(order from :func:`_order`, first
   step of va's seed, first step of vb's seed)]."""
-  import numpy as np
-  from scipy import stats
   count = lambda o: sum(p[0] == o for p in pairs)
   (win, lose), sign = ((va, vb), 1) if count("a") >= count("b") else ((vb, va), -1)
   nw, nl = max(count("a"), count("b")), min(count("a"), count("b"))
@@ -416,8 +410,6 @@ def paired_table(run_dirs, field: str, level: float, around: float = 1e5) -> Lis
   never did counts as later only where it ran past the other's step), the sign test on those
   pairs and the exact Wilcoxon signed-rank test on the step differences of the pairs where both
   got there, both one-sided in the direction seen."""
-  import itertools
-  import numpy as np
   run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
   groups = _seed_firsts_by_key(run_dirs, field, level, around)
   cell = lambda s: "-" if np.isnan(s[0]) else f"{s[0] / 1e6:.2f}"
@@ -461,10 +453,6 @@ def paired_chart(run_dirs, field: str, levels, out_path: str, around: float = 1e
   level: one row per pair of seeds (arm, base key, index), a dot per value of ``field`` where that
   seed first reached the level (an open one at its last logged step where it never did), and a
   line between the two, so a lag shows as the line's length and its side. Returns the path."""
-  import itertools
-  import os
-  import numpy as np
-  from experiments import plot
   plt = plot._plt()
   run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
   per_level = [_seed_firsts_by_key(run_dirs, field, lv, around) for lv in levels]
@@ -499,10 +487,10 @@ def paired_chart(run_dirs, field: str, levels, out_path: str, around: float = 1e
     ax.set_title(f"{', '.join(sorted({t for t, _, _ in per_level[0]}))}:\nwhen each seed first "
                  f"reached success {lv:g}, paired on {field}", fontsize=9)
     ax.grid(axis="x", alpha=0.3)
-  from matplotlib.lines import Line2D
   handles = [Line2D([], [], marker="o", linestyle="", color=colors[v], label=f"{field}={v}")
-             for v in values] + [Line2D([], [], marker="o", linestyle="", color="0.3",
-                                        markerfacecolor="none", label="not by its last logged step")]
+             for v in values]
+  handles.append(Line2D([], [], marker="o", linestyle="", color="0.3", markerfacecolor="none",
+                        label="not by its last logged step"))
   fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
   fig.tight_layout(rect=(0, 0.06, 1, 1))
   os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
@@ -526,8 +514,6 @@ def _levels(text: str) -> List[float]:
 
 
 def main(argv=None) -> int:
-  import argparse
-  import os
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("paths", nargs="+", help="benchmark JSON files and learning-run directories")
   ap.add_argument("--around", type=float, default=None, metavar="STEPS",

@@ -15,17 +15,16 @@ import argparse
 import json
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from envs.metaworld.tasks import TASKS  # the paper's six (jax + numpy only)
+from envs.metaworld.env import MetaWorldEnv
+from envs.metaworld.tasks import TASKS, mt1_rand_vecs  # TASKS: the paper's six
+from tests.metaworld_native import make_native, scripted_policy
 
 
 def run_mjx(task, episodes, steps, seed, solver_iterations=None):
-  import jax
-  import jax.numpy as jnp
-  from envs.metaworld.env import MetaWorldEnv
-  from envs.metaworld.tasks import mt1_rand_vecs
-  from tests.metaworld_native import scripted_policy
   kw = {} if solver_iterations is None else dict(solver_iterations=solver_iterations,
                                                  ls_iterations=solver_iterations)
   env = MetaWorldEnv(task, episodes, render=False, episode_length=500, **kw)
@@ -55,7 +54,6 @@ def run_mjx(task, episodes, steps, seed, solver_iterations=None):
 
 
 def run_native(task, indices, steps):
-  from tests.metaworld_native import make_native, scripted_policy
   first = []
   for i in indices:
     env = make_native(task + "-v3", seed=0, task_index=i)
@@ -72,7 +70,8 @@ def run_native(task, indices, steps):
 
 
 def main(argv=None):
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+      description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
   p.add_argument("--episodes", type=int, default=20)
   p.add_argument("--steps", type=int, default=500)
@@ -80,7 +79,6 @@ def main(argv=None):
   p.add_argument("--solver-iterations", type=int, default=None)
   p.add_argument("--out", default=None)
   a = p.parse_args(argv)
-  import jax
   res = dict(device=str(jax.devices()[0]), tasks={})
   ok_all = True
   for task in a.tasks:
@@ -89,7 +87,8 @@ def main(argv=None):
     ok = m["success"] >= 0.9 * n["success"]
     ok_all &= ok
     res["tasks"][task] = dict(mjx=m, native=n, pass_=ok)
-    print(f"{task:16s} mjx {m['success']:.2f}  native {n['success']:.2f}  {'PASS' if ok else 'FAIL'}  "
+    print(f"{task:16s} mjx {m['success']:.2f}  native {n['success']:.2f}  "
+          f"{'PASS' if ok else 'FAIL'}  "
           f"contacts {m['max_nacon_total']}/{m['naconmax']}  nefc {m['max_nefc']}/{m['njmax']}  "
           f"({m['seconds']:.0f}s)", flush=True)
   if a.out:

@@ -35,8 +35,16 @@ import sys
 import time
 from typing import Any, Dict, List, Tuple
 
-from experiments.common import parse_set
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from benchmarks import profile_summary
+from experiments.common import env_options, parse_set
 from mfsc_jax import config as config_lib
+from mfsc_jax import distributed, ppo
+from mfsc_jax.config import ConfigError
 
 NATIVE_CAMERAS = ("corner", "corner2", "topview")  # cameras of metaworld's own XML
 
@@ -44,7 +52,6 @@ NATIVE_CAMERAS = ("corner", "corner2", "topview")  # cameras of metaworld's own 
 def timed_calls(fn, repeats: int) -> Tuple[float, List[float]]:
   """(seconds of the first call: compile + one run, seconds of each of ``repeats`` warm calls);
   every call waits for its results (``jax.block_until_ready``)."""
-  import jax
   t0 = time.perf_counter()
   jax.block_until_ready(fn())           # compile + warm up
   first = time.perf_counter() - t0
@@ -80,7 +87,6 @@ def xla_flops(fn, *args) -> float:
   the default device: GPU plugins do not offer cost analysis before compiling (jax 0.10:
   ``Lowered.cost_analysis`` is None there), and the count of the same HLO does not depend on
   the device. Raises RuntimeError when XLA gives none."""
-  import jax
   cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
   specs = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=cpu), args)
   cost = jax.jit(fn).lower(*specs).cost_analysis()
@@ -96,9 +102,6 @@ def update_flops(trainer) -> float:
 
   Counted outside the training scan because XLA's cost analysis counts a loop body once, not
   once per trip. The optimizer step and the minibatch gather are left out (elementwise)."""
-  import jax
-  import jax.numpy as jnp
-  from mfsc_jax import ppo
   cfg, env = trainer.config, trainer.env
   spec = env.observation_spec()
   mb, A = cfg.minibatch_size, env.action_size
@@ -125,8 +128,6 @@ def _profile_fused(trainer, ts, log_dir: str, top: int = 25):
   of benchmarks.profile_summary, also written to ``log_dir/summary.txt`` (every op with its call
   count to ``log_dir/ops.csv``), and the seconds of the warm-up chunk (the fused loop's first
   call: compile + one chunk)."""
-  import jax
-  from benchmarks import profile_summary
   t0 = time.perf_counter()
   ts, m = trainer.train_chunk(ts)             # compiled and warm before the trace
   jax.block_until_ready(m)
@@ -147,20 +148,13 @@ def _profile_fused(trainer, ts, log_dir: str, top: int = 25):
 def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dict[str, Any]:
   """Times ``args.pieces`` of preset ``name`` into ``out`` (returned); ``save()`` is called
   after every measurement, so a run stopped by a time limit keeps what it measured."""
-  import jax
-  import jax.numpy as jnp
-  import envs
-  from experiments.common import env_options
-  from mfsc_jax import config as C
-  from mfsc_jax import ppo
-
   over: Dict[str, Any] = {"env": args.env, "num_seeds": args.seeds, "algo": args.algo}
   if args.tiny:
     over.update(num_envs=2, num_steps=4, minibatch_size=4, update_epochs=1, iters_per_chunk=1,
                 total_timesteps=8)
   over.update(parse_set(args.set))
-  cfg = C.preset(name, **over)
-  C.validate(cfg)
+  cfg = config_lib.preset(name, **over)
+  config_lib.validate(cfg)
   opts = env_options(cfg)
   S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
   steps = S * E * T
@@ -179,7 +173,6 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
   if cfg.devices != 1:
     # data parallel (--set devices=N, N=0: all): only the fused loop, whose env is one device's
     # share of the worlds; the split pieces below are single-device programs
-    from mfsc_jax import distributed
     env = envs.make(cfg.env, **env_options(
         cfg, num_envs=distributed.local_worlds(cfg.world_batch, cfg.devices)))
     trainer = ppo.make_train(cfg, env)
@@ -258,8 +251,10 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
 def _worker(conn, task: str, n: int, image_size: int, episode_length: int, seed: int,
             cameras):
   os.environ.setdefault("MUJOCO_GL", "egl")
-  import numpy as np
+  # imported here, not at the top: mujoco picks its GL backend from MUJOCO_GL on import, and the
+  # learner-only steps of ops/gpu_campaign.sh run this module where mujoco is not installed yet
   import mujoco
+
   from tests.metaworld_native import make_native
   envs_ = [make_native(task, seed=seed, task_index=(seed + i) % 50) for i in range(n)]
   rend = mujoco.Renderer(envs_[0].model, image_size, image_size)
@@ -302,11 +297,6 @@ def _worker(conn, task: str, n: int, image_size: int, episode_length: int, seed:
 
 def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
   """Native metaworld + mujoco.Renderer in worker processes feeding the same learner."""
-  import jax
-  import jax.numpy as jnp
-  import numpy as np
-  from mfsc_jax import ppo
-
   S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
   B = S * E
   workers = max(1, min(args.baseline_workers, B))
@@ -327,7 +317,6 @@ def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
     pix = np.concatenate([f[0] for f in first])
     prop = np.concatenate([f[1] for f in first])
     ts = trainer.init(jax.random.PRNGKey(0))
-    V = pix.shape[1]
 
     def seeds(x):
       return jnp.asarray(x).reshape((S, E) + x.shape[1:])
@@ -419,12 +408,10 @@ def main(argv=None) -> int:
   bad = sorted(set(args.pieces) - set(PIECES))
   if bad:
     p.error(f"--pieces: unknown {', '.join(bad)} (choose from {', '.join(PIECES)})")
-  from mfsc_jax.config import ConfigError
   try:
     parse_set(args.set)   # bad --set: one error line before any compile
   except ConfigError as e:
     p.error(str(e))
-  import jax
   results: Dict[str, Any] = {
       "device": str(jax.devices()[0]), "backend": jax.default_backend(),
       "host": platform.node(), "cpus": os.cpu_count(), "argv": sys.argv,

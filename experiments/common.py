@@ -19,16 +19,27 @@ import argparse
 import csv
 import dataclasses
 import datetime
+import hashlib
 import json
 import math
 import os
 import signal
 import sys
 import time
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
+import jax
+import numpy as np
+from tensorboardX import SummaryWriter
+from tqdm import tqdm
+
+import envs  # jax + registry; env families are imported lazily by envs.registered()
+from envs import noisy_view
+from mfsc_jax import checkpoint as ckpt_lib
 from mfsc_jax import config as config_lib
+from mfsc_jax import distributed, ppo
 from mfsc_jax.config import ConfigError, TrainConfig
+from mfsc_jax.evaluate import load_run_config  # the one reader of a run's config.json
 
 RESUME_MUTABLE = ("total_timesteps", "checkpoint_every", "keep_checkpoints", "devices")
 
@@ -180,7 +191,6 @@ env_options = config_lib.env_options  # one definition, shared with mfsc_jax.eva
 
 def check_env(exp: Experiment, cfg: TrainConfig) -> None:
   """Validates the env name against the registry (imports ``envs``, not the env itself)."""
-  import envs  # jax + registry; env families are imported lazily by envs.registered()
   known = envs.registered()
   if cfg.env in known:
     return
@@ -245,7 +255,6 @@ class MetricsLog:
       with open(self.path) as f:
         header = f.readline().strip()
       self._fields = header.split(",") if header else None
-    from tensorboardX import SummaryWriter
     self.tb = SummaryWriter(os.path.join(run_dir, "tb"))
 
   def truncate_after(self, iteration: int) -> None:
@@ -264,7 +273,6 @@ class MetricsLog:
 
   def write(self, iteration: int, env_steps: int, sps: float, wall: float,
             metrics: Dict[str, Any]) -> None:
-    import numpy as np
     keys = sorted(metrics)
     if self._fields is None:
       self._fields = ["iteration", "env_steps", "seed", "sps", "wall_time"] + keys
@@ -306,7 +314,6 @@ def _error(prog: str, msg: str) -> int:
 def _load_run_config(run_dir: str) -> TrainConfig:
   if not os.path.exists(os.path.join(run_dir, "config.json")):
     raise ConfigError(f"--resume {run_dir}: no config.json there (not a run directory)")
-  from mfsc_jax.evaluate import load_run_config  # the one reader of a run's config.json
   return load_run_config(run_dir)[0]
 
 
@@ -316,7 +323,6 @@ def main(exp: Experiment, argv: Optional[Sequence[str]] = None) -> int:
   if args.coordinator is not None:  # before anything else touches a JAX backend
     if args.num_processes is None or args.process_id is None:
       return _error(exp.prog, "--coordinator needs --num-processes and --process-id")
-    from mfsc_jax import distributed
     distributed.initialize(args.coordinator, args.num_processes, args.process_id)
   try:
     cfg, explicit = resolve_config(exp, args)
@@ -356,19 +362,12 @@ def main(exp: Experiment, argv: Optional[Sequence[str]] = None) -> int:
 
 def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
          resume: bool) -> int:
-  import jax
   if args.compile_cache:
     jax.config.update("jax_compilation_cache_dir", args.compile_cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
-  import numpy as np
-  import envs
-  from envs import noisy_view
-  from mfsc_jax import checkpoint as ckpt_lib
-  from mfsc_jax import ppo
 
-  from mfsc_jax import distributed
   try:  # one device's env: its share of the world batch (mfsc_jax/distributed.py)
     env = envs.make(cfg.env, **env_options(
         cfg, num_envs=distributed.local_worlds(cfg.world_batch, cfg.devices)))
@@ -413,7 +412,6 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
   it = int(state.iteration)
   bar = None
   if not args.no_progress and primary:
-    from tqdm import tqdm
     bar = tqdm(total=n_iter * steps_per_iter, initial=it * steps_per_iter, unit="step",
                unit_scale=True, desc="env steps/seed", dynamic_ncols=True)
 
@@ -461,7 +459,6 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
     log.close()
     ckpt.close()
   if jax.process_count() > 1:  # processes must agree (replicated learner state)
-    import hashlib
     digest = hashlib.sha256(b"".join(np.asarray(x).tobytes()
                                      for x in jax.tree.leaves(state.params))).hexdigest()
     print(f"process {jax.process_index()}: params sha256 {digest}", flush=True)

@@ -6,8 +6,8 @@ the minibatch noise of one PPO update.
 
 bfloat16 runs reach window-open's success 0.5 later than float32 runs of the same seed keys
 (benchmarks/RESULTS.md, bfloat16 against float32). This asks where the arithmetic differs. One
-seed trains in float32. At each of its first ``--iterations`` rollouts (iteration 0 is the init), the
-rollout gives two disjoint minibatches A and B of ``minibatch_size`` samples (so
+seed trains in float32. At each of its first ``--iterations`` rollouts (iteration 0 is the init),
+the rollout gives two disjoint minibatches A and B of ``minibatch_size`` samples (so
 ``num_envs * num_steps >= 2 * minibatch_size``). On each,
 the gradients are taken as ``learn`` takes them, in float32 and in bfloat16, with the same
 params, batch and key:
@@ -39,8 +39,15 @@ import os
 import sys
 from typing import Dict, List, Optional
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
 from experiments import common
 from mfsc_jax import config as config_lib
+from mfsc_jax import evaluate as ev
+from mfsc_jax import ppo
 
 EXPERIMENT = common.Experiment(
     prog="python -m experiments.dtype_drift", env_prefix="metaworld/",
@@ -52,7 +59,6 @@ COLUMNS = ("iteration", "term", "group", "cos_dtype", "cos_batch", "rel_err_dtyp
 
 def _cos_and_rel(a, b):
   """cos(a, b) and |a - b| / |b| of two flat float64 vectors (NaN where b is all zero)."""
-  import numpy as np
   na, nb = np.linalg.norm(a), np.linalg.norm(b)
   if nb == 0 or na == 0:
     return float("nan"), float("nan")
@@ -62,8 +68,6 @@ def _cos_and_rel(a, b):
 def parameter_groups(grads) -> Dict[str, object]:
   """``{group: flat float64 vector}`` of one seed's gradient pytree: each top-level module of
   the agent (e.g. ``encoder/view_encoder``, ``encoder/fusion``, ``policy_head``), and ``all``."""
-  import jax
-  import numpy as np
   out: Dict[str, List] = {}
   for path, leaf in jax.tree_util.tree_flatten_with_path(grads)[0]:
     names = [getattr(k, "key", str(k)) for k in path]
@@ -78,7 +82,6 @@ def parameter_groups(grads) -> Dict[str, object]:
 def fused_error(z16, z32) -> float:
   """median |z16_i - z32_i| / median |z32_i - z32_j| (i != j) for fused states (N, d):
   ``mfsc_jax.evaluate.relative_shift`` of bfloat16's states from float32's."""
-  from mfsc_jax import evaluate as ev
   return ev.relative_shift(z32, z16)
 
 
@@ -93,8 +96,6 @@ def term_gradients(trainer):
   """jitted ``(params, target_params, batch, key) -> {term: gradient pytree}`` of one seed's
   loss terms (:func:`_terms`), from one forward pass and one backward pass per term; ``total``
   is their sum with L_rec scaled by ``rec_coef``: what the optimiser follows."""
-  import jax
-  import jax.numpy as jnp
   cfg = trainer.config
   terms = _terms(cfg)[1:]
   scale = {"rec": cfg.rec_coef}
@@ -117,9 +118,6 @@ def rollout_minibatches(trainer, ts, ro, rng):
   """One seed's rollout ``ro`` (of train state ``ts``) as two disjoint minibatches A and B
   (``mfsc_jax.ppo.Batch``) of ``minibatch_size`` samples, as many as ``loss_terms`` draws masks
   for, with ``learn``'s GAE advantages and targets; ``rng`` (numpy Generator) draws the split."""
-  import jax
-  import jax.numpy as jnp
-  from mfsc_jax import ppo
   cfg = trainer.config
   traj = jax.tree.map(lambda x: x[0], ro.traj)                       # (T, E, ...)
   adv, target = (x[0] for x in trainer.advantages(ts.params, ro))
@@ -148,7 +146,6 @@ def rows_for_rollout(grads32, grads16, cfg32, cfg16, params, target_params, a, b
   """The table rows of one seed's minibatches ``a`` and ``b`` (:func:`rollout_minibatches`) at
   ``params``: see the module docstring. ``grads32`` / ``grads16``: :func:`term_gradients` of
   the float32 and bfloat16 trainers (configs ``cfg32`` / ``cfg16``, else equal)."""
-  from mfsc_jax import evaluate as ev
   g32a = grads32(params, target_params, a, key)
   g32b = grads32(params, target_params, b, key)
   g16a = grads16(params, target_params, a, key)
@@ -197,10 +194,6 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(f"error: a rollout of num_envs * num_steps = {cfg.num_envs * cfg.num_steps} samples "
           f"cannot give two minibatches of minibatch_size {cfg.minibatch_size}", file=sys.stderr)
     return 2
-  import jax
-  import numpy as np
-  import envs
-  from mfsc_jax import ppo
   cfg16 = dataclasses.replace(cfg, compute_dtype="bfloat16")
   env = envs.make(cfg.env, **common.env_options(cfg))
   t32, t16 = ppo.make_train(cfg, env), ppo.make_train(cfg16, env)

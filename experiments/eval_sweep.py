@@ -1,7 +1,8 @@
 """Evaluate trained runs under every view condition: checkpoints in, a table out.
 
   python -m experiments.eval_sweep runs/<a> runs/<b> ... --episodes 10 --conditions all
-  python -m experiments.eval_sweep runs/* --conditions full,missing:view2 --modes both --out results/
+  python -m experiments.eval_sweep runs/* --conditions full,missing:view2 --modes both \\
+      --out results/
 
 Each run is evaluated as ONE jitted program (``mfsc_jax.evaluate``: conditions x modes x seeds x
 episodes in one world batch). Written per run into the run directory (or ``--out``):
@@ -15,11 +16,17 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import os
 import sys
 import time
 from typing import Dict, List, Optional, Sequence
+
+import jax
+
+from experiments import plot
+from mfsc_jax import evaluate as ev
 
 CSV_FIELDS = ("run", "env", "algo", "label", "checkpoint_step", "env_steps", "condition", "mode",
               "metric", "mean", "ci_low", "ci_high", "n_seeds", "episodes", "per_seed")
@@ -68,16 +75,14 @@ def markdown(rows: Sequence[Dict], metrics=("success_rate", "episode_return")) -
       r = per.get(m)
       cells.append("" if r is None else
                    f"{_fmt(r['mean'])} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}]")
-    lines.append(f"| {run} | {any_r.get('label') or any_r['algo']} | {mode} | {cond} | {any_r['n_seeds']} | "
-                 f"{any_r['episodes']} | " + " | ".join(cells) + " |")
+    lines.append(f"| {run} | {any_r.get('label') or any_r['algo']} | {mode} | {cond} | "
+                 f"{any_r['n_seeds']} | {any_r['episodes']} | " + " | ".join(cells) + " |")
   return "\n".join(lines) + "\n"
 
 
 def evaluate_run(run_dir: str, conditions: str, episodes: int, modes,
                  parallel_episodes: Optional[int], seeds, step: Optional[int],
                  key_seed: Optional[int]) -> List[Dict]:
-  import jax
-  from mfsc_jax import evaluate as ev
   config, params, info = ev.load_run(run_dir, step)
   key = None if key_seed is None else jax.random.PRNGKey(key_seed)
   t0 = time.time()
@@ -85,8 +90,7 @@ def evaluate_run(run_dir: str, conditions: str, episodes: int, modes,
                        modes, key=key, noisy_view=info["noisy_view"])
   dt = time.time() - t0
   host = _host(run_dir, info["step"])
-  from experiments.plot import run_info
-  label = run_info(run_dir)["label"]
+  label = plot.run_info(run_dir)["label"]
   name = os.path.basename(os.path.normpath(run_dir))
   rows = []
   for r in result.summary():
@@ -98,7 +102,6 @@ def evaluate_run(run_dir: str, conditions: str, episodes: int, modes,
 
 
 def _host(run_dir: str, step) -> Dict:
-  import json
   path = os.path.join(run_dir, "checkpoints", f"host_{step}.json")
   if os.path.exists(path):
     with open(path) as f:

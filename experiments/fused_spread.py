@@ -29,6 +29,12 @@ import os
 import sys
 from typing import Dict, List, Optional
 
+import jax
+
+from experiments import common
+from mfsc_jax import config as config_lib
+from mfsc_jax import evaluate as ev
+
 COLUMNS = ("source", "seed", "observations", "views", "per_view", "state_token", "fused",
            "transition")
 SHIFT_COLUMNS = ("source", "seed", "view", "fused_shift", "action_shift")
@@ -40,8 +46,6 @@ def spreads_of(config, params, env, seeds, steps: int, key_seed: int = 0,
   :func:`mfsc_jax.evaluate.feature_spreads` and one per view of
   :func:`mfsc_jax.evaluate.missing_view_shifts`, on observations of that seed's policy (or of
   the first seed's, ``shared_observations``)."""
-  import jax
-  from mfsc_jax import evaluate as ev
   rows, shifts, obs = [], [], None
   for s in seeds:
     p = jax.tree.map(lambda x: x[s], params)
@@ -83,10 +87,6 @@ def main(argv: Optional[List[str]] = None) -> int:
   if min(args.worlds, args.steps, args.inits) < 1:
     print("--worlds, --steps and --inits must be >= 1", file=sys.stderr)
     return 2
-  import jax
-  from experiments import common
-  from mfsc_jax import config as config_lib
-  from mfsc_jax import evaluate as ev
   rows: List[Dict] = []
   shifts: List[Dict] = []
   try:

@@ -24,15 +24,28 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
+import io
 import json
 import math
 import os
 import re
 import sys
 import textwrap
+import warnings
 from typing import Dict, List, Optional, Sequence, Tuple
 
+import jax
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from PIL import Image
+from scipy import special
+
+from experiments import eval_sweep, state_ppo
+from mfsc_jax import config as config_lib
+from mfsc_jax import evaluate as ev
+from mfsc_jax.evaluate import t_interval
 
 METRICS = ("success_rate", "episode_return")
 LABELS = {"success_rate": "success rate", "episode_return": "episode return",
@@ -43,9 +56,7 @@ DENSE = ("step_reward",)   # drawn as a third panel when a run logs it
 
 
 def _plt():
-  import matplotlib
   matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
   return plt
 
 
@@ -54,7 +65,6 @@ def _plt():
 
 def mean_ci(values: np.ndarray, confidence: float = 0.95) -> Tuple[np.ndarray, ...]:
   """Column-wise NaN-aware ``(mean, low, high, n)`` of ``values (S, T)`` (Student t)."""
-  from scipy import special
   v = np.asarray(values, np.float64)
   n = np.sum(~np.isnan(v), axis=0)
   with np.errstate(invalid="ignore", divide="ignore"):
@@ -136,11 +146,8 @@ def _config(run_dir: str) -> Dict:
 def _config_defaults(algo: str) -> Dict:
   """The defaults of the config class that wrote a run of ``algo``: a field added after a run
   was written is absent from its config.json, and the run behaved as that field's default."""
-  import dataclasses
-
-  from mfsc_jax import config as config_lib
   if algo == "state_ppo":
-    from experiments.state_ppo import StatePPOConfig as cls
+    cls = state_ppo.StatePPOConfig
   elif algo in config_lib.ALGOS:
     cls = config_lib.TrainConfig
   else:
@@ -262,7 +269,6 @@ def trailing_mean(a: np.ndarray, k: int) -> np.ndarray:
 
 class _quiet:
   def __enter__(self):
-    import warnings
     self._w = warnings.catch_warnings()
     self._w.__enter__()
     warnings.simplefilter("ignore", RuntimeWarning)
@@ -376,8 +382,6 @@ def _save_chart(fig, path: str) -> None:
   """A chart (curves, bars) as a 256-colour palette PNG at 110 dpi, optimised: about 2.5x
   smaller than matplotlib's RGBA, nothing visible lost (the repo and every device call carry
   these). Figures with rendered observations keep their exact pixels (:func:`_save`)."""
-  import io
-  from PIL import Image
   buf = io.BytesIO()
   fig.savefig(buf, dpi=110, format="png")
   buf.seek(0)
@@ -401,14 +405,12 @@ def plot_condition_bars(csv_paths: Sequence[str], out_dir: str, metric: str = "s
   per task (``bars_<task>_<metric>.png``). Rows of runs with the same (task, label, condition)
   are pooled by their per-seed values; a run trained with the noisy view shares its label's
   colour (its rows are the ``noisy`` condition)."""
-  from experiments.eval_sweep import read_csv
-  from mfsc_jax.evaluate import t_interval
   plt = _plt()
   os.makedirs(out_dir, exist_ok=True)
   pooled: Dict[str, Dict[Tuple[str, str], List[float]]] = {}
   for p in csv_paths:
     run_dirs = {}
-    for r in read_csv(p):
+    for r in eval_sweep.read_csv(p):
       if r["metric"] != metric or r["mode"] != mode:
         continue
       label = r.get("label") or r["algo"].upper()
@@ -422,7 +424,8 @@ def plot_condition_bars(csv_paths: Sequence[str], out_dir: str, metric: str = "s
   for task, d in sorted(pooled.items()):
     labels = sorted({k[0] for k in d})
     conds = sorted({k[1] for k in d}, key=_condition_order)
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(conds) * max(1, len(labels)) * 0.6 + 2), 3.8))
+    fig_width = max(5.0, 1.1 * len(conds) * max(1, len(labels)) * 0.6 + 2)
+    fig, ax = plt.subplots(figsize=(fig_width, 3.8))
     width = 0.8 / max(1, len(labels))
     for i, label in enumerate(labels):
       means, errs = [], [[], []]
@@ -468,7 +471,6 @@ def _save(fig, out_path: str, title: str) -> str:
 
 
 def _upsample(cam: np.ndarray, size: int) -> np.ndarray:
-  from PIL import Image
   im = Image.fromarray(np.uint8(np.clip(cam, 0, 1) * 255))
   return np.asarray(im.resize((size, size), Image.BILINEAR), np.float32) / 255.0
 
@@ -548,9 +550,6 @@ def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
   """Attention, Grad-CAM and action-dependence PNGs for seed ``seed`` of an MFSC run, on
   observations of its own policy (``num_envs`` worlds x ``steps`` steps); returns the paths.
   ``params`` / ``config`` may be given instead of reading ``run_dir``'s checkpoint."""
-  import jax
-  import jax.numpy as jnp
-  from mfsc_jax import evaluate as ev
   noisy = False
   if params is None:
     config, params, info = ev.load_run(run_dir, step)

@@ -5,7 +5,8 @@
   python -m experiments.ppo_metaworld --resume runs/<name>
 
 Ablations: --no-bisim, --no-mlr, --set fusion=mean (or --fusion mean), --views view1,view3,
---momentum-target; robustness: --noisy-view (a 4th view of moving natural images). Every config field: --<field-name> VALUE or --set field=value.
+--momentum-target; robustness: --noisy-view (a 4th view of moving natural images). Every config
+field: --<field-name> VALUE or --set field=value.
 """
 from __future__ import annotations
 

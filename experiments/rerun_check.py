@@ -6,10 +6,10 @@
 Seed keys 0 and 1 of a window-open program, rerun on another H100, gave runs identical at
 iteration 1 to 3-4 digits, then apart, with one seed reaching success 0.5 1.6M env steps later
 (benchmarks/RESULTS.md, window-open to 4M env steps). Pairing seeds by key (``results_tables
---paired``) assumes a key pins its run. This asks how much of the difference arises inside one process: the program
-is compiled once and run ``--repeats`` times from ``--seed``'s key, one iteration (one
-``train_chunk``) at a time. After each iteration it reports, against the first repeat, the
-largest relative difference over the logged metrics (and which metric) and
+--paired``) assumes a key pins its run. This asks how much of the difference arises inside one
+process: the program is compiled once and run ``--repeats`` times from ``--seed``'s key, one
+iteration (one ``train_chunk``) at a time. After each iteration it reports, against the first
+repeat, the largest relative difference over the logged metrics (and which metric) and
 ``|params - params_first| / |params_first|`` over all parameters. The same compiled program on
 the same inputs differs only where a kernel's order of operations is not fixed (atomic adds in
 reductions, scatters and MJX-Warp's kernels); on the GPU, ``XLA_FLAGS=
@@ -25,8 +25,14 @@ import os
 import sys
 from typing import Dict, List, Optional, Tuple
 
+import jax
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+import envs
 from experiments import common
 from mfsc_jax import config as config_lib
+from mfsc_jax import ppo
 
 EXPERIMENT = common.Experiment(
     prog="python -m experiments.rerun_check", env_prefix="metaworld/",
@@ -40,7 +46,6 @@ def metric_difference(a: Dict, b: Dict) -> Tuple[float, str]:
   compared elementwise; NaN in both is equal, NaN in one is an infinite difference; ``|a| = 0``
   with ``b != 0`` is infinite) and the name of the entry where it is: ``(0.0, "")`` when all
   are equal."""
-  import numpy as np
   worst, name = 0.0, ""
   for k in sorted(a):
     x, y = np.asarray(a[k], np.float64), np.asarray(b[k], np.float64)
@@ -55,9 +60,6 @@ def metric_difference(a: Dict, b: Dict) -> Tuple[float, str]:
 
 def params_difference(a, b) -> float:
   """``|b - a| / |a|`` over every leaf of two parameter pytrees, as one flat float64 vector."""
-  import jax
-  import numpy as np
-  from jax.flatten_util import ravel_pytree
   if jax.tree.map(np.shape, a) != jax.tree.map(np.shape, b):
     raise ValueError("the two parameter trees differ in shape")
   fa, fb = (np.asarray(ravel_pytree(t)[0], np.float64) for t in (a, b))
@@ -86,10 +88,6 @@ def main(argv: Optional[List[str]] = None) -> int:
   except common.ConfigError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  import jax
-  import numpy as np
-  import envs
-  from mfsc_jax import ppo
   env = envs.make(cfg.env, **common.env_options(cfg))
   trainer = ppo.make_train(cfg, env)
   states = [trainer.init(jax.random.PRNGKey(cfg.seed)) for _ in range(args.repeats)]

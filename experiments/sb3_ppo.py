@@ -30,9 +30,11 @@ import os
 import sys
 import time
 
+import gymnasium as gym
 import numpy as np
 
-from experiments import state_ppo
+from experiments import calibration, state_ppo
+from tests import metaworld_native  # patches metaworld for mujoco 3.17 on import
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,14 +60,11 @@ class SB3Config:
 
 
 def make_env_class():
-  import gymnasium as gym
-
   class MT1Env(gym.Env):
     """One metaworld v3 env of ``task``: each episode a random MT1 task configuration, ending
     (terminated) after ``episode_length`` steps; ``info["success"]`` as metaworld reports it."""
 
     def __init__(self, task: str, seed: int, index: int, episode_length: int):
-      from tests import metaworld_native  # patches metaworld for mujoco 3.17 on import
       name = state_ppo.full_task_name(task)
       self.mt1 = metaworld_native._mt1(name, seed)
       self.env = self.mt1.train_classes[name]()
@@ -93,6 +92,7 @@ def make_env_class():
 
 
 def train(cfg: SB3Config, out: str) -> int:
+  # torch and stable-baselines3 are the optional [check] extra: imported only when this check runs
   import torch
   from stable_baselines3 import PPO
   from stable_baselines3.common.callbacks import BaseCallback
@@ -189,7 +189,6 @@ def main(argv=None) -> int:
 
 
 def state_ppo_tasks():
-  from experiments import calibration
   return calibration.TASKS
 
 

@@ -70,9 +70,16 @@ import sys
 import time
 from typing import Dict, List, Optional, Sequence, Tuple
 
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
+from flax import serialization
 
 from mfsc_jax import config as config_lib
+from mfsc_jax import losses, networks, normalize
+from tests import metaworld_native  # patches metaworld for mujoco 3.17 on import
 
 # --------------------------------------------------------------------------- host env side
 
@@ -164,7 +171,6 @@ class NativeVecEnv:
 
   def __init__(self, task: str, num_envs: int, seed: int = 0, episode_length: int = 200,
                stagger: bool = False):
-    from tests import metaworld_native  # patches metaworld for mujoco 3.17 on import
     self.task = full_task_name(task)
     self.mt1 = metaworld_native._mt1(self.task, seed)
     self.tasks = self.mt1.train_tasks
@@ -219,8 +225,6 @@ def make_obs_norm(obs_dim: int):
   """Running per-feature standardisation of observations ``(N, D)``, with the moments update
   of the reward normaliser (``mfsc_jax.normalize.update_moments``): ``update_and_apply(stats,
   obs) -> (stats, clip((obs - mean) / sqrt(var + 1e-8), -10, 10))``."""
-  import jax
-  from mfsc_jax import normalize
 
   @jax.jit
   def update_and_apply(stats, obs):
@@ -309,13 +313,6 @@ class StatePPOConfig:
 
 
 def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
-  import flax.linen as nn
-  import jax
-  import jax.numpy as jnp
-  import optax
-
-  from mfsc_jax import losses, networks, normalize
-
   class MLP(nn.Module):
     out: int
     out_scale: float
@@ -458,7 +455,6 @@ CHECKPOINT = "checkpoint.msgpack"
 def save_checkpoint(path: str, learner_state: Dict, host: Dict) -> None:
   """``learner_state`` (a pytree: params, optimiser, normalisers, key) and ``host`` (JSON:
   iteration, env steps, the vec env's RNG state) to ``path``, atomically (write, then rename)."""
-  from flax import serialization
   blob = serialization.msgpack_serialize(
       {"learner": serialization.to_state_dict(learner_state), "host": json.dumps(host)})
   with open(path + ".tmp", "wb") as f:
@@ -468,7 +464,6 @@ def save_checkpoint(path: str, learner_state: Dict, host: Dict) -> None:
 
 def load_checkpoint(path: str, template: Dict) -> Tuple[Dict, Dict]:
   """``(learner_state shaped like template, host dict)`` written by :func:`save_checkpoint`."""
-  from flax import serialization
   with open(path, "rb") as f:
     d = serialization.msgpack_restore(f.read())
   return serialization.from_state_dict(template, d["learner"]), json.loads(d["host"])
@@ -531,8 +526,6 @@ def main(argv=None) -> int:
   cfg, out, resume = parse_args(argv)
   # a background job of a shell starts with SIGINT ignored; Ctrl-C / kill -INT must stop it
   signal.signal(signal.SIGINT, signal.default_int_handler)
-  import jax
-  import jax.numpy as jnp
 
   os.makedirs(out, exist_ok=True)
   task = full_task_name(cfg.task)

@@ -23,7 +23,7 @@ if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
 @pytest.fixture(scope="session")
 def trained_run(tmp_path_factory):
   """A 2-seed toy/reach MFSC run trained for one iteration by the real CLI."""
-  from experiments import ppo_metaworld
+  from experiments import ppo_metaworld  # imports JAX: after XLA_FLAGS is set above
   runs = tmp_path_factory.mktemp("runs")
   argv = ["--env", "toy/reach", "--preset", "tiny", "--seeds", "2", "--runs-dir", str(runs),
           "--name", "e2e", "--no-progress", "--num-envs", "2", "--num-steps", "8",

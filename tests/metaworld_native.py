@@ -38,14 +38,13 @@ from __future__ import annotations
 import pickle
 from typing import Any
 
-import mujoco
-import numpy as np
-
 import metaworld
 import metaworld.policies as _policies
+import mujoco
+import numpy as np
 from metaworld.sawyer_xyz_env import SawyerMocapBase
 
-from envs.metaworld.rewards import TASKS  # the six MFSC tasks, one list for the project
+from envs.metaworld.rewards import TASKS  # noqa: F401 (re-exported: the six MFSC tasks, one list)
 
 #: The weld ``eq_data`` row metaworld intends, widened to mujoco 3.17's 12 slots (see module doc).
 WELD_EQ_DATA = np.array(

@@ -10,16 +10,16 @@ into the 2-device template likewise. Last, a sharded trainer over a rendering en
 refused on CPU. Prints one JSON line.
 """
 import json
-import sys
 import tempfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 import envs
-from mfsc_jax import checkpoint
+from mfsc_jax import checkpoint, config, ppo
 
 
 def main():
@@ -66,9 +66,9 @@ def main():
     cont = run(d, restored, actions[8:])
     ref = run(src, states[src], actions[8:])
     out[f"continued_{src}_on_{d}"] = float(np.abs(qvel(cont) - qvel(ref)).max())
-    out[f"reward_{src}_on_{d}"] = float(np.abs(np.asarray(cont.reward) - np.asarray(ref.reward)).max())
+    reward_diff = np.abs(np.asarray(cont.reward) - np.asarray(ref.reward))
+    out[f"reward_{src}_on_{d}"] = float(reward_diff.max())
   # sharded training with MJX rendering is refused on CPU (one render context for all devices)
-  from mfsc_jax import config, ppo
   cfg = config.preset("tiny", env="metaworld/drawer-close", num_envs=2, minibatch_size=4,
                       image_size=64, crop_size=56, mask_grid=14, devices=2)
   try:

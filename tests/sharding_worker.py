@@ -1,5 +1,6 @@
-"""Subprocess worker of tests/test_sharding.py (needs XLA_FLAGS=--xla_force_host_platform_device_count=4
-set before JAX starts, which the pytest process cannot do any more).
+"""Subprocess worker of tests/test_sharding.py (needs
+XLA_FLAGS=--xla_force_host_platform_device_count=4 set before JAX starts, which the pytest process
+cannot do any more).
 
 Trains toy/reach with ``devices=1`` and ``devices=4`` (same total batch: 2 seeds x 8 envs,
 minibatch 32), one chunk each from the same key, then cross-restores checkpoints (saved with 4

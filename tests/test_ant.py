@@ -4,7 +4,6 @@ Two worlds, small images; module-scoped envs and jitted functions so each compil
 """
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx

@@ -4,6 +4,10 @@ import csv
 import json
 import math
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -134,10 +138,6 @@ def test_cli_rejects_unknown_shapes_and_tasks(tmp_path):
 def test_sigint_to_a_background_queue_checkpoints_its_runs_and_resume_finishes(tmp_path):
   """The queue started as a shell's background job (SIGINT ignored, inherited by children) still
   stops on SIGINT: its run writes a checkpoint and a later queue resumes it to the end."""
-  import signal
-  import subprocess
-  import sys
-  import time
   root = str(tmp_path)
   code = ("import sys; from experiments import calibration as c; "
           "c.SHAPES['fast'] = (2, 8, 16, 1, False); c.TOTAL_STEPS = int(sys.argv[1]); "

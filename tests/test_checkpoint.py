@@ -10,6 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envs.metaworld import tasks
+from experiments import ppo_metaworld
 from mfsc_jax import checkpoint as ckpt_lib
 
 
@@ -54,8 +56,6 @@ def test_shape_mismatch_raises_unless_scratch(tmp_path):
 def test_metaworld_run_checkpoints_and_resumes(tmp_path):
   """A tiny MFSC drawer-close run from the CLI: every loss finite and the env's metrics logged,
   then resumed from its checkpoint."""
-  from envs.metaworld import tasks
-  from experiments import ppo_metaworld
   argv = ["--task", "drawer-close", "--preset", "tiny", "--runs-dir", str(tmp_path),
           "--name", "mw", "--no-progress", "--num-envs", "2", "--num-steps", "4",
           "--minibatch-size", "8", "--update-epochs", "1", "--episode-length", "6",

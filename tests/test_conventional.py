@@ -10,6 +10,8 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
+import mujoco
+
 from benchmarks import conventional as C  # noqa: E402
 
 
@@ -84,7 +86,6 @@ def test_sweep_tiny_config_writes_the_json_fields(tmp_path, capsys):
 
 def _local_images(env, size):
   """The three rig views of ``env.data`` by a mujoco.Renderer of this process: (V, H, W, 3)."""
-  import mujoco
   r = mujoco.Renderer(env.model, size, size)
   r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
   r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0

@@ -1,10 +1,15 @@
 """experiments.dtype_drift: bfloat16's fused states and gradients against float32's (tiny, CPU)."""
+import csv
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
+import envs
 from experiments import dtype_drift as dd
+from mfsc_jax import config as config_lib
+from mfsc_jax import ppo
 
 
 def test_fused_error_is_the_rounding_over_the_distance_between_samples():
@@ -27,11 +32,6 @@ def test_cli_rejects_what_it_cannot_measure(capsys):
 
 
 def test_bfloat16_moves_gradients_less_than_another_minibatch_does():
-  import jax
-
-  import envs
-  from mfsc_jax import config as config_lib
-  from mfsc_jax import ppo
   cfg = dataclasses.replace(config_lib.TrainConfig(**config_lib.PRESETS["tiny"]), num_seeds=1,
                             num_envs=4, num_steps=16, algo="mfsc", rec_coef=0.5)
   cfg16 = dataclasses.replace(cfg, compute_dtype="bfloat16")
@@ -65,7 +65,6 @@ def test_bfloat16_moves_gradients_less_than_another_minibatch_does():
 
 
 def test_main_prints_and_keeps_each_iterations_rows(tmp_path, capsys):
-  import csv
   assert dd.main(["--env", "toy/reach", "--preset", "tiny", "--num-envs", "4", "--num-steps",
                   "16", "--no-dyn", "--iterations", "1", "--out", str(tmp_path)]) == 0
   out = capsys.readouterr().out

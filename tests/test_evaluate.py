@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 
 import jax
@@ -11,7 +12,9 @@ import pytest
 from scipy import stats
 
 import envs
-from envs.noisy_view import NOISE_VIEW, NoisyView, NoiseStream
+from envs.noisy_view import NOISE_VIEW, NoiseStream, NoisyView
+from experiments import eval_sweep, plot, ppo_metaworld
+from mfsc_jax import checkpoint as ckpt_lib
 from mfsc_jax import config as config_lib
 from mfsc_jax import evaluate as ev
 from mfsc_jax import networks, ppo
@@ -200,7 +203,7 @@ def test_noisy_view_independent_of_env_state():
   sa = sb = jax.jit(a.reset)(key)
   step_a = step_b = jax.jit(a.step)   # pure: two trajectories of one env object
   noise, task_diff = [], 0.0
-  for t in range(7):
+  for _ in range(7):
     np.testing.assert_array_equal(sa.obs["pixels"][:, 3], sb.obs["pixels"][:, 3])
     noise.append(np.asarray(sa.obs["pixels"][:, 3]))
     task_diff += float(jnp.abs(sa.obs["pixels"][:, :3].astype(float)
@@ -254,8 +257,6 @@ def test_grad_cam_shapes():
 
 
 def test_load_run_params_match_checkpoint(trained_run):
-  import json
-  from mfsc_jax import checkpoint as ckpt_lib
   config, params, info = ev.load_run(trained_run)
   assert info["step"] == 1 and info["env_views"] == ("view1", "view2", "view3")
   # reference: the whole train state restored into make_train's template
@@ -269,7 +270,6 @@ def test_load_run_params_match_checkpoint(trained_run):
 
 
 def test_eval_sweep_end_to_end(trained_run, tmp_path):
-  from experiments import eval_sweep
   out = tmp_path / "out"
   assert eval_sweep.main([trained_run, "--episodes", "2", "--conditions", "all",
                           "--modes", "both", "--out", str(out)]) == 0
@@ -311,7 +311,6 @@ def test_action_dependence_separates_open_loop_from_closed_loop(trained_run):
 
 
 def test_interpret_run_pngs(trained_run, tmp_path):
-  from experiments import plot
   paths = plot.interpret_run(trained_run, str(tmp_path), steps=4, num_envs=2, samples=2)
   assert [os.path.basename(p) for p in paths] == ["attention_e2e.png", "gradcam_e2e.png",
                                                   "policy_e2e.png"]
@@ -321,8 +320,6 @@ def test_interpret_run_pngs(trained_run, tmp_path):
 
 def test_cli_noisy_view_trains_with_a_4th_view(tmp_path):
   """``--noisy-view`` (flag alone) trains one iteration on V+1 views; config.json records it."""
-  import json
-  from experiments import ppo_metaworld
   argv = ["--env", "toy/reach", "--preset", "tiny", "--noisy-view", "--runs-dir", str(tmp_path),
           "--name", "noisy", "--no-progress", "--num-envs", "2", "--num-steps", "8",
           "--minibatch-size", "16", "--update-epochs", "1", "--episode-length", "4",

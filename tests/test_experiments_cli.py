@@ -12,6 +12,8 @@ import time
 import numpy as np
 import pytest
 
+from experiments import ppo_metaworld
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CMD = [sys.executable, "-m", "experiments.ppo_metaworld"]
 
@@ -41,7 +43,6 @@ def cli(*args, timeout=120):
 def test_bad_input_fails_fast_without_traceback(args, expect, capsys):
   # In-process (the subprocess tests below cover the real entry point): an exception other than
   # argparse's exit would fail this test with its traceback.
-  from experiments import ppo_metaworld
   try:
     code = ppo_metaworld.main(args)
   except SystemExit as e:           # argparse's usage errors
@@ -57,7 +58,6 @@ def test_unknown_task_and_view_name_the_valid_ones(tmp_path, capsys):
   r = cli("--task", "drawer-open-wide", "--runs-dir", str(tmp_path))   # the real entry point
   assert r.returncode == 2 and "Traceback" not in r.stdout + r.stderr
   assert "unknown task 'drawer-open-wide'" in r.stderr and "valid tasks:" in r.stderr
-  from experiments import ppo_metaworld
   assert ppo_metaworld.main(["--env", "toy/reach", "--preset", "tiny", "--views", "view1,top",
                              "--runs-dir", str(tmp_path), "--name", "v"]) == 2
   err = capsys.readouterr().err
@@ -74,8 +74,9 @@ def test_run_interrupt_and_resume(tmp_path):
   """Train toy/reach (rad) from the CLI, Ctrl-C after the first logged iteration, resume."""
   runs, cache = tmp_path / "runs", tmp_path / "xla"
   batch = 4 * 8
-  common = ["--env", "toy/reach", "--preset", "tiny", "--algo", "rad", "--seeds", "2", "--num-envs", "4",
-            "--num-steps", "8", "--minibatch-size", "16", "--runs-dir", str(runs),
+  common = ["--env", "toy/reach", "--preset", "tiny", "--algo", "rad", "--seeds", "2",
+            "--num-envs", "4", "--num-steps", "8", "--minibatch-size", "16",
+            "--runs-dir", str(runs),
             "--no-progress", "--compile-cache", str(cache), "--checkpoint-every", "0"]
   proc = subprocess.Popen(CMD + common + ["--name", "demo", "--total-timesteps",
                                           str(1000 * batch)],

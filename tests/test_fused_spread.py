@@ -68,10 +68,10 @@ def test_fresh_inits_and_bad_arguments(trained_run, capsys):
                             "--worlds", "2", "--steps", "2", "--set", "image_size=16",
                             "--set", "crop_size=16", "--set", "mask_grid=4"]) == 0
   spread, shift = capsys.readouterr().out.split("\n\n")[:2]
-  table = [l for l in spread.splitlines() if l.startswith("| toy/reach")]
-  assert len(table) == 2 and all("tiny init" in l for l in table)
-  shifts = [l for l in shift.splitlines() if l.startswith("| toy/reach")]
-  assert [l.split(" | ")[1:3] for l in shifts] == [[s, v] for s in "01"
+  table = [row for row in spread.splitlines() if row.startswith("| toy/reach")]
+  assert len(table) == 2 and all("tiny init" in row for row in table)
+  shifts = [row for row in shift.splitlines() if row.startswith("| toy/reach")]
+  assert [row.split(" | ")[1:3] for row in shifts] == [[s, v] for s in "01"
                                                    for v in ("view1", "view2", "view3")]
   assert fused_spread.main([]) == 2                                     # neither
   assert fused_spread.main([trained_run, "--task", "window-open"]) == 2  # both

@@ -20,7 +20,9 @@ import mujoco  # noqa: E402
 
 import envs  # noqa: E402
 from envs.metaworld import tasks as mw_tasks  # noqa: E402
+from envs.render.renderer import BatchRenderer  # noqa: E402
 from tests import metaworld_native as native  # noqa: E402
+from tests.test_render import _baseline  # noqa: E402
 
 B = 2
 
@@ -83,7 +85,8 @@ def test_determinism(drawer):
   np.testing.assert_array_equal(s1.obs["state"], s2.obs["state"])
   np.testing.assert_array_equal(s1.reward, s2.reward)
   s3 = reset(jax.random.PRNGKey(4))
-  assert not np.array_equal(s3.info["episode"]["rand_vec"], reset(jax.random.PRNGKey(3)).info["episode"]["rand_vec"])
+  s3_again = reset(jax.random.PRNGKey(3))
+  assert not np.array_equal(s3.info["episode"]["rand_vec"], s3_again.info["episode"]["rand_vec"])
 
 
 def test_reset_per_world_keys(drawer):
@@ -179,8 +182,10 @@ def test_physics_parity_vs_native_mujoco(drawer):
     bid = env.model.moved_body_id
     mm.body_pos[bid] = np.asarray(s.info["episode"]["body_pos"][w])
     d = mujoco.MjData(mm)
-    d.qpos[:] = np.asarray(s.data.qpos[w]); d.qvel[:] = np.asarray(s.data.qvel[w])
-    d.mocap_pos[:] = np.asarray(s.data.mocap_pos[w]); d.mocap_quat[:] = np.asarray(s.data.mocap_quat[w])
+    d.qpos[:] = np.asarray(s.data.qpos[w])
+    d.qvel[:] = np.asarray(s.data.qvel[w])
+    d.mocap_pos[:] = np.asarray(s.data.mocap_pos[w])
+    d.mocap_quat[:] = np.asarray(s.data.mocap_quat[w])
     d.ctrl[:] = np.asarray(s.data.ctrl[w])
     mujoco.mj_forward(mm, d)
     natives.append((mm, d))
@@ -189,13 +194,14 @@ def test_physics_parity_vs_native_mujoco(drawer):
     s = step(s, jnp.asarray(acts[k]))
     for w, (mm, d) in enumerate(natives):
       a = acts[k, w]
-      d.mocap_pos[0] = np.clip(d.mocap_pos[0] + 0.01 * a[:3], env.spec.mocap_low, env.spec.mocap_high)
+      d.mocap_pos[0] = np.clip(d.mocap_pos[0] + 0.01 * a[:3], env.spec.mocap_low,
+                               env.spec.mocap_high)
       d.mocap_quat[0] = (1, 0, 1, 0)
       d.ctrl[:] = (a[3], -a[3])
       for _ in range(5):
         mujoco.mj_step(mm, d)
       mujoco.mj_kinematics(mm, d)
-  for w, (mm, d) in enumerate(natives):
+  for w, (_, d) in enumerate(natives):
     np.testing.assert_allclose(np.asarray(s.data.xpos[w, hand]), d.xpos[hand], atol=5e-3)
     np.testing.assert_allclose(np.asarray(s.data.qpos[w, 9:]), d.qpos[9:], atol=1e-2)
 
@@ -263,8 +269,6 @@ def test_reset_frame_is_rendered_with_the_cameras_in_place(pix):
 def test_pixels_show_each_worlds_placement(pix):
   # Each world's randomised object (here the drawer, placed by the batched model's body_pos) must
   # be drawn where C MuJoCo puts it: geom-id segmentation vs mujoco.Renderer on that world's model.
-  from envs.render.renderer import BatchRenderer
-  from tests.test_render import _baseline
   env, reset, step = pix
   s = step(reset(jax.random.PRNGKey(1)), jnp.zeros((B, 4)))
   size = env.image_size

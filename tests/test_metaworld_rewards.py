@@ -15,11 +15,18 @@ The previous-frame half of the JAX obs is chained from the JAX obs of the previo
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from metaworld.utils import reward_utils as mw
+from mujoco import mjx
+from scipy.spatial.transform import Rotation
 
+from envs.metaworld import reward_utils as ru
+from envs.metaworld import rewards as R
 from tests.metaworld_native import (
     TASKS,
     make_native,
@@ -27,8 +34,6 @@ from tests.metaworld_native import (
     scripted_policy,
     task_rand_vecs,
 )
-from envs.metaworld import reward_utils as ru
-from envs.metaworld import rewards as R
 
 OBS_ATOL, OBS_RTOL = 1e-5, 1e-5
 REW_ATOL, REW_RTOL = 1e-4, 1e-3
@@ -172,15 +177,14 @@ def test_vmap_batch(compiled):
 
 
 def test_reward_utils_match_metaworld():
-    from metaworld.utils import reward_utils as mw
-
     rng = np.random.default_rng(0)
     xs = rng.uniform(-1.0, 2.0, 64)
     for sig in ru.SIGMOIDS:
         for margin in (0.0, 0.3):
             for x in xs[:16]:
                 want = mw.tolerance(float(x), bounds=(0.1, 0.4), margin=margin, sigmoid=sig)
-                got = float(ru.tolerance(jnp.float32(x), bounds=(0.1, 0.4), margin=margin, sigmoid=sig))
+                got = float(ru.tolerance(jnp.float32(x), bounds=(0.1, 0.4), margin=margin,
+                                         sigmoid=sig))
                 np.testing.assert_allclose(got, want, atol=1e-6, err_msg=f"{sig} m={margin} x={x}")
         # traced margin (0 and >0) under jit
         f = jax.jit(lambda x, m, s=sig: ru.tolerance(x, bounds=(0.1, 0.4), margin=m, sigmoid=s))
@@ -191,10 +195,12 @@ def test_reward_utils_match_metaworld():
     for sig in ("cosine", "linear", "quadratic"):
         for x in xs[:8]:
             want = mw.inverse_tolerance(float(x), bounds=(0.1, 0.4), margin=0.5, sigmoid=sig)
-            got = float(ru.inverse_tolerance(jnp.float32(x), bounds=(0.1, 0.4), margin=0.5, sigmoid=sig))
+            got = float(ru.inverse_tolerance(jnp.float32(x), bounds=(0.1, 0.4), margin=0.5,
+                                             sigmoid=sig))
             np.testing.assert_allclose(got, want, atol=1e-6)
     for a, b in [(0.0, 0.0), (0.3, 0.7), (1.0, 0.2), (0.0, 0.5)]:
-        np.testing.assert_allclose(float(ru.hamacher_product(a, b)), mw.hamacher_product(a, b), atol=1e-7)
+        np.testing.assert_allclose(float(ru.hamacher_product(a, b)), mw.hamacher_product(a, b),
+                                   atol=1e-7)
     zero, one = np.array([0.0, 0.0, 0.0]), np.array([1.0, -2.0, 0.5])
     for curr in rng.uniform(-2.5, 1.5, (16, 3)):
         np.testing.assert_allclose(
@@ -210,8 +216,6 @@ def test_reward_utils_match_metaworld():
 
 
 def test_quat_from_matrix_matches_scipy():
-    from scipy.spatial.transform import Rotation
-
     rots = Rotation.random(200, random_state=0)
     mats = rots.as_matrix()
     want = Rotation.from_matrix(mats).as_quat()
@@ -221,12 +225,10 @@ def test_quat_from_matrix_matches_scipy():
 
 def test_touching_warp_pool_synthetic():
     """touching_object_warp on a fake 2-world Warp contact pool (layout of mjx-warp 3.17)."""
-    from types import SimpleNamespace
-
     env = make_native("push-wall-v3", seed=0, task_index=0)
     ids = R.resolve_ids("push-wall-v3", env.model)
-    L, Rg, O = ids.leftpad_geom, ids.rightpad_geom, ids.main_geom
-    geom = np.array([[O, L], [Rg, O], [O, L], [O, 0], [Rg, O], [0, 0]], np.int32)
+    L, Rg, Ob = ids.leftpad_geom, ids.rightpad_geom, ids.main_geom
+    geom = np.array([[Ob, L], [Rg, Ob], [Ob, L], [Ob, 0], [Rg, Ob], [0, 0]], np.int32)
     adr = np.full((6, 6), -1, np.int32)
     adr[:5, 0] = [0, 4, 0, 4, 8]
     world = np.array([0, 0, 1, 1, 1, 0], np.int32)
@@ -242,14 +244,13 @@ def test_touching_warp_pool_synthetic():
             efc__force=force,
         )
     )
-    got = np.asarray(R.touching_object_warp(ids, d, O))
+    got = np.asarray(R.touching_object_warp(ids, d, Ob))
     np.testing.assert_array_equal(got, [True, False])
 
 
 def test_touching_warp_single_world():
     """MJX-Warp data from mjx.put_data (one world) vs metaworld's touching_main_object."""
     pytest.importorskip("warp")
-    from mujoco import mjx
 
     task = "push-wall-v3"
     env = make_native(task, seed=0, task_index=0)

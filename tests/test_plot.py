@@ -6,8 +6,8 @@ import json
 import os
 
 import numpy as np
-from PIL import Image
 import pytest
+from PIL import Image
 from scipy import stats
 
 from experiments import eval_sweep, plot

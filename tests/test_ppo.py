@@ -10,17 +10,17 @@ from __future__ import annotations
 
 import re
 
-import numpy as np
-import pytest
-
 import jax
 import jax.numpy as jnp
+import numpy as np
+import pytest
 
 import envs
 from envs.toy import ToyReach
 from mfsc_jax import checkpoint as ckpt_lib
 from mfsc_jax import config as config_lib
-from mfsc_jax import ppo
+from mfsc_jax import evaluate as ev
+from mfsc_jax import losses, ppo
 
 KEY = jax.random.PRNGKey(7)
 
@@ -129,10 +129,11 @@ def test_seeds_do_not_share_grouped_convolutions(mfsc2):
   trainer, _, _ = mfsc2
   shapes = jax.eval_shape(trainer.init, KEY)
   hlo = trainer.train_chunk.lower(shapes).as_text()
-  convs = [l for l in hlo.splitlines() if "stablehlo.convolution" in l]
-  counts = [int(n) for l in convs for n in re.findall(r"(?:feature|batch)_group_count = (\d+)", l)]
+  convs = [line for line in hlo.splitlines() if "stablehlo.convolution" in line]
+  counts = [int(n) for line in convs
+            for n in re.findall(r"(?:feature|batch)_group_count = (\d+)", line)]
   assert len(convs) >= 4 and len(counts) == 2 * len(convs)  # forward and backward convs
-  assert set(counts) == {1}, [l for l in convs if re.search(r"group_count = [^1]", l)][:2]
+  assert set(counts) == {1}, [c for c in convs if re.search(r"group_count = [^1]", c)][:2]
 
 
 def test_mfsc_losses_reach_encoder_and_stop_gradients_hold():
@@ -350,7 +351,6 @@ def test_standardized_fused_heads_act_on_the_last_rollouts_statistics():
   # standardize_fused: the heads' input statistics (params["head_norm"]) stay fixed through a
   # rollout and its update and then move by that rollout's fused states, so the next rollout's
   # actions / log-probs / values come from the heads on the re-standardised fused state.
-  from mfsc_jax import losses
   trainer = make(tiny(standardize_fused=True))
   ts = trainer.init(KEY)
   hn0 = jax.tree.map(np.asarray, ts.params["head_norm"]["actor_critic"])
@@ -383,8 +383,6 @@ def test_acting_with_a_view_missing_is_what_the_update_sees():
   """act_view_dropout: some rollout steps act with one view missing (the mask token); the
   stored log-probs are the policy's under that mask, and the update's loss, given the stored
   mask, reproduces them (approx KL 0 before any step), which it does not without it."""
-  from mfsc_jax import evaluate as ev
-  from mfsc_jax import losses
   trainer = make(tiny(act_view_dropout=0.5, augment="none"))
   cfg = trainer.config
   ts, ro = trainer.collect(trainer.init(KEY))

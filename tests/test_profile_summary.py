@@ -1,9 +1,12 @@
 """benchmarks.profile_summary on a real jax.profiler trace (CPU) and on hand-made events."""
+import json
+
 import jax
 import jax.numpy as jnp
 import pytest
 
 from benchmarks import profile_summary as ps
+from benchmarks import train
 
 
 def test_summary_of_a_real_trace_names_the_program_and_its_ops(tmp_path):
@@ -48,8 +51,6 @@ def test_device_threads_are_kept_and_numbered_ops_grouped():
 
 
 def test_train_benchmark_profiles_the_fused_loop_and_keeps_partial_results(tmp_path):
-  import json
-  from benchmarks import train
   out = tmp_path / "b.json"
   assert train.main(["--env", "toy/reach", "--presets", "tiny", "--tiny", "--repeats", "1",
                      "--pieces", "fused", "--profile", str(tmp_path / "prof"),
@@ -61,7 +62,8 @@ def test_train_benchmark_profiles_the_fused_loop_and_keeps_partial_results(tmp_p
   # hand: the tiny preset's 2 convs (3x3, 8 channels, VALID; stride 2 then 1) on 28^2 crops,
   # for the 2B clean + masked images with gradients (forward + 2 backward) and B next
   # observations without (forward, for L_dyn's target), B = minibatch 4 x 3 views
-  h1 = (28 - 3) // 2 + 1; h2 = h1 - 2
+  h1 = (28 - 3) // 2 + 1
+  h2 = h1 - 2
   conv_fwd = 2 * 9 * (h1 * h1 * 3 * 8 + h2 * h2 * 8 * 8)
   images = 4 * 3
   assert r["update_gflop"] * 1e9 >= conv_fwd * images * (2 * 3 + 1)
@@ -77,8 +79,6 @@ def test_train_benchmark_profiles_the_fused_loop_and_keeps_partial_results(tmp_p
 def test_train_benchmark_keeps_its_timings_when_the_flop_count_fails(tmp_path, monkeypatch):
   # The FLOP count is bookkeeping: on a GPU machine its first version raised (no pre-compile
   # cost analysis there) and took the timings of three runs with it.
-  import json
-  from benchmarks import train
 
   def no_count(trainer):
     raise RuntimeError("XLA gave no cost analysis (None)")

@@ -38,6 +38,7 @@ from envs.render import (
     stack_frames,
     to_float,
 )
+from envs.render import renderer as rmod
 
 H = W = 64
 MW_VIEWS = ("view1", "view2", "view3")
@@ -48,7 +49,8 @@ MW_VIEWS = ("view1", "view2", "view3")
 COLOUR_MAD_BOUND = 20.0
 
 PRIM_XML = """<mujoco>
-<asset><texture name="grid" type="2d" builtin="checker" rgb1=".2 .3 .4" rgb2=".5 .6 .7" width="64" height="64"/>
+<asset><texture name="grid" type="2d" builtin="checker" rgb1=".2 .3 .4" rgb2=".5 .6 .7"
+  width="64" height="64"/>
 <material name="grid" texture="grid" texrepeat="4 4"/></asset>
 <worldbody><light pos="0 0 3" dir="0 0 -1" diffuse=".6 .6 .6"/>
 <geom name="floor" type="plane" size="2 2 .1" material="grid"/>
@@ -57,7 +59,8 @@ PRIM_XML = """<mujoco>
 <geom name="sph1" type="sphere" pos="0 .4 .12" size=".12" rgba="0 0 1 1"/>
 <geom name="cap1" type="capsule" pos="0 -.3 .08" size=".06 .15" euler="0 90 20" rgba="1 1 0 1"/>
 <geom name="cyl1" type="cylinder" pos="-.35 -.3 .1" size=".08 .1" rgba="0 1 1 1"/>
-<body name="mover" mocap="true" pos="0 0 .1"><geom name="sph2" type="sphere" size=".07" rgba="1 0 1 1"/></body>
+<body name="mover" mocap="true" pos="0 0 .1">
+  <geom name="sph2" type="sphere" size=".07" rgba="1 0 1 1"/></body>
 </worldbody></mujoco>"""
 PRIM_CAMS = (
     Camera("oblique", pos=(1.2, -1.0, 1.0), lookat=(0.0, 0.0, 0.1)),
@@ -116,7 +119,8 @@ def _ious(seg, ref, min_pixels=20):
 
 
 def _warp_data(m, n):
-    return jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=32 * n, njmax=128))(jnp.arange(n))
+    return jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=32 * n, njmax=128))(
+        jnp.arange(n))
 
 
 # --------------------------------------------------------------------------- primitive scene
@@ -174,7 +178,8 @@ def test_orientation_upright(prim):
     """Top camera with image-up = +y: the sphere at y=+0.4 is in the upper half, the capsule
     at y=-0.3 in the lower half; box1 at x=+0.3 right of centre (no flip, no mirror)."""
     seg = prim["moved"][2][1, 0]  # world 1 (unmoved), view "top"
-    ids = {n: mujoco.mj_name2id(prim["m"], mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("sph1", "cap1", "box1")}
+    ids = {n: mujoco.mj_name2id(prim["m"], mujoco.mjtObj.mjOBJ_GEOM, n)
+           for n in ("sph1", "cap1", "box1")}
     rows = lambda g: np.nonzero(seg == g)[0].mean()
     cols = lambda g: np.nonzero(seg == g)[1].mean()
     assert rows(ids["sph1"]) < H / 2 < rows(ids["cap1"])
@@ -199,7 +204,8 @@ def test_shapes_dtypes(prim):
 
 
 def test_batch_must_equal_nworld(prim):
-    d1 = jax.tree.map(lambda x: x[:1] if getattr(x, "ndim", 0) and x.shape[0] == 2 else x, prim["d"])
+    d1 = jax.tree.map(lambda x: x[:1] if getattr(x, "ndim", 0) and x.shape[0] == 2 else x,
+                      prim["d"])
     with pytest.raises(ValueError, match="nworld"):
         prim["r"].render(prim["mx"], d1)
 
@@ -255,7 +261,8 @@ def test_tracking_camera_and_pinned_z():
     dx = _warp_data(m, 2)
     dx = dx.replace(qpos=dx.qpos.at[0, 2].set(1.0))
     dx = jax.jit(jax.vmap(mjx.forward, in_axes=(None, 0)))(mx, dx)
-    np.testing.assert_allclose(np.asarray(dx.cam_xpos[:, ids[0], 2]), [1.85, 1.6], atol=1e-5)  # MuJoCo
+    # MuJoCo's values
+    np.testing.assert_allclose(np.asarray(dx.cam_xpos[:, ids[0], 2]), [1.85, 1.6], atol=1e-5)
     dx, _, dep = jax.jit(r.render)(mx, dx)
     np.testing.assert_allclose(np.asarray(dx.cam_xpos[:, ids[0], 2]), [1.6, 1.6], atol=1e-6)
     centre = np.asarray(dep)[:, 0, 3:5, 3:5].mean((1, 2))  # sphere top at torso z + 0.25
@@ -303,7 +310,8 @@ def test_metaworld_segmentation_iou(metaworld_scene):
     ious = _ious(metaworld_scene["out"][2], metaworld_scene["ref"][2])
     mean = float(np.mean(list(ious.values())))
     agree = float((metaworld_scene["out"][2] == metaworld_scene["ref"][2]).mean())
-    print(metaworld_scene["name"], "mean IoU", mean, "min", min(ious.values()), "pixel agreement", agree)
+    print(metaworld_scene["name"], "mean IoU", mean, "min", min(ious.values()),
+          "pixel agreement", agree)
     assert len(ious) >= 5
     assert mean >= 0.9
 
@@ -319,7 +327,8 @@ def test_metaworld_depth(metaworld_scene):
 def test_metaworld_colour(metaworld_scene):
     rgb, ref = metaworld_scene["out"][0], metaworld_scene["ref"][0]
     mad = np.abs(rgb.astype(int) - ref.astype(int)).mean()
-    print(metaworld_scene["name"], "colour MAD", mad, "per view", np.abs(rgb.astype(int) - ref).mean((0, 2, 3, 4)))
+    print(metaworld_scene["name"], "colour MAD", mad, "per view",
+          np.abs(rgb.astype(int) - ref).mean((0, 2, 3, 4)))
     assert mad < COLOUR_MAD_BOUND
 
 
@@ -339,13 +348,15 @@ def test_center_crop():
 
 def test_random_crop_offsets_in_range_and_independent():
     b, v, h, size = 64, 3, 12, 8
-    x = jnp.broadcast_to(jnp.arange(h)[:, None] * 100 + jnp.arange(h)[None, :], (b, v, h, h))[..., None]
+    grid = jnp.arange(h)[:, None] * 100 + jnp.arange(h)[None, :]
+    x = jnp.broadcast_to(grid, (b, v, h, h))[..., None]
     y, off = random_crop(jax.random.PRNGKey(0), x, size, return_offsets=True)
     y, off = np.asarray(y), np.asarray(off)
     assert y.shape == (b, v, size, size, 1)
     assert off.min() >= 0 and off.max() <= h - size
     assert off.max() == h - size and off.min() == 0  # both ends reached over 384 draws
-    np.testing.assert_array_equal(y[..., 0, 0, 0], off[..., 0] * 100 + off[..., 1])  # top-left pixel
+    # top-left pixel
+    np.testing.assert_array_equal(y[..., 0, 0, 0], off[..., 0] * 100 + off[..., 1])
     assert (off[:, 0] != off[:, 1]).any(axis=-1).mean() > 0.5  # views differ within a sample
     assert len({tuple(o) for o in off[:, 0]}) > 10  # samples differ
     y2 = random_crop(jax.random.PRNGKey(0), x, size)
@@ -370,8 +381,6 @@ def test_to_float():
 
 def test_render_contexts_on_every_local_gpu(monkeypatch):
   """One render context per local GPU (MJX picks it by the Warp device a shard runs on)."""
-  from envs.render import renderer as rmod
-
   assert rmod.local_render_devices() is None          # CPU: Warp's one CPU device
 
   class FakeGpu:

@@ -4,9 +4,11 @@ from __future__ import annotations
 import csv
 import math
 
+import jax
 import numpy as np
 
 from experiments import rerun_check as rc
+from mfsc_jax import ppo
 
 
 def test_metric_difference_finds_the_largest_relative_change_and_its_name():
@@ -53,8 +55,6 @@ def test_cli_reruns_a_tiny_program_and_writes_its_rows(tmp_path, capsys):
 
 def test_cli_reports_where_a_repeat_departs(tmp_path, capsys, monkeypatch):
   """A stand-in nondeterminism: the second repeat's params are nudged after iteration 2."""
-  import jax
-  from mfsc_jax import ppo
   real = ppo.make_train
   calls = []
 

@@ -1,5 +1,14 @@
 """benchmarks.results_tables: each benchmark's JSON becomes a markdown table with its ratio."""
+import json
+import math
+
+import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+
 from benchmarks import results_tables as rt
+from experiments import plot
 
 
 def _cells(line):
@@ -8,8 +17,9 @@ def _cells(line):
 
 def test_render_physics_train_tables():
   render = {"jax_device": "H100", "mujoco_renderer": [{"size": 64, "images_per_s": 400.0}],
-            "mjx": [{"size": 64, "batch": 1024, "images_per_s": 120000.0, "env_steps_per_s": 40000.0,
-                     "first_call_s": 12.0, "ratio_vs_mujoco_renderer": 300.0}]}
+            "mjx": [{"size": 64, "batch": 1024, "images_per_s": 120000.0,
+                     "env_steps_per_s": 40000.0, "first_call_s": 12.0,
+                     "ratio_vs_mujoco_renderer": 300.0}]}
   rows = rt.tables(render)
   assert _cells(rows[-1]) == ["64²", "1024", "120,000.0", "40,000.0", "12.0", "400.0", "300.0×"]
   physics = {"device": "gpu", "cores": 16, "steps": 100, "tasks": {"drawer-close": {
@@ -25,7 +35,6 @@ def test_render_physics_train_tables():
 
 
 def test_learning_table_reads_a_run_dir(tmp_path):
-  import json
   (tmp_path / "config.json").write_text(json.dumps({"config": {"env": "metaworld/drawer-close",
                                                                 "algo": "mfsc"}}))
   lines = ["iteration,env_steps,seed,sps,wall_time,episode_return,step_reward,success_rate"]
@@ -46,9 +55,6 @@ def test_learning_table_reads_a_run_dir(tmp_path):
 
 
 def test_learning_table_around_weights_each_iteration_by_its_episodes(tmp_path):
-  import json
-  import math
-  import pytest
   (tmp_path / "config.json").write_text(json.dumps({"config": {"env": "metaworld/window-open",
                                                                 "algo": "state_ppo"}}))
   # experiments.state_ppo's layout: one seed, steps_per_s / wall_s, an episodes column
@@ -80,9 +86,6 @@ def test_learning_table_around_weights_each_iteration_by_its_episodes(tmp_path):
 
 
 def test_first_at_gives_each_seeds_first_step_at_a_success_level(tmp_path, capsys):
-  import json
-  import math
-  import pytest
   (tmp_path / "config.json").write_text(json.dumps({"config": {"env": "metaworld/window-open",
                                                                 "algo": "mfsc"}}))
   # 40 iterations of 25,000 steps per seed, 2 episodes ending in each; seed 0 succeeds in every
@@ -97,7 +100,6 @@ def test_first_at_gives_each_seeds_first_step_at_a_success_level(tmp_path, capsy
   assert _cells(rows[2])[2:] == ["seeds by 0.5M", "seeds by 1M", "seeds by the last step"]
   assert _cells(rows[4]) == ["0.5", "0.50 / -", "1 of 2", "1 of 2", "1 of 2"]
   assert _cells(rows[5])[2:] == ["0 of 2", "1 of 2", "1 of 2"]
-  import numpy as np
   m = np.array([[float(it >= 20) for it in range(1, 41)], [0.0] * 40])
   first = rt.first_reached(m, np.full((2, 40), 2.0), np.arange(1, 41) * 25000, 0.8, 100000)
   assert first[0] == 575000 and math.isnan(first[1])
@@ -119,7 +121,8 @@ def test_first_at_gives_each_seeds_first_step_at_a_success_level(tmp_path, capsy
   (short / "metrics.csv").write_text("iteration,env_steps,seed,episodes,success_rate\n" + "".join(
       f"{it},{it * 25000},0,2,1.0\n" for it in range(1, 9)))
   rows = rt.first_at_table(str(short), [0.5], around=100000)
-  assert _cells(rows[2]) == ["success >=", "first at, per seed (M env steps)", "seeds by the last step"]
+  assert _cells(rows[2]) == ["success >=", "first at, per seed (M env steps)",
+                             "seeds by the last step"]
   assert len(_cells(rows[3])) == len(_cells(rows[4])) == 3
   with pytest.raises(SystemExit):
     rt.main(["--first-at", "80", str(tmp_path)])
@@ -130,7 +133,6 @@ def _switch_run(root, name, successes, iters=40, **cfg):
   iteration from which that seed succeeds in every episode (None: never); 2 episodes end in each
   of ``iters`` iterations of 25,000 env steps, so the +-100k mean first reaches 0.5 at the
   switch's own iteration. ``cfg``: config fields over lr 2e-4."""
-  import json
   d = root / name
   d.mkdir()
   (d / "config.json").write_text(json.dumps({"config": {
@@ -144,9 +146,6 @@ def _switch_run(root, name, successes, iters=40, **cfg):
 
 
 def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
-  import math
-  import pytest
-
   run = lambda name, successes, iters=40, **cfg: _switch_run(tmp_path, name, successes, iters,
                                                              **cfg)
 
@@ -178,9 +177,7 @@ def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
     rt.main(["--compare", "1e6", *runs])                              # needs --first-at
   # the strip chart: per arm (sorted), a filled dot at each seed's first step, an open one at the
   # last logged step of a seed that never got there
-  import matplotlib
   matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
   fig, ax = plt.subplots()
   rt.draw_first_at_panel(ax, rt.pooled_firsts(runs, 0.5), "metaworld/window-open", 0.5, 1e6)
   xs = [sorted(c.get_offsets()[:, 0].tolist()) for c in ax.collections]
@@ -199,7 +196,6 @@ def test_compare_pools_arms_and_gives_fishers_one_sided_p(tmp_path, capsys):
 
 def test_paired_matches_seeds_by_key_across_one_field_and_tests_who_got_there_first(tmp_path,
                                                                                     monkeypatch):
-  import pytest
 
   run = lambda name, successes, iters=48, **cfg: _switch_run(tmp_path, name, successes, iters,
                                                              **{"seed": 0, **cfg})
@@ -237,9 +233,7 @@ def test_paired_matches_seeds_by_key_across_one_field_and_tests_who_got_there_fi
     rt.main(["--paired", "compute_dtype", *runs[:2]])          # needs --first-at
   assert "no seeds pair up" in rt.paired_table(runs[3:4], "compute_dtype", 0.5)[0]
   # the dumbbell chart: a row per pair, filled where the seed got there, open at its last step
-  import matplotlib
   matplotlib.use("Agg")
-  from experiments import plot
   drawn = []
   monkeypatch.setattr(plot, "_save_chart", lambda fig, path: drawn.append(fig))
   rt.paired_chart(runs[:5], "compute_dtype", [0.5], str(tmp_path / "pairs.png"))
@@ -269,7 +263,6 @@ def test_paired_on_run_pairs_reruns_of_one_config_by_seed_key(tmp_path):
   assert f"run {other} / {first} / {rerun}" in rows[2]     # every value, sorted
   (summary,) = [_cells(r) for r in rows if "ordered" in r]
   assert summary[2].startswith(f"{first} first in 2 of 2 ordered pairs")
-  import pytest
   assert float(summary[5]) == pytest.approx((0.025 + 0.45) / 2, abs=0.005)  # median lag, M steps
   with pytest.raises(ValueError, match="no config field 'rnu'"):
     rt.paired_table([first, rerun], "rnu", 0.5)

@@ -24,9 +24,14 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from metaworld.policies.policy import move
+from mujoco import mjx
 
+import envs
 from envs.metaworld import rewards as R
 from envs.metaworld import rewards_v1 as V
+from experiments.state_ppo import NativeVecEnv
+from experiments.v1_reward_env import V1RewardVecEnv
 from tests.metaworld_native import make_native, native_consts, scripted_policy
 
 REW_ATOL, REW_RTOL = 1e-3, 1e-5
@@ -235,7 +240,6 @@ class LiftingBoxClosePolicy:
     self.base = scripted_policy("box-close-v3")
 
   def get_action(self, obs):
-    from metaworld.policies.policy import move
     a = self.base.get_action(obs).copy()
     hand, lid, box = obs[:3], obs[4:7] + np.array([0, 0, 0.02]), obs[-3:-1]
     if lid[2] > 0.06 and np.linalg.norm(hand[:2] - lid[:2]) < 0.02:  # carrying
@@ -336,9 +340,8 @@ def test_jax_matches_numpy_on_native_episodes(task, rollouts, jitted):
 
 @pytest.mark.parametrize("task", list(EPISODES))
 def test_jax_on_mjx_put_data(task, rollouts):
-  from mujoco import mjx
   impl = "warp"
-  try:
+  try:  # MJX's own jax implementation where warp-lang is not installed
     import warp  # noqa: F401
   except ImportError:
     impl = "jax"
@@ -372,9 +375,6 @@ def test_expert_earns_more_v1_reward_than_zero_actions(task, rollouts):
 
 
 def test_v1_reward_vec_env():
-  from experiments.state_ppo import NativeVecEnv
-  from experiments.v1_reward_env import V1RewardVecEnv
-
   with pytest.raises(ValueError):
     V1RewardVecEnv("drawer-close", 1)
   task, L = "hammer-v3", 6
@@ -419,7 +419,6 @@ def test_jax_on_mjx_env_state(task):
   """v1 reward from the MJX env's batched state (vmap, consts from its episode dict) == numpy
   on a native MjData posed at the same qpos (and the moved box body)."""
   pytest.importorskip("warp")
-  import envs
 
   B = 2
   env = envs.make(f"metaworld/{task}", num_envs=B, render=False, episode_length=500)

@@ -52,7 +52,7 @@ def test_sharded_equals_one_device_and_checkpoints_cross_restore(variant):
       [sys.executable, "-m", "tests.sharding_worker", variant], cwd=ROOT, capture_output=True,
       text=True, timeout=300,
       env=_env(devices=4))
-  lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+  lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
   assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
   r = json.loads(lines[-1][len("RESULT "):])
   assert r["init"] == [0.0, 0]
@@ -69,7 +69,7 @@ def test_mjx_state_restores_across_device_counts():
       [sys.executable, "-m", "tests.mjx_sharding_worker"], cwd=ROOT, capture_output=True,
       text=True, timeout=600,
       env=_env(devices=2))
-  lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+  lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
   assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
   r = json.loads(lines[-1][len("RESULT "):])
   assert r["same_trajectory"] == 0.0, r          # sharding does not change the physics
@@ -109,7 +109,7 @@ def test_two_processes_agree(tmp_path):
       pytest.fail("multi-process run timed out")
   for p, o in zip(procs, outs):
     assert p.returncode == 0, o[-4000:]
-  hashes = [l.split()[-1] for o in outs for l in o.splitlines() if "params sha256" in l]
+  hashes = [line.split()[-1] for o in outs for line in o.splitlines() if "params sha256" in line]
   assert len(hashes) == 2 and hashes[0] == hashes[1], outs
   assert os.path.exists(tmp_path / "mh" / "metrics.csv")       # process 0 writes the run dir
   assert os.path.exists(tmp_path / "mh" / "config.json")

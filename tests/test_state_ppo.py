@@ -4,10 +4,13 @@ import json
 import math
 import os
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from experiments import plot, state_ppo
+from tests.metaworld_native import make_native
 
 
 def test_episode_tracker_aggregates_finished_episodes():
@@ -25,7 +28,6 @@ def test_vec_env_returns_match_native_metaworld_episodes():
   """Zero actions, 6-step episodes, 2 episodes per slot (the slot env is reused for a new random
   MT1 task): every finished episode's return equals the sum of rewards of a FRESH native env of
   that task index stepped the same way, and done fires at our limit, not metaworld's 500."""
-  from tests.metaworld_native import make_native
   L, task = 6, "window-open"
   venv = state_ppo.NativeVecEnv(task, 2, seed=3, episode_length=L)
   venv.reset()
@@ -135,8 +137,6 @@ def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path, 
 def test_recompute_advantages_is_one_epoch_at_a_time_from_the_current_critic():
   # --recompute-advantages with 2 epochs == 2 one-epoch updates, the second on GAE from the
   # critic the first left (one minibatch, so the epochs' shuffles do not matter; no KL stop)
-  import jax
-  import jax.numpy as jnp
   T, N, D, A = 8, 4, 5, 4
   kw = dict(num_envs=N, num_steps=T, minibatch_size=T * N, hidden=16, target_kl=0.0)
   once = state_ppo.make_learner(state_ppo.StatePPOConfig(epochs=1, **kw), D, A)
