@@ -9,6 +9,7 @@ float32 digits); integers (iteration, env_steps, seed, counts) and ``nan`` stay 
 The checkpoint stays out (hundreds of MiB). The rounded copy is read back and checked against the
 original (same columns and rows, every number within the rounding) before the command returns.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,17 +75,21 @@ def keep_run(src: str, dst: str, overwrite: bool = False) -> str:
   shutil.copyfile(os.path.join(src, "config.json"), os.path.join(dst, "config.json"))
   out = os.path.join(dst, "metrics.csv")
   with open(out, "w", newline="") as f:
-    csv.writer(f).writerows(rounded)   # csv's \r\n, as the training writes it
+    csv.writer(f).writerows(rounded)  # csv's \r\n, as the training writes it
   _check_copy(original, _read(out))
   before, after = os.path.getsize(os.path.join(src, "metrics.csv")), os.path.getsize(out)
-  return (f"{dst}: metrics.csv {before / 1024:.0f} KiB -> {after / 1024:.0f} KiB "
-          f"({len(original) - 1} rows), config.json")
+  return (
+    f"{dst}: metrics.csv {before / 1024:.0f} KiB -> {after / 1024:.0f} KiB "
+    f"({len(original) - 1} rows), config.json"
+  )
 
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("src", help="a learning run's folder (config.json, metrics.csv)")
-  p.add_argument("dst", help="the new folder, e.g. benchmarks/results/<date>-<device>-<topic>/runs/<name>")
+  p.add_argument(
+    "dst", help="the new folder, e.g. benchmarks/results/<date>-<device>-<topic>/runs/<name>"
+  )
   p.add_argument("--overwrite", action="store_true", help="replace dst's two files if it exists")
   args = p.parse_args(argv)
   try:

@@ -15,6 +15,7 @@ kernel cache, and packs the CUDA entries as ``cache.tgz.N`` pieces (<= 15 MB) fo
 A module compiled here for sm_90 gets the same cache name as the one an H100 machine builds
 itself (checked on ``mujoco_warp._src.forward``), so the GPU machine finds it in its cache.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,13 +32,20 @@ from warp._src import context as ctx
 
 import envs
 
-DEFAULT_ENVS = ("metaworld/drawer-close", "metaworld/window-open", "metaworld/push-wall",
-                "metaworld/hammer", "metaworld/box-close", "metaworld/peg-unplug-side",
-                "ant", "ant-nocolor")
+DEFAULT_ENVS = (
+  "metaworld/drawer-close",
+  "metaworld/window-open",
+  "metaworld/push-wall",
+  "metaworld/hammer",
+  "metaworld/box-close",
+  "metaworld/peg-unplug-side",
+  "ant",
+  "ant-nocolor",
+)
 
 
-BLOCK_DIMS = {32, 64, 128, 256}   # the values of mujoco_warp's types.BlockDim
-CHEAP_S = 10.0                    # modules that build faster than this get every block_dim
+BLOCK_DIMS = {32, 64, 128, 256}  # the values of mujoco_warp's types.BlockDim
+CHEAP_S = 10.0  # modules that build faster than this get every block_dim
 
 
 def touch_envs(names, image_sizes, num_envs: int = 2) -> None:
@@ -101,13 +109,15 @@ def pack(entries, out: str, piece_mb: int = 15) -> list:
   for k in range(0, len(data), step):
     p = os.path.join(out, f"cache.tgz.{k // step}")
     with open(p, "wb") as f:
-      f.write(data[k:k + step])
+      f.write(data[k : k + step])
     paths.append(p)
   return paths
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   p.add_argument("--envs", nargs="+", default=list(DEFAULT_ENVS))
   p.add_argument("--image-sizes", nargs="+", type=int, default=[64])
   p.add_argument("--arch", type=int, default=90, help="CUDA arch (90 = Hopper: H100, H200)")
