@@ -67,7 +67,8 @@ def test_convs_only_flops_are_the_four_convs_forward_and_backward(tiny):
 
 
 @pytest.mark.parametrize("argv,msg", [
-    (["--presets", "paper,nosuch"], "unknown preset(s) nosuch; valid presets: paper, fast, reproduction, tiny"),
+    (["--presets", "paper,nosuch"],
+     "unknown preset(s) nosuch; valid presets: paper, fast, reproduction, tiny"),
     (["--dtype", "float16"], "unknown dtype 'float16'; valid: float32, bfloat16"),
 ])
 def test_bad_arguments_fail_with_a_clear_error(argv, msg, capsys, tmp_path):

@@ -8,6 +8,7 @@ Liveness is read from /proc (a zombie is not running) and everything is waited f
 with a generous deadline, so nothing depends on the machine's speed or on how orphans are
 reaped."""
 
+import io
 import json
 import os
 import pathlib
@@ -15,7 +16,6 @@ import signal
 import subprocess
 import sys
 import tarfile
-import io
 import time
 
 import pytest
@@ -26,7 +26,7 @@ LEASE = str(ROOT / "ops" / "lease.sh")
 # `python -m <module> args...` for the modules lease.sh runs; each long-running one waits for
 # SIGINT (set to a handler even though a background job starts with it ignored) and then writes
 # what the real one would: a checkpoint step dir, or an "interrupted" line
-STUB = r'''
+STUB = r"""
 import json, os, signal, sys, time
 module, args = sys.argv[2], sys.argv[3:]
 with open(os.environ["STUB_LOG"], "a") as f:
@@ -59,7 +59,7 @@ elif module == "experiments.eval_sweep":
   out = args[args.index("--out") + 1]
   os.makedirs(out, exist_ok=True)
   open(os.path.join(out, "eval_sweep.csv"), "w").write("condition\nfull\n")
-'''
+"""
 
 
 def _alive(pid: int) -> bool:
@@ -90,12 +90,23 @@ def lease(tmp_path):
   stub = tmp_path / "python"
   stub.write_text(f"#!{sys.executable}\n{STUB}")
   stub.chmod(0o755)
-  env = {**os.environ, "PYTHON": str(stub), "LEASE_TMP": str(lt), "OUT": str(out),
-         "STUB_LOG": str(tmp_path / "calls.jsonl")}
+  env = {
+    **os.environ,
+    "PYTHON": str(stub),
+    "LEASE_TMP": str(lt),
+    "OUT": str(out),
+    "STUB_LOG": str(tmp_path / "calls.jsonl"),
+  }
 
   def run(*steps, **extra):
-    return subprocess.run(["bash", LEASE, *steps], cwd=work, env={**env, **extra},
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+      ["bash", LEASE, *steps],
+      cwd=work,
+      env={**env, **extra},
+      capture_output=True,
+      text=True,
+      timeout=300,
+    )
 
   run.work, run.lt, run.out, run.log = work, lt, out, tmp_path / "calls.jsonl"
   yield run
@@ -116,11 +127,22 @@ def test_runs_outlive_the_call_follow_copies_stop_checkpoints_and_resume(lease):
   assert "cal: queue 1 (e128/hammer/1) started" in r.stdout and "matrix:" in r.stdout
   pids = {f.stem: int(f.read_text()) for f in lease.lt.glob("*.pid")}
   assert set(pids) == {"lease_cal1", "lease_matrix"}
-  assert all(_alive(p) for p in pids.values())   # the call has returned; they run on
+  assert all(_alive(p) for p in pids.values())  # the call has returned; they run on
   matrix_calls = [c for c in _calls(lease) if c[0] == "experiments.matrix"]
   assert matrix_calls == [["experiments.matrix", "next", "--seeds", "1"]]
-  assert ["experiments.calibration", "run", "runs/calibration", "--shapes", "e128", "--tasks",
-          "hammer", "--jobs", "1", "--report-every", "120"] in _calls(lease)
+  assert [
+    "experiments.calibration",
+    "run",
+    "runs/calibration",
+    "--shapes",
+    "e128",
+    "--tasks",
+    "hammer",
+    "--jobs",
+    "1",
+    "--report-every",
+    "120",
+  ] in _calls(lease)
   run_dir = lease.work / "runs" / "wo.keys0-0"
   assert _poll(lambda: (run_dir / "metrics.csv").exists())
   # a second start while they run starts nothing
@@ -142,15 +164,24 @@ def test_runs_outlive_the_call_follow_copies_stop_checkpoints_and_resume(lease):
   # the next start resumes the checkpointed program instead of starting it again
   r = lease("matrix", MATRIX_SEEDS="1")
   assert "--resume runs/wo.keys0-0" in r.stdout
-  assert _poll(lambda: ["experiments.ppo_metaworld", "--resume", "runs/wo.keys0-0",
-                        "--no-progress"] in _calls(lease))
+  assert _poll(
+    lambda: (
+      ["experiments.ppo_metaworld", "--resume", "runs/wo.keys0-0", "--no-progress"] in _calls(lease)
+    )
+  )
   lease("stop", GRACE="60")
   r = lease("eval", EVAL_EPISODES="5")
   assert r.returncode == 0, r.stdout + r.stderr
   assert (lease.out / "eval" / "eval_sweep.csv").exists()
   assert [c for c in _calls(lease) if c[0] == "experiments.eval_sweep"][-1][1:] == [
-      "runs/wo.keys0-0", "--episodes", "5", "--conditions", "all", "--out",
-      str(lease.out / "eval")]
+    "runs/wo.keys0-0",
+    "--episodes",
+    "5",
+    "--conditions",
+    "all",
+    "--out",
+    str(lease.out / "eval"),
+  ]
 
 
 def test_collect_packs_the_calibration_runs_with_where_they_trained(lease):
@@ -170,8 +201,10 @@ def test_collect_packs_the_calibration_runs_with_where_they_trained(lease):
     assert "runs/calibration/box-close.e128.seed1/metrics.csv" in names
     written = t.extractfile("runs/calibration/box-close.e128.seed1/device.txt").read().decode()
     assert written.startswith("CPU: ") and "-core host of an" in written
-    assert t.extractfile("runs/calibration/hammer.e128.seed0/device.txt").read() == \
-        b"CPU: somewhere else\n"
+    assert (
+      t.extractfile("runs/calibration/hammer.e128.seed0/device.txt").read()
+      == b"CPU: somewhere else\n"
+    )
 
 
 def test_cal_starts_from_the_inflight_runs_the_tree_carries(lease):
@@ -182,8 +215,9 @@ def test_cal_starts_from_the_inflight_runs_the_tree_carries(lease):
   here.mkdir(parents=True)
   (here / "checkpoint.msgpack").write_bytes(b"newer")
   (lease.work / "ops" / "inflight" / "calibration" / "box-close.paper.seed0").mkdir()
-  (lease.work / "ops" / "inflight" / "calibration" / "box-close.paper.seed0" /
-   "checkpoint.msgpack").write_bytes(b"older")
+  (
+    lease.work / "ops" / "inflight" / "calibration" / "box-close.paper.seed0" / "checkpoint.msgpack"
+  ).write_bytes(b"older")
   assert lease("cal", CAL_QUEUES="paper/hammer/1").returncode == 0
   cal = lease.work / "runs" / "calibration"
   assert (cal / "hammer.paper.seed1" / "checkpoint.msgpack").read_bytes() == b"ckpt"
