@@ -7,7 +7,7 @@ What it measures, in ONE process on one device (the default JAX device), for eac
                     the chip's attainable dense rate, measured here rather than quoted
                     (2 n^3 FLOPs)
   encoder_fwd_bwd   the real ``networks.ViewEncoder`` (its config from the preset's TrainConfig
-                    through ``ppo.encoder_config``: params float32, convs / Dense in the compute
+                    through ``agent.encoder_config``: params float32, convs / Dense in the compute
                     dtype) forward + gradient wrt its params (not wrt the pixels) of a scalar,
                     ``sum(embeddings * w)`` with a fixed random ``w``, on the joint pass of one
                     PPO minibatch update: 2 x minibatch x V images (clean + masked branch, one
@@ -124,11 +124,12 @@ def bench_preset(name: str, args, out: Dict[str, Any], matmul_tflops: Optional[f
   """Measures ``MEASUREMENTS`` of preset ``name`` into ``out``; ``save()`` after each."""
   import jax
   import jax.numpy as jnp
-  from mfsc_jax import networks, ppo
+  from mfsc_jax import agent as agent_lib
+  from mfsc_jax import networks
 
   cfg = make_config(name, args.dtype, args.tiny)
   dtype = jnp.dtype(cfg.compute_dtype)
-  view_cfg = ppo.encoder_config(cfg).view
+  view_cfg = agent_lib.encoder_config(cfg).view
   V, mb, H, C = args.views, cfg.minibatch_size, cfg.crop_size, 3 * cfg.frame_stack
   n_joint, n_next = 2 * mb * V, mb * V
   layers = conv_shapes(view_cfg, H, C)
@@ -305,11 +306,11 @@ def main(argv=None) -> int:
     p.error(f"--views must be >= 1 (got {args.views})")
   args.matmul_n = args.matmul_n or (256 if args.tiny else 8192)
   args.repeats = args.repeats or (2 if args.tiny else 20)
-  from mfsc_jax import ppo
+  from mfsc_jax import agent as agent_lib
   try:   # config errors (e.g. a crop too small for the convs) before anything compiles
     for name in presets:
       cfg = make_config(name, args.dtype, args.tiny)
-      conv_shapes(ppo.encoder_config(cfg).view, cfg.crop_size, 3 * cfg.frame_stack)
+      conv_shapes(agent_lib.encoder_config(cfg).view, cfg.crop_size, 3 * cfg.frame_stack)
   except config_lib.ConfigError as e:
     p.error(str(e))
 

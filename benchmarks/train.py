@@ -98,7 +98,7 @@ def update_flops(trainer) -> float:
   once per trip. The optimizer step and the minibatch gather are left out (elementwise)."""
   import jax
   import jax.numpy as jnp
-  from mfsc_jax import ppo
+  from mfsc_jax import learner as learner_lib
   cfg, env = trainer.config, trainer.env
   spec = env.observation_spec()
   mb, A = cfg.minibatch_size, env.action_size
@@ -109,9 +109,9 @@ def update_flops(trainer) -> float:
   prop = arg((mb,) + spec["proprio"][0][1:], spec["proprio"][1])
   vec = lambda *s: arg((mb,) + s, jnp.float32)
   # next_pixels at full size: loss_terms reads them only when L_dyn is on, else they drop out
-  batch = ppo.Batch(pixels=pix, next_pixels=pix, proprio=prop, next_proprio=prop,
-                    action=vec(A), log_prob=vec(), value=vec(), advantage=vec(), target=vec(),
-                    reward=vec(), done=vec())
+  batch = learner_lib.Batch(pixels=pix, next_pixels=pix, proprio=prop, next_proprio=prop,
+                            action=vec(A), log_prob=vec(), value=vec(), advantage=vec(),
+                            target=vec(), reward=vec(), done=vec())
   return xla_flops(jax.grad(trainer.loss_terms, has_aux=True), one_seed(seed_state.params),
                    one_seed(seed_state.target_params), batch, arg((2,), jnp.uint32))
 
@@ -305,7 +305,7 @@ def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
   import jax
   import jax.numpy as jnp
   import numpy as np
-  from mfsc_jax import ppo
+  from mfsc_jax import rollout as rollout_lib
 
   S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
   B = S * E
@@ -360,11 +360,10 @@ def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
                      ("done", done)):
           buf[k].append(x)
       st = {k: jnp.stack(v, axis=1) for k, v in buf.items()}  # (S, T, E, ...)
-      traj = ppo.Transition(truncation=jnp.zeros_like(st["done"]), **st)
+      traj = rollout_lib.Transition(truncation=jnp.zeros_like(st["done"]), **st)
       zeros = jnp.zeros((S,), jnp.float32)
-      ro = ppo.Rollout(traj=traj, last_pixels=seeds(pix), last_proprio=seeds(prop),
-                       stats={k: zeros for k in ("episodes", "return_sum", "success_sum",
-                                                 "length_sum", "reward_sum")})
+      ro = rollout_lib.Rollout(traj=traj, last_pixels=seeds(pix), last_proprio=seeds(prop),
+                               stats={k: zeros for k in rollout_lib.EPISODE_SUMS})
       ts = ts.replace(norm=norm, key=keys)
       t0 = time.perf_counter()
       ts, m = trainer.learn(ts, ro)

@@ -141,6 +141,9 @@ class Ant:
   """
 
   reset_accepts_world_keys = True  # reset((num_envs, 2) keys): worlds seeded individually
+  # Running forward has no success criterion: info["success"] is always 0 (envs.core.Env) and
+  # evaluation reports success as NaN.
+  has_success = False
 
   def __init__(self, num_envs: int = 16, image_size: int = 128, render: bool = True,
                frame_stack: int = 2, episode_length: int = 1000, colored: bool = True,
@@ -321,8 +324,8 @@ class Ant:
     zeros = jnp.zeros((b,), jnp.float32)
     terms = {k: zeros for k in ("alive", "progress", "electricity", "stall_torque",
                                 "joints_at_limit")}
-    info = {"truncation": zeros, "termination": zeros, "steps": jnp.zeros((b,), jnp.int32),
-            "key": keys}
+    info = {"truncation": zeros, "termination": zeros, "success": zeros,
+            "steps": jnp.zeros((b,), jnp.int32), "key": keys}
     return State(data=data, obs=self._obs(data, pixels), reward=zeros, done=zeros, info=info,
                  metrics=self._metrics(data, terms))
 
@@ -357,6 +360,7 @@ class Ant:
     pixels = stack_frames(state.obs["pixels"], frame, restart=done)
     f = lambda x: x.astype(jnp.float32)
     info = {"truncation": f(truncated), "termination": f(terminated),
+            "success": jnp.zeros_like(f(done)),
             "steps": jnp.where(done, 0, steps).astype(jnp.int32), "key": keys}
     return State(data=data, obs=self._obs(data, pixels), reward=f(reward), done=f(done),
                  info=info, metrics=metrics)

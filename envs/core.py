@@ -6,7 +6,8 @@ never vmapped by callers.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Dict
+import importlib
+from typing import Any, Callable, Dict, Optional, Protocol, Tuple, runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +23,7 @@ class State:
     obs: ``{"pixels": uint8 (B, V, H, W, C), "state": float32 (B, S), "proprio": float32 (B, P)}``.
     reward: float32 (B,) reward of the step that produced this state.
     done: float32 (B,) 1 where an episode ended at this step (termination or time limit).
-    info: ``(B, ...)`` arrays; always ``truncation``, ``steps``, ``key``.
+    info: ``(B, ...)`` arrays; always ``truncation``, ``success``, ``steps``, ``key``.
     metrics: ``(B,)`` float32 per-step quantities; the trainer logs each one's mean over a
       rollout's steps and worlds as ``env_<name>``, or its maximum when the name starts with
       ``max_`` (see :func:`buffer_metrics`).
@@ -34,6 +35,51 @@ class State:
   done: jax.Array
   info: Dict[str, Any] = struct.field(default_factory=dict)
   metrics: Dict[str, jax.Array] = struct.field(default_factory=dict)
+
+
+@runtime_checkable
+class Env(Protocol):
+  """What every environment provides and the trainer and evaluator rely on (docs/DESIGN.md).
+
+  An env steps a whole world batch of ``num_envs`` worlds at once, inside ``jit``; callers
+  never ``vmap`` it (MJX's batch renderer is one FFI call over all worlds).
+
+  Attributes:
+    num_envs: worlds ``B`` in the batch.
+    views: camera / view names ``V``, in the order of ``obs["pixels"]``'s view axis.
+    image_size: square render size ``H = W`` in pixels.
+    action_size: ``A``; actions are float (B, A), clipped to [-1, 1] by the env.
+    episode_length: time limit in steps (an episode ends at it, reported as ``truncation``).
+    reset_accepts_world_keys: ``reset`` also takes per-world keys ``(num_envs, 2)``, so a
+      world's start does not depend on the batch it is in (the trainer then resets seed ``s``'s
+      worlds from seed ``s``'s keys; else the batch from one key).
+    renderer: the batch renderer (``envs.render.BatchRenderer``) or None (no MJX rendering,
+      e.g. toy/reach's jnp drawing or ``render=False``); sharded training on CPU refuses a
+      rendering env.
+    has_success: the task has a success criterion. ``info["success"]`` is always present
+      (float32 (B,) 0/1, 1 while the task is solved at that step); without a criterion it is
+      always 0 and evaluation reports success as NaN.
+  """
+
+  num_envs: int
+  views: Tuple[str, ...]
+  image_size: int
+  action_size: int
+  episode_length: int
+  reset_accepts_world_keys: bool
+  renderer: Optional[Any]
+  has_success: bool
+
+  def observation_spec(self) -> Dict[str, Tuple[Tuple[int, ...], Any]]:
+    """``{"pixels": ((B, V, H, W, C), uint8), "state": ((B, S), float32), "proprio": ((B, P),
+    float32)}``: shape and dtype of each ``obs`` entry (``C`` = 3 x frame stack)."""
+
+  def reset(self, key: jax.Array) -> "State":
+    """New episodes in every world from one PRNG key (or per-world keys, see above)."""
+
+  def step(self, state: "State", action: jax.Array) -> "State":
+    """One step of every world; worlds whose episode ended start a new one inside ``step``
+    (``done`` is 1 in the returned state and ``obs`` is already the new episode's first)."""
 
 
 def world_keys(key, num_envs: int) -> jax.Array:
@@ -98,7 +144,6 @@ _FAMILIES = {"metaworld": "envs.metaworld", "ant": "envs.ant", "toy": "envs.toy"
 
 def _load_builtin(modules=tuple(_FAMILIES.values())) -> None:
   # Imported lazily: building the registry must not import mujoco-warp for users of one env.
-  import importlib
   for module in modules:
     try:
       importlib.import_module(module)

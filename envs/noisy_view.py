@@ -172,10 +172,10 @@ class NoisyView:
     self.episode_length = env.episode_length
     self.views = tuple(env.views) + (name,)
     self.task_views = tuple(env.views)
-    self.reset_accepts_world_keys = getattr(env, "reset_accepts_world_keys", False)
+    self.reset_accepts_world_keys = env.reset_accepts_world_keys
     self.stream = NoiseStream(self.image_size, **stream_options)
 
-  def __getattr__(self, item):  # task, spec, ... of the inner env
+  def __getattr__(self, item):  # renderer, has_success, task, spec, ... of the inner env
     if item == "env":
       raise AttributeError(item)
     return getattr(self.env, item)

@@ -35,6 +35,8 @@ class ToyReach:
   """Batch-level 2-D reach with multi-view pixel observations."""
 
   reset_accepts_world_keys = True  # reset((num_envs, 2) keys): worlds seeded individually
+  renderer = None                  # pixels drawn in jnp (envs.core.Env)
+  has_success = True               # within success_radius of the goal
 
   def __init__(self, num_envs: int = 16, image_size: int = 32,
                views: Sequence[str] = ("view1", "view2", "view3"), frame_stack: int = 1,

@@ -174,7 +174,7 @@ def resolve_config(exp: Experiment, args) -> Tuple[TrainConfig, Tuple[str, ...]]
   return TrainConfig(**values), tuple(explicit)
 
 
-env_options = config_lib.env_options  # one definition, shared with mfsc_jax.evaluate
+env_options = config_lib.env_options  # one definition, shared with mfsc_jax.run_io
 
 
 def check_env(exp: Experiment, cfg: TrainConfig) -> None:
@@ -305,7 +305,7 @@ def _error(prog: str, msg: str) -> int:
 def _load_run_config(run_dir: str) -> TrainConfig:
   if not os.path.exists(os.path.join(run_dir, "config.json")):
     raise ConfigError(f"--resume {run_dir}: no config.json there (not a run directory)")
-  from mfsc_jax.evaluate import load_run_config  # the one reader of a run's config.json
+  from mfsc_jax.run_io import load_run_config  # the one reader of a run's config.json
   return load_run_config(run_dir)[0]
 
 

@@ -77,9 +77,9 @@ def parameter_groups(grads) -> Dict[str, object]:
 
 def fused_error(z16, z32) -> float:
   """median |z16_i - z32_i| / median |z32_i - z32_j| (i != j) for fused states (N, d):
-  ``mfsc_jax.evaluate.relative_shift`` of bfloat16's states from float32's."""
-  from mfsc_jax import evaluate as ev
-  return ev.relative_shift(z32, z16)
+  ``mfsc_jax.analysis.relative_shift`` of bfloat16's states from float32's."""
+  from mfsc_jax import analysis
+  return analysis.relative_shift(z32, z16)
 
 
 def _terms(cfg) -> List[str]:
@@ -115,11 +115,11 @@ def term_gradients(trainer):
 
 def rollout_minibatches(trainer, ts, ro, rng):
   """One seed's rollout ``ro`` (of train state ``ts``) as two disjoint minibatches A and B
-  (``mfsc_jax.ppo.Batch``) of ``minibatch_size`` samples, as many as ``loss_terms`` draws masks
+  (``mfsc_jax.learner.Batch``) of ``minibatch_size`` samples, as many as ``loss_terms`` draws masks
   for, with ``learn``'s GAE advantages and targets; ``rng`` (numpy Generator) draws the split."""
   import jax
   import jax.numpy as jnp
-  from mfsc_jax import ppo
+  from mfsc_jax import learner as learner_lib
   cfg = trainer.config
   traj = jax.tree.map(lambda x: x[0], ro.traj)                       # (T, E, ...)
   adv, target = (x[0] for x in trainer.advantages(ts.params, ro))
@@ -133,11 +133,11 @@ def rollout_minibatches(trainer, ts, ro, rng):
 
   def batch(idx):
     pick = lambda x: flat(x)[idx]
-    return ppo.Batch(pixels=pick(traj.pixels), next_pixels=pick(nxt_pix),
-                     proprio=pick(traj.proprio), next_proprio=pick(nxt_prop),
-                     action=pick(traj.action), log_prob=pick(traj.log_prob),
-                     value=pick(traj.value), advantage=pick(adv), target=pick(target),
-                     reward=pick(traj.reward), done=pick(traj.done))
+    return learner_lib.Batch(pixels=pick(traj.pixels), next_pixels=pick(nxt_pix),
+                             proprio=pick(traj.proprio), next_proprio=pick(nxt_prop),
+                             action=pick(traj.action), log_prob=pick(traj.log_prob),
+                             value=pick(traj.value), advantage=pick(adv), target=pick(target),
+                             reward=pick(traj.reward), done=pick(traj.done))
 
   mb = cfg.minibatch_size
   return batch(order[:mb]), batch(order[mb:2 * mb])
@@ -148,14 +148,14 @@ def rows_for_rollout(grads32, grads16, cfg32, cfg16, params, target_params, a, b
   """The table rows of one seed's minibatches ``a`` and ``b`` (:func:`rollout_minibatches`) at
   ``params``: see the module docstring. ``grads32`` / ``grads16``: :func:`term_gradients` of
   the float32 and bfloat16 trainers (configs ``cfg32`` / ``cfg16``, else equal)."""
-  from mfsc_jax import evaluate as ev
+  from mfsc_jax import analysis
   g32a = grads32(params, target_params, a, key)
   g32b = grads32(params, target_params, b, key)
   g16a = grads16(params, target_params, a, key)
   g16b = grads16(params, target_params, b, key)
-  z32 = ev.fused_states(params, cfg32, a.pixels, a.proprio)
-  z16 = ev.fused_states(params, cfg16, a.pixels, a.proprio)
-  f_err, spread = fused_error(z16, z32), ev.unit_spread(z32)
+  z32 = analysis.fused_states(params, cfg32, a.pixels, a.proprio)
+  z16 = analysis.fused_states(params, cfg16, a.pixels, a.proprio)
+  f_err, spread = fused_error(z16, z32), analysis.unit_spread(z32)
   rows = []
   for term in g32a:
     ref, other, low, low_b = (parameter_groups(g[term]) for g in (g32a, g32b, g16a, g16b))

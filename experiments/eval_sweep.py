@@ -78,7 +78,8 @@ def evaluate_run(run_dir: str, conditions: str, episodes: int, modes,
                  key_seed: Optional[int]) -> List[Dict]:
   import jax
   from mfsc_jax import evaluate as ev
-  config, params, info = ev.load_run(run_dir, step)
+  from mfsc_jax import run_io
+  config, params, info = run_io.load_run(run_dir, step)
   key = None if key_seed is None else jax.random.PRNGKey(key_seed)
   t0 = time.time()
   result = ev.evaluate(params, config, None, conditions, seeds, episodes, parallel_episodes,

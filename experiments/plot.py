@@ -401,7 +401,7 @@ def plot_condition_bars(csv_paths: Sequence[str], out_dir: str, metric: str = "s
   are pooled by their per-seed values; a run trained with the noisy view shares its label's
   colour (its rows are the ``noisy`` condition)."""
   from experiments.eval_sweep import read_csv
-  from mfsc_jax.evaluate import t_interval
+  from mfsc_jax.analysis import t_interval
   plt = _plt()
   os.makedirs(out_dir, exist_ok=True)
   pooled: Dict[str, Dict[Tuple[str, str], List[float]]] = {}
@@ -549,22 +549,25 @@ def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
   ``params`` / ``config`` may be given instead of reading ``run_dir``'s checkpoint."""
   import jax
   import jax.numpy as jnp
-  from mfsc_jax import evaluate as ev
+  from mfsc_jax import agent as agent_lib
+  from mfsc_jax import analysis
+  from mfsc_jax import run_io
   noisy = False
   if params is None:
-    config, params, info = ev.load_run(run_dir, step)
+    config, params, info = run_io.load_run(run_dir, step)
     noisy = info["noisy_view"]
   if config.algo != "mfsc":
     raise ValueError(f"{run_dir}: attention / Grad-CAM need an MFSC run (algo {config.algo!r})")
   os.makedirs(out_dir, exist_ok=True)
   p = jax.tree.map(lambda x: x[seed], params)
-  env = ev.make_eval_env(config, num_envs, noisy)
-  pix, prop = ev.collect_observations(p, config, env, steps, jax.random.PRNGKey(seed))
+  env = run_io.make_eval_env(config, num_envs, noisy)
+  pix, prop = analysis.collect_observations(p, config, env, steps, jax.random.PRNGKey(seed))
   flat_pix = pix.reshape((-1,) + pix.shape[2:])
   flat_prop = prop.reshape((-1,) + prop.shape[2:])
-  cams, attn, _ = jax.jit(lambda a, b: ev.grad_cam(p, config, a, b, target))(flat_pix, flat_prop)
+  cams, attn, _ = jax.jit(lambda a, b: analysis.grad_cam(p, config, a, b, target))(flat_pix,
+                                                                                    flat_prop)
   name = os.path.basename(os.path.normpath(run_dir))
-  crop = np.asarray(ev.network_input(config, flat_pix)[0])
+  crop = np.asarray(agent_lib.network_input(config, flat_pix)[0])
   what = ("[state]-token attention (last block)" if config.fusion == "attention" else
           f"{config.fusion} fusion's fixed weights (w/o SAFM: no attention)")
   paths = [plot_attention(crop[0], np.asarray(attn), env.views,
@@ -575,7 +578,7 @@ def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
   paths.append(plot_gradcam(crop[idx], np.asarray(cams)[idx], env.views,
                             os.path.join(out_dir, f"gradcam_{name}.png"),
                             f"{name} seed {seed}: Grad-CAM of {target}"))
-  bias, spread = ev.action_dependence(p, config, flat_pix, flat_prop)
+  bias, spread = analysis.action_dependence(p, config, flat_pix, flat_prop)
   paths.append(plot_action_dependence(bias, spread, os.path.join(out_dir, f"policy_{name}.png"),
                                       f"{name} seed {seed}: policy mean over "
                                       f"{flat_pix.shape[0]} observations"))

@@ -19,8 +19,8 @@ head shape, not the pixels, is what PPO cannot learn window-open through.
 
 Reused from the project, not rewritten: ``mfsc_jax.losses.ppo_loss`` / ``gae`` /
 ``gaussian_log_prob`` / ``gaussian_entropy`` and ``mfsc_jax.normalize.update_reward_norm``
-(rewards divided by the running std of the discounted return, clipped to +-10). The update
-follows ``mfsc_jax.ppo.make_train``: GAE with ``truncations = 0`` (time limit treated as
+(rewards divided by the running std of the discounted return, clipped to +-10), and the pixel
+learner's update itself, ``mfsc_jax.update`` (``advantages``, ``run_epochs``): GAE with ``truncations = 0`` (time limit treated as
 terminal, the project default ``bootstrap_truncation=False``), ``epochs x minibatches`` Adam
 steps (clip 0.5 global norm, lr 2e-4, eps 1e-5) in one ``lax.scan``, target-KL early stop
 (once an epoch's mean approx_kl > 1.5 * target_kl, later epochs' updates are masked out),
@@ -61,7 +61,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -314,7 +313,7 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
   import jax.numpy as jnp
   import optax
 
-  from mfsc_jax import losses, networks, normalize
+  from mfsc_jax import losses, networks, normalize, update
 
   class MLP(nn.Module):
     out: int
@@ -354,8 +353,6 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
   mb = cfg.minibatch_size
   if n % mb:
     raise ValueError(f"num_envs*num_steps={n} not divisible by minibatch_size={mb}")
-  num_mb = n // mb
-  kl_limit = 1.5 * cfg.target_kl if cfg.target_kl else jnp.inf
 
   def init(key):
     params = net.init(key, jnp.zeros((1, obs_dim)))
@@ -397,10 +394,10 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
                            cfg.clip_eps, cfg.vf_coef, cfg.ent_coef, True)
 
   def advantages(values, last_value, traj):
-    """GAE over the rollout: (T, N) values, (N,) last value -> flat (T*N,) adv and targets."""
-    adv, targets = losses.gae(traj["reward"], values, traj["done"],
-                              jnp.zeros_like(traj["done"]), last_value, cfg.gamma,
-                              cfg.gae_lambda)
+    """GAE over the rollout: (T, N) values, (N,) last value -> flat (T*N,) adv and targets
+    (the time limit treated as terminal)."""
+    adv, targets = update.advantages(traj["reward"], values, traj["done"], traj["done"],
+                                     last_value, cfg.gamma, cfg.gae_lambda)
     return adv.reshape(n), targets.reshape(n)
 
   @jax.jit
@@ -411,36 +408,24 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
     flat = {"obs": traj["obs"].reshape(n, -1), "action": traj["action"].reshape(n, -1),
             "log_prob": traj["log_prob"].reshape(n), "adv": adv, "target": targets}
 
-    def mb_step(carry, idx, data):
-      params, opt_state, active = carry
-      b = jax.tree.map(lambda x: x[idx], data)
+    def epoch_data(learner):  # --recompute-advantages: from the critic as this epoch starts
+      values = value_fn(learner[0], flat["obs"]).reshape(T, N)
+      adv_e, targets_e = advantages(values, value_fn(learner[0], last_obs), traj)
+      return {**flat, "adv": adv_e, "target": targets_e}
+
+    def update_minibatch(learner, idx, _, data):
+      params, opt_state = learner
+      b = jax.tree.map(lambda x: x[idx], flat if data is None else data)
       grads, metrics = jax.grad(loss_fn, has_aux=True)(params, b)
       updates, new_opt = tx.update(grads, opt_state, params)
       new_params = optax.apply_updates(params, updates)
       metrics["grad_norm"] = optax.tree.norm(grads)
-      sel = lambda a, b_: jax.tree.map(lambda x, y: jnp.where(active, x, y), a, b_)
-      return (sel(new_params, params), sel(new_opt, opt_state), active), metrics
+      return (new_params, new_opt), metrics
 
-    def epoch_step(carry, k):
-      perm = jax.random.permutation(k, n).reshape(num_mb, mb)
-      data = flat
-      if cfg.recompute_advantages:  # from the critic as this epoch starts
-        values = value_fn(carry[0], flat["obs"]).reshape(T, N)
-        adv_e, targets_e = advantages(values, value_fn(carry[0], last_obs), traj)
-        data = {**flat, "adv": adv_e, "target": targets_e}
-      carry, metrics = jax.lax.scan(functools.partial(mb_step, data=data), carry, perm)
-      params, opt_state, active = carry
-      metrics = jax.tree.map(jnp.mean, metrics)
-      metrics["active"] = active.astype(jnp.float32)
-      active = active & (metrics["approx_kl"] <= kl_limit)
-      return (params, opt_state, active), metrics
-
-    (params, opt_state, _), metrics = jax.lax.scan(
-        epoch_step, (params, opt_state, jnp.ones((), bool)),
-        jax.random.split(key, cfg.epochs))
-    w = metrics.pop("active")
-    metrics = jax.tree.map(lambda m: jnp.sum(m * w) / jnp.maximum(jnp.sum(w), 1.0), metrics)
-    metrics["epochs"] = jnp.sum(w)
+    (params, opt_state), metrics = update.run_epochs(
+        update_minibatch, (params, opt_state), key, epochs=cfg.epochs, num_samples=n,
+        minibatch_size=mb, target_kl=cfg.target_kl, minibatch_keys=False,
+        prepare_epoch=epoch_data if cfg.recompute_advantages else None)
     metrics["value_mean"] = jnp.mean(traj["value"])
     metrics["adv_std_raw"] = jnp.std(adv)
     return params, opt_state, metrics

@@ -141,6 +141,27 @@ class Checkpointer:
       out.append(v)
     return jax.tree.unflatten(treedef, out), host
 
+  def restore_leading(self, template, step: Optional[int] = None):
+    """The saved state's first leaves, restored into ``template``'s structure (arrays or
+    ``ShapeDtypeStruct``s): for a template of the state's leading fields, e.g. the params of a
+    ``ppo.TrainState`` (its first field), without the rest of the state's structure (no
+    training-sized env needed). Raises ValueError where a saved leaf's shape differs from the
+    template's or the checkpoint has fewer leaves."""
+    step = self.latest_step() if step is None else step
+    if step is None:
+      raise FileNotFoundError(f"no checkpoint in {self.directory}")
+    flat = self._mgr.restore(step, args=ocp.args.StandardRestore())
+    leaves, treedef = jax.tree.flatten(template)
+    out = []
+    for i, t in enumerate(leaves):
+      v = flat.get(f"leaf_{i:05d}")
+      if v is None or tuple(v.shape) != tuple(t.shape):
+        raise ValueError(f"checkpoint {self.directory}/{step}: leaf {i} is "
+                         f"{None if v is None else tuple(v.shape)}, the template's "
+                         f"{tuple(t.shape)}")
+      out.append(jnp.asarray(v, t.dtype))
+    return jax.tree.unflatten(treedef, out)
+
   def wait(self) -> None:
     self._mgr.wait_until_finished()
 

@@ -41,7 +41,8 @@ call in every process; the mesh then spans ``jax.devices()`` of all processes.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Optional
+import dataclasses
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -231,36 +232,41 @@ def put(tree, shardings):
   return jax.tree.map(one, tree, shardings)
 
 
-def _spec_prefix(state_cls, norm_cls):
-  """PartitionSpec prefix of a TrainState: env leaves and (S, E) arrays split over envs, the
-  learner (params, optimiser, normaliser moments, keys) replicated."""
-  split = P(None, AXIS)
-  return state_cls(params=P(), target_params=P(), opt_state=P(),
-                   norm=norm_cls(mean=P(), var=P(), count=P(), returns=split),
-                   env_state=P(AXIS), key=P(), iteration=P(), ep_return=split,
-                   ep_length=split, ep_success=split, ep_counted=split, act_mask=split)
+WORLD_AXIS = "world_axis"
 
 
-def _full(prefix, tree):
-  is_spec = lambda x: isinstance(x, (P, NamedSharding))
-  return jax.tree.map(lambda s, sub: jax.tree.map(lambda _: s, sub), prefix, tree,
-                      is_leaf=is_spec)
+def world_axis(axis: int):
+  """Dataclass field metadata of a train-state field that holds per-world data along ``axis``
+  (``struct.field(metadata=world_axis(1))``): its leaves are split over the devices there;
+  leaves with fewer axes (a seed's scalars) and fields without it are replicated."""
+  return {WORLD_AXIS: axis}
 
 
-def shard_trainer(init_from_seed_keys, train_chunk, seed_keys, state_cls, norm_cls,
-                  num_seeds: int, devices: int):
+def partition_specs(state):
+  """The PartitionSpec of every leaf of ``state`` (a dataclass pytree, e.g. an abstract
+  ``ppo.TrainState``), from its fields' :func:`world_axis` metadata."""
+  def field_specs(value, axis):
+    split = P() if axis is None else P(*([None] * axis), AXIS)
+    return jax.tree.map(lambda x: split if axis is not None and x.ndim > axis else P(), value)
+  return state.replace(**{f.name: field_specs(getattr(state, f.name), f.metadata.get(WORLD_AXIS))
+                          for f in dataclasses.fields(state)})
+
+
+def shard_trainer(init_from_seed_keys, train_chunk, seed_keys, num_seeds: int, devices: int):
   """``shard_map`` + ``jit`` of the per-device ``init_from_seed_keys`` / ``train_chunk``
   (written against :class:`Sharded`) over a mesh of ``devices``. Returns ``(init_from_seed_keys,
   init, train_chunk)`` taking and returning states in the one-device (checkpoint) layout;
   ``train_chunk`` first places a state that is not yet on the mesh (restored, one-device)."""
   m = mesh(devices)
-  specs = _spec_prefix(state_cls, norm_cls)
-  shardings = jax.tree.map(lambda s: NamedSharding(m, s), specs,
-                           is_leaf=lambda x: isinstance(x, P))
-  rep = NamedSharding(m, P())
   smap = lambda f, i, o: jax.shard_map(f, mesh=m, in_specs=i, out_specs=o, check_vma=False)
   # check_vma=False: MJX-Warp's env.step has lax.cond branches whose outputs mix values that
   # are device-varying and replicated, which the varying-axes type check rejects.
+  keys = jax.ShapeDtypeStruct((num_seeds, 2), jnp.uint32)
+  one_device_state = jax.eval_shape(smap(init_from_seed_keys, P(), P()), keys)  # local shapes
+  specs = partition_specs(one_device_state)
+  is_spec = lambda x: isinstance(x, P)
+  shardings = jax.tree.map(lambda s: NamedSharding(m, s), specs, is_leaf=is_spec)
+  rep = NamedSharding(m, P())
 
   def layout(ts, to_device_major):
     return ts.replace(env_state=permute_worlds(ts.env_state, num_seeds, devices,
@@ -279,6 +285,6 @@ def shard_trainer(init_from_seed_keys, train_chunk, seed_keys, state_cls, norm_c
                     donate_argnums=0)
 
   def train_chunk_placed(ts):
-    return chunk_j(put(ts, _full(shardings, ts)))
+    return chunk_j(put(ts, shardings))
 
   return init_j, init, train_chunk_placed

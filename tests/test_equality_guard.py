@@ -63,7 +63,7 @@ def test_recorded_checkpoint_resumes_to_the_recorded_end(toy_mfsc):
   reader loads the same params from it."""
   import envs
   from mfsc_jax import checkpoint as ckpt_lib
-  from mfsc_jax.evaluate import load_run
+  from mfsc_jax.run_io import load_run
   trainer = toy_mfsc[0]
   ck = ckpt_lib.Checkpointer(os.path.join(guard.RUN_DIR, "checkpoints"))
   template = jax.eval_shape(trainer.init, jax.random.PRNGKey(guard.KEY))

@@ -12,9 +12,11 @@ from scipy import stats
 
 import envs
 from envs.noisy_view import NOISE_VIEW, NoisyView, NoiseStream
+from mfsc_jax import agent as agent_lib
+from mfsc_jax import analysis
 from mfsc_jax import config as config_lib
 from mfsc_jax import evaluate as ev
-from mfsc_jax import networks, ppo
+from mfsc_jax import networks, ppo, run_io
 
 # A very small MFSC agent on toy/reach (16 px renders, no crop).
 TINY = config_lib.preset("tiny", image_size=16, crop_size=16, mask_grid=4, cnn_channels=4,
@@ -22,12 +24,13 @@ TINY = config_lib.preset("tiny", image_size=16, crop_size=16, mask_grid=4, cnn_c
 
 
 def _init_params(cfg, env, num_seeds, key=0):
-  agent = ev.make_agent(cfg, env.action_size)
+  agent = agent_lib.make_agent(cfg, env.action_size)
   spec = env.observation_spec()
   v, c = spec["pixels"][0][1], spec["pixels"][0][-1]
 
   def init(k):
-    pix, _ = ev.network_input(cfg, jnp.zeros((1, v, env.image_size, env.image_size, c), jnp.uint8))
+    pix, _ = agent_lib.network_input(
+        cfg, jnp.zeros((1, v, env.image_size, env.image_size, c), jnp.uint8))
     return agent.init(k, pix, jnp.zeros((1, spec["proprio"][0][-1])),
                       jnp.zeros((1, env.action_size)))
 
@@ -41,16 +44,16 @@ def _init_params(cfg, env, num_seeds, key=0):
 @pytest.mark.parametrize("confidence", [0.9, 0.95])
 def test_t_interval_matches_scipy(n, confidence):
   x = np.random.default_rng(n).normal(3.0, 2.0, n)
-  mean, lo, hi = ev.t_interval(x, confidence)
+  mean, lo, hi = analysis.t_interval(x, confidence)
   ref = stats.t.interval(confidence, n - 1, loc=x.mean(), scale=stats.sem(x))
   np.testing.assert_allclose([lo, hi], ref, rtol=1e-10)
   assert mean == pytest.approx(x.mean())
 
 
 def test_t_interval_degenerate():
-  assert np.isnan(ev.t_interval([1.0])[1]) and ev.t_interval([1.0])[0] == 1.0
-  assert np.isnan(ev.t_interval([])[0])
-  m, lo, hi = ev.t_interval([1.0, np.nan, 3.0])  # NaNs dropped
+  assert np.isnan(analysis.t_interval([1.0])[1]) and analysis.t_interval([1.0])[0] == 1.0
+  assert np.isnan(analysis.t_interval([])[0])
+  m, lo, hi = analysis.t_interval([1.0, np.nan, 3.0])  # NaNs dropped
   np.testing.assert_allclose([lo, hi], stats.t.interval(0.95, 1, loc=2.0, scale=stats.sem([1, 3])))
 
 
@@ -83,20 +86,20 @@ def test_expand_conditions():
 def test_missing_view_is_the_mask_token():
   env = envs.make("toy/reach", num_envs=4, image_size=16)
   params = jax.tree.map(lambda x: x[0], _init_params(TINY, env, 1))
-  agent = ev.make_agent(TINY, env.action_size)
+  agent = agent_lib.make_agent(TINY, env.action_size)
   state = jax.jit(env.reset)(jax.random.PRNGKey(1))
   pix, prop = state.obs["pixels"], state.obs["proprio"]
   mask = jnp.array([[True, False, True]] * 4)
-  encode = jax.jit(lambda p, m: ev.policy_outputs(agent, TINY, params, p, prop, m)[3])
+  encode = jax.jit(lambda p, m: agent_lib.policy_outputs(agent, TINY, params, p, prop, m)[3])
   out = encode(pix, mask)
-  enc = networks.MFSCEncoder(ppo.encoder_config(TINY))
+  enc = networks.MFSCEncoder(agent_lib.encoder_config(TINY))
   ref = enc.apply({"params": params["params"]["encoder"]}, pix, mask, prop)
   np.testing.assert_allclose(out.fused, ref.fused, atol=1e-6)
   # the substituted embedding is the learnt mask token (checked at the fusion input)
-  emb = networks.ViewEncoder(ppo.encoder_config(TINY).view).apply(
+  emb = networks.ViewEncoder(agent_lib.encoder_config(TINY).view).apply(
       {"params": params["params"]["encoder"]["view_encoder"]}, networks.scale_pixels(pix))
   token = params["params"]["encoder"]["fusion"]["mask_token"]
-  fusion = networks.FusionTransformer(ppo.encoder_config(TINY).transformer)
+  fusion = networks.FusionTransformer(agent_lib.encoder_config(TINY).transformer)
   fp = {"params": params["params"]["encoder"]["fusion"]}
   by_token = fusion.apply(fp, emb.at[:, 1].set(token))[0]
   np.testing.assert_allclose(fusion.apply(fp, emb, mask)[0], by_token, atol=1e-6)
@@ -111,7 +114,7 @@ def test_missing_view_is_the_mask_token():
 def test_baseline_missing_view_is_zeros():
   cfg = TINY.replace(algo="ppo")
   pix = jnp.asarray(np.random.default_rng(0).integers(0, 256, (2, 3, 16, 16, 3)), jnp.uint8)
-  x, m = ev.network_input(cfg, pix, jnp.array([[True, False, True]] * 2))
+  x, m = agent_lib.network_input(cfg, pix, jnp.array([[True, False, True]] * 2))
   assert m is None and x.shape == (2, 1, 16, 16, 9)
   np.testing.assert_array_equal(x[..., 3:6], 0.0)
   np.testing.assert_allclose(x[:, 0, ..., :3], networks.scale_pixels(pix[:, 0]))
@@ -123,7 +126,7 @@ class _ScrambleView:
   def __init__(self, env, index, first_world=0):
     self.env, self.index, self.first = env, index, first_world
     for k in ("num_envs", "action_size", "image_size", "frame_stack", "episode_length", "views",
-              "reset_accepts_world_keys"):
+              "reset_accepts_world_keys", "renderer", "has_success"):
       setattr(self, k, getattr(env, k))
 
   def observation_spec(self):
@@ -238,13 +241,13 @@ def test_grad_cam_shapes():
   env = envs.make("toy/reach", num_envs=2, image_size=16)
   params = jax.tree.map(lambda x: x[0], _init_params(TINY, env, 1))
   s = jax.jit(env.reset)(jax.random.PRNGKey(0))
-  cams, attn, feat = jax.jit(lambda p, x, q: ev.grad_cam(p, TINY, x, q, "action:0"))(
+  cams, attn, feat = jax.jit(lambda p, x, q: analysis.grad_cam(p, TINY, x, q, "action:0"))(
       params, s.obs["pixels"], s.obs["proprio"])
   assert cams.shape == (2, 3, 7, 7) and feat.shape == (2, 3, 7, 7, 4)
   assert float(cams.min()) >= 0 and float(cams.max()) <= 1 + 1e-6
   np.testing.assert_allclose(attn.sum(-1), 1.0, atol=1e-5)
   with pytest.raises(ValueError):
-    ev.grad_cam(params, TINY.replace(algo="ppo"), s.obs["pixels"], s.obs["proprio"])
+    analysis.grad_cam(params, TINY.replace(algo="ppo"), s.obs["pixels"], s.obs["proprio"])
 
 
 # --------------------------------------------------------------------------- end to end
@@ -256,7 +259,7 @@ def test_grad_cam_shapes():
 def test_load_run_params_match_checkpoint(trained_run):
   import json
   from mfsc_jax import checkpoint as ckpt_lib
-  config, params, info = ev.load_run(trained_run)
+  config, params, info = run_io.load_run(trained_run)
   assert info["step"] == 1 and info["env_views"] == ("view1", "view2", "view3")
   # reference: the whole train state restored into make_train's template
   with open(os.path.join(trained_run, "config.json")) as f:
@@ -291,13 +294,13 @@ def test_eval_sweep_end_to_end(trained_run, tmp_path):
 def test_action_dependence_separates_open_loop_from_closed_loop(trained_run):
   """The trained policy's mean varies over the observations it visits (spread > 0). With the
   actor's kernel zeroed it acts open-loop: spread exactly 0 and bias = the actor's bias."""
-  config, params, _ = ev.load_run(trained_run)
+  config, params, _ = run_io.load_run(trained_run)
   p = jax.tree.map(lambda x: x[0], params)
-  env = ev.make_eval_env(config, 2)
-  pix, prop = ev.collect_observations(p, config, env, 4, jax.random.PRNGKey(0),
+  env = run_io.make_eval_env(config, 2)
+  pix, prop = analysis.collect_observations(p, config, env, 4, jax.random.PRNGKey(0),
                                       deterministic=False)
   pix, prop = pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:])
-  bias, spread = ev.action_dependence(p, config, pix, prop)
+  bias, spread = analysis.action_dependence(p, config, pix, prop)
   assert bias.shape == spread.shape == (env.action_size,)
   assert np.all(spread > 1e-7), spread
   actor = p["params"]["actor_critic"]["actor"]
@@ -305,7 +308,7 @@ def test_action_dependence_separates_open_loop_from_closed_loop(trained_run):
   open_loop = jax.tree.map(lambda x: x, p)
   open_loop["params"]["actor_critic"]["actor"] = {"kernel": jnp.zeros_like(actor["kernel"]),
                                                   "bias": jnp.asarray(b)}
-  bias0, spread0 = ev.action_dependence(open_loop, config, pix, prop)
+  bias0, spread0 = analysis.action_dependence(open_loop, config, pix, prop)
   np.testing.assert_array_equal(spread0, 0.0)
   np.testing.assert_allclose(bias0, b, rtol=1e-6)
 
@@ -335,12 +338,12 @@ def test_cli_noisy_view_trains_with_a_4th_view(tmp_path):
   assert meta["config"]["noisy_view"] is True
   assert meta["env_views"] == ["view1", "view2", "view3", NOISE_VIEW]
   assert "noisy_view" not in meta["env_options"]        # a wrapper, not an envs.make option
-  assert ev.run_uses_noisy_view(meta)
+  assert run_io.run_uses_noisy_view(meta)
   with open(os.path.join(run, "metrics.csv")) as f:
     rows = list(csv.DictReader(f))
   assert len(rows) == 1 and np.isfinite(float(rows[0]["loss"]))
   # the trained network saw V+1 = 4 views: positional embedding of [state] + 4 views
-  config, params, info = ev.load_run(run)
+  config, params, info = run_io.load_run(run)
   assert config.noisy_view and info["noisy_view"]
   assert info["env_views"] == ("view1", "view2", "view3", NOISE_VIEW)
   assert params["params"]["encoder"]["fusion"]["pos_embedding"].shape[-2] == 4 + 1

@@ -8,8 +8,8 @@ import jax
 import numpy as np
 
 from experiments import fused_spread
-from mfsc_jax import evaluate as ev
-from mfsc_jax import networks, ppo
+from mfsc_jax import agent as agent_lib
+from mfsc_jax import analysis, networks, run_io
 
 
 def test_unit_spread_is_the_mean_pairwise_cosine_distance():
@@ -17,10 +17,10 @@ def test_unit_spread_is_the_mean_pairwise_cosine_distance():
   x = rng.normal(size=(40, 7)) + np.array([3.0] + [0.0] * 6)      # a common direction
   u = x / np.linalg.norm(x, axis=1, keepdims=True)
   pairwise = np.mean(1.0 - u @ u.T)                                # over all (i, j), i = j too
-  assert np.isclose(ev.unit_spread(x), pairwise, rtol=1e-10)
-  assert np.isclose(ev.unit_spread(5.0 * x), pairwise, rtol=1e-10)  # lengths do not count
-  assert abs(ev.unit_spread(np.tile(x[:1], (9, 1)))) < 1e-12         # one direction: 0
-  assert np.isclose(ev.unit_spread(np.concatenate([np.eye(7), -np.eye(7)])), 1.0)
+  assert np.isclose(analysis.unit_spread(x), pairwise, rtol=1e-10)
+  assert np.isclose(analysis.unit_spread(5.0 * x), pairwise, rtol=1e-10)  # lengths do not count
+  assert abs(analysis.unit_spread(np.tile(x[:1], (9, 1)))) < 1e-12         # one direction: 0
+  assert np.isclose(analysis.unit_spread(np.concatenate([np.eye(7), -np.eye(7)])), 1.0)
 
 
 def test_run_rows_match_the_encoder_computed_stage_by_stage(trained_run, tmp_path):
@@ -30,23 +30,24 @@ def test_run_rows_match_the_encoder_computed_stage_by_stage(trained_run, tmp_pat
                             str(tmp_path)]) == 0
   with open(tmp_path / "fused_spread.csv") as f:
     rows = list(csv.DictReader(f))
-  config, params, _ = ev.load_run(trained_run)
+  config, params, _ = run_io.load_run(trained_run)
   assert [int(r["seed"]) for r in rows] == list(range(config.num_seeds))
-  env = ev.make_eval_env(config, 2)
+  env = run_io.make_eval_env(config, 2)
   for r in rows:
     p = jax.tree.map(lambda x: x[int(r["seed"])], params)
-    pix, prop = ev.collect_observations(p, config, env, 3, jax.random.PRNGKey(0),
+    pix, prop = analysis.collect_observations(p, config, env, 3, jax.random.PRNGKey(0),
                                         deterministic=False)
     pix, prop = pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:])
     assert int(r["observations"]) == pix.shape[0] == 6
-    x, m = ev.network_input(config, pix)
-    views = networks.ViewEncoder(ppo.encoder_config(config).view).apply(
+    x, m = agent_lib.network_input(config, pix)
+    views = networks.ViewEncoder(agent_lib.encoder_config(config).view).apply(
         {"params": p["params"]["encoder"]["view_encoder"]}, networks.scale_pixels(x))
-    _, _, _, out = ev.policy_outputs(ev.agent_of(p, config), config, p, pix, prop)
+    _, _, _, out = agent_lib.policy_outputs(agent_lib.agent_of(p, config), config, p, pix, prop)
     views = np.asarray(views)
     # transition: each member's predictions for the policy's sampled actions (PRNGKey(0)),
     # mean over all pairs of 1 - cos, written out pairwise here; then the mean over members.
-    mean, log_std, _ = ev.agent_of(p, config).apply(p, out.fused, method=ppo.Agent.policy)
+    mean, log_std, _ = agent_lib.agent_of(p, config).apply(p, out.fused,
+                                                           method=agent_lib.Agent.policy)
     action = mean + jax.numpy.exp(log_std) * jax.random.normal(jax.random.PRNGKey(0), mean.shape)
     preds = networks.DynamicsEnsemble(num_members=config.dyn_members).apply(
         {"params": p["params"]["dynamics_model"]}, out.fused, action)
@@ -54,9 +55,11 @@ def test_run_rows_match_the_encoder_computed_stage_by_stage(trained_run, tmp_pat
     for pk in np.asarray(preds, np.float64):
       u = pk / np.linalg.norm(pk, axis=1, keepdims=True)
       pairwise.append(np.mean(1.0 - u @ u.T))
-    want = {"views": ev.unit_spread(views.reshape(-1, views.shape[-1])),
-            "per_view": np.mean([ev.unit_spread(views[:, i]) for i in range(views.shape[1])]),
-            "state_token": ev.unit_spread(out.tokens[:, 0]), "fused": ev.unit_spread(out.fused),
+    want = {"views": analysis.unit_spread(views.reshape(-1, views.shape[-1])),
+            "per_view": np.mean([analysis.unit_spread(views[:, i])
+                                 for i in range(views.shape[1])]),
+            "state_token": analysis.unit_spread(out.tokens[:, 0]),
+            "fused": analysis.unit_spread(out.fused),
             "transition": np.mean(pairwise)}
     for k, v in want.items():
       assert np.isclose(float(r[k]), v, rtol=1e-4, atol=1e-6), (k, r[k], v)
@@ -86,12 +89,12 @@ def test_relative_shift_is_row_distance_over_the_median_pairwise_distance():
   b = a + 0.1 * rng.normal(size=a.shape)
   pairwise = [np.linalg.norm(a[i] - a[j]) for i in range(30) for j in range(i + 1, 30)]
   want = np.median(np.linalg.norm(a - b, axis=1)) / np.median(pairwise)
-  assert np.isclose(ev.relative_shift(a, b), want, rtol=1e-12)
-  assert ev.relative_shift(a, a) == 0.0
-  assert 0.8 < ev.relative_shift(a, a[::-1]) < 1.6       # another observation's: ~1
-  assert np.isnan(ev.relative_shift(a[:1], b[:1]))       # one row: no pairs
-  assert np.isnan(ev.relative_shift(np.ones((4, 2)), b[:4]))
-  assert np.isnan(ev.relative_shift(np.tile(a[:1] * 1e3, (4, 1)), b[:4]))   # all rows equal
+  assert np.isclose(analysis.relative_shift(a, b), want, rtol=1e-12)
+  assert analysis.relative_shift(a, a) == 0.0
+  assert 0.8 < analysis.relative_shift(a, a[::-1]) < 1.6       # another observation's: ~1
+  assert np.isnan(analysis.relative_shift(a[:1], b[:1]))       # one row: no pairs
+  assert np.isnan(analysis.relative_shift(np.ones((4, 2)), b[:4]))
+  assert np.isnan(analysis.relative_shift(np.tile(a[:1] * 1e3, (4, 1)), b[:4]))   # all rows equal
 
 
 def test_missing_shift_rows_match_the_heads_with_each_view_masked(trained_run, tmp_path):
@@ -101,21 +104,21 @@ def test_missing_shift_rows_match_the_heads_with_each_view_masked(trained_run, t
                             str(tmp_path)]) == 0
   with open(tmp_path / "missing_shift.csv") as f:
     rows = list(csv.DictReader(f))
-  config, params, _ = ev.load_run(trained_run)
-  env = ev.make_eval_env(config, 2)
+  config, params, _ = run_io.load_run(trained_run)
+  env = run_io.make_eval_env(config, 2)
   views = tuple(env.views)
   assert [(int(r["seed"]), r["view"]) for r in rows] == [
       (s, v) for s in range(config.num_seeds) for v in views]
   for r in rows:
     p = jax.tree.map(lambda x: x[int(r["seed"])], params)
-    pix, prop = ev.collect_observations(p, config, env, 3, jax.random.PRNGKey(0),
+    pix, prop = analysis.collect_observations(p, config, env, 3, jax.random.PRNGKey(0),
                                         deterministic=False)
     pix, prop = pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:])
-    agent = ev.agent_of(p, config)
-    mean, _, _, out = ev.policy_outputs(agent, config, p, pix, prop)
+    agent = agent_lib.agent_of(p, config)
+    mean, _, _, out = agent_lib.policy_outputs(agent, config, p, pix, prop)
     mask = np.ones(pix.shape[:2], bool)
     mask[:, views.index(r["view"])] = False
-    mean_m, _, _, out_m = ev.policy_outputs(agent, config, p, pix, prop, mask)
+    mean_m, _, _, out_m = agent_lib.policy_outputs(agent, config, p, pix, prop, mask)
     for col, full, missing in (("fused_shift", out.fused, out_m.fused),
                                ("action_shift", mean, mean_m)):
       full, missing = np.asarray(full, np.float64), np.asarray(missing, np.float64)

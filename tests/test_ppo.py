@@ -18,8 +18,10 @@ import jax.numpy as jnp
 
 import envs
 from envs.toy import ToyReach
+from mfsc_jax import agent as agent_lib
 from mfsc_jax import checkpoint as ckpt_lib
 from mfsc_jax import config as config_lib
+from mfsc_jax import learner as learner_lib
 from mfsc_jax import ppo
 
 KEY = jax.random.PRNGKey(7)
@@ -237,8 +239,8 @@ def test_bfloat16_compute_trains_with_finite_losses():
   """compute_dtype=bfloat16 (validated, wired through encoder_config): one MFSC iteration with
   every loss, finite; params and losses stay float32."""
   cfg = tiny(compute_dtype="bfloat16", update_epochs=1)
-  assert ppo.encoder_config(cfg).view.dtype == jnp.bfloat16
-  assert ppo.encoder_config(cfg).transformer.dtype == jnp.bfloat16
+  assert agent_lib.encoder_config(cfg).view.dtype == jnp.bfloat16
+  assert agent_lib.encoder_config(cfg).transformer.dtype == jnp.bfloat16
   trainer = make(cfg)
   state, m = run(trainer, trainer.init(KEY), 1)
   for k in ("loss", "loss_ppo", "loss_fus", "loss_rec", "loss_dyn", "approx_kl", "value_loss",
@@ -339,10 +341,10 @@ def _random_batch(trainer):
   pix = jax.random.randint(ks[0], (mb, v, h, h, c), 0, 256).astype(jnp.uint8)
   npix = jax.random.randint(ks[1], (mb, v, h, h, c), 0, 256).astype(jnp.uint8)
   f = lambda k, *s: jax.random.normal(k, s)
-  return ppo.Batch(pixels=pix, next_pixels=npix, proprio=f(ks[2], mb, 1),
-                   next_proprio=f(ks[2], mb, 1), action=f(ks[3], mb, env.action_size),
-                   log_prob=f(ks[4], mb) - 5.0, value=f(ks[5], mb), advantage=f(ks[4], mb),
-                   target=f(ks[5], mb), reward=f(ks[3], mb), done=jnp.zeros((mb,)))
+  return learner_lib.Batch(
+      pixels=pix, next_pixels=npix, proprio=f(ks[2], mb, 1), next_proprio=f(ks[2], mb, 1),
+      action=f(ks[3], mb, env.action_size), log_prob=f(ks[4], mb) - 5.0, value=f(ks[5], mb),
+      advantage=f(ks[4], mb), target=f(ks[5], mb), reward=f(ks[3], mb), done=jnp.zeros((mb,)))
 
 
 def test_standardized_fused_heads_act_on_the_last_rollouts_statistics():
@@ -382,7 +384,6 @@ def test_acting_with_a_view_missing_is_what_the_update_sees():
   """act_view_dropout: some rollout steps act with one view missing (the mask token); the
   stored log-probs are the policy's under that mask, and the update's loss, given the stored
   mask, reproduces them (approx KL 0 before any step), which it does not without it."""
-  from mfsc_jax import evaluate as ev
   from mfsc_jax import losses
   trainer = make(tiny(act_view_dropout=0.5, augment="none"))
   cfg = trainer.config
@@ -395,11 +396,11 @@ def test_acting_with_a_view_missing_is_what_the_update_sees():
   flat = lambda x: np.asarray(x[0]).reshape((-1,) + x.shape[3:])
   pix, prop, action, stored = (flat(ro.traj.pixels), flat(ro.traj.proprio),
                                flat(ro.traj.action), flat(ro.traj.log_prob))
-  agent = ev.agent_of(p, cfg)
-  mean, log_std, _, _ = ev.policy_outputs(agent, cfg, p, pix, prop, masks)
+  agent = agent_lib.agent_of(p, cfg)
+  mean, log_std, _, _ = agent_lib.policy_outputs(agent, cfg, p, pix, prop, masks)
   np.testing.assert_allclose(losses.gaussian_log_prob(mean, log_std, action), stored,
                              rtol=1e-4, atol=1e-4)
-  mean, log_std, _, _ = ev.policy_outputs(agent, cfg, p, pix, prop)
+  mean, log_std, _, _ = agent_lib.policy_outputs(agent, cfg, p, pix, prop)
   full = np.asarray(losses.gaussian_log_prob(mean, log_std, action))
   assert np.max(np.abs(full - stored)[missing == 1]) > 1e-3            # the mask mattered
   np.testing.assert_allclose(full[missing == 0], stored[missing == 0], rtol=1e-4, atol=1e-4)
@@ -407,10 +408,10 @@ def test_acting_with_a_view_missing_is_what_the_update_sees():
   mb = cfg.minibatch_size
   rows = slice(0, mb)
   zeros = jnp.zeros((mb,))
-  batch = ppo.Batch(pixels=pix[rows], next_pixels=pix[rows], proprio=prop[rows],
-                    next_proprio=prop[rows], action=action[rows], log_prob=stored[rows],
-                    value=zeros, advantage=zeros, target=zeros, reward=zeros, done=zeros,
-                    view_mask=masks[rows])
+  batch = learner_lib.Batch(pixels=pix[rows], next_pixels=pix[rows], proprio=prop[rows],
+                            next_proprio=prop[rows], action=action[rows], log_prob=stored[rows],
+                            value=zeros, advantage=zeros, target=zeros, reward=zeros, done=zeros,
+                            view_mask=masks[rows])
   target = jax.tree.map(lambda x: x[0], ts.target_params)
   kl = lambda b: float(trainer.loss_terms(p, target, b, jax.random.PRNGKey(0))[1]["approx_kl"])
   assert np.any(missing[rows] == 1)

@@ -50,6 +50,7 @@ class MetaWorldEnv:
   """
 
   reset_accepts_world_keys = True  # reset((num_envs, 2) keys): worlds seeded individually
+  has_success = True               # the task's own success flag (envs.core.Env)
 
   def __init__(self, task: str, num_envs: int, image_size: int = 64,
                views: Sequence[str] = VIEWS, episode_length: int = 200,

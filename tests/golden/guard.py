@@ -135,24 +135,24 @@ def eval_result(cfg, params) -> dict:
 def analysis_result(cfg, params) -> dict:
   import envs
   from mfsc_jax import config as config_lib
-  from mfsc_jax import evaluate as ev
+  from mfsc_jax import analysis
   seed0 = jax.tree.map(lambda x: x[0], params)
   env = envs.make(cfg.env, **config_lib.env_options(cfg, 3))
-  pixels, proprio = ev.collect_observations(seed0, cfg, env, 5, jax.random.PRNGKey(2))
+  pixels, proprio = analysis.collect_observations(seed0, cfg, env, 5, jax.random.PRNGKey(2))
   pixels = np.asarray(pixels).reshape((-1,) + pixels.shape[2:])
   proprio = np.asarray(proprio).reshape((-1,) + proprio.shape[2:])
   out = {"analysis/pixels_digest": leaf_digests(pixels)}
-  spreads = ev.feature_spreads(seed0, cfg, pixels, proprio)
+  spreads = analysis.feature_spreads(seed0, cfg, pixels, proprio)
   out.update({f"analysis/spread_{k}": np.float64(v) for k, v in spreads.items()})
-  for row in ev.missing_view_shifts(seed0, cfg, pixels, proprio, env.views):
+  for row in analysis.missing_view_shifts(seed0, cfg, pixels, proprio, env.views):
     out[f"analysis/shift_{row['view']}"] = np.asarray([row["fused_shift"], row["action_shift"]])
-  bias, spread = ev.action_dependence(seed0, cfg, pixels, proprio)
+  bias, spread = analysis.action_dependence(seed0, cfg, pixels, proprio)
   out["analysis/action_bias"], out["analysis/action_spread"] = bias, spread
-  out["analysis/fused_states"] = ev.fused_states(seed0, cfg, pixels, proprio)
-  cam, attn, feat = ev.grad_cam(seed0, cfg, pixels[:4], proprio[:4])
+  out["analysis/fused_states"] = analysis.fused_states(seed0, cfg, pixels, proprio)
+  cam, attn, feat = analysis.grad_cam(seed0, cfg, pixels[:4], proprio[:4])
   out["analysis/grad_cam"] = np.asarray(cam)
   out["analysis/attention"] = np.asarray(attn)
-  out["analysis/t_interval"] = np.asarray(ev.t_interval([0.1, 0.5, 0.7]))
+  out["analysis/t_interval"] = np.asarray(analysis.t_interval([0.1, 0.5, 0.7]))
   return out
 
 
