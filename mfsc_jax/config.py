@@ -153,10 +153,6 @@ class TrainConfig:
     return self.num_seeds * self.num_envs
 
   @property
-  def uses_aux(self) -> bool:
-    return self.algo == "mfsc"
-
-  @property
   def train_augment(self) -> str:
     return "none" if self.algo == "ppo" else self.augment
 
@@ -203,10 +199,6 @@ def env_options(cfg: TrainConfig, num_envs: Optional[int] = None) -> Dict[str, A
   if cfg.episode_length is not None:
     opts["episode_length"] = cfg.episode_length
   return opts
-
-
-def field_names() -> Tuple[str, ...]:
-  return tuple(f.name for f in dataclasses.fields(TrainConfig))
 
 
 def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,

@@ -15,7 +15,7 @@ Design choices that the paper leaves open (see each config for the knob):
     keeps taking part in attention.
   * ``FusedStateHead`` projects with ``Dense(d)`` only when proprioception is given (Meta-World:
     concat(z0, gripper) -> Linear(129 -> 128)); without it (Ant) the fused state is the
-    L2-normalised ``[state]`` output (``FusedStateConfig.project_without_proprio`` adds the Dense).
+    L2-normalised ``[state]`` output.
 
 Mixed precision: every config has a ``dtype``, the computation dtype of its conv / dense /
 attention matmuls (``jnp.bfloat16`` for bf16 compute; default float32). Parameters stay float32
@@ -277,12 +277,9 @@ class FusedStateConfig:
   """Fused-state head.
 
   Attributes:
-    project_without_proprio: also apply ``Dense(d)`` when no proprio is given (False: the
-      Ant setting, fused = L2-normalised [state] token).
     dtype: computation dtype of the projection (the L2-normalised output is float32).
   """
 
-  project_without_proprio: bool = False
   dtype: Any = F32
 
 
@@ -290,7 +287,7 @@ class FusedStateHead(nn.Module):
   """``[state]`` token ``(B, d)`` (+ proprio ``(B, P)``) -> fused state ``(B, d)``, L2-normalised.
 
   With proprio (P > 0): ``l2norm(Dense(d)(concat(z0, proprio)))`` (Meta-World: 129 -> 128).
-  Without: ``l2norm(z0)`` (or ``l2norm(Dense(d)(z0))`` if ``project_without_proprio``).
+  Without (Ant): ``l2norm(z0)``.
   """
 
   config: FusedStateConfig = FusedStateConfig()
@@ -301,7 +298,6 @@ class FusedStateHead(nn.Module):
     has_proprio = proprio is not None and proprio.shape[-1] > 0
     if has_proprio:
       z0 = jnp.concatenate([z0, proprio.astype(z0.dtype)], axis=-1)
-    if has_proprio or self.config.project_without_proprio:
       z0 = nn.Dense(d, dtype=self.config.dtype, name="proj")(z0)
     return l2_normalize(z0.astype(F32))
 

@@ -36,7 +36,6 @@ from envs.render import (
     pinned_z,
     random_crop,
     stack_frames,
-    to_float,
 )
 
 H = W = 64
@@ -360,12 +359,6 @@ def test_stack_frames_order():
     np.testing.assert_array_equal(s[..., :3], 1)
     np.testing.assert_array_equal(s[..., 3:], 2)  # newest last
     np.testing.assert_array_equal(stack_frames(f(5), f(7)), f(7))  # single frame: replaced
-
-
-def test_to_float():
-    x = jnp.array([0, 255, 128], jnp.uint8)
-    np.testing.assert_allclose(to_float(x), [-1.0, 1.0, 128 / 127.5 - 1], atol=1e-6)
-    assert to_float(x).dtype == jnp.float32
 
 
 def test_render_contexts_on_every_local_gpu(monkeypatch):

@@ -9,7 +9,7 @@ machine without mujoco (the device machine before its wheels arrive).
 """
 import importlib
 
-from envs.render.image import center_crop, random_crop, stack_frames, to_float
+from envs.render.image import center_crop, random_crop, stack_frames
 
 _NEEDS_MUJOCO = {
     "BatchRenderer": "renderer", "near_clearance": "renderer",
@@ -17,7 +17,7 @@ _NEEDS_MUJOCO = {
     "pinned_z": "rig", "METAWORLD_CAMERAS": "rig", "ANT_CAMERAS": "rig",
 }
 
-__all__ = ["center_crop", "random_crop", "stack_frames", "to_float", *_NEEDS_MUJOCO]
+__all__ = ["center_crop", "random_crop", "stack_frames", *_NEEDS_MUJOCO]
 
 
 def __getattr__(name):

@@ -4,7 +4,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["center_crop", "crop_at", "crop_offsets", "random_crop", "stack_frames", "to_float"]
+__all__ = ["center_crop", "crop_at", "crop_offsets", "random_crop", "stack_frames"]
 
 
 def center_crop(x: jax.Array, size: int) -> jax.Array:
@@ -62,8 +62,3 @@ def stack_frames(prev: jax.Array, new: jax.Array, restart: jax.Array | None = No
         return stacked
     fresh = jnp.tile(new, (1,) * (new.ndim - 1) + (prev.shape[-1] // 3,))
     return jnp.where(restart.reshape((-1,) + (1,) * (new.ndim - 1)), fresh, stacked)
-
-
-def to_float(x: jax.Array) -> jax.Array:
-    """uint8 [0, 255] -> float32 [-1, 1] (x / 127.5 - 1)."""
-    return x.astype(jnp.float32) * (2.0 / 255.0) - 1.0
