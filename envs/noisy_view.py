@@ -29,6 +29,7 @@ from typing import Sequence, Tuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from PIL import Image
 
 from envs.render.image import stack_frames
 
@@ -43,6 +44,7 @@ _INFO_KEYS = ("noise_seed", "noise_episode", "noise_step")
 
 
 def _load(name: str) -> np.ndarray:
+  # scikit-image takes about a second to import and only the noisy view's photos need it
   from skimage import data
   if name == "motorcycle":
     img = data.stereo_motorcycle()[0]
@@ -57,7 +59,6 @@ def _load(name: str) -> np.ndarray:
 @functools.lru_cache(maxsize=8)
 def load_image_bank(size: int = 256, names: Tuple[str, ...] = IMAGE_NAMES) -> np.ndarray:
   """uint8 ``(N, size, size, 3)``: centre square crop of each photo, resized (PIL, bilinear)."""
-  from PIL import Image
   out = []
   for name in names:
     img = _load(name)

@@ -19,17 +19,14 @@ from mujoco import mjx
 
 from envs.core import State, buffer_metrics, world_keys
 from envs.metaworld import model as _model
+from envs.metaworld import rewards as _rewards
 from envs.metaworld import tasks as _tasks
+from envs.render.renderer import BatchRenderer
 
 VIEWS = ("view1", "view2", "view3")
 IMAGE_SIZES = (64, 128)
 TASK_SAMPLING = ("mt1", "uniform")
 _SUBSTEPS = 5  # metaworld frame_skip
-
-
-def _rewards():
-  from envs.metaworld import rewards
-  return rewards
 
 
 class MetaWorldEnv:
@@ -91,7 +88,7 @@ class MetaWorldEnv:
     m = self.model.mj_model
     self.mj_model = m
     self._axes = self.model.model_in_axes()
-    self._rw = _rewards()
+    self._rw = _rewards
     self._rw_task_name = spec.mw_name
     self._ids = self._rw.resolve_ids(self._rw_task_name, m)
     self._rand_vecs = jnp.asarray(
@@ -103,7 +100,6 @@ class MetaWorldEnv:
     self._robot_dofs = np.arange(m.nv) < self.model.n_robot_dof
     self._renderer = None
     if self.render_pixels:
-      from envs.render.renderer import BatchRenderer
       # reset() poses cameras and lights once; a reset inside step() keeps the step's poses
       fixed = mujoco.mjtCamLight.mjCAMLIGHT_FIXED
       if (any(m.cam_bodyid[m.camera(v).id] or m.cam_mode[m.camera(v).id] != fixed for v in views)

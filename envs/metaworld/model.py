@@ -15,9 +15,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from mujoco import mjx
 
 from envs.metaworld import tasks as _tasks
+from envs.render.rig import METAWORLD_CAMERAS, add_cameras
 
 #: metaworld's weld ``eq_data`` (SawyerMocapBase.reset_mocap_welds), widened to 12 columns:
 #: zero anchor/offset, identity relpose, torquescale 5, slot 11 = 0 (keep the explicit relpose).
@@ -31,7 +33,6 @@ DEFAULT_LS_ITERATIONS = 10
 
 def xml_path(task: str) -> str:
   """The task's XML, found from its metaworld v3 env class (``model_name`` property)."""
-  from metaworld.env_dict import ALL_V3_ENVIRONMENTS
   s = _tasks.spec(task)
   cls = ALL_V3_ENVIRONMENTS[s.mw_name]
   path = cls.model_name.fget(None)  # the property only joins paths
@@ -41,7 +42,6 @@ def xml_path(task: str) -> str:
 
 
 def _add_cameras(spec: mujoco.MjSpec) -> None:
-  from envs.render.rig import METAWORLD_CAMERAS, add_cameras
   add_cameras(spec, METAWORLD_CAMERAS)
 
 

@@ -105,6 +105,8 @@ def _patch_metaworld() -> None:
   Same fix as tests/metaworld_native.py (envs must not import tests/): write metaworld's row
   ``[0,0,0, 0,0,0, -1,0,0,0, 5]`` plus ``0`` in slot 11 (keep the explicit relpose).
   """
+  # Imported here, not at the top: the env registry imports this module (task names) and
+  # must not import mujoco or metaworld; model.py imports this module (a cycle otherwise).
   import mujoco
   from metaworld.sawyer_xyz_env import SawyerMocapBase
 
@@ -127,7 +129,7 @@ def mt1_rand_vecs(task: str, seed: int = 0) -> np.ndarray:
 
   Runs metaworld's own ``_make_tasks`` (one native env, 50 resets, ~1 s).
   """
-  import metaworld
+  import metaworld  # not at the top: the env registry imports this module
   _patch_metaworld()
   mw = spec(task).mw_name
   mt1 = metaworld.MT1(mw, seed=seed)
