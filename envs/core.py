@@ -102,6 +102,14 @@ def is_scratch_leaf(path: str) -> bool:
   return "._impl." in path
 
 
+def is_added_leaf(path: str) -> bool:
+  """True for train-state leaves that older checkpoints may lack: ``info["success"]``, which
+  Ant (no success criterion, always 0) holds only since it implements :class:`Env`; an Ant
+  checkpoint without it resumes with the leaf rebuilt as zeros (``mfsc_jax.checkpoint``,
+  ``added=``)."""
+  return path.endswith(".info['success']") or path.endswith("['info']['success']")
+
+
 def buffer_metrics(data) -> Dict[str, jax.Array]:
   """``{"max_nefc": (B,) float32}``: constraint rows each world asked for in its last physics
   step (MJX-Warp's ``nefc``, which counts past ``njmax`` when rows overflow and are dropped), so

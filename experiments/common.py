@@ -389,7 +389,8 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
   if resume:
     if ckpt.latest_step() is None:
       raise ConfigError(f"--resume {run_dir}: no checkpoint in {run_dir}/checkpoints")
-    state, host = ckpt.restore(jax.eval_shape(trainer.init, key), scratch=envs.is_scratch_leaf)
+    state, host = ckpt.restore(jax.eval_shape(trainer.init, key), scratch=envs.is_scratch_leaf,
+                               added=envs.is_added_leaf)
     print(f"resumed from iteration {int(state.iteration)}", flush=True)
   else:
     state = trainer.init(key)

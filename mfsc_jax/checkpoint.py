@@ -89,7 +89,8 @@ class Checkpointer:
           pass
 
   def restore(self, template, step: Optional[int] = None,
-              scratch: Optional[Callable[[str], bool]] = None):
+              scratch: Optional[Callable[[str], bool]] = None,
+              added: Optional[Callable[[str], bool]] = None):
     """Restores into the structure of ``template`` (arrays or ``ShapeDtypeStruct``s).
 
     Args:
@@ -99,6 +100,10 @@ class Checkpointer:
         rebuilt as zeros when their saved shape differs from the template's: work buffers that
         every step recomputes, e.g. MJX-Warp's per-device contact counters when a run resumes
         on another device count (``envs.core.is_scratch_leaf``). Any other shape mismatch raises.
+      added: ``added(path) -> bool`` for leaves that checkpoints written before they existed
+        lack (``envs.core.is_added_leaf``: Ant's ``info["success"]``, always 0). When the saved
+        state has exactly that many leaves fewer, the others are read in order and these are
+        rebuilt as zeros.
     """
     step = self.latest_step() if step is None else step
     if step is None:
@@ -110,17 +115,26 @@ class Checkpointer:
     if os.path.exists(path):
       with open(path) as f:
         host = json.load(f)
-    if host.get("num_leaves", len(leaves)) != len(leaves):
-      raise ValueError(f"checkpoint has {host['num_leaves']} leaves, the train state "
-                       f"{len(leaves)}: different config or code version")
     paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(template)[0]]
+    new = [i for i, p in enumerate(paths) if added is not None and added(p)]
+    num_saved = host.get("num_leaves", len(leaves))
+    if num_saved == len(leaves) - len(new) and new:   # written before the added leaves existed
+      saved_index = {i: i - sum(j < i for j in new) for i in range(len(leaves)) if i not in new}
+      flat = {f"leaf_{saved_index[int(k[5:])]:05d}": v for k, v in flat.items()
+              if int(k[5:]) in saved_index}
+    elif num_saved != len(leaves):
+      raise ValueError(f"checkpoint has {num_saved} leaves, the train state "
+                       f"{len(leaves)}: different config or code version")
+    else:
+      saved_index, new = {i: i for i in range(len(leaves))}, []
+    template_index = {j: i for i, j in saved_index.items()}
     saved = self._mgr.item_metadata(step)
     saved = getattr(saved, "tree", None) or {}
     rebuilt = set()
     for name, want in list(flat.items()):
       have = getattr(saved.get(name), "shape", want.shape)
       if tuple(have) != tuple(want.shape):
-        i = int(name[5:])
+        i = template_index[int(name[5:])]
         if scratch is None or not scratch(paths[i]):
           raise ValueError(f"checkpoint {self.directory}/{step}: {paths[i]} was saved with "
                            f"shape {tuple(have)}, the train state has {tuple(want.shape)}: "
@@ -130,10 +144,10 @@ class Checkpointer:
     restored = self._mgr.restore(step, args=ocp.args.StandardRestore(flat))
     out = []
     for i, x in enumerate(leaves):
-      if _empty(x) or i in rebuilt:
+      if _empty(x) or i in rebuilt or i in new:
         out.append(jnp.zeros(x.shape, x.dtype, device=home))   # committed, as the rest
         continue
-      v = restored[f"leaf_{i:05d}"]
+      v = restored[f"leaf_{saved_index[i]:05d}"]
       if _is_key(x):
         # a template from jax.eval_shape holds ShapeDtypeStructs, whose key dtype carries the impl
         impl = jax.random.key_impl(x) if isinstance(x, jax.Array) else x.dtype._impl  # noqa: SLF001

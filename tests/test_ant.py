@@ -96,6 +96,14 @@ def test_determinism(env, fns, rollout):
   np.testing.assert_array_equal(rerun.obs["pixels"], np.asarray(s1.obs["pixels"]))
 
 
+def test_env_interface_success_is_always_zero(env, rollout):
+  """envs.Env: info["success"] is present; Ant has no success criterion, so it is 0."""
+  import envs
+  assert isinstance(env, envs.Env) and not env.has_success
+  for state, _ in rollout:
+    np.testing.assert_array_equal(np.asarray(state.info["success"]), 0.0)
+
+
 def _numpy_terms(m, qpos_prev, qpos, qvel, a):
   """Independent statement of PyBullet's Ant reward from the same data."""
   dt = 0.0165

@@ -51,6 +51,33 @@ def test_shape_mismatch_raises_unless_scratch(tmp_path):
     ck.restore(jax.eval_shape(lambda: bad), scratch=lambda path: "nacon" in path)
 
 
+def test_checkpoint_without_an_added_leaf_restores_it_as_zeros(tmp_path):
+  """An env state saved before its info gained "success" (Ant): the other leaves are read in
+  order, the added one is zeros; a checkpoint lacking any other leaf is still refused."""
+  old = {"env_state": {"info": {"key": jnp.arange(4, dtype=jnp.uint32).reshape(2, 2),
+                                "steps": jnp.array([3, 4], jnp.int32),
+                                "truncation": jnp.array([0.0, 1.0])}},
+         "w": jnp.arange(3.0)}
+  ck = ckpt_lib.Checkpointer(str(tmp_path))
+  ck.save(5, old)
+  ck.close()
+  info = dict(old["env_state"]["info"], success=jnp.ones((2,)))
+  new = {"env_state": {"info": info}, "w": old["w"]}
+  import envs
+  ck = ckpt_lib.Checkpointer(str(tmp_path))
+  r, _ = ck.restore(jax.eval_shape(lambda: new), added=envs.is_added_leaf)
+  np.testing.assert_array_equal(r["env_state"]["info"]["success"], [0.0, 0.0])
+  for k in ("key", "steps", "truncation"):
+    np.testing.assert_array_equal(r["env_state"]["info"][k], old["env_state"]["info"][k])
+  np.testing.assert_array_equal(r["w"], old["w"])
+  with pytest.raises(ValueError, match="leaves"):
+    ck.restore(jax.eval_shape(lambda: new))                    # without added=: refused
+  other = {"env_state": {"info": dict(info, extra=jnp.zeros((2,)))}, "w": old["w"]}
+  with pytest.raises(ValueError, match="leaves"):
+    ck.restore(jax.eval_shape(lambda: other), added=envs.is_added_leaf)
+  ck.close()
+
+
 def test_metaworld_run_checkpoints_and_resumes(tmp_path):
   """A tiny MFSC drawer-close run from the CLI: every loss finite and the env's metrics logged,
   then resumed from its checkpoint."""
