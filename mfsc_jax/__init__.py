@@ -1,7 +1,9 @@
 """MFSC (Multi-view Fusion State for Control) in JAX/Flax.
 
 Submodules: ``networks`` (Flax Linen model), ``losses``, ``masking``, ``normalize``; the
-training loop lives in ``mfsc_jax.ppo``.
+training loop is ``mfsc_jax.ppo.make_train`` over ``agent``, ``representation``, ``rollout``,
+``update`` and ``learner``; evaluation in ``evaluate``, ``run_io`` and ``analysis``
+(docs/DESIGN.md has the map).
 """
 from mfsc_jax.networks import (
     ActorCritic,

@@ -30,7 +30,7 @@ Presets:
   matmuls in bf16 (params, LayerNorm, softmax, L2-normalisation, heads and losses float32;
   ``mfsc_jax.networks``). bf16 is ~1.7x the env steps per second on an H100, but costs samples:
   on window-open, seeds of one key reached success 0.5 a median 0.32M env steps later in bf16
-  (5 of 6 pairs; benchmarks/RESULTS.md, session 54). Keep float32 where env steps are compared.
+  (5 of 6 pairs; benchmarks/RESULTS.md). Keep float32 where env steps are compared.
 * ``tiny``: a CPU configuration for tests and demos (toy/reach, 32^2 -> 28, small nets).
 """
 from __future__ import annotations
