@@ -39,7 +39,7 @@ from mfsc_jax import checkpoint as ckpt_lib
 from mfsc_jax import config as config_lib
 from mfsc_jax import distributed, ppo
 from mfsc_jax.config import ConfigError, TrainConfig
-from mfsc_jax.evaluate import load_run_config  # the one reader of a run's config.json
+from mfsc_jax.run_io import load_run_config
 
 RESUME_MUTABLE = ("total_timesteps", "checkpoint_every", "keep_checkpoints", "devices")
 
@@ -186,7 +186,7 @@ def resolve_config(exp: Experiment, args) -> Tuple[TrainConfig, Tuple[str, ...]]
   return TrainConfig(**values), tuple(explicit)
 
 
-env_options = config_lib.env_options  # one definition, shared with mfsc_jax.evaluate
+env_options = config_lib.env_options  # one definition, shared with mfsc_jax.run_io
 
 
 def check_env(exp: Experiment, cfg: TrainConfig) -> None:
@@ -389,7 +389,8 @@ def _run(exp: Experiment, args, cfg: TrainConfig, run_dir: str, n_iter: int,
   if resume:
     if ckpt.latest_step() is None:
       raise ConfigError(f"--resume {run_dir}: no checkpoint in {run_dir}/checkpoints")
-    state, host = ckpt.restore(jax.eval_shape(trainer.init, key), scratch=envs.is_scratch_leaf)
+    state, host = ckpt.restore(jax.eval_shape(trainer.init, key), scratch=envs.is_scratch_leaf,
+                               added=envs.is_added_leaf)
     print(f"resumed from iteration {int(state.iteration)}", flush=True)
   else:
     state = trainer.init(key)

@@ -27,6 +27,7 @@ import jax
 
 from experiments import plot
 from mfsc_jax import evaluate as ev
+from mfsc_jax import run_io
 
 CSV_FIELDS = ("run", "env", "algo", "label", "checkpoint_step", "env_steps", "condition", "mode",
               "metric", "mean", "ci_low", "ci_high", "n_seeds", "episodes", "per_seed")
@@ -83,7 +84,7 @@ def markdown(rows: Sequence[Dict], metrics=("success_rate", "episode_return")) -
 def evaluate_run(run_dir: str, conditions: str, episodes: int, modes,
                  parallel_episodes: Optional[int], seeds, step: Optional[int],
                  key_seed: Optional[int]) -> List[Dict]:
-  config, params, info = ev.load_run(run_dir, step)
+  config, params, info = run_io.load_run(run_dir, step)
   key = None if key_seed is None else jax.random.PRNGKey(key_seed)
   t0 = time.time()
   result = ev.evaluate(params, config, None, conditions, seeds, episodes, parallel_episodes,
