@@ -58,7 +58,9 @@ def test_every_program_is_a_valid_command(with_preset, capsys):
 def test_next_needs_the_recipe_then_skips_kept_and_held_back_programs(tmp_path, with_preset,
                                                                        monkeypatch):
   runs, cal = str(tmp_path / "runs"), str(tmp_path / "cal")
-  monkeypatch.delitem(config_lib.PRESETS, matrix.PRESET)
+  # a copy without the preset (deleting and restoring the key would reorder the real dict)
+  monkeypatch.setattr(config_lib, "PRESETS",
+                      {k: v for k, v in config_lib.PRESETS.items() if k != matrix.PRESET})
   prog, why = matrix.next_program(runs, cal)
   assert prog is None and "recipe is not chosen" in why
   monkeypatch.setitem(config_lib.PRESETS, matrix.PRESET, config_lib.PRESETS["fast"])
