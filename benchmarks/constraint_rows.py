@@ -17,6 +17,7 @@ the env's ``njmax``.
     python -m benchmarks.constraint_rows --task drawer-close --policy pushing \
         --native-episodes 600 --warp-worlds 16 --warp-episodes 6
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,11 +54,16 @@ def summary(hist: np.ndarray, njmax: int | None, **extra) -> dict:
   """Statistics of a histogram of row counts (index = nefc)."""
   total = int(hist.sum())
   nz = np.nonzero(hist)[0]
-  out = dict(extra, samples=total, max=int(nz.max()) if nz.size else 0,
-             p999=int(np.searchsorted(np.cumsum(hist), 0.999 * total)),
-             over96=int(hist[97:].sum()), over160=int(hist[161:].sum()))
+  out = dict(
+    extra,
+    samples=total,
+    max=int(nz.max()) if nz.size else 0,
+    p999=int(np.searchsorted(np.cumsum(hist), 0.999 * total)),
+    over96=int(hist[97:].sum()),
+    over160=int(hist[161:].sum()),
+  )
   if njmax is not None:
-    out.update(njmax=njmax, over_njmax=int(hist[njmax + 1:].sum()))
+    out.update(njmax=njmax, over_njmax=int(hist[njmax + 1 :].sum()))
   return out
 
 
@@ -81,8 +87,15 @@ def run_native(task: str, policy: str, episodes: int, steps: int, seed: int) -> 
     for a in episode_actions(policy, rng, 1, steps)[:, 0]:
       env.step(a)
     np.add.at(hist, np.minimum(rows, hist.size - 1), 1)
-  return summary(hist, None, backend="native (every substep)", task=task, policy=policy,
-                 episodes=episodes, seconds=round(time.perf_counter() - t0))
+  return summary(
+    hist,
+    None,
+    backend="native (every substep)",
+    task=task,
+    policy=policy,
+    episodes=episodes,
+    seconds=round(time.perf_counter() - t0),
+  )
 
 
 def run_warp(task: str, policy: str, worlds: int, episodes: int, steps: int, seed: int) -> dict:
@@ -91,9 +104,11 @@ def run_warp(task: str, policy: str, worlds: int, episodes: int, steps: int, see
   @jax.jit
   def episode(s, actions):
     """One episode of (steps, worlds, 4) actions -> (state, (steps, worlds) rows per step)."""
+
     def body(s, a):
       s = env.step(s, a)
-      return s, s.metrics["max_nefc"]   # this step's physics, before the episode-end reset
+      return s, s.metrics["max_nefc"]  # this step's physics, before the episode-end reset
+
     return jax.lax.scan(body, s, actions)
 
   rng = np.random.default_rng(seed)
@@ -103,11 +118,19 @@ def run_warp(task: str, policy: str, worlds: int, episodes: int, steps: int, see
   for ep in range(episodes):
     s, rows = episode(s, jnp.asarray(episode_actions(policy, rng, worlds, steps)))
     np.add.at(hist, np.minimum(np.asarray(rows).astype(np.int64), hist.size - 1), 1)
-    print(f"  warp episode {ep + 1}/{episodes}: max so far {int(np.nonzero(hist)[0].max())}",
-          flush=True)
-  return summary(hist, env.njmax, backend=f"mjx-warp ({jax.devices()[0].platform}, last substep)",
-                 task=task, policy=policy, worlds=worlds, episodes=episodes,
-                 seconds=round(time.perf_counter() - t0))
+    print(
+      f"  warp episode {ep + 1}/{episodes}: max so far {int(np.nonzero(hist)[0].max())}", flush=True
+    )
+  return summary(
+    hist,
+    env.njmax,
+    backend=f"mjx-warp ({jax.devices()[0].platform}, last substep)",
+    task=task,
+    policy=policy,
+    worlds=worlds,
+    episodes=episodes,
+    seconds=round(time.perf_counter() - t0),
+  )
 
 
 def main(argv=None):
@@ -123,8 +146,10 @@ def main(argv=None):
   if a.native_episodes:
     print(json.dumps(run_native(a.task, a.policy, a.native_episodes, a.steps, a.seed)), flush=True)
   if a.warp_episodes:
-    print(json.dumps(run_warp(a.task, a.policy, a.warp_worlds, a.warp_episodes, a.steps,
-                              a.seed)), flush=True)
+    print(
+      json.dumps(run_warp(a.task, a.policy, a.warp_worlds, a.warp_episodes, a.steps, a.seed)),
+      flush=True,
+    )
 
 
 if __name__ == "__main__":

@@ -56,6 +56,7 @@ smoke test only. The JSON (``--out``) is rewritten after every measurement, so a
 a time limit keeps what it measured. Imports only jax / flax / optax (mfsc_jax.ppo's imports
 include no mujoco or warp): no wheels needed on a device machine.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -80,15 +81,23 @@ MEASUREMENTS = ("encoder_fwd_bwd", "encoder_fwd", "convs_only_fwd_bwd", "convs_r
 # the target's env steps per second per seed: paper 4M env steps in 30 min, fast 20k/s
 TARGET_ENV_STEPS_PER_S = {"paper": 4_000_000 / 1800.0, "fast": 20_000.0}
 TARGET_TEXT = {"paper": "4M env steps in 30 min", "fast": "20,000 env steps/s"}
-TINY = dict(minibatch_size=4, image_size=32, crop_size=28, mask_grid=7, cnn_channels=8,
-            latent_dim=32, fusion_heads=2)
+TINY = dict(
+  minibatch_size=4,
+  image_size=32,
+  crop_size=28,
+  mask_grid=7,
+  cnn_channels=8,
+  latent_dim=32,
+  fusion_heads=2,
+)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _git_commit() -> Optional[str]:
   try:
-    r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=10)
+    r = subprocess.run(
+      ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10
+    )
     return r.stdout.strip() or None if r.returncode == 0 else None
   except (OSError, subprocess.SubprocessError):
     return None
@@ -109,8 +118,10 @@ def conv_shapes(view_cfg, height: int, channels_in: int) -> List[Dict[str, Any]]
     s = view_cfg.first_stride if i == 0 else 1
     oh = (h - view_cfg.kernel_size) // s + 1
     if oh < 1:
-      raise config_lib.ConfigError(f"crop {height} is too small for {view_cfg.num_layers} "
-                                   f"{view_cfg.kernel_size}x{view_cfg.kernel_size} VALID convs")
+      raise config_lib.ConfigError(
+        f"crop {height} is too small for {view_cfg.num_layers} "
+        f"{view_cfg.kernel_size}x{view_cfg.kernel_size} VALID convs"
+      )
     layers.append({"in": [h, h, c], "out": [oh, oh, view_cfg.channels], "stride": s})
     h, c = oh, view_cfg.channels
   return layers
@@ -125,8 +136,9 @@ def make_config(name: str, dtype: str, tiny: bool) -> config_lib.TrainConfig:
   return cfg
 
 
-def bench_preset(name: str, args, out: Dict[str, Any], matmul_tflops: Optional[float],
-                 save: Callable[[], None]) -> Dict[str, Any]:
+def bench_preset(
+  name: str, args, out: Dict[str, Any], matmul_tflops: Optional[float], save: Callable[[], None]
+) -> Dict[str, Any]:
   """Measures ``MEASUREMENTS`` of preset ``name`` into ``out``; ``save()`` after each."""
   cfg = make_config(name, args.dtype, args.tiny)
   dtype = jnp.dtype(cfg.compute_dtype)
@@ -134,14 +146,29 @@ def bench_preset(name: str, args, out: Dict[str, Any], matmul_tflops: Optional[f
   V, mb, H, C = args.views, cfg.minibatch_size, cfg.crop_size, 3 * cfg.frame_stack
   n_joint, n_next = 2 * mb * V, mb * V
   layers = conv_shapes(view_cfg, H, C)
-  out.update({"preset": name, "minibatch": mb, "views": V, "crop": H, "channels_in": C,
-              "view_encoder": {"channels": view_cfg.channels, "num_layers": view_cfg.num_layers,
-                               "kernel_size": view_cfg.kernel_size,
-                               "first_stride": view_cfg.first_stride,
-                               "embed_dim": view_cfg.embed_dim, "dtype": str(dtype)},
-              "conv_layers": layers, "update_epochs": cfg.update_epochs,
-              "num_envs": cfg.num_envs, "num_steps": cfg.num_steps, "dyn": cfg.dyn,
-              "measurements": {}})
+  out.update(
+    {
+      "preset": name,
+      "minibatch": mb,
+      "views": V,
+      "crop": H,
+      "channels_in": C,
+      "view_encoder": {
+        "channels": view_cfg.channels,
+        "num_layers": view_cfg.num_layers,
+        "kernel_size": view_cfg.kernel_size,
+        "first_stride": view_cfg.first_stride,
+        "embed_dim": view_cfg.embed_dim,
+        "dtype": str(dtype),
+      },
+      "conv_layers": layers,
+      "update_epochs": cfg.update_epochs,
+      "num_envs": cfg.num_envs,
+      "num_steps": cfg.num_steps,
+      "dyn": cfg.dyn,
+      "measurements": {},
+    }
+  )
 
   enc = networks.ViewEncoder(view_cfg)
   key = jax.random.PRNGKey(0)
@@ -162,8 +189,9 @@ def bench_preset(name: str, args, out: Dict[str, Any], matmul_tflops: Optional[f
   for lay, kk in zip(layers, jax.random.split(k_k, len(layers))):
     cin, cout = lay["in"][2], lay["out"][2]
     shape = (view_cfg.kernel_size, view_cfg.kernel_size, cin, cout)
-    kernels.append((jax.random.normal(kk, shape, jnp.float32)
-                    / (view_cfg.kernel_size * cin ** 0.5)).astype(dtype))
+    kernels.append(
+      (jax.random.normal(kk, shape, jnp.float32) / (view_cfg.kernel_size * cin**0.5)).astype(dtype)
+    )
   strides = [lay["stride"] for lay in layers]
   oh = layers[-1]["out"]
   ct = jax.random.normal(k_ct, (n_joint, oh[0], oh[1], oh[2]), jnp.float32).astype(dtype)
@@ -171,8 +199,9 @@ def bench_preset(name: str, args, out: Dict[str, Any], matmul_tflops: Optional[f
 
   def convs(ks, x, relu=False):
     for k, s in zip(ks, strides):
-      x = jax.lax.conv_general_dilated(x, k, (s, s), "VALID",
-                                       dimension_numbers=("NHWC", "HWIO", "NHWC"))
+      x = jax.lax.conv_general_dilated(
+        x, k, (s, s), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+      )
       x = jax.nn.relu(x) if relu else x
     return x
 
@@ -181,17 +210,22 @@ def bench_preset(name: str, args, out: Dict[str, Any], matmul_tflops: Optional[f
     return y, vjp(ct)[0]
 
   cases = {
-      "encoder_fwd_bwd": (enc_fwd_bwd, (params, x, w), n_joint),
-      "encoder_fwd": (enc_fwd, (params, xn), n_next),
-      "convs_only_fwd_bwd": (convs_fwd_bwd, (kernels, xc, ct), n_joint),
-      "convs_relu_fwd_bwd": (lambda ks, x, ct: convs_fwd_bwd(ks, x, ct, relu=True),
-                             (kernels, xc, ct), n_joint),
+    "encoder_fwd_bwd": (enc_fwd_bwd, (params, x, w), n_joint),
+    "encoder_fwd": (enc_fwd, (params, xn), n_next),
+    "convs_only_fwd_bwd": (convs_fwd_bwd, (kernels, xc, ct), n_joint),
+    "convs_relu_fwd_bwd": (
+      lambda ks, x, ct: convs_fwd_bwd(ks, x, ct, relu=True),
+      (kernels, xc, ct),
+      n_joint,
+    ),
   }
   for m in MEASUREMENTS:
     fn, fargs, images = cases[m]
-    r: Dict[str, Any] = {"images": images,
-                         "shape": [images, H, H, C],
-                         "input_dtype": str(fargs[1].dtype)}
+    r: Dict[str, Any] = {
+      "images": images,
+      "shape": [images, H, H, C],
+      "input_dtype": str(fargs[1].dtype),
+    }
     try:
       r["flops"] = xla_flops(fn, *fargs)
     except Exception as e:  # noqa: BLE001 -- timing still counts without a FLOP count
@@ -213,18 +247,21 @@ def bench_preset(name: str, args, out: Dict[str, Any], matmul_tflops: Optional[f
   per_update_s = (fb["ms"] + (fw["ms"] if cfg.dyn else 0.0)) * 1e-3
   flops_known = fb["flops"] and (fw["flops"] or not cfg.dyn)
   per_update_flops = (fb["flops"] + (fw["flops"] if cfg.dyn else 0.0)) if flops_known else None
-  rate = lambda tflops: (updates * per_update_flops / (tflops * 1e12)
-                         if per_update_flops and tflops else None)
+  rate = lambda tflops: (
+    updates * per_update_flops / (tflops * 1e12) if per_update_flops and tflops else None
+  )
   target_sps = TARGET_ENV_STEPS_PER_S.get(name)
   budget = cfg.batch_size / target_sps if target_sps else None
   enc_s = updates * per_update_s
   out["target"] = {
-      "target": TARGET_TEXT.get(name), "env_steps_per_iteration": cfg.batch_size,
-      "updates_per_iteration": updates, "budget_s_per_iteration": budget,
-      "encoder_s_per_iteration": enc_s,
-      "encoder_s_per_iteration_at_convs_only_rate": rate(ms["convs_only_fwd_bwd"]["tflops"]),
-      "encoder_s_per_iteration_at_matmul_rate": rate(matmul_tflops),
-      "encoder_fraction_of_budget": enc_s / budget if budget else None,
+    "target": TARGET_TEXT.get(name),
+    "env_steps_per_iteration": cfg.batch_size,
+    "updates_per_iteration": updates,
+    "budget_s_per_iteration": budget,
+    "encoder_s_per_iteration": enc_s,
+    "encoder_s_per_iteration_at_convs_only_rate": rate(ms["convs_only_fwd_bwd"]["tflops"]),
+    "encoder_s_per_iteration_at_matmul_rate": rate(matmul_tflops),
+    "encoder_fraction_of_budget": enc_s / budget if budget else None,
   }
   save()
   return out
@@ -235,7 +272,7 @@ def bench_matmul(n: int, dtype: str, repeats: int) -> Dict[str, Any]:
   a = jax.random.normal(ka, (n, n), jnp.float32).astype(dtype)
   b = jax.random.normal(kb, (n, n), jnp.float32).astype(dtype)
   mm = jax.jit(jnp.matmul)
-  r: Dict[str, Any] = {"n": n, "dtype": dtype, "flops": 2.0 * n ** 3}
+  r: Dict[str, Any] = {"n": n, "dtype": dtype, "flops": 2.0 * n**3}
   r.update(time_call(lambda: mm(a, b), repeats))
   r["tflops"] = r["flops"] / (r["ms"] * 1e-3) / 1e12
   return r
@@ -247,49 +284,72 @@ def _f(x, fmt: str) -> str:
 
 def table(results: Dict[str, Any]) -> str:
   mm = results.get("matmul") or {}
-  lines = [f"device: {results['device']}  (jax {results['jax']}, {results['dtype']})", "",
-           "| preset | measurement | images | ms | GFLOP | TFLOP/s | vs matmul |",
-           "|---|---|---:|---:|---:|---:|---:|"]
+  lines = [
+    f"device: {results['device']}  (jax {results['jax']}, {results['dtype']})",
+    "",
+    "| preset | measurement | images | ms | GFLOP | TFLOP/s | vs matmul |",
+    "|---|---|---:|---:|---:|---:|---:|",
+  ]
   if mm:
-    lines.append(f"| - | matmul {mm['n']}^3 | - | {mm['ms']:.3f} | {mm['flops'] / 1e9:.4g} "
-                 f"| {mm['tflops']:.2f} | 1.00 |")
+    lines.append(
+      f"| - | matmul {mm['n']}^3 | - | {mm['ms']:.3f} | {mm['flops'] / 1e9:.4g} "
+      f"| {mm['tflops']:.2f} | 1.00 |"
+    )
   for p in results["presets"]:
     for m, r in p.get("measurements", {}).items():
-      lines.append(f"| {p['preset']} | {m} | {r['images']} | {r['ms']:.3f} "
-                   f"| {_f(r['flops'] and r['flops'] / 1e9, '.4g')} | {_f(r['tflops'], '.2f')} "
-                   f"| {_f(r['vs_matmul'], '.3f')} |")
+      lines.append(
+        f"| {p['preset']} | {m} | {r['images']} | {r['ms']:.3f} "
+        f"| {_f(r['flops'] and r['flops'] / 1e9, '.4g')} | {_f(r['tflops'], '.2f')} "
+        f"| {_f(r['vs_matmul'], '.3f')} |"
+      )
   lines.append("")
   for p in results["presets"]:
     if "elementwise_overhead_ms" in p:
-      lines.append(f"{p['preset']}: elementwise overhead = encoder_fwd_bwd - convs_only_fwd_bwd "
-                   f"= {p['elementwise_overhead_ms']:.3f} ms "
-                   f"({p['elementwise_overhead_pct']:.1f}% of encoder_fwd_bwd)")
-  lines += ["", "What the target asks (one seed; encoder = updates x (fwd_bwd + fwd)):", "",
-            "| preset | target | env steps/iter | updates/iter | encoder s/iter measured "
-            "| at convs-only rate | at matmul rate | budget s/iter | measured / budget |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+      lines.append(
+        f"{p['preset']}: elementwise overhead = encoder_fwd_bwd - convs_only_fwd_bwd "
+        f"= {p['elementwise_overhead_ms']:.3f} ms "
+        f"({p['elementwise_overhead_pct']:.1f}% of encoder_fwd_bwd)"
+      )
+  lines += [
+    "",
+    "What the target asks (one seed; encoder = updates x (fwd_bwd + fwd)):",
+    "",
+    "| preset | target | env steps/iter | updates/iter | encoder s/iter measured "
+    "| at convs-only rate | at matmul rate | budget s/iter | measured / budget |",
+    "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+  ]
   for p in results["presets"]:
     t = p.get("target")
     if t:
-      lines.append(f"| {p['preset']} | {t['target'] or '-'} | {t['env_steps_per_iteration']} "
-                   f"| {t['updates_per_iteration']} | {t['encoder_s_per_iteration']:.3f} "
-                   f"| {_f(t['encoder_s_per_iteration_at_convs_only_rate'], '.3f')} "
-                   f"| {_f(t['encoder_s_per_iteration_at_matmul_rate'], '.3f')} "
-                   f"| {_f(t['budget_s_per_iteration'], '.3f')} "
-                   f"| {_f(t['encoder_fraction_of_budget'], '.2f')} |")
+      lines.append(
+        f"| {p['preset']} | {t['target'] or '-'} | {t['env_steps_per_iteration']} "
+        f"| {t['updates_per_iteration']} | {t['encoder_s_per_iteration']:.3f} "
+        f"| {_f(t['encoder_s_per_iteration_at_convs_only_rate'], '.3f')} "
+        f"| {_f(t['encoder_s_per_iteration_at_matmul_rate'], '.3f')} "
+        f"| {_f(t['budget_s_per_iteration'], '.3f')} "
+        f"| {_f(t['encoder_fraction_of_budget'], '.2f')} |"
+      )
   return "\n".join(lines)
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m benchmarks.conv_ceiling", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--presets", default="paper,fast",
-                 help=f"comma list of presets, from {', '.join(config_lib.PRESETS)}")
-  p.add_argument("--dtype", default="bfloat16",
-                 help=f"compute dtype, one of {', '.join(config_lib.DTYPES)}")
+  p = argparse.ArgumentParser(
+    prog="python -m benchmarks.conv_ceiling",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
+  p.add_argument(
+    "--presets",
+    default="paper,fast",
+    help=f"comma list of presets, from {', '.join(config_lib.PRESETS)}",
+  )
+  p.add_argument(
+    "--dtype", default="bfloat16", help=f"compute dtype, one of {', '.join(config_lib.DTYPES)}"
+  )
   p.add_argument("--views", type=int, default=3, help="views per sample (Meta-World: 3)")
-  p.add_argument("--matmul-n", type=int, default=None, help="baseline matmul size (8192; "
-                 "--tiny: 256)")
+  p.add_argument(
+    "--matmul-n", type=int, default=None, help="baseline matmul size (8192; --tiny: 256)"
+  )
   p.add_argument("--repeats", type=int, default=None, help="timed calls each (20; --tiny: 2)")
   p.add_argument("--tiny", action="store_true", help="shrink everything (CPU smoke run)")
   p.add_argument("--out", default=None, help="write results JSON here (after every measurement)")
@@ -297,15 +357,17 @@ def main(argv=None) -> int:
   presets = [x for x in args.presets.split(",") if x]
   bad = [x for x in presets if x not in config_lib.PRESETS]
   if bad or not presets:
-    p.error(f"--presets: unknown preset(s) {', '.join(bad) or '(none given)'}; valid presets: "
-            f"{', '.join(config_lib.PRESETS)}")
+    p.error(
+      f"--presets: unknown preset(s) {', '.join(bad) or '(none given)'}; valid presets: "
+      f"{', '.join(config_lib.PRESETS)}"
+    )
   if args.dtype not in config_lib.DTYPES:
     p.error(f"--dtype: unknown dtype {args.dtype!r}; valid: {', '.join(config_lib.DTYPES)}")
   if args.views < 1:
     p.error(f"--views must be >= 1 (got {args.views})")
   args.matmul_n = args.matmul_n or (256 if args.tiny else 8192)
   args.repeats = args.repeats or (2 if args.tiny else 20)
-  try:   # config errors (e.g. a crop too small for the convs) before anything compiles
+  try:  # config errors (e.g. a crop too small for the convs) before anything compiles
     for name in presets:
       cfg = make_config(name, args.dtype, args.tiny)
       conv_shapes(agent_lib.encoder_config(cfg).view, cfg.crop_size, 3 * cfg.frame_stack)
@@ -314,12 +376,20 @@ def main(argv=None) -> int:
 
   dev = jax.devices()[0]
   results: Dict[str, Any] = {
-      "benchmark": "conv_ceiling", "device": dev.device_kind, "platform": dev.platform,
-      "jax": jax.__version__, "flax": flax.__version__,
-      "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-      "git_commit": _git_commit(), "argv": sys.argv if argv is None else list(argv),
-      "dtype": args.dtype, "tiny": args.tiny, "repeats": args.repeats, "matmul": None,
-      "presets": []}
+    "benchmark": "conv_ceiling",
+    "device": dev.device_kind,
+    "platform": dev.platform,
+    "jax": jax.__version__,
+    "flax": flax.__version__,
+    "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    "git_commit": _git_commit(),
+    "argv": sys.argv if argv is None else list(argv),
+    "dtype": args.dtype,
+    "tiny": args.tiny,
+    "repeats": args.repeats,
+    "matmul": None,
+    "presets": [],
+  }
 
   def save():
     if args.out:
@@ -330,14 +400,19 @@ def main(argv=None) -> int:
 
   results["matmul"] = bench_matmul(args.matmul_n, args.dtype, args.repeats)
   save()
-  print(f"matmul {args.matmul_n}: {results['matmul']['ms']:.3f} ms, "
-        f"{results['matmul']['tflops']:.2f} TFLOP/s", flush=True)
+  print(
+    f"matmul {args.matmul_n}: {results['matmul']['ms']:.3f} ms, "
+    f"{results['matmul']['tflops']:.2f} TFLOP/s",
+    flush=True,
+  )
   for name in presets:
     r: Dict[str, Any] = {}
     results["presets"].append(r)
     bench_preset(name, args, r, results["matmul"]["tflops"], save)
-    print(f"{name}: " + ", ".join(f"{m} {v['ms']:.3f} ms" for m, v in r["measurements"].items()),
-          flush=True)
+    print(
+      f"{name}: " + ", ".join(f"{m} {v['ms']:.3f} ms" for m, v in r["measurements"].items()),
+      flush=True,
+    )
   print(table(results), flush=True)
   return 0
 

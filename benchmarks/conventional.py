@@ -41,6 +41,7 @@ assemble time):
   python -m benchmarks.conventional --mode render --actions random,scripted --transport shm,pipe
   python -m benchmarks.conventional --table conv.json          # markdown table of a result file
 """
+
 from __future__ import annotations
 
 import argparse
@@ -73,8 +74,8 @@ import numpy as np
 MODES = ("full", "physics", "render")
 TRANSPORTS = ("shm", "pipe")
 POLICIES = ("random", "scripted")
-RIG_CAMERAS = ("view1", "view2", "view3")            # envs.render.rig.METAWORLD_CAMERAS
-NATIVE_CAMERAS = ("corner", "corner2", "topview")    # metaworld's own XML
+RIG_CAMERAS = ("view1", "view2", "view3")  # envs.render.rig.METAWORLD_CAMERAS
+NATIVE_CAMERAS = ("corner", "corner2", "topview")  # metaworld's own XML
 EPISODE_LENGTH = 200
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 WORKER_TIMERS = ("idle", "step", "pose", "render", "reply", "cpu")
@@ -92,6 +93,7 @@ def default_mujoco_gl() -> str:
 
 def _tasks() -> tuple:
   from envs.metaworld.tasks import TASKS  # GL: local
+
   return TASKS
 
 
@@ -104,7 +106,7 @@ def check_task(task: str) -> str:
 
 
 def camera_names(cameras) -> tuple:
-  """"rig" -> view1-3, "native" -> corner, corner2, topview, or a sequence of names kept."""
+  """ "rig" -> view1-3, "native" -> corner, corner2, topview, or a sequence of names kept."""
   if cameras == "rig":
     return RIG_CAMERAS
   if cameras == "native":
@@ -128,12 +130,14 @@ class MetaWorldFactory:
   Env ``index`` is the same whichever worker builds it, so a rollout recorded with this factory
   replays in any split of the batch over workers.
   """
+
   task: str
   seed: int = 0
   rig: bool = True
 
   def __call__(self, index: int):
     from tests.metaworld_native import benchmark  # applies the mujoco 3.17 weld patch (GL: local)
+
     name = self.task + "-v3"
     key = (name, self.seed)
     if key not in _MT1:
@@ -167,20 +171,23 @@ def _rig_class(cls: type) -> type:
       model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
       return model, mujoco.MjData(model)
 
-    _RIG_CLASSES[cls] = type(cls.__name__, (cls,),
-                             {"_initialize_simulation": _initialize_simulation})
+    _RIG_CLASSES[cls] = type(
+      cls.__name__, (cls,), {"_initialize_simulation": _initialize_simulation}
+    )
   return _RIG_CLASSES[cls]
 
 
 def state_spec() -> int:
   """``mjSTATE_INTEGRATION``: everything a step reads (qpos, qvel, act, ctrl, mocap, ...)."""
   import mujoco  # GL: local
+
   return int(mujoco.mjtState.mjSTATE_INTEGRATION)
 
 
 def get_state(env) -> np.ndarray:
   """(S,) float64 ``mj_getState(..., mjSTATE_INTEGRATION)`` of ``env.data``."""
   import mujoco  # GL: local
+
   spec = state_spec()
   out = np.empty(mujoco.mj_stateSize(env.model, spec), np.float64)
   mujoco.mj_getState(env.model, env.data, out, spec)
@@ -190,6 +197,7 @@ def get_state(env) -> np.ndarray:
 def set_pose(env, state: np.ndarray) -> None:
   """Writes a recorded state and computes what rendering reads (kinematics, cameras, lights)."""
   import mujoco  # GL: local
+
   mujoco.mj_setState(env.model, env.data, state, state_spec())
   mujoco.mj_kinematics(env.model, env.data)
   mujoco.mj_camlight(env.model, env.data)
@@ -203,6 +211,7 @@ class Rollout:
   actions (T, B, A) float32: the action of each step; reward, success, done (T, B) float32;
   ncon (T, B) int32: contacts after each step. Episodes restart every ``episode_length`` steps.
   """
+
   task: str
   policy: str
   seed: int
@@ -224,13 +233,16 @@ class Rollout:
 
   def envs(self, lo: int, hi: int) -> "Rollout":
     """The rollout of envs ``lo:hi``."""
-    arr = {f: getattr(self, f)[:, lo:hi] for f in ("states", "actions", "reward", "success",
-                                                   "done", "ncon")}
+    arr = {
+      f: getattr(self, f)[:, lo:hi]
+      for f in ("states", "actions", "reward", "success", "done", "ncon")
+    }
     return dataclasses.replace(self, **arr)
 
   def save(self, path: str) -> None:
-    np.savez_compressed(path, **{f.name: np.asarray(getattr(self, f.name))
-                                 for f in dataclasses.fields(self)})
+    np.savez_compressed(
+      path, **{f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+    )
 
   @classmethod
   def load(cls, path: str) -> "Rollout":
@@ -243,8 +255,14 @@ class Rollout:
     return cls(**kw)
 
 
-def record_rollout(task: str, num_envs: int, steps: int = EPISODE_LENGTH, policy: str = "scripted",
-                   seed: int = 0, episode_length: int = EPISODE_LENGTH) -> Rollout:
+def record_rollout(
+  task: str,
+  num_envs: int,
+  steps: int = EPISODE_LENGTH,
+  policy: str = "scripted",
+  seed: int = 0,
+  episode_length: int = EPISODE_LENGTH,
+) -> Rollout:
   """Runs ``num_envs`` native envs for ``steps`` steps in this process and records them.
 
   ``policy``: "scripted" (metaworld.policies' expert for the task: contact-rich, it grasps and
@@ -254,6 +272,7 @@ def record_rollout(task: str, num_envs: int, steps: int = EPISODE_LENGTH, policy
   if policy not in POLICIES:
     raise ConventionalError(f"unknown policy {policy!r} (choose from {', '.join(POLICIES)})")
   from tests.metaworld_native import scripted_policy  # GL: local
+
   fac = MetaWorldFactory(task, seed)
   envs = [fac(i) for i in range(num_envs)]
   obs = [e.reset()[0] for e in envs]
@@ -265,7 +284,7 @@ def record_rollout(task: str, num_envs: int, steps: int = EPISODE_LENGTH, policy
   reward, success, done = (np.zeros((steps, num_envs), np.float32) for _ in range(3))
   ncon = np.zeros((steps, num_envs), np.int32)
   with warnings.catch_warnings():
-    warnings.simplefilter("ignore")   # the expert warns that its gains exceed the action clip
+    warnings.simplefilter("ignore")  # the expert warns that its gains exceed the action clip
     for t in range(steps):
       for i, e in enumerate(envs):
         a = expert.get_action(obs[i]) if expert else rng.uniform(-1, 1, 4)
@@ -296,18 +315,19 @@ class _WorkerSpec:
   episode_length: int
   transport: str
   shm_name: Optional[str]
-  shm_offset: int         # first env of this worker in the shared block
+  shm_offset: int  # first env of this worker in the shared block
   total_envs: int
   gl_effects: bool
   pin_cpu: Optional[int]
-  rollout: Optional[Rollout]         # render mode: the poses
-  phases: List[int]                  # per env: its start step (see VecEnv ``stagger``)
-  prestep: Optional[np.ndarray]      # (T, n, A): physics/full, actions of the steps before it
+  rollout: Optional[Rollout]  # render mode: the poses
+  phases: List[int]  # per env: its start step (see VecEnv ``stagger``)
+  prestep: Optional[np.ndarray]  # (T, n, A): physics/full, actions of the steps before it
 
 
 def _gl_renderer_name() -> Optional[str]:
   try:
     from OpenGL import GL  # GL: local
+
     return GL.glGetString(GL.GL_RENDERER).decode()
   except Exception:  # noqa: BLE001 (informative only)
     return None
@@ -329,20 +349,21 @@ def _worker(conn, spec: _WorkerSpec) -> None:
     draw = spec.mode in ("full", "render")
     if draw:
       import mujoco  # GL: local
+
       renderer = mujoco.Renderer(envs[0].model, H, H)
-      if not spec.gl_effects:   # the batch renderer casts one ray per pixel: no shadows, no mirrors
+      if not spec.gl_effects:  # the batch renderer casts one ray per pixel: no shadows, no mirrors
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
       if spec.transport == "shm":
         shm = shared_memory.SharedMemory(name=spec.shm_name)
         block = np.ndarray((spec.total_envs, V, H, H, 3), np.uint8, buffer=shm.buf)
-        pix = block[spec.shm_offset:spec.shm_offset + n]
+        pix = block[spec.shm_offset : spec.shm_offset + n]
       else:
         pix = np.zeros((n, V, H, H, 3), np.uint8)
     rollout = spec.rollout
     phases = np.asarray(spec.phases, np.int64)
     steps = np.zeros(n, np.int64)
-    cursor = 0   # render mode: vec-steps since reset; env i shows frame cursor + phases[i]
+    cursor = 0  # render mode: vec-steps since reset; env i shows frame cursor + phases[i]
     env_ix = np.arange(n)
 
     def start():
@@ -373,16 +394,21 @@ def _worker(conn, spec: _WorkerSpec) -> None:
     if spec.mode == "render":
       pose(0)
     if draw:
-      render()   # first render outside any timed region (shader and texture upload)
+      render()  # first render outside any timed region (shader and texture upload)
     zeros = lambda: {k: 0.0 for k in WORKER_TIMERS}
     acc, count, ncon_sum = zeros(), 0, 0
     first_cmd_at = last_done_at = None
-    info = {"pid": os.getpid(), "spawned_at": spawned_at, "built_at": time.monotonic(),
-            "affinity": sorted(os.sched_getaffinity(0)), "gl_renderer": _gl_renderer_name()
-            if draw else None, "state_size": int(get_state(envs[0]).size)
-            if envs[0].data is not None else 0,
-            "env": {k: os.environ.get(k) for k in THREAD_VARS + ("LP_NUM_THREADS", "MUJOCO_GL",
-                                                                 "JAX_PLATFORMS")}}
+    info = {
+      "pid": os.getpid(),
+      "spawned_at": spawned_at,
+      "built_at": time.monotonic(),
+      "affinity": sorted(os.sched_getaffinity(0)),
+      "gl_renderer": _gl_renderer_name() if draw else None,
+      "state_size": int(get_state(envs[0]).size) if envs[0].data is not None else 0,
+      "env": {
+        k: os.environ.get(k) for k in THREAD_VARS + ("LP_NUM_THREADS", "MUJOCO_GL", "JAX_PLATFORMS")
+      },
+    }
     conn.send(("ready", info))
   except BaseException:  # noqa: BLE001 (reported to the parent, which raises)
     with contextlib.suppress(Exception):
@@ -395,7 +421,7 @@ def _worker(conn, spec: _WorkerSpec) -> None:
     while True:
       try:
         cmd, arg = conn.recv()
-      except EOFError:   # parent gone
+      except EOFError:  # parent gone
         break
       t0 = time.perf_counter()
       c0 = time.process_time()
@@ -420,7 +446,7 @@ def _worker(conn, spec: _WorkerSpec) -> None:
             if e.data is not None:
               ncon_sum += int(e.data.ncon)
             steps[i] += 1
-            if steps[i] >= spec.episode_length:   # time limit, treated as terminal (the paper)
+            if steps[i] >= spec.episode_length:  # time limit, treated as terminal (the paper)
               e.reset()
               steps[i], done[i] = 0, 1.0
           t1 = t2 = time.perf_counter()
@@ -432,7 +458,7 @@ def _worker(conn, spec: _WorkerSpec) -> None:
         acc["step"] += t1 - t0
         acc["pose"] += t2 - t1
         acc["render"] += t3 - t2
-        last_done_at = time.monotonic()   # before the reply, so it precedes the parent's receipt
+        last_done_at = time.monotonic()  # before the reply, so it precedes the parent's receipt
         conn.send(msg)
         t_reply_end = time.perf_counter()
         acc["reply"] += t_reply_end - t3
@@ -451,8 +477,19 @@ def _worker(conn, spec: _WorkerSpec) -> None:
       elif cmd == "states":
         conn.send(("ok", np.stack([get_state(e) for e in envs])))
       elif cmd == "stats":
-        conn.send(("ok", dict(acc, n=count, ncon=ncon_sum, first_cmd_at=first_cmd_at,
-                              last_done_at=last_done_at, **info)))
+        conn.send(
+          (
+            "ok",
+            dict(
+              acc,
+              n=count,
+              ncon=ncon_sum,
+              first_cmd_at=first_cmd_at,
+              last_done_at=last_done_at,
+              **info,
+            ),
+          )
+        )
         if arg:
           acc, count, ncon_sum = zeros(), 0, 0
           first_cmd_at = last_done_at = None
@@ -471,7 +508,7 @@ def _worker(conn, spec: _WorkerSpec) -> None:
 
 def _worker_cleanup(conn, renderer, shm) -> None:
   if renderer is not None:
-    renderer.close()   # before interpreter shutdown, where the GL bindings are half torn down
+    renderer.close()  # before interpreter shutdown, where the GL bindings are half torn down
   if shm is not None:
     with contextlib.suppress(BufferError):
       shm.close()
@@ -485,6 +522,7 @@ def _worker_cleanup(conn, renderer, shm) -> None:
 class StepResult:
   """One vec-step: pixels (B, V, H, W, 3) uint8 (None in physics mode), proprio (B, 1) float32,
   reward, done, success (B,) float32."""
+
   pixels: Optional[np.ndarray]
   proprio: np.ndarray
   reward: np.ndarray
@@ -516,13 +554,17 @@ def worker_environ(mujoco_gl: str, gl_threads: int = 1) -> Dict[str, Optional[st
   """The environment variables the workers start with (``gl_threads`` 0: llvmpipe's default,
   one rasteriser thread per core)."""
   env: Dict[str, Optional[str]] = {k: "1" for k in THREAD_VARS}
-  env.update(MUJOCO_GL=mujoco_gl, JAX_PLATFORMS="cpu",
-             LP_NUM_THREADS=str(gl_threads) if gl_threads > 0 else os.environ.get("LP_NUM_THREADS"))
+  env.update(
+    MUJOCO_GL=mujoco_gl,
+    JAX_PLATFORMS="cpu",
+    LP_NUM_THREADS=str(gl_threads) if gl_threads > 0 else os.environ.get("LP_NUM_THREADS"),
+  )
   return env
 
 
-def stagger_phases(num_envs: int, rollout_steps: int, episode_length: int = EPISODE_LENGTH
-                   ) -> np.ndarray:
+def stagger_phases(
+  num_envs: int, rollout_steps: int, episode_length: int = EPISODE_LENGTH
+) -> np.ndarray:
   """(B,) int64: env i's start step, ``i * min(T, episode_length) // B`` (spread evenly)."""
   return (np.arange(num_envs) * min(rollout_steps, episode_length)) // num_envs
 
@@ -552,7 +594,7 @@ def _shutdown(procs, conns, shm, timeout: float = 10.0) -> None:
   if shm is not None:
     with contextlib.suppress(FileNotFoundError):
       shm.unlink()
-    with contextlib.suppress(BufferError):   # a caller still holds a view: freed with it
+    with contextlib.suppress(BufferError):  # a caller still holds a view: freed with it
       shm.close()
 
 
@@ -581,16 +623,36 @@ class VecEnv:
     timeout: seconds to wait for the workers to build.
   """
 
-  def __init__(self, num_envs: int, workers: int, mode: str = "full", image_size: int = 64,
-               cameras="rig", task: Optional[str] = "drawer-close", factory=None,
-               transport: str = "shm", episode_length: int = EPISODE_LENGTH,
-               rollout: Optional[Rollout] = None, copy: bool = False, gl_effects: bool = False,
-               gl_threads: int = 1, pin: bool = False, seed: int = 0,
-               mujoco_gl: Optional[str] = None, stagger: bool = False,
-               stagger_actions: Optional[np.ndarray] = None,
-               timeout: float = 600.0):
-    validate(workers=[workers], num_envs=num_envs, mode=mode, transport=transport,
-             image_size=image_size, task=task if factory is None else None)
+  def __init__(
+    self,
+    num_envs: int,
+    workers: int,
+    mode: str = "full",
+    image_size: int = 64,
+    cameras="rig",
+    task: Optional[str] = "drawer-close",
+    factory=None,
+    transport: str = "shm",
+    episode_length: int = EPISODE_LENGTH,
+    rollout: Optional[Rollout] = None,
+    copy: bool = False,
+    gl_effects: bool = False,
+    gl_threads: int = 1,
+    pin: bool = False,
+    seed: int = 0,
+    mujoco_gl: Optional[str] = None,
+    stagger: bool = False,
+    stagger_actions: Optional[np.ndarray] = None,
+    timeout: float = 600.0,
+  ):
+    validate(
+      workers=[workers],
+      num_envs=num_envs,
+      mode=mode,
+      transport=transport,
+      image_size=image_size,
+      task=task if factory is None else None,
+    )
     if mode == "render":
       if rollout is None or rollout.num_envs < num_envs:
         have = "none" if rollout is None else f"{rollout.num_envs} envs"
@@ -600,8 +662,11 @@ class VecEnv:
     if stagger and mode == "render":
       self.phases = stagger_phases(num_envs, rollout.steps, episode_length)
     elif stagger:
-      prestep = stagger_actions if stagger_actions is not None else (
-          None if rollout is None else rollout.actions)
+      prestep = (
+        stagger_actions
+        if stagger_actions is not None
+        else (None if rollout is None else rollout.actions)
+      )
       if prestep is None or prestep.ndim != 3 or prestep.shape[1] < num_envs:
         raise ConventionalError(f"stagger needs actions (T, >= {num_envs}, A) or a rollout")
       self.phases = stagger_phases(num_envs, prestep.shape[0], episode_length)
@@ -630,19 +695,31 @@ class VecEnv:
       for w, n in enumerate(self.sizes):
         lo = self.offsets[w]
         spec = _WorkerSpec(
-            index=w, factory=factory, first_env=lo, num_envs=n, mode=mode, image_size=H,
-            cameras=self.cameras, episode_length=episode_length, transport=transport,
-            shm_name=self._shm.name if self._shm else None, shm_offset=lo, total_envs=num_envs,
-            gl_effects=gl_effects, pin_cpu=cpus[w % len(cpus)] if pin else None,
-            rollout=rollout.envs(lo, lo + n) if mode == "render" else None,
-            phases=self.phases[lo:lo + n].tolist(),
-            prestep=None if prestep is None else np.asarray(prestep[:, lo:lo + n]))
+          index=w,
+          factory=factory,
+          first_env=lo,
+          num_envs=n,
+          mode=mode,
+          image_size=H,
+          cameras=self.cameras,
+          episode_length=episode_length,
+          transport=transport,
+          shm_name=self._shm.name if self._shm else None,
+          shm_offset=lo,
+          total_envs=num_envs,
+          gl_effects=gl_effects,
+          pin_cpu=cpus[w % len(cpus)] if pin else None,
+          rollout=rollout.envs(lo, lo + n) if mode == "render" else None,
+          phases=self.phases[lo : lo + n].tolist(),
+          prestep=None if prestep is None else np.asarray(prestep[:, lo : lo + n]),
+        )
         parent_end, child_end = ctx.Pipe()
-        p = ctx.Process(target=_worker, args=(child_end, spec), daemon=True,
-                        name=f"conventional-worker-{w}")
+        p = ctx.Process(
+          target=_worker, args=(child_end, spec), daemon=True, name=f"conventional-worker-{w}"
+        )
         with _environ(self.environ):
           p.start()
-        child_end.close()   # so that the parent sees EOF if the worker dies
+        child_end.close()  # so that the parent sees EOF if the worker dies
         self.procs.append(p)
         self._conns.append(parent_end)
       self.info = [self._recv(w, timeout, "ready") for w in range(workers)]
@@ -696,8 +773,9 @@ class VecEnv:
     """Resets every env (render mode: back to frame 0) -> (pixels (B, V, H, W, 3) uint8 or
     None, proprio (B, 1) float32)."""
     res = self._all("reset")
-    return self._pixels_out([r[1] for r in res] if self.transport == "pipe" else None), \
-        np.concatenate([r[0] for r in res])
+    return self._pixels_out(
+      [r[1] for r in res] if self.transport == "pipe" else None
+    ), np.concatenate([r[0] for r in res])
 
   def step_async(self, actions: Optional[np.ndarray]) -> None:
     """Sends env i action ``actions[i]`` ((B, A) float, clipped to [-1, 1] by the workers;
@@ -761,16 +839,25 @@ class VecEnv:
 # --------------------------------------------------------------------------- sweep
 
 
-def validate(workers: Sequence[int], num_envs: Optional[int] = None, mode: str = "full",
-             transport: str = "shm", image_size: int = 64, task: Optional[str] = None,
-             policies: Sequence[str] = ("random",), steps: int = 1, repeats: int = 1,
-             warmup: int = 0) -> None:
+def validate(
+  workers: Sequence[int],
+  num_envs: Optional[int] = None,
+  mode: str = "full",
+  transport: str = "shm",
+  image_size: int = 64,
+  task: Optional[str] = None,
+  policies: Sequence[str] = ("random",),
+  steps: int = 1,
+  repeats: int = 1,
+  warmup: int = 0,
+) -> None:
   """Raises ConventionalError (one line) on bad input, before anything is spawned."""
   if mode not in MODES:
     raise ConventionalError(f"unknown mode {mode!r} (choose from {', '.join(MODES)})")
   if transport not in TRANSPORTS:
-    raise ConventionalError(f"unknown transport {transport!r} "
-                            f"(choose from {', '.join(TRANSPORTS)})")
+    raise ConventionalError(
+      f"unknown transport {transport!r} (choose from {', '.join(TRANSPORTS)})"
+    )
   for p in policies:
     if p not in POLICIES:
       raise ConventionalError(f"unknown actions {p!r} (choose from {', '.join(POLICIES)})")
@@ -786,8 +873,9 @@ def validate(workers: Sequence[int], num_envs: Optional[int] = None, mode: str =
   if image_size < 1:
     raise ConventionalError(f"image size must be >= 1 (got {image_size})")
   if steps < 1 or repeats < 1 or warmup < 0:
-    raise ConventionalError(f"need steps >= 1, repeats >= 1, warmup >= 0 (got {steps}, "
-                            f"{repeats}, {warmup})")
+    raise ConventionalError(
+      f"need steps >= 1, repeats >= 1, warmup >= 0 (got {steps}, {repeats}, {warmup})"
+    )
   if task is not None:
     check_task(task)
 
@@ -812,9 +900,12 @@ def _repeat_breakdown(wstats: List[dict], ptimers: dict, sizes: List[int]) -> Di
   parent = {k: _ms(ptimers[k], n) for k in PARENT_TIMERS}
   parent["step"] = sum(parent.values())
   keys = WORKER_TIMERS + ("busy",)
-  out = {"parent": parent, "workers": per,
-         "worker_mean": {k: statistics.fmean(d[k] for d in per) for k in keys},
-         "worker_max": {k: max(d[k] for d in per) for k in keys}}
+  out = {
+    "parent": parent,
+    "workers": per,
+    "worker_mean": {k: statistics.fmean(d[k] for d in per) for k in keys},
+    "worker_max": {k: max(d[k] for d in per) for k in keys},
+  }
   out["overhead"] = parent["step"] - out["worker_max"]["busy"]
   steps = sum(s["n"] * b for s, b in zip(wstats, sizes))
   out["ncon_per_env_step"] = sum(s["ncon"] for s in wstats) / max(steps, 1)
@@ -822,13 +913,28 @@ def _repeat_breakdown(wstats: List[dict], ptimers: dict, sizes: List[int]) -> Di
 
 
 def _median_dicts(ds: List[dict]) -> dict:
-  return {k: (_median_dicts([d[k] for d in ds]) if isinstance(ds[0][k], dict)
-              else statistics.median(d[k] for d in ds)) for k in ds[0]}
+  return {
+    k: (
+      _median_dicts([d[k] for d in ds])
+      if isinstance(ds[0][k], dict)
+      else statistics.median(d[k] for d in ds)
+    )
+    for k in ds[0]
+  }
 
 
-def run_row(num_envs: int, workers: int, mode: str, image_size: int, steps: int, repeats: int,
-            warmup: int, actions: Callable[[int], Optional[np.ndarray]], log=print,
-            **venv_kw) -> Dict[str, Any]:
+def run_row(
+  num_envs: int,
+  workers: int,
+  mode: str,
+  image_size: int,
+  steps: int,
+  repeats: int,
+  warmup: int,
+  actions: Callable[[int], Optional[np.ndarray]],
+  log=print,
+  **venv_kw,
+) -> Dict[str, Any]:
   """Times one VecEnv(num_envs, workers, mode, ...): ``warmup`` steps, then ``repeats`` timed
   runs of ``steps`` vec-steps, vec-step k sending ``actions(k)``. Construction, warm-up and
   every stats round trip are outside the timed regions (``t_start``/``t_end``, time.monotonic).
@@ -857,43 +963,68 @@ def run_row(num_envs: int, workers: int, mode: str, image_size: int, steps: int,
       ws = venv.worker_stats(reset=True)
       pt = venv.parent_timers(reset=True)
       sec = t_end - t_start
-      reps.append({"seconds": sec, "t_start": t_start, "t_end": t_end,
-                   "env_steps_per_s": num_envs * steps / sec,
-                   "images_per_s": num_envs * V * steps / sec if V else None,
-                   "first_cmd_at": [s["first_cmd_at"] for s in ws],
-                   "last_done_at": [s["last_done_at"] for s in ws],
-                   "breakdown": _repeat_breakdown(ws, pt, venv.sizes)})
+      reps.append(
+        {
+          "seconds": sec,
+          "t_start": t_start,
+          "t_end": t_end,
+          "env_steps_per_s": num_envs * steps / sec,
+          "images_per_s": num_envs * V * steps / sec if V else None,
+          "first_cmd_at": [s["first_cmd_at"] for s in ws],
+          "last_done_at": [s["last_done_at"] for s in ws],
+          "breakdown": _repeat_breakdown(ws, pt, venv.sizes),
+        }
+      )
     info = venv.info
   finally:
     venv.close()
-  row = {"workers": workers, "num_envs": num_envs, "envs_per_worker": venv.sizes,
-         "mode": mode, "transport": venv.transport, "views": V, "image_size": image_size,
-         "steps": steps, "repeats": repeats, "warmup": warmup, "construct_s": construct_s,
-         "env_steps_per_s": _spread([r["env_steps_per_s"] for r in reps]),
-         "images_per_s": _spread([r["images_per_s"] for r in reps]) if V else None,
-         "breakdown_median": _median_dicts([{k: v for k, v in r["breakdown"].items()
-                                             if k != "workers"} for r in reps]),
-         "repeats_detail": reps, "loadavg_before": load0, "loadavg_after": os.getloadavg(),
-         "worker_info": [{k: i[k] for k in ("pid", "spawned_at", "built_at", "affinity",
-                                            "gl_renderer", "env")} for i in info]}
+  row = {
+    "workers": workers,
+    "num_envs": num_envs,
+    "envs_per_worker": venv.sizes,
+    "mode": mode,
+    "transport": venv.transport,
+    "views": V,
+    "image_size": image_size,
+    "steps": steps,
+    "repeats": repeats,
+    "warmup": warmup,
+    "construct_s": construct_s,
+    "env_steps_per_s": _spread([r["env_steps_per_s"] for r in reps]),
+    "images_per_s": _spread([r["images_per_s"] for r in reps]) if V else None,
+    "breakdown_median": _median_dicts(
+      [{k: v for k, v in r["breakdown"].items() if k != "workers"} for r in reps]
+    ),
+    "repeats_detail": reps,
+    "loadavg_before": load0,
+    "loadavg_after": os.getloadavg(),
+    "worker_info": [
+      {k: i[k] for k in ("pid", "spawned_at", "built_at", "affinity", "gl_renderer", "env")}
+      for i in info
+    ],
+  }
   b = row["breakdown_median"]
-  log(f"  N={workers:3d} B={num_envs:4d} {venv.transport:4s} "
-      f"{row['env_steps_per_s']['median']:9.1f} env-steps/s "
-      f"({row['env_steps_per_s']['min']:.1f}-{row['env_steps_per_s']['max']:.1f})"
-      + (f"  {row['images_per_s']['median']:9.1f} images/s" if V else "")
-      + f"  | ms/step: worker step {b['worker_max']['step']:.2f} pose {b['worker_max']['pose']:.2f}"
-      f" render {b['worker_max']['render']:.2f} reply {b['worker_max']['reply']:.2f}"
-      f" cpu {b['worker_max']['cpu']:.2f}; parent {b['parent']['step']:.2f}"
-      f" (wait {b['parent']['wait']:.2f}, assemble {b['parent']['assemble']:.2f});"
-      f" build {construct_s:.1f} s", flush=True)
+  log(
+    f"  N={workers:3d} B={num_envs:4d} {venv.transport:4s} "
+    f"{row['env_steps_per_s']['median']:9.1f} env-steps/s "
+    f"({row['env_steps_per_s']['min']:.1f}-{row['env_steps_per_s']['max']:.1f})"
+    + (f"  {row['images_per_s']['median']:9.1f} images/s" if V else "")
+    + f"  | ms/step: worker step {b['worker_max']['step']:.2f} pose {b['worker_max']['pose']:.2f}"
+    f" render {b['worker_max']['render']:.2f} reply {b['worker_max']['reply']:.2f}"
+    f" cpu {b['worker_max']['cpu']:.2f}; parent {b['parent']['step']:.2f}"
+    f" (wait {b['parent']['wait']:.2f}, assemble {b['parent']['assemble']:.2f});"
+    f" build {construct_s:.1f} s",
+    flush=True,
+  )
   return row
 
 
 def _commit() -> str:
   try:
     here = os.path.dirname(os.path.abspath(__file__))
-    return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=here, text=True,
-                                   stderr=subprocess.DEVNULL).strip()
+    return subprocess.check_output(
+      ["git", "rev-parse", "--short", "HEAD"], cwd=here, text=True, stderr=subprocess.DEVNULL
+    ).strip()
   except Exception:  # noqa: BLE001
     return "unknown"
 
@@ -925,26 +1056,55 @@ def _device() -> Dict[str, Any]:
   gpu = None
   if shutil.which("nvidia-smi"):
     with contextlib.suppress(Exception):
-      gpu = subprocess.check_output(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
-                                    text=True, timeout=30).strip().splitlines()
+      gpu = (
+        subprocess.check_output(
+          ["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], text=True, timeout=30
+        )
+        .strip()
+        .splitlines()
+      )
   try:
     import mujoco  # GL: local
+
     mj = mujoco.__version__
   except Exception:  # noqa: BLE001
     mj = None
-  return {"host": platform.node(), "cpu_model": cpu_model, "cpu_count": os.cpu_count(),
-          "affinity": sorted(os.sched_getaffinity(0)), "cgroup_cpu_limit": cgroup_cpu_limit(),
-          "gpu": gpu, "python": platform.python_version(), "mujoco": mj}
+  return {
+    "host": platform.node(),
+    "cpu_model": cpu_model,
+    "cpu_count": os.cpu_count(),
+    "affinity": sorted(os.sched_getaffinity(0)),
+    "cgroup_cpu_limit": cgroup_cpu_limit(),
+    "gpu": gpu,
+    "python": platform.python_version(),
+    "mujoco": mj,
+  }
 
 
-def sweep(task: Optional[str] = "drawer-close", workers: Sequence[int] = (1, 2, 4, 8, 16),
-          envs_per_worker: Optional[int] = None, total_envs: Optional[int] = None,
-          mode: str = "full", image_size: int = 64, steps: int = 50, repeats: int = 5,
-          warmup: int = 10, policies: Sequence[str] = ("random",),
-          transports: Sequence[str] = ("shm",), cameras="rig", gl_effects: bool = False,
-          gl_threads: int = 1, pin: bool = False, seed: int = 0, rollout: Optional[Rollout] = None,
-          rollout_steps: int = EPISODE_LENGTH, stagger: bool = True, factory=None, log=print,
-          argv: Optional[list] = None) -> Dict[str, Any]:
+def sweep(
+  task: Optional[str] = "drawer-close",
+  workers: Sequence[int] = (1, 2, 4, 8, 16),
+  envs_per_worker: Optional[int] = None,
+  total_envs: Optional[int] = None,
+  mode: str = "full",
+  image_size: int = 64,
+  steps: int = 50,
+  repeats: int = 5,
+  warmup: int = 10,
+  policies: Sequence[str] = ("random",),
+  transports: Sequence[str] = ("shm",),
+  cameras="rig",
+  gl_effects: bool = False,
+  gl_threads: int = 1,
+  pin: bool = False,
+  seed: int = 0,
+  rollout: Optional[Rollout] = None,
+  rollout_steps: int = EPISODE_LENGTH,
+  stagger: bool = True,
+  factory=None,
+  log=print,
+  argv: Optional[list] = None,
+) -> Dict[str, Any]:
   """Times VecEnv for every (policy, transport, N) and returns the JSON-ready result.
 
   B = N x ``envs_per_worker`` (default 1), or ``total_envs`` for every N. ``policies``: the
@@ -961,47 +1121,83 @@ def sweep(task: Optional[str] = "drawer-close", workers: Sequence[int] = (1, 2, 
   if per is not None and per < 1:
     raise ConventionalError(f"envs per worker must be >= 1 (got {per})")
   for tr in transports:
-    validate(workers, total_envs, mode, tr, image_size, task if factory is None else None,
-             policies, steps, repeats, warmup)
+    validate(
+      workers,
+      total_envs,
+      mode,
+      tr,
+      image_size,
+      task if factory is None else None,
+      policies,
+      steps,
+      repeats,
+      warmup,
+    )
   if mode == "physics":
-    transports = transports[:1]   # no pixels: the transport does not matter
+    transports = transports[:1]  # no pixels: the transport does not matter
   sizes = {n: total_envs if total_envs is not None else n * per for n in workers}
   B_max = max(sizes.values())
   mujoco_gl = default_mujoco_gl()
   res: Dict[str, Any] = {
-      "tool": "benchmarks.conventional", "argv": argv if argv is not None else sys.argv,
-      "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-      "commit": _commit(), "device": _device(), "mujoco_gl": mujoco_gl,
-      "worker_environ": worker_environ(mujoco_gl, gl_threads),
-      "config": {"task": task, "mode": mode, "image_size": image_size, "steps": steps,
-                 "repeats": repeats, "warmup": warmup, "policies": list(policies),
-                 "transports": list(transports), "cameras": list(camera_names(cameras))
-                 if mode != "physics" else [], "gl_effects": gl_effects, "gl_threads": gl_threads,
-                 "pin": pin, "seed": seed, "episode_length": EPISODE_LENGTH, "stagger": stagger,
-                 "envs_per_worker": per, "total_envs": total_envs},
-      "rows": [], "best": {}}
-  log(f"conventional {mode} {task}: workers {workers}, {image_size}px, MUJOCO_GL={mujoco_gl}, "
-      f"{os.cpu_count()} cpus ({len(os.sched_getaffinity(0))} in affinity), commit {res['commit']}",
-      flush=True)
+    "tool": "benchmarks.conventional",
+    "argv": argv if argv is not None else sys.argv,
+    "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+    "commit": _commit(),
+    "device": _device(),
+    "mujoco_gl": mujoco_gl,
+    "worker_environ": worker_environ(mujoco_gl, gl_threads),
+    "config": {
+      "task": task,
+      "mode": mode,
+      "image_size": image_size,
+      "steps": steps,
+      "repeats": repeats,
+      "warmup": warmup,
+      "policies": list(policies),
+      "transports": list(transports),
+      "cameras": list(camera_names(cameras)) if mode != "physics" else [],
+      "gl_effects": gl_effects,
+      "gl_threads": gl_threads,
+      "pin": pin,
+      "seed": seed,
+      "episode_length": EPISODE_LENGTH,
+      "stagger": stagger,
+      "envs_per_worker": per,
+      "total_envs": total_envs,
+    },
+    "rows": [],
+    "best": {},
+  }
+  log(
+    f"conventional {mode} {task}: workers {workers}, {image_size}px, MUJOCO_GL={mujoco_gl}, "
+    f"{os.cpu_count()} cpus ({len(os.sched_getaffinity(0))} in affinity), commit {res['commit']}",
+    flush=True,
+  )
   for policy in policies:
     rec = rollout
     if (mode == "render" or policy == "scripted") and rec is None:
       t0 = time.monotonic()
       rec = record_rollout(task, B_max, rollout_steps, policy, seed)
-      log(f"  recorded {policy} rollout: {B_max} envs x {rollout_steps} steps in "
-          f"{time.monotonic() - t0:.1f} s, {rec.ncon.mean():.2f} contacts per env-step", flush=True)
+      log(
+        f"  recorded {policy} rollout: {B_max} envs x {rollout_steps} steps in "
+        f"{time.monotonic() - t0:.1f} s, {rec.ncon.mean():.2f} contacts per env-step",
+        flush=True,
+      )
     if rec is not None and rec.num_envs < B_max:
       raise ConventionalError(f"rollout has {rec.num_envs} envs, the sweep needs {B_max}")
     if rec is not None:
-      res.setdefault("rollouts", {})[policy] = {"envs": rec.num_envs, "steps": rec.steps,
-                                                "policy": rec.policy,
-                                                "ncon_mean": float(rec.ncon.mean()),
-                                                "success_mean": float(rec.success.mean())}
+      res.setdefault("rollouts", {})[policy] = {
+        "envs": rec.num_envs,
+        "steps": rec.steps,
+        "policy": rec.policy,
+        "ncon_mean": float(rec.ncon.mean()),
+        "success_mean": float(rec.success.mean()),
+      }
     rng = np.random.default_rng(seed)
     rand = rng.uniform(-1, 1, (EPISODE_LENGTH, B_max, 4)).astype(np.float32)
 
     use_rec = rec is not None and (mode == "render" or policy == "scripted")
-    src = rec.actions if policy == "scripted" else rand    # (T, >= B, A)
+    src = rec.actions if policy == "scripted" else rand  # (T, >= B, A)
 
     def make_actions(B, src=src):
       if mode == "render":
@@ -1016,11 +1212,29 @@ def sweep(task: Optional[str] = "drawer-close", workers: Sequence[int] = (1, 2, 
       rows = []
       for n in workers:
         B = sizes[n]
-        row = run_row(B, n, mode, image_size, steps, repeats, warmup, make_actions(B), log=log,
-                      cameras=cameras, task=task, factory=factory, transport=tr,
-                      rollout=rec if use_rec else None, stagger=stagger,
-                      stagger_actions=None if mode == "render" else src, gl_effects=gl_effects,
-                      gl_threads=gl_threads, pin=pin, seed=seed, mujoco_gl=mujoco_gl)
+        row = run_row(
+          B,
+          n,
+          mode,
+          image_size,
+          steps,
+          repeats,
+          warmup,
+          make_actions(B),
+          log=log,
+          cameras=cameras,
+          task=task,
+          factory=factory,
+          transport=tr,
+          rollout=rec if use_rec else None,
+          stagger=stagger,
+          stagger_actions=None if mode == "render" else src,
+          gl_effects=gl_effects,
+          gl_threads=gl_threads,
+          pin=pin,
+          seed=seed,
+          mujoco_gl=mujoco_gl,
+        )
         row["policy"] = policy
         rows.append(row)
         res["rows"].append(row)
@@ -1028,9 +1242,12 @@ def sweep(task: Optional[str] = "drawer-close", workers: Sequence[int] = (1, 2, 
       for r in rows:
         r["speedup_vs_first"] = r["env_steps_per_s"]["median"] / base
       best = max(rows, key=lambda r: r["env_steps_per_s"]["median"])
-      res["best"][f"{policy}/{tr}"] = {"workers": best["workers"], "num_envs": best["num_envs"],
-                                       "env_steps_per_s": best["env_steps_per_s"]["median"],
-                                       "images_per_s": (best["images_per_s"] or {}).get("median")}
+      res["best"][f"{policy}/{tr}"] = {
+        "workers": best["workers"],
+        "num_envs": best["num_envs"],
+        "env_steps_per_s": best["env_steps_per_s"]["median"],
+        "images_per_s": (best["images_per_s"] or {}).get("median"),
+      }
   return res
 
 
@@ -1043,38 +1260,75 @@ def markdown(res: Dict[str, Any]) -> str:
   dev = res.get("device", {})
   gls = sorted({w.get("gl_renderer") or "" for r in res["rows"] for w in r["worker_info"]} - {""})
   gl = f" (GL renderer: {', '.join(gls)})" if gls else ""
-  views = (f"{c['image_size']}² x {len(c['cameras'])} views" if c["cameras"] else "no rendering")
-  head = (f"`benchmarks.conventional` {c['mode']}, {c['task']}, {views}, "
-          f"{c['steps']} steps x {c['repeats']} repeats after {c['warmup']}; "
-          f"{dev.get('cpu_count')} CPUs ({dev.get('cpu_model')}), "
-          f"cgroup CPU limit {dev.get('cgroup_cpu_limit') or 'none'}, "
-          f"GPU {', '.join(dev.get('gpu') or ['none'])}, MUJOCO_GL={res['mujoco_gl']}"
-          f"{gl}; "
-          f"{res['date']}, commit {res['commit']}.")
-  cols = ["actions", "transport", "N", "envs", "env-steps/s median (min-max)",
-          "images/s median (min-max)", "vs first N", "worker step ms", "pose ms", "render ms",
-          "reply ms", "CPU ms", "parent wait ms", "assemble ms", "other ms", "contacts/env-step"]
+  views = f"{c['image_size']}² x {len(c['cameras'])} views" if c["cameras"] else "no rendering"
+  head = (
+    f"`benchmarks.conventional` {c['mode']}, {c['task']}, {views}, "
+    f"{c['steps']} steps x {c['repeats']} repeats after {c['warmup']}; "
+    f"{dev.get('cpu_count')} CPUs ({dev.get('cpu_model')}), "
+    f"cgroup CPU limit {dev.get('cgroup_cpu_limit') or 'none'}, "
+    f"GPU {', '.join(dev.get('gpu') or ['none'])}, MUJOCO_GL={res['mujoco_gl']}"
+    f"{gl}; "
+    f"{res['date']}, commit {res['commit']}."
+  )
+  cols = [
+    "actions",
+    "transport",
+    "N",
+    "envs",
+    "env-steps/s median (min-max)",
+    "images/s median (min-max)",
+    "vs first N",
+    "worker step ms",
+    "pose ms",
+    "render ms",
+    "reply ms",
+    "CPU ms",
+    "parent wait ms",
+    "assemble ms",
+    "other ms",
+    "contacts/env-step",
+  ]
   lines = [head, "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
   f = lambda s: f"{s['median']:,.1f} ({s['min']:,.1f}-{s['max']:,.1f})" if s else "-"
   for r in res["rows"]:
     b = r["breakdown_median"]
     wm = b["worker_max"]
-    lines.append("| " + " | ".join([
-        r["policy"], r["transport"], str(r["workers"]), str(r["num_envs"]),
-        f(r["env_steps_per_s"]), f(r["images_per_s"]), f"{r['speedup_vs_first']:.2f}x",
-        f"{wm['step']:.2f}", f"{wm['pose']:.2f}", f"{wm['render']:.2f}", f"{wm['reply']:.2f}",
-        f"{wm['cpu']:.2f}", f"{b['parent']['wait']:.2f}", f"{b['parent']['assemble']:.2f}",
-        f"{b['overhead']:.2f}", f"{b['ncon_per_env_step']:.2f}"]) + " |")
+    lines.append(
+      "| "
+      + " | ".join(
+        [
+          r["policy"],
+          r["transport"],
+          str(r["workers"]),
+          str(r["num_envs"]),
+          f(r["env_steps_per_s"]),
+          f(r["images_per_s"]),
+          f"{r['speedup_vs_first']:.2f}x",
+          f"{wm['step']:.2f}",
+          f"{wm['pose']:.2f}",
+          f"{wm['render']:.2f}",
+          f"{wm['reply']:.2f}",
+          f"{wm['cpu']:.2f}",
+          f"{b['parent']['wait']:.2f}",
+          f"{b['parent']['assemble']:.2f}",
+          f"{b['overhead']:.2f}",
+          f"{b['ncon_per_env_step']:.2f}",
+        ]
+      )
+      + " |"
+    )
   lines.append("")
   for k, b in res["best"].items():
     img = f", {b['images_per_s']:,.1f} images/s" if b["images_per_s"] else ""
-    lines.append(f"Best N ({k}): {b['workers']} workers, {b['num_envs']} envs: "
-                 f"{b['env_steps_per_s']:,.1f} env-steps/s{img}.")
+    lines.append(
+      f"Best N ({k}): {b['workers']} workers, {b['num_envs']} envs: "
+      f"{b['env_steps_per_s']:,.1f} env-steps/s{img}."
+    )
   return "\n".join(lines)
 
 
 class _Parser(argparse.ArgumentParser):
-  def error(self, message):   # one line, no usage block
+  def error(self, message):  # one line, no usage block
     self.exit(2, f"{self.prog}: error: {message}\n")
 
 
@@ -1086,8 +1340,11 @@ def _int_list(s: str) -> List[int]:
 
 
 def main(argv=None) -> int:
-  p = _Parser(prog="python -m benchmarks.conventional", description=__doc__,
-              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = _Parser(
+    prog="python -m benchmarks.conventional",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
   p.add_argument("--task", default="drawer-close")
   p.add_argument("--workers", type=_int_list, default=[1, 2, 4, 8, 16], help="comma list of N")
   g = p.add_mutually_exclusive_group()
@@ -1098,19 +1355,30 @@ def main(argv=None) -> int:
   p.add_argument("--steps", type=int, default=50, help="timed vec-steps per repeat")
   p.add_argument("--repeats", type=int, default=5)
   p.add_argument("--warmup", type=int, default=10, help="untimed vec-steps first")
-  p.add_argument("--actions", default="random",
-                 help="comma list from random, scripted (render mode: the recorded poses' policy)")
+  p.add_argument(
+    "--actions",
+    default="random",
+    help="comma list from random, scripted (render mode: the recorded poses' policy)",
+  )
   p.add_argument("--transport", default="shm", help="comma list from shm, pipe")
   p.add_argument("--cameras", default="rig", help="rig (view1-3), native, or a comma list")
   p.add_argument("--gl-effects", action="store_true", help="keep shadows and reflections")
   p.add_argument("--gl-threads", type=int, default=1, help="LP_NUM_THREADS (0: llvmpipe default)")
   p.add_argument("--pin", action="store_true", help="pin worker w to one CPU")
   p.add_argument("--seed", type=int, default=0)
-  p.add_argument("--rollout", default=None, metavar="NPZ",
-                 help="recorded rollout to replay (loaded if it exists, else recorded and saved)")
+  p.add_argument(
+    "--rollout",
+    default=None,
+    metavar="NPZ",
+    help="recorded rollout to replay (loaded if it exists, else recorded and saved)",
+  )
   p.add_argument("--rollout-steps", type=int, default=EPISODE_LENGTH)
-  p.add_argument("--no-stagger", dest="stagger", action="store_false",
-                 help="start every env at the recorded episode's first step")
+  p.add_argument(
+    "--no-stagger",
+    dest="stagger",
+    action="store_false",
+    help="start every env at the recorded episode's first step",
+  )
   p.add_argument("--out", default=None, help="write the result JSON here")
   p.add_argument("--table", default=None, metavar="JSON", help="print a result file's table")
   a = p.parse_args(argv)
@@ -1122,26 +1390,56 @@ def main(argv=None) -> int:
     policies = [x for x in a.actions.split(",") if x]
     transports = [x for x in a.transport.split(",") if x]
     cameras = a.cameras if a.cameras in ("rig", "native") else tuple(a.cameras.split(","))
-    validate(a.workers, a.total_envs, a.mode, "shm", a.image_size, a.task, policies, a.steps,
-             a.repeats, a.warmup)
+    validate(
+      a.workers,
+      a.total_envs,
+      a.mode,
+      "shm",
+      a.image_size,
+      a.task,
+      policies,
+      a.steps,
+      a.repeats,
+      a.warmup,
+    )
     for tr in transports:
       validate(a.workers, mode=a.mode, transport=tr)
     rollout = None
     if a.rollout and os.path.exists(a.rollout):
       rollout = Rollout.load(a.rollout)
       if len(policies) != 1 or rollout.policy != policies[0] or rollout.task != a.task:
-        raise ConventionalError(f"{a.rollout} holds a {rollout.policy} {rollout.task} rollout, "
-                                f"not {','.join(policies)} {a.task}")
+        raise ConventionalError(
+          f"{a.rollout} holds a {rollout.policy} {rollout.task} rollout, "
+          f"not {','.join(policies)} {a.task}"
+        )
     elif a.rollout:
       if len(policies) != 1:
         raise ConventionalError("--rollout goes with one --actions policy")
       B = a.total_envs or max(a.workers) * (a.envs_per_worker or 1)
       rollout = record_rollout(a.task, B, a.rollout_steps, policies[0], a.seed)
       rollout.save(a.rollout)
-    res = sweep(a.task, a.workers, a.envs_per_worker, a.total_envs, a.mode, a.image_size, a.steps,
-                a.repeats, a.warmup, policies, transports, cameras, a.gl_effects, a.gl_threads,
-                a.pin, a.seed, rollout, a.rollout_steps, a.stagger,
-                argv=sys.argv if argv is None else argv)
+    res = sweep(
+      a.task,
+      a.workers,
+      a.envs_per_worker,
+      a.total_envs,
+      a.mode,
+      a.image_size,
+      a.steps,
+      a.repeats,
+      a.warmup,
+      policies,
+      transports,
+      cameras,
+      a.gl_effects,
+      a.gl_threads,
+      a.pin,
+      a.seed,
+      rollout,
+      a.rollout_steps,
+      a.stagger,
+      argv=sys.argv if argv is None else argv,
+    )
   except (ConventionalError, FileNotFoundError) as e:
     p.exit(2, f"{p.prog}: error: {e}\n")
   if a.out:

@@ -12,6 +12,7 @@ Counts env-steps/s (one env-step = 5 physics substeps + kinematics + obs/reward/
 Usage: ``python -m benchmarks.physics [--tasks drawer-close ...] [--num-envs 1024 4096]
 [--steps 100] [--out results.json]``. Defaults: GPU 1024 4096 worlds x 100 steps; CPU 2 8 x 5.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -84,8 +85,11 @@ def pool_steps_per_s(task: str, steps: int, procs: int) -> float:
 
 
 def mjx_steps_per_s(task: str, num_envs: int, steps: int, solver_iterations=None) -> dict:
-  kw = {} if solver_iterations is None else dict(solver_iterations=solver_iterations,
-                                                 ls_iterations=solver_iterations)
+  kw = (
+    {}
+    if solver_iterations is None
+    else dict(solver_iterations=solver_iterations, ls_iterations=solver_iterations)
+  )
   t0 = time.perf_counter()
   env = MetaWorldEnv(task, num_envs, render=False, **kw)
   build_s = time.perf_counter() - t0
@@ -96,6 +100,7 @@ def mjx_steps_per_s(task: str, num_envs: int, steps: int, solver_iterations=None
       a = jax.random.uniform(k, (num_envs, 4), minval=-1.0, maxval=1.0)
       s = env.step(s, a)
       return s, s.reward.mean()
+
     return jax.lax.scan(body, state, jax.random.split(key, steps))
 
   state = jax.jit(env.reset)(jax.random.PRNGKey(0))
@@ -106,14 +111,21 @@ def mjx_steps_per_s(task: str, num_envs: int, steps: int, solver_iterations=None
   state, _ = jax.block_until_ready(run(state, jax.random.PRNGKey(2)))
   dt = time.perf_counter() - t0
   nacon = np.asarray(state.data._impl.nacon).max() if hasattr(state.data._impl, "nacon") else -1
-  return dict(steps_per_s=num_envs * steps / dt, seconds=dt, compile_plus_first_s=compile_s,
-              build_s=build_s, nacon_last=int(nacon),
-              naconmax=env.contacts_per_world * num_envs, njmax=env.njmax)
+  return dict(
+    steps_per_s=num_envs * steps / dt,
+    seconds=dt,
+    compile_plus_first_s=compile_s,
+    build_s=build_s,
+    nacon_last=int(nacon),
+    naconmax=env.contacts_per_world * num_envs,
+    njmax=env.njmax,
+  )
 
 
 def main(argv=None):
   p = argparse.ArgumentParser(
-      description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   gpu = jax.default_backend() == "gpu"
   p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
   p.add_argument("--num-envs", nargs="+", type=int, default=[1024, 4096] if gpu else [2, 8])
@@ -138,14 +150,19 @@ def main(argv=None):
       r["mjx"][n] = mjx_steps_per_s(task, n, a.steps, a.solver_iterations)
     results["tasks"][task] = r
     pool = f"{r['pool']:.0f}" if r["pool"] else "-"
-    print(f"{task:16s} native {r['native']:8.0f}/s  native_physics {r['native_physics']:8.0f}/s  "
-          f"pool({a.pool}) {pool}/s")
+    print(
+      f"{task:16s} native {r['native']:8.0f}/s  native_physics {r['native_physics']:8.0f}/s  "
+      f"pool({a.pool}) {pool}/s"
+    )
     for n, m in r["mjx"].items():
       ratio_pool = f"{m['steps_per_s'] / r['pool']:.3g}" if r["pool"] else "-"
       x_native = m["steps_per_s"] / r["native"]
-      print(f"{'':16s} mjx B={n:5d} {m['steps_per_s']:10.1f}/s  x native {x_native:.3g}"
-            f"  x pool {ratio_pool}  (compile+first {m['compile_plus_first_s']:.0f}s, "
-            f"nacon {m['nacon_last']}/{m['naconmax']})", flush=True)
+      print(
+        f"{'':16s} mjx B={n:5d} {m['steps_per_s']:10.1f}/s  x native {x_native:.3g}"
+        f"  x pool {ratio_pool}  (compile+first {m['compile_plus_first_s']:.0f}s, "
+        f"nacon {m['nacon_last']}/{m['naconmax']})",
+        flush=True,
+      )
     if a.out:  # after every task: a run cut short by a time limit keeps what it measured
       with open(a.out, "w") as f:
         json.dump(results, f, indent=1)

@@ -11,6 +11,7 @@ every instance.
   python -m benchmarks.profile_summary runs/profile            # newest trace under it
   python -m benchmarks.profile_summary trace.json.gz --top 40 --all-processes --csv ops.csv
 """
+
 from __future__ import annotations
 
 import argparse
@@ -63,9 +64,17 @@ def summarise(events: List[dict], device_only: bool = True) -> Dict[Tuple[str, s
   out: Dict[Tuple[str, str], dict] = {}
   for e in xs:
     k = (pname.get(e["pid"], str(e["pid"])), tname.get((e["pid"], e.get("tid")), str(e.get("tid"))))
-    s = out.setdefault(k, {"busy_us": 0.0, "t0": float("inf"), "t1": 0.0,
-                           "ops": collections.Counter(), "groups": collections.Counter(),
-                           "count": collections.Counter()})
+    s = out.setdefault(
+      k,
+      {
+        "busy_us": 0.0,
+        "t0": float("inf"),
+        "t1": 0.0,
+        "ops": collections.Counter(),
+        "groups": collections.Counter(),
+        "count": collections.Counter(),
+      },
+    )
     d = float(e["dur"])
     s["busy_us"] += d
     s["t0"] = min(s["t0"], float(e["ts"]))
@@ -83,8 +92,10 @@ def report(summary: Dict[Tuple[str, str], dict], top: int = 25) -> str:
   lines = []
   for (proc, thread), s in sorted(summary.items(), key=lambda kv: -kv[1]["busy_us"]):
     busy = s["busy_us"]
-    lines.append(f"== {proc} / {thread}: busy {busy / 1e3:.1f} ms over a "
-                 f"{s['span_us'] / 1e3:.1f} ms span, {sum(s['count'].values())} events")
+    lines.append(
+      f"== {proc} / {thread}: busy {busy / 1e3:.1f} ms over a "
+      f"{s['span_us'] / 1e3:.1f} ms span, {sum(s['count'].values())} events"
+    )
     for title, counter in (("groups", s["groups"]), ("ops", s["ops"])):
       lines.append(f"  top {title}:")
       for name, us in counter.most_common(top):
@@ -109,8 +120,11 @@ def ops_csv(summary: Dict[Tuple[str, str], dict]) -> str:
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m benchmarks.profile_summary", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    prog="python -m benchmarks.profile_summary",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
   p.add_argument("trace", help="a trace .json.gz, or a jax.profiler log dir")
   p.add_argument("--top", type=int, default=25)
   p.add_argument("--all-processes", action="store_true", help="host threads too")

@@ -38,6 +38,7 @@ Holm's step-down at family-wise alpha = 0.05.
 Exit status: 0 written (or --check: up to date), 1 --check found the block stale, 2 bad input
 (one line on stderr).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -68,8 +69,14 @@ CALIBRATION_LEVELS = (0.5, 0.8)
 # independent check, Stable-Baselines3's PPO (experiments.sb3_ppo)
 STATE_ALGOS = ("state_ppo", "sb3_ppo")
 
-METAWORLD_TASKS = ("box-close", "drawer-close", "hammer", "peg-unplug-side", "push-wall",
-                   "window-open")
+METAWORLD_TASKS = (
+  "box-close",
+  "drawer-close",
+  "hammer",
+  "peg-unplug-side",
+  "push-wall",
+  "window-open",
+)
 ANT_TASKS = ("ant", "ant-nocolor")
 TASKS = METAWORLD_TASKS + ANT_TASKS
 CORE_ARMS = ("MFSC", "RAD", "PPO")
@@ -77,23 +84,38 @@ VARIANT_ARMS = ("MFSC w/o Bis", "MFSC w/o MLR", "MFSC w/o SAFM", "MFSC (L_dyn tr
 ABLATION_TASK = "box-close"
 ABLATION_ARMS = ("MFSC",) + VARIANT_ARMS
 MISSING_VIEW_TASKS = ("peg-unplug-side", "drawer-close", "window-open")
-CONDITIONS = (("full", "full"), ("missing:view1", "missing view1"),
-              ("missing:view2", "missing view2"), ("missing:view3", "missing view3"),
-              ("missing:random", "missing random"), ("noisy", "noisy view"))
+CONDITIONS = (
+  ("full", "full"),
+  ("missing:view1", "missing view1"),
+  ("missing:view2", "missing view2"),
+  ("missing:view3", "missing view3"),
+  ("missing:random", "missing random"),
+  ("noisy", "noisy view"),
+)
 # MFSC ablation flags: the headline arm has all at these values (the released code's untrained
 # dynamics ensemble, dyn=False); exactly one flag off its value names an ablation arm.
 MFSC_DEFAULTS = (("dyn", False), ("bisim", True), ("mlr", True), ("fusion", "attention"))
-ARM_NAMES = {("dyn", True): "MFSC (L_dyn trained)", ("bisim", False): "MFSC w/o Bis",
-             ("mlr", False): "MFSC w/o MLR", ("fusion", "mean"): "MFSC w/o SAFM"}
+ARM_NAMES = {
+  ("dyn", True): "MFSC (L_dyn trained)",
+  ("bisim", False): "MFSC w/o Bis",
+  ("mlr", False): "MFSC w/o MLR",
+  ("fusion", "mean"): "MFSC w/o SAFM",
+}
 # fields that change what a run learns besides the arm: a cell pooling runs that differ in one
 # of them says so under its table
-PIXEL_SHAPE_FIELDS = ("num_envs", "num_steps", "minibatch_size", "update_epochs",
-                      "compute_dtype", "standardize_fused")
+PIXEL_SHAPE_FIELDS = (
+  "num_envs",
+  "num_steps",
+  "minibatch_size",
+  "update_epochs",
+  "compute_dtype",
+  "standardize_fused",
+)
 STATE_SHAPE_FIELDS = ("heads", "standardize_fused")
 
 INCOMPLETE = "incomplete"
 STOPPED = "stopped"
-Value = Union[float, str]   # a number (NaN: no episode in the window), INCOMPLETE or STOPPED
+Value = Union[float, str]  # a number (NaN: no episode in the window), INCOMPLETE or STOPPED
 
 
 class InputError(Exception):
@@ -103,9 +125,10 @@ class InputError(Exception):
 @dataclasses.dataclass(frozen=True)
 class Protocol:
   """What a task is scored on: ``metric`` at ``checkpoints`` (env steps per seed)."""
+
   horizon: int
   checkpoints: Tuple[int, ...]
-  metric: str                   # "success_rate" (Meta-World) or "episode_return" (Ant)
+  metric: str  # "success_rate" (Meta-World) or "episode_return" (Ant)
 
   @property
   def name(self) -> str:
@@ -143,6 +166,7 @@ class Seed:
   ``iter_steps`` env steps per iteration (num_envs * num_steps); ``stop_at`` the run's
   ``stop_at_success`` (0 = none).
   """
+
   key: Tuple[int, ...]
   run: str
   env_steps: np.ndarray
@@ -158,8 +182,10 @@ class Seed:
       v = getattr(self, m)
       ok = (self.episodes > 0) & np.isfinite(v)
       w = np.where(ok, self.episodes, 0.0)
-      self._cum[m] = (np.concatenate([[0.0], np.cumsum(w * np.where(ok, v, 0.0))]),
-                      np.concatenate([[0.0], np.cumsum(w)]))
+      self._cum[m] = (
+        np.concatenate([[0.0], np.cumsum(w * np.where(ok, v, 0.0))]),
+        np.concatenate([[0.0], np.cumsum(w)]),
+      )
 
   @property
   def key_label(self) -> str:
@@ -215,10 +241,10 @@ class Seed:
 
 @dataclasses.dataclass
 class Run:
-  path: str                           # as shown: "<root name>/<relative path>"
-  kind: str                           # "pixel" or "state"
+  path: str  # as shown: "<root name>/<relative path>"
+  kind: str  # "pixel" or "state"
   config: Dict
-  task: Optional[str]                 # None: excluded (see ``excluded``)
+  task: Optional[str]  # None: excluded (see ``excluded``)
   arm: Optional[str]
   excluded: str = ""
   device: str = "?"
@@ -234,15 +260,17 @@ def find_run_dirs(root: str) -> List[str]:
     return []
   found, seen = [], set()
   for d, subdirs, files in os.walk(root, followlinks=True):
-    if os.path.realpath(d) in seen:      # a link back up the tree
+    if os.path.realpath(d) in seen:  # a link back up the tree
       subdirs[:] = []
       continue
     seen.add(os.path.realpath(d))
     subdirs.sort()
     has_cfg, has_metrics = "config.json" in files, "metrics.csv" in files
     if has_cfg != has_metrics:
-      raise InputError(f"{d}: has {'config.json' if has_cfg else 'metrics.csv'} but no "
-                       f"{'metrics.csv' if has_cfg else 'config.json'}")
+      raise InputError(
+        f"{d}: has {'config.json' if has_cfg else 'metrics.csv'} but no "
+        f"{'metrics.csv' if has_cfg else 'config.json'}"
+      )
     if has_cfg:
       found.append(d)
       subdirs[:] = []
@@ -295,8 +323,9 @@ def read_metrics(path: str) -> Dict[int, Dict[str, np.ndarray]]:
   for i, r in enumerate(rows):
     step, seed = _num(r.get("env_steps")), _num(r.get("seed", 0))
     if not (math.isfinite(step) and math.isfinite(seed)):
-      raise InputError(f"{path}: row {i + 2} has env_steps {r.get('env_steps')!r}, "
-                       f"seed {r.get('seed')!r}")
+      raise InputError(
+        f"{path}: row {i + 2} has env_steps {r.get('env_steps')!r}, seed {r.get('seed')!r}"
+      )
     per.setdefault(int(seed), {})[step] = r
   out = {}
   for seed, by_step in sorted(per.items()):
@@ -304,8 +333,7 @@ def read_metrics(path: str) -> Dict[int, Dict[str, np.ndarray]]:
     out[seed] = {"env_steps": np.array(steps, np.float64)}
     for c in ("episodes", "success_rate", "episode_return"):
       out[seed][c] = np.array([_num(by_step[s].get(c)) for s in steps], np.float64)
-    out[seed]["episodes"] = np.where(np.isfinite(out[seed]["episodes"]),
-                                     out[seed]["episodes"], 0.0)
+    out[seed]["episodes"] = np.where(np.isfinite(out[seed]["episodes"]), out[seed]["episodes"], 0.0)
   return out
 
 
@@ -338,7 +366,7 @@ def read_eval(path: str) -> Dict[str, List[float]]:
 def task_of(env: str) -> Optional[str]:
   """``"metaworld/box-close" -> "box-close"``, ``"ant"`` / ``"ant/ant-nocolor"`` -> Ant task."""
   if env.startswith("metaworld/"):
-    t = env[len("metaworld/"):]
+    t = env[len("metaworld/") :]
     t = t[:-3] if t.endswith("-v3") else t
     return t if t in METAWORLD_TASKS else None
   t = env.split("/")[-1]
@@ -350,8 +378,10 @@ def arm_of(cfg: Dict) -> Optional[str]:
   algo = cfg.get("algo")
   if algo in STATE_ALGOS:
     who = " (SB3)" if algo == "sb3_ppo" else ""
-    return (f"state PPO{who} {cfg.get('num_envs')}x{cfg.get('num_steps')}/"
-            f"{cfg.get('minibatch_size')}/{cfg.get('epochs')}")
+    return (
+      f"state PPO{who} {cfg.get('num_envs')}x{cfg.get('num_steps')}/"
+      f"{cfg.get('minibatch_size')}/{cfg.get('epochs')}"
+    )
   if algo == "rad":
     arm = "RAD"
   elif algo == "ppo":
@@ -376,20 +406,22 @@ def load_run(run_dir: str, root: str, kind: str) -> Run:
   meta = _read_json(os.path.join(run_dir, "config.json"))
   cfg = meta.get("config")
   if not isinstance(cfg, dict):
-    raise InputError(f"{run_dir}/config.json: no \"config\" object")
+    raise InputError(f'{run_dir}/config.json: no "config" object')
   run = Run(path=shown, kind=kind, config=cfg, task=None, arm=None)
   info_path = os.path.join(run_dir, "run.json")
   if os.path.exists(info_path):
     info = _read_json(info_path)
-    run.device, run.date, run.commit = (str(info.get(k) or "?") for k in
-                                        ("device", "date", "commit"))
+    run.device, run.date, run.commit = (
+      str(info.get(k) or "?") for k in ("device", "date", "commit")
+    )
   env = cfg.get("env")
   if not isinstance(env, str):
-    raise InputError(f"{run_dir}/config.json: no \"env\" in its config")
+    raise InputError(f'{run_dir}/config.json: no "env" in its config')
   algo = cfg.get("algo")
   if kind == "state" and algo not in STATE_ALGOS:
-    run.excluded = (f"algo {algo!r} under the calibration directory "
-                    f"({' or '.join(STATE_ALGOS)} expected)")
+    run.excluded = (
+      f"algo {algo!r} under the calibration directory ({' or '.join(STATE_ALGOS)} expected)"
+    )
   elif kind == "pixel" and algo in STATE_ALGOS:
     run.excluded = f"a {algo} run under the pixel-run directory"
   elif task_of(env) is None:
@@ -402,22 +434,34 @@ def load_run(run_dir: str, root: str, kind: str) -> Run:
     return run
   run.task, run.arm = task_of(env), arm_of(cfg)
   metrics = read_metrics(os.path.join(run_dir, "metrics.csv"))
-  iter_steps = int(_num(cfg.get("num_envs")) * _num(cfg.get("num_steps"))) if all(
-      math.isfinite(_num(cfg.get(k))) for k in ("num_envs", "num_steps")) else None
+  iter_steps = (
+    int(_num(cfg.get("num_envs")) * _num(cfg.get("num_steps")))
+    if all(math.isfinite(_num(cfg.get(k))) for k in ("num_envs", "num_steps"))
+    else None
+  )
   stop_at = _num(cfg.get("stop_at_success", 0.0))
   stop_at = stop_at if math.isfinite(stop_at) and stop_at > 0 else 0.0
   if kind == "state" and len(metrics) > 1:
-    raise InputError(f"{run_dir}/metrics.csv: a state_ppo run with {len(metrics)} seeds "
-                     f"(one expected)")
+    raise InputError(
+      f"{run_dir}/metrics.csv: a state_ppo run with {len(metrics)} seeds (one expected)"
+    )
   base, first = (_int_field(cfg, k, run_dir) for k in ("seed", "first_seed"))
   for index, cols in metrics.items():
     key = (base,) if kind == "state" else (base, first + index)
     steps = cols["env_steps"]
     it = iter_steps if iter_steps else int(steps[0])
-    run.seeds.append(Seed(key=key, run=shown, env_steps=steps, episodes=cols["episodes"],
-                          success_rate=cols["success_rate"],
-                          episode_return=cols["episode_return"], iter_steps=it,
-                          stop_at=stop_at))
+    run.seeds.append(
+      Seed(
+        key=key,
+        run=shown,
+        env_steps=steps,
+        episodes=cols["episodes"],
+        success_rate=cols["success_rate"],
+        episode_return=cols["episode_return"],
+        iter_steps=it,
+        stop_at=stop_at,
+      )
+    )
   eval_path = os.path.join(run_dir, "eval_sweep.csv")
   if kind == "pixel" and os.path.exists(eval_path):
     run.evals = read_eval(eval_path)
@@ -433,8 +477,10 @@ def load_runs(runs_root: str, calibration_root: str) -> List[Run]:
     for s in r.seeds:
       cell = (r.task, r.arm, s.key)
       if cell in owner:
-        raise InputError(f"seed key {s.key_label} of {r.task} {r.arm} is in two run "
-                         f"directories: {owner[cell]} and {r.path}")
+        raise InputError(
+          f"seed key {s.key_label} of {r.task} {r.arm} is in two run "
+          f"directories: {owner[cell]} and {r.path}"
+        )
       owner[cell] = r.path
   return runs
 
@@ -442,15 +488,17 @@ def load_runs(runs_root: str, calibration_root: str) -> List[Run]:
 # --------------------------------------------------------------------------- statistics
 
 
-def t_interval(values: Sequence[float], confidence: float = CONFIDENCE
-               ) -> Tuple[float, float, float]:
+def t_interval(
+  values: Sequence[float], confidence: float = CONFIDENCE
+) -> Tuple[float, float, float]:
   """``(mean, low, high)`` Student-t interval (n - 1 dof; low = high = NaN for n < 2)."""
   v = np.asarray(values, np.float64)
   mean = float(np.mean(v))
   if len(v) < 2:
     return mean, math.nan, math.nan
-  half = float(stats.t.ppf(0.5 + confidence / 2, len(v) - 1) * np.std(v, ddof=1)
-               / math.sqrt(len(v)))
+  half = float(
+    stats.t.ppf(0.5 + confidence / 2, len(v) - 1) * np.std(v, ddof=1) / math.sqrt(len(v))
+  )
   return mean, mean - half, mean + half
 
 
@@ -460,7 +508,7 @@ def welch(a: Sequence[float], b: Sequence[float]) -> Tuple[float, bool]:
   a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
   if np.ptp(a) == 0 and np.ptp(b) == 0:
     return (0.0 if a[0] != b[0] else 1.0), True
-  with warnings.catch_warnings():   # one group of equal values: scipy warns, p is still right
+  with warnings.catch_warnings():  # one group of equal values: scipy warns, p is still right
     warnings.simplefilter("ignore", RuntimeWarning)
     return float(stats.ttest_ind(a, b, equal_var=False).pvalue), False
 
@@ -486,11 +534,14 @@ def _fmt_value(x: float, metric: str) -> str:
 def summary(values: Sequence[Value], metric: str, stop_at: float = 0.0) -> str:
   """A cell: ``"0.72 [0.51, 0.93] (3 of 4 seeds; 1 incomplete)"`` from per-seed values."""
   nums = [v for v in values if not isinstance(v, str) and math.isfinite(v)]
-  counts = [(sum(1 for v in values if isinstance(v, str) and v == INCOMPLETE), INCOMPLETE),
-            (sum(1 for v in values if isinstance(v, str) and v == STOPPED),
-             f"stopped (reached {stop_at:g})"),
-            (sum(1 for v in values if not isinstance(v, str) and not math.isfinite(v)),
-             "no episodes")]
+  counts = [
+    (sum(1 for v in values if isinstance(v, str) and v == INCOMPLETE), INCOMPLETE),
+    (
+      sum(1 for v in values if isinstance(v, str) and v == STOPPED),
+      f"stopped (reached {stop_at:g})",
+    ),
+    (sum(1 for v in values if not isinstance(v, str) and not math.isfinite(v)), "no episodes"),
+  ]
   counts = [(n, what) for n, what in counts if n]
   if not values:
     return "not run"
@@ -503,8 +554,11 @@ def summary(values: Sequence[Value], metric: str, stop_at: float = 0.0) -> str:
   if len(nums) > 1:
     out += f" [{_fmt_value(lo, metric)}, {_fmt_value(hi, metric)}]"
   if counts:
-    out += f" ({len(nums)} of {len(values)} seeds; " + ", ".join(
-        f"{n} {what}" for n, what in counts) + ")"
+    out += (
+      f" ({len(nums)} of {len(values)} seeds; "
+      + ", ".join(f"{n} {what}" for n, what in counts)
+      + ")"
+    )
   return out
 
 
@@ -516,8 +570,9 @@ def first_summary(firsts: Sequence[Optional[float]], horizon: int) -> str:
   if not known:
     return INCOMPLETE if firsts else "not run"
   med = float(np.median(known))
-  out = (f"{sum(1 for f in known if math.isfinite(f))} of {len(known)}, median "
-         + (f"> {horizon_label(horizon)}" if math.isinf(med) else steps_label(med)))
+  out = f"{sum(1 for f in known if math.isfinite(f))} of {len(known)}, median " + (
+    f"> {horizon_label(horizon)}" if math.isinf(med) else steps_label(med)
+  )
   return out + (f" ({n_inc} incomplete)" if n_inc else "")
 
 
@@ -547,8 +602,9 @@ class Cell:
 
   def final(self) -> List[float]:
     """Per-seed value at the horizon, complete seeds only."""
-    return [v for v in self.values_at(self.proto.horizon)
-            if not isinstance(v, str) and math.isfinite(v)]
+    return [
+      v for v in self.values_at(self.proto.horizon) if not isinstance(v, str) and math.isfinite(v)
+    ]
 
   def aucs(self) -> List[float]:
     a = [s.auc(self.proto) for s in self.seeds]
@@ -586,14 +642,16 @@ def cells_of(runs: Sequence[Run]) -> Dict[Tuple[str, str], Cell]:
 
 
 def _table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> List[str]:
-  return (["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-          + ["| " + " | ".join(r) + " |" for r in rows])
+  return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + [
+    "| " + " | ".join(r) + " |" for r in rows
+  ]
 
 
 def _task_head(task: str) -> List[str]:
   proto = protocol(task)
   head = ["task", "algo", "seeds", "env steps/seed"] + [
-      f"{proto.name}@{horizon_label(x)}" for x in (1_000_000, proto.horizon)]
+    f"{proto.name}@{horizon_label(x)}" for x in (1_000_000, proto.horizon)
+  ]
   if proto.metric == "success_rate":
     head.append(f"first {FIRST_LEVEL:g}")
   return head + ["device"]
@@ -605,23 +663,30 @@ def _task_row(task: str, arm: str, cell: Optional[Cell]) -> List[str]:
   if cell is None:
     return [task, arm, "0", "—"] + ["not run"] * (n_cols - 5) + ["—"]
   seeds = cell.seeds
-  row = [task, arm, str(len(seeds)),
-         steps_label(min(s.last for s in seeds)) if seeds else "—"]
+  row = [task, arm, str(len(seeds)), steps_label(min(s.last for s in seeds)) if seeds else "—"]
   for x in (1_000_000, proto.horizon):
     row.append(summary(cell.values_at(x), proto.metric, cell.stop_at))
   if proto.metric == "success_rate":
     levels = CALIBRATION_LEVELS if arm.startswith("state PPO") else (FIRST_LEVEL,)
-    parts = {lv: first_summary([s.first_at(lv, proto.horizon) for s in seeds], proto.horizon)
-             for lv in levels}
-    row.append(parts[FIRST_LEVEL] if len(parts) == 1 else
-               "; ".join(f"{lv:g}: {p}" for lv, p in sorted(parts.items(), reverse=True)))
+    parts = {
+      lv: first_summary([s.first_at(lv, proto.horizon) for s in seeds], proto.horizon)
+      for lv in levels
+    }
+    row.append(
+      parts[FIRST_LEVEL]
+      if len(parts) == 1
+      else "; ".join(f"{lv:g}: {p}" for lv, p in sorted(parts.items(), reverse=True))
+    )
   return row + [cell.devices()]
 
 
 def _per_seed_table(task: str, cells: Sequence[Cell]) -> List[str]:
   proto = protocol(task)
-  head = ["algo", "seed key", "run", "last env steps"] + [
-      f"{proto.name}@{horizon_label(x)}" for x in proto.checkpoints] + [f"AUC {proto.name}"]
+  head = (
+    ["algo", "seed key", "run", "last env steps"]
+    + [f"{proto.name}@{horizon_label(x)}" for x in proto.checkpoints]
+    + [f"AUC {proto.name}"]
+  )
   if proto.metric == "success_rate":
     head.append(f"first {FIRST_LEVEL:g}")
   rows = []
@@ -631,8 +696,13 @@ def _per_seed_table(task: str, cells: Sequence[Cell]) -> List[str]:
       row = [cell.arm, s.key_label, where, f"{int(s.last):,}"]
       for x in proto.checkpoints:
         v = s.value_at(x, proto.metric)
-        row.append(v if isinstance(v, str) else
-                   "no episodes" if math.isnan(v) else _fmt_value(v, proto.metric))
+        row.append(
+          v
+          if isinstance(v, str)
+          else "no episodes"
+          if math.isnan(v)
+          else _fmt_value(v, proto.metric)
+        )
       auc = s.auc(proto)
       row.append(INCOMPLETE if auc is None else _fmt_value(auc, proto.metric))
       if proto.metric == "success_rate":
@@ -647,19 +717,28 @@ def _figure_link(task: str, figures: str, doc: str) -> str:
   return f"![{task}]({rel.replace(os.sep, '/')})"
 
 
-def task_section(task: str, cells: Dict[Tuple[str, str], Cell], figures: str,
-                 doc: str) -> List[str]:
+def task_section(
+  task: str, cells: Dict[Tuple[str, str], Cell], figures: str, doc: str
+) -> List[str]:
   mine = sorted((c for (t, _), c in cells.items() if t == task), key=lambda c: _arm_order(c.arm))
   arms = sorted({c.arm for c in mine} | set(CORE_ARMS), key=_arm_order)
   lines = [f"### {task}", ""]
   lines += _table(_task_head(task), [_task_row(task, a, cells.get((task, a))) for a in arms])
-  notes = [f"{c.arm} pools runs that differ in {'; '.join(c.pooled_differences())}."
-           for c in mine if c.pooled_differences()]
+  notes = [
+    f"{c.arm} pools runs that differ in {'; '.join(c.pooled_differences())}."
+    for c in mine
+    if c.pooled_differences()
+  ]
   if notes:
     lines += [""] + notes
   if mine:
-    lines += ["", _figure_link(task, figures, doc), "",
-              "<details><summary>per-seed values</summary>", ""]
+    lines += [
+      "",
+      _figure_link(task, figures, doc),
+      "",
+      "<details><summary>per-seed values</summary>",
+      "",
+    ]
     lines += _per_seed_table(task, mine)
     lines += ["", "</details>"]
   return lines + [""]
@@ -669,7 +748,7 @@ def task_section(task: str, cells: Dict[Tuple[str, str], Cell], figures: str,
 class Claim:
   task: str
   other: str
-  metric: str                # "final" or "AUC"
+  metric: str  # "final" or "AUC"
   mfsc: List[float]
   rest: List[float]
   p: float = 1.0
@@ -688,8 +767,7 @@ def claim_tests(cells: Dict[Tuple[str, str], Cell]) -> List[Claim]:
         vals = []
         for arm in ("MFSC", other):
           cell = cells.get((task, arm))
-          vals.append([] if cell is None else cell.final() if metric == "final" else
-                      cell.aucs())
+          vals.append([] if cell is None else cell.final() if metric == "final" else cell.aucs())
         c = Claim(task, other, metric, vals[0], vals[1])
         if len(c.mfsc) >= 2 and len(c.rest) >= 2:
           c.runnable = True
@@ -714,27 +792,53 @@ def claims_section(cells: Dict[Tuple[str, str], Cell]) -> List[str]:
   rows = []
   for c in claims:
     proto = protocol(c.task)
-    what = (f"{proto.name}@{horizon_label(proto.horizon)}" if c.metric == "final" else
-            f"AUC {proto.name}")
-    side = [summary(v, proto.metric) + f" (n={len(v)})" if v else "no complete seeds"
-            for v in (c.mfsc, c.rest)]
-    diff = (_fmt_value(float(np.mean(c.mfsc) - np.mean(c.rest)), proto.metric)
-            if c.mfsc and c.rest else "—")
+    what = (
+      f"{proto.name}@{horizon_label(proto.horizon)}" if c.metric == "final" else f"AUC {proto.name}"
+    )
+    side = [
+      summary(v, proto.metric) + f" (n={len(v)})" if v else "no complete seeds"
+      for v in (c.mfsc, c.rest)
+    ]
+    diff = (
+      _fmt_value(float(np.mean(c.mfsc) - np.mean(c.rest)), proto.metric)
+      if c.mfsc and c.rest
+      else "—"
+    )
     if diff[0] not in "-—":
       diff = "+" + diff
     p = f"{c.p:.3g}" + ("*" if c.degenerate else "")
-    rows.append([c.task, f"MFSC > {c.other}", what, side[0], side[1], diff, p,
-                 f"{c.threshold:.4g}", c.verdict])
-  lines = ["### Claims", "",
-           f"Two-sided Welch t-tests on the complete seeds' values, {len(claims)} tests in one "
-           f"family, Holm's step-down at family-wise alpha = {ALPHA:g}; a test with fewer than "
-           "2 complete seeds in either arm is not run (p = 1). holds / reversed: rejected with "
-           "MFSC's mean above / below the other's.", ""]
-  lines += _table(["task", "claim", "metric", "MFSC", "other", "difference", "p",
-                   "Holm threshold", "verdict"], rows)
+    rows.append(
+      [
+        c.task,
+        f"MFSC > {c.other}",
+        what,
+        side[0],
+        side[1],
+        diff,
+        p,
+        f"{c.threshold:.4g}",
+        c.verdict,
+      ]
+    )
+  lines = [
+    "### Claims",
+    "",
+    f"Two-sided Welch t-tests on the complete seeds' values, {len(claims)} tests in one "
+    f"family, Holm's step-down at family-wise alpha = {ALPHA:g}; a test with fewer than "
+    "2 complete seeds in either arm is not run (p = 1). holds / reversed: rejected with "
+    "MFSC's mean above / below the other's.",
+    "",
+  ]
+  lines += _table(
+    ["task", "claim", "metric", "MFSC", "other", "difference", "p", "Holm threshold", "verdict"],
+    rows,
+  )
   if any(c.degenerate for c in claims):
-    lines += ["", "\\* both arms' per-seed values have zero variance: p = 0 where the means "
-              "differ, 1 where they are equal (no t statistic)."]
+    lines += [
+      "",
+      "\\* both arms' per-seed values have zero variance: p = 0 where the means "
+      "differ, 1 where they are equal (no t statistic).",
+    ]
   return lines + [""]
 
 
@@ -749,17 +853,22 @@ def missing_view_section(cells: Dict[Tuple[str, str], Cell]) -> List[str]:
         vals = [v for v in vals if math.isfinite(v)]
         row.append(summary(vals, "success_rate") + f" (n={len(vals)})" if vals else "not run")
       rows.append(row)
-  lines = ["### Missing views", "",
-           "Success rate of the deterministic policy (each run's eval_sweep.csv, latest "
-           "checkpoint; a cell's runs pooled), mean [Student-t 95%] over seeds.", ""]
+  lines = [
+    "### Missing views",
+    "",
+    "Success rate of the deterministic policy (each run's eval_sweep.csv, latest "
+    "checkpoint; a cell's runs pooled), mean [Student-t 95%] over seeds.",
+    "",
+  ]
   return lines + _table(["task", "algo"] + [name for _, name in CONDITIONS], rows) + [""]
 
 
 def ablation_section(cells: Dict[Tuple[str, str], Cell]) -> List[str]:
   lines = [f"### Ablations ({ABLATION_TASK})", ""]
-  lines += _table(_task_head(ABLATION_TASK),
-                  [_task_row(ABLATION_TASK, a, cells.get((ABLATION_TASK, a)))
-                   for a in ABLATION_ARMS])
+  lines += _table(
+    _task_head(ABLATION_TASK),
+    [_task_row(ABLATION_TASK, a, cells.get((ABLATION_TASK, a))) for a in ABLATION_ARMS],
+  )
   return lines + [""]
 
 
@@ -768,22 +877,32 @@ def calibration_section(decision: Dict) -> List[str]:
   ``experiments.calibration.decide`` of the kept calibration runs."""
   word = {True: "learns", False: "fails", None: "undecided"}
   shapes = calibration_lib.COST_ORDER
-  rows = [[task] + [word[decision["pairs"][(sh, task)]] for sh in shapes]
-          for task in calibration_lib.TASKS]
+  rows = [
+    [task] + [word[decision["pairs"][(sh, task)]] for sh in shapes]
+    for task in calibration_lib.TASKS
+  ]
   recipe = decision["recipe"]
-  said = (f"**Recipe: {recipe}** ({decision['why']})." if recipe else
-          f"**Recipe: not chosen yet** ({decision['why']}): matrix runs at the `reproduction` "
-          "preset's shape are provisional (amendment 2).")
+  said = (
+    f"**Recipe: {recipe}** ({decision['why']})."
+    if recipe
+    else f"**Recipe: not chosen yet** ({decision['why']}): matrix runs at the `reproduction` "
+    "preset's shape are provisional (amendment 2)."
+  )
   todo = decision["needed"]
-  return (["### Calibration (state PPO)", "",
-           "A (shape, task) pair learns when 2 seeds reach a 200k-window success of 0.5 within "
-           "4M env steps and fails when 2 end at 4M without (protocol, step 1).", ""]
-          + _table(["task", *shapes], rows)
-          + ["", said + (f" Runs still needed: {', '.join(todo)}." if todo else ""), ""])
+  return (
+    [
+      "### Calibration (state PPO)",
+      "",
+      "A (shape, task) pair learns when 2 seeds reach a 200k-window success of 0.5 within "
+      "4M env steps and fails when 2 end at 4M without (protocol, step 1).",
+      "",
+    ]
+    + _table(["task", *shapes], rows)
+    + ["", said + (f" Runs still needed: {', '.join(todo)}." if todo else ""), ""]
+  )
 
 
-def generate(runs: Sequence[Run], figures: str, doc: str,
-             decision: Optional[Dict] = None) -> str:
+def generate(runs: Sequence[Run], figures: str, doc: str, decision: Optional[Dict] = None) -> str:
   """The generated block's markdown (deterministic: no timestamps, sorted inputs);
   ``decision``: the calibration's (``experiments.calibration.decide``), shown first."""
   placed = [r for r in runs if not r.excluded]
@@ -792,15 +911,21 @@ def generate(runs: Sequence[Run], figures: str, doc: str,
   devices: Dict[str, int] = {}
   for r in placed:
     devices[r.device] = devices.get(r.device, 0) + 1
-  dev = "; ".join(f"{'device unknown (no run.json)' if d == '?' else d}: {n} run"
-                  f"{'s' if n > 1 else ''}" for d, n in sorted(devices.items()))
-  lines = [f"Generated by `python -m benchmarks.reproduction` from {len(placed)} kept run"
-           f"{'' if len(placed) == 1 else 's'} ({dev or 'no runs yet'})."
-           + (f" {len(excluded)} excluded (listed at the end)." if excluded else ""), "",
-           f"{{success, return}}@X: episode-weighted over the episodes that ended in "
-           f"(X - {WINDOW / 1e6:g}M, X] env steps of each seed; mean [Student-t 95%] over the "
-           "seeds that reached X. first 0.8: seeds whose window success reached 0.8 by the "
-           "horizon, of those that did or ran to it; median with never = +inf.", ""]
+  dev = "; ".join(
+    f"{'device unknown (no run.json)' if d == '?' else d}: {n} run{'s' if n > 1 else ''}"
+    for d, n in sorted(devices.items())
+  )
+  lines = [
+    f"Generated by `python -m benchmarks.reproduction` from {len(placed)} kept run"
+    f"{'' if len(placed) == 1 else 's'} ({dev or 'no runs yet'})."
+    + (f" {len(excluded)} excluded (listed at the end)." if excluded else ""),
+    "",
+    f"{{success, return}}@X: episode-weighted over the episodes that ended in "
+    f"(X - {WINDOW / 1e6:g}M, X] env steps of each seed; mean [Student-t 95%] over the "
+    "seeds that reached X. first 0.8: seeds whose window success reached 0.8 by the "
+    "horizon, of those that did or ran to it; median with never = +inf.",
+    "",
+  ]
   if decision is not None:
     lines += calibration_section(decision)
   for task in TASKS:
@@ -824,10 +949,12 @@ def _split(text: str, path: str) -> Optional[Tuple[str, str, str]]:
   if not begins and not ends:
     return None
   if len(begins) != 1 or len(ends) != 1 or ends[0] < begins[0]:
-    raise InputError(f"{path}: needs exactly one {BEGIN} line followed by one {END} line "
-                     f"(found {len(begins)} and {len(ends)})")
+    raise InputError(
+      f"{path}: needs exactly one {BEGIN} line followed by one {END} line "
+      f"(found {len(begins)} and {len(ends)})"
+    )
   b, e = begins[0], ends[0]
-  return "".join(lines[:b + 1]), "".join(lines[b + 1:e]), "".join(lines[e:])
+  return "".join(lines[: b + 1]), "".join(lines[b + 1 : e]), "".join(lines[e:])
 
 
 def block_text(markdown: str) -> str:
@@ -858,8 +985,7 @@ def stale_reason(text: str, markdown: str, path: str) -> Optional[str]:
   for i, (a, b) in enumerate(zip(have, want)):
     if a != b:
       return f"{path}: generated results are stale (block line {i + 1}: {a[:80]!r} != {b[:80]!r})"
-  return (f"{path}: generated results are stale (block has {len(have)} lines, "
-          f"{len(want)} expected)")
+  return f"{path}: generated results are stale (block has {len(have)} lines, {len(want)} expected)"
 
 
 # --------------------------------------------------------------------------- figures
@@ -878,9 +1004,16 @@ def plot_task(task: str, cells: Sequence[Cell], path: str) -> None:
   proto = protocol(task)
   grid = np.arange(100_000, proto.horizon + 1, 100_000, dtype=np.float64)
   panels = ([("success_rate", "success rate")] if proto.metric == "success_rate" else []) + [
-      ("episode_return", "episode return")]
-  fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels) + 1, 4.8), dpi=110,
-                           layout="constrained", squeeze=False)
+    ("episode_return", "episode return")
+  ]
+  fig, axes = plt.subplots(
+    1,
+    len(panels),
+    figsize=(5.5 * len(panels) + 1, 4.8),
+    dpi=110,
+    layout="constrained",
+    squeeze=False,
+  )
   cells = sorted(cells, key=lambda c: _arm_order(c.arm))
   n_state = n_other = 0
   handles = []
@@ -895,8 +1028,7 @@ def plot_task(task: str, cells: Sequence[Cell], path: str) -> None:
         n_other += 1
     seeds = cell.seeds
     for ax, (metric, _) in zip(axes[0], panels):
-      v = np.array([[s.window(x, metric) if s.reached(x) else np.nan for x in grid]
-                    for s in seeds])
+      v = np.array([[s.window(x, metric) if s.reached(x) else np.nan for x in grid] for s in seeds])
       n = np.sum(np.isfinite(v), 0)
       with np.errstate(invalid="ignore"):
         mean = np.where(n > 0, np.nansum(v, 0) / np.maximum(n, 1), np.nan)
@@ -905,15 +1037,23 @@ def plot_task(task: str, cells: Sequence[Cell], path: str) -> None:
       ended = np.array([[not s.reached(x) for x in grid] for s in seeds])
       mean[np.cumsum(ended.any(0)) > 0] = np.nan
       x = grid / 1e6
-      (line,) = ax.plot(x, mean, style, color=color, lw=2,
-                        label=f"{cell.arm} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
+      (line,) = ax.plot(
+        x,
+        mean,
+        style,
+        color=color,
+        lw=2,
+        label=f"{cell.arm} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})",
+      )
       if len(seeds) <= 3:
         if len(seeds) > 1:
           for row in v:
             ax.plot(x, row, style, color=color, lw=0.7, alpha=0.45)
       else:
-        band = [t_interval(col[np.isfinite(col)])[1:] if k > 1 else (np.nan, np.nan)
-                for col, k in zip(v.T, n)]
+        band = [
+          t_interval(col[np.isfinite(col)])[1:] if k > 1 else (np.nan, np.nan)
+          for col, k in zip(v.T, n)
+        ]
         lo, hi = np.array(band).T
         ax.fill_between(x, lo, hi, color=color, alpha=0.18, lw=0)
       if ax is axes[0][0]:
@@ -929,8 +1069,13 @@ def plot_task(task: str, cells: Sequence[Cell], path: str) -> None:
   band = "thin lines: seeds (<= 3 seeds); band: Student-t 95%"
   fig.suptitle(f"{task}: mean over seeds ({band})", fontsize=11)
   if handles:
-    fig.legend(handles=handles, loc="outside lower center", ncol=min(3, len(handles)),
-               fontsize=9, frameon=False)
+    fig.legend(
+      handles=handles,
+      loc="outside lower center",
+      ncol=min(3, len(handles)),
+      fontsize=9,
+      frameon=False,
+    )
   os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
   fig.savefig(path, metadata={"Software": None})
   plt.close(fig)
@@ -940,18 +1085,30 @@ def plot_task(task: str, cells: Sequence[Cell], path: str) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-  ap = argparse.ArgumentParser(prog="python -m benchmarks.reproduction",
-                               description=__doc__.splitlines()[0])
-  ap.add_argument("--runs", default="docs/reproduction/runs",
-                  help="kept pixel runs, searched recursively (missing: no runs yet)")
-  ap.add_argument("--calibration", default="docs/reproduction/calibration",
-                  help="kept state-PPO calibration runs, searched recursively")
-  ap.add_argument("--doc", default="docs/REPRODUCTION.md",
-                  help="the markdown file whose generated block is replaced")
-  ap.add_argument("--figures", default="docs/reproduction",
-                  help="directory for <task>.png")
-  ap.add_argument("--check", action="store_true",
-                  help="write nothing; exit 1 if the doc's generated block is stale")
+  ap = argparse.ArgumentParser(
+    prog="python -m benchmarks.reproduction", description=__doc__.splitlines()[0]
+  )
+  ap.add_argument(
+    "--runs",
+    default="docs/reproduction/runs",
+    help="kept pixel runs, searched recursively (missing: no runs yet)",
+  )
+  ap.add_argument(
+    "--calibration",
+    default="docs/reproduction/calibration",
+    help="kept state-PPO calibration runs, searched recursively",
+  )
+  ap.add_argument(
+    "--doc",
+    default="docs/REPRODUCTION.md",
+    help="the markdown file whose generated block is replaced",
+  )
+  ap.add_argument("--figures", default="docs/reproduction", help="directory for <task>.png")
+  ap.add_argument(
+    "--check",
+    action="store_true",
+    help="write nothing; exit 1 if the doc's generated block is stale",
+  )
   return ap
 
 

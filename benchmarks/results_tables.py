@@ -13,6 +13,7 @@ Each file is recognised by its content: benchmarks.render (``mjx`` + ``mujoco_re
 benchmarks.physics (``tasks``), benchmarks.train (``presets``); a directory is a learning run
 (its ``metrics.csv`` + ``config.json``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,58 +37,82 @@ def _f(x, nd=1):
 
 def render_table(r: dict) -> List[str]:
   base = {b["size"]: b["images_per_s"] for b in r["mujoco_renderer"]}
-  rows = [f"device: jax {r.get('jax_device')}, warp {r.get('warp_device')}, MUJOCO_GL="
-          f"{r.get('mujoco_gl')}, {r.get('date')}, commit {r.get('commit')}", "",
-          "| size | batch | MJX-Warp view-images/s | world-steps/s | first call s | "
-          "mujoco.Renderer images/s | ratio |", "|---|---|---|---|---|---|---|"]
+  rows = [
+    f"device: jax {r.get('jax_device')}, warp {r.get('warp_device')}, MUJOCO_GL="
+    f"{r.get('mujoco_gl')}, {r.get('date')}, commit {r.get('commit')}",
+    "",
+    "| size | batch | MJX-Warp view-images/s | world-steps/s | first call s | "
+    "mujoco.Renderer images/s | ratio |",
+    "|---|---|---|---|---|---|---|",
+  ]
   for m in r["mjx"]:
-    rows.append(f"| {m['size']}² | {m['batch']} | {_f(m['images_per_s'])} | "
-                f"{_f(m['env_steps_per_s'])} | {_f(m['first_call_s'])} | "
-                f"{_f(base.get(m['size']))} | {m['ratio_vs_mujoco_renderer']:.1f}× |")
+    rows.append(
+      f"| {m['size']}² | {m['batch']} | {_f(m['images_per_s'])} | "
+      f"{_f(m['env_steps_per_s'])} | {_f(m['first_call_s'])} | "
+      f"{_f(base.get(m['size']))} | {m['ratio_vs_mujoco_renderer']:.1f}× |"
+    )
   return rows
 
 
 def physics_table(r: dict) -> List[str]:
   sizes = sorted({int(n) for t in r["tasks"].values() for n in t["mjx"]})
-  head = ("| task | native /s | native physics /s | pool /s | "
-          + " | ".join(f"MJX B={n} /s" for n in sizes) + f" | MJX B={sizes[-1]} / native | "
-          f"MJX B={sizes[-1]} / pool |")
-  rows = [f"device: {r.get('device')}, {r.get('cores')} host cores, scan of {r.get('steps')} steps",
-          "", head, "|" + "---|" * (6 + len(sizes))]
+  head = (
+    "| task | native /s | native physics /s | pool /s | "
+    + " | ".join(f"MJX B={n} /s" for n in sizes)
+    + f" | MJX B={sizes[-1]} / native | "
+    f"MJX B={sizes[-1]} / pool |"
+  )
+  rows = [
+    f"device: {r.get('device')}, {r.get('cores')} host cores, scan of {r.get('steps')} steps",
+    "",
+    head,
+    "|" + "---|" * (6 + len(sizes)),
+  ]
   for task, t in r["tasks"].items():
     mjx = {int(n): m["steps_per_s"] for n, m in t["mjx"].items()}
     top = mjx.get(sizes[-1])
     ratio = lambda b: "-" if (top is None or not b) else f"{top / b:.1f}×"
-    rows.append(f"| {task} | {_f(t['native'], 0)} | {_f(t['native_physics'], 0)} | "
-                f"{_f(t.get('pool'), 0)} | " + " | ".join(_f(mjx.get(n), 0) for n in sizes)
-                + f" | {ratio(t['native'])} | {ratio(t.get('pool'))} |")
+    rows.append(
+      f"| {task} | {_f(t['native'], 0)} | {_f(t['native_physics'], 0)} | "
+      f"{_f(t.get('pool'), 0)} | "
+      + " | ".join(_f(mjx.get(n), 0) for n in sizes)
+      + f" | {ratio(t['native'])} | {ratio(t.get('pool'))} |"
+    )
   return rows
 
 
 def train_table(r: dict) -> List[str]:
-  rows = [f"device: {r.get('device')}, {r.get('cpus')} host cores", "",
-          "| preset | worlds x steps | physics | render | collect | learn | fused | "
-          "conventional (workers) | fused / conventional | 4M steps at fused | "
-          "fused first call s |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"]
+  rows = [
+    f"device: {r.get('device')}, {r.get('cpus')} host cores",
+    "",
+    "| preset | worlds x steps | physics | render | collect | learn | fused | "
+    "conventional (workers) | fused / conventional | 4M steps at fused | "
+    "fused first call s |",
+    "|---|---|---|---|---|---|---|---|---|---|---|",
+  ]
   for p in r["presets"]:
     b = p.get("baseline") or {}
     fused = p.get("fused_sps")
     conv = b.get("sps")
     ratio = f"{fused / conv:.1f}×" if fused and conv else "-"
     t4m = f"{4e6 * p['config'].get('num_seeds', 1) / fused / 60:.1f} min" if fused else "-"
-    rows.append(f"| {p['preset']} | {p['world_batch']} x {p['rollout_steps']} | "
-                + " | ".join(_f(p.get(f"{k}_sps"), 0) for k in
-                             ("physics", "render", "collect", "learn", "fused"))
-                + f" | {_f(conv, 0)} ({b.get('workers', '-')}) | {ratio} | {t4m} | "
-                + f"{_f(p.get('fused_first_s'), 0)} |")
+    rows.append(
+      f"| {p['preset']} | {p['world_batch']} x {p['rollout_steps']} | "
+      + " | ".join(
+        _f(p.get(f"{k}_sps"), 0) for k in ("physics", "render", "collect", "learn", "fused")
+      )
+      + f" | {_f(conv, 0)} ({b.get('workers', '-')}) | {ratio} | {t4m} | "
+      + f"{_f(p.get('fused_first_s'), 0)} |"
+    )
   rows.append("")
-  rows.append("(env-steps/s of every piece, all worlds counted; 4M steps per seed; first call: "
-              "compile + one chunk, s)")
+  rows.append(
+    "(env-steps/s of every piece, all worlds counted; 4M steps per seed; first call: "
+    "compile + one chunk, s)"
+  )
   return rows
 
 
-LEARN_MARKS = (0.5e6, 1e6, 2e6, 3e6, 4e6)   # env steps per seed
+LEARN_MARKS = (0.5e6, 1e6, 2e6, 3e6, 4e6)  # env steps per seed
 
 
 def episode_weighted_around(value, episodes, steps, at: float, half_width: float):
@@ -97,7 +122,7 @@ def episode_weighted_around(value, episodes, steps, at: float, half_width: float
   ended."""
   sel = np.abs(np.asarray(steps) - at) <= half_width
   v, e = value[:, sel], episodes[:, sel]
-  w = np.where(np.isnan(v) | np.isnan(e), 0.0, e)      # an iteration without a figure weighs 0
+  w = np.where(np.isnan(v) | np.isnan(e), 0.0, e)  # an iteration without a figure weighs 0
   total = w.sum(axis=1)
   with np.errstate(invalid="ignore", divide="ignore"):
     return np.where(total > 0, (np.nan_to_num(v) * w).sum(axis=1) / total, np.nan)
@@ -112,9 +137,20 @@ def learning_table(run_dir: str, window: int = 5, around: float = None) -> List[
   With ``around`` (env steps), success and return are instead the mean over the episodes that
   ended within +- ``around`` of each mark (``episode_weighted_around``; needs the ``episodes``
   column), the measure of benchmarks/RESULTS.md's state-PPO tables."""
-  m = plot.load_metrics(run_dir, ("success_rate", "episode_return", "step_reward", "sps",
-                                  "wall_time", "episodes", "steps_per_s", "wall_s"))
-  for name, alias in (("sps", "steps_per_s"), ("wall_time", "wall_s")):   # experiments.state_ppo's
+  m = plot.load_metrics(
+    run_dir,
+    (
+      "success_rate",
+      "episode_return",
+      "step_reward",
+      "sps",
+      "wall_time",
+      "episodes",
+      "steps_per_s",
+      "wall_s",
+    ),
+  )
+  for name, alias in (("sps", "steps_per_s"), ("wall_time", "wall_s")):  # experiments.state_ppo's
     if np.all(np.isnan(m[name])):
       m[name] = m[alias]
   steps = m["env_steps"]
@@ -127,7 +163,7 @@ def learning_table(run_dir: str, window: int = 5, around: float = None) -> List[
     return " / ".join("-" if np.isnan(x) else f"{x:.{nd}f}" for x in v)
 
   if around is None:
-    succ = plot.trailing_mean(m["success_rate"], window)    # (S, T)
+    succ = plot.trailing_mean(m["success_rate"], window)  # (S, T)
     ret = plot.trailing_mean(m["episode_return"], window)
     at = lambda a, i: a[:, i]
     how = f"NaN-mean over the last {window} logged iterations"
@@ -138,15 +174,20 @@ def learning_table(run_dir: str, window: int = 5, around: float = None) -> List[
     at = lambda a, i: episode_weighted_around(a, m["episodes"], steps, steps[i], around)
     how = f"mean over the episodes that ended within +-{around:,.0f} env steps"
 
-  rows = [f"{info['task']} {info['label']}, {S} seeds, {run_dir}; success / return: {how}, "
-          f"per seed", "",
-          "| env steps / seed | wall s | env-steps/s (all seeds) | success rate | episode return "
-          "| step reward |", "|---|---|---|---|---|---|"]
+  rows = [
+    f"{info['task']} {info['label']}, {S} seeds, {run_dir}; success / return: {how}, per seed",
+    "",
+    "| env steps / seed | wall s | env-steps/s (all seeds) | success rate | episode return "
+    "| step reward |",
+    "|---|---|---|---|---|---|",
+  ]
   for i in marks:
-    rows.append(f"| {steps[i] / 1e6:.2f}M | {_f(np.nanmax(m['wall_time'][:, i]), 0)} | "
-                f"{_f(float(np.nanmean(m['sps'][:, : i + 1])), 0)} | "
-                f"{seeds(at(succ, i), 2)} | {seeds(at(ret, i), 1)} | "
-                f"{float(np.nanmean(m['step_reward'][:, i])):.3f} |")
+    rows.append(
+      f"| {steps[i] / 1e6:.2f}M | {_f(np.nanmax(m['wall_time'][:, i]), 0)} | "
+      f"{_f(float(np.nanmean(m['sps'][:, : i + 1])), 0)} | "
+      f"{seeds(at(succ, i), 2)} | {seeds(at(ret, i), 1)} | "
+      f"{float(np.nanmean(m['step_reward'][:, i])):.3f} |"
+    )
   return rows
 
 
@@ -157,8 +198,9 @@ def first_reached(value, episodes, steps, levels, half_width: float):
   ``half_width``, so a mark can come before the iteration whose episodes lift it."""
   steps = np.asarray(steps, dtype=float)
   levels = np.asarray(levels, dtype=float)
-  near = np.stack([episode_weighted_around(value, episodes, steps, x, half_width)
-                   for x in steps], axis=-1)                        # (S, T), NaN where none ended
+  near = np.stack(
+    [episode_weighted_around(value, episodes, steps, x, half_width) for x in steps], axis=-1
+  )  # (S, T), NaN where none ended
   hit = np.nan_to_num(near, nan=-np.inf) >= levels[..., None, None]  # levels.shape + (S, T)
   return np.where(hit.any(-1), steps[hit.argmax(-1)], np.nan)
 
@@ -169,8 +211,10 @@ def _run_firsts(run_dir: str, levels, around: float, option: str):
   m = plot.load_metrics(run_dir, ("success_rate", "episodes"))
   if np.all(np.isnan(m["episodes"])):
     raise ValueError(f"{run_dir}: {option} needs an 'episodes' column in metrics.csv")
-  return (first_reached(m["success_rate"], m["episodes"], m["env_steps"], levels, around),
-          m["env_steps"][-1])
+  return (
+    first_reached(m["success_rate"], m["episodes"], m["env_steps"], levels, around),
+    m["env_steps"][-1],
+  )
 
 
 def arms(run_dirs) -> dict:
@@ -200,18 +244,26 @@ def first_at_table(run_dirs, levels, around: float = 1e5) -> List[str]:
   # 1% slack: a run stopped at 999,424 env steps counts as having reached 1M
   marks = [x for x in LEARN_MARKS if x <= 1.01 * lasts.min()]
   S = len(lasts)
-  rows = [f"{', '.join(sorted(labels))}, {S} seeds, {', '.join(run_dirs)}; success: mean over the "
-          f"episodes that ended within +-{around:,.0f} env steps; last logged step "
-          f"{lasts.min() / 1e6:.2f}M" + ("" if lasts.min() == lasts.max() else
-                                         f"-{lasts.max() / 1e6:.2f}M"),
-          "", "| " + " | ".join(["success >=", "first at, per seed (M env steps)"]
-                                + [f"seeds by {x / 1e6:g}M" for x in marks]
-                                + ["seeds by the last step"]) + " |",
-          "|---|---|" + "---|" * (len(marks) + 1)]
-  for lv, first in zip(levels, np.concatenate(firsts, axis=-1)):   # first: (S,) of all runs
+  rows = [
+    f"{', '.join(sorted(labels))}, {S} seeds, {', '.join(run_dirs)}; success: mean over the "
+    f"episodes that ended within +-{around:,.0f} env steps; last logged step "
+    f"{lasts.min() / 1e6:.2f}M"
+    + ("" if lasts.min() == lasts.max() else f"-{lasts.max() / 1e6:.2f}M"),
+    "",
+    "| "
+    + " | ".join(
+      ["success >=", "first at, per seed (M env steps)"]
+      + [f"seeds by {x / 1e6:g}M" for x in marks]
+      + ["seeds by the last step"]
+    )
+    + " |",
+    "|---|---|" + "---|" * (len(marks) + 1),
+  ]
+  for lv, first in zip(levels, np.concatenate(firsts, axis=-1)):  # first: (S,) of all runs
     cells = " / ".join("-" if np.isnan(x) else f"{x / 1e6:.2f}" for x in first)
-    counts = ([f"{int(np.sum(first <= x))} of {S}" for x in marks]
-              + [f"{int(np.sum(first <= lasts))} of {S}"])
+    counts = [f"{int(np.sum(first <= x))} of {S}" for x in marks] + [
+      f"{int(np.sum(first <= lasts))} of {S}"
+    ]
     rows.append(f"| {lv:g} | {cells} | " + " | ".join(counts) + " |")
   return rows
 
@@ -252,20 +304,39 @@ def draw_first_at_panel(ax, pooled: dict, task: str, level: float, by: float) ->
     got = ~np.isnan(first)
     ax.scatter(first[got] / 1e6, y[got], color=f"C{row % 10}", zorder=3)
     ax.scatter(last[~got] / 1e6, y[~got], facecolors="none", edgecolors=f"C{row % 10}", zorder=3)
-    ticks.append(f"{label}\n" + (f"stopped at {last.min() / 1e6:.2f}M" if _stopped_short(a, by)
-                                  else f"{int(np.sum(first <= by))} of {len(first)} by "
-                                       f"{by / 1e6:g}M"))
+    ticks.append(
+      f"{label}\n"
+      + (
+        f"stopped at {last.min() / 1e6:.2f}M"
+        if _stopped_short(a, by)
+        else f"{int(np.sum(first <= by))} of {len(first)} by {by / 1e6:g}M"
+      )
+    )
   ax.axvline(by / 1e6, color="0.3", linestyle="--", linewidth=1)
   ax.set_yticks(range(len(labels)))
   ax.set_yticklabels(ticks, fontsize=8)
   ax.set_ylim(-0.5, len(labels) - 0.5)
   ax.set_xlim(left=0)
   ax.set_xlabel("env steps per seed (M)")
-  ax.legend(handles=[Line2D([], [], marker="o", linestyle="", color="0.3",
-                            label=f"first at success >= {level:g}"),
-                     Line2D([], [], marker="o", linestyle="", markerfacecolor="none",
-                            color="0.3", label="not by its last logged step")],
-            loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=2, fontsize=8, frameon=False)
+  ax.legend(
+    handles=[
+      Line2D([], [], marker="o", linestyle="", color="0.3", label=f"first at success >= {level:g}"),
+      Line2D(
+        [],
+        [],
+        marker="o",
+        linestyle="",
+        markerfacecolor="none",
+        color="0.3",
+        label="not by its last logged step",
+      ),
+    ],
+    loc="upper center",
+    bbox_to_anchor=(0.5, -0.22),
+    ncol=2,
+    fontsize=8,
+    frameon=False,
+  )
   ax.set_title(f"{task}:\nwhen each seed first reached success {level:g}", fontsize=9)
   ax.grid(axis="x", alpha=0.3)
 
@@ -280,9 +351,12 @@ def first_at_chart(run_dirs, levels, by: float, out_path: str, around: float = 1
   # each panel's arm labels sit left of its axes: room for the longest (~0.065 in a character
   # at fontsize 8), so a long "field=value" label does not run into the panel beside it
   longest = max(len(label) for _, label in per_level[0])
-  fig, axes = plt.subplots(len(tasks), len(levels), squeeze=False,
-                           figsize=((3.8 + 0.065 * longest) * len(levels),
-                                    (0.55 * n_arms + 1.3) * len(tasks)))
+  fig, axes = plt.subplots(
+    len(tasks),
+    len(levels),
+    squeeze=False,
+    figsize=((3.8 + 0.065 * longest) * len(levels), (0.55 * n_arms + 1.3) * len(tasks)),
+  )
   for i, task in enumerate(tasks):
     for j, (lv, pooled) in enumerate(zip(levels, per_level)):
       draw_first_at_panel(axes[i][j], pooled, task, lv, by)
@@ -302,11 +376,13 @@ def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> Lis
   runs stopped before ``by`` (1% slack) is listed but left out of the tests, since a seed that
   had not reached the level yet would count as failed."""
   pooled = pooled_firsts(run_dirs, level, around)
-  rows = [f"success >= {level:g} by {by / 1e6:g}M env steps per seed (success: mean over the "
-          f"episodes that ended within +-{around:,.0f} env steps)", "",
-          f"| task | arm | runs | seeds | reached by {by / 1e6:g}M | first at, per seed (M env "
-          "steps) |",
-          "|---|---|---|---|---|---|"]
+  rows = [
+    f"success >= {level:g} by {by / 1e6:g}M env steps per seed (success: mean over the "
+    f"episodes that ended within +-{around:,.0f} env steps)",
+    "",
+    f"| task | arm | runs | seeds | reached by {by / 1e6:g}M | first at, per seed (M env steps) |",
+    "|---|---|---|---|---|---|",
+  ]
   counted = {}
   for (task, label), a in sorted(pooled.items()):
     first, n = np.asarray(a["first"]), len(a["first"])
@@ -328,8 +404,11 @@ def compare_table(run_dirs, level: float, by: float, around: float = 1e5) -> Lis
     p = stats.fisher_exact([[ka, na - ka], [kb, nb - kb]], alternative="greater").pvalue
     pairs.append(f"| {ta} | {la} | {lb} | {ka} of {na} vs {kb} of {nb} | {p:.2g} |")
   if pairs:
-    rows += ["", "| task | arm | against | reached | Fisher's exact test, one-sided p |",
-             "|---|---|---|---|---|"] + pairs
+    rows += [
+      "",
+      "| task | arm | against | reached | Fisher's exact test, one-sided p |",
+      "|---|---|---|---|---|",
+    ] + pairs
   return rows
 
 
@@ -354,18 +433,27 @@ def _seed_firsts_by_key(run_dirs, field: str, level: float, around: float) -> di
     elif field in cfg:
       value = str(plot._hashable(cfg[field]))
     else:
-      raise ValueError(f"{d}: no config field {field!r} to pair on ('{REPLICATES}': the runs "
-                       "themselves, for reruns of one config)")
+      raise ValueError(
+        f"{d}: no config field {field!r} to pair on ('{REPLICATES}': the runs "
+        "themselves, for reruns of one config)"
+      )
     info = plot.run_info(d)
-    rest = tuple(sorted((k, repr(plot._hashable(v))) for k, v in cfg.items()
-                        if k != field and k not in plot.SEED_OR_SPEED_FIELDS))
+    rest = tuple(
+      sorted(
+        (k, repr(plot._hashable(v)))
+        for k, v in cfg.items()
+        if k != field and k not in plot.SEED_OR_SPEED_FIELDS
+      )
+    )
     first, last = _run_firsts(d, level, around, "--paired")
     seeds = out.setdefault((info["task"], info["label"], rest), {}).setdefault(value, {})
     for i, f in enumerate(first):
       key = (cfg.get("seed", 0), cfg.get("first_seed", 0) + i)
       if key in seeds:
-        raise ValueError(f"{d}: seed {key[1]} of base key {key[0]} is in two runs of "
-                         f"{info['label']} with {field}={value}: keep one of them")
+        raise ValueError(
+          f"{d}: seed {key[1]} of base key {key[0]} is in two runs of "
+          f"{info['label']} with {field}={value}: keep one of them"
+        )
       seeds[key] = (float(f), float(last))
   return out
 
@@ -392,9 +480,11 @@ def _pair_summary(task: str, arm: str, va: str, vb: str, pairs) -> str:
   nw, nl = max(count("a"), count("b")), min(count("a"), count("b"))
   sign_p = stats.binomtest(nw, nw + nl, 0.5, alternative="greater").pvalue if nw + nl else 1.0
   lag = np.array([sign * (fb - fa) for _, fa, fb in pairs if not (np.isnan(fa) or np.isnan(fb))])
-  row = (f"| {task} | {arm} | {win} first in {nw} of {nw + nl} ordered pairs (against {lose}; "
-         f"{count('neither')} neither, {count('undecided')} undecided, {count('tie')} tied) | "
-         f"{sign_p:.2g} | {len(lag)} | ")
+  row = (
+    f"| {task} | {arm} | {win} first in {nw} of {nw + nl} ordered pairs (against {lose}; "
+    f"{count('neither')} neither, {count('undecided')} undecided, {count('tie')} tied) | "
+    f"{sign_p:.2g} | {len(lag)} | "
+  )
   if np.any(lag != 0):
     w = stats.wilcoxon(lag, alternative="greater", method="exact")
     return row + f"{np.median(lag) / 1e6:+.2f} | {w.pvalue:.2g} |"
@@ -424,28 +514,50 @@ def paired_table(run_dirs, field: str, level: float, around: float = 1e5) -> Lis
         a, b = by_value[va][k], by_value[vb][k]
         order = _order(a, b)
         pairs.append((order, a[0], b[0]))
-        rows.append(f"| {task} | {label} | {k[0]}, {k[1]} | {cell(a)} / {cell(b)} | "
-                    f"{ {'a': va, 'b': vb}.get(order, order)} |")
+        rows.append(
+          f"| {task} | {label} | {k[0]}, {k[1]} | {cell(a)} / {cell(b)} | "
+          f"{ {'a': va, 'b': vb}.get(order, order) } |"
+        )
       summary.append(_pair_summary(task, label, va, vb, pairs))
       per_task.setdefault((task, va, vb), []).append(pairs)
   if not rows:
-    return [f"success >= {level:g}: no seeds pair up on {field} (same task, arm, rest of the "
-            "config, base key and seed index)"]
+    return [
+      f"success >= {level:g}: no seeds pair up on {field} (same task, arm, rest of the "
+      "config, base key and seed index)"
+    ]
   for (task, va, vb), arms_pairs in sorted(per_task.items()):
     if len(arms_pairs) > 1:
-      summary.append(_pair_summary(task, f"all {len(arms_pairs)} arms", va, vb,
-                                   [p for pairs in arms_pairs for p in pairs]))
+      summary.append(
+        _pair_summary(
+          task, f"all {len(arms_pairs)} arms", va, vb, [p for pairs in arms_pairs for p in pairs]
+        )
+      )
   values = sorted({v for by_value in groups.values() for v in by_value})
-  runs_of = ("reruns of one config (runs that differ only in seed or speed fields)"
-             if field == REPLICATES else f"runs that differ only in {field}")
-  return ([f"success >= {level:g}: seeds of the same base key and index, in {runs_of} (success: "
-           f"mean over the episodes that ended within +-{around:,.0f} env steps; -: not by the "
-           "run's last logged step)", "",
-           f"| task | arm | seed (base key, index) | first at (M env steps), {field} "
-           f"{' / '.join(values)} | first |", "|---|---|---|---|---|"] + rows +
-          ["", f"| task | arm | which {field} got there first | sign test, one-sided p | pairs "
-           "where both did | median lag of the other (M env steps) | Wilcoxon signed-rank, "
-           "one-sided p |", "|---|---|---|---|---|---|---|"] + summary)
+  runs_of = (
+    "reruns of one config (runs that differ only in seed or speed fields)"
+    if field == REPLICATES
+    else f"runs that differ only in {field}"
+  )
+  return (
+    [
+      f"success >= {level:g}: seeds of the same base key and index, in {runs_of} (success: "
+      f"mean over the episodes that ended within +-{around:,.0f} env steps; -: not by the "
+      "run's last logged step)",
+      "",
+      f"| task | arm | seed (base key, index) | first at (M env steps), {field} "
+      f"{' / '.join(values)} | first |",
+      "|---|---|---|---|---|",
+    ]
+    + rows
+    + [
+      "",
+      f"| task | arm | which {field} got there first | sign test, one-sided p | pairs "
+      "where both did | median lag of the other (M env steps) | Wilcoxon signed-rank, "
+      "one-sided p |",
+      "|---|---|---|---|---|---|---|",
+    ]
+    + summary
+  )
 
 
 def paired_chart(run_dirs, field: str, levels, out_path: str, around: float = 1e5) -> str:
@@ -457,17 +569,26 @@ def paired_chart(run_dirs, field: str, levels, out_path: str, around: float = 1e
   run_dirs = [run_dirs] if isinstance(run_dirs, str) else list(run_dirs)
   per_level = [_seed_firsts_by_key(run_dirs, field, lv, around) for lv in levels]
   values = sorted({v for by_value in per_level[0].values() for v in by_value})
-  rows = []                              # (row label, [(value, (first, last)) per level])
+  rows = []  # (row label, [(value, (first, last)) per level])
   for group in sorted(per_level[0], key=lambda g: g[:2]):
     task, label, _ = group
     for va, vb in itertools.combinations(sorted(per_level[0][group]), 2):
       for k in sorted(set(per_level[0][group][va]) & set(per_level[0][group][vb])):
-        rows.append((f"{label}, seed {k[0]}/{k[1]}",
-                     [{v: g[group][v][k] for v in (va, vb)} for g in per_level]))
+        rows.append(
+          (
+            f"{label}, seed {k[0]}/{k[1]}",
+            [{v: g[group][v][k] for v in (va, vb)} for g in per_level],
+          )
+        )
   if not rows:
     raise ValueError(f"no seeds pair up on {field}")
-  fig, axes = plt.subplots(1, len(levels), squeeze=False, sharey=True,
-                           figsize=(3.5 + 4.2 * len(levels), 0.32 * len(rows) + 1.8))
+  fig, axes = plt.subplots(
+    1,
+    len(levels),
+    squeeze=False,
+    sharey=True,
+    figsize=(3.5 + 4.2 * len(levels), 0.32 * len(rows) + 1.8),
+  )
   colors = {v: f"C{i % 10}" for i, v in enumerate(values)}
   for j, lv in enumerate(levels):
     ax = axes[0][j]
@@ -477,20 +598,38 @@ def paired_chart(run_dirs, field: str, levels, out_path: str, around: float = 1e
       ax.plot(xs, [y] * len(xs), color="0.75", linewidth=2, zorder=1)
       for v, s in seeds.items():
         got = not np.isnan(s[0])
-        ax.scatter([(s[0] if got else s[1]) / 1e6], [y], zorder=3, edgecolors=colors[v],
-                   facecolors=colors[v] if got else "none")
+        ax.scatter(
+          [(s[0] if got else s[1]) / 1e6],
+          [y],
+          zorder=3,
+          edgecolors=colors[v],
+          facecolors=colors[v] if got else "none",
+        )
     ax.set_yticks(range(len(rows)))
     ax.set_yticklabels([r[0] for r in rows], fontsize=8)
     ax.set_ylim(len(rows) - 0.5, -0.5)
     ax.set_xlim(left=0)
     ax.set_xlabel("env steps per seed (M)")
-    ax.set_title(f"{', '.join(sorted({t for t, _, _ in per_level[0]}))}:\nwhen each seed first "
-                 f"reached success {lv:g}, paired on {field}", fontsize=9)
+    ax.set_title(
+      f"{', '.join(sorted({t for t, _, _ in per_level[0]}))}:\nwhen each seed first "
+      f"reached success {lv:g}, paired on {field}",
+      fontsize=9,
+    )
     ax.grid(axis="x", alpha=0.3)
-  handles = [Line2D([], [], marker="o", linestyle="", color=colors[v], label=f"{field}={v}")
-             for v in values]
-  handles.append(Line2D([], [], marker="o", linestyle="", color="0.3", markerfacecolor="none",
-                        label="not by its last logged step"))
+  handles = [
+    Line2D([], [], marker="o", linestyle="", color=colors[v], label=f"{field}={v}") for v in values
+  ]
+  handles.append(
+    Line2D(
+      [],
+      [],
+      marker="o",
+      linestyle="",
+      color="0.3",
+      markerfacecolor="none",
+      label="not by its last logged step",
+    )
+  )
   fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
   fig.tight_layout(rect=(0, 0.06, 1, 1))
   os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
@@ -516,26 +655,53 @@ def _levels(text: str) -> List[float]:
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   ap.add_argument("paths", nargs="+", help="benchmark JSON files and learning-run directories")
-  ap.add_argument("--around", type=float, default=None, metavar="STEPS",
-                  help="learning runs: success / return as the mean over the episodes that ended "
-                       "within +-STEPS env steps of each mark (default: the last 5 iterations)")
-  ap.add_argument("--first-at", type=_levels, default=None, metavar="LEVEL[,LEVEL...]",
-                  help="learning runs: instead, when each seed's success (episode-weighted over "
-                       "+-STEPS of --around, default 100,000) first reached each LEVEL in [0, 1]")
-  ap.add_argument("--compare", type=float, default=None, metavar="STEPS",
-                  help="with --first-at: the runs pooled into arms by config, each arm's seeds "
-                       "that reached each LEVEL within STEPS env steps, and Fisher's exact test "
-                       "between every two arms of a task")
-  ap.add_argument("--chart", default=None, metavar="PNG",
-                  help="with --compare: also draw each arm's seeds (when they reached each "
-                       "LEVEL) as a strip chart into PNG")
-  ap.add_argument("--paired", default=None, metavar="FIELD",
-                  help="with --first-at: seeds of the same base key and index in runs that "
-                       "differ only in config FIELD (e.g. compute_dtype), paired, with a sign "
-                       "test and Wilcoxon's signed-rank test on when each reached each LEVEL; "
-                       "FIELD 'run': reruns of one config, how far apart one seed key lands")
-  ap.add_argument("--paired-chart", default=None, metavar="PNG",
-                  help="with --paired: also draw the pairs as a dumbbell chart into PNG")
+  ap.add_argument(
+    "--around",
+    type=float,
+    default=None,
+    metavar="STEPS",
+    help="learning runs: success / return as the mean over the episodes that ended "
+    "within +-STEPS env steps of each mark (default: the last 5 iterations)",
+  )
+  ap.add_argument(
+    "--first-at",
+    type=_levels,
+    default=None,
+    metavar="LEVEL[,LEVEL...]",
+    help="learning runs: instead, when each seed's success (episode-weighted over "
+    "+-STEPS of --around, default 100,000) first reached each LEVEL in [0, 1]",
+  )
+  ap.add_argument(
+    "--compare",
+    type=float,
+    default=None,
+    metavar="STEPS",
+    help="with --first-at: the runs pooled into arms by config, each arm's seeds "
+    "that reached each LEVEL within STEPS env steps, and Fisher's exact test "
+    "between every two arms of a task",
+  )
+  ap.add_argument(
+    "--chart",
+    default=None,
+    metavar="PNG",
+    help="with --compare: also draw each arm's seeds (when they reached each "
+    "LEVEL) as a strip chart into PNG",
+  )
+  ap.add_argument(
+    "--paired",
+    default=None,
+    metavar="FIELD",
+    help="with --first-at: seeds of the same base key and index in runs that "
+    "differ only in config FIELD (e.g. compute_dtype), paired, with a sign "
+    "test and Wilcoxon's signed-rank test on when each reached each LEVEL; "
+    "FIELD 'run': reruns of one config, how far apart one seed key lands",
+  )
+  ap.add_argument(
+    "--paired-chart",
+    default=None,
+    metavar="PNG",
+    help="with --paired: also draw the pairs as a dumbbell chart into PNG",
+  )
   args = ap.parse_args(argv)
   if args.paired is not None and args.first_at is None:
     ap.error("--paired FIELD needs --first-at LEVEL")
@@ -550,7 +716,7 @@ def main(argv=None) -> int:
   if args.first_at is not None and not all(0 <= x <= 1 for x in args.first_at):
     ap.error(f"--first-at levels are success rates in [0, 1], got {args.first_at}")
   paths = args.paths
-  if args.first_at is not None:          # the run directories, by arm
+  if args.first_at is not None:  # the run directories, by arm
     runs = [p for p in paths if os.path.isdir(p)]
     paths = [p for p in paths if not os.path.isdir(p)]
     if runs and args.paired is not None:
@@ -562,17 +728,23 @@ def main(argv=None) -> int:
         print("\n".join(rows) + "\n")
       if args.paired_chart:
         try:
-          print(paired_chart(runs, args.paired, args.first_at, args.paired_chart,
-                             around=args.around or 1e5) + "\n")
+          print(
+            paired_chart(
+              runs, args.paired, args.first_at, args.paired_chart, around=args.around or 1e5
+            )
+            + "\n"
+          )
         except ValueError as e:
           ap.error(str(e))
     if runs and args.compare is not None:
       for level in args.first_at:
         print("\n".join(compare_table(runs, level, args.compare, around=args.around or 1e5)) + "\n")
       if args.chart:
-        print(first_at_chart(runs, args.first_at, args.compare, args.chart,
-                             around=args.around or 1e5) + "\n")
-    elif runs and args.paired is None:   # one table per arm: runs of one config pool
+        print(
+          first_at_chart(runs, args.first_at, args.compare, args.chart, around=args.around or 1e5)
+          + "\n"
+        )
+    elif runs and args.paired is None:  # one table per arm: runs of one config pool
       for dirs in arms(runs).values():
         print("\n".join(first_at_table(dirs, args.first_at, around=args.around or 1e5)) + "\n")
   for path in paths:

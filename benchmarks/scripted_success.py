@@ -9,6 +9,7 @@ count per world and constraint rows seen (buffer sizing, docs/METAWORLD.md).
 ``python -m benchmarks.scripted_success [--tasks ...] [--episodes 20] [--out res.json]``
 (meant for the GPU machine; on CPU use e.g. ``--tasks drawer-close --episodes 2 --steps 120``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,8 +26,11 @@ from tests.metaworld_native import make_native, scripted_policy
 
 
 def run_mjx(task, episodes, steps, seed, solver_iterations=None):
-  kw = {} if solver_iterations is None else dict(solver_iterations=solver_iterations,
-                                                 ls_iterations=solver_iterations)
+  kw = (
+    {}
+    if solver_iterations is None
+    else dict(solver_iterations=solver_iterations, ls_iterations=solver_iterations)
+  )
   env = MetaWorldEnv(task, episodes, render=False, episode_length=500, **kw)
   reset, step = jax.jit(env.reset), jax.jit(env.step)
   s = reset(jax.random.PRNGKey(seed))
@@ -48,9 +52,16 @@ def run_mjx(task, episodes, steps, seed, solver_iterations=None):
       max_nacon = max(max_nacon, int(np.asarray(impl.nacon).max()))
     if hasattr(impl, "nefc"):
       max_nefc = max(max_nefc, int(np.asarray(impl.nefc).max()))
-  return dict(success=float((first > 0).mean()), first=first.tolist(), task_indices=idx,
-              seconds=time.perf_counter() - t, max_nacon_total=max_nacon,
-              naconmax=env.contacts_per_world * episodes, max_nefc=max_nefc, njmax=env.njmax)
+  return dict(
+    success=float((first > 0).mean()),
+    first=first.tolist(),
+    task_indices=idx,
+    seconds=time.perf_counter() - t,
+    max_nacon_total=max_nacon,
+    naconmax=env.contacts_per_world * episodes,
+    max_nefc=max_nefc,
+    njmax=env.njmax,
+  )
 
 
 def run_native(task, indices, steps):
@@ -71,7 +82,8 @@ def run_native(task, indices, steps):
 
 def main(argv=None):
   p = argparse.ArgumentParser(
-      description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
   p.add_argument("--episodes", type=int, default=20)
   p.add_argument("--steps", type=int, default=500)
@@ -87,10 +99,13 @@ def main(argv=None):
     ok = m["success"] >= 0.9 * n["success"]
     ok_all &= ok
     res["tasks"][task] = dict(mjx=m, native=n, pass_=ok)
-    print(f"{task:16s} mjx {m['success']:.2f}  native {n['success']:.2f}  "
-          f"{'PASS' if ok else 'FAIL'}  "
-          f"contacts {m['max_nacon_total']}/{m['naconmax']}  nefc {m['max_nefc']}/{m['njmax']}  "
-          f"({m['seconds']:.0f}s)", flush=True)
+    print(
+      f"{task:16s} mjx {m['success']:.2f}  native {n['success']:.2f}  "
+      f"{'PASS' if ok else 'FAIL'}  "
+      f"contacts {m['max_nacon_total']}/{m['naconmax']}  nefc {m['max_nefc']}/{m['njmax']}  "
+      f"({m['seconds']:.0f}s)",
+      flush=True,
+    )
   if a.out:
     with open(a.out, "w") as f:
       json.dump(res, f, indent=1)

@@ -23,6 +23,7 @@ minibatch update's loss + gradient (the cost analysis of its HLO, lowered for th
 from it ``learn_tflop_per_iteration`` and the rate the timed pieces reach (``learn_tflops``,
 ``fused_tflops``: learner FLOPs over that piece's seconds).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -55,7 +56,7 @@ def timed_calls(fn, repeats: int) -> Tuple[float, List[float]]:
   """(seconds of the first call: compile + one run, seconds of each of ``repeats`` warm calls);
   every call waits for its results (``jax.block_until_ready``)."""
   t0 = time.perf_counter()
-  jax.block_until_ready(fn())           # compile + warm up
+  jax.block_until_ready(fn())  # compile + warm up
   first = time.perf_counter() - t0
   ts = []
   for _ in range(repeats):
@@ -79,6 +80,7 @@ def _time_fused(trainer, ts, cfg, repeats: int) -> Tuple[float, float]:
   def fused():
     state["ts"], m = trainer.train_chunk(state["ts"])
     return m
+
   median, first = _timeit(fused, repeats)
   return median / cfg.iters_per_chunk, first
 
@@ -114,11 +116,26 @@ def update_flops(trainer) -> float:
   prop = arg((mb,) + spec["proprio"][0][1:], spec["proprio"][1])
   vec = lambda *s: arg((mb,) + s, jnp.float32)
   # next_pixels at full size: loss_terms reads them only when L_dyn is on, else they drop out
-  batch = learner_lib.Batch(pixels=pix, next_pixels=pix, proprio=prop, next_proprio=prop,
-                            action=vec(A), log_prob=vec(), value=vec(), advantage=vec(),
-                            target=vec(), reward=vec(), done=vec())
-  return xla_flops(jax.grad(trainer.loss_terms, has_aux=True), one_seed(seed_state.params),
-                   one_seed(seed_state.target_params), batch, arg((2,), jnp.uint32))
+  batch = learner_lib.Batch(
+    pixels=pix,
+    next_pixels=pix,
+    proprio=prop,
+    next_proprio=prop,
+    action=vec(A),
+    log_prob=vec(),
+    value=vec(),
+    advantage=vec(),
+    target=vec(),
+    reward=vec(),
+    done=vec(),
+  )
+  return xla_flops(
+    jax.grad(trainer.loss_terms, has_aux=True),
+    one_seed(seed_state.params),
+    one_seed(seed_state.target_params),
+    batch,
+    arg((2,), jnp.uint32),
+  )
 
 
 PIECES = ("physics", "render", "collect", "learn", "fused", "baseline")
@@ -131,14 +148,15 @@ def _profile_fused(trainer, ts, log_dir: str, top: int = 25):
   count to ``log_dir/ops.csv``), and the seconds of the warm-up chunk (the fused loop's first
   call: compile + one chunk)."""
   t0 = time.perf_counter()
-  ts, m = trainer.train_chunk(ts)             # compiled and warm before the trace
+  ts, m = trainer.train_chunk(ts)  # compiled and warm before the trace
   jax.block_until_ready(m)
   first_s = time.perf_counter() - t0
   with jax.profiler.trace(log_dir, create_perfetto_trace=True):
     ts, m = trainer.train_chunk(ts)
     jax.block_until_ready(m)
   summary = profile_summary.summarise(
-      profile_summary.load_events(profile_summary.find_trace(log_dir)))
+    profile_summary.load_events(profile_summary.find_trace(log_dir))
+  )
   text = profile_summary.report(summary, top)
   with open(os.path.join(log_dir, "summary.txt"), "w") as f:
     f.write(text + "\n")
@@ -152,16 +170,29 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
   after every measurement, so a run stopped by a time limit keeps what it measured."""
   over: Dict[str, Any] = {"env": args.env, "num_seeds": args.seeds, "algo": args.algo}
   if args.tiny:
-    over.update(num_envs=2, num_steps=4, minibatch_size=4, update_epochs=1, iters_per_chunk=1,
-                total_timesteps=8)
+    over.update(
+      num_envs=2,
+      num_steps=4,
+      minibatch_size=4,
+      update_epochs=1,
+      iters_per_chunk=1,
+      total_timesteps=8,
+    )
   over.update(parse_set(args.set))
   cfg = config_lib.preset(name, **over)
   config_lib.validate(cfg)
   opts = env_options(cfg)
   S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
   steps = S * E * T
-  out.update({"preset": name, "config": cfg.to_dict(), "world_batch": S * E,
-              "rollout_steps": T, "steps_per_iteration": steps})
+  out.update(
+    {
+      "preset": name,
+      "config": cfg.to_dict(),
+      "world_batch": S * E,
+      "rollout_steps": T,
+      "steps_per_iteration": steps,
+    }
+  )
   key = jax.random.PRNGKey(0)
 
   def record(piece: str, timing: Tuple[float, float]):
@@ -175,8 +206,9 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
   if cfg.devices != 1:
     # data parallel (--set devices=N, N=0: all): only the fused loop, whose env is one device's
     # share of the worlds; the split pieces below are single-device programs
-    env = envs.make(cfg.env, **env_options(
-        cfg, num_envs=distributed.local_worlds(cfg.world_batch, cfg.devices)))
+    env = envs.make(
+      cfg.env, **env_options(cfg, num_envs=distributed.local_worlds(cfg.world_batch, cfg.devices))
+    )
     trainer = ppo.make_train(cfg, env)
     out["devices"] = cfg.world_batch // env.num_envs
     record("fused", _time_fused(trainer, trainer.init(key), cfg, args.repeats))
@@ -191,6 +223,7 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
         a = jax.random.uniform(kk, (env.num_envs, A), minval=-1, maxval=1)
         s = env.step(s, a)
         return s, s.reward
+
       return jax.lax.scan(body, state, jax.random.split(k, T))
 
     state = jax.jit(env.reset)(key)
@@ -212,9 +245,12 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
   trainer = ppo.make_train(cfg, env)
   try:  # the FLOP count is bookkeeping: its failure must not cost the timings
     flops = update_flops(trainer)
-    updates = S * cfg.update_epochs * cfg.num_minibatches   # per iteration, all seeds
-    out.update(update_gflop=flops / 1e9, updates_per_iteration=updates,
-               learn_tflop_per_iteration=flops * updates / 1e12)
+    updates = S * cfg.update_epochs * cfg.num_minibatches  # per iteration, all seeds
+    out.update(
+      update_gflop=flops / 1e9,
+      updates_per_iteration=updates,
+      learn_tflop_per_iteration=flops * updates / 1e12,
+    )
   except Exception as e:  # noqa: BLE001
     out["update_flops_error"] = f"{type(e).__name__}: {e}"
     print(f"{name}: no FLOP count ({out['update_flops_error']})", flush=True)
@@ -250,14 +286,14 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
 # --------------------------------------------------------------------------- baseline
 
 
-def _worker(conn, task: str, n: int, image_size: int, episode_length: int, seed: int,
-            cameras):
+def _worker(conn, task: str, n: int, image_size: int, episode_length: int, seed: int, cameras):
   os.environ.setdefault("MUJOCO_GL", "egl")
   # imported here, not at the top: mujoco picks its GL backend from MUJOCO_GL on import, and the
   # learner-only steps of ops/gpu_campaign.sh run this module where mujoco is not installed yet
   import mujoco
 
   from tests.metaworld_native import make_native
+
   envs_ = [make_native(task, seed=seed, task_index=(seed + i) % 50) for i in range(n)]
   rend = mujoco.Renderer(envs_[0].model, image_size, image_size)
   steps = np.zeros(n, np.int64)
@@ -289,7 +325,7 @@ def _worker(conn, task: str, n: int, image_size: int, episode_length: int, seed:
       rew[i], succ[i] = r, float(info.get("success", 0.0))
       grip[i] = a[3]
       steps[i] += 1
-      if steps[i] >= episode_length:   # time limit (treated as terminal, as the paper)
+      if steps[i] >= episode_length:  # time limit (treated as terminal, as the paper)
         e.reset()
         steps[i], grip[i], done[i] = 0, 0.0, 1.0
     p, pr = obs()
@@ -308,9 +344,11 @@ def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
   procs, conns = [], []
   for w, n in enumerate(per):
     a, b = ctx.Pipe()
-    p = ctx.Process(target=_worker, args=(b, task, n, cfg.image_size,
-                                          cfg.episode_length or 200, w * 1000, NATIVE_CAMERAS),
-                    daemon=True)
+    p = ctx.Process(
+      target=_worker,
+      args=(b, task, n, cfg.image_size, cfg.episode_length or 200, w * 1000, NATIVE_CAMERAS),
+      daemon=True,
+    )
     p.start()
     procs.append(p)
     conns.append(a)
@@ -325,8 +363,7 @@ def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
 
     def iteration(ts, pix, prop):
       keys = ts.key
-      buf = {k: [] for k in ("pixels", "proprio", "action", "log_prob", "value", "reward",
-                             "done")}
+      buf = {k: [] for k in ("pixels", "proprio", "action", "log_prob", "value", "reward", "done")}
       norm = ts.norm
       t_env = 0.0
       for _ in range(T):
@@ -336,7 +373,7 @@ def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
         t0 = time.perf_counter()
         off = 0
         for c, n in zip(conns, per):
-          c.send(a_np[off:off + n])
+          c.send(a_np[off : off + n])
           off += n
         res = [c.recv() for c in conns]
         t_env += time.perf_counter() - t0
@@ -347,14 +384,23 @@ def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
         rew = seeds(np.concatenate([r[2] for r in res]))
         done = seeds(np.concatenate([r[3] for r in res]))
         norm, nrew = trainer.normalise(norm, rew, done)
-        for k, x in (("action", a), ("log_prob", lp), ("value", v), ("reward", nrew),
-                     ("done", done)):
+        for k, x in (
+          ("action", a),
+          ("log_prob", lp),
+          ("value", v),
+          ("reward", nrew),
+          ("done", done),
+        ):
           buf[k].append(x)
       st = {k: jnp.stack(v, axis=1) for k, v in buf.items()}  # (S, T, E, ...)
       traj = rollout_lib.Transition(truncation=jnp.zeros_like(st["done"]), **st)
       zeros = jnp.zeros((S,), jnp.float32)
-      ro = rollout_lib.Rollout(traj=traj, last_pixels=seeds(pix), last_proprio=seeds(prop),
-                               stats={k: zeros for k in rollout_lib.EPISODE_SUMS})
+      ro = rollout_lib.Rollout(
+        traj=traj,
+        last_pixels=seeds(pix),
+        last_proprio=seeds(prop),
+        stats={k: zeros for k in rollout_lib.EPISODE_SUMS},
+      )
       ts = ts.replace(norm=norm, key=keys)
       t0 = time.perf_counter()
       ts, m = trainer.learn(ts, ro)
@@ -362,7 +408,7 @@ def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
       t_learn = time.perf_counter() - t0
       return ts, pix, prop, t_env, t_learn
 
-    ts, pix, prop, _, _ = iteration(ts, pix, prop)   # compile / warm up
+    ts, pix, prop, _, _ = iteration(ts, pix, prop)  # compile / warm up
     times = []
     for _ in range(args.repeats):
       t0 = time.perf_counter()
@@ -370,10 +416,17 @@ def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
       times.append((time.perf_counter() - t0, t_env, t_learn))
     total, t_env, t_learn = (statistics.median(x) for x in zip(*times))
     steps = B * T
-    return {"workers": workers, "cameras": list(NATIVE_CAMERAS),
-            "mujoco_gl": os.environ.get("MUJOCO_GL", "egl"), "iteration_s": total,
-            "env_render_s": t_env, "learn_s": t_learn, "policy_and_host_s": total - t_env - t_learn,
-            "sps": steps / total, "env_render_sps": steps / t_env}
+    return {
+      "workers": workers,
+      "cameras": list(NATIVE_CAMERAS),
+      "mujoco_gl": os.environ.get("MUJOCO_GL", "egl"),
+      "iteration_s": total,
+      "env_render_s": t_env,
+      "learn_s": t_learn,
+      "policy_and_host_s": total - t_env - t_learn,
+      "sps": steps / total,
+      "env_render_sps": steps / t_env,
+    }
   finally:
     for c in conns:
       try:
@@ -387,8 +440,11 @@ def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m benchmarks.train", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    prog="python -m benchmarks.train",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
   p.add_argument("--env", default="metaworld/drawer-close")
   p.add_argument("--presets", default="paper,fast")
   p.add_argument("--algo", default="mfsc", choices=config_lib.ALGOS)
@@ -398,11 +454,18 @@ def main(argv=None) -> int:
   p.add_argument("--repeats", type=int, default=3)
   p.add_argument("--no-baseline", dest="baseline", action="store_false")
   p.add_argument("--baseline-workers", type=int, default=os.cpu_count() or 1)
-  p.add_argument("--pieces", default=",".join(PIECES),
-                 help=f"comma list of what to time, from {','.join(PIECES)}")
-  p.add_argument("--profile", default=None, metavar="DIR",
-                 help="also trace one fused chunk with jax.profiler into DIR/<preset> and print "
-                      "its busiest ops (benchmarks.profile_summary)")
+  p.add_argument(
+    "--pieces",
+    default=",".join(PIECES),
+    help=f"comma list of what to time, from {','.join(PIECES)}",
+  )
+  p.add_argument(
+    "--profile",
+    default=None,
+    metavar="DIR",
+    help="also trace one fused chunk with jax.profiler into DIR/<preset> and print "
+    "its busiest ops (benchmarks.profile_summary)",
+  )
   p.add_argument("--out", default=None, help="write results JSON here")
   args = p.parse_args(argv)
   args.pieces = tuple(x for x in args.pieces.split(",") if x)
@@ -410,14 +473,19 @@ def main(argv=None) -> int:
   if bad:
     p.error(f"--pieces: unknown {', '.join(bad)} (choose from {', '.join(PIECES)})")
   try:
-    parse_set(args.set)   # bad --set: one error line before any compile
+    parse_set(args.set)  # bad --set: one error line before any compile
   except ConfigError as e:
     p.error(str(e))
   results: Dict[str, Any] = {
-      "device": str(jax.devices()[0]), "backend": jax.default_backend(),
-      "host": platform.node(), "cpus": os.cpu_count(), "argv": sys.argv,
-      "presets": []}
-  def save():    # after every measurement: a run cut short by a time limit keeps what it measured
+    "device": str(jax.devices()[0]),
+    "backend": jax.default_backend(),
+    "host": platform.node(),
+    "cpus": os.cpu_count(),
+    "argv": sys.argv,
+    "presets": [],
+  }
+
+  def save():  # after every measurement: a run cut short by a time limit keeps what it measured
     if args.out:
       with open(args.out, "w") as f:
         json.dump(results, f, indent=1, default=str)
@@ -426,8 +494,11 @@ def main(argv=None) -> int:
     r: Dict[str, Any] = {}
     results["presets"].append(r)
     bench_preset(name, args, out=r, save=save)
-    show = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()
-            if k.endswith(("_s", "_sps", "_tflops", "_gflop")) or k == "baseline"}
+    show = {
+      k: (round(v, 4) if isinstance(v, float) else v)
+      for k, v in r.items()
+      if k.endswith(("_s", "_sps", "_tflops", "_gflop")) or k == "baseline"
+    }
     print(name, json.dumps(show, default=str), flush=True)
     save()
   return 0

@@ -19,6 +19,7 @@ Reward (PyBullet's WalkerBase, per step):
   stall_torque   -0.1 * mean_j a_j^2
   joints_at_limit -0.1 * #{j : |normalised joint position_j| > 0.99}
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -41,20 +42,20 @@ NOCOLOR_RGBA = (0.8, 0.6, 0.4, 1.0)
 # dark, thigh medium, shin light), torso white: every pair of touching links differs.
 TORSO_RGBA = (0.92, 0.92, 0.92, 1.0)
 LIMB_COLORS = {
-    # leg: (aux (torso->hip), thigh (hip->knee), shin (knee->foot))
-    1: ((0.55, 0.05, 0.05, 1), (0.90, 0.15, 0.10, 1), (1.00, 0.55, 0.45, 1)),   # front-left: reds
-    2: ((0.05, 0.40, 0.05, 1), (0.15, 0.80, 0.15, 1), (0.60, 1.00, 0.50, 1)),   # front-right: greens
-    3: ((0.05, 0.10, 0.55, 1), (0.15, 0.35, 0.95, 1), (0.55, 0.70, 1.00, 1)),   # back-left: blues
-    4: ((0.55, 0.45, 0.00, 1), (0.95, 0.80, 0.05, 1), (1.00, 1.00, 0.55, 1)),   # back-right: yellows
+  # leg: (aux (torso->hip), thigh (hip->knee), shin (knee->foot))
+  1: ((0.55, 0.05, 0.05, 1), (0.90, 0.15, 0.10, 1), (1.00, 0.55, 0.45, 1)),  # front-left: reds
+  2: ((0.05, 0.40, 0.05, 1), (0.15, 0.80, 0.15, 1), (0.60, 1.00, 0.50, 1)),  # front-right: greens
+  3: ((0.05, 0.10, 0.55, 1), (0.15, 0.35, 0.95, 1), (0.55, 0.70, 1.00, 1)),  # back-left: blues
+  4: ((0.55, 0.45, 0.00, 1), (0.95, 0.80, 0.05, 1), (1.00, 1.00, 0.55, 1)),  # back-right: yellows
 }
 
 # (leg, direction of the leg in the xy plane, ankle range in degrees). Leg numbering, joint
 # axes and ranges follow PyBullet's ant.xml (hip_i then ankle_i, i = 1..4).
 _LEGS = (
-    (1, (1, 1), (0.0, 1.0), (-1, 1, 0), (30, 100)),
-    (2, (-1, 1), (0.0, -1.0), (1, 1, 0), (-100, -30)),
-    (3, (-1, -1), (0.0, -1.0), (-1, 1, 0), (-100, -30)),
-    (4, (1, -1), (0.0, 1.0), (1, 1, 0), (30, 100)),
+  (1, (1, 1), (0.0, 1.0), (-1, 1, 0), (30, 100)),
+  (2, (-1, 1), (0.0, -1.0), (1, 1, 0), (-100, -30)),
+  (3, (-1, -1), (0.0, -1.0), (-1, 1, 0), (-100, -30)),
+  (4, (1, -1), (0.0, 1.0), (1, 1, 0), (30, 100)),
 )
 # Initial joint angles (radians, hip_i, ankle_i): legs bent down by 1 rad, the standing pose of
 # gym/brax's Ant; PyBullet starts the joints at 0 +- 0.1, which is outside the ankles' ranges.
@@ -87,8 +88,10 @@ def make_ant_xml(colored: bool = True, substeps: int = 4, floor_size: float = 20
         </body>
       </body>""")
   motors = "\n".join(
-      f'    <motor name="{j}_{leg}" joint="{j}_{leg}" gear="150" ctrllimited="true" ctrlrange="-1 1"/>'
-      for leg in (1, 2, 3, 4) for j in ("hip", "ankle"))
+    f'    <motor name="{j}_{leg}" joint="{j}_{leg}" gear="150" ctrllimited="true" ctrlrange="-1 1"/>'
+    for leg in (1, 2, 3, 4)
+    for j in ("hip", "ankle")
+  )
   torso_rgba = TORSO_RGBA if colored else NOCOLOR_RGBA
   return f"""<mujoco model="ant">
   <compiler angle="degree" inertiafromgeom="true" autolimits="true"/>
@@ -106,7 +109,7 @@ def make_ant_xml(colored: bool = True, substeps: int = 4, floor_size: float = 20
     <geom name="floor" type="plane" size="{floor_size} {floor_size} 0.1" material="floor" contype="1" conaffinity="1"/>
     <body name="torso" pos="0 0 {_INIT_Z}">
       <freejoint name="root"/>
-      <geom name="torso_geom" type="sphere" size="0.25" rgba="{_rgba(torso_rgba)}"/>{''.join(legs)}
+      <geom name="torso_geom" type="sphere" size="0.25" rgba="{_rgba(torso_rgba)}"/>{"".join(legs)}
     </body>
   </worldbody>
   <actuator>
@@ -116,9 +119,20 @@ def make_ant_xml(colored: bool = True, substeps: int = 4, floor_size: float = 20
 """
 
 
-_OPTIONS = ("num_envs", "image_size", "render", "frame_stack", "episode_length", "colored",
-            "views", "substeps", "joint_speed_scale", "reset_noise", "naconmax_per_world",
-            "njmax")
+_OPTIONS = (
+  "num_envs",
+  "image_size",
+  "render",
+  "frame_stack",
+  "episode_length",
+  "colored",
+  "views",
+  "substeps",
+  "joint_speed_scale",
+  "reset_noise",
+  "naconmax_per_world",
+  "njmax",
+)
 
 
 class Ant:
@@ -145,11 +159,21 @@ class Ant:
   # evaluation reports success as NaN.
   has_success = False
 
-  def __init__(self, num_envs: int = 16, image_size: int = 128, render: bool = True,
-               frame_stack: int = 2, episode_length: int = 1000, colored: bool = True,
-               views: Sequence[str] = ANT_VIEWS, substeps: int = 4,
-               joint_speed_scale: float = 0.1, reset_noise: float = 0.1,
-               naconmax_per_world: int = 40, njmax: int = 192):
+  def __init__(
+    self,
+    num_envs: int = 16,
+    image_size: int = 128,
+    render: bool = True,
+    frame_stack: int = 2,
+    episode_length: int = 1000,
+    colored: bool = True,
+    views: Sequence[str] = ANT_VIEWS,
+    substeps: int = 4,
+    joint_speed_scale: float = 0.1,
+    reset_noise: float = 0.1,
+    naconmax_per_world: int = 40,
+    njmax: int = 192,
+  ):
     _check_int("num_envs", num_envs, 1)
     _check_int("image_size", image_size, 8)
     _check_int("frame_stack", frame_stack, 1)
@@ -199,7 +223,8 @@ class Ant:
     self._jnt_lo = jnp.asarray(rng[:, 0], jnp.float32)
     self._jnt_hi = jnp.asarray(rng[:, 1], jnp.float32)
     self._shin_geoms = np.array(
-        [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"shin_{i}_geom") for i in (1, 2, 3, 4)])
+      [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"shin_{i}_geom") for i in (1, 2, 3, 4)]
+    )
     qpos0 = np.zeros(m.nq, np.float32)
     qpos0[2], qpos0[3] = _INIT_Z, 1.0
     qpos0[7:] = _INIT_JOINTS
@@ -207,16 +232,23 @@ class Ant:
 
     self.renderer = None
     if self.render_pixels:
-      self.renderer = BatchRenderer(m, camera_names=self.views, nworld=self.num_envs,
-                                    height=self.image_size, width=self.image_size,
-                                    pinned_z=pinned_z(cams))
+      self.renderer = BatchRenderer(
+        m,
+        camera_names=self.views,
+        nworld=self.num_envs,
+        height=self.image_size,
+        width=self.image_size,
+        pinned_z=pinned_z(cams),
+      )
 
   # ---------------------------------------------------------------- contract helpers
   def observation_spec(self):
     b, v, h = self.num_envs, len(self.views), self.image_size
-    return {"pixels": ((b, v, h, h, 3 * self.frame_stack), jnp.uint8),
-            "state": ((b, 28), jnp.float32),
-            "proprio": ((b, 0), jnp.float32)}
+    return {
+      "pixels": ((b, v, h, h, 3 * self.frame_stack), jnp.uint8),
+      "state": ((b, 28), jnp.float32),
+      "proprio": ((b, 0), jnp.float32),
+    }
 
   def render(self, data):
     """``(data, uint8 (B, V, H, W, 3))`` of the current kinematics (batch level)."""
@@ -227,13 +259,15 @@ class Ant:
 
   def _make_data(self):
     m = self.mj_model
-    return jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=self._naconmax,
-                                            njmax=self._njmax))(jnp.arange(self.num_envs))
+    return jax.vmap(
+      lambda _: mjx.make_data(m, impl="warp", naconmax=self._naconmax, njmax=self._njmax)
+    )(jnp.arange(self.num_envs))
 
   def _initial_qpos(self, keys):
     def one(k):
       noise = jax.random.uniform(k, (8,), minval=-self.reset_noise, maxval=self.reset_noise)
       return self._qpos0.at[7:].add(noise)
+
     return jax.vmap(one)(keys)
 
   def _forward(self, data):
@@ -269,11 +303,16 @@ class Ant:
     progress = self.progress(qpos_prev, qpos)
     speed = self.joint_speed_scale * qvel[:, 6:]
     electricity = -2.0 * jnp.mean(jnp.abs(action * speed), axis=-1)
-    stall = -0.1 * jnp.mean(action ** 2, axis=-1)
+    stall = -0.1 * jnp.mean(action**2, axis=-1)
     at_limit = jnp.sum(jnp.abs(self.normalized_joints(qpos)) > 0.99, axis=-1)
     joints_at_limit = -0.1 * at_limit.astype(jnp.float32)
-    return {"alive": alive, "progress": progress, "electricity": electricity,
-            "stall_torque": stall, "joints_at_limit": joints_at_limit}
+    return {
+      "alive": alive,
+      "progress": progress,
+      "electricity": electricity,
+      "stall_torque": stall,
+      "joints_at_limit": joints_at_limit,
+    }
 
   def _state_obs(self, data):
     """PyBullet-like 28-D proprioceptive state (for state-based sanity runs)."""
@@ -287,15 +326,25 @@ class Ant:
     vx, vy, vz = qvel[:, 0], qvel[:, 1], qvel[:, 2]
     v_local = jnp.stack([c * vx + s * vy, -s * vx + c * vy, vz], -1)
     # foot contact: lowest point of each shin capsule within 2 cm of the floor
-    gx = data.geom_xpos[:, self._shin_geoms]             # (B, 4, 3)
-    axis_z = data.geom_xmat[:, self._shin_geoms, 2, 2]   # z component of the capsule axis
+    gx = data.geom_xpos[:, self._shin_geoms]  # (B, 4, 3)
+    axis_z = data.geom_xmat[:, self._shin_geoms, 2, 2]  # z component of the capsule axis
     half = float(self.mj_model.geom_size[self._shin_geoms[0], 1])
     low = gx[..., 2] - jnp.abs(axis_z) * half - 0.08
     feet = (low < 0.02).astype(jnp.float32)
-    obs = jnp.concatenate([
-        (qpos[:, 2] - _INIT_Z)[:, None], jnp.sin(to_target)[:, None], jnp.cos(to_target)[:, None],
-        0.3 * v_local, roll[:, None], pitch[:, None],
-        self.normalized_joints(qpos), 0.1 * qvel[:, 6:], feet], axis=-1)
+    obs = jnp.concatenate(
+      [
+        (qpos[:, 2] - _INIT_Z)[:, None],
+        jnp.sin(to_target)[:, None],
+        jnp.cos(to_target)[:, None],
+        0.3 * v_local,
+        roll[:, None],
+        pitch[:, None],
+        self.normalized_joints(qpos),
+        0.1 * qvel[:, 6:],
+        feet,
+      ],
+      axis=-1,
+    )
     return jnp.clip(obs, -5.0, 5.0).astype(jnp.float32)
 
   def _metrics(self, data, terms):
@@ -307,8 +356,11 @@ class Ant:
     return {**m, **buffer_metrics(data)}
 
   def _obs(self, data, pixels):
-    return {"pixels": pixels, "state": self._state_obs(data),
-            "proprio": jnp.zeros((self.num_envs, 0), jnp.float32)}
+    return {
+      "pixels": pixels,
+      "state": self._state_obs(data),
+      "proprio": jnp.zeros((self.num_envs, 0), jnp.float32),
+    }
 
   # ---------------------------------------------------------------- reset / step
   def reset(self, key) -> State:
@@ -322,12 +374,24 @@ class Ant:
     pixels = jnp.tile(frame, (1, 1, 1, 1, self.frame_stack))
     b = self.num_envs
     zeros = jnp.zeros((b,), jnp.float32)
-    terms = {k: zeros for k in ("alive", "progress", "electricity", "stall_torque",
-                                "joints_at_limit")}
-    info = {"truncation": zeros, "termination": zeros, "success": zeros,
-            "steps": jnp.zeros((b,), jnp.int32), "key": keys}
-    return State(data=data, obs=self._obs(data, pixels), reward=zeros, done=zeros, info=info,
-                 metrics=self._metrics(data, terms))
+    terms = {
+      k: zeros for k in ("alive", "progress", "electricity", "stall_torque", "joints_at_limit")
+    }
+    info = {
+      "truncation": zeros,
+      "termination": zeros,
+      "success": zeros,
+      "steps": jnp.zeros((b,), jnp.int32),
+      "key": keys,
+    }
+    return State(
+      data=data,
+      obs=self._obs(data, pixels),
+      reward=zeros,
+      done=zeros,
+      info=info,
+      metrics=self._metrics(data, terms),
+    )
 
   def step(self, state: State, action) -> State:
     action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
@@ -351,19 +415,32 @@ class Ant:
     d1 = done[:, None]
     qpos_n = jnp.where(d1, self._initial_qpos(sub), qpos)
     qvel_n = jnp.where(d1, 0.0, qvel)
-    data = data.replace(qpos=qpos_n, qvel=qvel_n,
-                        ctrl=jnp.where(d1, 0.0, data.ctrl),
-                        qacc_warmstart=jnp.where(d1, 0.0, data.qacc_warmstart),
-                        time=jnp.where(done, 0.0, data.time))
+    data = data.replace(
+      qpos=qpos_n,
+      qvel=qvel_n,
+      ctrl=jnp.where(d1, 0.0, data.ctrl),
+      qacc_warmstart=jnp.where(d1, 0.0, data.qacc_warmstart),
+      time=jnp.where(done, 0.0, data.time),
+    )
     data = self._forward(data)  # kinematics of the state shown (mjx.step leaves them stale)
     data, frame = self.render(data)
     pixels = stack_frames(state.obs["pixels"], frame, restart=done)
     f = lambda x: x.astype(jnp.float32)
-    info = {"truncation": f(truncated), "termination": f(terminated),
-            "success": jnp.zeros_like(f(done)),
-            "steps": jnp.where(done, 0, steps).astype(jnp.int32), "key": keys}
-    return State(data=data, obs=self._obs(data, pixels), reward=f(reward), done=f(done),
-                 info=info, metrics=metrics)
+    info = {
+      "truncation": f(truncated),
+      "termination": f(terminated),
+      "success": jnp.zeros_like(f(done)),
+      "steps": jnp.where(done, 0, steps).astype(jnp.int32),
+      "key": keys,
+    }
+    return State(
+      data=data,
+      obs=self._obs(data, pixels),
+      reward=f(reward),
+      done=f(done),
+      info=info,
+      metrics=metrics,
+    )
 
 
 def _check_int(name, val, lo):
@@ -380,6 +457,7 @@ def _factory(forced=None):
     if bad:
       raise ValueError(f"unknown option(s) {bad}; valid options: {', '.join(valid)}")
     return Ant(**options, **forced)
+
   return make
 
 

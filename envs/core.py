@@ -4,6 +4,7 @@ Environments work on a whole world batch (see docs/DESIGN.md): MJX's batch rende
 FFI call over all worlds, so ``reset``/``step`` vmap physics and rendering internally and are
 never vmapped by callers.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -137,22 +138,21 @@ def make(name: str, **options) -> Any:
 
   Only the family that ``name`` names is imported first, so ``make("toy/reach")`` works where
   mujoco is not installed (the learner benchmarked alone on a bare GPU machine)."""
-  family = _FAMILIES.get(name.split("/")[0].split("-")[0])    # "ant-nocolor" -> "ant"
+  family = _FAMILIES.get(name.split("/")[0].split("-")[0])  # "ant-nocolor" -> "ant"
   if name not in _REGISTRY:
     _load_builtin((family,) if family else tuple(_FAMILIES.values()))
   if name not in _REGISTRY:
-    _load_builtin()                # every family, for the error's list of known names
-    raise ValueError(
-        f"unknown environment {name!r}; known: {', '.join(sorted(_REGISTRY))}")
+    _load_builtin()  # every family, for the error's list of known names
+    raise ValueError(f"unknown environment {name!r}; known: {', '.join(sorted(_REGISTRY))}")
   return _REGISTRY[name](**options)
 
 
 _FAMILIES = {"metaworld": "envs.metaworld", "ant": "envs.ant", "toy": "envs.toy"}
 
 
-def _load_builtin(modules=tuple(_FAMILIES.values())) -> None:
+def _load_builtin(modules: Optional[Tuple[str, ...]] = None) -> None:
   # Imported lazily: building the registry must not import mujoco-warp for users of one env.
-  for module in modules:
+  for module in tuple(_FAMILIES.values()) if modules is None else modules:
     try:
       importlib.import_module(module)
     except ModuleNotFoundError as e:  # an env family not written yet

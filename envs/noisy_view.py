@@ -21,6 +21,7 @@ envs do). Its bookkeeping lives in ``info``: ``noise_seed`` (uint32), ``noise_ep
     env = NoisyView(envs.make("metaworld/drawer-close", num_envs=64))
     env.views  # ("view1", "view2", "view3", "noise")
 """
+
 from __future__ import annotations
 
 import functools
@@ -35,9 +36,16 @@ from envs.render.image import stack_frames
 
 # Colour photographs stored in skimage/data/ inside the scikit-image wheel (checked with
 # scikit-image 0.26.0: these load without pooch / network).
-IMAGE_NAMES: Tuple[str, ...] = ("astronaut", "coffee", "chelsea", "rocket",
-                                "hubble_deep_field", "immunohistochemistry", "retina",
-                                "motorcycle")
+IMAGE_NAMES: Tuple[str, ...] = (
+  "astronaut",
+  "coffee",
+  "chelsea",
+  "rocket",
+  "hubble_deep_field",
+  "immunohistochemistry",
+  "retina",
+  "motorcycle",
+)
 
 NOISE_VIEW = "noise"
 _INFO_KEYS = ("noise_seed", "noise_episode", "noise_step")
@@ -46,6 +54,7 @@ _INFO_KEYS = ("noise_seed", "noise_episode", "noise_step")
 def _load(name: str) -> np.ndarray:
   # scikit-image takes about a second to import and only the noisy view's photos need it
   from skimage import data
+
   if name == "motorcycle":
     img = data.stereo_motorcycle()[0]
   else:
@@ -65,7 +74,7 @@ def load_image_bank(size: int = 256, names: Tuple[str, ...] = IMAGE_NAMES) -> np
     h, w = img.shape[:2]
     s = min(h, w)
     y0, x0 = (h - s) // 2, (w - s) // 2
-    sq = Image.fromarray(img[y0:y0 + s, x0:x0 + s])
+    sq = Image.fromarray(img[y0 : y0 + s, x0 : x0 + s])
     out.append(np.asarray(sq.resize((size, size), Image.BILINEAR), np.uint8))
   return np.stack(out)
 
@@ -81,9 +90,14 @@ class NoiseStream:
     period_range: (min, max) steps of one pan oscillation (zoom oscillates at a related rate).
   """
 
-  def __init__(self, image_size: int, names: Sequence[str] = IMAGE_NAMES,
-               bank_size: int = 256, zoom_range: Tuple[float, float] = (1.2, 3.0),
-               period_range: Tuple[float, float] = (60.0, 240.0)):
+  def __init__(
+    self,
+    image_size: int,
+    names: Sequence[str] = IMAGE_NAMES,
+    bank_size: int = 256,
+    zoom_range: Tuple[float, float] = (1.2, 3.0),
+    period_range: Tuple[float, float] = (60.0, 240.0),
+  ):
     self.image_size = int(image_size)
     self.names = tuple(names)
     self.bank = jnp.asarray(load_image_bank(int(bank_size), self.names))  # (N, S, S, 3)
@@ -97,16 +111,18 @@ class NoiseStream:
     n = self.bank.shape[0]
     lo, hi = self.period_range
     periods = jax.random.uniform(k_per, (3,), minval=lo, maxval=hi)
-    return {"image": jax.random.randint(k_img, (), 0, n),
-            "omega": 2 * jnp.pi / periods,                        # (x, y, zoom)
-            "phase": jax.random.uniform(k_ph, (3,), maxval=2 * jnp.pi),
-            "zoom_mid": jax.random.uniform(k_z, (), minval=0.0, maxval=1.0)}
+    return {
+      "image": jax.random.randint(k_img, (), 0, n),
+      "omega": 2 * jnp.pi / periods,  # (x, y, zoom)
+      "phase": jax.random.uniform(k_ph, (3,), maxval=2 * jnp.pi),
+      "zoom_mid": jax.random.uniform(k_z, (), minval=0.0, maxval=1.0),
+    }
 
   def window(self, params, step):
     """Centre ``(cy, cx)`` and half-size of the view window in [0, 1] photo coordinates."""
     t = jnp.asarray(step, jnp.float32)
     zlo, zhi = self.zoom_range
-    osc = 0.5 + 0.5 * jnp.sin(params["omega"] * t + params["phase"])   # (3,) in [0, 1]
+    osc = 0.5 + 0.5 * jnp.sin(params["omega"] * t + params["phase"])  # (3,) in [0, 1]
     # zoom: log-uniform mix of a per-episode level and the oscillation
     u = 0.5 * params["zoom_mid"] + 0.5 * osc[2]
     zoom = jnp.exp(jnp.log(zlo) + u * (jnp.log(zhi) - jnp.log(zlo)))
@@ -123,7 +139,7 @@ class NoiseStream:
     g = (jnp.arange(self.image_size, dtype=jnp.float32) + 0.5) / self.image_size * 2 - 1
     ys = (cy + half * g) * size - 0.5
     xs = (cx + half * g) * size - 0.5
-    img = self.bank[p["image"]].astype(jnp.float32)                   # (S, S, 3)
+    img = self.bank[p["image"]].astype(jnp.float32)  # (S, S, 3)
     y0 = jnp.clip(jnp.floor(ys), 0, size - 2).astype(jnp.int32)
     x0 = jnp.clip(jnp.floor(xs), 0, size - 2).astype(jnp.int32)
     wy = jnp.clip(ys - y0, 0, 1)[:, None, None]
@@ -203,19 +219,21 @@ class NoisyView:
     b = self.num_envs
     seed = world_seeds(key, b)
     zeros = jnp.zeros((b,), jnp.int32)
-    return self._append(state, seed, zeros, zeros,
-                        self.stream.frames(seed, zeros, zeros, self.frame_stack))
+    return self._append(
+      state, seed, zeros, zeros, self.stream.frames(seed, zeros, zeros, self.frame_stack)
+    )
 
   def step(self, state, action):
     new = self.env.step(self._inner(state), action)
     done = new.done > 0
     seed = state.info["noise_seed"]
-    episode = jnp.where(done, state.info["noise_episode"] + 1,
-                        state.info["noise_episode"]).astype(jnp.int32)
+    episode = jnp.where(done, state.info["noise_episode"] + 1, state.info["noise_episode"]).astype(
+      jnp.int32
+    )
     step = jnp.where(done, 0, state.info["noise_step"] + 1).astype(jnp.int32)
     # Only the newest frame is drawn; the older ones are the previous stack's (the stream is a
     # pure function of (seed, episode, step), so this equals stream.frames(..., frame_stack)).
-    frame = self.stream.frames(seed, episode, step)                      # (B, H, W, 3)
+    frame = self.stream.frames(seed, episode, step)  # (B, H, W, 3)
     noise = stack_frames(state.obs["pixels"][:, -1], frame, restart=done)
     return self._append(new, seed, episode, step, noise)
 

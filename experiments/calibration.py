@@ -23,6 +23,7 @@ each), skips finished runs, resumes interrupted ones from their checkpoints, and
 per finished run and a progress summary every ``--report-every`` seconds. Each run writes into
 ``DIR/<task>.<shape>.seed<k>/`` (config.json, metrics.csv, checkpoint.msgpack, log.txt).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,9 +40,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 TASKS = ("box-close", "drawer-close", "hammer", "peg-unplug-side", "push-wall", "window-open")
 # name -> (num_envs, num_steps, minibatch_size, epochs, staggered first episodes)
 SHAPES: Dict[str, Tuple[int, int, int, int, bool]] = {
-    "fast": (1024, 32, 512, 4, True),    # the fast preset's per-seed shape
-    "e128": (128, 32, 512, 4, True),     # the shape of the project's 4M-step pixel runs
-    "paper": (16, 400, 64, 8, False),    # the paper's (Keypoint3D's) PPO setting
+  "fast": (1024, 32, 512, 4, True),  # the fast preset's per-seed shape
+  "e128": (128, 32, 512, 4, True),  # the shape of the project's 4M-step pixel runs
+  "paper": (16, 400, 64, 8, False),  # the paper's (Keypoint3D's) PPO setting
 }
 # The shapes the recipe is chosen from, cheapest first. The fast shape is out of it (protocol
 # amendment 1): its native state runs need 20-29 GB each, more than a CPU machine here holds.
@@ -62,12 +63,34 @@ def run_name(task: str, shape: str, seed: int) -> str:
 def state_ppo_argv(task: str, shape: str, seed: int, out: str) -> List[str]:
   """The ``experiments.state_ppo`` flags of one calibration run."""
   envs, steps, mb, epochs, stagger = SHAPES[shape]
-  return ["--task", task, "--seed", str(seed), "--num-envs", str(envs), "--num-steps",
-          str(steps), "--minibatch-size", str(mb), "--epochs", str(epochs),
-          "--stagger-episodes" if stagger else "--no-stagger-episodes", "--heads", "fused",
-          "--standardize-fused", "--total-steps", str(TOTAL_STEPS), "--stop-at-success",
-          str(STOP_AT), "--success-window", str(WINDOW), "--checkpoint-every",
-          str(CHECKPOINT_EVERY), "--out", out]
+  return [
+    "--task",
+    task,
+    "--seed",
+    str(seed),
+    "--num-envs",
+    str(envs),
+    "--num-steps",
+    str(steps),
+    "--minibatch-size",
+    str(mb),
+    "--epochs",
+    str(epochs),
+    "--stagger-episodes" if stagger else "--no-stagger-episodes",
+    "--heads",
+    "fused",
+    "--standardize-fused",
+    "--total-steps",
+    str(TOTAL_STEPS),
+    "--stop-at-success",
+    str(STOP_AT),
+    "--success-window",
+    str(WINDOW),
+    "--checkpoint-every",
+    str(CHECKPOINT_EVERY),
+    "--out",
+    out,
+  ]
 
 
 # --------------------------------------------------------------------------- reading runs
@@ -83,8 +106,8 @@ def windowed_success(rows: Sequence[Dict[str, str]], window: int = WINDOW) -> Li
   for i, x in enumerate(steps):
     while steps[lo] <= x - window:
       lo += 1
-    n = sum(eps[lo:i + 1])
-    out.append(sum(succ[lo:i + 1]) / n if n else math.nan)
+    n = sum(eps[lo : i + 1])
+    out.append(sum(succ[lo : i + 1]) / n if n else math.nan)
   return out
 
 
@@ -102,8 +125,14 @@ def run_state(run_dir: str) -> Dict:
   ``learned`` is None until the run has decided (reached 0.5, or ended at 4M without)."""
   path = os.path.join(run_dir, "metrics.csv")
   if not os.path.exists(path):
-    return {"status": "not started", "env_steps": 0, "window": math.nan, "first_0.5": None,
-            "first_0.8": None, "learned": None}
+    return {
+      "status": "not started",
+      "env_steps": 0,
+      "window": math.nan,
+      "first_0.5": None,
+      "first_0.8": None,
+      "learned": None,
+    }
   with open(path, newline="") as f:
     rows = list(csv.DictReader(f))
   with open(os.path.join(run_dir, "config.json")) as f:
@@ -116,8 +145,14 @@ def run_state(run_dir: str) -> Dict:
   f5, f8 = first_at(rows, LEARNED_AT), first_at(rows, STOP_AT)
   ended = steps > cfg["total_steps"] - per_iter or f8 is not None
   learned = True if f5 is not None else (False if ended else None)
-  return {"status": "done" if ended else "running or stopped", "env_steps": steps,
-          "window": window, "first_0.5": f5, "first_0.8": f8, "learned": learned}
+  return {
+    "status": "done" if ended else "running or stopped",
+    "env_steps": steps,
+    "window": window,
+    "first_0.5": f5,
+    "first_0.8": f8,
+    "learned": learned,
+  }
 
 
 # --------------------------------------------------------------------------- decisions
@@ -139,8 +174,10 @@ def decide(root: str, shapes: Sequence[str] = COST_ORDER) -> Dict:
   pairs, needed = {}, []
   for shape in shapes:
     for task in TASKS:
-      states = {s: run_state(os.path.join(root, run_name(task, shape, s)))
-                for s in (*SEEDS_FIRST, TIE_BREAK_SEED)}
+      states = {
+        s: run_state(os.path.join(root, run_name(task, shape, s)))
+        for s in (*SEEDS_FIRST, TIE_BREAK_SEED)
+      }
       verdict = pair_verdict([states[s]["learned"] for s in states])
       pairs[(shape, task)] = verdict
       if verdict is None:
@@ -154,7 +191,7 @@ def decide(root: str, shapes: Sequence[str] = COST_ORDER) -> Dict:
   lo = {sh: sum(pairs[(sh, t)] is True for t in TASKS) for sh in shapes}
   hi = {sh: lo[sh] + sum(pairs[(sh, t)] is None for t in TASKS) for sh in shapes}
   for i, c in enumerate(shapes):
-    if all(hi[s] < lo[c] for s in shapes[:i]) and all(hi[s] <= lo[c] for s in shapes[i + 1:]):
+    if all(hi[s] < lo[c] for s in shapes[:i]) and all(hi[s] <= lo[c] for s in shapes[i + 1 :]):
       if lo[c] == len(TASKS):
         why = f"{c} is the cheapest shape that learns every task"
       else:
@@ -162,8 +199,12 @@ def decide(root: str, shapes: Sequence[str] = COST_ORDER) -> Dict:
       if any(v is None for v in pairs.values()):
         why += "; decided before every pair is: no undecided pair can change it"
       return {"pairs": pairs, "needed": needed, "recipe": c, "why": why}
-  return {"pairs": pairs, "needed": needed, "recipe": None,
-          "why": "undecided: an undecided (shape, task) pair can still change the choice"}
+  return {
+    "pairs": pairs,
+    "needed": needed,
+    "recipe": None,
+    "why": "undecided: an undecided (shape, task) pair can still change the choice",
+  }
 
 
 # --------------------------------------------------------------------------- running
@@ -171,16 +212,25 @@ def decide(root: str, shapes: Sequence[str] = COST_ORDER) -> Dict:
 
 def _child_env() -> Dict[str, str]:
   env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
-  env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
-                      "intra_op_parallelism_threads=1").strip()
+  env["XLA_FLAGS"] = (
+    env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+  ).strip()
   env["PYTHONPATH"] = os.pathsep.join(
-      p for p in (os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                  env.get("PYTHONPATH")) if p)
+    p
+    for p in (os.path.dirname(os.path.dirname(os.path.abspath(__file__))), env.get("PYTHONPATH"))
+    if p
+  )
   return env
 
 
-def run_queue(root: str, names: Sequence[str], jobs: int, report_every: float = 300.0,
-              nice: int = 10, python: str = sys.executable) -> int:
+def run_queue(
+  root: str,
+  names: Sequence[str],
+  jobs: int,
+  report_every: float = 300.0,
+  nice: int = 10,
+  python: str = sys.executable,
+) -> int:
   """Runs the calibration runs ``names`` (``<task>.<shape>.seed<k>``) under ``root``, at most
   ``jobs`` at a time. Returns an exit code: 0, 1 if a run exited with an error, 130 if
   interrupted (SIGINT or SIGTERM: the runs are stopped and write their checkpoints)."""
@@ -195,8 +245,11 @@ def run_queue(root: str, names: Sequence[str], jobs: int, report_every: float = 
     if os.path.exists(os.path.join(d, "checkpoint.msgpack")):
       argv = ["--out", d, "--resume", "--total-steps", str(TOTAL_STEPS)]
     queue.append((name, argv))
-  print(f"calibration: {len(queue)} runs to go ({len(names) - len(queue)} already done), "
-        f"{jobs} at a time, into {root}", flush=True)
+  print(
+    f"calibration: {len(queue)} runs to go ({len(names) - len(queue)} already done), "
+    f"{jobs} at a time, into {root}",
+    flush=True,
+  )
   running: Dict[str, subprocess.Popen] = {}
   failed, last_report = 0, time.time()
 
@@ -213,9 +266,12 @@ def run_queue(root: str, names: Sequence[str], jobs: int, report_every: float = 
         os.makedirs(os.path.join(root, name), exist_ok=True)
         log = open(os.path.join(root, name, "log.txt"), "a")
         running[name] = subprocess.Popen(
-            ["nice", "-n", str(nice), python, "-m", "experiments.state_ppo", *argv],
-            stdout=log, stderr=subprocess.STDOUT, env=_child_env(),
-            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+          ["nice", "-n", str(nice), python, "-m", "experiments.state_ppo", *argv],
+          stdout=log,
+          stderr=subprocess.STDOUT,
+          env=_child_env(),
+          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
       time.sleep(2.0)
       for name, p in list(running.items()):
         if p.poll() is None:
@@ -223,13 +279,20 @@ def run_queue(root: str, names: Sequence[str], jobs: int, report_every: float = 
         del running[name]
         st = run_state(os.path.join(root, name))
         failed += p.returncode != 0
-        print(f"  ended {name}: rc {p.returncode}, {st['env_steps']:,} env steps, "
-              f"first 0.5 at {st['first_0.5']}, first 0.8 at {st['first_0.8']}", flush=True)
+        print(
+          f"  ended {name}: rc {p.returncode}, {st['env_steps']:,} env steps, "
+          f"first 0.5 at {st['first_0.5']}, first 0.8 at {st['first_0.8']}",
+          flush=True,
+        )
       if time.time() - last_report >= report_every and running:
         last_report = time.time()
-        print("  running: " + ", ".join(
-            f"{n} {run_state(os.path.join(root, n))['env_steps'] / 1e6:.2f}M"
-            for n in running), flush=True)
+        print(
+          "  running: "
+          + ", ".join(
+            f"{n} {run_state(os.path.join(root, n))['env_steps'] / 1e6:.2f}M" for n in running
+          ),
+          flush=True,
+        )
   except KeyboardInterrupt:
     for p in running.values():
       p.send_signal(signal.SIGINT)
@@ -243,9 +306,24 @@ def run_queue(root: str, names: Sequence[str], jobs: int, report_every: float = 
   return 1 if failed else 0
 
 
-KEPT_COLUMNS = ("iteration", "env_steps", "seed", "episodes", "success_rate", "episode_return",
-                "episode_length", "step_reward", "entropy", "approx_kl", "value_loss", "epochs",
-                "fused_spread", "window_success", "steps_per_s", "wall_s")
+KEPT_COLUMNS = (
+  "iteration",
+  "env_steps",
+  "seed",
+  "episodes",
+  "success_rate",
+  "episode_return",
+  "episode_length",
+  "step_reward",
+  "entropy",
+  "approx_kl",
+  "value_loss",
+  "epochs",
+  "fused_spread",
+  "window_success",
+  "steps_per_s",
+  "wall_s",
+)
 
 
 def _round(text: str) -> str:
@@ -254,7 +332,7 @@ def _round(text: str) -> str:
     x = float(text)
   except ValueError:
     return text
-  if not math.isfinite(x):   # nan / inf as written
+  if not math.isfinite(x):  # nan / inf as written
     return text
   return text if x == int(x) and "." not in text and "e" not in text else f"{x:.4g}"
 
@@ -300,15 +378,19 @@ def _fmt_steps(x: Optional[int]) -> str:
 
 
 def status_table(root: str) -> List[str]:
-  rows = ["| run | status | env steps | success (last 200k) | first 0.5 | first 0.8 |",
-          "|---|---|---|---|---|---|"]
+  rows = [
+    "| run | status | env steps | success (last 200k) | first 0.5 | first 0.8 |",
+    "|---|---|---|---|---|---|",
+  ]
   for name in sorted(os.listdir(root)) if os.path.isdir(root) else []:
     if not os.path.exists(os.path.join(root, name, "config.json")):
       continue
     st = run_state(os.path.join(root, name))
-    rows.append(f"| {name} | {st['status']} | {st['env_steps'] / 1e6:.2f}M | "
-                f"{st['window']:.2f} | {_fmt_steps(st['first_0.5'])} | "
-                f"{_fmt_steps(st['first_0.8'])} |")
+    rows.append(
+      f"| {name} | {st['status']} | {st['env_steps'] / 1e6:.2f}M | "
+      f"{st['window']:.2f} | {_fmt_steps(st['first_0.5'])} | "
+      f"{_fmt_steps(st['first_0.8'])} |"
+    )
   return rows
 
 
@@ -321,17 +403,21 @@ def _list(text: str, valid: Sequence[str], what: str) -> List[str]:
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m experiments.calibration",
-                              description=__doc__.split("\n\n")[0])
+  p = argparse.ArgumentParser(
+    prog="python -m experiments.calibration", description=__doc__.split("\n\n")[0]
+  )
   sub = p.add_subparsers(dest="cmd", required=True)
   r = sub.add_parser("run", help="run (or resume) calibration runs")
   r.add_argument("root")
   r.add_argument("--shapes", default=",".join(COST_ORDER), help=f"of {', '.join(SHAPES)}")
   r.add_argument("--tasks", default=",".join(TASKS))
   r.add_argument("--seeds", default=",".join(map(str, SEEDS_FIRST)))
-  r.add_argument("--needed", action="store_true",
-                 help="instead of shapes x tasks x seeds, the runs of those shapes and tasks "
-                      "that `decide` still needs")
+  r.add_argument(
+    "--needed",
+    action="store_true",
+    help="instead of shapes x tasks x seeds, the runs of those shapes and tasks "
+    "that `decide` still needs",
+  )
   r.add_argument("--jobs", type=int, default=2)
   r.add_argument("--report-every", type=float, default=300.0, help="seconds")
   for name in ("status", "decide"):
@@ -361,8 +447,9 @@ def main(argv=None) -> int:
     raise SystemExit(f"error: --jobs must be >= 1, got {a.jobs}")
   shapes, tasks = _list(a.shapes, tuple(SHAPES), "shape"), _list(a.tasks, TASKS, "task")
   if a.needed:  # of the given shapes and tasks
-    names = [n for n in decide(a.root)["needed"]
-             if n.split(".")[1] in shapes and n.split(".")[0] in tasks]
+    names = [
+      n for n in decide(a.root)["needed"] if n.split(".")[1] in shapes and n.split(".")[0] in tasks
+    ]
   else:
     seeds = [int(s) for s in _list(a.seeds, [str(i) for i in range(100)], "seed")]
     names = all_names(shapes, tasks, seeds)

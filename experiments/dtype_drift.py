@@ -31,6 +31,7 @@ Then float32's ``learn`` takes the rollout, and the next iteration collects with
 Prints a markdown table per iteration as it is measured; ``--out`` also keeps all rows so far
 in ``dtype_drift.csv``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -50,11 +51,25 @@ from mfsc_jax import config as config_lib
 from mfsc_jax import learner as learner_lib
 
 EXPERIMENT = common.Experiment(
-    prog="python -m experiments.dtype_drift", env_prefix="metaworld/",
-    default_task="window-open", default_preset="fast", description=__doc__)
+  prog="python -m experiments.dtype_drift",
+  env_prefix="metaworld/",
+  default_task="window-open",
+  default_preset="fast",
+  description=__doc__,
+)
 
-COLUMNS = ("iteration", "term", "group", "cos_dtype", "cos_batch", "rel_err_dtype",
-           "rel_err_batch", "err_consistency", "fused_err", "fused_spread")
+COLUMNS = (
+  "iteration",
+  "term",
+  "group",
+  "cos_dtype",
+  "cos_batch",
+  "rel_err_dtype",
+  "rel_err_batch",
+  "err_consistency",
+  "fused_err",
+  "fused_spread",
+)
 
 
 def _cos_and_rel(a, b):
@@ -108,7 +123,8 @@ def term_gradients(trainer):
     _, vjp = jax.vjp(values, p)
     out = {t: vjp(jnp.zeros(len(terms)).at[i].set(1.0))[0] for i, t in enumerate(terms)}
     out["total"] = jax.tree.map(
-        lambda *g: sum(scale.get(t, 1.0) * x for t, x in zip(terms, g)), *out.values())
+      lambda *g: sum(scale.get(t, 1.0) * x for t, x in zip(terms, g)), *out.values()
+    )
     return out
 
   return jax.jit(grads)
@@ -119,7 +135,7 @@ def rollout_minibatches(trainer, ts, ro, rng):
   (``mfsc_jax.learner.Batch``) of ``minibatch_size`` samples, as many as ``loss_terms`` draws masks
   for, with ``learn``'s GAE advantages and targets; ``rng`` (numpy Generator) draws the split."""
   cfg = trainer.config
-  traj = jax.tree.map(lambda x: x[0], ro.traj)                       # (T, E, ...)
+  traj = jax.tree.map(lambda x: x[0], ro.traj)  # (T, E, ...)
   adv, target = (x[0] for x in trainer.advantages(ts.params, ro))
   T, E = traj.reward.shape
   # the next observation of step t is step t+1's (the last one's: the rollout's last); across
@@ -131,18 +147,27 @@ def rollout_minibatches(trainer, ts, ro, rng):
 
   def batch(idx):
     pick = lambda x: flat(x)[idx]
-    return learner_lib.Batch(pixels=pick(traj.pixels), next_pixels=pick(nxt_pix),
-                             proprio=pick(traj.proprio), next_proprio=pick(nxt_prop),
-                             action=pick(traj.action), log_prob=pick(traj.log_prob),
-                             value=pick(traj.value), advantage=pick(adv), target=pick(target),
-                             reward=pick(traj.reward), done=pick(traj.done))
+    return learner_lib.Batch(
+      pixels=pick(traj.pixels),
+      next_pixels=pick(nxt_pix),
+      proprio=pick(traj.proprio),
+      next_proprio=pick(nxt_prop),
+      action=pick(traj.action),
+      log_prob=pick(traj.log_prob),
+      value=pick(traj.value),
+      advantage=pick(adv),
+      target=pick(target),
+      reward=pick(traj.reward),
+      done=pick(traj.done),
+    )
 
   mb = cfg.minibatch_size
-  return batch(order[:mb]), batch(order[mb:2 * mb])
+  return batch(order[:mb]), batch(order[mb : 2 * mb])
 
 
-def rows_for_rollout(grads32, grads16, cfg32, cfg16, params, target_params, a, b, key,
-                     iteration: int) -> List[Dict]:
+def rows_for_rollout(
+  grads32, grads16, cfg32, cfg16, params, target_params, a, b, key, iteration: int
+) -> List[Dict]:
   """The table rows of one seed's minibatches ``a`` and ``b`` (:func:`rollout_minibatches`) at
   ``params``: see the module docstring. ``grads32`` / ``grads16``: :func:`term_gradients` of
   the float32 and bfloat16 trainers (configs ``cfg32`` / ``cfg16``, else equal)."""
@@ -157,21 +182,36 @@ def rows_for_rollout(grads32, grads16, cfg32, cfg16, params, target_params, a, b
   for term in g32a:
     ref, other, low, low_b = (parameter_groups(g[term]) for g in (g32a, g32b, g16a, g16b))
     for group, g in ref.items():
-      if not g.any():                    # a term that does not reach this group
+      if not g.any():  # a term that does not reach this group
         continue
       cd, rd = _cos_and_rel(low[group], g)
       cb, rb = _cos_and_rel(other[group], g)
       consistency, _ = _cos_and_rel(low[group] - g, low_b[group] - other[group])
-      rows.append({"iteration": iteration, "term": term, "group": group, "cos_dtype": cd,
-                   "cos_batch": cb, "rel_err_dtype": rd, "rel_err_batch": rb,
-                   "err_consistency": consistency, "fused_err": f_err, "fused_spread": spread})
+      rows.append(
+        {
+          "iteration": iteration,
+          "term": term,
+          "group": group,
+          "cos_dtype": cd,
+          "cos_batch": cb,
+          "rel_err_dtype": rd,
+          "rel_err_batch": rb,
+          "err_consistency": consistency,
+          "fused_err": f_err,
+          "fused_spread": spread,
+        }
+      )
   return rows
 
 
 def build_parser() -> argparse.ArgumentParser:
   p = common.build_parser(EXPERIMENT)
-  p.add_argument("--iterations", type=int, default=2,
-                 help="rollouts to measure: the init's, then after each float32 update")
+  p.add_argument(
+    "--iterations",
+    type=int,
+    default=2,
+    help="rollouts to measure: the init's, then after each float32 update",
+  )
   p.add_argument("--out", default=None, help="directory for dtype_drift.csv")
   return p
 
@@ -191,8 +231,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(f"error: {e}", file=sys.stderr)
     return 2
   if cfg.num_envs * cfg.num_steps < 2 * cfg.minibatch_size:
-    print(f"error: a rollout of num_envs * num_steps = {cfg.num_envs * cfg.num_steps} samples "
-          f"cannot give two minibatches of minibatch_size {cfg.minibatch_size}", file=sys.stderr)
+    print(
+      f"error: a rollout of num_envs * num_steps = {cfg.num_envs * cfg.num_steps} samples "
+      f"cannot give two minibatches of minibatch_size {cfg.minibatch_size}",
+      file=sys.stderr,
+    )
     return 2
   cfg16 = dataclasses.replace(cfg, compute_dtype="bfloat16")
   env = envs.make(cfg.env, **common.env_options(cfg))
@@ -205,13 +248,26 @@ def main(argv: Optional[List[str]] = None) -> int:
     ts, ro = t32.collect(ts)
     a, b = rollout_minibatches(t32, ts, ro, rng)
     one = lambda t: jax.tree.map(lambda x: x[0], t)
-    new = rows_for_rollout(grads32, grads16, cfg, cfg16, one(ts.params), one(ts.target_params),
-                           a, b, jax.random.fold_in(jax.random.PRNGKey(cfg.seed), it), it)
+    new = rows_for_rollout(
+      grads32,
+      grads16,
+      cfg,
+      cfg16,
+      one(ts.params),
+      one(ts.target_params),
+      a,
+      b,
+      jax.random.fold_in(jax.random.PRNGKey(cfg.seed), it),
+      it,
+    )
     rows += new
     # each iteration's table as soon as it is measured (on CPU at the fast preset, ~20 min
     # apart), and the CSV rewritten with all rows so far: an interrupted run keeps them
-    print(f"iteration {it}: fused_err {new[0]['fused_err']:.4f}, fused_spread "
-          f"{new[0]['fused_spread']:.4f}", flush=True)
+    print(
+      f"iteration {it}: fused_err {new[0]['fused_err']:.4f}, fused_spread "
+      f"{new[0]['fused_spread']:.4f}",
+      flush=True,
+    )
     print("\n".join(common.markdown_rows(new, COLUMNS)))
     if args.out:
       common.write_rows_csv(rows, COLUMNS, os.path.join(args.out, "dtype_drift.csv"))

@@ -12,6 +12,7 @@ combining them (in ``--out``, else next to the runs: their common parent directo
 Conditions: ``all`` = full (``noisy`` for runs trained with the noisy view), ``missing:<view>``
 for every view, ``missing:random``; see ``mfsc_jax/evaluate.py``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,23 @@ from experiments import plot
 from mfsc_jax import evaluate as ev
 from mfsc_jax import run_io
 
-CSV_FIELDS = ("run", "env", "algo", "label", "checkpoint_step", "env_steps", "condition", "mode",
-              "metric", "mean", "ci_low", "ci_high", "n_seeds", "episodes", "per_seed")
+CSV_FIELDS = (
+  "run",
+  "env",
+  "algo",
+  "label",
+  "checkpoint_step",
+  "env_steps",
+  "condition",
+  "mode",
+  "metric",
+  "mean",
+  "ci_low",
+  "ci_high",
+  "n_seeds",
+  "episodes",
+  "per_seed",
+)
 
 
 def _fmt(x: float, digits: int = 3) -> str:
@@ -66,39 +82,74 @@ def markdown(rows: Sequence[Dict], metrics=("success_rate", "episode_return")) -
   keyed: Dict[tuple, Dict[str, Dict]] = {}
   for r in rows:
     keyed.setdefault((r["run"], r["mode"], r["condition"]), {})[r["metric"]] = r
-  head = "| run | agent | mode | condition | seeds | episodes | " + " | ".join(
-      f"{m} (mean [95% CI])" for m in metrics) + " |"
+  head = (
+    "| run | agent | mode | condition | seeds | episodes | "
+    + " | ".join(f"{m} (mean [95% CI])" for m in metrics)
+    + " |"
+  )
   lines = [head, "|" + "---|" * (6 + len(metrics))]
   for (run, mode, cond), per in keyed.items():
     any_r = next(iter(per.values()))
     cells = []
     for m in metrics:
       r = per.get(m)
-      cells.append("" if r is None else
-                   f"{_fmt(r['mean'])} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}]")
-    lines.append(f"| {run} | {any_r.get('label') or any_r['algo']} | {mode} | {cond} | "
-                 f"{any_r['n_seeds']} | {any_r['episodes']} | " + " | ".join(cells) + " |")
+      cells.append(
+        "" if r is None else f"{_fmt(r['mean'])} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}]"
+      )
+    lines.append(
+      f"| {run} | {any_r.get('label') or any_r['algo']} | {mode} | {cond} | "
+      f"{any_r['n_seeds']} | {any_r['episodes']} | " + " | ".join(cells) + " |"
+    )
   return "\n".join(lines) + "\n"
 
 
-def evaluate_run(run_dir: str, conditions: str, episodes: int, modes,
-                 parallel_episodes: Optional[int], seeds, step: Optional[int],
-                 key_seed: Optional[int]) -> List[Dict]:
+def evaluate_run(
+  run_dir: str,
+  conditions: str,
+  episodes: int,
+  modes,
+  parallel_episodes: Optional[int],
+  seeds,
+  step: Optional[int],
+  key_seed: Optional[int],
+) -> List[Dict]:
   config, params, info = run_io.load_run(run_dir, step)
   key = None if key_seed is None else jax.random.PRNGKey(key_seed)
   t0 = time.time()
-  result = ev.evaluate(params, config, None, conditions, seeds, episodes, parallel_episodes,
-                       modes, key=key, noisy_view=info["noisy_view"])
+  result = ev.evaluate(
+    params,
+    config,
+    None,
+    conditions,
+    seeds,
+    episodes,
+    parallel_episodes,
+    modes,
+    key=key,
+    noisy_view=info["noisy_view"],
+  )
   dt = time.time() - t0
   host = _host(run_dir, info["step"])
   label = plot.run_info(run_dir)["label"]
   name = os.path.basename(os.path.normpath(run_dir))
   rows = []
   for r in result.summary():
-    rows.append({"run": name, "env": config.env, "algo": config.algo, "label": label,
-                 "checkpoint_step": info["step"], "env_steps": host.get("env_steps", ""), **r})
-  print(f"{name}: {len(result.conditions)} condition x mode pairs, {len(result.seeds)} seeds, "
-        f"{episodes} episodes each in {dt:.1f} s (compile included)", flush=True)
+    rows.append(
+      {
+        "run": name,
+        "env": config.env,
+        "algo": config.algo,
+        "label": label,
+        "checkpoint_step": info["step"],
+        "env_steps": host.get("env_steps", ""),
+        **r,
+      }
+    )
+  print(
+    f"{name}: {len(result.conditions)} condition x mode pairs, {len(result.seeds)} seeds, "
+    f"{episodes} episodes each in {dt:.1f} s (compile included)",
+    flush=True,
+  )
   return rows
 
 
@@ -111,16 +162,29 @@ def _host(run_dir: str, step) -> Dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog="python -m experiments.eval_sweep", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    prog="python -m experiments.eval_sweep",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
   p.add_argument("runs", nargs="+", help="run directories (runs/<name>)")
   p.add_argument("--episodes", type=int, default=10, help="per condition, mode and seed")
-  p.add_argument("--conditions", default="all",
-                 help="all | comma list of full, noisy, missing:<view>, missing:random")
-  p.add_argument("--modes", default="deterministic",
-                 help="deterministic | stochastic | both (comma list allowed)")
-  p.add_argument("--parallel-episodes", type=int, default=None,
-                 help="episodes side by side per (condition, mode, seed); default all")
+  p.add_argument(
+    "--conditions",
+    default="all",
+    help="all | comma list of full, noisy, missing:<view>, missing:random",
+  )
+  p.add_argument(
+    "--modes",
+    default="deterministic",
+    help="deterministic | stochastic | both (comma list allowed)",
+  )
+  p.add_argument(
+    "--parallel-episodes",
+    type=int,
+    default=None,
+    help="episodes side by side per (condition, mode, seed); default all",
+  )
   p.add_argument("--seeds", default=None, help="seed indices, e.g. 0,1 (default all)")
   p.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
   p.add_argument("--key", type=int, default=None, help="eval PRNG seed (default config seed+10000)")
@@ -146,8 +210,16 @@ def main(argv=None) -> int:
   all_rows: List[Dict] = []
   for run_dir in args.runs:
     try:
-      rows = evaluate_run(run_dir, args.conditions, args.episodes, modes,
-                          args.parallel_episodes, seeds, args.step, args.key)
+      rows = evaluate_run(
+        run_dir,
+        args.conditions,
+        args.episodes,
+        modes,
+        args.parallel_episodes,
+        seeds,
+        args.step,
+        args.key,
+      )
     except (ValueError, FileNotFoundError) as e:
       print(f"eval_sweep: error: {run_dir}: {e}", file=sys.stderr)
       return 2
@@ -159,7 +231,8 @@ def main(argv=None) -> int:
     all_rows += rows
   if len(args.runs) > 1 or args.out:
     out_dir = args.out or os.path.commonpath(
-        [os.path.dirname(os.path.abspath(os.path.normpath(r))) for r in args.runs])
+      [os.path.dirname(os.path.abspath(os.path.normpath(r))) for r in args.runs]
+    )
     write_csv(os.path.join(out_dir, "eval_sweep.csv"), all_rows)
     with open(os.path.join(out_dir, "eval_sweep.md"), "w") as f:
       f.write(markdown(all_rows))

@@ -22,6 +22,7 @@ losing it is like seeing another observation, and the eval's ``missing:<view>`` 
 
 Prints markdown tables; ``--out`` also writes them as fused_spread.csv and missing_shift.csv.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,13 +37,22 @@ from mfsc_jax import analysis, run_io
 from mfsc_jax import config as config_lib
 from mfsc_jax import evaluate as ev
 
-COLUMNS = ("source", "seed", "observations", "views", "per_view", "state_token", "fused",
-           "transition")
+COLUMNS = (
+  "source",
+  "seed",
+  "observations",
+  "views",
+  "per_view",
+  "state_token",
+  "fused",
+  "transition",
+)
 SHIFT_COLUMNS = ("source", "seed", "view", "fused_shift", "action_shift")
 
 
-def spreads_of(config, params, env, seeds, steps: int, key_seed: int = 0,
-               shared_observations: bool = False):
+def spreads_of(
+  config, params, env, seeds, steps: int, key_seed: int = 0, shared_observations: bool = False
+):
   """``(spread rows, shift rows)``: per seed index in ``seeds``, one row of
   :func:`mfsc_jax.analysis.feature_spreads` and one per view of
   :func:`mfsc_jax.analysis.missing_view_shifts`, on observations of that seed's policy (or of
@@ -51,31 +61,40 @@ def spreads_of(config, params, env, seeds, steps: int, key_seed: int = 0,
   for s in seeds:
     p = jax.tree.map(lambda x: x[s], params)
     if obs is None or not shared_observations:
-      pix, prop = analysis.collect_observations(p, config, env, steps,
-                                                jax.random.PRNGKey(key_seed), deterministic=False)
+      pix, prop = analysis.collect_observations(
+        p, config, env, steps, jax.random.PRNGKey(key_seed), deterministic=False
+      )
       obs = (pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:]))
-    rows.append({"seed": s, "observations": obs[0].shape[0],
-                 **analysis.feature_spreads(p, config, *obs)})
+    rows.append(
+      {"seed": s, "observations": obs[0].shape[0], **analysis.feature_spreads(p, config, *obs)}
+    )
     shifts += [{"seed": s, **r} for r in analysis.missing_view_shifts(p, config, *obs, env.views)]
   return rows, shifts
 
 
 def build_parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(prog="python -m experiments.fused_spread", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    prog="python -m experiments.fused_spread",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
   p.add_argument("runs", nargs="*", help="run directories (their latest checkpoint)")
   p.add_argument("--task", default=None, help="fresh inits on metaworld/<task> (instead of runs)")
   p.add_argument("--env", default=None, help="fresh inits on this env (e.g. toy/reach)")
   p.add_argument("--preset", default="fast", help="config preset of the fresh inits")
-  p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                 help="config overrides of the fresh inits (repeatable)")
+  p.add_argument(
+    "--set",
+    action="append",
+    default=[],
+    metavar="FIELD=VALUE",
+    help="config overrides of the fresh inits (repeatable)",
+  )
   p.add_argument("--inits", type=int, default=3, help="fresh inits (keys 0 .. N-1)")
   p.add_argument("--seeds", default=None, help="a run's seed indices, e.g. 0,1 (default all)")
   p.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
   p.add_argument("--worlds", type=int, default=16)
   p.add_argument("--steps", type=int, default=50)
-  p.add_argument("--out", default=None,
-                 help="directory for fused_spread.csv and missing_shift.csv")
+  p.add_argument("--out", default=None, help="directory for fused_spread.csv and missing_shift.csv")
   return p
 
 
@@ -94,22 +113,24 @@ def main(argv: Optional[List[str]] = None) -> int:
     if fresh:
       env_name = args.env or f"metaworld/{args.task}"
       overrides = common.parse_set(args.set)
-      config = config_lib.preset(args.preset, **{**overrides, "env": env_name,
-                                                 "num_seeds": args.inits})
+      config = config_lib.preset(
+        args.preset, **{**overrides, "env": env_name, "num_seeds": args.inits}
+      )
       env = run_io.make_eval_env(config, args.worlds)
-      params = run_io.init_params(config, env,
-                                  jax.random.split(jax.random.PRNGKey(0), args.inits))
+      params = run_io.init_params(config, env, jax.random.split(jax.random.PRNGKey(0), args.inits))
       source = f"{env_name} {args.preset} init"
-      spread, shift = spreads_of(config, params, env, range(args.inits), args.steps,
-                                 shared_observations=True)
+      spread, shift = spreads_of(
+        config, params, env, range(args.inits), args.steps, shared_observations=True
+      )
       rows += [{"source": source, **r} for r in spread]
       shifts += [{"source": source, **r} for r in shift]
     for run in args.runs:
       config, params, info = run_io.load_run(run, args.step)
       env = run_io.make_eval_env(config, args.worlds, info["noisy_view"])
       try:
-        seeds = ev.seed_indices(params, None if args.seeds is None
-                                else [int(x) for x in args.seeds.split(",")])
+        seeds = ev.seed_indices(
+          params, None if args.seeds is None else [int(x) for x in args.seeds.split(",")]
+        )
       except ValueError as e:
         raise ValueError(f"{run}: {e}") from None
       source = f"{os.path.basename(os.path.normpath(run))} step {info['step']}"

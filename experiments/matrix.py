@@ -14,6 +14,7 @@ calibration keeps back (no candidate shape learns them from state). It runs at t
 counts only if the calibration chooses the preset's shape), and once it has decided otherwise,
 ``next`` refuses until the preset follows the recipe.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,16 +40,18 @@ ORDER = ("window-open", "drawer-close", "peg-unplug-side", "box-close", "push-wa
 
 @dataclasses.dataclass(frozen=True)
 class Arm:
-  name: str                  # as the report names it (benchmarks.reproduction.arm_of)
-  flags: Tuple[str, ...]     # experiment flags beyond --task / --seeds / --first-seed
+  name: str  # as the report names it (benchmarks.reproduction.arm_of)
+  flags: Tuple[str, ...]  # experiment flags beyond --task / --seeds / --first-seed
 
 
 MFSC = Arm("MFSC", ("--algo", "mfsc", "--no-dyn"))
 RAD = Arm("RAD", ("--algo", "rad"))
 PPO = Arm("PPO", ("--algo", "ppo"))
-ABLATIONS = (Arm("MFSC w/o Bis", ("--algo", "mfsc", "--no-dyn", "--no-bisim")),
-             Arm("MFSC w/o MLR", ("--algo", "mfsc", "--no-dyn", "--no-mlr")),
-             Arm("MFSC w/o SAFM", ("--algo", "mfsc", "--no-dyn", "--fusion", "mean")))
+ABLATIONS = (
+  Arm("MFSC w/o Bis", ("--algo", "mfsc", "--no-dyn", "--no-bisim")),
+  Arm("MFSC w/o MLR", ("--algo", "mfsc", "--no-dyn", "--no-mlr")),
+  Arm("MFSC w/o SAFM", ("--algo", "mfsc", "--no-dyn", "--fusion", "mean")),
+)
 PAPER_AS_WRITTEN = Arm("MFSC (L_dyn trained)", ("--algo", "mfsc"))
 
 
@@ -71,12 +74,27 @@ class Program:
 
   def argv(self) -> List[str]:
     """The training command's arguments (``python -m <module> ...``)."""
-    module = "experiments.ppo_ant" if self.task in reproduction.ANT_TASKS else \
-        "experiments.ppo_metaworld"
+    module = (
+      "experiments.ppo_ant" if self.task in reproduction.ANT_TASKS else "experiments.ppo_metaworld"
+    )
     horizon = reproduction.protocol(self.task).horizon
-    return ["-m", module, "--task", self.task, "--preset", PRESET, *self.arm.flags,
-            "--seeds", str(self.seeds), "--first-seed", str(self.first_seed),
-            "--total-timesteps", str(horizon), "--name", self.name]
+    return [
+      "-m",
+      module,
+      "--task",
+      self.task,
+      "--preset",
+      PRESET,
+      *self.arm.flags,
+      "--seeds",
+      str(self.seeds),
+      "--first-seed",
+      str(self.first_seed),
+      "--total-timesteps",
+      str(horizon),
+      "--name",
+      self.name,
+    ]
 
 
 def programs() -> List[Program]:
@@ -87,8 +105,7 @@ def programs() -> List[Program]:
   cells += [("box-close", arm) for arm in ABLATIONS]
   cells += [(task, PAPER_AS_WRITTEN) for task in ("box-close", "peg-unplug-side")]
   cells += [(task, arm) for task in reproduction.ANT_TASKS for arm in (MFSC, RAD, PPO)]
-  return [Program(task, arm, k) for task, arm in cells
-          for k in SEED_KEYS[::SEEDS_PER_PROGRAM]]
+  return [Program(task, arm, k) for task, arm in cells for k in SEED_KEYS[::SEEDS_PER_PROGRAM]]
 
 
 def kept_keys(runs_root: str = RUNS) -> Dict[Tuple[str, str], Set[int]]:
@@ -115,8 +132,9 @@ def held_back(calibration_root: str = CALIBRATION) -> Dict[str, str]:
   return out
 
 
-def next_program(runs_root: str = RUNS, calibration_root: str = CALIBRATION,
-                 seeds: Optional[int] = None) -> Tuple[Optional[Program], str]:
+def next_program(
+  runs_root: str = RUNS, calibration_root: str = CALIBRATION, seeds: Optional[int] = None
+) -> Tuple[Optional[Program], str]:
   """The first program not yet kept (its keys not yet kept; at most ``seeds`` of them when
   given, for a lease too short for two), or None with the reason."""
   d = calibration.decide(calibration_root)
@@ -124,21 +142,30 @@ def next_program(runs_root: str = RUNS, calibration_root: str = CALIBRATION,
     return None, f"no '{PRESET}' preset yet: the recipe is not chosen ({d['why']})"
   shape = preset_shape()
   if d["recipe"] is not None and d["recipe"] != shape:
-    return None, (f"the '{PRESET}' preset has the {shape} shape but the calibration chose "
-                  f"{d['recipe']}: the preset must follow it")
-  note = "" if d["recipe"] else (
+    return None, (
+      f"the '{PRESET}' preset has the {shape} shape but the calibration chose "
+      f"{d['recipe']}: the preset must follow it"
+    )
+  note = (
+    ""
+    if d["recipe"]
+    else (
       f"provisional: the calibration is {d['why']}; a run of the {shape} shape counts only if "
-      f"the calibration chooses it (protocol amendment 2)")
+      f"the calibration chooses it (protocol amendment 2)"
+    )
+  )
   kept, held = kept_keys(runs_root), held_back(calibration_root)
   for prog in programs():
     if prog.task in held:
       continue
     missing = [k for k in prog.keys if k not in kept.get((prog.task, prog.arm.name), set())]
-    if missing:   # the keys not yet kept, from the first of them (a lease may have run one)
+    if missing:  # the keys not yet kept, from the first of them (a lease may have run one)
       first = missing[0]
-      return dataclasses.replace(prog, first_seed=first,
-                                 seeds=prog.keys[-1] - first + 1 if seeds is None else
-                                 min(seeds, prog.keys[-1] - first + 1)), note
+      return dataclasses.replace(
+        prog,
+        first_seed=first,
+        seeds=prog.keys[-1] - first + 1 if seeds is None else min(seeds, prog.keys[-1] - first + 1),
+      ), note
   return None, "every program is kept"
 
 
@@ -146,8 +173,13 @@ def preset_shape() -> Optional[str]:
   """The calibration shape (``calibration.SHAPES``) the ``reproduction`` preset trains at."""
   p = config_lib.preset(PRESET)
   for name, (envs, steps, mb, epochs, stagger) in calibration.SHAPES.items():
-    if (p.num_envs, p.num_steps, p.minibatch_size, p.update_epochs,
-        p.stagger_episodes) == (envs, steps, mb, epochs, stagger):
+    if (p.num_envs, p.num_steps, p.minibatch_size, p.update_epochs, p.stagger_episodes) == (
+      envs,
+      steps,
+      mb,
+      epochs,
+      stagger,
+    ):
       return name
   return None
 
@@ -174,14 +206,20 @@ def keep(run_dir: str, dest_root: str, device: str, commit: str, date: str) -> s
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-  p = argparse.ArgumentParser(prog="python -m experiments.matrix",
-                              description=__doc__.split("\n\n")[0])
+  p = argparse.ArgumentParser(
+    prog="python -m experiments.matrix", description=__doc__.split("\n\n")[0]
+  )
   p.add_argument("--runs", default=RUNS)
   p.add_argument("--calibration", default=CALIBRATION)
   sub = p.add_subparsers(dest="cmd", required=True)
   n = sub.add_parser("next", help="print the next program's command")
-  n.add_argument("--seeds", type=int, choices=range(1, SEEDS_PER_PROGRAM + 1), default=None,
-                 help="at most this many seed keys (a lease too short for the whole program)")
+  n.add_argument(
+    "--seeds",
+    type=int,
+    choices=range(1, SEEDS_PER_PROGRAM + 1),
+    default=None,
+    help="at most this many seed keys (a lease too short for the whole program)",
+  )
   sub.add_parser("list", help="every program and whether its seeds are kept")
   k = sub.add_parser("keep", help="copy a finished run into the kept runs")
   k.add_argument("run_dir")
@@ -197,8 +235,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
       kept, held = kept_keys(a.runs), held_back(a.calibration)
       for prog in programs():
         have = kept.get((prog.task, prog.arm.name), set())
-        state = ("held back: " + held[prog.task] if prog.task in held else
-                 "kept" if set(prog.keys) <= have else "to run")
+        state = (
+          "held back: " + held[prog.task]
+          if prog.task in held
+          else "kept"
+          if set(prog.keys) <= have
+          else "to run"
+        )
         print(f"{prog.name:48s} {state}")
       return 0
     prog, why = next_program(a.runs, a.calibration, a.seeds)

@@ -20,6 +20,7 @@ together, without ``stagger_episodes``, logs success only every few iterations: 
 joined, with markers).
 The band is the Student-t 95% interval over seeds (none with a single seed).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,11 +50,14 @@ from mfsc_jax import config as config_lib
 from mfsc_jax.analysis import t_interval
 
 METRICS = ("success_rate", "episode_return")
-LABELS = {"success_rate": "success rate", "episode_return": "episode return",
-          "step_reward": "reward per env step",
-          "fused_spread": "fused-state spread (1 - |mean z|^2)",
-          "transition_spread": "dynamics predictions' spread (1 - |mean P(z, a)|^2)"}
-DENSE = ("step_reward",)   # drawn as a third panel when a run logs it
+LABELS = {
+  "success_rate": "success rate",
+  "episode_return": "episode return",
+  "step_reward": "reward per env step",
+  "fused_spread": "fused-state spread (1 - |mean z|^2)",
+  "transition_spread": "dynamics predictions' spread (1 - |mean P(z, a)|^2)",
+}
+DENSE = ("step_reward",)  # drawn as a third panel when a run logs it
 
 
 def _plt():
@@ -71,7 +75,7 @@ def mean_ci(values: np.ndarray, confidence: float = 0.95) -> Tuple[np.ndarray, .
   with np.errstate(invalid="ignore", divide="ignore"):
     mean = np.nansum(v, 0) / np.where(n > 0, n, np.nan)
     dev = np.where(np.isnan(v), 0.0, v - mean)
-    sd = np.sqrt(np.sum(dev ** 2, 0) / np.where(n > 1, n - 1, np.nan))
+    sd = np.sqrt(np.sum(dev**2, 0) / np.where(n > 1, n - 1, np.nan))
     tq = special.stdtrit(np.maximum(n - 1, 1), 0.5 + confidence / 2)
     half = np.where(n > 1, tq * sd / np.sqrt(np.maximum(n, 1)), np.nan)
   return mean, mean - half, mean + half, n
@@ -103,7 +107,7 @@ def load_metrics(run_dir: str, metrics: Sequence[str] = METRICS) -> Dict[str, np
 
   step_col = "env_steps" if "env_steps" in cols else "iteration"
   out: Dict[str, np.ndarray] = {}
-  if "seed" in cols:                                           # long: a row per (iter, seed)
+  if "seed" in cols:  # long: a row per (iter, seed)
     steps = sorted({num(r[step_col]) for r in rows})
     seeds = sorted({int(num(r["seed"])) for r in rows})
     si, ti = {s: i for i, s in enumerate(seeds)}, {s: i for i, s in enumerate(steps)}
@@ -117,9 +121,9 @@ def load_metrics(run_dir: str, metrics: Sequence[str] = METRICS) -> Dict[str, np
     steps = [num(r[step_col]) for r in rows]
     for m in metrics:
       per = _seed_columns(cols, m)
-      if per:                                                  # wide: per-seed columns
+      if per:  # wide: per-seed columns
         out[m] = np.array([[num(r[c]) for r in rows] for _, c in per])
-      elif m in cols:                                          # means only: one "seed"
+      elif m in cols:  # means only: one "seed"
         out[m] = np.array([[num(r[m]) for r in rows]])
       else:
         out[m] = np.full((1, len(rows)), np.nan)
@@ -130,13 +134,32 @@ def load_metrics(run_dir: str, metrics: Sequence[str] = METRICS) -> Dict[str, np
 # config fields that name a seed or change only speed and bookkeeping, not what is learned.
 # compute_dtype is not one of them: bfloat16 changes the arithmetic (benchmarks/RESULTS.md,
 # bfloat16 against float32)
-SEED_OR_SPEED_FIELDS = frozenset({
-    "seed", "first_seed", "num_seeds", "total_timesteps", "total_steps", "iters_per_chunk",
-    "checkpoint_every", "keep_checkpoints", "devices", "joint_encoder_pass",
-    "flatten_optimizer"})
+SEED_OR_SPEED_FIELDS = frozenset(
+  {
+    "seed",
+    "first_seed",
+    "num_seeds",
+    "total_timesteps",
+    "total_steps",
+    "iters_per_chunk",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "devices",
+    "joint_encoder_pass",
+    "flatten_optimizer",
+  }
+)
 # ... never shown as "field=value" in a label, nor the fields the label already names in words
 _NOT_IN_LABEL = SEED_OR_SPEED_FIELDS | {
-    "env", "algo", "bisim", "mlr", "dyn", "fusion", "momentum_target", "noisy_view"}
+  "env",
+  "algo",
+  "bisim",
+  "mlr",
+  "dyn",
+  "fusion",
+  "momentum_target",
+  "noisy_view",
+}
 
 
 def _config(run_dir: str) -> Dict:
@@ -180,12 +203,16 @@ def distinguishing_labels(run_dirs: Sequence[str]) -> Dict[str, str]:
   among runs at 0.0002; with a tie, every run names its value), so that runs of different
   hyperparameters are not pooled as seeds, while the common setting stays unlabelled."""
   info = {d: run_info(d) for d in run_dirs}
-  cfg = {d: {**_config_defaults(c.get("algo", "")), **c}
-         for d, c in ((d, _config(d)) for d in run_dirs)}
+  cfg = {
+    d: {**_config_defaults(c.get("algo", "")), **c} for d, c in ((d, _config(d)) for d in run_dirs)
+  }
   out = {}
   for d in run_dirs:
-    peers = [e for e in run_dirs if info[e]["task"] == info[d]["task"]
-             and info[e]["label"] == info[d]["label"]]
+    peers = [
+      e
+      for e in run_dirs
+      if info[e]["task"] == info[d]["task"] and info[e]["label"] == info[d]["label"]
+    ]
     keys = set.intersection(*(set(cfg[e]) for e in peers)) - _NOT_IN_LABEL
     tags = [k for k in sorted(keys) if _differs_from_most(k, cfg[d], [cfg[e] for e in peers])]
     fmt = lambda v: f"{v:g}" if isinstance(v, float) else str(_hashable(v))
@@ -232,7 +259,8 @@ def group_runs(run_dirs: Sequence[str], metrics: Sequence[str] = METRICS):
   labels = distinguishing_labels(run_dirs)
   for d in run_dirs:
     groups.setdefault(run_info(d)["task"], {}).setdefault(labels[d], []).append(
-        load_metrics(d, metrics))
+      load_metrics(d, metrics)
+    )
   out: Dict[str, Dict[str, Dict[str, np.ndarray]]] = {}
   for task, by_label in groups.items():
     for label, runs in by_label.items():
@@ -262,7 +290,7 @@ def trailing_mean(a: np.ndarray, k: int) -> np.ndarray:
     return a
   out = np.full_like(a, np.nan)
   for t in range(a.shape[1]):
-    win = a[:, max(0, t - k + 1):t + 1]
+    win = a[:, max(0, t - k + 1) : t + 1]
     with np.errstate(invalid="ignore"), _quiet():
       out[:, t] = np.nanmean(win, axis=1)
   return out
@@ -297,11 +325,13 @@ def _check_metrics_logged(run_dirs: Sequence[str], metrics: Sequence[str]) -> No
   missing = [m for m in metrics if m not in METRICS and not any(logs(h, m) for h in headers)]
   cols = {c for h in headers for c in h}
   if cols and missing:
-    raise ValueError(f"metric(s) {', '.join(missing)} not in any metrics.csv; logged columns: "
-                     f"{', '.join(sorted(cols))}")
+    raise ValueError(
+      f"metric(s) {', '.join(missing)} not in any metrics.csv; logged columns: "
+      f"{', '.join(sorted(cols))}"
+    )
 
 
-FEW_SEEDS = 3   # a label of this many seeds or fewer is drawn seed by seed, without a CI band
+FEW_SEEDS = 3  # a label of this many seeds or fewer is drawn seed by seed, without a CI band
 
 
 def curve_colors(by_label: Dict[str, dict]) -> Dict[str, str]:
@@ -315,8 +345,14 @@ def _wrapped(label: str, width: int = 36) -> str:
   return textwrap.fill(label, width)
 
 
-def draw_curve_panel(ax, by_label: Dict[str, dict], metric: str, colors: Dict[str, str],
-                     smooth: int = 1, confidence: float = 0.95) -> None:
+def draw_curve_panel(
+  ax,
+  by_label: Dict[str, dict],
+  metric: str,
+  colors: Dict[str, str],
+  smooth: int = 1,
+  confidence: float = 0.95,
+) -> None:
   """Mean and CI band of ``metric`` for each label onto ``ax``; a label of at most
   ``FEW_SEEDS`` seeds gets each seed's curve, thin, instead of the band. A label whose runs do not
   log the metric (e.g. RAD's fused_spread) is left out of this panel and its legend, not drawn as
@@ -326,15 +362,22 @@ def draw_curve_panel(ax, by_label: Dict[str, dict], metric: str, colors: Dict[st
     x, mean, lo, hi, n = curve_points(d["env_steps"], values, confidence)
     if not x.size:
       continue
-    ax.plot(x, mean, marker="o" if len(x) <= 40 else None, markersize=3, color=colors[label],
-            label=f"{label} (n={int(np.max(n))})")
+    ax.plot(
+      x,
+      mean,
+      marker="o" if len(x) <= 40 else None,
+      markersize=3,
+      color=colors[label],
+      label=f"{label} (n={int(np.max(n))})",
+    )
     if np.max(n) <= FEW_SEEDS:
       # Student t over 2-3 seeds spans most of the axis (a half-width of 12.7 standard errors
       # at n = 2): the seeds themselves say more
       for row in values:
         ok = ~np.isnan(row)
-        ax.plot(d["env_steps"][ok], row[ok], color=colors[label], alpha=0.45, linewidth=0.8,
-                label="_seed")
+        ax.plot(
+          d["env_steps"][ok], row[ok], color=colors[label], alpha=0.45, linewidth=0.8, label="_seed"
+        )
     elif np.any(~np.isnan(lo)):
       ax.fill_between(x, lo, hi, color=colors[label], alpha=0.2, linewidth=0)
   ax.set_xlabel("env steps (per seed)")
@@ -346,9 +389,13 @@ def draw_curve_panel(ax, by_label: Dict[str, dict], metric: str, colors: Dict[st
     ax.legend(fontsize=8)
 
 
-def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
-                         metrics: Sequence[str] = METRICS, smooth: int = 1,
-                         confidence: float = 0.95) -> List[str]:
+def plot_learning_curves(
+  run_dirs: Sequence[str],
+  out_dir: str,
+  metrics: Sequence[str] = METRICS,
+  smooth: int = 1,
+  confidence: float = 0.95,
+) -> List[str]:
   """One PNG per task (``curves_<task>.png``); returns the paths."""
   plt = _plt()
   _check_metrics_logged(run_dirs, metrics)
@@ -363,8 +410,15 @@ def plot_learning_curves(run_dirs: Sequence[str], out_dir: str,
       draw_curve_panel(ax, by_label, m, colors, smooth, confidence)
       if not logged(m):
         why = "(no episode has ended)" if m in METRICS else "(not in these runs' metrics.csv)"
-        ax.text(0.5, 0.5, "no value logged yet\n" + why, ha="center",
-                va="center", transform=ax.transAxes, color="0.4")
+        ax.text(
+          0.5,
+          0.5,
+          "no value logged yet\n" + why,
+          ha="center",
+          va="center",
+          transform=ax.transAxes,
+          color="0.4",
+        )
       ax.set_title(_wrapped(LABELS.get(m, m)))
     # the task once, above the panels: per-panel "task: label" titles ran into each other
     fig.suptitle(f"{task}: mean and {int(confidence * 100)}% CI over seeds", fontsize=10)
@@ -391,8 +445,10 @@ def _save_chart(fig, path: str) -> None:
 
 
 def _condition_order(c: str) -> Tuple[int, str]:
-  return ({"full": 0, "noisy": 2}.get(c, 1 if c.startswith("missing:") else 3),
-          "~" if c == "missing:random" else c)
+  return (
+    {"full": 0, "noisy": 2}.get(c, 1 if c.startswith("missing:") else 3),
+    "~" if c == "missing:random" else c,
+  )
 
 
 def _strip_noisy(label: str) -> str:
@@ -400,8 +456,9 @@ def _strip_noisy(label: str) -> str:
   return label.replace("(noisy view, ", "(")
 
 
-def plot_condition_bars(csv_paths: Sequence[str], out_dir: str, metric: str = "success_rate",
-                        mode: str = "deterministic") -> List[str]:
+def plot_condition_bars(
+  csv_paths: Sequence[str], out_dir: str, metric: str = "success_rate", mode: str = "deterministic"
+) -> List[str]:
   """Bars of ``metric`` per condition (x) and run label (colour) with CI error bars; one PNG
   per task (``bars_<task>_<metric>.png``). Rows of runs with the same (task, label, condition)
   are pooled by their per-seed values; a run trained with the noisy view shares its label's
@@ -416,8 +473,11 @@ def plot_condition_bars(csv_paths: Sequence[str], out_dir: str, metric: str = "s
         continue
       label = r.get("label") or r["algo"].upper()
       rd = os.path.dirname(os.path.abspath(p))
-      if not r.get("label") and os.path.exists(os.path.join(rd, "config.json")) and \
-          os.path.basename(rd) == r["run"]:  # old eval.csv inside its run dir: read config
+      if (
+        not r.get("label")
+        and os.path.exists(os.path.join(rd, "config.json"))
+        and os.path.basename(rd) == r["run"]
+      ):  # old eval.csv inside its run dir: read config
         label = run_dirs.setdefault(rd, run_info(rd)["label"])
       label = _strip_noisy(label)  # the "noisy" condition already says it
       pooled.setdefault(r["env"], {}).setdefault((label, r["condition"]), []).extend(r["per_seed"])
@@ -476,8 +536,13 @@ def _upsample(cam: np.ndarray, size: int) -> np.ndarray:
   return np.asarray(im.resize((size, size), Image.BILINEAR), np.float32) / 255.0
 
 
-def plot_attention(images: np.ndarray, attention: np.ndarray, view_names: Sequence[str],
-                   out_path: str, title: str = "") -> str:
+def plot_attention(
+  images: np.ndarray,
+  attention: np.ndarray,
+  view_names: Sequence[str],
+  out_path: str,
+  title: str = "",
+) -> str:
   """[state]-token attention over views.
 
   Args:
@@ -485,9 +550,9 @@ def plot_attention(images: np.ndarray, attention: np.ndarray, view_names: Sequen
     attention: ``(B, heads, V+1, V+1)`` over a batch of observations; row 0 = [state] query.
   """
   plt = _plt()
-  att = np.asarray(attention, np.float64)[:, :, 0, :]        # (B, heads, V+1)
+  att = np.asarray(attention, np.float64)[:, :, 0, :]  # (B, heads, V+1)
   mean = att.mean(axis=(0, 1))
-  per_head = att.mean(axis=0)                                  # (heads, V+1)
+  per_head = att.mean(axis=0)  # (heads, V+1)
   v = len(view_names)
   names = ["[state]"] + list(view_names)
   fig, axes = plt.subplots(1, v + 1, figsize=(2.6 * (v + 1), 2.9))
@@ -506,8 +571,9 @@ def plot_attention(images: np.ndarray, attention: np.ndarray, view_names: Sequen
   return _save(fig, out_path, title or "attention of the [state] token (last block)")
 
 
-def plot_gradcam(images: np.ndarray, cams: np.ndarray, view_names: Sequence[str],
-                 out_path: str, title: str = "") -> str:
+def plot_gradcam(
+  images: np.ndarray, cams: np.ndarray, view_names: Sequence[str], out_path: str, title: str = ""
+) -> str:
   """Grad-CAM overlays: ``images`` uint8 ``(N, V, h, w, C)``, ``cams`` ``(N, V, fh, fw)`` in
   [0, 1]; a row per observation, a column per view."""
   plt = _plt()
@@ -526,8 +592,9 @@ def plot_gradcam(images: np.ndarray, cams: np.ndarray, view_names: Sequence[str]
   return _save(fig, out_path, title or "Grad-CAM of the last conv layer per view")
 
 
-def plot_action_dependence(bias: np.ndarray, spread: np.ndarray, out_path: str,
-                           title: str = "") -> str:
+def plot_action_dependence(
+  bias: np.ndarray, spread: np.ndarray, out_path: str, title: str = ""
+) -> str:
   """Policy mean per action dimension over a set of observations: bars at the mean (``bias``,
   ``(A,)``), whiskers +- its std over the observations (``spread``, ``(A,)``). Whiskers that
   vanish next to the bars mark a policy that ignores its observations."""
@@ -545,9 +612,18 @@ def plot_action_dependence(bias: np.ndarray, spread: np.ndarray, out_path: str,
   return _save(fig, out_path, title or "policy mean action over observations")
 
 
-def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
-                  steps: int = 16, samples: int = 3, target: str = "value",
-                  step: Optional[int] = None, params=None, config=None) -> List[str]:
+def interpret_run(
+  run_dir: str,
+  out_dir: str,
+  seed: int = 0,
+  num_envs: int = 4,
+  steps: int = 16,
+  samples: int = 3,
+  target: str = "value",
+  step: Optional[int] = None,
+  params=None,
+  config=None,
+) -> List[str]:
   """Attention, Grad-CAM and action-dependence PNGs for seed ``seed`` of an MFSC run, on
   observations of its own policy (``num_envs`` worlds x ``steps`` steps); returns the paths.
   ``params`` / ``config`` may be given instead of reading ``run_dir``'s checkpoint."""
@@ -563,24 +639,45 @@ def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
   pix, prop = analysis.collect_observations(p, config, env, steps, jax.random.PRNGKey(seed))
   flat_pix = pix.reshape((-1,) + pix.shape[2:])
   flat_prop = prop.reshape((-1,) + prop.shape[2:])
-  cams, attn, _ = jax.jit(lambda a, b: analysis.grad_cam(p, config, a, b, target))(flat_pix,
-                                                                                    flat_prop)
+  cams, attn, _ = jax.jit(lambda a, b: analysis.grad_cam(p, config, a, b, target))(
+    flat_pix, flat_prop
+  )
   name = os.path.basename(os.path.normpath(run_dir))
   crop = np.asarray(agent_lib.network_input(config, flat_pix)[0])
-  what = ("[state]-token attention (last block)" if config.fusion == "attention" else
-          f"{config.fusion} fusion's fixed weights (w/o SAFM: no attention)")
-  paths = [plot_attention(crop[0], np.asarray(attn), env.views,
-                          os.path.join(out_dir, f"attention_{name}.png"),
-                          f"{name} seed {seed}: {what}")]
-  t_idx = np.linspace(0, steps - 1, samples).astype(int)     # spread over time and worlds
+  what = (
+    "[state]-token attention (last block)"
+    if config.fusion == "attention"
+    else f"{config.fusion} fusion's fixed weights (w/o SAFM: no attention)"
+  )
+  paths = [
+    plot_attention(
+      crop[0],
+      np.asarray(attn),
+      env.views,
+      os.path.join(out_dir, f"attention_{name}.png"),
+      f"{name} seed {seed}: {what}",
+    )
+  ]
+  t_idx = np.linspace(0, steps - 1, samples).astype(int)  # spread over time and worlds
   idx = t_idx * num_envs + np.arange(samples) % num_envs
-  paths.append(plot_gradcam(crop[idx], np.asarray(cams)[idx], env.views,
-                            os.path.join(out_dir, f"gradcam_{name}.png"),
-                            f"{name} seed {seed}: Grad-CAM of {target}"))
+  paths.append(
+    plot_gradcam(
+      crop[idx],
+      np.asarray(cams)[idx],
+      env.views,
+      os.path.join(out_dir, f"gradcam_{name}.png"),
+      f"{name} seed {seed}: Grad-CAM of {target}",
+    )
+  )
   bias, spread = analysis.action_dependence(p, config, flat_pix, flat_prop)
-  paths.append(plot_action_dependence(bias, spread, os.path.join(out_dir, f"policy_{name}.png"),
-                                      f"{name} seed {seed}: policy mean over "
-                                      f"{flat_pix.shape[0]} observations"))
+  paths.append(
+    plot_action_dependence(
+      bias,
+      spread,
+      os.path.join(out_dir, f"policy_{name}.png"),
+      f"{name} seed {seed}: policy mean over {flat_pix.shape[0]} observations",
+    )
+  )
   return paths
 
 
@@ -588,21 +685,30 @@ def interpret_run(run_dir: str, out_dir: str, seed: int = 0, num_envs: int = 4,
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(
+    prog="python -m experiments.plot",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
   sub = p.add_subparsers(dest="cmd", required=True)
   c = sub.add_parser("curves", help="learning curves from runs/*/metrics.csv")
   c.add_argument("runs", nargs="+")
   c.add_argument("--smooth", type=int, default=1, help="moving average over N iterations")
-  c.add_argument("--metrics", type=lambda v: tuple(m for m in v.split(",") if m),
-                 default=METRICS, help="comma-separated metrics.csv columns, one panel each "
-                 f"(default {','.join(METRICS)}; e.g. add fused_spread, loss_fus)")
+  c.add_argument(
+    "--metrics",
+    type=lambda v: tuple(m for m in v.split(",") if m),
+    default=METRICS,
+    help="comma-separated metrics.csv columns, one panel each "
+    f"(default {','.join(METRICS)}; e.g. add fused_spread, loss_fus)",
+  )
   b = sub.add_parser("bars", help="condition bars from eval_sweep CSVs")
   b.add_argument("csvs", nargs="+")
   b.add_argument("--metric", default="success_rate", choices=("success_rate", "episode_return"))
   b.add_argument("--mode", default="deterministic", choices=("deterministic", "stochastic"))
-  i = sub.add_parser("interpret", help="attention, Grad-CAM and the policy's mean action over "
-                     "observations, of an MFSC run")
+  i = sub.add_parser(
+    "interpret",
+    help="attention, Grad-CAM and the policy's mean action over observations, of an MFSC run",
+  )
   i.add_argument("run")
   i.add_argument("--seed", type=int, default=0)
   i.add_argument("--target", default="value", help="value | action:<i>")
@@ -617,8 +723,9 @@ def main(argv=None) -> int:
     elif args.cmd == "bars":
       paths = plot_condition_bars(args.csvs, args.out, args.metric, args.mode)
     else:
-      paths = interpret_run(args.run, args.out, args.seed, args.num_envs, args.steps,
-                            target=args.target)
+      paths = interpret_run(
+        args.run, args.out, args.seed, args.num_envs, args.steps, target=args.target
+      )
   except (ValueError, FileNotFoundError) as e:  # not an MFSC run, no checkpoint, bad csv ...
     print(f"plot: error: {e}", file=sys.stderr)
     return 2

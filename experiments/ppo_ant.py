@@ -11,6 +11,7 @@ differ. Ant defaults on top of the chosen preset:
                  5M env steps (the paper's Ant column); episodes of 1000 steps (env default)
   fast           no target KL, 5M env steps (the paper's Ant budget); the rest as the preset
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,22 +20,28 @@ import sys
 from experiments import common
 
 DEFAULTS = {
-    "all": (("frame_stack", 2),),
-    "paper": (("num_envs", 16), ("num_steps", 1000), ("minibatch_size", 64),
-              ("update_epochs", 10), ("target_kl", None), ("total_timesteps", 5_000_000)),
-    "fast": (("target_kl", None), ("total_timesteps", 5_000_000)),
+  "all": (("frame_stack", 2),),
+  "paper": (
+    ("num_envs", 16),
+    ("num_steps", 1000),
+    ("minibatch_size", 64),
+    ("update_epochs", 10),
+    ("target_kl", None),
+    ("total_timesteps", 5_000_000),
+  ),
+  "fast": (("target_kl", None), ("total_timesteps", 5_000_000)),
 }
 DEFAULT_PRESET = "paper"
 
 
 def experiment(preset: str) -> common.Experiment:
   return common.Experiment(
-      prog="python -m experiments.ppo_ant",
-      env_prefix="",
-      default_task="ant",
-      default_preset=DEFAULT_PRESET,
-      description=__doc__,
-      defaults=DEFAULTS["all"] + DEFAULTS.get(preset, ()),
+    prog="python -m experiments.ppo_ant",
+    env_prefix="",
+    default_task="ant",
+    default_preset=DEFAULT_PRESET,
+    description=__doc__,
+    defaults=DEFAULTS["all"] + DEFAULTS.get(preset, ()),
   )
 
 

@@ -8,6 +8,7 @@ Ablations: --no-bisim, --no-mlr, --set fusion=mean (or --fusion mean), --views v
 --momentum-target; robustness: --noisy-view (a 4th view of moving natural images). Every config
 field: --<field-name> VALUE or --set field=value.
 """
+
 from __future__ import annotations
 
 import sys
@@ -15,11 +16,11 @@ import sys
 from experiments import common
 
 EXPERIMENT = common.Experiment(
-    prog="python -m experiments.ppo_metaworld",
-    env_prefix="metaworld/",
-    default_task="drawer-close",
-    default_preset="fast",
-    description=__doc__,
+  prog="python -m experiments.ppo_metaworld",
+  env_prefix="metaworld/",
+  default_task="drawer-close",
+  default_preset="fast",
+  description=__doc__,
 )
 
 

@@ -18,6 +18,7 @@ reductions, scatters and MJX-Warp's kernels); on the GPU, ``XLA_FLAGS=
 Prints a markdown row per iteration and then the first iteration that differed;
 ``--out`` also writes ``rerun_check.csv``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -35,8 +36,12 @@ from mfsc_jax import config as config_lib
 from mfsc_jax import ppo
 
 EXPERIMENT = common.Experiment(
-    prog="python -m experiments.rerun_check", env_prefix="metaworld/",
-    default_task="window-open", default_preset="fast", description=__doc__)
+  prog="python -m experiments.rerun_check",
+  env_prefix="metaworld/",
+  default_task="window-open",
+  default_preset="fast",
+  description=__doc__,
+)
 
 COLUMNS = ("iteration", "repeat", "identical", "params_rel_diff", "metric_rel_diff", "metric")
 
@@ -80,8 +85,9 @@ def main(argv: Optional[List[str]] = None) -> int:
   try:
     cfg, _ = common.resolve_config(EXPERIMENT, args)
     if args.iterations < 1 or args.repeats < 2:
-      raise common.ConfigError(f"--iterations must be >= 1 and --repeats >= 2, got "
-                               f"{args.iterations} and {args.repeats}")
+      raise common.ConfigError(
+        f"--iterations must be >= 1 and --repeats >= 2, got {args.iterations} and {args.repeats}"
+      )
     cfg = dataclasses.replace(cfg, iters_per_chunk=1)
     config_lib.validate(cfg)
     common.check_env(EXPERIMENT, cfg)
@@ -93,9 +99,12 @@ def main(argv: Optional[List[str]] = None) -> int:
   states = [trainer.init(jax.random.PRNGKey(cfg.seed)) for _ in range(args.repeats)]
   rows: List[Dict] = []
   flags = os.environ.get("XLA_FLAGS", "")
-  print(f"{cfg.env}, {cfg.num_seeds} seed(s) x {cfg.num_envs} worlds x {cfg.num_steps} steps, "
-        f"{cfg.compute_dtype}, {args.repeats} repeats on {jax.devices()[0].device_kind}"
-        f"{', XLA_FLAGS=' + flags if flags else ''}", flush=True)
+  print(
+    f"{cfg.env}, {cfg.num_seeds} seed(s) x {cfg.num_envs} worlds x {cfg.num_steps} steps, "
+    f"{cfg.compute_dtype}, {args.repeats} repeats on {jax.devices()[0].device_kind}"
+    f"{', XLA_FLAGS=' + flags if flags else ''}",
+    flush=True,
+  )
   for it in range(1, args.iterations + 1):
     out = [trainer.train_chunk(s) for s in states]
     states = [s for s, _ in out]
@@ -103,17 +112,30 @@ def main(argv: Optional[List[str]] = None) -> int:
     for r in range(1, args.repeats):
       m_rel, m_name = metric_difference(metrics[0], metrics[r])
       p_rel = params_difference(states[0].params, states[r].params)
-      rows.append({"iteration": it, "repeat": r, "identical": m_rel == 0.0 and p_rel == 0.0,
-                   "params_rel_diff": p_rel, "metric_rel_diff": m_rel, "metric": m_name})
-      shown = {**rows[-1], **{k: f"{rows[-1][k]:.3g}" for k in ("params_rel_diff",
-                                                                 "metric_rel_diff")}}
+      rows.append(
+        {
+          "iteration": it,
+          "repeat": r,
+          "identical": m_rel == 0.0 and p_rel == 0.0,
+          "params_rel_diff": p_rel,
+          "metric_rel_diff": m_rel,
+          "metric": m_name,
+        }
+      )
+      shown = {
+        **rows[-1],
+        **{k: f"{rows[-1][k]:.3g}" for k in ("params_rel_diff", "metric_rel_diff")},
+      }
       table = common.markdown_rows([shown], COLUMNS)
       print("\n".join(table if len(rows) == 1 else table[-1:]), flush=True)
     if args.out:
       common.write_rows_csv(rows, COLUMNS, os.path.join(args.out, "rerun_check.csv"))
   first_diff = next((row["iteration"] for row in rows if not row["identical"]), None)
-  print(f"bitwise identical through iteration {args.iterations}" if first_diff is None
-        else f"first difference at iteration {first_diff}")
+  print(
+    f"bitwise identical through iteration {args.iterations}"
+    if first_diff is None
+    else f"first difference at iteration {first_diff}"
+  )
   return 0
 
 

@@ -20,6 +20,7 @@ episode_return, window_success, steps_per_s, wall_s``), the columns the reproduc
 ``experiments.calibration`` read: success is metaworld's ``info["success"]`` at any step of the
 episode, window_success the success rate over the episodes that ended in the last 200k env steps.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -64,8 +65,17 @@ class SB3Config:
 
 
 CHECKPOINT = "checkpoint"
-METRICS_FIELDS = ["iteration", "env_steps", "seed", "episodes", "success_rate", "episode_return",
-                  "window_success", "steps_per_s", "wall_s"]
+METRICS_FIELDS = [
+  "iteration",
+  "env_steps",
+  "seed",
+  "episodes",
+  "success_rate",
+  "episode_return",
+  "window_success",
+  "steps_per_s",
+  "wall_s",
+]
 
 
 def save_checkpoint(out: str, model, venv, iteration: int, wall_s: float) -> None:
@@ -78,8 +88,7 @@ def save_checkpoint(out: str, model, venv, iteration: int, wall_s: float) -> Non
   model.save(os.path.join(tmp, "model.zip"))
   venv.save(os.path.join(tmp, "vecnormalize.pkl"))
   with open(os.path.join(tmp, "state.json"), "w") as f:
-    json.dump({"iteration": iteration, "env_steps": int(model.num_timesteps),
-               "wall_s": wall_s}, f)
+    json.dump({"iteration": iteration, "env_steps": int(model.num_timesteps), "wall_s": wall_s}, f)
   shutil.rmtree(old, ignore_errors=True)
   if os.path.exists(final):
     os.rename(final, old)
@@ -122,8 +131,13 @@ def make_env_class():
     def step(self, action):
       obs, reward, _, _, info = self.env.step(np.clip(action, -1.0, 1.0).astype(np.float64))
       self.t += 1
-      return (np.asarray(obs, np.float64), float(reward), self.t >= self.episode_length, False,
-              {"success": float(info.get("success", 0.0))})
+      return (
+        np.asarray(obs, np.float64),
+        float(reward),
+        self.t >= self.episode_length,
+        False,
+        {"success": float(info.get("success", 0.0))},
+      )
 
   return MT1Env
 
@@ -138,8 +152,9 @@ def train(cfg: SB3Config, out: str, resume: bool = False) -> int:
   torch.set_num_threads(1)
   os.makedirs(out, exist_ok=True)
   env_cls = make_env_class()
-  venv = DummyVecEnv([lambda i=i: env_cls(cfg.task, cfg.seed, i, cfg.episode_length)
-                      for i in range(cfg.num_envs)])
+  venv = DummyVecEnv(
+    [lambda i=i: env_cls(cfg.task, cfg.seed, i, cfg.episode_length) for i in range(cfg.num_envs)]
+  )
   window = state_ppo.SuccessWindow(cfg.success_window)
   csv_path = os.path.join(out, "metrics.csv")
   start_iteration, wall_before, rows = 0, 0.0, []
@@ -156,21 +171,41 @@ def train(cfg: SB3Config, out: str, resume: bool = False) -> int:
     for r in rows:
       n = int(r["episodes"])
       window.add(int(r["env_steps"]), float(r["success_rate"]) * n if n else 0.0, n)
-    print(f"resumed {out} at update {start_iteration}, {model.num_timesteps:,} env steps",
-          flush=True)
+    print(
+      f"resumed {out} at update {start_iteration}, {model.num_timesteps:,} env steps", flush=True
+    )
   else:
     with open(os.path.join(out, "config.json"), "w") as f:
-      json.dump({"config": {**dataclasses.asdict(cfg), "algo": "sb3_ppo",
-                            "env": f"metaworld/{cfg.task}"}}, f, indent=1)
-    venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, clip_reward=10.0,
-                        gamma=cfg.gamma)
-    model = PPO("MlpPolicy", venv, learning_rate=cfg.lr, n_steps=cfg.num_steps,
-                batch_size=cfg.minibatch_size, n_epochs=cfg.epochs, gamma=cfg.gamma,
-                gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_eps, ent_coef=cfg.ent_coef,
-                vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, target_kl=cfg.target_kl,
-                policy_kwargs={"net_arch": {"pi": [cfg.hidden] * 2, "vf": [cfg.hidden] * 2},
-                               "activation_fn": torch.nn.Tanh},
-                seed=cfg.seed, device="cpu", verbose=0)
+      json.dump(
+        {"config": {**dataclasses.asdict(cfg), "algo": "sb3_ppo", "env": f"metaworld/{cfg.task}"}},
+        f,
+        indent=1,
+      )
+    venv = VecNormalize(
+      venv, norm_obs=True, norm_reward=True, clip_obs=10.0, clip_reward=10.0, gamma=cfg.gamma
+    )
+    model = PPO(
+      "MlpPolicy",
+      venv,
+      learning_rate=cfg.lr,
+      n_steps=cfg.num_steps,
+      batch_size=cfg.minibatch_size,
+      n_epochs=cfg.epochs,
+      gamma=cfg.gamma,
+      gae_lambda=cfg.gae_lambda,
+      clip_range=cfg.clip_eps,
+      ent_coef=cfg.ent_coef,
+      vf_coef=cfg.vf_coef,
+      max_grad_norm=cfg.max_grad_norm,
+      target_kl=cfg.target_kl,
+      policy_kwargs={
+        "net_arch": {"pi": [cfg.hidden] * 2, "vf": [cfg.hidden] * 2},
+        "activation_fn": torch.nn.Tanh,
+      },
+      seed=cfg.seed,
+      device="cpu",
+      verbose=0,
+    )
   f_csv = open(csv_path, "w", newline="")
   writer = csv.DictWriter(f_csv, fieldnames=METRICS_FIELDS)
   writer.writeheader()
@@ -190,10 +225,12 @@ def train(cfg: SB3Config, out: str, resume: bool = False) -> int:
       self.saved = start_iteration
 
     def _on_rollout_start(self):
-      if (cfg.checkpoint_every and self.iteration != self.saved
-          and self.iteration % cfg.checkpoint_every == 0):
-        save_checkpoint(out, self.model, self.training_env, self.iteration,
-                        time.time() - t_start)
+      if (
+        cfg.checkpoint_every
+        and self.iteration != self.saved
+        and self.iteration % cfg.checkpoint_every == 0
+      ):
+        save_checkpoint(out, self.model, self.training_env, self.iteration, time.time() - t_start)
         self.saved = self.iteration
       self.t0 = time.time()
 
@@ -212,25 +249,43 @@ def train(cfg: SB3Config, out: str, resume: bool = False) -> int:
       success = float(np.mean([e[1] for e in self.episodes])) if n else float("nan")
       ret = float(np.mean([e[0] for e in self.episodes])) if n else float("nan")
       window.add(self.num_timesteps, sum(e[1] for e in self.episodes), n)
-      writer.writerow({"iteration": self.iteration, "env_steps": self.num_timesteps,
-                       "seed": cfg.seed, "episodes": n, "success_rate": success,
-                       "episode_return": ret, "window_success": window.rate(),
-                       "steps_per_s": cfg.num_envs * cfg.num_steps / (time.time() - self.t0),
-                       "wall_s": time.time() - t_start})
+      writer.writerow(
+        {
+          "iteration": self.iteration,
+          "env_steps": self.num_timesteps,
+          "seed": cfg.seed,
+          "episodes": n,
+          "success_rate": success,
+          "episode_return": ret,
+          "window_success": window.rate(),
+          "steps_per_s": cfg.num_envs * cfg.num_steps / (time.time() - self.t0),
+          "wall_s": time.time() - t_start,
+        }
+      )
       f_csv.flush()
-      print(f"update {self.iteration:4d} steps {self.num_timesteps:8d} | episodes {n} "
-            f"return {ret:7.1f} success {success:.2f} window {window.rate():.2f}", flush=True)
+      print(
+        f"update {self.iteration:4d} steps {self.num_timesteps:8d} | episodes {n} "
+        f"return {ret:7.1f} success {success:.2f} window {window.rate():.2f}",
+        flush=True,
+      )
       self.episodes = []
 
   try:
-    model.learn(total_timesteps=cfg.total_steps - model.num_timesteps, callback=Log(),
-                reset_num_timesteps=not resume)
+    model.learn(
+      total_timesteps=cfg.total_steps - model.num_timesteps,
+      callback=Log(),
+      reset_num_timesteps=not resume,
+    )
     if cfg.checkpoint_every:
-      save_checkpoint(out, model, venv, cfg.total_steps // (cfg.num_envs * cfg.num_steps),
-                      time.time() - t_start)
+      save_checkpoint(
+        out, model, venv, cfg.total_steps // (cfg.num_envs * cfg.num_steps), time.time() - t_start
+      )
   except KeyboardInterrupt:
-    print("interrupted; metrics.csv kept" + (", --resume continues from the last checkpoint"
-                                              if cfg.checkpoint_every else ""), flush=True)
+    print(
+      "interrupted; metrics.csv kept"
+      + (", --resume continues from the last checkpoint" if cfg.checkpoint_every else ""),
+      flush=True,
+    )
     return 130
   finally:
     f_csv.close()
@@ -238,14 +293,23 @@ def train(cfg: SB3Config, out: str, resume: bool = False) -> int:
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(prog="python -m experiments.sb3_ppo",
-                              description=__doc__.split("\n\n")[0])
+  p = argparse.ArgumentParser(
+    prog="python -m experiments.sb3_ppo", description=__doc__.split("\n\n")[0]
+  )
   for f in dataclasses.fields(SB3Config):
-    p.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=type(f.default),
-                   default=f.default, help=f"default {f.default}")
+    p.add_argument(
+      "--" + f.name.replace("_", "-"),
+      dest=f.name,
+      type=type(f.default),
+      default=f.default,
+      help=f"default {f.default}",
+    )
   p.add_argument("--out", required=True, help="run directory (config.json, metrics.csv)")
-  p.add_argument("--resume", action="store_true",
-                 help="continue the run in --out from its checkpoint, with its saved config")
+  p.add_argument(
+    "--resume",
+    action="store_true",
+    help="continue the run in --out from its checkpoint, with its saved config",
+  )
   a = vars(p.parse_args(argv))
   out, resume = a.pop("out"), a.pop("resume")
   cfg = SB3Config(**a)

@@ -55,6 +55,7 @@ reaches X. Ctrl-C stops after the current step, keeping metrics.csv; with
 ``--resume`` continues from it (rows after the checkpoint are dropped; the worlds start new
 episodes there, so a resumed run is not bitwise the uninterrupted one).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -109,8 +110,11 @@ class EpisodeTracker:
     self.len += 1
     self.succ |= np.asarray(success, bool)
     done = np.asarray(done, bool)
-    out = [(float(self.ret[i]), float(self.succ[i]), int(self.len[i]))
-           for i in np.flatnonzero(done) if not self.skip[i]]
+    out = [
+      (float(self.ret[i]), float(self.succ[i]), int(self.len[i]))
+      for i in np.flatnonzero(done)
+      if not self.skip[i]
+    ]
     self.ret[done], self.len[done], self.succ[done], self.skip[done] = 0.0, 0, False, False
     return out
 
@@ -147,11 +151,19 @@ class SuccessWindow:
 def summarise_episodes(episodes: Sequence[Tuple[float, float, int]]) -> Dict[str, float]:
   """Mean return / success / length of finished episodes (NaN when there are none)."""
   if not episodes:
-    return {"episodes": 0, "episode_return": math.nan, "success_rate": math.nan,
-            "episode_length": math.nan}
+    return {
+      "episodes": 0,
+      "episode_return": math.nan,
+      "success_rate": math.nan,
+      "episode_length": math.nan,
+    }
   a = np.asarray(episodes, np.float64)
-  return {"episodes": len(episodes), "episode_return": float(a[:, 0].mean()),
-          "success_rate": float(a[:, 1].mean()), "episode_length": float(a[:, 2].mean())}
+  return {
+    "episodes": len(episodes),
+    "episode_return": float(a[:, 0].mean()),
+    "success_rate": float(a[:, 1].mean()),
+    "episode_length": float(a[:, 2].mean()),
+  }
 
 
 class NativeVecEnv:
@@ -168,8 +180,9 @@ class NativeVecEnv:
   (without it, N slots reset together spend each short rollout in one phase of the episode).
   """
 
-  def __init__(self, task: str, num_envs: int, seed: int = 0, episode_length: int = 200,
-               stagger: bool = False):
+  def __init__(
+    self, task: str, num_envs: int, seed: int = 0, episode_length: int = 200, stagger: bool = False
+  ):
     self.task = full_task_name(task)
     self.mt1 = metaworld_native._mt1(self.task, seed)
     self.tasks = self.mt1.train_tasks
@@ -248,7 +261,7 @@ class StatePPOConfig:
   num_envs: int = 16
   num_steps: int = 256
   episode_length: int = 200
-  stagger_episodes: bool = False   # random first-episode clocks (the fast preset's setting)
+  stagger_episodes: bool = False  # random first-episode clocks (the fast preset's setting)
   total_steps: int = 1_000_000
   epochs: int = _FAST.update_epochs
   minibatch_size: int = _FAST.minibatch_size
@@ -260,7 +273,7 @@ class StatePPOConfig:
   clip_eps: float = _FAST.clip_eps
   vf_coef: float = _FAST.vf_coef
   ent_coef: float = _FAST.ent_coef
-  target_kl: Optional[float] = _FAST.target_kl   # 0 / None = no early stop
+  target_kl: Optional[float] = _FAST.target_kl  # 0 / None = no early stop
   normalize_rewards: bool = _FAST.normalize_rewards
   reward_clip: float = _FAST.reward_clip
   obs_norm: bool = True
@@ -273,11 +286,11 @@ class StatePPOConfig:
   heads: str = "mlp"
   latent_dim: int = 128
   standardize_fused: bool = False  # heads=fused: ActorCriticConfig.standardize_input, its
-                                   # statistics moved after each iteration (as mfsc_jax.ppo)
-  fused_scale: float = 1.0         # heads=fused: the unit-norm vector times this before the
-                                   # heads (sqrt(latent_dim): entries ~ +-1; a stateless rescale)
+  # statistics moved after each iteration (as mfsc_jax.ppo)
+  fused_scale: float = 1.0  # heads=fused: the unit-norm vector times this before the
+  # heads (sqrt(latent_dim): entries ~ +-1; a stateless rescale)
   center_fused_only: bool = False  # standardize_fused: subtract the running mean only, no
-                                   # division by the std (ActorCriticConfig.standardize_scale)
+  # division by the std (ActorCriticConfig.standardize_scale)
   # GAE from the current critic at the start of every epoch (values of the rollout's
   # observations and of the one after it), not once from the rollout's values: a test of
   # whether stale bootstrap targets slow short-rollout, few-iteration shapes
@@ -303,12 +316,19 @@ class StatePPOConfig:
     if (self.standardize_fused or self.fused_scale != 1.0) and self.heads != "fused":
       raise ValueError("standardize_fused / fused_scale apply to heads='fused' only")
     if self.center_fused_only and not self.standardize_fused:
-      raise ValueError("center_fused_only needs standardize_fused (it changes how the fused "
-                       "state is standardised)")
+      raise ValueError(
+        "center_fused_only needs standardize_fused (it changes how the fused state is standardised)"
+      )
     if not 0.0 <= self.stop_at_success <= 1.0:
       raise ValueError(f"stop_at_success must be in [0, 1], got {self.stop_at_success}")
-    for name in ("num_envs", "num_steps", "total_steps", "epochs", "minibatch_size",
-                 "success_window"):
+    for name in (
+      "num_envs",
+      "num_steps",
+      "total_steps",
+      "epochs",
+      "minibatch_size",
+      "success_window",
+    ):
       if getattr(self, name) < 1:
         raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
     if self.checkpoint_every < 0:
@@ -326,10 +346,18 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
     @nn.compact
     def __call__(self, x):
       for _ in range(cfg.layers):
-        x = nn.tanh(nn.Dense(cfg.hidden, kernel_init=nn.initializers.orthogonal(math.sqrt(2)),
-                             bias_init=nn.initializers.zeros)(x))
-      return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale),
-                      bias_init=nn.initializers.zeros)(x)
+        x = nn.tanh(
+          nn.Dense(
+            cfg.hidden,
+            kernel_init=nn.initializers.orthogonal(math.sqrt(2)),
+            bias_init=nn.initializers.zeros,
+          )(x)
+        )
+      return nn.Dense(
+        self.out,
+        kernel_init=nn.initializers.orthogonal(self.out_scale),
+        bias_init=nn.initializers.zeros,
+      )(x)
 
   class ActorCritic(nn.Module):
     """obs (B, D) -> (mean (B, A), log_std (A,), value (B,), fused (B, latent_dim) or (B, 0))."""
@@ -339,9 +367,11 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
       if cfg.heads == "fused":
         fused = networks.l2_normalize(MLP(cfg.latent_dim, 1.0, name="trunk")(obs))
         fused = fused * cfg.fused_scale
-        head_cfg = networks.ActorCriticConfig(log_std_init=cfg.log_std_init,
-                                              standardize_input=cfg.standardize_fused,
-                                              standardize_scale=not cfg.center_fused_only)
+        head_cfg = networks.ActorCriticConfig(
+          log_std_init=cfg.log_std_init,
+          standardize_input=cfg.standardize_fused,
+          standardize_scale=not cfg.center_fused_only,
+        )
         mean, log_std, value = networks.ActorCritic(act_dim, head_cfg, name="heads")(fused)
         return mean, log_std, value, fused
       mean = MLP(act_dim, 0.01, name="actor")(obs)
@@ -350,8 +380,9 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
       return mean, log_std, value, jnp.zeros(obs.shape[:-1] + (0,))
 
   net = ActorCritic()
-  tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
-                   optax.adam(cfg.lr, eps=cfg.adam_eps))
+  tx = optax.chain(
+    optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=cfg.adam_eps)
+  )
   T, N = cfg.num_steps, cfg.num_envs
   n = T * N
   mb = cfg.minibatch_size
@@ -394,14 +425,25 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
     mean, log_std, value, _ = net.apply(params, b["obs"])
     log_prob = losses.gaussian_log_prob(mean, log_std, b["action"])
     entropy = losses.gaussian_entropy(log_std, log_prob.shape)
-    return losses.ppo_loss(log_prob, b["log_prob"], b["adv"], value, b["target"], entropy,
-                           cfg.clip_eps, cfg.vf_coef, cfg.ent_coef, True)
+    return losses.ppo_loss(
+      log_prob,
+      b["log_prob"],
+      b["adv"],
+      value,
+      b["target"],
+      entropy,
+      cfg.clip_eps,
+      cfg.vf_coef,
+      cfg.ent_coef,
+      True,
+    )
 
   def advantages(values, last_value, traj):
     """GAE over the rollout: (T, N) values, (N,) last value -> flat (T*N,) adv and targets
     (the time limit treated as terminal)."""
-    adv, targets = update.advantages(traj["reward"], values, traj["done"], traj["done"],
-                                     last_value, cfg.gamma, cfg.gae_lambda)
+    adv, targets = update.advantages(
+      traj["reward"], values, traj["done"], traj["done"], last_value, cfg.gamma, cfg.gae_lambda
+    )
     return adv.reshape(n), targets.reshape(n)
 
   @jax.jit
@@ -409,8 +451,13 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
     """traj: dict of (T, N, ...) arrays obs/action/log_prob/value/reward (normalised)/done;
     last_obs (N, D): the observation after the rollout's last step."""
     adv, targets = advantages(traj["value"], value_fn(params, last_obs), traj)
-    flat = {"obs": traj["obs"].reshape(n, -1), "action": traj["action"].reshape(n, -1),
-            "log_prob": traj["log_prob"].reshape(n), "adv": adv, "target": targets}
+    flat = {
+      "obs": traj["obs"].reshape(n, -1),
+      "action": traj["action"].reshape(n, -1),
+      "log_prob": traj["log_prob"].reshape(n),
+      "adv": adv,
+      "target": targets,
+    }
 
     def epoch_data(learner):  # --recompute-advantages: from the critic as this epoch starts
       values = value_fn(learner[0], flat["obs"]).reshape(T, N)
@@ -427,16 +474,31 @@ def make_learner(cfg: StatePPOConfig, obs_dim: int, act_dim: int):
       return (new_params, new_opt), metrics
 
     (params, opt_state), metrics = update.run_epochs(
-        update_minibatch, (params, opt_state), key, epochs=cfg.epochs, num_samples=n,
-        minibatch_size=mb, target_kl=cfg.target_kl, minibatch_keys=False,
-        prepare_epoch=epoch_data if cfg.recompute_advantages else None)
+      update_minibatch,
+      (params, opt_state),
+      key,
+      epochs=cfg.epochs,
+      num_samples=n,
+      minibatch_size=mb,
+      target_kl=cfg.target_kl,
+      minibatch_keys=False,
+      prepare_epoch=epoch_data if cfg.recompute_advantages else None,
+    )
     metrics["value_mean"] = jnp.mean(traj["value"])
     metrics["adv_std_raw"] = jnp.std(adv)
     return params, opt_state, metrics
 
-  return {"net": net, "init": init, "act": act, "value": value_fn, "normalise": normalise,
-          "learn": learn, "init_norm": lambda: normalize.init_reward_norm(N),
-          "update_head_norm": update_head_norm, "log_std": log_std}
+  return {
+    "net": net,
+    "init": init,
+    "act": act,
+    "value": value_fn,
+    "normalise": normalise,
+    "learn": learn,
+    "init_norm": lambda: normalize.init_reward_norm(N),
+    "update_head_norm": update_head_norm,
+    "log_std": log_std,
+  }
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -448,7 +510,8 @@ def save_checkpoint(path: str, learner_state: Dict, host: Dict) -> None:
   """``learner_state`` (a pytree: params, optimiser, normalisers, key) and ``host`` (JSON:
   iteration, env steps, the vec env's RNG state) to ``path``, atomically (write, then rename)."""
   blob = serialization.msgpack_serialize(
-      {"learner": serialization.to_state_dict(learner_state), "host": json.dumps(host)})
+    {"learner": serialization.to_state_dict(learner_state), "host": json.dumps(host)}
+  )
   with open(path + ".tmp", "wb") as f:
     f.write(blob)
   os.replace(path + ".tmp", path)
@@ -476,9 +539,12 @@ RESUME_MAY_CHANGE = ("total_steps",)
 def parse_args(argv=None) -> Tuple[StatePPOConfig, str, bool]:
   """``(config, run directory, resume)``. With ``--resume`` the config is the run's saved one;
   flags given with it may only extend ``total_steps`` (anything else is a ValueError)."""
-  p = argparse.ArgumentParser(prog="python -m experiments.state_ppo", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter,
-                              argument_default=argparse.SUPPRESS)
+  p = argparse.ArgumentParser(
+    prog="python -m experiments.state_ppo",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+    argument_default=argparse.SUPPRESS,
+  )
   defaults = StatePPOConfig()
   for f in dataclasses.fields(StatePPOConfig):
     flag = "--" + f.name.replace("_", "-")
@@ -490,9 +556,13 @@ def parse_args(argv=None) -> Tuple[StatePPOConfig, str, bool]:
     else:
       p.add_argument(flag, dest=f.name, type=type(d), help=f"default {d}")
   p.add_argument("--out", required=True, help="run directory (config.json, metrics.csv)")
-  p.add_argument("--resume", action="store_true", default=False,
-                 help=f"continue the run in --out from its {CHECKPOINT}, with its saved config "
-                      "(only --total-steps may be given, to extend it)")
+  p.add_argument(
+    "--resume",
+    action="store_true",
+    default=False,
+    help=f"continue the run in --out from its {CHECKPOINT}, with its saved config "
+    "(only --total-steps may be given, to extend it)",
+  )
   given = vars(p.parse_args(argv))
   out, resume = given.pop("out"), given.pop("resume")
   try:
@@ -506,9 +576,11 @@ def parse_args(argv=None) -> Tuple[StatePPOConfig, str, bool]:
     cfg = StatePPOConfig(**{k: v for k, v in saved.items() if k in names})
     differ = [k for k, v in given.items() if k not in RESUME_MAY_CHANGE and v != getattr(cfg, k)]
     if differ:
-      raise ValueError(f"--resume: {out} was run with "
-                       + ", ".join(f"{k}={getattr(cfg, k)!r}" for k in differ)
-                       + f"; only {', '.join(RESUME_MAY_CHANGE)} may change on resume")
+      raise ValueError(
+        f"--resume: {out} was run with "
+        + ", ".join(f"{k}={getattr(cfg, k)!r}" for k in differ)
+        + f"; only {', '.join(RESUME_MAY_CHANGE)} may change on resume"
+      )
     return dataclasses.replace(cfg, **given), out, True
   except ValueError as e:
     p.error(str(e))
@@ -522,12 +594,22 @@ def main(argv=None) -> int:
   os.makedirs(out, exist_ok=True)
   task = full_task_name(cfg.task)
   with open(os.path.join(out, "config.json"), "w") as f:
-    json.dump({"config": {**dataclasses.asdict(cfg), "algo": "state_ppo",
-                          "env": f"metaworld/{cfg.task.removesuffix('-v3')}"}}, f, indent=1)
+    json.dump(
+      {
+        "config": {
+          **dataclasses.asdict(cfg),
+          "algo": "state_ppo",
+          "env": f"metaworld/{cfg.task.removesuffix('-v3')}",
+        }
+      },
+      f,
+      indent=1,
+    )
   vec_env = NativeVecEnv
   if cfg.reward_version == "v1":
     # local: experiments.v1_reward_env builds on this module's NativeVecEnv
     from experiments.v1_reward_env import V1RewardVecEnv
+
     vec_env = V1RewardVecEnv
   envs = vec_env(task, cfg.num_envs, cfg.seed, cfg.episode_length, cfg.stagger_episodes)
   obs_dim, act_dim = 39, 4
@@ -536,8 +618,13 @@ def main(argv=None) -> int:
   key, k_init = jax.random.split(key)
   params, opt_state = L["init"](k_init)
   obs_stats, update_obs_norm = make_obs_norm(obs_dim)
-  learner = {"params": params, "opt_state": opt_state, "norm": L["init_norm"](),
-             "obs_stats": obs_stats, "key": key}
+  learner = {
+    "params": params,
+    "opt_state": opt_state,
+    "norm": L["init_norm"](),
+    "obs_stats": obs_stats,
+    "key": key,
+  }
   T, N = cfg.num_steps, cfg.num_envs
   iters = max(1, cfg.total_steps // (T * N))
   ckpt_path = os.path.join(out, CHECKPOINT)
@@ -570,14 +657,23 @@ def main(argv=None) -> int:
     f_csv.flush()
   obs_n = prep(obs)
   t_start = time.time() - wall_before
-  print(f"state_ppo {task}: {N} envs x {T} steps, {iters} iterations, obs {obs_dim}-D, "
-        f"out {out}" + (f", resumed at iteration {start_it}" if resume else ""), flush=True)
+  print(
+    f"state_ppo {task}: {N} envs x {T} steps, {iters} iterations, obs {obs_dim}-D, "
+    f"out {out}" + (f", resumed at iteration {start_it}" if resume else ""),
+    flush=True,
+  )
 
   def snapshot(it):
     """The state after iteration ``it`` (jax arrays are immutable: a shallow copy holds it)."""
-    return (dict(learner), {"iteration": it, "env_steps": env_steps,
-                            "wall_s": time.time() - t_start,
-                            "env_rng": envs.rng.bit_generator.state})
+    return (
+      dict(learner),
+      {
+        "iteration": it,
+        "env_steps": env_steps,
+        "wall_s": time.time() - t_start,
+        "env_rng": envs.rng.bit_generator.state,
+      },
+    )
 
   last = snapshot(start_it - 1)
   try:
@@ -585,9 +681,17 @@ def main(argv=None) -> int:
       if cfg.stop_at_success > 0 and window.reached(cfg.stop_at_success):
         break
       t0 = time.time()
-      buf = {k: np.zeros((T, N) + s, np.float32) for k, s in
-             (("obs", (obs_dim,)), ("action", (act_dim,)), ("log_prob", ()), ("value", ()),
-              ("reward", ()), ("done", ()))}
+      buf = {
+        k: np.zeros((T, N) + s, np.float32)
+        for k, s in (
+          ("obs", (obs_dim,)),
+          ("action", (act_dim,)),
+          ("log_prob", ()),
+          ("value", ()),
+          ("reward", ()),
+          ("done", ()),
+        )
+      }
       episodes, raw_sum, act_sum, fused_buf = [], 0.0, np.zeros(act_dim), []
       params = learner["params"]
       for t in range(T):
@@ -597,9 +701,9 @@ def main(argv=None) -> int:
         action = np.asarray(action)
         env_action = np.clip(action, -1.0, 1.0)
         obs, reward, done, success = envs.step(env_action)
-        learner["norm"], r_norm = L["normalise"](learner["norm"],
-                                                 jnp.asarray(reward, jnp.float32),
-                                                 jnp.asarray(done, jnp.float32))
+        learner["norm"], r_norm = L["normalise"](
+          learner["norm"], jnp.asarray(reward, jnp.float32), jnp.asarray(done, jnp.float32)
+        )
         episodes += tracker.update(reward, success, done)
         buf["obs"][t], buf["action"][t] = obs_n, action
         buf["log_prob"][t], buf["value"][t] = np.asarray(log_prob), np.asarray(value)
@@ -611,14 +715,18 @@ def main(argv=None) -> int:
       t_roll = time.time() - t0
       learner["key"], k = jax.random.split(learner["key"])
       params, learner["opt_state"], m = L["learn"](
-          params, learner["opt_state"], {k_: jnp.asarray(v) for k_, v in buf.items()},
-          jnp.asarray(obs_n), k)
+        params,
+        learner["opt_state"],
+        {k_: jnp.asarray(v) for k_, v in buf.items()},
+        jnp.asarray(obs_n),
+        k,
+      )
       extra = {}
       if cfg.heads == "fused":
         fused = jnp.stack(fused_buf)  # (T, N, latent_dim)
         # mean G(z_i, z_j) over the rollout, as ppo's fused_spread
         zbar = np.asarray(fused.reshape(-1, cfg.latent_dim).mean(0)) / cfg.fused_scale
-        extra["fused_spread"] = 1.0 - float(np.sum(zbar ** 2))
+        extra["fused_spread"] = 1.0 - float(np.sum(zbar**2))
         if cfg.standardize_fused:  # after the update, as mfsc_jax.ppo's learn
           params = L["update_head_norm"](params, fused)
       learner["params"] = params
@@ -627,38 +735,55 @@ def main(argv=None) -> int:
       log_std = L["log_std"](params)
       summary = summarise_episodes(episodes)
       window.add(env_steps, sum(e[1] for e in episodes), len(episodes))
-      row = {"iteration": it, "env_steps": env_steps, "seed": cfg.seed, **summary,
-             "step_reward": raw_sum / (T * N), **m, **extra,
-             **{f"mean_action_{i}": act_sum[i] / (T * N) for i in range(act_dim)},
-             **{f"std_{i}": float(np.exp(log_std[i])) for i in range(act_dim)},
-             "reward_std": float(np.sqrt(learner["norm"].var)), "steps_per_s": T * N / dt,
-             "rollout_steps_per_s": T * N / t_roll, "wall_s": time.time() - t_start,
-             "window_success": window.rate()}
+      row = {
+        "iteration": it,
+        "env_steps": env_steps,
+        "seed": cfg.seed,
+        **summary,
+        "step_reward": raw_sum / (T * N),
+        **m,
+        **extra,
+        **{f"mean_action_{i}": act_sum[i] / (T * N) for i in range(act_dim)},
+        **{f"std_{i}": float(np.exp(log_std[i])) for i in range(act_dim)},
+        "reward_std": float(np.sqrt(learner["norm"].var)),
+        "steps_per_s": T * N / dt,
+        "rollout_steps_per_s": T * N / t_roll,
+        "wall_s": time.time() - t_start,
+        "window_success": window.rate(),
+      }
       if writer is None:
         writer = csv.DictWriter(f_csv, fieldnames=list(row))
         writer.writeheader()
       writer.writerow({k_: row.get(k_, "") for k_ in writer.fieldnames})
       f_csv.flush()
-      print(f"it {it:4d} steps {env_steps:8d} | ret {row['episode_return']:7.1f} "
-            f"succ {row['success_rate']:.2f} (n={row['episodes']}) "
-            f"window {row['window_success']:.2f} | ent {m['entropy']:.2f} "
-            f"kl {m['approx_kl']:.4f} ep {m['epochs']:.0f} vloss {m['value_loss']:.3f} | act "
-            + " ".join(f"{row[f'mean_action_{i}']:+.2f}" for i in range(act_dim))
-            + f" | {row['steps_per_s']:.0f} sps", flush=True)
+      print(
+        f"it {it:4d} steps {env_steps:8d} | ret {row['episode_return']:7.1f} "
+        f"succ {row['success_rate']:.2f} (n={row['episodes']}) "
+        f"window {row['window_success']:.2f} | ent {m['entropy']:.2f} "
+        f"kl {m['approx_kl']:.4f} ep {m['epochs']:.0f} vloss {m['value_loss']:.3f} | act "
+        + " ".join(f"{row[f'mean_action_{i}']:+.2f}" for i in range(act_dim))
+        + f" | {row['steps_per_s']:.0f} sps",
+        flush=True,
+      )
       last = snapshot(it)
       if cfg.checkpoint_every and it % cfg.checkpoint_every == 0:
         save_checkpoint(ckpt_path, *last)
   except KeyboardInterrupt:
-    print(f"interrupted at {env_steps} env steps; {csv_path} kept"
-          + (f", {CHECKPOINT} at iteration {last[1]['iteration']}" if cfg.checkpoint_every
-             else ""), flush=True)
+    print(
+      f"interrupted at {env_steps} env steps; {csv_path} kept"
+      + (f", {CHECKPOINT} at iteration {last[1]['iteration']}" if cfg.checkpoint_every else ""),
+      flush=True,
+    )
   finally:
     f_csv.close()
   if cfg.checkpoint_every:  # the last whole iteration's state (an interrupted one is dropped)
     save_checkpoint(ckpt_path, *last)
   if cfg.stop_at_success > 0 and window.reached(cfg.stop_at_success):
-    print(f"stopped: success over the last {cfg.success_window:,} env steps "
-          f"{window.rate():.2f} >= {cfg.stop_at_success} at {env_steps:,} env steps", flush=True)
+    print(
+      f"stopped: success over the last {cfg.success_window:,} env steps "
+      f"{window.rate():.2f} >= {cfg.stop_at_success} at {env_steps:,} env steps",
+      flush=True,
+    )
   return 0
 
 

@@ -10,6 +10,7 @@ step ``v1_success (N,)`` (v1's own success: hammer screwDist <= 0.05 m, box-clos
 
 ``experiments.state_ppo --reward-version v1`` trains on it.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -51,8 +52,9 @@ class V1RewardEnv:
 class V1RewardVecEnv(NativeVecEnv):
   """``NativeVecEnv`` (same arguments) with v1's reward; see the module docstring."""
 
-  def __init__(self, task: str, num_envs: int, seed: int = 0, episode_length: int = 200,
-               stagger: bool = False):
+  def __init__(
+    self, task: str, num_envs: int, seed: int = 0, episode_length: int = 200, stagger: bool = False
+  ):
     rewards_v1.full_name(task)  # ValueError for a task without a v1 reward here
     super().__init__(task, num_envs, seed, episode_length, stagger)
     self.envs = [V1RewardEnv(e, self.task) for e in self.envs]

@@ -9,6 +9,7 @@ Pixels stay uint8 up to the encoder, which scales them to [-1, 1]
 view, fused); ``ppo`` / ``rad`` stack the views channel-wise into one image for one CNN
 (``(B, 1, h, w, V*C)``), and have no representation heads.
 """
+
 from __future__ import annotations
 
 from typing import Callable, Optional
@@ -74,20 +75,32 @@ def encoder_config(config: TrainConfig) -> networks.EncoderConfig:
   fusion = config.fusion if config.algo == "mfsc" else "mean"  # ppo/rad: one CNN, no fusion
   dtype = jnp.dtype(config.compute_dtype)
   return networks.EncoderConfig(
-      view=networks.ViewEncoderConfig(channels=config.cnn_channels,
-                                      num_layers=config.cnn_layers,
-                                      embed_dim=config.latent_dim, dtype=dtype),
-      transformer=networks.FusionConfig(num_layers=config.fusion_layers,
-                                        num_heads=config.fusion_heads,
-                                        mlp_dim=2 * config.latent_dim, dtype=dtype),
-      fused=networks.FusedStateConfig(dtype=dtype),
-      fusion=fusion)
+    view=networks.ViewEncoderConfig(
+      channels=config.cnn_channels,
+      num_layers=config.cnn_layers,
+      embed_dim=config.latent_dim,
+      dtype=dtype,
+    ),
+    transformer=networks.FusionConfig(
+      num_layers=config.fusion_layers,
+      num_heads=config.fusion_heads,
+      mlp_dim=2 * config.latent_dim,
+      dtype=dtype,
+    ),
+    fused=networks.FusedStateConfig(dtype=dtype),
+    fusion=fusion,
+  )
 
 
 def make_agent(config: TrainConfig, action_size: int) -> Agent:
   """The agent of ``config`` (encoder, heads, and MFSC's prediction head and dynamics)."""
-  return Agent(encoder_config(config), action_size, config.algo == "mfsc", config.dyn_members,
-               networks.ActorCriticConfig(standardize_input=config.standardize_fused))
+  return Agent(
+    encoder_config(config),
+    action_size,
+    config.algo == "mfsc",
+    config.dyn_members,
+    networks.ActorCriticConfig(standardize_input=config.standardize_fused),
+  )
 
 
 def agent_of(params_seed, config: TrainConfig) -> Agent:
@@ -140,20 +153,28 @@ def augmented_input(config: TrainConfig, key, pixels, draw: Callable = None):
   return pixels if config.algo == "mfsc" else stack_views(pixels)
 
 
-def init_params(agent: Agent, config: TrainConfig, key, num_views: int, image_size: int,
-                channels: int, proprio_size: int):
+def init_params(
+  agent: Agent,
+  config: TrainConfig,
+  key,
+  num_views: int,
+  image_size: int,
+  channels: int,
+  proprio_size: int,
+):
   """One seed's freshly initialised params for renders of ``image_size`` (square)."""
-  pixels, _ = network_input(config, jnp.zeros((1, num_views, image_size, image_size, channels),
-                                               jnp.uint8))
-  return agent.init(key, pixels, jnp.zeros((1, proprio_size)),
-                    jnp.zeros((1, agent.action_size)))
+  pixels, _ = network_input(
+    config, jnp.zeros((1, num_views, image_size, image_size, channels), jnp.uint8)
+  )
+  return agent.init(key, pixels, jnp.zeros((1, proprio_size)), jnp.zeros((1, agent.action_size)))
 
 
 # --------------------------------------------------------------------------- acting
 
 
-def policy_outputs(agent: Agent, config: TrainConfig, params, pixels, proprio,
-                   view_mask: Optional[jax.Array] = None):
+def policy_outputs(
+  agent: Agent, config: TrainConfig, params, pixels, proprio, view_mask: Optional[jax.Array] = None
+):
   """One seed's ``(mean (B, A), log_std (A,), value (B,), EncoderOutput)`` on env pixels uint8
   (B, V, H, W, C) and proprio (B, P); ``view_mask`` bool (B, V): the views present."""
   x, mask = network_input(config, pixels, view_mask)
@@ -162,8 +183,16 @@ def policy_outputs(agent: Agent, config: TrainConfig, params, pixels, proprio,
   return mean, log_std, value, out
 
 
-def sample_action(agent: Agent, config: TrainConfig, params, pixels, proprio, key,
-                  view_mask=None, draw: Callable = None):
+def sample_action(
+  agent: Agent,
+  config: TrainConfig,
+  params,
+  pixels,
+  proprio,
+  key,
+  view_mask=None,
+  draw: Callable = None,
+):
   """-> (unclipped Gaussian sample (B, A), its log-prob (B,), value (B,), fused state (B, d)).
 
   ``draw`` as in :func:`augmented_input` (the noise of row ``i`` independent of devices)."""

@@ -5,6 +5,7 @@ Observations are ``pixels (N, V, H, W, C)`` uint8 and ``proprio (N, P)``, e.g.
 :func:`collect_observations` flattened over (steps, worlds); they are centre-cropped as when
 acting (:func:`mfsc_jax.agent.network_input`). ``params_seed``: one seed's params.
 """
+
 from __future__ import annotations
 
 import functools
@@ -21,7 +22,6 @@ from scipy.spatial import distance
 from mfsc_jax import losses, networks
 from mfsc_jax.agent import Agent, agent_of, make_agent, network_input, policy_outputs
 from mfsc_jax.config import TrainConfig
-
 
 # --------------------------------------------------------------------------- statistics
 
@@ -42,18 +42,21 @@ def t_interval(values, confidence: float = 0.95) -> Tuple[float, float, float]:
   half = float(special.stdtrit(x.size - 1, 0.5 + confidence / 2)) * sem
   return mean, mean - half, mean + half
 
+
 # --------------------------------------------------------------------------- features
 
 
-def collect_observations(params_seed, config: TrainConfig, env, steps: int, key,
-                         deterministic: bool = True):
+def collect_observations(
+  params_seed, config: TrainConfig, env, steps: int, key, deterministic: bool = True
+):
   """Runs one seed's policy for ``steps`` steps on ``env``; returns (pixels, proprio) stacked
   ``(steps, B, ...)`` (the observations acted on). For attention / Grad-CAM figures."""
   agent = make_agent(config, env.action_size)
 
   def body(state, k):
-    mean, log_std, _, _ = policy_outputs(agent, config, params_seed, state.obs["pixels"],
-                                         state.obs["proprio"])
+    mean, log_std, _, _ = policy_outputs(
+      agent, config, params_seed, state.obs["pixels"], state.obs["proprio"]
+    )
     a = mean if deterministic else losses.gaussian_sample(k, mean, log_std)
     return env.step(state, a), (state.obs["pixels"], state.obs["proprio"])
 
@@ -77,8 +80,9 @@ def action_dependence(params_seed, config: TrainConfig, pixels, proprio) -> Tupl
   ``spread`` its std over them. ``spread`` far below ``|bias|`` is a policy acting open-loop, the
   same action whatever it sees: what a collapsed fused state leaves it (``fused_spread`` ~ 0).
   """
-  mean = np.asarray(_policy_mean(agent_of(params_seed, config), config, params_seed, pixels,
-                                 proprio), np.float64)
+  mean = np.asarray(
+    _policy_mean(agent_of(params_seed, config), config, params_seed, pixels, proprio), np.float64
+  )
   return mean.mean(axis=0), mean.std(axis=0)
 
 
@@ -91,8 +95,9 @@ def unit_spread(x) -> float:
   return float(1.0 - np.sum(np.square(u.mean(axis=0))))
 
 
-def feature_spreads(params_seed, config: TrainConfig, pixels, proprio,
-                    key=None) -> Dict[str, float]:
+def feature_spreads(
+  params_seed, config: TrainConfig, pixels, proprio, key=None
+) -> Dict[str, float]:
   """Where along the encoder the observations' features draw together: ``unit_spread`` of
 
   * ``views``: the per-view CNN embeddings ``(N, V, d)``, all views pooled (N*V rows),
@@ -112,15 +117,22 @@ def feature_spreads(params_seed, config: TrainConfig, pixels, proprio,
   one image, so their V is 1.
   """
   key = jax.random.PRNGKey(0) if key is None else key
-  views, tokens, fused, preds = _encoder_features(agent_of(params_seed, config), config,
-                                                  params_seed, pixels, proprio, key)
+  views, tokens, fused, preds = _encoder_features(
+    agent_of(params_seed, config), config, params_seed, pixels, proprio, key
+  )
   views = np.asarray(views)
-  transition = (float(np.mean([unit_spread(p) for p in np.asarray(preds)]))
-                if preds is not None else float("nan"))
-  return {"views": unit_spread(views.reshape(-1, views.shape[-1])),
-          "per_view": float(np.mean([unit_spread(views[:, i]) for i in range(views.shape[1])])),
-          "state_token": unit_spread(tokens[:, 0]), "fused": unit_spread(fused),
-          "transition": transition}
+  transition = (
+    float(np.mean([unit_spread(p) for p in np.asarray(preds)]))
+    if preds is not None
+    else float("nan")
+  )
+  return {
+    "views": unit_spread(views.reshape(-1, views.shape[-1])),
+    "per_view": float(np.mean([unit_spread(views[:, i]) for i in range(views.shape[1])])),
+    "state_token": unit_spread(tokens[:, 0]),
+    "fused": unit_spread(fused),
+    "transition": transition,
+  }
 
 
 def relative_shift(a, b) -> float:
@@ -132,16 +144,18 @@ def relative_shift(a, b) -> float:
   n = a.shape[0]
   if n < 2:
     return float("nan")
-  scale = np.median(distance.pdist(a))          # the N(N-1)/2 distances, no (pairs, k) temporary
+  scale = np.median(distance.pdist(a))  # the N(N-1)/2 distances, no (pairs, k) temporary
   if scale == 0:
     return float("nan")
   return float(np.median(np.linalg.norm(a - b, axis=-1)) / scale)
 
 
-def missing_view_shifts(params_seed, config: TrainConfig, pixels, proprio,
-                        views: Sequence[str]) -> List[Dict[str, float]]:
+def missing_view_shifts(
+  params_seed, config: TrainConfig, pixels, proprio, views: Sequence[str]
+) -> List[Dict[str, float]]:
   """What losing one view does to what the heads read, one row per view in ``views`` (the
-  agent's input views, in order): the view is missing as in :func:`mfsc_jax.evaluate.make_evaluator`'s
+  agent's input views, in order): the view is missing as in
+  :func:`mfsc_jax.evaluate.make_evaluator`'s
   ``missing:<view>`` (MFSC: its embedding -> the learnt mask token; ppo / rad: its pixels -> 0),
   and :func:`relative_shift` measures, against the full views,
 
@@ -156,15 +170,21 @@ def missing_view_shifts(params_seed, config: TrainConfig, pixels, proprio,
   n, v = pixels.shape[:2]
   if len(views) != v:
     raise ValueError(f"{len(views)} view names for {v} views in the pixels")
-  full_mean, full_z = _mean_and_fused(agent, config, params_seed, pixels, proprio,
-                                      np.ones((n, v), bool))
+  full_mean, full_z = _mean_and_fused(
+    agent, config, params_seed, pixels, proprio, np.ones((n, v), bool)
+  )
   rows = []
   for k, name in enumerate(views):
     mask = np.ones((n, v), bool)
     mask[:, k] = False
     mean, z = _mean_and_fused(agent, config, params_seed, pixels, proprio, mask)
-    rows.append({"view": name, "fused_shift": relative_shift(full_z, z),
-                 "action_shift": relative_shift(full_mean, mean)})
+    rows.append(
+      {
+        "view": name,
+        "fused_shift": relative_shift(full_z, z),
+        "action_shift": relative_shift(full_mean, mean),
+      }
+    )
   return rows
 
 
@@ -177,18 +197,25 @@ def _mean_and_fused(agent, config: TrainConfig, params_seed, pixels, proprio, vi
 def fused_states(params_seed, config: TrainConfig, pixels, proprio) -> np.ndarray:
   """The fused states ``(N, d)`` the heads read, in ``config``'s compute dtype, for ``pixels
   (N, V, H, W, C)`` uint8 (centre-cropped as when acting) and ``proprio (N, P)``."""
-  _, _, fused, _ = _encoder_features(agent_of(params_seed, config), config, params_seed, pixels,
-                                     proprio, jax.random.PRNGKey(0))
+  _, _, fused, _ = _encoder_features(
+    agent_of(params_seed, config), config, params_seed, pixels, proprio, jax.random.PRNGKey(0)
+  )
   return np.asarray(fused)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _encoder_features(agent, config: TrainConfig, params_seed, pixels, proprio, key):
   x, m = network_input(config, pixels)
-  out, inter = agent.apply(params_seed, x, m, proprio, method=Agent.encode,
-                           capture_intermediates=lambda mdl, _: mdl.name == "view_encoder",
-                           mutable=["intermediates"])
-  views = inter["intermediates"]["encoder"]["view_encoder"]["__call__"][0]   # (N, V, d)
+  out, inter = agent.apply(
+    params_seed,
+    x,
+    m,
+    proprio,
+    method=Agent.encode,
+    capture_intermediates=lambda mdl, _: mdl.name == "view_encoder",
+    mutable=["intermediates"],
+  )
+  views = inter["intermediates"]["encoder"]["view_encoder"]["__call__"][0]  # (N, V, d)
   preds = None
   if agent.representation_heads:
     mean, log_std, _ = agent.apply(params_seed, out.fused, method=Agent.policy)
@@ -202,8 +229,9 @@ def _policy_mean(agent, config: TrainConfig, params_seed, pixels, proprio):
   return policy_outputs(agent, config, params_seed, pixels, proprio)[0]
 
 
-def grad_cam(params_seed, config: TrainConfig, pixels, proprio, target: str = "value",
-             view_mask=None):
+def grad_cam(
+  params_seed, config: TrainConfig, pixels, proprio, target: str = "value", view_mask=None
+):
   """Grad-CAM per view of an MFSC agent: ``(cams (B, V, h, w) in [0, 1], attention, features)``.
 
   The last conv feature map ``A`` of each view (post-ReLU, ``(B, V, h, w, c)``) is the input of
@@ -224,8 +252,11 @@ def grad_cam(params_seed, config: TrainConfig, pixels, proprio, target: str = "v
     captured = {}
 
     def spy(next_fun, args, kwargs, context):
-      if context.module.name == "proj" and context.method_name == "__call__" and \
-          isinstance(context.module.parent, networks.ViewEncoder):
+      if (
+        context.module.name == "proj"
+        and context.method_name == "__call__"
+        and isinstance(context.module.parent, networks.ViewEncoder)
+      ):
         captured["shape"] = args[0].shape
       return next_fun(*args, **kwargs)
 
@@ -233,6 +264,7 @@ def grad_cam(params_seed, config: TrainConfig, pixels, proprio, target: str = "v
       with nn.intercept_methods(spy):
         agent.apply(params_seed, x, m, proprio, method=Agent.encode)
       return captured["shape"]
+
     return f()
 
   flat_shape = features_shape()
@@ -244,8 +276,11 @@ def grad_cam(params_seed, config: TrainConfig, pixels, proprio, target: str = "v
     store = {}
 
     def inject(next_fun, args, kwargs, context):
-      if context.module.name == "proj" and context.method_name == "__call__" and \
-          isinstance(context.module.parent, networks.ViewEncoder):
+      if (
+        context.module.name == "proj"
+        and context.method_name == "__call__"
+        and isinstance(context.module.parent, networks.ViewEncoder)
+      ):
         store["A"] = args[0]
         return next_fun(args[0] + delta, *args[1:], **kwargs)
       return next_fun(*args, **kwargs)
@@ -268,4 +303,3 @@ def grad_cam(params_seed, config: TrainConfig, pixels, proprio, target: str = "v
   cam = jax.nn.relu((alpha * feat).sum(-1))
   cam = cam / jnp.maximum(cam.max(axis=(2, 3), keepdims=True), 1e-12)
   return cam, attn, feat
-

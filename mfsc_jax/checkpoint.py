@@ -7,6 +7,7 @@ leaves (``leaf_00000`` ...), and restored into the structure of an abstract temp
 round-trips without orbax having to know it. Typed PRNG key arrays are stored as their raw
 key data. A small ``host.json`` next to each step holds host-side counters (env steps, wall time).
 """
+
 from __future__ import annotations
 
 import json
@@ -33,8 +34,11 @@ def _empty(x) -> bool:
 
 def _flatten(state) -> Dict[str, Any]:
   leaves = jax.tree.leaves(state)
-  return {f"leaf_{i:05d}": (jax.random.key_data(x) if _is_key(x) else x)
-          for i, x in enumerate(leaves) if not _empty(x)}
+  return {
+    f"leaf_{i:05d}": (jax.random.key_data(x) if _is_key(x) else x)
+    for i, x in enumerate(leaves)
+    if not _empty(x)
+  }
 
 
 def _abstract(template, sharding) -> Tuple[Dict[str, Any], Any, list]:
@@ -58,9 +62,10 @@ class Checkpointer:
     self.directory = os.path.abspath(directory)
     os.makedirs(self.directory, exist_ok=True)
     self._mgr = ocp.CheckpointManager(
-        self.directory,
-        options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
-        item_handlers=ocp.StandardCheckpointHandler())  # so item_metadata reads saved shapes
+      self.directory,
+      options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+      item_handlers=ocp.StandardCheckpointHandler(),
+    )  # so item_metadata reads saved shapes
 
   def latest_step(self) -> Optional[int]:
     return self._mgr.latest_step()
@@ -68,8 +73,9 @@ class Checkpointer:
   def all_steps(self):
     return list(self._mgr.all_steps())
 
-  def save(self, step: int, state, host: Optional[Dict[str, Any]] = None,
-           wait: bool = True) -> None:
+  def save(
+    self, step: int, state, host: Optional[Dict[str, Any]] = None, wait: bool = True
+  ) -> None:
     if step in self._mgr.all_steps():
       return
     self._mgr.save(step, args=ocp.args.StandardSave(_flatten(state)), force=True)
@@ -88,9 +94,13 @@ class Checkpointer:
         except ValueError:
           pass
 
-  def restore(self, template, step: Optional[int] = None,
-              scratch: Optional[Callable[[str], bool]] = None,
-              added: Optional[Callable[[str], bool]] = None):
+  def restore(
+    self,
+    template,
+    step: Optional[int] = None,
+    scratch: Optional[Callable[[str], bool]] = None,
+    added: Optional[Callable[[str], bool]] = None,
+  ):
     """Restores into the structure of ``template`` (arrays or ``ShapeDtypeStruct``s).
 
     Args:
@@ -108,7 +118,7 @@ class Checkpointer:
     step = self.latest_step() if step is None else step
     if step is None:
       raise FileNotFoundError(f"no checkpoint in {self.directory}")
-    home = distributed.home_sharding()   # where init's states live too (jit keys on it)
+    home = distributed.home_sharding()  # where init's states live too (jit keys on it)
     flat, treedef, leaves = _abstract(template, home)
     host = {}
     path = os.path.join(self.directory, f"host_{step}.json")
@@ -118,13 +128,18 @@ class Checkpointer:
     paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(template)[0]]
     new = [i for i, p in enumerate(paths) if added is not None and added(p)]
     num_saved = host.get("num_leaves", len(leaves))
-    if num_saved == len(leaves) - len(new) and new:   # written before the added leaves existed
+    if num_saved == len(leaves) - len(new) and new:  # written before the added leaves existed
       saved_index = {i: i - sum(j < i for j in new) for i in range(len(leaves)) if i not in new}
-      flat = {f"leaf_{saved_index[int(k[5:])]:05d}": v for k, v in flat.items()
-              if int(k[5:]) in saved_index}
+      flat = {
+        f"leaf_{saved_index[int(k[5:])]:05d}": v
+        for k, v in flat.items()
+        if int(k[5:]) in saved_index
+      }
     elif num_saved != len(leaves):
-      raise ValueError(f"checkpoint has {num_saved} leaves, the train state "
-                       f"{len(leaves)}: different config or code version")
+      raise ValueError(
+        f"checkpoint has {num_saved} leaves, the train state "
+        f"{len(leaves)}: different config or code version"
+      )
     else:
       saved_index, new = {i: i for i in range(len(leaves))}, []
     template_index = {j: i for i, j in saved_index.items()}
@@ -136,16 +151,18 @@ class Checkpointer:
       if tuple(have) != tuple(want.shape):
         i = template_index[int(name[5:])]
         if scratch is None or not scratch(paths[i]):
-          raise ValueError(f"checkpoint {self.directory}/{step}: {paths[i]} was saved with "
-                           f"shape {tuple(have)}, the train state has {tuple(want.shape)}: "
-                           "a different config or code version")
-        rebuilt.add(i)   # read as saved (orbax restores whole trees), then replaced by zeros
+          raise ValueError(
+            f"checkpoint {self.directory}/{step}: {paths[i]} was saved with "
+            f"shape {tuple(have)}, the train state has {tuple(want.shape)}: "
+            "a different config or code version"
+          )
+        rebuilt.add(i)  # read as saved (orbax restores whole trees), then replaced by zeros
         flat[name] = jax.ShapeDtypeStruct(tuple(have), want.dtype, sharding=want.sharding)
     restored = self._mgr.restore(step, args=ocp.args.StandardRestore(flat))
     out = []
     for i, x in enumerate(leaves):
       if _empty(x) or i in rebuilt or i in new:
-        out.append(jnp.zeros(x.shape, x.dtype, device=home))   # committed, as the rest
+        out.append(jnp.zeros(x.shape, x.dtype, device=home))  # committed, as the rest
         continue
       v = restored[f"leaf_{saved_index[i]:05d}"]
       if _is_key(x):
@@ -170,9 +187,11 @@ class Checkpointer:
     for i, t in enumerate(leaves):
       v = flat.get(f"leaf_{i:05d}")
       if v is None or tuple(v.shape) != tuple(t.shape):
-        raise ValueError(f"checkpoint {self.directory}/{step}: leaf {i} is "
-                         f"{None if v is None else tuple(v.shape)}, the template's "
-                         f"{tuple(t.shape)}")
+        raise ValueError(
+          f"checkpoint {self.directory}/{step}: leaf {i} is "
+          f"{None if v is None else tuple(v.shape)}, the template's "
+          f"{tuple(t.shape)}"
+        )
       out.append(jnp.asarray(v, t.dtype))
     return jax.tree.unflatten(treedef, out)
 

@@ -33,6 +33,7 @@ Presets:
   (5 of 6 pairs; benchmarks/RESULTS.md). Keep float32 where env steps are compared.
 * ``tiny``: a CPU configuration for tests and demos (toy/reach, 32^2 -> 28, small nets).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -53,40 +54,40 @@ class ConfigError(ValueError):
 class TrainConfig:
   # ---- experiment
   env: str = "metaworld/drawer-close"
-  algo: str = "mfsc"                   # mfsc | ppo (views stacked in channels) | rad (ppo + crop)
-  num_seeds: int = 1                   # agents trained in one program (folded into the world batch)
+  algo: str = "mfsc"  # mfsc | ppo (views stacked in channels) | rad (ppo + crop)
+  num_seeds: int = 1  # agents trained in one program (folded into the world batch)
   seed: int = 0
-  first_seed: int = 0                  # this program's seeds are seeds first_seed ..
-                                       # first_seed + num_seeds - 1 of base key ``seed`` (agent and
-                                       # worlds as in one larger program), so a seed set can be
-                                       # split over runs; metrics.csv's "seed" stays the index in
-                                       # this program
+  first_seed: int = 0  # this program's seeds are seeds first_seed ..
+  # first_seed + num_seeds - 1 of base key ``seed`` (agent and
+  # worlds as in one larger program), so a seed set can be
+  # split over runs; metrics.csv's "seed" stays the index in
+  # this program
   views: Optional[Tuple[str, ...]] = None  # None = all views of the env
-  noisy_view: bool = False             # append the 4th view of moving natural images (paper's
-                                       # robustness run; envs/noisy_view.py, view "noise")
+  noisy_view: bool = False  # append the 4th view of moving natural images (paper's
+  # robustness run; envs/noisy_view.py, view "noise")
   # ---- rollout
-  num_envs: int = 16                   # worlds per seed
-  num_steps: int = 400                 # rollout length T per iteration
-  total_timesteps: int = 4_000_000     # env steps per seed
+  num_envs: int = 16  # worlds per seed
+  num_steps: int = 400  # rollout length T per iteration
+  total_timesteps: int = 4_000_000  # env steps per seed
   episode_length: Optional[int] = None  # None = env default
-  stagger_episodes: bool = False       # start world i's first episode at a random step in
-                                       # [0, episode_length) so episodes end every iteration, not
-                                       # all at once; those shortened first episodes are not
-                                       # counted in the episode statistics
+  stagger_episodes: bool = False  # start world i's first episode at a random step in
+  # [0, episode_length) so episodes end every iteration, not
+  # all at once; those shortened first episodes are not
+  # counted in the episode statistics
   # ---- observation / augmentation
-  image_size: int = 128                # render size
-  crop_size: int = 108                 # network input size (centre crop when acting)
-  augment: str = "crop"                # training-minibatch augmentation for mfsc/rad: crop | none
+  image_size: int = 128  # render size
+  crop_size: int = 108  # network input size (centre crop when acting)
+  augment: str = "crop"  # training-minibatch augmentation for mfsc/rad: crop | none
   frame_stack: int = 1
   # ---- PPO
   minibatch_size: int = 64
   update_epochs: int = 8
-  target_kl: Optional[float] = 0.12    # None/0 = no early stop; stop once epoch KL > 1.5 target
+  target_kl: Optional[float] = 0.12  # None/0 = no early stop; stop once epoch KL > 1.5 target
   lr: float = 2e-4
   adam_eps: float = 1e-5
   max_grad_norm: float = 0.5
-  flatten_optimizer: bool = False      # clip + Adam on one flat vector (optax.flatten) instead of
-                                       # per-parameter leaves: fewer, larger kernels per update
+  flatten_optimizer: bool = False  # clip + Adam on one flat vector (optax.flatten) instead of
+  # per-parameter leaves: fewer, larger kernels per update
   gamma: float = 0.99
   gae_lambda: float = 0.95
   clip_eps: float = 0.2
@@ -95,25 +96,25 @@ class TrainConfig:
   normalize_advantages: bool = True
   normalize_rewards: bool = True
   reward_clip: float = 10.0
-  bootstrap_truncation: bool = False   # paper: time limit treated as terminal
+  bootstrap_truncation: bool = False  # paper: time limit treated as terminal
   # ---- MFSC
-  bisim: bool = True                   # L_fus (False = w/o Bis ablation)
-  mlr: bool = True                     # L_rec (False = w/o MLR ablation)
-  dyn: bool = True                     # L_dyn (train the dynamics ensemble)
-  rec_coef: float = 1.0                # lambda
-  fusion: str = "attention"            # attention | mean (w/o SAFM ablation)
-  momentum_target: bool = False        # EMA target encoder for L_rec / L_dyn targets
-  momentum_tau: float = 0.99           # target <- tau target + (1 - tau) online
+  bisim: bool = True  # L_fus (False = w/o Bis ablation)
+  mlr: bool = True  # L_rec (False = w/o MLR ablation)
+  dyn: bool = True  # L_dyn (train the dynamics ensemble)
+  rec_coef: float = 1.0  # lambda
+  fusion: str = "attention"  # attention | mean (w/o SAFM ablation)
+  momentum_target: bool = False  # EMA target encoder for L_rec / L_dyn targets
+  momentum_tau: float = 0.99  # target <- tau target + (1 - tau) online
   mask_grid: int = 12
   mask_ratio: float = 0.8
   mask_per_sample: bool = True
-  view_dropout: float = 0.2            # prob. a view of the masked branch -> mask token
-  act_view_dropout: float = 0.0        # prob. that a world acts, at a rollout step, with one view
-                                       # (uniform) missing (mask token); the update sees the same
-                                       # mask. Not in the paper (it trains the policy on full views)
+  view_dropout: float = 0.2  # prob. a view of the masked branch -> mask token
+  act_view_dropout: float = 0.0  # prob. that a world acts, at a rollout step, with one view
+  # (uniform) missing (mask token); the update sees the same
+  # mask. Not in the paper (it trains the policy on full views)
   act_view_dropout_unit: str = "step"  # step: the draw is redone every rollout step; episode: a
-                                       # world draws at each episode start and keeps its mask
-                                       # to the episode's end (the test-time missing view's shape)
+  # world draws at each episode start and keeps its mask
+  # to the episode's end (the test-time missing view's shape)
   dyn_members: int = 5
   # ---- network
   latent_dim: int = 128
@@ -121,18 +122,18 @@ class TrainConfig:
   cnn_layers: int = 4
   fusion_layers: int = 2
   fusion_heads: int = 4
-  compute_dtype: str = "float32"      # float32 | bfloat16 (encoder convs/matmuls; params f32)
-  standardize_fused: bool = False     # actor/critic read the fused state standardised per
-                                       # feature by running statistics (not in the paper;
-                                       # networks.ActorCriticConfig.standardize_input)
-  joint_encoder_pass: bool = True      # mfsc: clean + masked minibatch in one encoder call of 2x
-                                       # the batch (same values, ~5% faster: benchmarks/RESULTS.md)
+  compute_dtype: str = "float32"  # float32 | bfloat16 (encoder convs/matmuls; params f32)
+  standardize_fused: bool = False  # actor/critic read the fused state standardised per
+  # feature by running statistics (not in the paper;
+  # networks.ActorCriticConfig.standardize_input)
+  joint_encoder_pass: bool = True  # mfsc: clean + masked minibatch in one encoder call of 2x
+  # the batch (same values, ~5% faster: benchmarks/RESULTS.md)
   # ---- host loop
-  iters_per_chunk: int = 1             # training iterations per compiled call
-  checkpoint_every: int = 10           # iterations (rounded up to whole chunks); 0 = only at end
+  iters_per_chunk: int = 1  # training iterations per compiled call
+  checkpoint_every: int = 10  # iterations (rounded up to whole chunks); 0 = only at end
   keep_checkpoints: int = 3
   # ---- devices (mfsc_jax/distributed.py)
-  devices: int = 1                     # data-parallel devices; 0 = all (CLI: --devices all)
+  devices: int = 1  # data-parallel devices; 0 = all (CLI: --devices all)
 
   # ---------------------------------------------------------------- derived
   @property
@@ -164,26 +165,84 @@ class TrainConfig:
 
 
 PRESETS: Dict[str, Dict[str, Any]] = {
-    "paper": dict(num_envs=16, num_steps=400, minibatch_size=64, update_epochs=8,
-                  target_kl=0.12, image_size=128, crop_size=108, mask_grid=12, lr=2e-4,
-                  total_timesteps=4_000_000, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
-                  iters_per_chunk=1, checkpoint_every=10),
-    "fast": dict(num_envs=1024, num_steps=32, minibatch_size=512, update_epochs=4,
-                 target_kl=0.12, image_size=64, crop_size=56, mask_grid=14, lr=2e-4,
-                 total_timesteps=4_000_000, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
-                 iters_per_chunk=4, checkpoint_every=20, stagger_episodes=True),
-    # The reproduction matrix's recipe (docs/REPRODUCTION.md): the calibration's e128 shape
-    # (128 worlds x 32 steps per seed, minibatch 512, 4 epochs, staggered first episodes) with
-    # the fast preset's images, standardised fused heads and bfloat16, for every task and algo.
-    "reproduction": dict(num_envs=128, num_steps=32, minibatch_size=512, update_epochs=4,
-                         target_kl=0.12, image_size=64, crop_size=56, mask_grid=14, lr=2e-4,
-                         total_timesteps=4_000_000, gamma=0.99, gae_lambda=0.95, clip_eps=0.2,
-                         iters_per_chunk=1, checkpoint_every=20, stagger_episodes=True,
-                         standardize_fused=True, compute_dtype="bfloat16"),
-    "tiny": dict(env="toy/reach", num_envs=8, num_steps=16, minibatch_size=32, update_epochs=2,
-                 target_kl=None, image_size=32, crop_size=28, mask_grid=7, total_timesteps=1024,
-                 cnn_channels=8, cnn_layers=2, latent_dim=32, fusion_layers=1, fusion_heads=2,
-                 dyn_members=2, iters_per_chunk=1, checkpoint_every=2),
+  "paper": dict(
+    num_envs=16,
+    num_steps=400,
+    minibatch_size=64,
+    update_epochs=8,
+    target_kl=0.12,
+    image_size=128,
+    crop_size=108,
+    mask_grid=12,
+    lr=2e-4,
+    total_timesteps=4_000_000,
+    gamma=0.99,
+    gae_lambda=0.95,
+    clip_eps=0.2,
+    iters_per_chunk=1,
+    checkpoint_every=10,
+  ),
+  "fast": dict(
+    num_envs=1024,
+    num_steps=32,
+    minibatch_size=512,
+    update_epochs=4,
+    target_kl=0.12,
+    image_size=64,
+    crop_size=56,
+    mask_grid=14,
+    lr=2e-4,
+    total_timesteps=4_000_000,
+    gamma=0.99,
+    gae_lambda=0.95,
+    clip_eps=0.2,
+    iters_per_chunk=4,
+    checkpoint_every=20,
+    stagger_episodes=True,
+  ),
+  # The reproduction matrix's recipe (docs/REPRODUCTION.md): the calibration's e128 shape
+  # (128 worlds x 32 steps per seed, minibatch 512, 4 epochs, staggered first episodes) with
+  # the fast preset's images, standardised fused heads and bfloat16, for every task and algo.
+  "reproduction": dict(
+    num_envs=128,
+    num_steps=32,
+    minibatch_size=512,
+    update_epochs=4,
+    target_kl=0.12,
+    image_size=64,
+    crop_size=56,
+    mask_grid=14,
+    lr=2e-4,
+    total_timesteps=4_000_000,
+    gamma=0.99,
+    gae_lambda=0.95,
+    clip_eps=0.2,
+    iters_per_chunk=1,
+    checkpoint_every=20,
+    stagger_episodes=True,
+    standardize_fused=True,
+    compute_dtype="bfloat16",
+  ),
+  "tiny": dict(
+    env="toy/reach",
+    num_envs=8,
+    num_steps=16,
+    minibatch_size=32,
+    update_epochs=2,
+    target_kl=None,
+    image_size=32,
+    crop_size=28,
+    mask_grid=7,
+    total_timesteps=1024,
+    cnn_channels=8,
+    cnn_layers=2,
+    latent_dim=32,
+    fusion_layers=1,
+    fusion_heads=2,
+    dyn_members=2,
+    iters_per_chunk=1,
+    checkpoint_every=2,
+  ),
 }
 
 
@@ -198,8 +257,10 @@ def env_options(cfg: TrainConfig, num_envs: Optional[int] = None) -> Dict[str, A
 
   The noisy view is a wrapper, not an env option: ``envs.noisy_view.wrap(env, cfg.noisy_view)``.
   """
-  opts: Dict[str, Any] = {"num_envs": int(cfg.world_batch if num_envs is None else num_envs),
-                          "image_size": cfg.image_size}
+  opts: Dict[str, Any] = {
+    "num_envs": int(cfg.world_batch if num_envs is None else num_envs),
+    "image_size": cfg.image_size,
+  }
   if cfg.views is not None:
     opts["views"] = tuple(cfg.views)
   if cfg.frame_stack != 1:
@@ -209,8 +270,9 @@ def env_options(cfg: TrainConfig, num_envs: Optional[int] = None) -> Dict[str, A
   return opts
 
 
-def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
-             explicit: Tuple[str, ...] = ()) -> None:
+def validate(
+  cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None, explicit: Tuple[str, ...] = ()
+) -> None:
   """Raises :class:`ConfigError` for inconsistent settings.
 
   Args:
@@ -218,6 +280,7 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
     explicit: field names the user set explicitly; options that do not apply to the chosen
       algorithm are errors only when set explicitly (presets may carry MFSC defaults).
   """
+
   def err(msg):
     raise ConfigError(msg)
 
@@ -230,21 +293,44 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
   if cfg.compute_dtype not in DTYPES:
     err(f"unknown compute_dtype {cfg.compute_dtype!r}; valid: {', '.join(DTYPES)}")
   if cfg.algo != "mfsc":
-    mfsc_only = {"bisim": "--no-bisim", "mlr": "--no-mlr", "dyn": "--no-dyn",
-                 "fusion": "--fusion", "momentum_target": "--momentum-target",
-                 "rec_coef": "rec_coef", "mask_ratio": "mask_ratio", "mask_grid": "mask_grid",
-                 "view_dropout": "view_dropout", "momentum_tau": "momentum_tau",
-                 "dyn_members": "dyn_members", "mask_per_sample": "mask_per_sample",
-                 "act_view_dropout": "act_view_dropout",
-                 "act_view_dropout_unit": "act_view_dropout_unit"}
+    mfsc_only = {
+      "bisim": "--no-bisim",
+      "mlr": "--no-mlr",
+      "dyn": "--no-dyn",
+      "fusion": "--fusion",
+      "momentum_target": "--momentum-target",
+      "rec_coef": "rec_coef",
+      "mask_ratio": "mask_ratio",
+      "mask_grid": "mask_grid",
+      "view_dropout": "view_dropout",
+      "momentum_tau": "momentum_tau",
+      "dyn_members": "dyn_members",
+      "mask_per_sample": "mask_per_sample",
+      "act_view_dropout": "act_view_dropout",
+      "act_view_dropout_unit": "act_view_dropout_unit",
+    }
     bad = [flag for f, flag in mfsc_only.items() if f in explicit]
     if bad:
       err(f"option(s) {', '.join(bad)} apply only to --algo mfsc, not {cfg.algo!r}")
   if cfg.algo == "ppo" and "augment" in explicit and cfg.augment != "none":
     err("--algo ppo uses no augmentation (that is --algo rad); drop augment or use rad")
-  for name in ("num_seeds", "num_envs", "num_steps", "minibatch_size", "update_epochs",
-               "image_size", "crop_size", "frame_stack", "iters_per_chunk", "latent_dim",
-               "cnn_channels", "cnn_layers", "dyn_members", "mask_grid", "fusion_heads"):
+  for name in (
+    "num_seeds",
+    "num_envs",
+    "num_steps",
+    "minibatch_size",
+    "update_epochs",
+    "image_size",
+    "crop_size",
+    "frame_stack",
+    "iters_per_chunk",
+    "latent_dim",
+    "cnn_channels",
+    "cnn_layers",
+    "dyn_members",
+    "mask_grid",
+    "fusion_heads",
+  ):
     if getattr(cfg, name) < 1:
       err(f"{name} must be >= 1 (got {getattr(cfg, name)})")
   if cfg.first_seed < 0:
@@ -252,14 +338,20 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
   if cfg.devices < 0:
     err(f"devices must be >= 1, or 0 / 'all' for every device (got {cfg.devices})")
   if cfg.devices > 1 and (cfg.num_envs % cfg.devices or cfg.minibatch_size % cfg.devices):
-    err(f"devices={cfg.devices} must divide num_envs={cfg.num_envs} and "
-        f"minibatch_size={cfg.minibatch_size}")
+    err(
+      f"devices={cfg.devices} must divide num_envs={cfg.num_envs} and "
+      f"minibatch_size={cfg.minibatch_size}"
+    )
   if cfg.batch_size % cfg.minibatch_size:
-    err(f"minibatch_size={cfg.minibatch_size} must divide num_envs*num_steps="
-        f"{cfg.num_envs}*{cfg.num_steps}={cfg.batch_size}")
+    err(
+      f"minibatch_size={cfg.minibatch_size} must divide num_envs*num_steps="
+      f"{cfg.num_envs}*{cfg.num_steps}={cfg.batch_size}"
+    )
   if cfg.total_timesteps < cfg.batch_size:
-    err(f"total_timesteps={cfg.total_timesteps} is less than one iteration "
-        f"(num_envs*num_steps={cfg.batch_size})")
+    err(
+      f"total_timesteps={cfg.total_timesteps} is less than one iteration "
+      f"(num_envs*num_steps={cfg.batch_size})"
+    )
   if cfg.crop_size > cfg.image_size:
     err(f"crop_size={cfg.crop_size} must be <= image_size={cfg.image_size}")
   if cfg.algo == "mfsc" and cfg.mlr and cfg.crop_size % cfg.mask_grid:
@@ -273,8 +365,10 @@ def validate(cfg: TrainConfig, env_views: Optional[Tuple[str, ...]] = None,
   if not 0.0 <= cfg.act_view_dropout <= 1.0:
     err(f"act_view_dropout must be in [0, 1] (got {cfg.act_view_dropout})")
   if cfg.act_view_dropout_unit not in ACT_DROPOUT_UNITS:
-    err(f"unknown act_view_dropout_unit {cfg.act_view_dropout_unit!r}; valid: "
-        f"{', '.join(ACT_DROPOUT_UNITS)}")
+    err(
+      f"unknown act_view_dropout_unit {cfg.act_view_dropout_unit!r}; valid: "
+      f"{', '.join(ACT_DROPOUT_UNITS)}"
+    )
   if "act_view_dropout_unit" in explicit and cfg.act_view_dropout == 0:
     err("act_view_dropout_unit applies only with act_view_dropout > 0")
   if not 0.0 <= cfg.momentum_tau <= 1.0:

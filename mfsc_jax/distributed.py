@@ -39,6 +39,7 @@ trainer over a rendering env is refused (``ppo.make_train``).
 Several hosts: call :func:`initialize` (``jax.distributed.initialize``) before any other JAX
 call in every process; the mesh then spans ``jax.devices()`` of all processes.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -47,13 +48,15 @@ from typing import Callable, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 AXIS = "devices"
 
 
-def initialize(coordinator: str, num_processes: int, process_id: int,
-               local_device_ids=None) -> None:
+def initialize(
+  coordinator: str, num_processes: int, process_id: int, local_device_ids=None
+) -> None:
   """``jax.distributed.initialize`` for multi-host runs; on CPU also selects gloo collectives.
 
   Must run before anything touches a JAX backend.
@@ -63,8 +66,12 @@ def initialize(coordinator: str, num_processes: int, process_id: int,
       jax.config.update("jax_cpu_collectives_implementation", "gloo")
     except Exception:  # noqa: BLE001 - option missing in this jax: multi-process CPU unsupported
       pass
-  jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
-                             process_id=process_id, local_device_ids=local_device_ids)
+  jax.distributed.initialize(
+    coordinator_address=coordinator,
+    num_processes=num_processes,
+    process_id=process_id,
+    local_device_ids=local_device_ids,
+  )
 
 
 def home_sharding() -> jax.sharding.SingleDeviceSharding:
@@ -83,8 +90,10 @@ def resolve_devices(requested: int) -> int:
   if d < 1 or d > n:
     raise ValueError(f"devices={requested}: {n} device(s) available ({jax.devices()})")
   if jax.process_count() > 1 and d != n:
-    raise ValueError(f"devices={d}: a run over {jax.process_count()} processes uses all "
-                     f"{n} devices (--devices all)")
+    raise ValueError(
+      f"devices={d}: a run over {jax.process_count()} processes uses all "
+      f"{n} devices (--devices all)"
+    )
   return d
 
 
@@ -138,7 +147,8 @@ class Sharded(Local):
   def draw(self, fn, key, n_local):
     full = fn(key, n_local * self.n)
     return jax.tree.map(
-        lambda x: jax.lax.dynamic_slice_in_dim(x, self.index() * n_local, n_local, 0), full)
+      lambda x: jax.lax.dynamic_slice_in_dim(x, self.index() * n_local, n_local, 0), full
+    )
 
   def pmean(self, tree):
     return jax.lax.pmean(tree, AXIS)
@@ -180,8 +190,9 @@ class Sharded(Local):
       if dtype == jnp.bool_:  # a sum takes no bools (the acting view mask); one owner per row
         x = x.astype(jnp.uint8)
       x = jnp.where(owned.reshape((mb,) + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x))
-      x = jax.lax.psum_scatter(x.reshape((self.n, mb // self.n) + x.shape[1:]), AXIS,
-                               scatter_dimension=0, tiled=False)
+      x = jax.lax.psum_scatter(
+        x.reshape((self.n, mb // self.n) + x.shape[1:]), AXIS, scatter_dimension=0, tiled=False
+      )
       return x.astype(dtype)
 
     return jax.tree.map(scatter, batch)
@@ -220,6 +231,7 @@ def put(tree, shardings):
   """Places ``tree`` (host or one-device arrays, e.g. a restored checkpoint) onto
   ``shardings``; leaves already placed are kept. Works across processes (every process passes
   the same full values)."""
+
   def one(x, s):
     if isinstance(x, jax.Array) and x.sharding == s:
       return x
@@ -229,6 +241,7 @@ def put(tree, shardings):
       return jax.random.wrap_key_data(arr, impl=jax.random.key_impl(x))
     host = np.asarray(x)
     return jax.make_array_from_callback(host.shape, s, lambda i: host[i])
+
   return jax.tree.map(one, tree, shardings)
 
 
@@ -245,11 +258,17 @@ def world_axis(axis: int):
 def partition_specs(state):
   """The PartitionSpec of every leaf of ``state`` (a dataclass pytree, e.g. an abstract
   ``ppo.TrainState``), from its fields' :func:`world_axis` metadata."""
+
   def field_specs(value, axis):
     split = P() if axis is None else P(*([None] * axis), AXIS)
     return jax.tree.map(lambda x: split if axis is not None and x.ndim > axis else P(), value)
-  return state.replace(**{f.name: field_specs(getattr(state, f.name), f.metadata.get(WORLD_AXIS))
-                          for f in dataclasses.fields(state)})
+
+  return state.replace(
+    **{
+      f.name: field_specs(getattr(state, f.name), f.metadata.get(WORLD_AXIS))
+      for f in dataclasses.fields(state)
+    }
+  )
 
 
 def shard_trainer(init_from_seed_keys, train_chunk, seed_keys, num_seeds: int, devices: int):
@@ -269,8 +288,7 @@ def shard_trainer(init_from_seed_keys, train_chunk, seed_keys, num_seeds: int, d
   rep = NamedSharding(m, P())
 
   def layout(ts, to_device_major):
-    return ts.replace(env_state=permute_worlds(ts.env_state, num_seeds, devices,
-                                               to_device_major))
+    return ts.replace(env_state=permute_worlds(ts.env_state, num_seeds, devices, to_device_major))
 
   def init_keys(keys):
     return layout(smap(init_from_seed_keys, P(), specs)(keys), False)
@@ -281,8 +299,9 @@ def shard_trainer(init_from_seed_keys, train_chunk, seed_keys, num_seeds: int, d
 
   init_j = jax.jit(init_keys, out_shardings=shardings)
   init = jax.jit(lambda key: init_keys(seed_keys(key, num_seeds)), out_shardings=shardings)
-  chunk_j = jax.jit(chunk, in_shardings=(shardings,), out_shardings=(shardings, rep),
-                    donate_argnums=0)
+  chunk_j = jax.jit(
+    chunk, in_shardings=(shardings,), out_shardings=(shardings, rep), donate_argnums=0
+  )
 
   def train_chunk_placed(ts):
     return chunk_j(put(ts, shardings))

@@ -12,7 +12,8 @@ early terminations, and the first ``R`` completed episodes of each world are kep
 runs seed after seed over the seeds' parameters (leading axis ``S``, as in
 ``ppo.TrainState.params``; ``networks.seed_map``).
 Worlds of seed ``s`` and episode slot ``n`` are reset from ``fold_in(fold_in(key, s), n)``
-whatever the condition when the env accepts per-world keys (toy/reach, Meta-World), so conditions are
+whatever the condition when the env accepts per-world keys (toy/reach, Meta-World), so conditions
+are
 compared on the same start states (paired evaluation).
 
 Conditions (over the agent's input views, ``input_views``):
@@ -39,6 +40,7 @@ success; the paper's PPO code logs the same flag); NaN when the env reports no s
 mean and a two-sided Student-t interval ``mean +- t_{(1+c)/2, n-1} sd / sqrt(n)`` (ddof 1), NaN
 for fewer than 2 seeds.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -63,8 +65,9 @@ MODES = ("deterministic", "stochastic")
 # --------------------------------------------------------------------------- conditions
 
 
-def expand_conditions(spec: Union[str, Sequence[str]], input_views: Sequence[str],
-                      noisy_agent: bool = False) -> Tuple[str, ...]:
+def expand_conditions(
+  spec: Union[str, Sequence[str]], input_views: Sequence[str], noisy_agent: bool = False
+) -> Tuple[str, ...]:
   """``"all"`` / comma-separated string / list -> validated condition names (order kept)."""
   input_views = tuple(input_views)
   task_views = tuple(v for v in input_views if v != NOISE_VIEW)
@@ -78,19 +81,23 @@ def expand_conditions(spec: Union[str, Sequence[str]], input_views: Sequence[str
       names += [RANDOM] if len(task_views) > 1 else []
     elif item == NOISY:
       if not noisy_agent:
-        raise ValueError("condition 'noisy' needs an agent trained with the noisy view "
-                         "(its input has a fixed number of views)")
+        raise ValueError(
+          "condition 'noisy' needs an agent trained with the noisy view "
+          "(its input has a fixed number of views)"
+        )
       names = [item]
     elif item in (FULL, RANDOM):
       names = [item]
     elif item.startswith("missing:"):
-      v = item[len("missing:"):]
+      v = item[len("missing:") :]
       if v not in input_views:
         raise ValueError(f"unknown view {v!r} in {item!r}; views: {', '.join(input_views)}")
       names = [item]
     else:
-      raise ValueError(f"unknown condition {item!r}; valid: all, {FULL}, {NOISY}, "
-                       f"{RANDOM}, " + ", ".join(f"missing:{v}" for v in input_views))
+      raise ValueError(
+        f"unknown condition {item!r}; valid: all, {FULL}, {NOISY}, "
+        f"{RANDOM}, " + ", ".join(f"missing:{v}" for v in input_views)
+      )
     out += [n for n in names if n not in out]
   if not out:
     raise ValueError("no condition given")
@@ -107,7 +114,7 @@ def condition_masks(conditions: Sequence[str], input_views: Sequence[str]):
     if c == RANDOM:
       is_random[i] = True
     elif c.startswith("missing:"):
-      static[i, input_views.index(c[len("missing:"):])] = False
+      static[i, input_views.index(c[len("missing:") :])] = False
   pool = np.array([name != NOISE_VIEW for name in input_views], bool)
   return static, is_random, pool
 
@@ -119,17 +126,20 @@ def condition_masks(conditions: Sequence[str], input_views: Sequence[str]):
 class EvalResult:
   """Per-episode results; arrays are ``(K, S, E)`` over (condition, mode) pairs, seeds, episodes."""
 
-  conditions: Tuple[str, ...]   # (K,) condition of each row
-  modes: Tuple[str, ...]        # (K,) mode of each row
-  seeds: Tuple[int, ...]        # (S,) seed indices (into the run's seed axis)
-  success: np.ndarray           # (K, S, E) 1 if the episode succeeded at any step (NaN: n/a)
-  returns: np.ndarray           # (K, S, E)
-  lengths: np.ndarray           # (K, S, E)
+  conditions: Tuple[str, ...]  # (K,) condition of each row
+  modes: Tuple[str, ...]  # (K,) mode of each row
+  seeds: Tuple[int, ...]  # (S,) seed indices (into the run's seed axis)
+  success: np.ndarray  # (K, S, E) 1 if the episode succeeded at any step (NaN: n/a)
+  returns: np.ndarray  # (K, S, E)
+  lengths: np.ndarray  # (K, S, E)
 
   def per_seed(self) -> Dict[str, np.ndarray]:
     """``(K, S)`` means over episodes: success_rate, episode_return, episode_length."""
-    return {"success_rate": self.success.mean(-1), "episode_return": self.returns.mean(-1),
-            "episode_length": self.lengths.mean(-1)}
+    return {
+      "success_rate": self.success.mean(-1),
+      "episode_return": self.returns.mean(-1),
+      "episode_length": self.lengths.mean(-1),
+    }
 
   def summary(self, confidence: float = 0.95) -> List[Dict[str, Any]]:
     """One row per (condition, mode, metric): mean, ci_low, ci_high over seeds, per-seed values."""
@@ -137,10 +147,19 @@ class EvalResult:
     for metric, vals in self.per_seed().items():
       for k in range(len(self.conditions)):
         mean, lo, hi = t_interval(vals[k], confidence)
-        rows.append({"condition": self.conditions[k], "mode": self.modes[k], "metric": metric,
-                     "mean": mean, "ci_low": lo, "ci_high": hi, "n_seeds": len(self.seeds),
-                     "episodes": self.success.shape[-1],
-                     "per_seed": [float(x) for x in vals[k]]})
+        rows.append(
+          {
+            "condition": self.conditions[k],
+            "mode": self.modes[k],
+            "metric": metric,
+            "mean": mean,
+            "ci_low": lo,
+            "ci_high": hi,
+            "n_seeds": len(self.seeds),
+            "episodes": self.success.shape[-1],
+            "per_seed": [float(x) for x in vals[k]],
+          }
+        )
     return rows
 
 
@@ -149,9 +168,15 @@ def _as_pairs(conditions, modes):
   return tuple(c for c, _ in pairs), tuple(m for _, m in pairs)
 
 
-def make_evaluator(config: TrainConfig, env, conditions: Sequence[str], num_seeds: int,
-                   episodes: int, parallel_episodes: Optional[int] = None,
-                   modes: Sequence[str] = ("deterministic",)):
+def make_evaluator(
+  config: TrainConfig,
+  env,
+  conditions: Sequence[str],
+  num_seeds: int,
+  episodes: int,
+  parallel_episodes: Optional[int] = None,
+  modes: Sequence[str] = ("deterministic",),
+):
   """Returns ``run(params (S, ...), key) -> dict of (K, S, E) arrays``, jitted.
 
   ``env`` must have ``num_envs == K * num_seeds * parallel_episodes`` worlds where ``K`` =
@@ -170,8 +195,10 @@ def make_evaluator(config: TrainConfig, env, conditions: Sequence[str], num_seed
   K, S = len(conds), int(num_seeds)
   W = K * S * N
   if env.num_envs != W:
-    raise ValueError(f"eval env has {env.num_envs} worlds; need conditions x modes x seeds x "
-                     f"parallel episodes = {len(conditions)} x {len(modes)} x {S} x {N} = {W}")
+    raise ValueError(
+      f"eval env has {env.num_envs} worlds; need conditions x modes x seeds x "
+      f"parallel episodes = {len(conditions)} x {len(modes)} x {S} x {N} = {W}"
+    )
   views = tuple(env.views)
   V = len(views)
   A = env.action_size
@@ -182,7 +209,7 @@ def make_evaluator(config: TrainConfig, env, conditions: Sequence[str], num_seed
   det = jnp.asarray([m == "deterministic" for m in mds])
   T = R * int(env.episode_length)
 
-  def to_seeds(x):   # world batch (K*S*N, ...) ordered (K, S, N) -> (S, K*N, ...)
+  def to_seeds(x):  # world batch (K*S*N, ...) ordered (K, S, N) -> (S, K*N, ...)
     x = x.reshape((K, S, N) + x.shape[1:])
     return jnp.swapaxes(x, 0, 1).reshape((S, K * N) + x.shape[3:])
 
@@ -190,14 +217,15 @@ def make_evaluator(config: TrainConfig, env, conditions: Sequence[str], num_seed
     x = x.reshape((S, K, N) + x.shape[2:])
     return jnp.swapaxes(x, 0, 1).reshape((W,) + x.shape[3:])
 
-  k_idx = jnp.repeat(jnp.arange(K), S * N)          # condition row of each world
-  sn_idx = jnp.tile(jnp.arange(S * N), K)           # (seed, slot) of each world, shared over K
+  k_idx = jnp.repeat(jnp.arange(K), S * N)  # condition row of each world
+  sn_idx = jnp.tile(jnp.arange(S * N), K)  # (seed, slot) of each world, shared over K
 
   def view_masks(mask_key, ep_count):
     def one(sn, count):
       k = jax.random.fold_in(jax.random.fold_in(mask_key, sn), count)
       miss = pool_idx[jax.random.randint(k, (), 0, pool_idx.shape[0])]
       return jnp.arange(V) != miss
+
     rand = jax.vmap(one)(sn_idx, ep_count)
     return jnp.where(is_random[k_idx][:, None], rand, static[k_idx])
 
@@ -208,8 +236,11 @@ def make_evaluator(config: TrainConfig, env, conditions: Sequence[str], num_seed
   def run(params, key):
     k_env, k_mask, k_act = jax.random.split(key, 3)
     if env.reset_accepts_world_keys:
-      sn_keys = jax.vmap(lambda s: jax.vmap(lambda n: jax.random.fold_in(
-          jax.random.fold_in(k_env, s), n))(jnp.arange(N)))(jnp.arange(S)).reshape(S * N, -1)
+      sn_keys = jax.vmap(
+        lambda s: jax.vmap(lambda n: jax.random.fold_in(jax.random.fold_in(k_env, s), n))(
+          jnp.arange(N)
+        )
+      )(jnp.arange(S)).reshape(S * N, -1)
       state = env.reset(sn_keys[sn_idx])
     else:
       state = env.reset(k_env)
@@ -222,9 +253,14 @@ def make_evaluator(config: TrainConfig, env, conditions: Sequence[str], num_seed
       state, ep_ret, ep_len, ep_succ, count, res = carry
       mask = view_masks(k_mask, count)
       keys = jax.random.split(jax.random.fold_in(k_act, t), S)
-      action = networks.seed_map(act)(params, to_seeds(state.obs["pixels"]),
-                                      to_seeds(state.obs["proprio"]), to_seeds(mask), keys,
-                                      det_w)
+      action = networks.seed_map(act)(
+        params,
+        to_seeds(state.obs["pixels"]),
+        to_seeds(state.obs["proprio"]),
+        to_seeds(mask),
+        keys,
+        det_w,
+      )
       state = env.step(state, to_worlds(action))
       succ = state.info["success"] if has_success else jnp.full((W,), jnp.nan)
       ep_ret, ep_len = ep_ret + state.reward, ep_len + 1.0
@@ -265,11 +301,18 @@ def seed_indices(params, seeds=None) -> Tuple[int, ...]:
   return seeds
 
 
-def evaluate(params, config: TrainConfig, env=None, conditions: Union[str, Sequence[str]] = "all",
-             seeds: Union[None, int, Sequence[int]] = None, episodes: int = 10,
-             parallel_episodes: Optional[int] = None,
-             modes: Union[str, Sequence[str]] = ("deterministic",), key=None,
-             noisy_view: Optional[bool] = None) -> EvalResult:
+def evaluate(
+  params,
+  config: TrainConfig,
+  env=None,
+  conditions: Union[str, Sequence[str]] = "all",
+  seeds: Union[None, int, Sequence[int]] = None,
+  episodes: int = 10,
+  parallel_episodes: Optional[int] = None,
+  modes: Union[str, Sequence[str]] = ("deterministic",),
+  key=None,
+  noisy_view: Optional[bool] = None,
+) -> EvalResult:
   """Evaluates the seeds of a run's params (leading seed axis) under ``conditions``.
 
   Args:
@@ -290,8 +333,7 @@ def evaluate(params, config: TrainConfig, env=None, conditions: Union[str, Seque
   if isinstance(modes, str):
     modes = MODES if modes == "both" else (modes,)
   if noisy_view is None:
-    noisy_view = (tuple(env.views)[-1:] == (NOISE_VIEW,) if env is not None
-                  else config.noisy_view)
+    noisy_view = tuple(env.views)[-1:] == (NOISE_VIEW,) if env is not None else config.noisy_view
   N = min(int(parallel_episodes or episodes), episodes)
   if env is None:
     probe_views = config.views
@@ -307,5 +349,11 @@ def evaluate(params, config: TrainConfig, env=None, conditions: Union[str, Seque
   p = jax.tree.map(lambda x: x[sel], params)
   key = jax.random.PRNGKey(config.seed + 10_000) if key is None else key
   out = jax.tree.map(np.asarray, run(p, key))
-  return EvalResult(conditions=run.conditions, modes=run.modes, seeds=seeds,
-                    success=out["success"], returns=out["returns"], lengths=out["lengths"])
+  return EvalResult(
+    conditions=run.conditions,
+    modes=run.modes,
+    seeds=seeds,
+    success=out["success"],
+    returns=out["returns"],
+    lengths=out["lengths"],
+  )

@@ -5,6 +5,7 @@ Shape letters as in :mod:`mfsc_jax.agent`; ``S`` seeds, ``T`` rollout steps, ``E
 seed (this device's with data parallelism; ``E_all`` all devices'), ``M`` minibatch rows on
 this device. A transition is addressed by the flat global index ``t * E_all + e``.
 """
+
 from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple
@@ -23,42 +24,46 @@ from mfsc_jax.rollout import Rollout, Transition, is_max_metric
 
 class Batch(NamedTuple):
   """One minibatch of ``M`` transitions."""
-  pixels: jax.Array        # uint8 (M, V, H, W, C)
-  next_pixels: jax.Array   # uint8 (M, V, H, W, C); zero-size placeholder without L_dyn
-  proprio: jax.Array       # (M, P)
+
+  pixels: jax.Array  # uint8 (M, V, H, W, C)
+  next_pixels: jax.Array  # uint8 (M, V, H, W, C); zero-size placeholder without L_dyn
+  proprio: jax.Array  # (M, P)
   next_proprio: jax.Array  # (M, P); zero-size placeholder without L_dyn
-  action: jax.Array        # (M, A)
-  log_prob: jax.Array      # (M,)
-  value: jax.Array         # (M,)
-  advantage: jax.Array     # (M,)
-  target: jax.Array        # (M,) value target
-  reward: jax.Array        # (M,)
-  done: jax.Array          # (M,)
-  view_mask: Any = None    # bool (M, V) the rollout's acting mask; None = every view
+  action: jax.Array  # (M, A)
+  log_prob: jax.Array  # (M,)
+  value: jax.Array  # (M,)
+  advantage: jax.Array  # (M,)
+  target: jax.Array  # (M,) value target
+  reward: jax.Array  # (M,)
+  done: jax.Array  # (M,)
+  view_mask: Any = None  # bool (M, V) the rollout's acting mask; None = every view
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
   """Global-norm clipping + Adam (``flatten_optimizer``: on one flat vector)."""
-  tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm),
-                   optax.adam(config.lr, eps=config.adam_eps))
+  tx = optax.chain(
+    optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr, eps=config.adam_eps)
+  )
   return optax.flatten(tx) if config.flatten_optimizer else tx
 
 
 class Learner(NamedTuple):
   """What :func:`make_learner` returns (all pure functions of one program)."""
-  loss: Callable        # (params, target_params, Batch, key) -> (loss, metrics); one seed
-  learn: Callable       # (ts, Rollout) -> (ts, metrics (S,))
+
+  loss: Callable  # (params, target_params, Batch, key) -> (loss, metrics); one seed
+  learn: Callable  # (ts, Rollout) -> (ts, metrics (S,))
   advantages: Callable  # (params (S, ...), Rollout) -> (advantages, targets) (S, T, E)
   representation: RepresentationLosses
 
 
-def make_learner(config: TrainConfig, agent: Agent, tx, rows_per_env: int,
-                 dp=distributed.Local()) -> Learner:
+def make_learner(
+  config: TrainConfig, agent: Agent, tx, rows_per_env: int, dp=distributed.Local()
+) -> Learner:
   """The learner of ``config``; ``rows_per_env``: this device's worlds per seed (``E``)."""
   cfg = config
   T, E = cfg.num_steps, rows_per_env
   E_all = E * dp.n
-  rows = cfg.minibatch_size // dp.n           # this device's rows of each minibatch
+  rows = cfg.minibatch_size // dp.n  # this device's rows of each minibatch
   representation = RepresentationLosses(cfg, agent, rows, dp)
 
   def value_of(params, pixels, proprio):
@@ -68,27 +73,52 @@ def make_learner(config: TrainConfig, agent: Agent, tx, rows_per_env: int,
   def loss(params, target_params, batch: Batch, key):
     k_crop, k_crop_next, k_mask, k_intensity, k_views, k_member = jax.random.split(key, 6)
     x = agent_lib.augmented_input(cfg, k_crop, batch.pixels, dp.draw)
-    out, out_masked, x = representation.encode(params, x, batch.proprio, batch.view_mask,
-                                               k_mask, k_intensity, k_views)
+    out, out_masked, x = representation.encode(
+      params, x, batch.proprio, batch.view_mask, k_mask, k_intensity, k_views
+    )
     mean, log_std, value = agent.apply(params, out.fused, method=Agent.policy)
     log_prob = losses.gaussian_log_prob(mean, log_std, batch.action)
     entropy = losses.gaussian_entropy(log_std, log_prob.shape)
     adv, standardise = batch.advantage, cfg.normalize_advantages
     if standardise and dp.n > 1:  # standardise over the whole (all devices') minibatch
       adv, standardise = dp.standardise(adv), False
-    l_ppo, metrics = losses.ppo_loss(log_prob, batch.log_prob, adv, value, batch.target,
-                                     entropy, cfg.clip_eps, cfg.vf_coef, cfg.ent_coef,
-                                     standardise)
-    terms, rep_metrics = representation.terms(params, target_params, out, out_masked, x, batch,
-                                              k_crop_next, k_member)
+    l_ppo, metrics = losses.ppo_loss(
+      log_prob,
+      batch.log_prob,
+      adv,
+      value,
+      batch.target,
+      entropy,
+      cfg.clip_eps,
+      cfg.vf_coef,
+      cfg.ent_coef,
+      standardise,
+    )
+    terms, rep_metrics = representation.terms(
+      params, target_params, out, out_masked, x, batch, k_crop_next, k_member
+    )
     total = representation.total(l_ppo, terms)
-    metrics = {**metrics, **rep_metrics, "loss_ppo": l_ppo,
-               **{f"loss_{k}": v for k, v in terms.items()}, "loss": total}
+    metrics = {
+      **metrics,
+      **rep_metrics,
+      "loss_ppo": l_ppo,
+      **{f"loss_{k}": v for k, v in terms.items()},
+      "loss": total,
+    }
     return total, metrics
 
   # ---- the update of one seed
-  def update_seed(params, target_params, opt_state, traj: Transition, last_pixels,
-                  last_proprio, advantages, targets, key):
+  def update_seed(
+    params,
+    target_params,
+    opt_state,
+    traj: Transition,
+    last_pixels,
+    last_proprio,
+    advantages,
+    targets,
+    key,
+  ):
     def gather(idx):  # idx (M,): t * E_all + e, e a global env index; read from this device's
       t, e = idx // E_all, idx % E_all
       if dp.n > 1:  # rows of other devices' envs are dropped by dp.exchange
@@ -96,17 +126,26 @@ def make_learner(config: TrainConfig, agent: Agent, tx, rows_per_env: int,
       t_next = jnp.minimum(t + 1, T - 1)
       is_last = t == T - 1
       if representation.dynamics_loss:
-        next_pixels = jnp.where(is_last[:, None, None, None, None], last_pixels[e],
-                                traj.pixels[t_next, e])
+        next_pixels = jnp.where(
+          is_last[:, None, None, None, None], last_pixels[e], traj.pixels[t_next, e]
+        )
         next_proprio = jnp.where(is_last[:, None], last_proprio[e], traj.proprio[t_next, e])
       else:
         next_pixels, next_proprio = jnp.zeros((0,), jnp.uint8), jnp.zeros((0,))
-      return Batch(pixels=traj.pixels[t, e], next_pixels=next_pixels,
-                   proprio=traj.proprio[t, e], next_proprio=next_proprio,
-                   action=traj.action[t, e], log_prob=traj.log_prob[t, e],
-                   value=traj.value[t, e], advantage=advantages[t, e], target=targets[t, e],
-                   reward=traj.reward[t, e], done=traj.done[t, e],
-                   view_mask=None if traj.view_mask is None else traj.view_mask[t, e])
+      return Batch(
+        pixels=traj.pixels[t, e],
+        next_pixels=next_pixels,
+        proprio=traj.proprio[t, e],
+        next_proprio=next_proprio,
+        action=traj.action[t, e],
+        log_prob=traj.log_prob[t, e],
+        value=traj.value[t, e],
+        advantage=advantages[t, e],
+        target=targets[t, e],
+        reward=traj.reward[t, e],
+        done=traj.done[t, e],
+        view_mask=None if traj.view_mask is None else traj.view_mask[t, e],
+      )
 
     def update_minibatch(learner, idx, key, _):
       params, target_params, opt_state = learner
@@ -120,8 +159,14 @@ def make_learner(config: TrainConfig, agent: Agent, tx, rows_per_env: int,
       return (new_params, new_target, new_opt), metrics
 
     (params, target_params, opt_state), metrics = update.run_epochs(
-        update_minibatch, (params, target_params, opt_state), key, epochs=cfg.update_epochs,
-        num_samples=T * E_all, minibatch_size=cfg.minibatch_size, target_kl=cfg.target_kl)
+      update_minibatch,
+      (params, target_params, opt_state),
+      key,
+      epochs=cfg.update_epochs,
+      num_samples=T * E_all,
+      minibatch_size=cfg.minibatch_size,
+      target_kl=cfg.target_kl,
+    )
     return params, target_params, opt_state, metrics
 
   # ---- a rollout's GAE, the update, the iteration's metrics
@@ -129,8 +174,10 @@ def make_learner(config: TrainConfig, agent: Agent, tx, rows_per_env: int,
     """GAE of a rollout under each seed's ``params`` -> (advantages, value targets), (S, T, E)."""
     traj = rollout.traj
     last_value = networks.seed_map(value_of)(params, rollout.last_pixels, rollout.last_proprio)
-    return jax.vmap(lambda r, v, d, tr, lv: update.advantages(
-        r, v, d, tr, lv, cfg.gamma, cfg.gae_lambda, cfg.bootstrap_truncation)
+    return jax.vmap(
+      lambda r, v, d, tr, lv: update.advantages(
+        r, v, d, tr, lv, cfg.gamma, cfg.gae_lambda, cfg.bootstrap_truncation
+      )
     )(traj.reward, traj.value, traj.done, traj.truncation, last_value)
 
   def learn(ts, rollout: Rollout):
@@ -139,41 +186,60 @@ def make_learner(config: TrainConfig, agent: Agent, tx, rows_per_env: int,
     advantages, targets = advantages_of(ts.params, rollout)
     keys, k_update = jax.vmap(lambda k: tuple(jax.random.split(k)))(ts.key)
     params, target_params, opt_state, metrics = networks.seed_map(update_seed)(
-        ts.params, ts.target_params, ts.opt_state, traj, rollout.last_pixels,
-        rollout.last_proprio, advantages, targets, k_update)
+      ts.params,
+      ts.target_params,
+      ts.opt_state,
+      traj,
+      rollout.last_pixels,
+      rollout.last_proprio,
+      advantages,
+      targets,
+      k_update,
+    )
     if cfg.standardize_fused:
       # The heads' input statistics move only here, between iterations: the rollout's log-probs
       # and the update's ratios see the same standardisation.
       if traj.fused is None:
         raise ValueError("standardize_fused needs the rollout's fused states (Transition.fused)")
-      params = jax.vmap(lambda p, z: networks.update_head_norm(
-          p, z.reshape(-1, z.shape[-1]), dp.axis_name))(params, traj.fused)
+      params = jax.vmap(
+        lambda p, z: networks.update_head_norm(p, z.reshape(-1, z.shape[-1]), dp.axis_name)
+      )(params, traj.fused)
     metrics.update(episode_metrics(rollout, ts.norm, T * E_all, dp))
     metrics["value_mean"] = dp.pmean(traj.value.mean((1, 2)))
-    ts = ts.replace(params=params, target_params=target_params, opt_state=opt_state, key=keys,
-                    iteration=ts.iteration + 1)
+    ts = ts.replace(
+      params=params,
+      target_params=target_params,
+      opt_state=opt_state,
+      key=keys,
+      iteration=ts.iteration + 1,
+    )
     return ts, metrics
 
-  return Learner(loss=loss, learn=learn, advantages=advantages_of,
-                 representation=representation)
+  return Learner(loss=loss, learn=learn, advantages=advantages_of, representation=representation)
 
 
 def episode_metrics(rollout: Rollout, norm, steps: int, dp=distributed.Local()):
   """A rollout's (S,) logged statistics: episodes ended, mean return / success / length of
   those episodes (NaN if none), reward per step, the normaliser's return std, and each env
   metric's mean per step (``env_max_*``: maximum). ``steps``: env steps per seed (T * E)."""
-  maxima = {k: v for k, v in rollout.stats.items()
-            if k.startswith("env_") and is_max_metric(k[len("env_"):])}
-  stats = {**dp.psum({k: v for k, v in rollout.stats.items() if k not in maxima}),
-           **dp.pmax(maxima)}
+  maxima = {
+    k: v
+    for k, v in rollout.stats.items()
+    if k.startswith("env_") and is_max_metric(k[len("env_") :])
+  }
+  stats = {
+    **dp.psum({k: v for k, v in rollout.stats.items() if k not in maxima}),
+    **dp.pmax(maxima),
+  }
   n_ep = stats["episodes"]
   per_episode = lambda x: jnp.where(n_ep > 0, x / jnp.maximum(n_ep, 1), jnp.nan)
-  out = {"episodes": n_ep,
-         "episode_return": per_episode(stats["return_sum"]),
-         "success_rate": per_episode(stats["success_sum"]),
-         "episode_length": per_episode(stats["length_sum"]),
-         "step_reward": stats["reward_sum"] / steps,
-         "reward_std": jnp.sqrt(norm.var)}
-  out.update({k: v if k in maxima else v / steps for k, v in stats.items()
-              if k.startswith("env_")})
+  out = {
+    "episodes": n_ep,
+    "episode_return": per_episode(stats["return_sum"]),
+    "success_rate": per_episode(stats["success_sum"]),
+    "episode_length": per_episode(stats["length_sum"]),
+    "step_reward": stats["reward_sum"] / steps,
+    "reward_std": jnp.sqrt(norm.var),
+  }
+  out.update({k: v if k in maxima else v / steps for k, v in stats.items() if k.startswith("env_")})
   return out

@@ -3,6 +3,7 @@
 Shapes: ``B`` batch, ``d`` latent, ``K`` dynamics members, ``T`` tokens or time steps,
 ``A`` action size.
 """
+
 from __future__ import annotations
 
 import math
@@ -38,9 +39,16 @@ def cosine_distance_matrix(z: jax.Array, other: Optional[jax.Array] = None) -> j
   return 1.0 - z @ (z if other is None else other).T
 
 
-def bisimulation_loss(z: jax.Array, rewards: jax.Array, next_pred: jax.Array,
-                      gamma: float = 0.99, delta: float = 1.0, c_r: Optional[float] = None,
-                      c_t: Optional[float] = None, columns=None) -> jax.Array:
+def bisimulation_loss(
+  z: jax.Array,
+  rewards: jax.Array,
+  next_pred: jax.Array,
+  gamma: float = 0.99,
+  delta: float = 1.0,
+  c_r: Optional[float] = None,
+  c_t: Optional[float] = None,
+  columns=None,
+) -> jax.Array:
   """Fusion (bisimulation) loss L_fus over all ``B x B`` pairs of a minibatch.
 
   ``columns=(z, rewards, next_pred)`` of the WHOLE minibatch (data-parallel: the arguments
@@ -65,8 +73,7 @@ def bisimulation_loss(z: jax.Array, rewards: jax.Array, next_pred: jax.Array,
   c_t = gamma if c_t is None else c_t
   zc, rc, nc = (None, rewards, None) if columns is None else columns
   r, rc = rewards.astype(z.dtype), rc.astype(z.dtype)
-  target = (c_r * jnp.abs(r[:, None] - rc[None, :])
-            + c_t * cosine_distance_matrix(next_pred, nc))
+  target = c_r * jnp.abs(r[:, None] - rc[None, :]) + c_t * cosine_distance_matrix(next_pred, nc)
   target = jax.lax.stop_gradient(target)
   return jnp.mean(huber(cosine_distance_matrix(z, zc) - target, delta))
 
@@ -117,10 +124,18 @@ def gaussian_entropy(log_std: jax.Array, batch_shape: Tuple[int, ...] = ()) -> j
   return jnp.broadcast_to(ent, jnp.broadcast_shapes(tuple(batch_shape), ent.shape))
 
 
-def ppo_loss(log_prob: jax.Array, old_log_prob: jax.Array, advantages: jax.Array,
-             value: jax.Array, value_target: jax.Array, entropy: jax.Array,
-             clip_eps: float = 0.2, value_coef: float = 0.5, entropy_coef: float = 0.0,
-             normalize_advantages: bool = True) -> Tuple[jax.Array, Dict[str, jax.Array]]:
+def ppo_loss(
+  log_prob: jax.Array,
+  old_log_prob: jax.Array,
+  advantages: jax.Array,
+  value: jax.Array,
+  value_target: jax.Array,
+  entropy: jax.Array,
+  clip_eps: float = 0.2,
+  value_coef: float = 0.5,
+  entropy_coef: float = 0.0,
+  normalize_advantages: bool = True,
+) -> Tuple[jax.Array, Dict[str, jax.Array]]:
   """Clipped-surrogate PPO loss.
 
   ``ratio = exp(log_prob - old_log_prob)``;
@@ -150,19 +165,26 @@ def ppo_loss(log_prob: jax.Array, old_log_prob: jax.Array, advantages: jax.Array
   ent = jnp.mean(entropy)
   loss = policy_loss + value_coef * value_loss - entropy_coef * ent
   metrics = {
-      "policy_loss": policy_loss,
-      "value_loss": value_loss,
-      "entropy": ent,
-      "approx_kl": jax.lax.stop_gradient(jnp.mean((ratio - 1.0) - log_ratio)),
-      "clip_fraction": jax.lax.stop_gradient(
-          jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(ratio.dtype))),
+    "policy_loss": policy_loss,
+    "value_loss": value_loss,
+    "entropy": ent,
+    "approx_kl": jax.lax.stop_gradient(jnp.mean((ratio - 1.0) - log_ratio)),
+    "clip_fraction": jax.lax.stop_gradient(
+      jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(ratio.dtype))
+    ),
   }
   return loss, metrics
 
 
-def gae(rewards: jax.Array, values: jax.Array, dones: jax.Array, truncations: jax.Array,
-        last_value: jax.Array, gamma: float = 0.99,
-        lam: float = 0.95) -> Tuple[jax.Array, jax.Array]:
+def gae(
+  rewards: jax.Array,
+  values: jax.Array,
+  dones: jax.Array,
+  truncations: jax.Array,
+  last_value: jax.Array,
+  gamma: float = 0.99,
+  lam: float = 0.95,
+) -> Tuple[jax.Array, jax.Array]:
   """Generalised advantage estimation over a rollout with auto-reset envs.
 
   Conventions (those of ``envs``): at step ``t``, ``values[t] = V(s_t)``, the action gives
@@ -205,7 +227,8 @@ def gae(rewards: jax.Array, values: jax.Array, dones: jax.Array, truncations: ja
     acc = delta + gamma * lam * nd * acc
     return acc, acc
 
-  _, adv = jax.lax.scan(step, jnp.zeros_like(last_value, dtype=dtype), (deltas, not_done),
-                        reverse=True)
+  _, adv = jax.lax.scan(
+    step, jnp.zeros_like(last_value, dtype=dtype), (deltas, not_done), reverse=True
+  )
   adv = jax.lax.stop_gradient(adv)
   return adv, jax.lax.stop_gradient(adv + values)

@@ -9,6 +9,7 @@ usual tiling with patch size ``H // G`` (9 pixels for a 108 crop and G = 12); ot
 64 px, G = 12: bands of 5 or 6 rows), so every pixel belongs to exactly one patch and no
 remainder is left unmasked.
 """
+
 from __future__ import annotations
 
 import jax
@@ -20,8 +21,9 @@ def num_masked(grid: int = 12, ratio: float = 0.8) -> int:
   return int(round(ratio * grid * grid))
 
 
-def cube_mask(key: jax.Array, batch: int, grid: int = 12, ratio: float = 0.8,
-              per_sample: bool = True) -> jax.Array:
+def cube_mask(
+  key: jax.Array, batch: int, grid: int = 12, ratio: float = 0.8, per_sample: bool = True
+) -> jax.Array:
   """Random patch masks with exactly ``round(ratio * grid**2)`` masked patches per sample.
 
   Args:
@@ -72,16 +74,18 @@ def apply_patch_mask(pixels: jax.Array, mask: jax.Array, fill: float = 0.0) -> j
   return jnp.where(pix, jnp.asarray(fill, pixels.dtype), pixels)
 
 
-def intensity_factors(key: jax.Array, batch: int, ndim: int, scale: float = 0.05,
-                      clip: float = 2.0, dtype=jnp.float32) -> jax.Array:
+def intensity_factors(
+  key: jax.Array, batch: int, ndim: int, scale: float = 0.05, clip: float = 2.0, dtype=jnp.float32
+) -> jax.Array:
   """``1 + scale * clip(N(0, 1), -clip, clip)``, one factor per sample: ``(batch, 1, ...)``
   with ``ndim`` axes, to multiply a ``(batch, ...)`` array."""
   noise = jax.random.normal(key, (batch,) + (1,) * (ndim - 1), dtype=dtype)
   return 1.0 + scale * jnp.clip(noise, -clip, clip)
 
 
-def intensity_augment(key: jax.Array, x: jax.Array, scale: float = 0.05,
-                      clip: float = 2.0) -> jax.Array:
+def intensity_augment(
+  key: jax.Array, x: jax.Array, scale: float = 0.05, clip: float = 2.0
+) -> jax.Array:
   """``x * (1 + scale * clip(N(0, 1), -clip, clip))`` with one factor per sample (axis 0)."""
   return x * intensity_factors(key, x.shape[0], x.ndim, scale, clip, x.dtype)
 
@@ -109,8 +113,7 @@ def drop_one_view(key: jax.Array, batch: int, num_views: int) -> jax.Array:
   return ~jax.nn.one_hot(missing, num_views, dtype=bool)
 
 
-def sometimes_one_view_missing(key: jax.Array, batch: int, num_views: int,
-                               p: float) -> jax.Array:
+def sometimes_one_view_missing(key: jax.Array, batch: int, num_views: int, p: float) -> jax.Array:
   """Acting with a view missing (``TrainConfig.act_view_dropout``): each sample, with
   probability ``p``, loses one view drawn uniformly (:func:`drop_one_view`), else keeps all.
 

@@ -23,17 +23,17 @@ attention matmuls (``jnp.bfloat16`` for bf16 compute; default float32). Paramete
 float32: the transformer's residual stream, the view embeddings, the fused state, the
 attention weights, head outputs (so losses and the Gaussian log-prob are computed in float32).
 """
+
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple, Optional, Sequence
+from typing import Any, NamedTuple, Optional
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
 from mfsc_jax import normalize
-
 
 F32 = jnp.float32
 
@@ -64,8 +64,10 @@ def seed_map(fn):
   Each seed's batch (hundreds of samples x views) already fills the GPU, so running the seeds
   in sequence loses nothing.
   """
+
   def mapped(*args):
     return jax.lax.map(lambda a: fn(*a), args)
+
   return mapped
 
 
@@ -114,8 +116,9 @@ class ViewEncoder(nn.Module):
     k = (cfg.kernel_size, cfg.kernel_size)
     for i in range(cfg.num_layers):
       stride = cfg.first_stride if i == 0 else 1
-      x = nn.Conv(cfg.channels, k, strides=(stride, stride), padding="VALID",
-                  dtype=cfg.dtype, name=f"conv{i}")(x)
+      x = nn.Conv(
+        cfg.channels, k, strides=(stride, stride), padding="VALID", dtype=cfg.dtype, name=f"conv{i}"
+      )(x)
       x = nn.relu(x)
     x = x.reshape((x.shape[0], -1))
     x = nn.Dense(cfg.embed_dim, dtype=cfg.dtype, name="proj")(x)
@@ -192,7 +195,8 @@ class TransformerBlock(nn.Module):
   def __call__(self, z: jax.Array):
     d = z.shape[-1]
     y, attn = SelfAttention(self.num_heads, self.dtype, name="attn")(
-        nn.LayerNorm(dtype=F32, name="ln1")(z))
+      nn.LayerNorm(dtype=F32, name="ln1")(z)
+    )
     z = z + y
     y = nn.LayerNorm(dtype=F32, name="ln2")(z)
     y = nn.Dense(self.mlp_dim, dtype=self.dtype, name="mlp_in")(y)
@@ -201,8 +205,9 @@ class TransformerBlock(nn.Module):
     return z + y.astype(F32), attn
 
 
-def _substitute_mask_token(x: jax.Array, view_mask: Optional[jax.Array],
-                           mask_token: jax.Array) -> jax.Array:
+def _substitute_mask_token(
+  x: jax.Array, view_mask: Optional[jax.Array], mask_token: jax.Array
+) -> jax.Array:
   """Replaces ``x[b, v]`` by ``mask_token`` where ``view_mask[b, v]`` is False."""
   if view_mask is None:
     return x
@@ -259,12 +264,14 @@ class MeanFusion(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array, view_mask: Optional[jax.Array] = None):
     b, v, d = x.shape
-    mask_token = self.param("mask_token",
-                            nn.initializers.normal(self.config.token_init_std), (d,))
+    mask_token = self.param("mask_token", nn.initializers.normal(self.config.token_init_std), (d,))
     x = _substitute_mask_token(x, view_mask, mask_token)
     tokens = jnp.concatenate([jnp.mean(x, axis=1, keepdims=True), x], axis=1)
-    mix = jnp.eye(v + 1, dtype=x.dtype).at[0].set(
-        jnp.concatenate([jnp.zeros((1,), x.dtype), jnp.full((v,), 1.0 / v, x.dtype)]))
+    mix = (
+      jnp.eye(v + 1, dtype=x.dtype)
+      .at[0]
+      .set(jnp.concatenate([jnp.zeros((1,), x.dtype), jnp.full((v,), 1.0 / v, x.dtype)]))
+    )
     attn = jnp.broadcast_to(mix, (b, self.config.num_heads, v + 1, v + 1))
     return tokens, attn
 
@@ -353,8 +360,12 @@ class MFSCEncoder(nn.Module):
   config: EncoderConfig = EncoderConfig()
 
   @nn.compact
-  def __call__(self, pixels: jax.Array, view_mask: Optional[jax.Array] = None,
-               proprio: Optional[jax.Array] = None) -> EncoderOutput:
+  def __call__(
+    self,
+    pixels: jax.Array,
+    view_mask: Optional[jax.Array] = None,
+    proprio: Optional[jax.Array] = None,
+  ) -> EncoderOutput:
     cfg = self.config
     x = ViewEncoder(cfg.view, name="view_encoder")(scale_pixels(pixels))  # (B, V, d)
     if view_mask is not None:
@@ -431,12 +442,12 @@ class DynamicsEnsemble(nn.Module):
   @nn.compact
   def __call__(self, z: jax.Array, a: jax.Array) -> jax.Array:
     members = nn.vmap(
-        DynamicsMember,
-        variable_axes={"params": 0},
-        split_rngs={"params": True},
-        in_axes=None,
-        out_axes=0,
-        axis_size=self.num_members,
+      DynamicsMember,
+      variable_axes={"params": 0},
+      split_rngs={"params": True},
+      in_axes=None,
+      out_axes=0,
+      axis_size=self.num_members,
     )
     return members(self.config, name="members")(z, a)
 
@@ -483,7 +494,7 @@ class ActorCriticConfig:
       raise ValueError("standardize_scale=False (centre only) needs standardize_input=True")
 
 
-HEAD_NORM = "head_norm"   # variable collection of ActorCritic's input statistics
+HEAD_NORM = "head_norm"  # variable collection of ActorCritic's input statistics
 # The statistics' sample count is capped at this many samples, so they follow the encoder as it
 # trains (an exponential window of about this many fused states) instead of averaging all history.
 HEAD_NORM_MAX_COUNT = 262_144.0
@@ -499,8 +510,9 @@ def update_head_norm(variables, fused: jax.Array, axis_name: Optional[str] = Non
 
   def update(stats):
     count = jnp.minimum(stats["count"], HEAD_NORM_MAX_COUNT)
-    mean, var, count = normalize.update_moments(stats["mean"], stats["var"], count,
-                                                fused.astype(F32), axis_name)
+    mean, var, count = normalize.update_moments(
+      stats["mean"], stats["var"], count, fused.astype(F32), axis_name
+    )
     return {"mean": mean, "var": var, "count": count}
 
   return {**variables, HEAD_NORM: _map_stats(variables[HEAD_NORM], update)}
@@ -534,10 +546,19 @@ class ActorCritic(nn.Module):
       self.variable(HEAD_NORM, "count", lambda: c0)
       fused = fused.astype(F32)
       fused = normalize.standardize(fused, mu, var) if cfg.standardize_scale else fused - mu
-    mean = nn.Dense(self.action_size, kernel_init=nn.initializers.orthogonal(cfg.actor_init_scale),
-                    bias_init=nn.initializers.zeros, dtype=cfg.dtype, name="actor")(fused)
-    log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init),
-                         (self.action_size,))
-    value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(cfg.critic_init_scale),
-                     bias_init=nn.initializers.zeros, dtype=cfg.dtype, name="critic")(fused)[..., 0]
+    mean = nn.Dense(
+      self.action_size,
+      kernel_init=nn.initializers.orthogonal(cfg.actor_init_scale),
+      bias_init=nn.initializers.zeros,
+      dtype=cfg.dtype,
+      name="actor",
+    )(fused)
+    log_std = self.param("log_std", nn.initializers.constant(cfg.log_std_init), (self.action_size,))
+    value = nn.Dense(
+      1,
+      kernel_init=nn.initializers.orthogonal(cfg.critic_init_scale),
+      bias_init=nn.initializers.zeros,
+      dtype=cfg.dtype,
+      name="critic",
+    )(fused)[..., 0]
     return mean.astype(F32), log_std, value.astype(F32)

@@ -12,6 +12,7 @@ The scheme of OpenAI baselines' ``VecNormalize`` (used by Keypoint3D / MFSC), pe
 start; ``batch_var`` is the population variance (``np.var``). State is float32 (the count is
 exact up to 2^24 samples and only weakly affects the estimate beyond).
 """
+
 from __future__ import annotations
 
 from typing import Optional, Tuple
@@ -45,18 +46,23 @@ class RewardNormState:
 def init_reward_norm(num_envs: int) -> RewardNormState:
   """Fresh statistics for ``num_envs`` parallel envs."""
   mean, var, count = init_moments()
-  return RewardNormState(mean=mean, var=var, count=count,
-                         returns=jnp.zeros((num_envs,), jnp.float32))
+  return RewardNormState(
+    mean=mean, var=var, count=count, returns=jnp.zeros((num_envs,), jnp.float32)
+  )
 
 
 def init_moments(shape: Tuple[int, ...] = ()) -> Tuple[jax.Array, jax.Array, jax.Array]:
   """``(mean 0, var 1, count 1e-4)`` float32 running moments of features of ``shape``."""
-  return (jnp.zeros(shape, jnp.float32), jnp.ones(shape, jnp.float32),
-          jnp.full((), COUNT_INIT, jnp.float32))
+  return (
+    jnp.zeros(shape, jnp.float32),
+    jnp.ones(shape, jnp.float32),
+    jnp.full((), COUNT_INIT, jnp.float32),
+  )
 
 
-def standardize(x: jax.Array, mean: jax.Array, var: jax.Array, clip: float = CLIP,
-                epsilon: float = EPSILON) -> jax.Array:
+def standardize(
+  x: jax.Array, mean: jax.Array, var: jax.Array, clip: float = CLIP, epsilon: float = EPSILON
+) -> jax.Array:
   """``clip((x - mean) / sqrt(var + eps), -clip, clip)``: features standardised by running
   moments (observations, the fused state), unlike rewards, which are only scaled."""
   return jnp.clip((x - mean) / jnp.sqrt(var + epsilon), -clip, clip)
@@ -82,16 +88,22 @@ def update_moments(mean, var, count, x, axis_name=None):
   return new_mean, m2 / tot, tot
 
 
-def normalize_rewards(state: RewardNormState, rewards: jax.Array, clip: float = CLIP,
-                      epsilon: float = EPSILON) -> jax.Array:
+def normalize_rewards(
+  state: RewardNormState, rewards: jax.Array, clip: float = CLIP, epsilon: float = EPSILON
+) -> jax.Array:
   """``clip(rewards / sqrt(var + eps), -clip, clip)`` with the current statistics (no update)."""
   return jnp.clip(rewards / jnp.sqrt(state.var + epsilon), -clip, clip)
 
 
-def update_reward_norm(state: RewardNormState, rewards: jax.Array, dones: jax.Array,
-                       gamma: float = 0.99, clip: float = CLIP,
-                       epsilon: float = EPSILON,
-                       axis_name: Optional[str] = None) -> Tuple[RewardNormState, jax.Array]:
+def update_reward_norm(
+  state: RewardNormState,
+  rewards: jax.Array,
+  dones: jax.Array,
+  gamma: float = 0.99,
+  clip: float = CLIP,
+  epsilon: float = EPSILON,
+  axis_name: Optional[str] = None,
+) -> Tuple[RewardNormState, jax.Array]:
   """One env step: update the statistics with this step's returns, then normalise.
 
   ``axis_name``: data-parallel envs; batch moments over all devices' envs along that axis.
@@ -109,15 +121,20 @@ def update_reward_norm(state: RewardNormState, rewards: jax.Array, dones: jax.Ar
   rewards = rewards.astype(jnp.float32)
   returns = state.returns * gamma + rewards
   mean, var, count = update_moments(state.mean, state.var, state.count, returns, axis_name)
-  new = RewardNormState(mean=mean, var=var, count=count,
-                        returns=jnp.where(dones.astype(bool), 0.0, returns))
+  new = RewardNormState(
+    mean=mean, var=var, count=count, returns=jnp.where(dones.astype(bool), 0.0, returns)
+  )
   return new, normalize_rewards(new, rewards, clip, epsilon)
 
 
-def update_reward_norm_rollout(state: RewardNormState, rewards: jax.Array, dones: jax.Array,
-                               gamma: float = 0.99, clip: float = CLIP,
-                               epsilon: float = EPSILON
-                               ) -> Tuple[RewardNormState, jax.Array]:
+def update_reward_norm_rollout(
+  state: RewardNormState,
+  rewards: jax.Array,
+  dones: jax.Array,
+  gamma: float = 0.99,
+  clip: float = CLIP,
+  epsilon: float = EPSILON,
+) -> Tuple[RewardNormState, jax.Array]:
   """:func:`update_reward_norm` over a ``(T, B)`` rollout in time order (``lax.scan``).
 
   Each step is normalised with the statistics updated up to and including that step, exactly

@@ -25,6 +25,7 @@ no-ops for ``D = 1``.
 Algorithms share this code path: ``mfsc`` (all losses), ``ppo`` (views stacked channel-wise
 into one CNN, no representation loss, centre crop everywhere) and ``rad`` (ppo + random crop).
 """
+
 from __future__ import annotations
 
 import functools
@@ -36,7 +37,8 @@ from flax import struct
 
 import envs
 from mfsc_jax import agent as agent_lib
-from mfsc_jax import distributed, learner as learner_lib, networks, normalize
+from mfsc_jax import distributed, networks, normalize
+from mfsc_jax import learner as learner_lib
 from mfsc_jax import rollout as rollout_lib
 from mfsc_jax.agent import Agent
 from mfsc_jax.config import TrainConfig
@@ -51,26 +53,26 @@ class TrainState:
   per-world data, split over devices along that axis (:func:`distributed.partition_specs`).
   """
 
-  params: Any              # (S, ...)
-  target_params: Any       # (S, ...) EMA encoder params ({} without --momentum-target)
-  opt_state: Any           # (S, ...)
+  params: Any  # (S, ...)
+  target_params: Any  # (S, ...) EMA encoder params ({} without --momentum-target)
+  opt_state: Any  # (S, ...)
   norm: normalize.RewardNormState = struct.field(metadata=distributed.world_axis(1))
-                           # (S, ...) per-seed reward normaliser; returns (S, E) per world
+  # (S, ...) per-seed reward normaliser; returns (S, E) per world
   env_state: envs.State = struct.field(metadata=distributed.world_axis(0))
-                           # the world batch (S * E worlds)
-  key: jax.Array           # (S, 2) per-seed PRNG keys (raw uint32)
-  iteration: jax.Array     # () int32, completed iterations
+  # the world batch (S * E worlds)
+  key: jax.Array  # (S, 2) per-seed PRNG keys (raw uint32)
+  iteration: jax.Array  # () int32, completed iterations
   ep_return: jax.Array = struct.field(metadata=distributed.world_axis(1))
-                           # (S, E) running raw return of the current episode
-  ep_length: jax.Array = struct.field(metadata=distributed.world_axis(1))    # (S, E)
+  # (S, E) running raw return of the current episode
+  ep_length: jax.Array = struct.field(metadata=distributed.world_axis(1))  # (S, E)
   ep_success: jax.Array = struct.field(metadata=distributed.world_axis(1))
-                           # (S, E) 1 once the current episode has succeeded
+  # (S, E) 1 once the current episode has succeeded
   ep_counted: jax.Array = struct.field(metadata=distributed.world_axis(1))
-                           # (S, E) 1 if the current episode enters the episode statistics (0 for
-                           # a first episode shortened by ``stagger_episodes``)
+  # (S, E) 1 if the current episode enters the episode statistics (0 for
+  # a first episode shortened by ``stagger_episodes``)
   act_mask: Any = struct.field(default=None, metadata=distributed.world_axis(1))
-                           # bool (S, E, V) the views each world acts on for the rest of its
-                           # episode; only with act_view_dropout_unit = "episode"
+  # bool (S, E, V) the views each world acts on for the rest of its
+  # episode; only with act_view_dropout_unit = "episode"
 
 
 class Trainer(NamedTuple):
@@ -120,17 +122,21 @@ def make_train(config: TrainConfig, env: envs.Env) -> Trainer:
   dp = distributed.make(D)
   E_local = E // D
   if E % D or cfg.minibatch_size % D:
-    raise ValueError(f"devices={D} must divide num_envs={E} and minibatch_size="
-                     f"{cfg.minibatch_size}")
+    raise ValueError(
+      f"devices={D} must divide num_envs={E} and minibatch_size={cfg.minibatch_size}"
+    )
   if D > 1 and env.renderer is not None and all(d.platform == "cpu" for d in jax.devices()):
     # MJX finds a render context by Warp device; JAX's CPU devices all map to Warp's one CPU
     # device, so D shards would render concurrently into one context's buffers (corrupt pixels).
     # On GPUs each device has its own context (envs.render.renderer).
-    raise ValueError(f"devices={D} on CPU: MJX's renderer has one render context for all CPU "
-                     "devices, so sharded rendering is unsupported there; use GPUs or devices=1")
+    raise ValueError(
+      f"devices={D} on CPU: MJX's renderer has one render context for all CPU "
+      "devices, so sharded rendering is unsupported there; use GPUs or devices=1"
+    )
   if env.num_envs != S * E_local:
-    raise ValueError(f"env has {env.num_envs} worlds, expected num_seeds*num_envs/devices="
-                     f"{S * E_local}")
+    raise ValueError(
+      f"env has {env.num_envs} worlds, expected num_seeds*num_envs/devices={S * E_local}"
+    )
   A, V = env.action_size, len(env.views)
   obs_spec = env.observation_spec()
   C, P = obs_spec["pixels"][0][-1], obs_spec["proprio"][0][-1]
@@ -160,13 +166,23 @@ def make_train(config: TrainConfig, env: envs.Env) -> Trainer:
       env_state, counted = _stagger(env, env_state, keys, E_local, dp)
     act_mask = None
     if per_episode_mask:  # the first episodes' masks, from a stream apart from the run keys'
-      act_mask = jax.vmap(lambda k: rollout_lib.acting_views(
-          cfg, jax.random.fold_in(k, 0xA5C7), V, E_local, dp))(keys)
-    return TrainState(params=params, target_params=target, opt_state=opt_state,
-                      norm=jax.vmap(lambda _: normalize.init_reward_norm(E_local))(jnp.arange(S)),
-                      env_state=env_state, key=run_keys, iteration=jnp.zeros((), jnp.int32),
-                      ep_return=zeros, ep_length=zeros, ep_success=zeros, ep_counted=counted,
-                      act_mask=act_mask)
+      act_mask = jax.vmap(
+        lambda k: rollout_lib.acting_views(cfg, jax.random.fold_in(k, 0xA5C7), V, E_local, dp)
+      )(keys)
+    return TrainState(
+      params=params,
+      target_params=target,
+      opt_state=opt_state,
+      norm=jax.vmap(lambda _: normalize.init_reward_norm(E_local))(jnp.arange(S)),
+      env_state=env_state,
+      key=run_keys,
+      iteration=jnp.zeros((), jnp.int32),
+      ep_return=zeros,
+      ep_length=zeros,
+      ep_success=zeros,
+      ep_counted=counted,
+      act_mask=act_mask,
+    )
 
   def iteration(ts: TrainState, _):
     ts, rollout = collect(ts)
@@ -179,13 +195,14 @@ def make_train(config: TrainConfig, env: envs.Env) -> Trainer:
   # uncommitted init states would make a restored state compile train_chunk again.
   home = distributed.home_sharding()
   init_j = jax.jit(init_from_seed_keys, out_shardings=home)
-  init = jax.jit(lambda key: init_from_seed_keys(seed_keys(key, S, cfg.first_seed)),
-                 out_shardings=home)
+  init = jax.jit(
+    lambda key: init_from_seed_keys(seed_keys(key, S, cfg.first_seed)), out_shardings=home
+  )
   chunk_j = jax.jit(train_chunk, donate_argnums=0)
   if D > 1:  # shard_map over the device mesh; states keep the one-device layout
     init_j, init, chunk_j = distributed.shard_trainer(
-        init_from_seed_keys, train_chunk, functools.partial(seed_keys, first=cfg.first_seed),
-        S, D)
+      init_from_seed_keys, train_chunk, functools.partial(seed_keys, first=cfg.first_seed), S, D
+    )
 
   def train(key):
     ts = init(key)
@@ -200,11 +217,21 @@ def make_train(config: TrainConfig, env: envs.Env) -> Trainer:
     """Every view present (benchmarks' host-driven loop)."""
     return agent_lib.sample_action(agent, cfg, params, pixels, proprio, key, None, dp.draw)[:3]
 
-  return Trainer(init=init, init_from_seed_keys=init_j, train_chunk=chunk_j, train=train,
-                 loss_terms=learner.loss, collect=jax.jit(collect), learn=jax.jit(learner.learn),
-                 advantages=jax.jit(learner.advantages),
-                 act=jax.jit(networks.seed_map(act)), normalise=jax.jit(normalise),
-                 agent=agent, config=cfg, env=env)
+  return Trainer(
+    init=init,
+    init_from_seed_keys=init_j,
+    train_chunk=chunk_j,
+    train=train,
+    loss_terms=learner.loss,
+    collect=jax.jit(collect),
+    learn=jax.jit(learner.learn),
+    advantages=jax.jit(learner.advantages),
+    act=jax.jit(networks.seed_map(act)),
+    normalise=jax.jit(normalise),
+    agent=agent,
+    config=cfg,
+    env=env,
+  )
 
 
 def _stagger(env, env_state, seed_keys_, n_local, dp=distributed.Local()):
@@ -213,13 +240,16 @@ def _stagger(env, env_state, seed_keys_, n_local, dp=distributed.Local()):
 
   A world batch reset at once ends all its episodes in the same iteration (1024 worlds, 200-step
   episodes, 32-step rollouts: episode statistics in one iteration of every ~6, and every rollout
-  holds one phase of the episode). With the clocks spread, ~1/episode_length of the worlds finish per
+  holds one phase of the episode). With the clocks spread, ~1/episode_length of the worlds finish
+  per
   step. Worlds started past step 0 have a shortened first episode: ``counted`` is 0 for them.
   """
   length = int(env.episode_length)
-  offsets = jax.vmap(lambda k: dp.draw(
-      lambda kk, n: jax.random.randint(kk, (n,), 0, length), jax.random.fold_in(k, 0x57A6),
-      n_local))(seed_keys_)                                      # (S, E_l)
+  offsets = jax.vmap(
+    lambda k: dp.draw(
+      lambda kk, n: jax.random.randint(kk, (n,), 0, length), jax.random.fold_in(k, 0x57A6), n_local
+    )
+  )(seed_keys_)  # (S, E_l)
   info = dict(env_state.info, steps=offsets.reshape(-1).astype(env_state.info["steps"].dtype))
   return env_state.replace(info=info), (offsets == 0).astype(jnp.float32)
 

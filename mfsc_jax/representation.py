@@ -18,6 +18,7 @@ rows; shape letters in :mod:`mfsc_jax.agent`):
 Randomness is drawn at the global minibatch size (``dp.draw``), so masks and crops of a row do
 not depend on the device count (:mod:`mfsc_jax.distributed`).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -69,8 +70,11 @@ class RepresentationLosses:
   @property
   def target_encoder(self) -> bool:
     """An EMA copy of the encoder gives L_rec's / L_dyn's targets (``momentum_target``)."""
-    return (self.enabled and self.config.momentum_target
-            and (self.reconstruction_loss or self.dynamics_loss))
+    return (
+      self.enabled
+      and self.config.momentum_target
+      and (self.reconstruction_loss or self.dynamics_loss)
+    )
 
   # ------------------------------------------------------------------ encoding
   def masked_input(self, x, acting_mask, k_mask, k_intensity, k_views):
@@ -80,13 +84,20 @@ class RepresentationLosses:
     ``acting_mask`` (B, V), a view the policy lacked is missing here too, but never all of
     them: then only the acting ones are present."""
     cfg, dp, rows = self.config, self.dp, self.rows
-    xm = masking.apply_patch_mask(x, dp.draw(
-        lambda k, n: masking.cube_mask(k, n, cfg.mask_grid, cfg.mask_ratio,
-                                       cfg.mask_per_sample), k_mask, rows))
-    xm = xm * dp.draw(lambda k, n: masking.intensity_factors(k, n, xm.ndim, dtype=xm.dtype),
-                      k_intensity, rows)
-    present = dp.draw(lambda k, n: masking.view_dropout(k, n, x.shape[1], cfg.view_dropout),
-                      k_views, rows)
+    xm = masking.apply_patch_mask(
+      x,
+      dp.draw(
+        lambda k, n: masking.cube_mask(k, n, cfg.mask_grid, cfg.mask_ratio, cfg.mask_per_sample),
+        k_mask,
+        rows,
+      ),
+    )
+    xm = xm * dp.draw(
+      lambda k, n: masking.intensity_factors(k, n, xm.ndim, dtype=xm.dtype), k_intensity, rows
+    )
+    present = dp.draw(
+      lambda k, n: masking.view_dropout(k, n, x.shape[1], cfg.view_dropout), k_views, rows
+    )
     if acting_mask is not None:
       both = present & acting_mask
       present = jnp.where(jnp.any(both, axis=-1, keepdims=True), both, acting_mask)
@@ -99,13 +110,19 @@ class RepresentationLosses:
     calls (every layer acts per row), one convolution per layer over twice the batch."""
     agent = self.agent
     if not self.config.joint_encoder_pass:
-      return (agent.apply(params, x, clean_views, proprio, method=Agent.encode),
-              agent.apply(params, xm, masked_views, proprio, method=Agent.encode))
+      return (
+        agent.apply(params, x, clean_views, proprio, method=Agent.encode),
+        agent.apply(params, xm, masked_views, proprio, method=Agent.encode),
+      )
     b = x.shape[0]
     clean_views = jnp.ones_like(masked_views) if clean_views is None else clean_views
     both = agent.apply(
-        params, jnp.concatenate([x, xm]), jnp.concatenate([clean_views, masked_views]),
-        None if proprio is None else jnp.concatenate([proprio, proprio]), method=Agent.encode)
+      params,
+      jnp.concatenate([x, xm]),
+      jnp.concatenate([clean_views, masked_views]),
+      None if proprio is None else jnp.concatenate([proprio, proprio]),
+      method=Agent.encode,
+    )
     return jax.tree.map(lambda a: a[:b], both), jax.tree.map(lambda a: a[b:], both)
 
   def encode(self, params, x, proprio, acting_mask, k_mask, k_intensity, k_views):
@@ -120,8 +137,9 @@ class RepresentationLosses:
     return out, out_masked, x
 
   # ------------------------------------------------------------------ terms
-  def terms(self, params, target_params, out, out_masked, x, batch, k_crop_next,
-            k_member) -> Tuple[Dict[str, jax.Array], Dict[str, jax.Array]]:
+  def terms(
+    self, params, target_params, out, out_masked, x, batch, k_crop_next, k_member
+  ) -> Tuple[Dict[str, jax.Array], Dict[str, jax.Array]]:
     """-> ``({"fus", "rec", "dyn"}: the enabled terms, metrics)`` of one minibatch.
 
     Args:
@@ -143,10 +161,12 @@ class RepresentationLosses:
       # the spread of L_fus's transition term: ~0 with a ~0 fused_spread is the fixed point a
       # trained ensemble can hold (nothing in L_fus's target keeps the states apart)
       metrics["transition_spread"] = fused_spread(next_pred, dp)
-      columns = None if dp.n == 1 else tuple(map(dp.all_gather,
-                                                 (out.fused, batch.reward, next_pred)))
-      terms["fus"] = losses.bisimulation_loss(out.fused, batch.reward, next_pred, cfg.gamma,
-                                              columns=columns)
+      columns = (
+        None if dp.n == 1 else tuple(map(dp.all_gather, (out.fused, batch.reward, next_pred)))
+      )
+      terms["fus"] = losses.bisimulation_loss(
+        out.fused, batch.reward, next_pred, cfg.gamma, columns=columns
+      )
     target = target_params if self.target_encoder else params
     if self.reconstruction_loss:
       pred = agent.apply(params, out_masked.tokens, method=Agent.predict)
@@ -159,24 +179,32 @@ class RepresentationLosses:
       x_next = agent_lib.augmented_input(cfg, k_crop_next, batch.next_pixels, dp.draw)
       z_next = agent.apply(target, x_next, None, batch.next_proprio, method=Agent.encode).fused
       z_next = jax.lax.stop_gradient(z_next)
-      per_row = jax.vmap(lambda p, t: losses.dynamics_loss(p[:, None], t[None]),
-                         in_axes=(1, 0))(preds, z_next)
+      per_row = jax.vmap(lambda p, t: losses.dynamics_loss(p[:, None], t[None]), in_axes=(1, 0))(
+        preds, z_next
+      )
       valid = 1.0 - batch.done  # the stored next obs after an episode end is a reset
       terms["dyn"] = dp.ratio(jnp.sum(per_row * valid), jnp.sum(valid))
     return terms, metrics
 
   def total(self, ppo_loss, terms: Dict[str, jax.Array]) -> jax.Array:
     """``ppo_loss + L_fus + rec_coef L_rec + L_dyn`` (the terms that are enabled)."""
-    return (ppo_loss + terms.get("fus", 0.0) + self.config.rec_coef * terms.get("rec", 0.0)
-            + terms.get("dyn", 0.0))
+    return (
+      ppo_loss
+      + terms.get("fus", 0.0)
+      + self.config.rec_coef * terms.get("rec", 0.0)
+      + terms.get("dyn", 0.0)
+    )
 
   def target_update(self, target_params, params):
     """The EMA target encoder after an update of ``params``: ``tau target + (1 - tau) online``."""
     if not self.target_encoder:
       return target_params
     tau = self.config.momentum_tau
-    return jax.tree.map(lambda t, o: tau * t + (1.0 - tau) * o, target_params,
-                        {"params": {"encoder": params["params"]["encoder"]}})
+    return jax.tree.map(
+      lambda t, o: tau * t + (1.0 - tau) * o,
+      target_params,
+      {"params": {"encoder": params["params"]["encoder"]}},
+    )
 
   def initial_target(self, params) -> Optional[Dict]:
     """The EMA encoder's start: a copy of the encoder ({} without ``momentum_target``)."""

@@ -6,6 +6,7 @@ fields, "env_options", "env_views", "argv", "preset"}``), ``metrics.csv`` (one r
 iteration and seed), ``checkpoints/<iteration>/`` (the whole ``ppo.TrainState``) with
 ``host_<iteration>.json``.
 """
+
 from __future__ import annotations
 
 import csv
@@ -55,8 +56,10 @@ def load_run_config(run_dir: str) -> Tuple[TrainConfig, Dict[str, Any]]:
 def run_uses_noisy_view(meta: Dict[str, Any]) -> bool:
   """Whether a run's config.json says it trained with the noisy 4th view."""
   cfg = meta.get("config", {})
-  return bool(cfg.get("noisy_view", meta.get("noisy_view", False))
-              or NOISE_VIEW in (meta.get("env_views") or ()))
+  return bool(
+    cfg.get("noisy_view", meta.get("noisy_view", False))
+    or NOISE_VIEW in (meta.get("env_views") or ())
+  )
 
 
 def read_metrics(run_dir: str) -> List[Dict[str, str]]:
@@ -66,16 +69,29 @@ def read_metrics(run_dir: str) -> List[Dict[str, str]]:
     return list(csv.DictReader(f))
 
 
-def _init_fn(config: TrainConfig, num_views: int, action_size: int, image_size: int,
-             channels: int, proprio_size: int):
+def _init_fn(
+  config: TrainConfig,
+  num_views: int,
+  action_size: int,
+  image_size: int,
+  channels: int,
+  proprio_size: int,
+):
   """``key -> params`` of one seed's agent (as ``ppo.make_train`` initialises)."""
   agent = agent_lib.make_agent(config, action_size)
-  return lambda k: agent_lib.init_params(agent, config, k, num_views, image_size, channels,
-                                         proprio_size)
+  return lambda k: agent_lib.init_params(
+    agent, config, k, num_views, image_size, channels, proprio_size
+  )
 
 
-def params_template(config: TrainConfig, env_views: Sequence[str], action_size: int,
-                    image_size: int, channels: int, proprio_size: int):
+def params_template(
+  config: TrainConfig,
+  env_views: Sequence[str],
+  action_size: int,
+  image_size: int,
+  channels: int,
+  proprio_size: int,
+):
   """Abstract params ``(S, ...)`` of a run (shapes only; as ``ppo.make_train`` initialises)."""
   init = _init_fn(config, len(env_views), action_size, image_size, channels, proprio_size)
   keys = jax.ShapeDtypeStruct((config.num_seeds, 2), jnp.uint32)
@@ -85,8 +101,14 @@ def params_template(config: TrainConfig, env_views: Sequence[str], action_size: 
 def init_params(config: TrainConfig, env, keys):
   """Freshly initialised params ``(S, ...)`` for ``env``, one seed per key of ``keys (S, 2)``."""
   spec = env.observation_spec()
-  init = _init_fn(config, len(env.views), env.action_size, env.image_size,
-                  spec["pixels"][0][-1], spec["proprio"][0][-1])
+  init = _init_fn(
+    config,
+    len(env.views),
+    env.action_size,
+    env.image_size,
+    spec["pixels"][0][-1],
+    spec["proprio"][0][-1],
+  )
   return jax.jit(jax.vmap(init))(keys)
 
 
@@ -121,10 +143,17 @@ def load_run(run_dir: str, step: Optional[int] = None):
   noisy = run_uses_noisy_view(meta)
   env = make_eval_env(config, 1, noisy)
   spec = env.observation_spec()
-  template = params_template(config, env.views, env.action_size, env.image_size,
-                             spec["pixels"][0][-1], spec["proprio"][0][-1])
+  template = params_template(
+    config,
+    env.views,
+    env.action_size,
+    env.image_size,
+    spec["pixels"][0][-1],
+    spec["proprio"][0][-1],
+  )
   params, step = load_params(run_dir, template, step)
-  return config, params, {"meta": meta, "step": step, "noisy_view": noisy,
-                          "env_views": tuple(env.views)}
-
-
+  return (
+    config,
+    params,
+    {"meta": meta, "step": step, "noisy_view": noisy, "env_views": tuple(env.views)},
+  )

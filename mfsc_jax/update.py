@@ -5,6 +5,7 @@ Used by the pixel learner (:mod:`mfsc_jax.learner`) and by the state-based diagn
 (``experiments/state_ppo.py``). Shapes: ``T`` rollout steps, ``E`` worlds, ``N = T * E``
 transitions, ``M`` minibatch size.
 """
+
 from __future__ import annotations
 
 from typing import Any, Callable, Dict, Optional, Tuple
@@ -15,8 +16,16 @@ import jax.numpy as jnp
 from mfsc_jax import losses
 
 
-def advantages(reward, value, done, truncation, last_value, gamma: float, gae_lambda: float,
-               bootstrap_truncation: bool = False):
+def advantages(
+  reward,
+  value,
+  done,
+  truncation,
+  last_value,
+  gamma: float,
+  gae_lambda: float,
+  bootstrap_truncation: bool = False,
+):
   """GAE of one rollout: ``(T, E)`` rewards / values / dones / truncations and the value
   ``(E,)`` of the observation after it -> ``(advantages, value targets)``, both ``(T, E)``.
 
@@ -38,10 +47,18 @@ def where_active(active, new, old):
   return jax.tree.map(lambda x, y: jnp.where(active, x, y), new, old)
 
 
-def run_epochs(update_minibatch: Callable, learner: Any, key, *, epochs: int,
-               num_samples: int, minibatch_size: int, target_kl: Optional[float],
-               minibatch_keys: bool = True,
-               prepare_epoch: Optional[Callable] = None) -> Tuple[Any, Dict[str, jax.Array]]:
+def run_epochs(
+  update_minibatch: Callable,
+  learner: Any,
+  key,
+  *,
+  epochs: int,
+  num_samples: int,
+  minibatch_size: int,
+  target_kl: Optional[float],
+  minibatch_keys: bool = True,
+  prepare_epoch: Optional[Callable] = None,
+) -> Tuple[Any, Dict[str, jax.Array]]:
   """``epochs`` passes over ``num_samples`` transitions in random minibatches of
   ``minibatch_size`` -> ``(learner, metrics)``.
 
@@ -86,10 +103,10 @@ def run_epochs(update_minibatch: Callable, learner: Any, key, *, epochs: int,
     active = active & (metrics["approx_kl"] <= limit)
     return (learner, active), metrics
 
-  (learner, _), metrics = jax.lax.scan(epoch_step, (learner, jnp.ones((), bool)),
-                                       jax.random.split(key, epochs))
+  (learner, _), metrics = jax.lax.scan(
+    epoch_step, (learner, jnp.ones((), bool)), jax.random.split(key, epochs)
+  )
   weight = metrics.pop("active")
-  metrics = jax.tree.map(lambda m: jnp.sum(m * weight) / jnp.maximum(jnp.sum(weight), 1.0),
-                         metrics)
+  metrics = jax.tree.map(lambda m: jnp.sum(m * weight) / jnp.maximum(jnp.sum(weight), 1.0), metrics)
   metrics["epochs"] = jnp.sum(weight)
   return learner, metrics

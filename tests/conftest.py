@@ -10,6 +10,7 @@ and are unaffected. Benchmarks and training runs keep XLA's default.
 Runs before any test module imports JAX, so the flag is in place when the backend starts, and
 subprocesses started by tests inherit it through the environment.
 """
+
 import os
 
 import pytest
@@ -24,11 +25,44 @@ if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
 def trained_run(tmp_path_factory):
   """A 2-seed toy/reach MFSC run trained for one iteration by the real CLI."""
   from experiments import ppo_metaworld  # imports JAX: after XLA_FLAGS is set above
+
   runs = tmp_path_factory.mktemp("runs")
-  argv = ["--env", "toy/reach", "--preset", "tiny", "--seeds", "2", "--runs-dir", str(runs),
-          "--name", "e2e", "--no-progress", "--num-envs", "2", "--num-steps", "8",
-          "--minibatch-size", "16", "--update-epochs", "1", "--episode-length", "4",
-          "--image-size", "16", "--crop-size", "16", "--mask-grid", "4", "--cnn-layers", "1",
-          "--cnn-channels", "4", "--latent-dim", "16", "--total-timesteps", "16"]
+  argv = [
+    "--env",
+    "toy/reach",
+    "--preset",
+    "tiny",
+    "--seeds",
+    "2",
+    "--runs-dir",
+    str(runs),
+    "--name",
+    "e2e",
+    "--no-progress",
+    "--num-envs",
+    "2",
+    "--num-steps",
+    "8",
+    "--minibatch-size",
+    "16",
+    "--update-epochs",
+    "1",
+    "--episode-length",
+    "4",
+    "--image-size",
+    "16",
+    "--crop-size",
+    "16",
+    "--mask-grid",
+    "4",
+    "--cnn-layers",
+    "1",
+    "--cnn-channels",
+    "4",
+    "--latent-dim",
+    "16",
+    "--total-timesteps",
+    "16",
+  ]
   assert ppo_metaworld.main(argv) == 0
   return os.path.join(str(runs), "e2e")

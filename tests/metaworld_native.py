@@ -48,102 +48,102 @@ from envs.metaworld.rewards import TASKS  # noqa: F401 (re-exported: the six MFS
 
 #: The weld ``eq_data`` row metaworld intends, widened to mujoco 3.17's 12 slots (see module doc).
 WELD_EQ_DATA = np.array(
-    [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0, 0.0], dtype=np.float64
+  [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0, 0.0], dtype=np.float64
 )
 
 
 def weld_eq_data(width: int) -> np.ndarray:
-    """The metaworld weld row for an ``eq_data`` of ``width`` columns (11: old mujoco, 12: 3.17)."""
-    if width < 11:
-        raise ValueError(f"unexpected eq_data width {width}")
-    n = min(width, WELD_EQ_DATA.size)
-    row = np.zeros(width)
-    row[:n] = WELD_EQ_DATA[:n]
-    return row
+  """The metaworld weld row for an ``eq_data`` of ``width`` columns (11: old mujoco, 12: 3.17)."""
+  if width < 11:
+    raise ValueError(f"unexpected eq_data width {width}")
+  n = min(width, WELD_EQ_DATA.size)
+  row = np.zeros(width)
+  row[:n] = WELD_EQ_DATA[:n]
+  return row
 
 
 def _reset_mocap_welds(self) -> None:
-    """Replacement for ``SawyerMocapBase.reset_mocap_welds`` that writes the full-width row."""
-    m = self.model
-    if m.nmocap > 0 and m.eq_data is not None:
-        row = weld_eq_data(m.eq_data.shape[1])
-        for i in range(m.eq_data.shape[0]):
-            if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
-                m.eq_data[i] = row
+  """Replacement for ``SawyerMocapBase.reset_mocap_welds`` that writes the full-width row."""
+  m = self.model
+  if m.nmocap > 0 and m.eq_data is not None:
+    row = weld_eq_data(m.eq_data.shape[1])
+    for i in range(m.eq_data.shape[0]):
+      if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
+        m.eq_data[i] = row
 
 
 def patch_metaworld() -> None:
-    """Monkeypatch metaworld 3.0.0 for mujoco >= 3.x with 12-wide eq_data (idempotent)."""
-    SawyerMocapBase.reset_mocap_welds = _reset_mocap_welds
+  """Monkeypatch metaworld 3.0.0 for mujoco >= 3.x with 12-wide eq_data (idempotent)."""
+  SawyerMocapBase.reset_mocap_welds = _reset_mocap_welds
 
 
 patch_metaworld()
 
 
 def benchmark(task: str, seed: int = 0) -> metaworld.MT1:
-    """``metaworld.MT1(task, seed)`` (builds 1 env and resets it 50x to draw the task vectors)."""
-    return metaworld.MT1(task, seed=seed)
+  """``metaworld.MT1(task, seed)`` (builds 1 env and resets it 50x to draw the task vectors)."""
+  return metaworld.MT1(task, seed=seed)
 
 
 _MT1_CACHE: dict[tuple[str, int], metaworld.MT1] = {}
 
 
 def _mt1(task: str, seed: int) -> metaworld.MT1:
-    key = (task, seed)
-    if key not in _MT1_CACHE:
-        _MT1_CACHE[key] = benchmark(task, seed)
-    return _MT1_CACHE[key]
+  key = (task, seed)
+  if key not in _MT1_CACHE:
+    _MT1_CACHE[key] = benchmark(task, seed)
+  return _MT1_CACHE[key]
 
 
 def make_native(task: str, seed: int = 0, task_index: int = 0):
-    """A native metaworld v3 env (goal visible, MT1 style) with MT1 task ``task_index`` set.
+  """A native metaworld v3 env (goal visible, MT1 style) with MT1 task ``task_index`` set.
 
-    The env is the raw ``SawyerXYZEnv`` subclass (no gymnasium wrappers, so
-    ``env.unwrapped is env``); call ``env.reset()`` before stepping. ``reward_function_version``
-    is the v3 default ("v2"). ``max_path_length`` is 500 (``step`` raises past it).
-    """
-    mt1 = _mt1(task, seed)
-    env = mt1.train_classes[task]()
-    env.set_task(mt1.train_tasks[task_index])
-    env.seed(seed)
-    return env
+  The env is the raw ``SawyerXYZEnv`` subclass (no gymnasium wrappers, so
+  ``env.unwrapped is env``); call ``env.reset()`` before stepping. ``reward_function_version``
+  is the v3 default ("v2"). ``max_path_length`` is 500 (``step`` raises past it).
+  """
+  mt1 = _mt1(task, seed)
+  env = mt1.train_classes[task]()
+  env.set_task(mt1.train_tasks[task_index])
+  env.seed(seed)
+  return env
 
 
 def task_rand_vecs(task: str, seed: int = 0) -> np.ndarray:
-    """The 50 MT1 task vectors, float64 ``(50, k)``: ``pickle.loads(t.data)["rand_vec"]``.
+  """The 50 MT1 task vectors, float64 ``(50, k)``: ``pickle.loads(t.data)["rand_vec"]``.
 
-    k per task: box-close 6 (obj xyz, goal xyz), push-wall 6 (obj xyz, goal xyz),
-    drawer-close 3, hammer 3, peg-unplug-side 3 (box pos), window-open 3 (window pos).
-    """
-    mt1 = _mt1(task, seed)
-    return np.stack(
-        [np.asarray(pickle.loads(t.data)["rand_vec"], np.float64) for t in mt1.train_tasks]
-    )
+  k per task: box-close 6 (obj xyz, goal xyz), push-wall 6 (obj xyz, goal xyz),
+  drawer-close 3, hammer 3, peg-unplug-side 3 (box pos), window-open 3 (window pos).
+  """
+  mt1 = _mt1(task, seed)
+  return np.stack(
+    [np.asarray(pickle.loads(t.data)["rand_vec"], np.float64) for t in mt1.train_tasks]
+  )
 
 
 def task_data(task: str, seed: int = 0, task_index: int = 0) -> dict[str, Any]:
-    """The decoded task dict (keys: rand_vec, env_cls, partially_observable, ...)."""
-    return pickle.loads(_mt1(task, seed).train_tasks[task_index].data)
+  """The decoded task dict (keys: rand_vec, env_cls, partially_observable, ...)."""
+  return pickle.loads(_mt1(task, seed).train_tasks[task_index].data)
 
 
 def scripted_policy(task: str):
-    """metaworld's scripted expert for ``task``: ``policy.get_action(obs) -> float32 (4,)``."""
-    return _policies.ENV_POLICY_MAP[task]()
+  """metaworld's scripted expert for ``task``: ``policy.get_action(obs) -> float32 (4,)``."""
+  return _policies.ENV_POLICY_MAP[task]()
 
 
 def native_consts(task: str, env) -> dict[str, np.ndarray]:
-    """Per-episode constants as metaworld stores them after ``env.reset()`` (float64 arrays).
+  """Per-episode constants as metaworld stores them after ``env.reset()`` (float64 arrays).
 
-    Keys follow ``envs.metaworld.rewards.episode_consts``; read right after ``reset``.
-    """
-    u = env.unwrapped
-    c = {
-        "target_pos": np.array(u._target_pos, np.float64),
-        "obj_init_pos": np.array(u.obj_init_pos, np.float64),
-        "init_tcp": np.array(u.init_tcp, np.float64),
-        "init_left_pad": np.array(u.init_left_pad, np.float64),
-        "init_right_pad": np.array(u.init_right_pad, np.float64),
-    }
-    if task == "window-open-v3":
-        c["window_handle_pos_init"] = np.array(u.window_handle_pos_init, np.float64)
-    return c
+  Keys follow ``envs.metaworld.rewards.episode_consts``; read right after ``reset``.
+  """
+  u = env.unwrapped
+  c = {
+    "target_pos": np.array(u._target_pos, np.float64),
+    "obj_init_pos": np.array(u.obj_init_pos, np.float64),
+    "init_tcp": np.array(u.init_tcp, np.float64),
+    "init_left_pad": np.array(u.init_left_pad, np.float64),
+    "init_right_pad": np.array(u.init_right_pad, np.float64),
+  }
+  if task == "window-open-v3":
+    c["window_handle_pos_init"] = np.array(u.window_handle_pos_init, np.float64)
+  return c

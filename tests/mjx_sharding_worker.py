@@ -9,6 +9,7 @@ counters rebuilt: ``envs.is_scratch_leaf``) and stepped on; the 1-device checkpo
 into the 2-device template likewise. Last, a sharded trainer over a rendering env must be
 refused on CPU. Prints one JSON line.
 """
+
 import json
 import tempfile
 
@@ -25,8 +26,9 @@ from mfsc_jax import checkpoint, config, ppo
 def main():
   assert jax.device_count() == 2, jax.devices()
   mesh = Mesh(np.array(jax.devices()), ("d",))
-  shard = lambda f, n: jax.jit(jax.shard_map(f, mesh=mesh, in_specs=(P("d"),) * n,
-                                             out_specs=P("d"), check_vma=False))
+  shard = lambda f, n: jax.jit(
+    jax.shard_map(f, mesh=mesh, in_specs=(P("d"),) * n, out_specs=P("d"), check_vma=False)
+  )
   one = envs.make("metaworld/drawer-close", num_envs=4, render=False)
   half = envs.make("metaworld/drawer-close", num_envs=2, render=False)
   reset = {1: jax.jit(one.reset), 2: shard(half.reset, 1)}
@@ -61,16 +63,25 @@ def main():
     ck.close()
     if d == 2:
       restored = jax.device_put(restored, NamedSharding(mesh, P("d")))
-    out[f"qpos_{src}_on_{d}"] = float(np.abs(np.asarray(restored.data.qpos)
-                                             - np.asarray(states[src].data.qpos)).max())
+    out[f"qpos_{src}_on_{d}"] = float(
+      np.abs(np.asarray(restored.data.qpos) - np.asarray(states[src].data.qpos)).max()
+    )
     cont = run(d, restored, actions[8:])
     ref = run(src, states[src], actions[8:])
     out[f"continued_{src}_on_{d}"] = float(np.abs(qvel(cont) - qvel(ref)).max())
     reward_diff = np.abs(np.asarray(cont.reward) - np.asarray(ref.reward))
     out[f"reward_{src}_on_{d}"] = float(reward_diff.max())
   # sharded training with MJX rendering is refused on CPU (one render context for all devices)
-  cfg = config.preset("tiny", env="metaworld/drawer-close", num_envs=2, minibatch_size=4,
-                      image_size=64, crop_size=56, mask_grid=14, devices=2)
+  cfg = config.preset(
+    "tiny",
+    env="metaworld/drawer-close",
+    num_envs=2,
+    minibatch_size=4,
+    image_size=64,
+    crop_size=56,
+    mask_grid=14,
+    devices=2,
+  )
   try:
     ppo.make_train(cfg, envs.make(cfg.env, num_envs=1, image_size=64))
     out["cpu_sharded_render"] = "accepted"

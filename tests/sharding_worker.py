@@ -7,6 +7,7 @@ minibatch 32), one chunk each from the same key, then cross-restores checkpoints
 devices -> restored with 1, and vice versa) and, from each checkpoint, trains one more chunk with 1
 and with 4 devices. Prints one JSON line of max differences.
 """
+
 import json
 import os
 import sys
@@ -42,15 +43,26 @@ def main(variant):
   algo, _, acting = variant.partition("+")
   # "mfsc+episode-dropout": every world acts on a per-episode view mask held in the train state
   # (TrainState.act_mask, split over devices like the episode clocks) and redrawn at its dones
-  extra = (dict(act_view_dropout=0.5, act_view_dropout_unit="episode")
-           if acting == "episode-dropout" else {})
-  cfg = config.preset("tiny", algo=algo, num_seeds=2, num_envs=8, num_steps=8,
-                      minibatch_size=32, update_epochs=2, total_timesteps=64,
-                      stagger_episodes=True, **extra)  # per-device slices of the episode clocks too
+  extra = (
+    dict(act_view_dropout=0.5, act_view_dropout_unit="episode")
+    if acting == "episode-dropout"
+    else {}
+  )
+  cfg = config.preset(
+    "tiny",
+    algo=algo,
+    num_seeds=2,
+    num_envs=8,
+    num_steps=8,
+    minibatch_size=32,
+    update_epochs=2,
+    total_timesteps=64,
+    stagger_episodes=True,
+    **extra,
+  )  # per-device slices of the episode clocks too
   trainers = {}
   for d in (1, 4):
-    env = envs.make("toy/reach", num_envs=cfg.world_batch // d, image_size=32,
-                    episode_length=5)
+    env = envs.make("toy/reach", num_envs=cfg.world_batch // d, image_size=32, episode_length=5)
     trainers[d] = ppo.make_train(cfg.replace(devices=d), env)
   key = jax.random.PRNGKey(3)
   host = lambda t: jax.tree.map(np.asarray, t)

@@ -2,6 +2,7 @@
 
 Two worlds, small images; module-scoped envs and jitted functions so each compiles once.
 """
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,8 +23,12 @@ def env():
 @pytest.fixture(scope="module")
 def fns(env):
   forward = jax.jit(lambda d: jax.vmap(mjx.forward, in_axes=(None, 0))(env.mx, d))
-  return {"reset": jax.jit(env.reset), "step": jax.jit(env.step),
-          "render": jax.jit(lambda d: env.render(d)[1]), "forward": forward}
+  return {
+    "reset": jax.jit(env.reset),
+    "step": jax.jit(env.step),
+    "render": jax.jit(lambda d: env.render(d)[1]),
+    "forward": forward,
+  }
 
 
 @pytest.fixture(scope="module")
@@ -70,8 +75,15 @@ def test_shapes_and_spec(env, rollout):
   assert env.mj_model.opt.timestep * env.substeps == pytest.approx(0.0165)
   for k in ("truncation", "termination", "steps", "key"):
     assert k in s.info and s.info[k].shape[0] == B
-  for k in ("alive", "progress", "electricity", "stall_torque", "joints_at_limit",
-            "x_position", "speed"):
+  for k in (
+    "alive",
+    "progress",
+    "electricity",
+    "stall_torque",
+    "joints_at_limit",
+    "x_position",
+    "speed",
+  ):
     assert s.metrics[k].shape == (B,) and s.metrics[k].dtype == jnp.float32
   assert np.all(np.isfinite(np.asarray(s.obs["state"])))
 
@@ -98,6 +110,7 @@ def test_determinism(env, fns, rollout):
 def test_env_interface_success_is_always_zero(env, rollout):
   """envs.Env: info["success"] is present; Ant has no success criterion, so it is 0."""
   import envs
+
   assert isinstance(env, envs.Env) and not env.has_success
   for state, _ in rollout:
     np.testing.assert_array_equal(np.asarray(state.info["success"]), 0.0)
@@ -111,11 +124,11 @@ def _numpy_terms(m, qpos_prev, qpos, qvel, a):
   lo, hi = m.jnt_range[1:, 0], m.jnt_range[1:, 1]
   rel = 2 * (qpos[:, 7:] - (lo + hi) / 2) / (hi - lo)
   return {
-      "alive": np.where(qpos[:, 2] > 0.26, 1.0, -1.0),
-      "progress": pot(qpos) - pot(qpos_prev),
-      "electricity": -2.0 * np.mean(np.abs(a * 0.1 * qvel[:, 6:]), axis=1),
-      "stall_torque": -0.1 * np.mean(a ** 2, axis=1),
-      "joints_at_limit": -0.1 * np.sum(np.abs(rel) > 0.99, axis=1),
+    "alive": np.where(qpos[:, 2] > 0.26, 1.0, -1.0),
+    "progress": pot(qpos) - pot(qpos_prev),
+    "electricity": -2.0 * np.mean(np.abs(a * 0.1 * qvel[:, 6:]), axis=1),
+    "stall_torque": -0.1 * np.mean(a**2, axis=1),
+    "joints_at_limit": -0.1 * np.sum(np.abs(rel) > 0.99, axis=1),
   }
 
 
@@ -129,8 +142,7 @@ def test_reward_terms_match_numpy(env, rollout):
     np.testing.assert_allclose(q[:, :3], cur.data.xpos[:, env.torso_id], atol=1e-5)
     ref = _numpy_terms(m, q0, q, v, np.clip(a, -1, 1))
     for k, r in ref.items():
-      np.testing.assert_allclose(cur.metrics[k], r, rtol=1e-4, atol=1e-4,
-                                 err_msg=k)
+      np.testing.assert_allclose(cur.metrics[k], r, rtol=1e-4, atol=1e-4, err_msg=k)
     np.testing.assert_allclose(cur.reward, sum(ref.values()), rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(cur.metrics["x_position"], q[:, 0], atol=1e-6)
     np.testing.assert_allclose(cur.metrics["speed"], np.linalg.norm(v[:, :2], axis=1), rtol=1e-5)

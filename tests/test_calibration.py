@@ -1,5 +1,6 @@
 """experiments.calibration: windowed success, the protocol's verdicts and recipe rule, and the
 queue running real (tiny) state_ppo processes."""
+
 import csv
 import json
 import math
@@ -14,8 +15,9 @@ import pytest
 from experiments import calibration as cal
 
 
-def _write_run(root, name, successes, episodes=10, per_iter=100_000, total=4_000_000,
-               envs=128, steps=32):
+def _write_run(
+  root, name, successes, episodes=10, per_iter=100_000, total=4_000_000, envs=128, steps=32
+):
   """A fake calibration run: one metrics row per ``per_iter`` env steps with the given success
   rates (each row ``episodes`` episodes)."""
   d = os.path.join(root, name)
@@ -26,34 +28,43 @@ def _write_run(root, name, successes, episodes=10, per_iter=100_000, total=4_000
     w = csv.DictWriter(f, fieldnames=["iteration", "env_steps", "episodes", "success_rate"])
     w.writeheader()
     for i, s in enumerate(successes):
-      w.writerow({"iteration": i + 1, "env_steps": (i + 1) * per_iter, "episodes": episodes,
-                  "success_rate": s})
+      w.writerow(
+        {
+          "iteration": i + 1,
+          "env_steps": (i + 1) * per_iter,
+          "episodes": episodes,
+          "success_rate": s,
+        }
+      )
   return d
 
 
 def test_windowed_success_is_episode_weighted_over_the_trailing_window():
-  rows = [{"env_steps": 100, "episodes": 2, "success_rate": 1.0},
-          {"env_steps": 200, "episodes": 0, "success_rate": "nan"},
-          {"env_steps": 300, "episodes": 6, "success_rate": 0.5},
-          {"env_steps": 400, "episodes": 2, "success_rate": 0.0}]
+  rows = [
+    {"env_steps": 100, "episodes": 2, "success_rate": 1.0},
+    {"env_steps": 200, "episodes": 0, "success_rate": "nan"},
+    {"env_steps": 300, "episodes": 6, "success_rate": 0.5},
+    {"env_steps": 400, "episodes": 2, "success_rate": 0.0},
+  ]
   w = cal.windowed_success(rows, window=200)
-  assert w[0] == 1.0 and w[1] == 1.0              # (-100, 100], (0, 200]
-  assert w[2] == pytest.approx(3 / 6)             # (100, 300]: the first row is out
-  assert w[3] == pytest.approx(3 / 8)             # (200, 400]
-  assert cal.first_at(rows, 0.5, window=200) == 200   # first full window at >= 0.5
+  assert w[0] == 1.0 and w[1] == 1.0  # (-100, 100], (0, 200]
+  assert w[2] == pytest.approx(3 / 6)  # (100, 300]: the first row is out
+  assert w[3] == pytest.approx(3 / 8)  # (200, 400]
+  assert cal.first_at(rows, 0.5, window=200) == 200  # first full window at >= 0.5
   assert cal.first_at(rows, 0.9, window=300) is None
-  assert math.isnan(cal.windowed_success([{"env_steps": 5, "episodes": 0,
-                                           "success_rate": "nan"}], 10)[0])
+  assert math.isnan(
+    cal.windowed_success([{"env_steps": 5, "episodes": 0, "success_rate": "nan"}], 10)[0]
+  )
 
 
 def test_run_state_and_pair_verdicts(tmp_path):
   root = str(tmp_path)
-  learned = _write_run(root, "a", [0.0] * 5 + [0.6, 0.9, 0.9])          # stopped at 0.8
-  failed = _write_run(root, "b", [0.1] * 40)                             # 4M without 0.5
+  learned = _write_run(root, "a", [0.0] * 5 + [0.6, 0.9, 0.9])  # stopped at 0.8
+  failed = _write_run(root, "b", [0.1] * 40)  # 4M without 0.5
   running = _write_run(root, "c", [0.1] * 12)
   assert cal.run_state(learned)["learned"] is True
   assert cal.run_state(learned)["status"] == "done"
-  assert cal.run_state(learned)["first_0.5"] == 700_000   # window (500k, 700k]: (6+9)/20
+  assert cal.run_state(learned)["first_0.5"] == 700_000  # window (500k, 700k]: (6+9)/20
   assert cal.run_state(failed)["learned"] is False and cal.run_state(failed)["status"] == "done"
   assert cal.run_state(running)["learned"] is None
   assert cal.run_state(os.path.join(root, "none"))["status"] == "not started"
@@ -66,9 +77,9 @@ def test_decide_asks_for_the_tie_break_seed_and_picks_the_cheapest_shape(tmp_pat
   root = str(tmp_path)
   ok, bad = [0.9] * 3, [0.0] * 40
   for t in cal.TASKS:
-    for s in (0, 1):       # fast learns every task but hammer, where seeds 0 and 1 disagree
+    for s in (0, 1):  # fast learns every task but hammer, where seeds 0 and 1 disagree
       _write_run(root, cal.run_name(t, "fast", s), bad if (t, s) == ("hammer", 1) else ok)
-  shapes = ("fast", "e128", "paper")          # the rule over any cost order
+  shapes = ("fast", "e128", "paper")  # the rule over any cost order
   decide = lambda: cal.decide(root, shapes)
   d = decide()
   assert d["recipe"] is None and d["needed"][0] == cal.run_name("hammer", "fast", 2)
@@ -97,7 +108,7 @@ def test_decide_asks_for_the_tie_break_seed_and_picks_the_cheapest_shape(tmp_pat
 def test_decide_knows_the_recipe_once_no_undecided_pair_can_change_it(tmp_path):
   root = str(tmp_path)
   ok, bad = [0.9] * 3, [0.0] * 40
-  for t in cal.TASKS:      # e128 learns 4 of 6; paper fails box-close and hammer, rest pending
+  for t in cal.TASKS:  # e128 learns 4 of 6; paper fails box-close and hammer, rest pending
     for s in (0, 1):
       _write_run(root, cal.run_name(t, "e128", s), bad if t in ("box-close", "hammer") else ok)
       if t in ("box-close", "hammer"):
@@ -139,22 +150,29 @@ def test_sigint_to_a_background_queue_checkpoints_its_runs_and_resume_finishes(t
   """The queue started as a shell's background job (SIGINT ignored, inherited by children) still
   stops on SIGINT: its run writes a checkpoint and a later queue resumes it to the end."""
   root = str(tmp_path)
-  code = ("import sys; from experiments import calibration as c; "
-          "c.SHAPES['fast'] = (2, 8, 16, 1, False); c.TOTAL_STEPS = int(sys.argv[1]); "
-          "c.CHECKPOINT_EVERY = 1; "
-          "sys.exit(c.main(['run', sys.argv[2], '--shapes', 'fast', '--tasks', 'drawer-close', "
-          "'--seeds', '0', '--jobs', '1']))")
+  code = (
+    "import sys; from experiments import calibration as c; "
+    "c.SHAPES['fast'] = (2, 8, 16, 1, False); c.TOTAL_STEPS = int(sys.argv[1]); "
+    "c.CHECKPOINT_EVERY = 1; "
+    "sys.exit(c.main(['run', sys.argv[2], '--shapes', 'fast', '--tasks', 'drawer-close', "
+    "'--seeds', '0', '--jobs', '1']))"
+  )
   repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   env = dict(os.environ, PYTHONPATH=repo)
 
   def start(total):  # in its own process group, so nothing it starts outlives the test
-    return subprocess.Popen([sys.executable, "-c", code, str(total), root], env=env, cwd=repo,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    return subprocess.Popen(
+      [sys.executable, "-c", code, str(total), root],
+      env=env,
+      cwd=repo,
+      stdout=subprocess.PIPE,
+      stderr=subprocess.STDOUT,
+      start_new_session=True,
+      preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
 
   ckpt = os.path.join(root, cal.run_name("drawer-close", "fast", 0), "checkpoint.msgpack")
-  p = start(10 ** 7)
+  p = start(10**7)
   try:
     deadline = time.time() + 600
     while not os.path.exists(ckpt) and time.time() < deadline and p.poll() is None:
@@ -165,7 +183,7 @@ def test_sigint_to_a_background_queue_checkpoints_its_runs_and_resume_finishes(t
     assert p.returncode == 130, out[-2000:]
     d = os.path.dirname(ckpt)
     steps = cal.run_state(d)["env_steps"]
-    assert 16 <= steps < 10 ** 7
+    assert 16 <= steps < 10**7
     with open(os.path.join(d, "log.txt")) as f:
       assert "interrupted" in f.read()
     # resumed with a total just past where it stopped: the run ends there
@@ -182,7 +200,7 @@ def test_keep_copies_rounded_metrics_and_records_where_each_run_ran(tmp_path):
   root, dest = str(tmp_path / "runs"), str(tmp_path / "kept")
   a = _write_run(root, "a", [0.123456789, 0.5])
   _write_run(root, "b", [0.25])
-  os.makedirs(os.path.join(root, "c"))            # a run that never wrote metrics is skipped
+  os.makedirs(os.path.join(root, "c"))  # a run that never wrote metrics is skipped
   with open(os.path.join(a, "device.txt"), "w") as f:
     f.write("CPU: a 16-core host\n")
   assert cal.keep(root, dest, "CPU: 2 cores", "abc1234", "2026-12-24") == ["a", "b"]
@@ -190,8 +208,11 @@ def test_keep_copies_rounded_metrics_and_records_where_each_run_ran(tmp_path):
     rows = list(csv.DictReader(f))
   assert rows[0]["success_rate"] == "0.1235" and rows[1]["env_steps"] == "200000"
   with open(os.path.join(dest, "a", "run.json")) as f:
-    assert json.load(f) == {"device": "CPU: a 16-core host", "date": "2026-12-24",
-                            "commit": "abc1234"}
+    assert json.load(f) == {
+      "device": "CPU: a 16-core host",
+      "date": "2026-12-24",
+      "commit": "abc1234",
+    }
   with open(os.path.join(dest, "b", "run.json")) as f:
     assert json.load(f)["device"] == "CPU: 2 cores"
   # the kept copy reads as the original does

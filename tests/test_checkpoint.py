@@ -1,6 +1,7 @@
 """mfsc_jax.checkpoint: what a train state holds round-trips, mismatches fail loudly, and a real
 Meta-World run (MJX-Warp ``mjx.Data`` in the state, with zero-size leaves orbax cannot save)
 checkpoints and resumes through the CLI."""
+
 import csv
 import json
 import os
@@ -16,9 +17,13 @@ from mfsc_jax import checkpoint as ckpt_lib
 
 
 def _state():
-  return {"w": jnp.arange(6.0).reshape(2, 3), "empty": jnp.zeros((0, 2), jnp.int32),
-          "key": jax.random.key(3), "raw_key": jax.random.PRNGKey(4),
-          "data": {"_impl": {"nacon": jnp.array([5], jnp.int32)}}}
+  return {
+    "w": jnp.arange(6.0).reshape(2, 3),
+    "empty": jnp.zeros((0, 2), jnp.int32),
+    "key": jax.random.key(3),
+    "raw_key": jax.random.PRNGKey(4),
+    "data": {"_impl": {"nacon": jnp.array([5], jnp.int32)}},
+  }
 
 
 def test_round_trip_with_empty_and_key_leaves(tmp_path):
@@ -46,26 +51,33 @@ def test_shape_mismatch_raises_unless_scratch(tmp_path):
   with pytest.raises(ValueError, match=r"_impl'\]\['nacon'\].*\(1,\).*\(2,\)"):
     ck.restore(template)
   r, _ = ck.restore(template, scratch=lambda path: "nacon" in path)
-  np.testing.assert_array_equal(r["data"]["_impl"]["nacon"], [0, 0])   # rebuilt
+  np.testing.assert_array_equal(r["data"]["_impl"]["nacon"], [0, 0])  # rebuilt
   np.testing.assert_array_equal(r["w"], s["w"])
   bad = dict(s, w=jnp.zeros((3, 3)))
-  with pytest.raises(ValueError, match=r"\['w'\]"):     # not scratch: still refused
+  with pytest.raises(ValueError, match=r"\['w'\]"):  # not scratch: still refused
     ck.restore(jax.eval_shape(lambda: bad), scratch=lambda path: "nacon" in path)
 
 
 def test_checkpoint_without_an_added_leaf_restores_it_as_zeros(tmp_path):
   """An env state saved before its info gained "success" (Ant): the other leaves are read in
   order, the added one is zeros; a checkpoint lacking any other leaf is still refused."""
-  old = {"env_state": {"info": {"key": jnp.arange(4, dtype=jnp.uint32).reshape(2, 2),
-                                "steps": jnp.array([3, 4], jnp.int32),
-                                "truncation": jnp.array([0.0, 1.0])}},
-         "w": jnp.arange(3.0)}
+  old = {
+    "env_state": {
+      "info": {
+        "key": jnp.arange(4, dtype=jnp.uint32).reshape(2, 2),
+        "steps": jnp.array([3, 4], jnp.int32),
+        "truncation": jnp.array([0.0, 1.0]),
+      }
+    },
+    "w": jnp.arange(3.0),
+  }
   ck = ckpt_lib.Checkpointer(str(tmp_path))
   ck.save(5, old)
   ck.close()
   info = dict(old["env_state"]["info"], success=jnp.ones((2,)))
   new = {"env_state": {"info": info}, "w": old["w"]}
   import envs
+
   ck = ckpt_lib.Checkpointer(str(tmp_path))
   r, _ = ck.restore(jax.eval_shape(lambda: new), added=envs.is_added_leaf)
   np.testing.assert_array_equal(r["env_state"]["info"]["success"], [0.0, 0.0])
@@ -73,7 +85,7 @@ def test_checkpoint_without_an_added_leaf_restores_it_as_zeros(tmp_path):
     np.testing.assert_array_equal(r["env_state"]["info"][k], old["env_state"]["info"][k])
   np.testing.assert_array_equal(r["w"], old["w"])
   with pytest.raises(ValueError, match="leaves"):
-    ck.restore(jax.eval_shape(lambda: new))                    # without added=: refused
+    ck.restore(jax.eval_shape(lambda: new))  # without added=: refused
   other = {"env_state": {"info": dict(info, extra=jnp.zeros((2,)))}, "w": old["w"]}
   with pytest.raises(ValueError, match="leaves"):
     ck.restore(jax.eval_shape(lambda: other), added=envs.is_added_leaf)
@@ -83,23 +95,53 @@ def test_checkpoint_without_an_added_leaf_restores_it_as_zeros(tmp_path):
 def test_metaworld_run_checkpoints_and_resumes(tmp_path):
   """A tiny MFSC drawer-close run from the CLI: every loss finite and the env's metrics logged,
   then resumed from its checkpoint."""
-  argv = ["--task", "drawer-close", "--preset", "tiny", "--runs-dir", str(tmp_path),
-          "--name", "mw", "--no-progress", "--num-envs", "2", "--num-steps", "4",
-          "--minibatch-size", "8", "--update-epochs", "1", "--episode-length", "6",
-          "--image-size", "64", "--crop-size", "56", "--mask-grid", "7", "--cnn-layers", "1",
-          "--cnn-channels", "4", "--latent-dim", "16", "--total-timesteps", "8",
-          "--checkpoint-every", "1"]
+  argv = [
+    "--task",
+    "drawer-close",
+    "--preset",
+    "tiny",
+    "--runs-dir",
+    str(tmp_path),
+    "--name",
+    "mw",
+    "--no-progress",
+    "--num-envs",
+    "2",
+    "--num-steps",
+    "4",
+    "--minibatch-size",
+    "8",
+    "--update-epochs",
+    "1",
+    "--episode-length",
+    "6",
+    "--image-size",
+    "64",
+    "--crop-size",
+    "56",
+    "--mask-grid",
+    "7",
+    "--cnn-layers",
+    "1",
+    "--cnn-channels",
+    "4",
+    "--latent-dim",
+    "16",
+    "--total-timesteps",
+    "8",
+    "--checkpoint-every",
+    "1",
+  ]
   assert ppo_metaworld.main(argv) == 0
   run = tmp_path / "mw"
   assert [s for s in os.listdir(run / "checkpoints") if s.isdigit()] == ["1"]
-  assert ppo_metaworld.main(["--resume", str(run), "--total-timesteps", "16",
-                             "--no-progress"]) == 0
+  assert ppo_metaworld.main(["--resume", str(run), "--total-timesteps", "16", "--no-progress"]) == 0
   steps = sorted(int(s) for s in os.listdir(run / "checkpoints") if s.isdigit())
   assert steps[-1] == 2, steps
   with open(run / "metrics.csv") as f:
     rows = list(csv.DictReader(f))
-  assert [r["iteration"] for r in rows] == ["1", "2"], rows   # one row per iteration, no repeats
-  njmax = tasks.spec("drawer-close").njmax        # the env's buffer (the CLI sets no other)
+  assert [r["iteration"] for r in rows] == ["1", "2"], rows  # one row per iteration, no repeats
+  njmax = tasks.spec("drawer-close").njmax  # the env's buffer (the CLI sets no other)
   for row in rows:
     for k in ("loss", "loss_ppo", "loss_fus", "loss_rec", "loss_dyn"):
       assert np.isfinite(float(row[k])), (k, row)

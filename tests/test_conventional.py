@@ -1,5 +1,6 @@
 """benchmarks.conventional on the CPU (MUJOCO_GL=osmesa): the sweep's JSON, pixels against
 mujoco.Renderer, timed regions that exclude construction, worker clean-up and bad input."""
+
 import json
 import multiprocessing as mp
 import os
@@ -17,6 +18,7 @@ from benchmarks import conventional as C  # noqa: E402
 
 class FakeEnv:
   """An env whose steps cost ~nothing (no MuJoCo model: physics mode only)."""
+
   model = data = None
 
   def reset(self):
@@ -49,9 +51,26 @@ def _no_children():
 
 def test_sweep_tiny_config_writes_the_json_fields(tmp_path, capsys):
   out = tmp_path / "conv.json"
-  argv = ["--task", "drawer-close", "--workers", "1,2", "--total-envs", "2", "--mode", "full",
-          "--image-size", "32", "--steps", "2", "--repeats", "2", "--warmup", "1",
-          "--out", str(out)]
+  argv = [
+    "--task",
+    "drawer-close",
+    "--workers",
+    "1,2",
+    "--total-envs",
+    "2",
+    "--mode",
+    "full",
+    "--image-size",
+    "32",
+    "--steps",
+    "2",
+    "--repeats",
+    "2",
+    "--warmup",
+    "1",
+    "--out",
+    str(out),
+  ]
   assert C.main(argv) == 0
   assert _no_children()
   res = json.loads(out.read_text())
@@ -116,7 +135,7 @@ def test_worker_pixels_equal_mujoco_renderer_of_the_same_state():
   assert res.proprio.shape == (B, 1) and res.reward.shape == (B,)
   for i in range(B):
     last = ph[i] + 1
-    np.testing.assert_array_equal(states[i], rec.states[last, i])   # the replay retraces
+    np.testing.assert_array_equal(states[i], rec.states[last, i])  # the replay retraces
     env = fac(i)
     env.reset()
     for t in range(last + 1):
@@ -125,8 +144,9 @@ def test_worker_pixels_equal_mujoco_renderer_of_the_same_state():
     np.testing.assert_array_equal(pixels[i], _local_images(env, size))
 
   # render mode: env i shows recorded frame (k + ph[i]) % T
-  with C.VecEnv(B, 1, mode="render", image_size=size, rollout=rec, stagger=True,
-                transport="pipe") as venv:
+  with C.VecEnv(
+    B, 1, mode="render", image_size=size, rollout=rec, stagger=True, transport="pipe"
+  ) as venv:
     venv.reset()
     for _ in range(2):
       res = venv.step(None)
@@ -142,11 +162,20 @@ def test_worker_pixels_equal_mujoco_renderer_of_the_same_state():
 
 def test_timed_region_excludes_construction():
   B, S = 2, 3
-  res = C.sweep(task=None, factory=SlowFactory(sleep_s=1.0), workers=[1], total_envs=B,
-                mode="physics", steps=S, repeats=2, warmup=1, log=quiet)
+  res = C.sweep(
+    task=None,
+    factory=SlowFactory(sleep_s=1.0),
+    workers=[1],
+    total_envs=B,
+    mode="physics",
+    steps=S,
+    repeats=2,
+    warmup=1,
+    log=quiet,
+  )
   row = res["rows"][0]
   w = row["worker_info"][0]
-  assert w["built_at"] - w["spawned_at"] >= 2 * 1.0      # the worker slept while building
+  assert w["built_at"] - w["spawned_at"] >= 2 * 1.0  # the worker slept while building
   assert row["construct_s"] >= 2 * 1.0
   for rep in row["repeats_detail"]:
     assert rep["t_start"] > w["built_at"]
@@ -163,7 +192,7 @@ def test_workers_are_cleaned_up():
   venv.step(np.zeros((2, 4), np.float32))
   venv.close()
   assert all(not p.is_alive() and p.exitcode == 0 for p in procs)
-  venv.close()   # idempotent
+  venv.close()  # idempotent
 
   venv = C.VecEnv(2, 2, mode="physics", task=None, factory=SlowFactory())
   procs = list(venv.procs)
@@ -179,14 +208,17 @@ def test_workers_are_cleaned_up():
   assert _no_children()
 
 
-@pytest.mark.parametrize("argv, words", [
+@pytest.mark.parametrize(
+  "argv, words",
+  [
     (["--workers", "0"], "workers must be >= 1"),
     (["--workers", "1,x"], "comma list"),
     (["--task", "nope"], "unknown task 'nope'"),
     (["--mode", "nope"], "unknown mode 'nope'"),
     (["--workers", "3", "--total-envs", "2"], "3 workers for 2 envs"),
     (["--actions", "greedy"], "unknown actions"),
-])
+  ],
+)
 def test_bad_input_gives_one_line(argv, words, capsys):
   with pytest.raises(SystemExit) as e:
     C.main(argv)

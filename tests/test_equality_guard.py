@@ -1,6 +1,7 @@
 """The equality guard: tiny runs give bitwise the metrics and states recorded in tests/golden/
 (``python -m tests.golden.guard --record``, see its docstring), and the checkpoint stored there
 resumes under the current code to the recorded end."""
+
 from __future__ import annotations
 
 import json
@@ -16,9 +17,10 @@ with open(os.path.join(guard.HERE, "versions.json")) as f:
   RECORDED = json.load(f)
 
 pytestmark = pytest.mark.skipif(
-    RECORDED != guard.versions(),
-    reason=f"fixtures recorded under {RECORDED}, this is {guard.versions()}: bitwise equality "
-           "holds for one XLA build and flag set only (re-record on the base commit)")
+  RECORDED != guard.versions(),
+  reason=f"fixtures recorded under {RECORDED}, this is {guard.versions()}: bitwise equality "
+  "holds for one XLA build and flag set only (re-record on the base commit)",
+)
 
 
 def golden(name):
@@ -28,9 +30,12 @@ def golden(name):
 
 def assert_same(got, want):
   assert sorted(got) == sorted(want), set(got) ^ set(want)
-  bad = [k for k in want if np.asarray(got[k]).shape != want[k].shape
-         or not np.array_equal(np.asarray(got[k]), want[k],
-                               equal_nan=want[k].dtype.kind in "fc")]
+  bad = [
+    k
+    for k in want
+    if np.asarray(got[k]).shape != want[k].shape
+    or not np.array_equal(np.asarray(got[k]), want[k], equal_nan=want[k].dtype.kind in "fc")
+  ]
   assert not bad, {k: (np.asarray(got[k]), want[k]) for k in bad[:5]}
 
 
@@ -49,8 +54,10 @@ def test_toy_mfsc_training_and_its_evaluation_are_bitwise_the_recorded_ones(toy_
   _, state, metrics = toy_mfsc
   assert_same(guard.train_result(metrics, state), golden("toy_mfsc"))
   cfg = guard.tiny(**guard.TRAIN_CASES["toy_mfsc"])
-  assert_same({**guard.eval_result(cfg, state.params), **guard.analysis_result(cfg, state.params)},
-              golden("eval_analysis"))
+  assert_same(
+    {**guard.eval_result(cfg, state.params), **guard.analysis_result(cfg, state.params)},
+    golden("eval_analysis"),
+  )
 
 
 def test_state_ppo_update_is_bitwise_the_recorded_one():
@@ -64,19 +71,24 @@ def test_recorded_checkpoint_resumes_to_the_recorded_end(toy_mfsc):
   import envs
   from mfsc_jax import checkpoint as ckpt_lib
   from mfsc_jax.run_io import load_run
+
   trainer = toy_mfsc[0]
   ck = ckpt_lib.Checkpointer(os.path.join(guard.RUN_DIR, "checkpoints"))
   template = jax.eval_shape(trainer.init, jax.random.PRNGKey(guard.KEY))
   state, host = ck.restore(template, scratch=envs.is_scratch_leaf)
   ck.close()
   assert int(state.iteration) == 1 and host["env_steps"] == 32
-  restored_params = guard.leaf_digests(state.params)   # train_chunk donates the state
+  restored_params = guard.leaf_digests(state.params)  # train_chunk donates the state
   _, final, metrics = guard.train_case("toy_mfsc", state=state, start=1)
   want = golden("toy_mfsc")
-  assert_same(guard.train_result(metrics, final),
-              {**{k: v[1:] for k, v in want.items() if k.startswith("metric/")},
-               "state_digests": want["state_digests"],
-               "params_digests": want["params_digests"]})
+  assert_same(
+    guard.train_result(metrics, final),
+    {
+      **{k: v[1:] for k, v in want.items() if k.startswith("metric/")},
+      "state_digests": want["state_digests"],
+      "params_digests": want["params_digests"],
+    },
+  )
   config, params, info = load_run(guard.RUN_DIR)
   assert config == guard.tiny(**guard.TRAIN_CASES["toy_mfsc"]) and info["step"] == 1
   np.testing.assert_array_equal(guard.leaf_digests(params), restored_params)

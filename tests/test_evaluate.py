@@ -1,4 +1,5 @@
 """mfsc_jax.evaluate, envs.noisy_view, experiments.eval_sweep (CPU, toy/reach, tiny configs)."""
+
 from __future__ import annotations
 
 import csv
@@ -21,8 +22,17 @@ from mfsc_jax import config as config_lib
 from mfsc_jax import evaluate as ev
 
 # A very small MFSC agent on toy/reach (16 px renders, no crop).
-TINY = config_lib.preset("tiny", image_size=16, crop_size=16, mask_grid=4, cnn_channels=4,
-                         cnn_layers=1, latent_dim=16, fusion_heads=2, episode_length=6)
+TINY = config_lib.preset(
+  "tiny",
+  image_size=16,
+  crop_size=16,
+  mask_grid=4,
+  cnn_channels=4,
+  cnn_layers=1,
+  latent_dim=16,
+  fusion_heads=2,
+  episode_length=6,
+)
 
 
 def _init_params(cfg, env, num_seeds, key=0):
@@ -32,9 +42,11 @@ def _init_params(cfg, env, num_seeds, key=0):
 
   def init(k):
     pix, _ = agent_lib.network_input(
-        cfg, jnp.zeros((1, v, env.image_size, env.image_size, c), jnp.uint8))
-    return agent.init(k, pix, jnp.zeros((1, spec["proprio"][0][-1])),
-                      jnp.zeros((1, env.action_size)))
+      cfg, jnp.zeros((1, v, env.image_size, env.image_size, c), jnp.uint8)
+    )
+    return agent.init(
+      k, pix, jnp.zeros((1, spec["proprio"][0][-1])), jnp.zeros((1, env.action_size))
+    )
 
   return jax.jit(jax.vmap(init))(jax.random.split(jax.random.PRNGKey(key), num_seeds))
 
@@ -65,10 +77,20 @@ def test_t_interval_degenerate():
 def test_expand_conditions():
   views = ("view1", "view2", "view3")
   assert ev.expand_conditions("all", views) == (
-      "full", "missing:view1", "missing:view2", "missing:view3", "missing:random")
+    "full",
+    "missing:view1",
+    "missing:view2",
+    "missing:view3",
+    "missing:random",
+  )
   noisy = views + (NOISE_VIEW,)
   assert ev.expand_conditions("all", noisy, noisy_agent=True) == (
-      "noisy", "missing:view1", "missing:view2", "missing:view3", "missing:random")
+    "noisy",
+    "missing:view1",
+    "missing:view2",
+    "missing:view3",
+    "missing:random",
+  )
   assert ev.expand_conditions("full,missing:view2,full", views) == ("full", "missing:view2")
   with pytest.raises(ValueError, match="noisy"):
     ev.expand_conditions("noisy", views)
@@ -99,7 +121,8 @@ def test_missing_view_is_the_mask_token():
   np.testing.assert_allclose(out.fused, ref.fused, atol=1e-6)
   # the substituted embedding is the learnt mask token (checked at the fusion input)
   emb = networks.ViewEncoder(agent_lib.encoder_config(TINY).view).apply(
-      {"params": params["params"]["encoder"]["view_encoder"]}, networks.scale_pixels(pix))
+    {"params": params["params"]["encoder"]["view_encoder"]}, networks.scale_pixels(pix)
+  )
   token = params["params"]["encoder"]["fusion"]["mask_token"]
   fusion = networks.FusionTransformer(agent_lib.encoder_config(TINY).transformer)
   fp = {"params": params["params"]["encoder"]["fusion"]}
@@ -127,8 +150,17 @@ class _ScrambleView:
 
   def __init__(self, env, index, first_world=0):
     self.env, self.index, self.first = env, index, first_world
-    for k in ("num_envs", "action_size", "image_size", "frame_stack", "episode_length", "views",
-              "reset_accepts_world_keys", "renderer", "has_success"):
+    for k in (
+      "num_envs",
+      "action_size",
+      "image_size",
+      "frame_stack",
+      "episode_length",
+      "views",
+      "reset_accepts_world_keys",
+      "renderer",
+      "has_success",
+    ):
       setattr(self, k, getattr(env, k))
 
   def observation_spec(self):
@@ -136,8 +168,11 @@ class _ScrambleView:
 
   def _scramble(self, s):
     p = s.obs["pixels"]
-    junk = (p[:, self.index].astype(jnp.int32) * 37 + 101
-            + (s.data["pos"][:, 0, None, None, None] * 900).astype(jnp.int32)) % 256
+    junk = (
+      p[:, self.index].astype(jnp.int32) * 37
+      + 101
+      + (s.data["pos"][:, 0, None, None, None] * 900).astype(jnp.int32)
+    ) % 256
     on = (jnp.arange(p.shape[0]) >= self.first)[:, None, None, None]
     view = jnp.where(on, junk.astype(jnp.uint8), p[:, self.index])
     return s.replace(obs={**s.obs, "pixels": p.at[:, self.index].set(view)})
@@ -160,8 +195,8 @@ def test_evaluated_missing_view_ignores_its_pixels():
   env = _ScrambleView(base, 1, first_world=2 * S * N)
   run = ev.make_evaluator(TINY, env, conds, S, N)
   r = jax.tree.map(np.asarray, run(params, jax.random.PRNGKey(3)))["returns"]
-  np.testing.assert_allclose(r[1], r[3], rtol=1e-6)       # missing: pixels do not matter
-  assert np.abs(r[0] - r[2]).max() > 1e-6                  # present: they do
+  np.testing.assert_allclose(r[1], r[3], rtol=1e-6)  # missing: pixels do not matter
+  assert np.abs(r[0] - r[2]).max() > 1e-6  # present: they do
   assert np.abs(r[0] - r[1]).max() > 1e-6
 
 
@@ -169,7 +204,7 @@ def test_evaluated_missing_view_ignores_its_pixels():
 
 
 def test_sweep_shapes_and_rounds():
-  S, E, N = 2, 3, 2                              # 3 episodes, 2 side by side -> 2 rounds
+  S, E, N = 2, 3, 2  # 3 episodes, 2 side by side -> 2 rounds
   conds = ev.expand_conditions("all", ("view1", "view2", "view3"))
   env = envs.make("toy/reach", num_envs=len(conds) * 2 * S * N, image_size=16, episode_length=6)
   params = _init_params(TINY, env, S)
@@ -180,13 +215,16 @@ def test_sweep_shapes_and_rounds():
     assert a.shape == (10, S, E) and not np.isnan(a).any()
   np.testing.assert_array_equal(r.lengths, 6)
   assert set(np.unique(r.success)) <= {0.0, 1.0}
-  assert (r.returns < 0).all()                   # toy reward is -distance
+  assert (r.returns < 0).all()  # toy reward is -distance
   # rounds: episodes of one world slot differ (later rounds start from new states)
   assert not np.allclose(r.returns[0, :, 0], r.returns[0, :, 2])
   rows = r.summary()
   assert len(rows) == 3 * 10
-  row = next(x for x in rows if x["condition"] == "full" and x["mode"] == "deterministic"
-             and x["metric"] == "episode_return")
+  row = next(
+    x
+    for x in rows
+    if x["condition"] == "full" and x["mode"] == "deterministic" and x["metric"] == "episode_return"
+  )
   np.testing.assert_allclose(row["per_seed"], r.returns[0].mean(-1), rtol=1e-6)
   with pytest.raises(ValueError, match="worlds"):
     ev.evaluate(params, TINY, env, "full", None, E, N)
@@ -203,35 +241,38 @@ def test_noisy_view_independent_of_env_state():
   assert a.observation_spec()["pixels"][0] == (3, 4, 16, 16, 3)
   key = jax.random.PRNGKey(0)
   sa = sb = jax.jit(a.reset)(key)
-  step_a = step_b = jax.jit(a.step)   # pure: two trajectories of one env object
+  step_a = step_b = jax.jit(a.step)  # pure: two trajectories of one env object
   noise, task_diff = [], 0.0
   for _ in range(7):
     np.testing.assert_array_equal(sa.obs["pixels"][:, 3], sb.obs["pixels"][:, 3])
     noise.append(np.asarray(sa.obs["pixels"][:, 3]))
-    task_diff += float(jnp.abs(sa.obs["pixels"][:, :3].astype(float)
-                               - sb.obs["pixels"][:, :3].astype(float)).sum())
+    task_diff += float(
+      jnp.abs(sa.obs["pixels"][:, :3].astype(float) - sb.obs["pixels"][:, :3].astype(float)).sum()
+    )
     sa = step_a(sa, jnp.ones((3, 4)))
     sb = step_b(sb, -jnp.ones((3, 4)))
-  assert task_diff > 0                            # the envs did differ
+  assert task_diff > 0  # the envs did differ
   assert all(np.abs(noise[t].astype(int) - noise[t + 1]).sum() > 0 for t in range(6))
-  assert not np.array_equal(noise[0][0], noise[0][1])   # worlds get different streams
+  assert not np.array_equal(noise[0][0], noise[0][1])  # worlds get different streams
   # bookkeeping: episode 0 steps 0..4, then episode 1 (auto-reset at step 5)
   np.testing.assert_array_equal(sa.info["noise_episode"], 1)
   np.testing.assert_array_equal(sa.info["noise_step"], 2)
   # the stream is a pure function of (seed, episode, step)
   stream = NoiseStream(16)
   np.testing.assert_array_equal(
-      stream.frames(sa.info["noise_seed"], sa.info["noise_episode"], sa.info["noise_step"]),
-      sa.obs["pixels"][:, 3])
+    stream.frames(sa.info["noise_seed"], sa.info["noise_episode"], sa.info["noise_step"]),
+    sa.obs["pixels"][:, 3],
+  )
   assert "noise_seed" not in a._inner(sa).info and a._inner(sa).obs["pixels"].shape[1] == 3
 
 
 def test_noisy_view_frame_stack():
-  env = NoisyView(envs.make("toy/reach", num_envs=2, image_size=16, frame_stack=2,
-                            episode_length=5))
+  env = NoisyView(
+    envs.make("toy/reach", num_envs=2, image_size=16, frame_stack=2, episode_length=5)
+  )
   s = jax.jit(env.reset)(jax.random.PRNGKey(0))
   p0 = s.obs["pixels"][:, 3]
-  np.testing.assert_array_equal(p0[..., :3], p0[..., 3:])    # first frame repeated
+  np.testing.assert_array_equal(p0[..., :3], p0[..., 3:])  # first frame repeated
   s1 = jax.jit(env.step)(s, jnp.zeros((2, 4)))
   np.testing.assert_array_equal(s1.obs["pixels"][:, 3, ..., :3], p0[..., 3:])  # newest last
 
@@ -244,7 +285,8 @@ def test_grad_cam_shapes():
   params = jax.tree.map(lambda x: x[0], _init_params(TINY, env, 1))
   s = jax.jit(env.reset)(jax.random.PRNGKey(0))
   cams, attn, feat = jax.jit(lambda p, x, q: analysis.grad_cam(p, TINY, x, q, "action:0"))(
-      params, s.obs["pixels"], s.obs["proprio"])
+    params, s.obs["pixels"], s.obs["proprio"]
+  )
   assert cams.shape == (2, 3, 7, 7) and feat.shape == (2, 3, 7, 7, 4)
   assert float(cams.min()) >= 0 and float(cams.max()) <= 1 + 1e-6
   np.testing.assert_allclose(attn.sum(-1), 1.0, atol=1e-5)
@@ -273,10 +315,14 @@ def test_load_run_params_match_checkpoint(trained_run):
 
 def test_eval_sweep_end_to_end(trained_run, tmp_path):
   out = tmp_path / "out"
-  assert eval_sweep.main([trained_run, "--episodes", "2", "--conditions", "all",
-                          "--modes", "both", "--out", str(out)]) == 0
+  assert (
+    eval_sweep.main(
+      [trained_run, "--episodes", "2", "--conditions", "all", "--modes", "both", "--out", str(out)]
+    )
+    == 0
+  )
   rows = eval_sweep.read_csv(str(out / "eval_e2e.csv"))
-  assert len(rows) == 5 * 2 * 3                  # conditions x modes x metrics
+  assert len(rows) == 5 * 2 * 3  # conditions x modes x metrics
   conds = {r["condition"] for r in rows}
   assert conds == {"full", "missing:view1", "missing:view2", "missing:view3", "missing:random"}
   for r in rows:
@@ -287,7 +333,7 @@ def test_eval_sweep_end_to_end(trained_run, tmp_path):
   assert eval_sweep.main([trained_run, "--episodes", "1", "--conditions", "full"]) == 0
   with open(os.path.join(trained_run, "eval.csv")) as f:
     assert len(list(csv.DictReader(f))) == 3
-  assert eval_sweep.main([str(tmp_path), "--episodes", "1"]) == 2   # not a run dir
+  assert eval_sweep.main([str(tmp_path), "--episodes", "1"]) == 2  # not a run dir
 
 
 def test_action_dependence_separates_open_loop_from_closed_loop(trained_run):
@@ -296,8 +342,9 @@ def test_action_dependence_separates_open_loop_from_closed_loop(trained_run):
   config, params, _ = run_io.load_run(trained_run)
   p = jax.tree.map(lambda x: x[0], params)
   env = run_io.make_eval_env(config, 2)
-  pix, prop = analysis.collect_observations(p, config, env, 4, jax.random.PRNGKey(0),
-                                      deterministic=False)
+  pix, prop = analysis.collect_observations(
+    p, config, env, 4, jax.random.PRNGKey(0), deterministic=False
+  )
   pix, prop = pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:])
   bias, spread = analysis.action_dependence(p, config, pix, prop)
   assert bias.shape == spread.shape == (env.action_size,)
@@ -305,8 +352,10 @@ def test_action_dependence_separates_open_loop_from_closed_loop(trained_run):
   actor = p["params"]["actor_critic"]["actor"]
   b = np.linspace(-0.3, 0.4, env.action_size).astype(np.float32)
   open_loop = jax.tree.map(lambda x: x, p)
-  open_loop["params"]["actor_critic"]["actor"] = {"kernel": jnp.zeros_like(actor["kernel"]),
-                                                  "bias": jnp.asarray(b)}
+  open_loop["params"]["actor_critic"]["actor"] = {
+    "kernel": jnp.zeros_like(actor["kernel"]),
+    "bias": jnp.asarray(b),
+  }
   bias0, spread0 = analysis.action_dependence(open_loop, config, pix, prop)
   np.testing.assert_array_equal(spread0, 0.0)
   np.testing.assert_allclose(bias0, b, rtol=1e-6)
@@ -314,26 +363,60 @@ def test_action_dependence_separates_open_loop_from_closed_loop(trained_run):
 
 def test_interpret_run_pngs(trained_run, tmp_path):
   paths = plot.interpret_run(trained_run, str(tmp_path), steps=4, num_envs=2, samples=2)
-  assert [os.path.basename(p) for p in paths] == ["attention_e2e.png", "gradcam_e2e.png",
-                                                  "policy_e2e.png"]
+  assert [os.path.basename(p) for p in paths] == [
+    "attention_e2e.png",
+    "gradcam_e2e.png",
+    "policy_e2e.png",
+  ]
   for p in paths:
     assert os.path.getsize(p) > 1000
 
 
 def test_cli_noisy_view_trains_with_a_4th_view(tmp_path):
   """``--noisy-view`` (flag alone) trains one iteration on V+1 views; config.json records it."""
-  argv = ["--env", "toy/reach", "--preset", "tiny", "--noisy-view", "--runs-dir", str(tmp_path),
-          "--name", "noisy", "--no-progress", "--num-envs", "2", "--num-steps", "8",
-          "--minibatch-size", "16", "--update-epochs", "1", "--episode-length", "4",
-          "--image-size", "16", "--crop-size", "16", "--mask-grid", "4", "--cnn-layers", "1",
-          "--cnn-channels", "4", "--latent-dim", "16", "--total-timesteps", "16"]
+  argv = [
+    "--env",
+    "toy/reach",
+    "--preset",
+    "tiny",
+    "--noisy-view",
+    "--runs-dir",
+    str(tmp_path),
+    "--name",
+    "noisy",
+    "--no-progress",
+    "--num-envs",
+    "2",
+    "--num-steps",
+    "8",
+    "--minibatch-size",
+    "16",
+    "--update-epochs",
+    "1",
+    "--episode-length",
+    "4",
+    "--image-size",
+    "16",
+    "--crop-size",
+    "16",
+    "--mask-grid",
+    "4",
+    "--cnn-layers",
+    "1",
+    "--cnn-channels",
+    "4",
+    "--latent-dim",
+    "16",
+    "--total-timesteps",
+    "16",
+  ]
   assert ppo_metaworld.main(argv) == 0
   run = os.path.join(str(tmp_path), "noisy")
   with open(os.path.join(run, "config.json")) as f:
     meta = json.load(f)
   assert meta["config"]["noisy_view"] is True
   assert meta["env_views"] == ["view1", "view2", "view3", NOISE_VIEW]
-  assert "noisy_view" not in meta["env_options"]        # a wrapper, not an envs.make option
+  assert "noisy_view" not in meta["env_options"]  # a wrapper, not an envs.make option
   assert run_io.run_uses_noisy_view(meta)
   with open(os.path.join(run, "metrics.csv")) as f:
     rows = list(csv.DictReader(f))

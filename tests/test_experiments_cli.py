@@ -1,4 +1,5 @@
 """CLI of experiments.ppo_metaworld (subprocesses): clear errors, run directory, Ctrl-C, resume."""
+
 from __future__ import annotations
 
 import csv
@@ -19,11 +20,12 @@ CMD = [sys.executable, "-m", "experiments.ppo_metaworld"]
 
 
 def cli(*args, timeout=120):
-  return subprocess.run(CMD + list(args), cwd=ROOT, capture_output=True, text=True,
-                        timeout=timeout)
+  return subprocess.run(CMD + list(args), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.parametrize("args, expect", [
+@pytest.mark.parametrize(
+  "args, expect",
+  [
     (["--algo", "sac"], ["mfsc", "ppo", "rad"]),
     (["--preset", "huge"], ["paper", "fast", "reproduction", "tiny"]),
     (["--algo", "ppo", "--no-bisim"], ["--no-bisim", "mfsc"]),
@@ -39,13 +41,14 @@ def cli(*args, timeout=120):
     (["--algo", "rad", "--act-view-dropout", "0.2"], ["act_view_dropout", "mfsc"]),
     (["--act-view-dropout", "0.2", "--act-view-dropout-unit", "world"], ["step", "episode"]),
     (["--act-view-dropout-unit", "episode"], ["act_view_dropout > 0"]),
-])
+  ],
+)
 def test_bad_input_fails_fast_without_traceback(args, expect, capsys):
   # In-process (the subprocess tests below cover the real entry point): an exception other than
   # argparse's exit would fail this test with its traceback.
   try:
     code = ppo_metaworld.main(args)
-  except SystemExit as e:           # argparse's usage errors
+  except SystemExit as e:  # argparse's usage errors
     code = e.code
   err = capsys.readouterr().err
   assert code == 2, err
@@ -55,11 +58,26 @@ def test_bad_input_fails_fast_without_traceback(args, expect, capsys):
 
 
 def test_unknown_task_and_view_name_the_valid_ones(tmp_path, capsys):
-  r = cli("--task", "drawer-open-wide", "--runs-dir", str(tmp_path))   # the real entry point
+  r = cli("--task", "drawer-open-wide", "--runs-dir", str(tmp_path))  # the real entry point
   assert r.returncode == 2 and "Traceback" not in r.stdout + r.stderr
   assert "unknown task 'drawer-open-wide'" in r.stderr and "valid tasks:" in r.stderr
-  assert ppo_metaworld.main(["--env", "toy/reach", "--preset", "tiny", "--views", "view1,top",
-                             "--runs-dir", str(tmp_path), "--name", "v"]) == 2
+  assert (
+    ppo_metaworld.main(
+      [
+        "--env",
+        "toy/reach",
+        "--preset",
+        "tiny",
+        "--views",
+        "view1,top",
+        "--runs-dir",
+        str(tmp_path),
+        "--name",
+        "v",
+      ]
+    )
+    == 2
+  )
   err = capsys.readouterr().err
   assert "top" in err and "view1, view2, view3" in err
   assert not os.path.exists(tmp_path / "v" / "config.json")  # nothing created before the env
@@ -74,13 +92,36 @@ def test_run_interrupt_and_resume(tmp_path):
   """Train toy/reach (rad) from the CLI, Ctrl-C after the first logged iteration, resume."""
   runs, cache = tmp_path / "runs", tmp_path / "xla"
   batch = 4 * 8
-  common = ["--env", "toy/reach", "--preset", "tiny", "--algo", "rad", "--seeds", "2",
-            "--num-envs", "4", "--num-steps", "8", "--minibatch-size", "16",
-            "--runs-dir", str(runs),
-            "--no-progress", "--compile-cache", str(cache), "--checkpoint-every", "0"]
-  proc = subprocess.Popen(CMD + common + ["--name", "demo", "--total-timesteps",
-                                          str(1000 * batch)],
-                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  common = [
+    "--env",
+    "toy/reach",
+    "--preset",
+    "tiny",
+    "--algo",
+    "rad",
+    "--seeds",
+    "2",
+    "--num-envs",
+    "4",
+    "--num-steps",
+    "8",
+    "--minibatch-size",
+    "16",
+    "--runs-dir",
+    str(runs),
+    "--no-progress",
+    "--compile-cache",
+    str(cache),
+    "--checkpoint-every",
+    "0",
+  ]
+  proc = subprocess.Popen(
+    CMD + common + ["--name", "demo", "--total-timesteps", str(1000 * batch)],
+    cwd=ROOT,
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+  )
   run_dir = runs / "demo"
   metrics = run_dir / "metrics.csv"
   deadline = time.time() + 240
@@ -100,14 +141,30 @@ def test_run_interrupt_and_resume(tmp_path):
   assert steps and max(steps) == done
   assert any(f.startswith("events") for f in os.listdir(run_dir / "tb"))
   # Resume: one more iteration than were done, from the saved config.
-  r = cli("--resume", str(run_dir), "--total-timesteps", str((done + 1) * batch),
-          "--no-progress", "--compile-cache", str(cache), timeout=240)
+  r = cli(
+    "--resume",
+    str(run_dir),
+    "--total-timesteps",
+    str((done + 1) * batch),
+    "--no-progress",
+    "--compile-cache",
+    str(cache),
+    timeout=240,
+  )
   assert r.returncode == 0, r.stdout + r.stderr
   assert f"resumed from iteration {done}" in r.stdout
   rows = _rows(metrics)
   assert len(rows) == 2 * (done + 1) and rows[-1]["iteration"] == str(done + 1)
-  for k in ("env_steps", "episode_return", "success_rate", "loss", "loss_ppo", "value_loss",
-            "approx_kl", "sps"):
+  for k in (
+    "env_steps",
+    "episode_return",
+    "success_rate",
+    "loss",
+    "loss_ppo",
+    "value_loss",
+    "approx_kl",
+    "sps",
+  ):
     assert k in rows[0], k
   for row in rows:
     for k in ("loss", "loss_ppo", "value_loss", "approx_kl"):

@@ -1,4 +1,5 @@
 """mfsc_jax.losses against plain numpy references."""
+
 import math
 
 import jax
@@ -30,8 +31,9 @@ def test_cosine_distance_matrix():
   np.testing.assert_allclose(np.diag(g), 0.0, atol=1e-5)
 
 
-@pytest.mark.parametrize("gamma,delta,c_r,c_t", [(0.99, 1.0, None, None), (0.9, 0.05, None, None),
-                                                 (0.99, 1.0, 0.5, 0.3)])
+@pytest.mark.parametrize(
+  "gamma,delta,c_r,c_t", [(0.99, 1.0, None, None), (0.9, 0.05, None, None), (0.99, 1.0, 0.5, 0.3)]
+)
 def test_bisimulation_loss_matches_double_loop(gamma, delta, c_r, c_t):
   rng = np.random.default_rng(1)
   b = 9
@@ -46,8 +48,8 @@ def test_bisimulation_loss_matches_double_loop(gamma, delta, c_r, c_t):
       total += _huber((1 - _cos(z[i], z[j])) - target, delta)
   ref = total / (b * b)
   got = jax.jit(L.bisimulation_loss, static_argnames=("gamma", "delta", "c_r", "c_t"))(
-      jnp.asarray(z), jnp.asarray(r), jnp.asarray(nxt), gamma=gamma, delta=delta, c_r=c_r,
-      c_t=c_t)
+    jnp.asarray(z), jnp.asarray(r), jnp.asarray(nxt), gamma=gamma, delta=delta, c_r=c_r, c_t=c_t
+  )
   np.testing.assert_allclose(float(got), ref, rtol=1e-5, atol=1e-6)
 
 
@@ -68,8 +70,9 @@ def test_latent_reconstruction_loss():
   got = L.latent_reconstruction_loss(jnp.asarray(pred), jnp.asarray(target))
   np.testing.assert_allclose(float(got), ref, rtol=1e-5)
   np.testing.assert_allclose(float(L.latent_reconstruction_loss(pred, 2 * pred)), 0.0, atol=1e-6)
-  gp, gt = jax.grad(L.latent_reconstruction_loss, argnums=(0, 1))(jnp.asarray(pred),
-                                                                 jnp.asarray(target))
+  gp, gt = jax.grad(L.latent_reconstruction_loss, argnums=(0, 1))(
+    jnp.asarray(pred), jnp.asarray(target)
+  )
   assert np.all(np.asarray(gt) == 0.0) and np.any(np.asarray(gp) != 0.0)
 
 
@@ -94,10 +97,11 @@ def test_gaussian_log_prob_and_entropy():
   np.testing.assert_allclose(L.gaussian_log_prob(mean, log_std, act), ref, rtol=1e-5, atol=1e-5)
   ent = np.asarray(L.gaussian_entropy(log_std, (7,)))
   assert ent.shape == (7,)
-  np.testing.assert_allclose(ent, np.sum(0.5 * np.log(2 * np.pi * np.e * std ** 2)), rtol=1e-5)
+  np.testing.assert_allclose(ent, np.sum(0.5 * np.log(2 * np.pi * np.e * std**2)), rtol=1e-5)
   assert L.gaussian_entropy(jnp.zeros(4)).shape == ()
-  np.testing.assert_allclose(float(L.gaussian_entropy(jnp.zeros(4))),
-                             4 * 0.5 * math.log(2 * math.pi * math.e), rtol=1e-6)
+  np.testing.assert_allclose(
+    float(L.gaussian_entropy(jnp.zeros(4))), 4 * 0.5 * math.log(2 * math.pi * math.e), rtol=1e-6
+  )
 
 
 def _ppo_ref(lp, olp, adv, v, vt, ent, clip_eps, vc, ec, norm):
@@ -107,8 +111,14 @@ def _ppo_ref(lp, olp, adv, v, vt, ent, clip_eps, vc, ec, norm):
   pl = -np.mean(np.minimum(ratio * adv, np.clip(ratio, 1 - clip_eps, 1 + clip_eps) * adv))
   vl = np.mean((v - vt) ** 2)
   e = np.mean(ent)
-  return (pl + vc * vl - ec * e, pl, vl, e, np.mean((ratio - 1) - np.log(ratio)),
-          np.mean(np.abs(ratio - 1) > clip_eps))
+  return (
+    pl + vc * vl - ec * e,
+    pl,
+    vl,
+    e,
+    np.mean((ratio - 1) - np.log(ratio)),
+    np.mean(np.abs(ratio - 1) > clip_eps),
+  )
 
 
 @pytest.mark.parametrize("norm,ec", [(True, 0.0), (False, 0.01)])
@@ -120,15 +130,25 @@ def test_ppo_loss_matches_numpy(norm, ec):
   adv = (rng.normal(size=n) * 2 + 0.5).astype(np.float32)
   v, vt = rng.normal(size=(2, n)).astype(np.float32)
   ent = rng.normal(size=n).astype(np.float32)
-  loss, m = jax.jit(L.ppo_loss, static_argnames=("clip_eps", "value_coef", "entropy_coef",
-                                                  "normalize_advantages"))(
-      lp, olp, adv, v, vt, ent, clip_eps=0.2, value_coef=0.5, entropy_coef=ec,
-      normalize_advantages=norm)
+  loss, m = jax.jit(
+    L.ppo_loss, static_argnames=("clip_eps", "value_coef", "entropy_coef", "normalize_advantages")
+  )(
+    lp,
+    olp,
+    adv,
+    v,
+    vt,
+    ent,
+    clip_eps=0.2,
+    value_coef=0.5,
+    entropy_coef=ec,
+    normalize_advantages=norm,
+  )
   ref = _ppo_ref(lp, olp, adv, v, vt, ent, 0.2, 0.5, ec, norm)
-  got = (loss, m["policy_loss"], m["value_loss"], m["entropy"], m["approx_kl"],
-         m["clip_fraction"])
-  np.testing.assert_allclose(np.array(got, np.float64), np.array(ref, np.float64), rtol=2e-5,
-                             atol=1e-6)
+  got = (loss, m["policy_loss"], m["value_loss"], m["entropy"], m["approx_kl"], m["clip_fraction"])
+  np.testing.assert_allclose(
+    np.array(got, np.float64), np.array(ref, np.float64), rtol=2e-5, atol=1e-6
+  )
   assert 0 < float(m["clip_fraction"]) < 1 and float(m["approx_kl"]) > 0
   # gradients flow to log_prob and value only
   g = jax.grad(lambda *a: L.ppo_loss(*a)[0], argnums=(0, 1, 2, 3, 4))(lp, olp, adv, v, vt, ent)
@@ -144,9 +164,9 @@ def _gae_ref(r, v, d, tr, last, gamma, lam):
     acc = 0.0
     for t in reversed(range(t_len)):
       nv = last[j] if t == t_len - 1 else v[t + 1, j]
-      if tr[t, j]:        # time limit: no successor available -> no signal from this step
+      if tr[t, j]:  # time limit: no successor available -> no signal from this step
         acc = 0.0
-      elif d[t, j]:       # true termination: bootstrap 0, do not carry the next episode
+      elif d[t, j]:  # true termination: bootstrap 0, do not carry the next episode
         acc = r[t, j] - v[t, j]
       else:
         acc = r[t, j] + gamma * nv - v[t, j] + gamma * lam * acc
@@ -169,7 +189,8 @@ def test_gae_matches_numpy_loop(with_truncation):
     d[7, 1] = tr[7, 1] = 1.0  # explicit truncations, incl. the last step
     d[-1, 2] = tr[-1, 2] = 1.0
   adv, ret = jax.jit(L.gae, static_argnames=("gamma", "lam"))(
-      r, v, d, tr, last, gamma=0.99, lam=0.95)
+    r, v, d, tr, last, gamma=0.99, lam=0.95
+  )
   ref_adv, ref_ret = _gae_ref(r, v, d, tr, last, 0.99, 0.95)
   np.testing.assert_allclose(adv, ref_adv, rtol=1e-4, atol=1e-5)
   np.testing.assert_allclose(ret, ref_ret, rtol=1e-4, atol=1e-5)
@@ -184,6 +205,12 @@ def test_gae_no_dones_is_discounted_lambda_return():
   v = np.zeros((4, 1), np.float32)
   z = np.zeros((4, 1), np.float32)
   _, ret = L.gae(r, v, z, z, np.array([10.0], np.float32), gamma=0.5, lam=1.0)
-  np.testing.assert_allclose(np.asarray(ret)[:, 0], [1 + .5 + .25 + .125 + 10 * .0625,
-                                                    1 + .5 + .25 + 10 * .125,
-                                                    1 + .5 + 10 * .25, 1 + 10 * .5])
+  np.testing.assert_allclose(
+    np.asarray(ret)[:, 0],
+    [
+      1 + 0.5 + 0.25 + 0.125 + 10 * 0.0625,
+      1 + 0.5 + 0.25 + 10 * 0.125,
+      1 + 0.5 + 10 * 0.25,
+      1 + 10 * 0.5,
+    ],
+  )

@@ -1,4 +1,5 @@
 """Cube masking, patch application and augmentations (mfsc_jax.masking)."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,8 +40,7 @@ def test_cube_mask_is_roughly_uniform():
 def test_apply_patch_mask_shared_across_views(size):
   b, v, c, g = 3, 3, 6, 12
   mask = cube_mask(jax.random.PRNGKey(4), batch=b, grid=g, ratio=0.8)
-  x = jnp.asarray(np.random.default_rng(0).uniform(0.1, 1.0, (b, v, size, size, c)),
-                  jnp.float32)
+  x = jnp.asarray(np.random.default_rng(0).uniform(0.1, 1.0, (b, v, size, size, c)), jnp.float32)
   y = np.asarray(jax.jit(M.apply_patch_mask)(x, mask))
   assert y.shape == x.shape and y.dtype == x.dtype
   zero = y == 0.0
@@ -87,7 +87,7 @@ def test_view_dropout_never_all_missing():
   assert np.all(present.any(axis=1))
   # rows that would have lost all views keep exactly one
   assert np.any(present.sum(axis=1) == 1)
-  np.testing.assert_allclose(present.mean(), 1 - 0.5 + 0.5 ** 3 / 3, atol=0.02)
+  np.testing.assert_allclose(present.mean(), 1 - 0.5 + 0.5**3 / 3, atol=0.02)
   always = np.asarray(vd(jax.random.PRNGKey(7), batch=100, num_views=3, p=1.0))
   np.testing.assert_array_equal(always.sum(axis=1), 1)
   never = np.asarray(vd(jax.random.PRNGKey(7), batch=100, num_views=3, p=0.0))
@@ -105,8 +105,10 @@ def test_sometimes_one_view_missing():
   lost = 3 - present.sum(axis=1)
   assert set(lost.tolist()) == {0, 1}
   np.testing.assert_allclose(lost.mean(), 0.3, atol=0.04)
-  np.testing.assert_allclose(np.bincount(np.argmin(present[lost == 1], axis=1)) / (lost == 1).sum(),
-                             1 / 3, atol=0.06)
+  np.testing.assert_allclose(
+    np.bincount(np.argmin(present[lost == 1], axis=1)) / (lost == 1).sum(), 1 / 3, atol=0.06
+  )
   assert np.asarray(M.sometimes_one_view_missing(jax.random.PRNGKey(9), 50, 3, 0.0)).all()
-  assert (np.asarray(M.sometimes_one_view_missing(jax.random.PRNGKey(9), 50, 3, 1.0))
-          .sum(axis=1) == 2).all()
+  assert (
+    np.asarray(M.sometimes_one_view_missing(jax.random.PRNGKey(9), 50, 3, 1.0)).sum(axis=1) == 2
+  ).all()

@@ -1,4 +1,5 @@
 """experiments.matrix: the protocol's programs, what runs next, keeping a run."""
+
 import csv
 import json
 import os
@@ -14,8 +15,21 @@ def _pixel_run(root, name, task, algo, first_seed, steps=4_000_000, seeds=2, **c
   os.makedirs(d)
   env = task if task.startswith("ant") else f"metaworld/{task}"
   with open(os.path.join(d, "config.json"), "w") as f:
-    json.dump({"config": {"env": env, "algo": algo, "seed": 0, "first_seed": first_seed,
-                          "num_envs": 128, "num_steps": 32, "dyn": False, **cfg}}, f)
+    json.dump(
+      {
+        "config": {
+          "env": env,
+          "algo": algo,
+          "seed": 0,
+          "first_seed": first_seed,
+          "num_envs": 128,
+          "num_steps": 32,
+          "dyn": False,
+          **cfg,
+        }
+      },
+      f,
+    )
   with open(os.path.join(d, "metrics.csv"), "w", newline="") as f:
     w = csv.writer(f)
     w.writerow(["iteration", "env_steps", "seed", "episodes", "success_rate", "episode_return"])
@@ -26,8 +40,9 @@ def _pixel_run(root, name, task, algo, first_seed, steps=4_000_000, seeds=2, **c
 
 @pytest.fixture
 def with_preset(monkeypatch):
-  monkeypatch.setitem(config_lib.PRESETS, matrix.PRESET, dict(config_lib.PRESETS["fast"],
-                                                             num_envs=128))
+  monkeypatch.setitem(
+    config_lib.PRESETS, matrix.PRESET, dict(config_lib.PRESETS["fast"], num_envs=128)
+  )
 
 
 def test_programs_follow_the_protocol_order_two_seed_keys_each():
@@ -35,8 +50,11 @@ def test_programs_follow_the_protocol_order_two_seed_keys_each():
   names = [p.name for p in progs]
   assert len(names) == len(set(names))
   # mfsc first on every task (window-open first), then rad, then ppo; keys 0-1 then 2-3
-  assert names[:3] == ["window-open.mfsc.keys0-1", "window-open.mfsc.keys2-3",
-                       "drawer-close.mfsc.keys0-1"]
+  assert names[:3] == [
+    "window-open.mfsc.keys0-1",
+    "window-open.mfsc.keys2-3",
+    "drawer-close.mfsc.keys0-1",
+  ]
   arms = [p.arm.name for p in progs]
   assert arms.index("RAD") == 12 and arms.index("PPO") == 24
   assert {p.task for p in progs if p.arm.name.startswith("MFSC w/o")} == {"box-close"}
@@ -55,12 +73,14 @@ def test_every_program_is_a_valid_command(with_preset, capsys):
   assert "first_seed" in out
 
 
-def test_next_needs_the_recipe_then_skips_kept_and_held_back_programs(tmp_path, with_preset,
-                                                                       monkeypatch):
+def test_next_needs_the_recipe_then_skips_kept_and_held_back_programs(
+  tmp_path, with_preset, monkeypatch
+):
   runs, cal = str(tmp_path / "runs"), str(tmp_path / "cal")
   # a copy without the preset (deleting and restoring the key would reorder the real dict)
-  monkeypatch.setattr(config_lib, "PRESETS",
-                      {k: v for k, v in config_lib.PRESETS.items() if k != matrix.PRESET})
+  monkeypatch.setattr(
+    config_lib, "PRESETS", {k: v for k, v in config_lib.PRESETS.items() if k != matrix.PRESET}
+  )
   prog, why = matrix.next_program(runs, cal)
   assert prog is None and "recipe is not chosen" in why
   monkeypatch.setitem(config_lib.PRESETS, matrix.PRESET, config_lib.PRESETS["fast"])
@@ -69,8 +89,9 @@ def test_next_needs_the_recipe_then_skips_kept_and_held_back_programs(tmp_path, 
   # a one-seed run of key 0 leaves key 1 of that program
   _pixel_run(runs, "k0", "window-open", "mfsc", 0, seeds=1)
   prog = matrix.next_program(runs, cal)[0]
-  assert prog.name == "window-open.mfsc.keys1-1" and prog.argv()[prog.argv().index(
-      "--seeds") + 1] == "1"
+  assert (
+    prog.name == "window-open.mfsc.keys1-1" and prog.argv()[prog.argv().index("--seeds") + 1] == "1"
+  )
   _pixel_run(runs, "k1", "window-open", "mfsc", 1, seeds=1)
   assert matrix.next_program(runs, cal)[0].name == "window-open.mfsc.keys2-3"
   # an incomplete run still holds its keys: it is resumed, not started again
@@ -97,7 +118,8 @@ def _calibration_run(root, task, shape, seed, success):
 
 
 def test_next_is_provisional_until_the_calibration_decides_and_refuses_another_recipe(
-    tmp_path, capsys):
+  tmp_path, capsys
+):
   runs, cal = str(tmp_path / "runs"), str(tmp_path / "cal")
   assert matrix.preset_shape() == "e128"
   prog, why = matrix.next_program(runs, cal)
@@ -132,8 +154,7 @@ def test_held_back_reads_the_calibration_verdicts(tmp_path):
 
 def test_keep_copies_config_rounded_metrics_and_run_info(tmp_path):
   src = _pixel_run(str(tmp_path / "runs"), "window-open.mfsc.keys0-1", "window-open", "mfsc", 0)
-  out = matrix.keep(src, str(tmp_path / "kept"), "NVIDIA H100 80GB HBM3", "abc1234",
-                    "2026-12-24")
+  out = matrix.keep(src, str(tmp_path / "kept"), "NVIDIA H100 80GB HBM3", "abc1234", "2026-12-24")
   assert os.path.basename(out) == "window-open.mfsc.keys0-1"
   with open(os.path.join(out, "run.json")) as f:
     assert json.load(f)["device"] == "NVIDIA H100 80GB HBM3"

@@ -8,6 +8,7 @@ Tolerances (float32 MJX-Warp vs float64 C MuJoCo, same model):
 * first 3 steps vs native metaworld (same actions): obs 5e-3, reward 0.05 (v2 rewards in [0, 10]);
 * 50 identical random actions vs native mj_step on the same MjModel: hand 5e-3 m, object dofs 1e-2.
 """
+
 import copy
 
 import numpy as np
@@ -51,8 +52,15 @@ def pix():
 def test_registry_and_bad_options():
   for t in mw_tasks.TASKS:
     assert f"metaworld/{t}" in envs.registered()
-  bad = [dict(image_size=100), dict(views=("view9",)), dict(views=()), dict(task_sampling="x"),
-         dict(episode_length=0), dict(num_envs=0), dict(solver_iterations=0)]
+  bad = [
+    dict(image_size=100),
+    dict(views=("view9",)),
+    dict(views=()),
+    dict(task_sampling="x"),
+    dict(episode_length=0),
+    dict(num_envs=0),
+    dict(solver_iterations=0),
+  ]
   for kw in bad:
     kw = {"num_envs": 1, **kw}
     with pytest.raises(ValueError):
@@ -96,9 +104,9 @@ def test_reset_per_world_keys(drawer):
   assert env.reset_accepts_world_keys
   key = jax.random.PRNGKey(3)
   keys = jax.random.split(key, B)
-  s1, s2 = reset(key), reset(keys)   # one new (small) compile: the (B, 2) key variant
+  s1, s2 = reset(key), reset(keys)  # one new (small) compile: the (B, 2) key variant
   jax.tree.map(np.testing.assert_array_equal, s1, s2)
-  sw = reset(keys[::-1])             # same shape: no compile
+  sw = reset(keys[::-1])  # same shape: no compile
   assert not np.array_equal(s2.obs["state"][0], s2.obs["state"][1])
   for a, b in ((s2.obs, sw.obs), (s2.info, sw.info), (s2.data.qpos, sw.data.qpos)):
     jax.tree.map(lambda x, y: np.testing.assert_array_equal(x, np.asarray(y)[::-1]), a, b)
@@ -159,8 +167,9 @@ def test_reset_and_first_step_other_tasks(task):
   if task == "peg-unplug-side":
     keep[7:11] = False
   for w in range(B):
-    nenv = native.make_native(env.spec.mw_name, seed=0,
-                              task_index=_task_index(env, s.info["episode"]["rand_vec"][w]))
+    nenv = native.make_native(
+      env.spec.mw_name, seed=0, task_index=_task_index(env, s.info["episode"]["rand_vec"][w])
+    )
     nobs, _ = nenv.reset()
     np.testing.assert_allclose(np.asarray(s.obs["state"][w]), nobs, atol=2e-3)
     nobs1, nr, _, _, ninfo = nenv.step(a[w])
@@ -194,8 +203,9 @@ def test_physics_parity_vs_native_mujoco(drawer):
     s = step(s, jnp.asarray(acts[k]))
     for w, (mm, d) in enumerate(natives):
       a = acts[k, w]
-      d.mocap_pos[0] = np.clip(d.mocap_pos[0] + 0.01 * a[:3], env.spec.mocap_low,
-                               env.spec.mocap_high)
+      d.mocap_pos[0] = np.clip(
+        d.mocap_pos[0] + 0.01 * a[:3], env.spec.mocap_low, env.spec.mocap_high
+      )
       d.mocap_quat[0] = (1, 0, 1, 0)
       d.ctrl[:] = (a[3], -a[3])
       for _ in range(5):
@@ -262,7 +272,7 @@ def test_reset_frame_is_rendered_with_the_cameras_in_place(pix):
   s1 = step(s0, jnp.zeros((B, 4)))
   p0 = np.asarray(s0.obs["pixels"], np.float32)
   p1 = np.asarray(s1.obs["pixels"], np.float32)
-  assert p0.std(axis=(2, 3)).min() > 10     # each view shows a scene, not one colour
+  assert p0.std(axis=(2, 3)).min() > 10  # each view shows a scene, not one colour
   assert np.abs(p0 - p1).mean(axis=(0, 2, 3, 4)).max() < 8
 
 
@@ -278,8 +288,10 @@ def test_pixels_show_each_worlds_placement(pix):
   bid = env.model.moved_body_id
   for w in range(B):
     agree = {}
-    for name, body_pos in (("placed", np.asarray(s.info["episode"]["body_pos"][w])),
-                           ("xml", env.mj_model.body_pos[bid])):
+    for name, body_pos in (
+      ("placed", np.asarray(s.info["episode"]["body_pos"][w])),
+      ("xml", env.mj_model.body_pos[bid]),
+    ):
       mm = copy.copy(env.mj_model)
       mm.body_pos[bid] = body_pos
       d = mujoco.MjData(mm)
@@ -289,4 +301,4 @@ def test_pixels_show_each_worlds_placement(pix):
       ref = _baseline(mm, [d], env.views, size, size)[2][0]
       agree[name] = (ref == seg[w]).mean(axis=(1, 2))
     assert agree["placed"].min() > 0.99, agree
-    assert agree["xml"].min() < 0.98, agree   # the placement is visible: the check can fail
+    assert agree["xml"].min() < 0.98, agree  # the placement is visible: the check can fail

@@ -3,6 +3,7 @@
 CPU compile time dominates here, so modules are initialised once per config (module-scoped
 fixtures) and applied through one jitted function per config.
 """
+
 import dataclasses
 
 import jax
@@ -142,8 +143,9 @@ def test_masked_view_pixels_do_not_matter(enc):
   px3 = px.at[:, 0].set(other[:, 0])
   assert not np.allclose(enc.apply(enc.params, px3, vm, PROP).fused, o1.fused)
   # and without the mask, view 1 matters
-  assert not np.allclose(enc.apply(enc.params, px, ALL, PROP).fused,
-                         enc.apply(enc.params, px2, ALL, PROP).fused)
+  assert not np.allclose(
+    enc.apply(enc.params, px, ALL, PROP).fused, enc.apply(enc.params, px2, ALL, PROP).fused
+  )
 
 
 def test_mask_token_only_acts_on_masked_views(enc):
@@ -181,8 +183,9 @@ def test_mean_fusion_is_mean_of_views(mean):
   np.testing.assert_allclose(mix[:, :, 1:, 1:], np.broadcast_to(np.eye(3), mix[:, :, 1:, 1:].shape))
   vm = ALL.at[:, 0].set(False)
   out = mean.apply(mean.params, _pixels(7), vm, PROP)
-  np.testing.assert_allclose(out.tokens[:, 1], jnp.broadcast_to(
-      mean.params["params"]["fusion"]["mask_token"], (B, 128)))
+  np.testing.assert_allclose(
+    out.tokens[:, 1], jnp.broadcast_to(mean.params["params"]["fusion"]["mask_token"], (B, 128))
+  )
 
 
 def test_fusion_transformer_params_and_attention():
@@ -207,7 +210,8 @@ def test_view_order_matters_through_positional_embedding(att):
   px = _pixels(8)
   params = jax.tree.map(lambda x: x, att.params)
   params["params"]["fusion"]["pos_embedding"] = jax.random.normal(
-      jax.random.PRNGKey(2), (V + 1, 128))
+    jax.random.PRNGKey(2), (V + 1, 128)
+  )
   t1 = att.apply(params, px, ALL, PROP).fused
   t2 = att.apply(params, px[:, ::-1], ALL, PROP).fused
   assert not np.allclose(t1, t2, atol=1e-4)
@@ -220,9 +224,10 @@ def heads():
   tokens = jax.random.normal(jax.random.PRNGKey(2), (B, V + 1, 128))
   out = {}
   for name, mod, args, key in (
-      ("pred", N.PredictionHead(), (tokens,), _key(0)),
-      ("dyn", N.DynamicsEnsemble(num_members=5), (z, a), jax.random.PRNGKey(0)),  # legacy key
-      ("ac", N.ActorCritic(A), (z,), _key(0))):
+    ("pred", N.PredictionHead(), (tokens,), _key(0)),
+    ("dyn", N.DynamicsEnsemble(num_members=5), (z, a), jax.random.PRNGKey(0)),  # legacy key
+    ("ac", N.ActorCritic(A), (z,), _key(0)),
+  ):
     out[name] = (mod, jax.jit(mod.init)(key, *args), jax.jit(mod.apply), args)
   return out
 
@@ -249,8 +254,10 @@ def test_heads(heads):
     assert any(np.array_equal(s2[i], preds[k, i]) for k in range(5))
   per_row_fn = jax.jit(jax.vmap(lambda k: sample_member(k, preds_j, per_sample=True)))
   per_row = np.asarray(per_row_fn(jax.random.split(jax.random.PRNGKey(5), 20)))
-  rows_mixed = [len({next(k for k in range(5) if np.array_equal(r[i], preds[k, i]))
-                     for i in range(B)}) for r in per_row]
+  rows_mixed = [
+    len({next(k for k in range(5) if np.array_equal(r[i], preds[k, i])) for i in range(B)})
+    for r in per_row
+  ]
   assert max(rows_mixed) > 1  # per-sample draws pick different members within a batch
   sample = jax.jit(jax.vmap(N.sample_member, in_axes=(0, None)))
   picks = np.asarray(sample(jax.random.split(jax.random.PRNGKey(4), 40), preds_j))
@@ -272,7 +279,8 @@ def test_jit_vmap_and_determinism(att, heads):
   jitted = att.apply(att.params, px, vm, PROP)
   # vmap over an extra leading axis of the inputs (e.g. seeds x batch)
   vout = jax.jit(jax.vmap(att.module.apply, in_axes=(None, 0, 0, None)))(
-      att.params, jnp.stack([px, px[::-1]]), jnp.stack([vm, vm[::-1]]), PROP)
+    att.params, jnp.stack([px, px[::-1]]), jnp.stack([vm, vm[::-1]]), PROP
+  )
   assert vout.fused.shape == (2, B, 128)
   np.testing.assert_allclose(vout.fused[0], jitted.fused, atol=1e-5)
   # fixed key -> identical parameters and outputs; another key -> other parameters
@@ -280,8 +288,10 @@ def test_jit_vmap_and_determinism(att, heads):
   jax.tree.map(np.testing.assert_array_equal, att.params, again.params)
   for a, b in zip(jitted, att.apply(again.params, px, vm, PROP)):
     np.testing.assert_array_equal(a, b)
-  assert not np.allclose(_Enc(SMALL, seed=1).params["params"]["fusion"]["pos_embedding"],
-                         att.params["params"]["fusion"]["pos_embedding"])
+  assert not np.allclose(
+    _Enc(SMALL, seed=1).params["params"]["fusion"]["pos_embedding"],
+    att.params["params"]["fusion"]["pos_embedding"],
+  )
   # heads: jitted apply == vmapped apply
   for mod, p, apply, args in heads.values():
     ref = apply(p, *args)
@@ -302,7 +312,7 @@ def _jaxpr_ops(jaxpr, out=None):
   for e in jaxpr.eqns:
     out += [(e.primitive.name, str(v.aval.dtype)) for v in e.outvars]
     for p in e.params.values():
-      for sub in (p if isinstance(p, (tuple, list)) else (p,)):
+      for sub in p if isinstance(p, (tuple, list)) else (p,):
         if hasattr(sub, "jaxpr") and hasattr(sub.jaxpr, "eqns"):
           _jaxpr_ops(sub.jaxpr, out)
         elif hasattr(sub, "eqns"):
@@ -316,20 +326,23 @@ def test_bfloat16_compute_close_to_float32(att):
   relative): fused (unit vectors) 1e-2 abs and cosine > 0.999; tokens (LayerNorm-ed, O(1))
   0.1 abs; attention weights 2e-2 abs (measured: 3e-3, 2.4e-2, 5e-3)."""
   bf = jnp.bfloat16
-  cfg = dataclasses.replace(SMALL, view=dataclasses.replace(SMALL.view, dtype=bf),
-                            transformer=dataclasses.replace(SMALL.transformer, dtype=bf),
-                            fused=N.FusedStateConfig(dtype=bf))
+  cfg = dataclasses.replace(
+    SMALL,
+    view=dataclasses.replace(SMALL.view, dtype=bf),
+    transformer=dataclasses.replace(SMALL.transformer, dtype=bf),
+    fused=N.FusedStateConfig(dtype=bf),
+  )
   module = N.MFSCEncoder(cfg)
   px, vm = _pixels(3), ALL.at[0, 1].set(False)
   ref = att.apply(att.params, px, vm, PROP)
-  out = jax.jit(module.apply)(att.params, px, vm, PROP)          # the one new compile
+  out = jax.jit(module.apply)(att.params, px, vm, PROP)  # the one new compile
   for x in out:
     assert x.dtype == jnp.float32
   np.testing.assert_allclose(out.fused, ref.fused, atol=1e-2)
   assert np.all(np.sum(np.asarray(out.fused) * np.asarray(ref.fused), -1) > 0.999)
   np.testing.assert_allclose(out.tokens, ref.tokens, atol=0.1)
   np.testing.assert_allclose(out.attention, ref.attention, atol=2e-2)
-  np.testing.assert_allclose(out.attention.sum(-1), 1.0, atol=1e-5)   # float32 softmax
+  np.testing.assert_allclose(out.attention.sum(-1), 1.0, atol=1e-5)  # float32 softmax
   ops = _jaxpr_ops(jax.make_jaxpr(module.apply)(att.params, px, vm, PROP).jaxpr)
   assert ("conv_general_dilated", "bfloat16") in ops and ("dot_general", "bfloat16") in ops
   assert ("conv_general_dilated", "float32") not in ops
@@ -339,9 +352,11 @@ def test_bfloat16_compute_close_to_float32(att):
   # heads: float32 outputs with bf16 compute (shapes only, no compile)
   z = jnp.zeros((B, 128))
   a = jnp.zeros((B, A))
-  for mod, args in ((N.ActorCritic(A, N.ActorCriticConfig(dtype=bf)), (z,)),
-                    (N.PredictionHead(N.PredictionHeadConfig(dtype=bf)), (z,)),
-                    (N.DynamicsEnsemble(2, N.DynamicsConfig(dtype=bf)), (z, a))):
+  for mod, args in (
+    (N.ActorCritic(A, N.ActorCriticConfig(dtype=bf)), (z,)),
+    (N.PredictionHead(N.PredictionHeadConfig(dtype=bf)), (z,)),
+    (N.DynamicsEnsemble(2, N.DynamicsConfig(dtype=bf)), (z, a)),
+  ):
     p = jax.eval_shape(mod.init, _key(0), *args)
     assert {x.dtype for x in jax.tree.leaves(p)} == {jnp.dtype(jnp.float32)}
     for y in jax.tree.leaves(jax.eval_shape(mod.apply, p, *args)):
@@ -371,13 +386,14 @@ def test_standardized_heads_read_running_statistics_and_do_not_train_them():
   c0, b = 1e-4, float(n)
   bm, bv = np.asarray(z0).mean(0), np.asarray(z0).var(0)
   m_ref = bm * b / (c0 + b)
-  v_ref = (1.0 * c0 + bv * b + bm ** 2 * c0 * b / (c0 + b)) / (c0 + b)
+  v_ref = (1.0 * c0 + bv * b + bm**2 * c0 * b / (c0 + b)) / (c0 + b)
   np.testing.assert_allclose(np.asarray(hn["mean"]), m_ref, rtol=1e-5)
   np.testing.assert_allclose(np.asarray(hn["var"]), v_ref, rtol=1e-4)
   assert float(hn["count"]) == pytest.approx(c0 + b)
 
-  z = jnp.asarray(np.asarray(z0) + rng.normal(size=(n, d)) * np.r_[[0.05] * (d - 1), [5.0]],
-                  jnp.float32)  # the last feature far outside the statistics: clipped
+  z = jnp.asarray(
+    np.asarray(z0) + rng.normal(size=(n, d)) * np.r_[[0.05] * (d - 1), [5.0]], jnp.float32
+  )  # the last feature far outside the statistics: clipped
   mean, log_std, value = mod.apply(v, z)
   x = np.clip((np.asarray(z) - m_ref) / np.sqrt(v_ref + 1e-8), -10, 10)
   assert np.abs(x).max() == 10.0
@@ -392,8 +408,9 @@ def test_standardized_heads_read_running_statistics_and_do_not_train_them():
   # the count stops at HEAD_NORM_MAX_COUNT: a new batch keeps a weight of n / (cap + n)
   capped = N.update_head_norm({**v, "head_norm": {**hn, "count": jnp.float32(1e9)}}, z0 + 1.0)
   w = b / (N.HEAD_NORM_MAX_COUNT + b)
-  np.testing.assert_allclose(np.asarray(capped["head_norm"]["mean"]),
-                             m_ref + w * (bm + 1.0 - m_ref), rtol=1e-4)
+  np.testing.assert_allclose(
+    np.asarray(capped["head_norm"]["mean"]), m_ref + w * (bm + 1.0 - m_ref), rtol=1e-4
+  )
   # without the option there is no collection and the update is the identity
   plain = N.ActorCritic(A).init(_key(0), z0)
   assert "head_norm" not in plain and N.update_head_norm(plain, z0) is plain
@@ -408,7 +425,7 @@ def test_centred_heads_subtract_the_running_mean_only():
   z0 = jnp.asarray(rng.normal(size=(n, d)) * 0.05 + 0.3, jnp.float32)
   v = N.update_head_norm(mod.init(_key(0), z0), z0)
   mean_hn = np.asarray(v["head_norm"]["mean"])
-  assert np.all(np.abs(mean_hn - 0.3) < 0.05)      # the statistics moved to the batch's mean
+  assert np.all(np.abs(mean_hn - 0.3) < 0.05)  # the statistics moved to the batch's mean
   assert not np.allclose(np.asarray(v["head_norm"]["var"]), 1.0)  # variance still tracked
   mean, _, value = mod.apply(v, z0)
   x = np.asarray(z0) - mean_hn

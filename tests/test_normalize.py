@@ -1,4 +1,5 @@
 """Reward normaliser against a numpy transcription of baselines' VecNormalize."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,7 +15,7 @@ class _NumpyRMS:
     bm, bv, bc = np.mean(x), np.var(x), x.shape[0]
     delta = bm - self.mean
     tot = self.count + bc
-    m2 = self.var * self.count + bv * bc + delta ** 2 * self.count * bc / tot
+    m2 = self.var * self.count + bv * bc + delta**2 * self.count * bc / tot
     self.mean, self.var, self.count = self.mean + delta * bc / tot, m2 / tot, tot
 
 
@@ -67,8 +68,9 @@ def test_step_equals_rollout_and_clip():
   np.testing.assert_allclose(np.stack(outs), out, rtol=1e-5, atol=1e-6)
   jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), s1, s2)
   # not mean-centred: a constant positive reward stays positive
-  s, out = R.update_reward_norm_rollout(R.init_reward_norm(2), jnp.ones((30, 2)),
-                                        jnp.zeros((30, 2)))
+  s, out = R.update_reward_norm_rollout(
+    R.init_reward_norm(2), jnp.ones((30, 2)), jnp.zeros((30, 2))
+  )
   assert np.all(np.asarray(out) > 0)
   # clipping at +-10 with a tiny running std
   st = R.init_reward_norm(2).replace(var=jnp.asarray(1e-6, jnp.float32))

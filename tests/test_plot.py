@@ -1,4 +1,5 @@
 """experiments.plot on a synthetic runs/ directory (no training, no jax programs)."""
+
 from __future__ import annotations
 
 import csv
@@ -17,31 +18,52 @@ def _run(root, name, algo, layout, seeds=2, iters=6, env="toy/reach", **cfg):
   d = os.path.join(root, name)
   os.makedirs(d)
   with open(os.path.join(d, "config.json"), "w") as f:
-    json.dump({"config": {"env": env, "algo": algo, "num_seeds": seeds, **cfg},
-               "env_views": ["view1", "view2", "view3"]}, f)
+    json.dump(
+      {
+        "config": {"env": env, "algo": algo, "num_seeds": seeds, **cfg},
+        "env_views": ["view1", "view2", "view3"],
+      },
+      f,
+    )
   rng = np.random.default_rng(abs(hash(name)) % 2**32)
   rows = []
   for it in range(1, iters + 1):
-    per = [{"success_rate": min(1.0, it / iters + 0.1 * rng.random()),
-            "episode_return": -50 + 5 * it + rng.normal()} for _ in range(seeds)]
+    per = [
+      {
+        "success_rate": min(1.0, it / iters + 0.1 * rng.random()),
+        "episode_return": -50 + 5 * it + rng.normal(),
+      }
+      for _ in range(seeds)
+    ]
     if it == 1:
       for p in per:
         p["success_rate"] = float("nan")  # no episode ended yet
     rows.append((it, it * 128, per))
   with open(os.path.join(d, "metrics.csv"), "w", newline="") as f:
     w = csv.writer(f)
-    if layout == "long":   # what experiments.common writes
-      w.writerow(["iteration", "env_steps", "seed", "sps", "episode_return", "loss",
-                  "success_rate", "fused_spread"])
+    if layout == "long":  # what experiments.common writes
+      w.writerow(
+        [
+          "iteration",
+          "env_steps",
+          "seed",
+          "sps",
+          "episode_return",
+          "loss",
+          "success_rate",
+          "fused_spread",
+        ]
+      )
       for it, st, per in rows:
         for s, p in enumerate(per):
           w.writerow([it, st, s, 1.0, p["episode_return"], 0.1, p["success_rate"], 0.5 / it])
     elif layout == "wide":
-      w.writerow(["iteration", "env_steps"] + [f"{m}_seed{s}" for m in plot.METRICS
-                                               for s in range(seeds)])
+      w.writerow(
+        ["iteration", "env_steps"] + [f"{m}_seed{s}" for m in plot.METRICS for s in range(seeds)]
+      )
       for it, st, per in rows:
         w.writerow([it, st] + [p[m] for m in plot.METRICS for p in per])
-    else:                  # seed means only
+    else:  # seed means only
       w.writerow(["iteration", "env_steps", "success_rate", "episode_return"])
       for it, st, per in rows:
         w.writerow([it, st] + [np.mean([p[m] for p in per]) for m in plot.METRICS])
@@ -52,12 +74,14 @@ def _run(root, name, algo, layout, seeds=2, iters=6, env="toy/reach", **cfg):
 def runs(tmp_path):
   root = str(tmp_path / "runs")
   os.makedirs(root)
-  return [_run(root, "a-mfsc", "mfsc", "long", seeds=3),
-          _run(root, "b-mfsc", "mfsc", "wide", seeds=2),          # pooled with a: 5 seeds
-          _run(root, "c-ppo", "ppo", "mean", seeds=4),
-          _run(root, "d-nobis", "mfsc", "long", bisim=False),
-          _run(root, "f-nodyn", "mfsc", "long", dyn=False),
-          _run(root, "e-mw", "rad", "long", env="metaworld/drawer-close", iters=4)]
+  return [
+    _run(root, "a-mfsc", "mfsc", "long", seeds=3),
+    _run(root, "b-mfsc", "mfsc", "wide", seeds=2),  # pooled with a: 5 seeds
+    _run(root, "c-ppo", "ppo", "mean", seeds=4),
+    _run(root, "d-nobis", "mfsc", "long", bisim=False),
+    _run(root, "f-nodyn", "mfsc", "long", dyn=False),
+    _run(root, "e-mw", "rad", "long", env="metaworld/drawer-close", iters=4),
+  ]
 
 
 def test_load_metrics_layouts(runs):
@@ -75,8 +99,8 @@ def test_load_metrics_layouts(runs):
 def test_mean_ci_matches_scipy():
   rng = np.random.default_rng(0)
   v = rng.normal(size=(4, 5))
-  v[0, 1] = np.nan                                   # column 1 has 3 values
-  v[1:, 2] = np.nan                                  # column 2 has 1 value: no interval
+  v[0, 1] = np.nan  # column 1 has 3 values
+  v[1:, 2] = np.nan  # column 2 has 1 value: no interval
   mean, lo, hi, n = plot.mean_ci(v)
   for t in (0, 1, 3):
     col = v[:, t][~np.isnan(v[:, t])]
@@ -89,21 +113,28 @@ def test_mean_ci_matches_scipy():
 def test_learning_curve_pngs(runs, tmp_path):
   paths = plot.plot_learning_curves(runs, str(tmp_path / "fig"), smooth=2)
   assert sorted(os.path.basename(p) for p in paths) == [
-      "curves_metaworld_drawer-close.png", "curves_toy_reach.png"]
+    "curves_metaworld_drawer-close.png",
+    "curves_toy_reach.png",
+  ]
   for p in paths:
     assert os.path.getsize(p) > 5000
-    with Image.open(p) as im:   # charts are stored as palette PNGs (small in the repo)
+    with Image.open(p) as im:  # charts are stored as palette PNGs (small in the repo)
       assert im.mode == "P" and min(im.size) > 300, (im.mode, im.size)
   assert plot.main(["curves", *runs, "--out", str(tmp_path / "cli")]) == 0
 
 
 def test_extra_metric_panels(runs, tmp_path, capsys):
   g = plot.group_runs(runs, ("fused_spread",))
-  np.testing.assert_allclose(g["toy/reach"]["MFSC (w/o Dyn)"]["fused_spread"][0],
-                             [0.5 / it for it in range(1, 7)])
-  assert np.isnan(g["toy/reach"]["PPO"]["fused_spread"]).all()   # a column that run lacks
-  assert plot.main(["curves", *runs, "--metrics", "success_rate,fused_spread",
-                    "--out", str(tmp_path / "fig")]) == 0
+  np.testing.assert_allclose(
+    g["toy/reach"]["MFSC (w/o Dyn)"]["fused_spread"][0], [0.5 / it for it in range(1, 7)]
+  )
+  assert np.isnan(g["toy/reach"]["PPO"]["fused_spread"]).all()  # a column that run lacks
+  assert (
+    plot.main(
+      ["curves", *runs, "--metrics", "success_rate,fused_spread", "--out", str(tmp_path / "fig")]
+    )
+    == 0
+  )
   assert plot.main(["curves", *runs, "--metrics", "fused_sprad", "--out", str(tmp_path)]) == 2
   assert "fused_sprad not in any metrics.csv" in capsys.readouterr().err
 
@@ -115,14 +146,23 @@ def test_a_panel_leaves_out_labels_without_the_metric_and_keeps_colours(runs):
   fig, (a, b) = plt.subplots(1, 2)
   plot.draw_curve_panel(a, by_label, "success_rate", colors)
   plot.draw_curve_panel(b, by_label, "fused_spread", colors)
-  drawn = {ax: {ln.get_label().split(" (n=")[0]: ln.get_color() for ln in ax.get_lines()
-                if not ln.get_label().startswith("_")} for ax in (a, b)}
+  drawn = {
+    ax: {
+      ln.get_label().split(" (n=")[0]: ln.get_color()
+      for ln in ax.get_lines()
+      if not ln.get_label().startswith("_")
+    }
+    for ax in (a, b)
+  }
   assert set(drawn[a]) == set(by_label)
-  assert "PPO" not in drawn[b] and "MFSC (w/o Dyn)" in drawn[b]    # the ppo run logs no spread
-  assert all(drawn[a][k] == c for k, c in drawn[b].items())         # a label keeps its colour
+  assert "PPO" not in drawn[b] and "MFSC (w/o Dyn)" in drawn[b]  # the ppo run logs no spread
+  assert all(drawn[a][k] == c for k, c in drawn[b].items())  # a label keeps its colour
   # n counts the seeds that log it: MFSC's wide-layout run (2 of its 5 seeds) has no spread column
   assert [t.get_text() for t in b.get_legend().get_texts()] == [
-      "MFSC (n=3)", "MFSC (w/o Bis) (n=2)", "MFSC (w/o Dyn) (n=2)"]
+    "MFSC (n=3)",
+    "MFSC (w/o Bis) (n=2)",
+    "MFSC (w/o Dyn) (n=2)",
+  ]
   plt.close(fig)
 
 
@@ -131,10 +171,24 @@ def _eval_rows(run, algo, env, conds, rng, seeds=3):
   for c in conds:
     for metric in ("success_rate", "episode_return"):
       vals = rng.random(seeds) if metric == "success_rate" else -rng.random(seeds) * 10
-      rows.append({"run": run, "env": env, "algo": algo, "checkpoint_step": 10,
-                   "env_steps": 1280, "condition": c, "mode": "deterministic",
-                   "metric": metric, "mean": float(vals.mean()), "ci_low": 0.0, "ci_high": 1.0,
-                   "n_seeds": seeds, "episodes": 10, "per_seed": list(vals)})
+      rows.append(
+        {
+          "run": run,
+          "env": env,
+          "algo": algo,
+          "checkpoint_step": 10,
+          "env_steps": 1280,
+          "condition": c,
+          "mode": "deterministic",
+          "metric": metric,
+          "mean": float(vals.mean()),
+          "ci_low": 0.0,
+          "ci_high": 1.0,
+          "n_seeds": seeds,
+          "episodes": 10,
+          "per_seed": list(vals),
+        }
+      )
   return rows
 
 
@@ -142,35 +196,43 @@ def test_condition_bar_pngs(runs, tmp_path):
   rng = np.random.default_rng(1)
   conds = ["full", "missing:view1", "missing:view2", "missing:random"]
   # an eval.csv inside its run dir (label from its config) and a combined sweep CSV
-  eval_sweep.write_csv(os.path.join(runs[0], "eval.csv"),
-                       _eval_rows("a-mfsc", "mfsc", "toy/reach", conds, rng))
+  eval_sweep.write_csv(
+    os.path.join(runs[0], "eval.csv"), _eval_rows("a-mfsc", "mfsc", "toy/reach", conds, rng)
+  )
   combined = str(tmp_path / "eval_sweep.csv")
-  eval_sweep.write_csv(combined, _eval_rows("c-ppo", "ppo", "toy/reach", conds, rng)
-                       + [dict(r, label="MFSC (noisy view)") for r in
-                          _eval_rows("n-mfsc", "mfsc", "toy/reach", ["noisy"], rng)])
+  eval_sweep.write_csv(
+    combined,
+    _eval_rows("c-ppo", "ppo", "toy/reach", conds, rng)
+    + [
+      dict(r, label="MFSC (noisy view)")
+      for r in _eval_rows("n-mfsc", "mfsc", "toy/reach", ["noisy"], rng)
+    ],
+  )
   back = eval_sweep.read_csv(combined)
   assert len(back) == 10 and len(back[0]["per_seed"]) == 3
   md = eval_sweep.markdown(back)
   assert md.count("\n") == 2 + 5 and "noisy" in md
-  paths = plot.plot_condition_bars([os.path.join(runs[0], "eval.csv"), combined],
-                                   str(tmp_path / "fig"))
+  paths = plot.plot_condition_bars(
+    [os.path.join(runs[0], "eval.csv"), combined], str(tmp_path / "fig")
+  )
   assert [os.path.basename(p) for p in paths] == ["bars_toy_reach_success_rate.png"]
   assert plot._strip_noisy("MFSC (noisy view)") == "MFSC"
   assert plot._strip_noisy("MFSC (w/o Bis, noisy view)") == "MFSC (w/o Bis)"
   assert os.path.getsize(paths[0]) > 5000
-  assert plot.main(["bars", combined, "--metric", "episode_return",
-                    "--out", str(tmp_path / "cli")]) == 0
+  assert (
+    plot.main(["bars", combined, "--metric", "episode_return", "--out", str(tmp_path / "cli")]) == 0
+  )
 
 
 def test_attention_and_gradcam_pngs(tmp_path):
   rng = np.random.default_rng(2)
-  images = rng.integers(0, 256, (2, 3, 28, 28, 6), dtype=np.uint8)   # frame stack 2
+  images = rng.integers(0, 256, (2, 3, 28, 28, 6), dtype=np.uint8)  # frame stack 2
   att = rng.random((5, 2, 4, 4))
   att /= att.sum(-1, keepdims=True)
-  p1 = plot.plot_attention(images[0], att, ("view1", "view2", "view3"),
-                           str(tmp_path / "att.png"))
-  p2 = plot.plot_gradcam(images, rng.random((2, 3, 12, 12)), ("view1", "view2", "view3"),
-                         str(tmp_path / "cam.png"))
+  p1 = plot.plot_attention(images[0], att, ("view1", "view2", "view3"), str(tmp_path / "att.png"))
+  p2 = plot.plot_gradcam(
+    images, rng.random((2, 3, 12, 12)), ("view1", "view2", "view3"), str(tmp_path / "cam.png")
+  )
   for p in (p1, p2):
     assert os.path.getsize(p) > 5000
 
@@ -200,7 +262,7 @@ def test_runs_of_different_hyperparameters_are_not_pooled(tmp_path):
   assert labels == {a: "MFSC", b: "MFSC (lr=0.0006)", c: "MFSC", nodyn: "MFSC (w/o Dyn)"}
   g = plot.group_runs([a, b, c, nodyn])["toy/reach"]
   assert sorted(g) == ["MFSC", "MFSC (lr=0.0006)", "MFSC (w/o Dyn)"]
-  assert g["MFSC"]["episode_return"].shape[0] == 3     # a's 2 seeds + c's 1
+  assert g["MFSC"]["episode_return"].shape[0] == 3  # a's 2 seeds + c's 1
   assert g["MFSC (lr=0.0006)"]["episode_return"].shape[0] == 3
 
 
@@ -209,11 +271,14 @@ def test_runs_of_different_compute_dtypes_are_not_pooled(tmp_path):
   # seeds is its own arm (two 4-seed w/o SAFM sets, one of each, learned very differently)
   root = str(tmp_path)
   bf = _run(root, "bf", "mfsc", "long", seeds=4, fusion="mean", compute_dtype="bfloat16")
-  f32 = _run(root, "f32", "mfsc", "long", seeds=4, fusion="mean", compute_dtype="float32",
-             first_seed=4)
+  f32 = _run(
+    root, "f32", "mfsc", "long", seeds=4, fusion="mean", compute_dtype="float32", first_seed=4
+  )
   labels = plot.distinguishing_labels([bf, f32])
-  assert labels == {bf: "MFSC (w/o SAFM, compute_dtype=bfloat16)",
-                    f32: "MFSC (w/o SAFM, compute_dtype=float32)"}
+  assert labels == {
+    bf: "MFSC (w/o SAFM, compute_dtype=bfloat16)",
+    f32: "MFSC (w/o SAFM, compute_dtype=float32)",
+  }
   assert sorted(plot.group_runs([bf, f32])["toy/reach"]) == sorted(labels.values())
 
 
@@ -221,7 +286,7 @@ def test_runs_from_before_a_field_existed_pool_with_its_default(tmp_path):
   # A config.json written before a field was added lacks it; that run behaved as the field's
   # default, so it pools with newer runs at the default and is told apart from runs that set it.
   root = str(tmp_path)
-  old = _run(root, "old", "mfsc", "long", seeds=2)                        # no standardize_fused
+  old = _run(root, "old", "mfsc", "long", seeds=2)  # no standardize_fused
   new = _run(root, "new", "mfsc", "long", seeds=2, standardize_fused=False)
   std = _run(root, "std", "mfsc", "long", seeds=2, standardize_fused=True)
   labels = plot.distinguishing_labels([old, new, std])
@@ -237,7 +302,7 @@ def test_curve_panel_titles_do_not_run_into_each_other(tmp_path, monkeypatch):
   """Long metric names (the two spreads) of a long task name side by side: each title stays
   clear of its neighbour's, and the task is named once, above the panels."""
   run = _run(str(tmp_path), "wo", "mfsc", "long", env="metaworld/window-open")
-  path = os.path.join(run, "metrics.csv")   # add transition_spread
+  path = os.path.join(run, "metrics.csv")  # add transition_spread
   with open(path) as f:
     rows = list(csv.DictReader(f))
   with open(path, "w", newline="") as f:
@@ -247,8 +312,9 @@ def test_curve_panel_titles_do_not_run_into_each_other(tmp_path, monkeypatch):
   figs = []
   monkeypatch.setattr(plot, "_save_chart", lambda fig, p: figs.append(fig))
   monkeypatch.setattr(plot._plt(), "close", lambda fig: None)
-  plot.plot_learning_curves([run], str(tmp_path / "fig"),
-                            metrics=("success_rate", "fused_spread", "transition_spread"))
+  plot.plot_learning_curves(
+    [run], str(tmp_path / "fig"), metrics=("success_rate", "fused_spread", "transition_spread")
+  )
   (fig,) = figs
   fig.canvas.draw()
   renderer = fig.canvas.get_renderer()
@@ -257,7 +323,8 @@ def test_curve_panel_titles_do_not_run_into_each_other(tmp_path, monkeypatch):
   for left, right in zip(boxes, boxes[1:]):
     assert left.x1 < right.x0, (left, right)
   assert [t.get_text().replace("\n", " ") for t in titles] == [
-      plot.LABELS[m] for m in ("success_rate", "fused_spread", "transition_spread")]
+    plot.LABELS[m] for m in ("success_rate", "fused_spread", "transition_spread")
+  ]
   assert fig._suptitle.get_text().startswith("metaworld/window-open: ")
 
 
@@ -273,12 +340,14 @@ def test_a_label_of_few_seeds_is_drawn_seed_by_seed_without_a_band(runs):
     if ln.get_label() == "_seed":
       seed_lines.setdefault(ln.get_color(), []).append(ln)
   colors = plot.curve_colors(by_label)
-  assert len(seed_lines[colors["MFSC (w/o Dyn)"]]) == 2             # f-nodyn: 2 seeds
-  np.testing.assert_allclose(seed_lines[colors["MFSC (w/o Dyn)"]][1].get_ydata(),
-                             by_label["MFSC (w/o Dyn)"]["episode_return"][1])
-  assert colors["MFSC"] not in seed_lines                             # 5 seeds: a band
+  assert len(seed_lines[colors["MFSC (w/o Dyn)"]]) == 2  # f-nodyn: 2 seeds
+  np.testing.assert_allclose(
+    seed_lines[colors["MFSC (w/o Dyn)"]][1].get_ydata(),
+    by_label["MFSC (w/o Dyn)"]["episode_return"][1],
+  )
+  assert colors["MFSC"] not in seed_lines  # 5 seeds: a band
   bands = [c for c in ax.collections if c.get_facecolor().size]
-  assert len(bands) == 1                                              # MFSC's only (PPO: 1 'seed')
+  assert len(bands) == 1  # MFSC's only (PPO: 1 'seed')
   plt.close(fig)
 
 
@@ -290,8 +359,13 @@ def test_interpret_titles_wrap_to_the_figure(tmp_path, monkeypatch):
   monkeypatch.setattr(plot._plt().Figure, "savefig", lambda fig, *a, **k: saved.append(fig))
   monkeypatch.setattr(plot._plt(), "close", lambda fig: None)
   title = "gpu_" + ".".join(["window-open", "standardize-fused=true", "seeds=2"] * 8) + " seed 0"
-  plot.plot_attention(rng.integers(0, 256, (3, 28, 28, 3), dtype=np.uint8), att,
-                      ("view1", "view2", "view3"), str(tmp_path / "att.png"), title=title)
+  plot.plot_attention(
+    rng.integers(0, 256, (3, 28, 28, 3), dtype=np.uint8),
+    att,
+    ("view1", "view2", "view3"),
+    str(tmp_path / "att.png"),
+    title=title,
+  )
   (fig,) = saved
   fig.canvas.draw()
   box = fig._suptitle.get_window_extent(fig.canvas.get_renderer())

@@ -6,6 +6,7 @@ alone, without grouped convolutions; MFSC's losses reach the encoder and stop-gr
 the target-KL stop masks epochs; the toy env's contract. (A tiny Meta-World run trains, logs
 its env metrics and resumes in tests/test_checkpoint.py.)
 """
+
 from __future__ import annotations
 
 import re
@@ -27,8 +28,9 @@ KEY = jax.random.PRNGKey(7)
 
 
 def tiny(**kw) -> config_lib.TrainConfig:
-  base = dict(num_envs=4, num_steps=8, minibatch_size=16, update_epochs=2, target_kl=None,
-              total_timesteps=64)
+  base = dict(
+    num_envs=4, num_steps=8, minibatch_size=16, update_epochs=2, target_kl=None, total_timesteps=64
+  )
   base.update(kw)
   cfg = config_lib.preset("tiny", **base)
   config_lib.validate(cfg)
@@ -43,7 +45,8 @@ def make(cfg):
 def leaves_equal(a, b) -> bool:
   la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
   return len(la) == len(lb) and all(
-      x.shape == y.shape and np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+    x.shape == y.shape and np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)
+  )
 
 
 def run(trainer, state, chunks):
@@ -71,8 +74,9 @@ def test_mfsc_trains_with_finite_losses(mfsc2):
   # mean pairwise cosine distance of L2-normalised fused states: in (0, 2], not collapsed here
   assert np.all(m["fused_spread"] > 1e-3) and np.all(m["fused_spread"] <= 2.0), m["fused_spread"]
   # the dynamics member's predictions (L_fus's transition term), the same statistic
-  assert np.all(m["transition_spread"] > 1e-3) and np.all(m["transition_spread"] <= 2.0), (
-      m["transition_spread"])
+  assert np.all(m["transition_spread"] > 1e-3) and np.all(m["transition_spread"] <= 2.0), m[
+    "transition_spread"
+  ]
   assert np.all(m["epochs"] == 2)
   # toy's per-step metric reaches the log as its rollout mean (exact sums: the stagger test)
   assert m["env_distance"].shape == (3, 2) and np.all(m["env_distance"] > 0), m["env_distance"]
@@ -108,8 +112,8 @@ def test_two_seeds_in_one_program_equal_each_seed_alone(mfsc2):
   trainer1 = make(tiny(num_seeds=1))
   keys = ppo.seed_keys(KEY, 2)
   for s in range(2):
-    alone, m1 = run(trainer1, trainer1.init_from_seed_keys(keys[s:s + 1]), 3)
-    mine = jax.tree.map(lambda x: x[s:s + 1], state2.params)
+    alone, m1 = run(trainer1, trainer1.init_from_seed_keys(keys[s : s + 1]), 3)
+    mine = jax.tree.map(lambda x: x[s : s + 1], state2.params)
     la, lb = jax.tree.leaves(alone.params), jax.tree.leaves(mine)
     # Same per-seed keys, same trajectory; not bitwise, as XLA fuses the 2-seed program's
     # float sums differently (~6e-8 on CPU).
@@ -131,8 +135,9 @@ def test_seeds_do_not_share_grouped_convolutions(mfsc2):
   shapes = jax.eval_shape(trainer.init, KEY)
   hlo = trainer.train_chunk.lower(shapes).as_text()
   convs = [line for line in hlo.splitlines() if "stablehlo.convolution" in line]
-  counts = [int(n) for line in convs
-            for n in re.findall(r"(?:feature|batch)_group_count = (\d+)", line)]
+  counts = [
+    int(n) for line in convs for n in re.findall(r"(?:feature|batch)_group_count = (\d+)", line)
+  ]
   assert len(convs) >= 4 and len(counts) == 2 * len(convs)  # forward and backward convs
   assert set(counts) == {1}, [c for c in convs if re.search(r"group_count = [^1]", c)][:2]
 
@@ -211,10 +216,14 @@ def test_flatten_optimizer_takes_the_same_steps():
   assert len(jax.tree.leaves(s_flat.opt_state)) < len(jax.tree.leaves(s_leaf.opt_state)) // 4
   moved = 0.0
   init = per_leaf.init(KEY).params
-  for (path, a), b, a0 in zip(jax.tree_util.tree_leaves_with_path(s_leaf.params),
-                              jax.tree.leaves(s_flat.params), jax.tree.leaves(init)):
-    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5,
-                               err_msg=jax.tree_util.keystr(path))
+  for (path, a), b, a0 in zip(
+    jax.tree_util.tree_leaves_with_path(s_leaf.params),
+    jax.tree.leaves(s_flat.params),
+    jax.tree.leaves(init),
+  ):
+    np.testing.assert_allclose(
+      np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5, err_msg=jax.tree_util.keystr(path)
+    )
     moved += float(np.abs(np.asarray(a) - np.asarray(a0)).sum())
   assert moved > 0  # the comparison is between trained parameters, not two copies of init
   np.testing.assert_allclose(m_flat["grad_norm"], m_leaf["grad_norm"], rtol=1e-4)
@@ -244,21 +253,41 @@ def test_bfloat16_compute_trains_with_finite_losses():
   assert agent_lib.encoder_config(cfg).transformer.dtype == jnp.bfloat16
   trainer = make(cfg)
   state, m = run(trainer, trainer.init(KEY), 1)
-  for k in ("loss", "loss_ppo", "loss_fus", "loss_rec", "loss_dyn", "approx_kl", "value_loss",
-            "grad_norm"):
+  for k in (
+    "loss",
+    "loss_ppo",
+    "loss_fus",
+    "loss_rec",
+    "loss_dyn",
+    "approx_kl",
+    "value_loss",
+    "grad_norm",
+  ):
     assert np.all(np.isfinite(m[k])), (k, m[k])
   assert {x.dtype for x in jax.tree.leaves(state.params)} == {jnp.dtype(jnp.float32)}
   assert int(state.iteration) == 1
 
 
-@pytest.mark.parametrize("kw", [dict(bisim=False), dict(mlr=False), dict(dyn=False),
-                                dict(fusion="mean"),
-                                dict(views=("view1", "view3")), dict(mask_per_sample=False)])
+@pytest.mark.parametrize(
+  "kw",
+  [
+    dict(bisim=False),
+    dict(mlr=False),
+    dict(dyn=False),
+    dict(fusion="mean"),
+    dict(views=("view1", "view3")),
+    dict(mask_per_sample=False),
+  ],
+)
 def test_ablations_trace(kw):
   """Each ablation builds and its loss traces (eval_shape: no compile)."""
   cfg = tiny(**kw)
-  env = envs.make(cfg.env, num_envs=cfg.world_batch, image_size=cfg.image_size,
-                  **({"views": cfg.views} if cfg.views else {}))
+  env = envs.make(
+    cfg.env,
+    num_envs=cfg.world_batch,
+    image_size=cfg.image_size,
+    **({"views": cfg.views} if cfg.views else {}),
+  )
   trainer = ppo.make_train(cfg, env)
   state = jax.eval_shape(trainer.init, KEY)
   params = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.params)
@@ -307,8 +336,14 @@ def test_staggered_episodes_end_every_step_and_skip_shortened_first_ones():
   # a world started at offset o ends its first episode at step 5 - o (not counted unless o = 0)
   # and its second at 10 - o (counted when <= 8). Reference: that count in numpy.
   L, E, T = 5, 16, 8
-  cfg = tiny(num_seeds=2, num_envs=E, num_steps=T, stagger_episodes=True, episode_length=L,
-             total_timesteps=E * T)
+  cfg = tiny(
+    num_seeds=2,
+    num_envs=E,
+    num_steps=T,
+    stagger_episodes=True,
+    episode_length=L,
+    total_timesteps=E * T,
+  )
   env = _ClockMetrics(num_envs=cfg.world_batch, image_size=cfg.image_size, episode_length=L)
   trainer = ppo.make_train(cfg, env)
   ts = trainer.init(KEY)
@@ -326,10 +361,10 @@ def test_staggered_episodes_end_every_step_and_skip_shortened_first_ones():
   np.testing.assert_allclose(np.asarray(ro.stats["env_clock"]), clock.sum((1, 2)))
   np.testing.assert_allclose(np.asarray(ro.stats["env_max_clock"]), clock.max((1, 2)))
   # a seed's offsets come from its own key: seed 1 of two equals that seed alone
-  alone = ppo.make_train(tiny(num_envs=E, num_steps=T, stagger_episodes=True, episode_length=L,
-                              total_timesteps=E * T),
-                         envs.make(cfg.env, num_envs=E, image_size=cfg.image_size,
-                                   episode_length=L))
+  alone = ppo.make_train(
+    tiny(num_envs=E, num_steps=T, stagger_episodes=True, episode_length=L, total_timesteps=E * T),
+    envs.make(cfg.env, num_envs=E, image_size=cfg.image_size, episode_length=L),
+  )
   one = alone.init_from_seed_keys(ppo.seed_keys(KEY, 2)[1:2])
   np.testing.assert_array_equal(np.asarray(one.env_state.info["steps"]), offsets[1])
 
@@ -343,9 +378,18 @@ def _random_batch(trainer):
   npix = jax.random.randint(ks[1], (mb, v, h, h, c), 0, 256).astype(jnp.uint8)
   f = lambda k, *s: jax.random.normal(k, s)
   return learner_lib.Batch(
-      pixels=pix, next_pixels=npix, proprio=f(ks[2], mb, 1), next_proprio=f(ks[2], mb, 1),
-      action=f(ks[3], mb, env.action_size), log_prob=f(ks[4], mb) - 5.0, value=f(ks[5], mb),
-      advantage=f(ks[4], mb), target=f(ks[5], mb), reward=f(ks[3], mb), done=jnp.zeros((mb,)))
+    pixels=pix,
+    next_pixels=npix,
+    proprio=f(ks[2], mb, 1),
+    next_proprio=f(ks[2], mb, 1),
+    action=f(ks[3], mb, env.action_size),
+    log_prob=f(ks[4], mb) - 5.0,
+    value=f(ks[5], mb),
+    advantage=f(ks[4], mb),
+    target=f(ks[5], mb),
+    reward=f(ks[3], mb),
+    done=jnp.zeros((mb,)),
+  )
 
 
 def test_standardized_fused_heads_act_on_the_last_rollouts_statistics():
@@ -374,10 +418,12 @@ def test_standardized_fused_heads_act_on_the_last_rollouts_statistics():
   value = (x @ p["critic"]["kernel"])[..., 0] + p["critic"]["bias"][0]
   np.testing.assert_allclose(np.asarray(ro2.traj.value[0]), value, rtol=1e-4, atol=1e-4)
   mean = x @ p["actor"]["kernel"] + p["actor"]["bias"]
-  log_prob = losses.gaussian_log_prob(jnp.asarray(mean), jnp.asarray(p["log_std"]),
-                                      ro2.traj.action[0])
-  np.testing.assert_allclose(np.asarray(ro2.traj.log_prob[0]), np.asarray(log_prob),
-                             rtol=1e-4, atol=1e-4)
+  log_prob = losses.gaussian_log_prob(
+    jnp.asarray(mean), jnp.asarray(p["log_std"]), ro2.traj.action[0]
+  )
+  np.testing.assert_allclose(
+    np.asarray(ro2.traj.log_prob[0]), np.asarray(log_prob), rtol=1e-4, atol=1e-4
+  )
 
 
 def test_acting_with_a_view_missing_is_what_the_update_sees():
@@ -390,60 +436,79 @@ def test_acting_with_a_view_missing_is_what_the_update_sees():
   masks = np.asarray(ro.traj.view_mask[0]).reshape(-1, len(trainer.env.views))  # (T*E, V)
   missing = (~masks).sum(axis=1)
   assert set(missing.tolist()) == {0, 1} and 0.2 < np.mean(missing) < 0.8
-  assert len(set(np.argmin(masks[missing == 1], axis=1).tolist())) > 1   # not always one view
+  assert len(set(np.argmin(masks[missing == 1], axis=1).tolist())) > 1  # not always one view
   p = jax.tree.map(lambda x: x[0], ts.params)
   flat = lambda x: np.asarray(x[0]).reshape((-1,) + x.shape[3:])
-  pix, prop, action, stored = (flat(ro.traj.pixels), flat(ro.traj.proprio),
-                               flat(ro.traj.action), flat(ro.traj.log_prob))
+  pix, prop, action, stored = (
+    flat(ro.traj.pixels),
+    flat(ro.traj.proprio),
+    flat(ro.traj.action),
+    flat(ro.traj.log_prob),
+  )
   agent = agent_lib.agent_of(p, cfg)
   mean, log_std, _, _ = agent_lib.policy_outputs(agent, cfg, p, pix, prop, masks)
-  np.testing.assert_allclose(losses.gaussian_log_prob(mean, log_std, action), stored,
-                             rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(
+    losses.gaussian_log_prob(mean, log_std, action), stored, rtol=1e-4, atol=1e-4
+  )
   mean, log_std, _, _ = agent_lib.policy_outputs(agent, cfg, p, pix, prop)
   full = np.asarray(losses.gaussian_log_prob(mean, log_std, action))
-  assert np.max(np.abs(full - stored)[missing == 1]) > 1e-3            # the mask mattered
+  assert np.max(np.abs(full - stored)[missing == 1]) > 1e-3  # the mask mattered
   np.testing.assert_allclose(full[missing == 0], stored[missing == 0], rtol=1e-4, atol=1e-4)
 
   mb = cfg.minibatch_size
   rows = slice(0, mb)
   zeros = jnp.zeros((mb,))
-  batch = learner_lib.Batch(pixels=pix[rows], next_pixels=pix[rows], proprio=prop[rows],
-                            next_proprio=prop[rows], action=action[rows], log_prob=stored[rows],
-                            value=zeros, advantage=zeros, target=zeros, reward=zeros, done=zeros,
-                            view_mask=masks[rows])
+  batch = learner_lib.Batch(
+    pixels=pix[rows],
+    next_pixels=pix[rows],
+    proprio=prop[rows],
+    next_proprio=prop[rows],
+    action=action[rows],
+    log_prob=stored[rows],
+    value=zeros,
+    advantage=zeros,
+    target=zeros,
+    reward=zeros,
+    done=zeros,
+    view_mask=masks[rows],
+  )
   target = jax.tree.map(lambda x: x[0], ts.target_params)
   kl = lambda b: float(trainer.loss_terms(p, target, b, jax.random.PRNGKey(0))[1]["approx_kl"])
   assert np.any(missing[rows] == 1)
-  assert abs(kl(batch)) < 1e-9                                 # 0.0 here
-  assert kl(batch._replace(view_mask=None)) > 1e-7             # 1.3e-6: log-probs ~1e-3 apart
+  assert abs(kl(batch)) < 1e-9  # 0.0 here
+  assert kl(batch._replace(view_mask=None)) > 1e-7  # 1.3e-6: log-probs ~1e-3 apart
 
 
 def test_acting_with_a_view_missing_per_episode_holds_the_mask_to_the_episode_end(tmp_path):
   """act_view_dropout_unit="episode": a world keeps its acting mask from one episode start to
   the episode's end and draws afresh after each done; the stored masks are the rollout's."""
-  cfg = tiny(act_view_dropout=0.5, act_view_dropout_unit="episode", num_envs=16,
-             total_timesteps=128)
+  cfg = tiny(
+    act_view_dropout=0.5, act_view_dropout_unit="episode", num_envs=16, total_timesteps=128
+  )
   env = envs.make(cfg.env, num_envs=cfg.world_batch, image_size=cfg.image_size, episode_length=3)
   trainer = ppo.make_train(cfg, env)
   ts = trainer.init(KEY)
   assert ts.act_mask.shape == (1, 16, len(env.views))
   first = np.asarray(ts.act_mask[0])
   ts, ro = trainer.collect(ts)
-  masks = np.asarray(ro.traj.view_mask[0])                   # (T, E, V)
-  done = np.asarray(ro.traj.done[0]) > 0                     # (T, E)
+  masks = np.asarray(ro.traj.view_mask[0])  # (T, E, V)
+  done = np.asarray(ro.traj.done[0]) > 0  # (T, E)
   T = masks.shape[0]
-  np.testing.assert_array_equal(masks[0], first)            # the first step acts on init's draw
+  np.testing.assert_array_equal(masks[0], first)  # the first step acts on init's draw
   assert set((~masks).sum(-1).ravel().tolist()) <= {0, 1}
   for t in range(1, T):
     held = ~done[t - 1]
     np.testing.assert_array_equal(masks[t][held], masks[t - 1][held])
-  changed = [np.any(masks[t][done[t - 1]] != masks[t - 1][done[t - 1]]) for t in range(1, T)
-             if done[t - 1].any()]
-  assert any(changed)                                        # redrawn at episode starts
+  changed = [
+    np.any(masks[t][done[t - 1]] != masks[t - 1][done[t - 1]])
+    for t in range(1, T)
+    if done[t - 1].any()
+  ]
+  assert any(changed)  # redrawn at episode starts
   np.testing.assert_array_equal(np.asarray(ts.act_mask[0])[~done[-1]], masks[-1][~done[-1]])
   frac = np.mean((~masks).sum(-1))
   assert 0.2 < frac < 0.8, frac
-  ck = ckpt_lib.Checkpointer(str(tmp_path / "ck"))             # the held masks survive a resume
+  ck = ckpt_lib.Checkpointer(str(tmp_path / "ck"))  # the held masks survive a resume
   ck.save(1, ts, host={})
   restored, _ = ck.restore(jax.eval_shape(trainer.init, KEY))
   ck.close()

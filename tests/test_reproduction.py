@@ -4,6 +4,7 @@ Every run here is written by hand (config.json / metrics.csv / run.json) with kn
 one iteration is ``num_envs * num_steps`` = 100 x 1000 = 100,000 env steps unless a test says
 otherwise, so 40 iterations end exactly at 4M.
 """
+
 import csv
 import json
 import math
@@ -38,9 +39,26 @@ def write_run(root, name, cfg, rows, run_json=None, eval_rows=None):
       json.dump(run_json, f)
   if eval_rows is not None:
     with open(os.path.join(d, "eval_sweep.csv"), "w", newline="") as f:
-      w = csv.DictWriter(f, fieldnames=("run", "env", "algo", "label", "checkpoint_step",
-                                        "env_steps", "condition", "mode", "metric", "mean",
-                                        "ci_low", "ci_high", "n_seeds", "episodes", "per_seed"))
+      w = csv.DictWriter(
+        f,
+        fieldnames=(
+          "run",
+          "env",
+          "algo",
+          "label",
+          "checkpoint_step",
+          "env_steps",
+          "condition",
+          "mode",
+          "metric",
+          "mean",
+          "ci_low",
+          "ci_high",
+          "n_seeds",
+          "episodes",
+          "per_seed",
+        ),
+      )
       w.writeheader()
       for r in eval_rows:
         w.writerow(r)
@@ -54,14 +72,29 @@ def constant_rows(successes, last=4 * M, episodes=10, returns=None, step=ITER):
   rows = []
   for it, x in enumerate(range(step, last + 1, step), start=1):
     for i, (s, r) in enumerate(zip(successes, returns)):
-      rows.append({"iteration": it, "env_steps": x, "seed": i, "episodes": episodes,
-                   "success_rate": s, "episode_return": r})
+      rows.append(
+        {
+          "iteration": it,
+          "env_steps": x,
+          "seed": i,
+          "episodes": episodes,
+          "success_rate": s,
+          "episode_return": r,
+        }
+      )
   return rows
 
 
 def mfsc(task="box-close", **kw):
-  return {"env": f"metaworld/{task}", "algo": "mfsc", "dyn": False, "bisim": True,
-          "mlr": True, "fusion": "attention", **kw}
+  return {
+    "env": f"metaworld/{task}",
+    "algo": "mfsc",
+    "dyn": False,
+    "bisim": True,
+    "mlr": True,
+    "fusion": "attention",
+    **kw,
+  }
 
 
 def cells_from(tmp_path):
@@ -82,10 +115,25 @@ def table_row(markdown, task, arm):
 
 def test_success_at_x_is_episode_weighted_over_the_half_open_window(tmp_path):
   # rows every 50k: (env_steps, episodes, success, return)
-  data = [(50_000, 2, 0.5, 10.0), (100_000, 0, "nan", "nan"), (150_000, 4, 0.25, 20.0),
-          (200_000, 1, 1.0, 40.0), (250_000, 3, 0.0, 5.0), (300_000, 5, 1.0, 50.0)]
-  rows = [{"iteration": i + 1, "env_steps": x, "seed": 0, "episodes": e, "success_rate": s,
-           "episode_return": r} for i, (x, e, s, r) in enumerate(data)]
+  data = [
+    (50_000, 2, 0.5, 10.0),
+    (100_000, 0, "nan", "nan"),
+    (150_000, 4, 0.25, 20.0),
+    (200_000, 1, 1.0, 40.0),
+    (250_000, 3, 0.0, 5.0),
+    (300_000, 5, 1.0, 50.0),
+  ]
+  rows = [
+    {
+      "iteration": i + 1,
+      "env_steps": x,
+      "seed": 0,
+      "episodes": e,
+      "success_rate": s,
+      "episode_return": r,
+    }
+    for i, (x, e, s, r) in enumerate(data)
+  ]
   write_run(tmp_path / "runs", "a", mfsc(num_envs=50, num_steps=1000), rows)
   (run,) = rp.load_runs(str(tmp_path / "runs"), str(tmp_path / "none"))
   (seed,) = run.seeds
@@ -97,20 +145,26 @@ def test_success_at_x_is_episode_weighted_over_the_half_open_window(tmp_path):
   assert seed.value_at(250_000, "success_rate") == pytest.approx(want)
   # X = 300k: the 100k row (no episodes) adds nothing, 300k is in
   assert seed.window(300_000) == pytest.approx((4 * 0.25 + 1 + 0 + 5) / 13)
-  assert math.isnan(seed.window(1_300_000))                   # no rows in (1.1M, 1.3M]
+  assert math.isnan(seed.window(1_300_000))  # no rows in (1.1M, 1.3M]
 
 
 def test_auc_counts_windows_without_episodes_as_zero_success(tmp_path):
   # success 1 in every episode, but none end after 2M: AUC points 0.2M..2M are 1, 2.2M..4M
   # have no episodes (0 for success; left out of the return's mean)
-  rows = [{**r, "episodes": 10 if r["env_steps"] <= 2 * M else 0}
-          for r in constant_rows([1.0], returns=[50.0])]
+  rows = [
+    {**r, "episodes": 10 if r["env_steps"] <= 2 * M else 0}
+    for r in constant_rows([1.0], returns=[50.0])
+  ]
   write_run(tmp_path / "runs", "a", mfsc(), rows)
-  write_run(tmp_path / "runs", "ant", {"env": "ant", "algo": "mfsc"},
-            [{**r, "env_steps": r["env_steps"] * 5 // 4} for r in rows])   # 5M horizon
+  write_run(
+    tmp_path / "runs",
+    "ant",
+    {"env": "ant", "algo": "mfsc"},
+    [{**r, "env_steps": r["env_steps"] * 5 // 4} for r in rows],
+  )  # 5M horizon
   _, cells = cells_from(tmp_path)
   assert cells[("box-close", "MFSC")].aucs() == pytest.approx([0.5])
-  assert cells[("box-close", "MFSC")].final() == []        # no episode in (3.8M, 4M]
+  assert cells[("box-close", "MFSC")].final() == []  # no episode in (3.8M, 4M]
   assert cells[("ant", "MFSC")].aucs() == pytest.approx([50.0])
 
 
@@ -121,8 +175,9 @@ def test_a_seed_stopped_at_3m_is_incomplete_at_4m_and_left_out(tmp_path):
   runs = tmp_path / "runs"
   write_run(runs, "full", mfsc(num_seeds=3), constant_rows([0.9, 0.8, 0.7]))
   write_run(runs, "short", mfsc(num_seeds=1, first_seed=3), constant_rows([0.1], last=3 * M))
-  write_run(runs, "rad", {"env": "metaworld/box-close", "algo": "rad"},
-            constant_rows([0.2, 0.3, 0.1]))
+  write_run(
+    runs, "rad", {"env": "metaworld/box-close", "algo": "rad"}, constant_rows([0.2, 0.3, 0.1])
+  )
   run_list, cells = cells_from(tmp_path)
   cell = cells[("box-close", "MFSC")]
   values = cell.values_at(4 * M)
@@ -134,11 +189,12 @@ def test_a_seed_stopped_at_3m_is_incomplete_at_4m_and_left_out(tmp_path):
   row = table_row(md, "box-close", "MFSC")
   mean, lo, hi = rp.t_interval([0.9, 0.8, 0.7])
   assert row[5] == f"{mean:.2f} [{lo:.2f}, {hi:.2f}] (3 of 4 seeds; 1 incomplete)"
-  mean, lo, hi = rp.t_interval([0.9, 0.8, 0.7, 0.1])            # at 1M all four
+  mean, lo, hi = rp.t_interval([0.9, 0.8, 0.7, 0.1])  # at 1M all four
   assert row[4] == f"{mean:.2f} [{lo:.2f}, {hi:.2f}]"
   assert row[3] == "3.00M"
-  (claim,) = [c for c in rp.claim_tests(cells)
-              if (c.task, c.other, c.metric) == ("box-close", "RAD", "final")]
+  (claim,) = [
+    c for c in rp.claim_tests(cells) if (c.task, c.other, c.metric) == ("box-close", "RAD", "final")
+  ]
   assert sorted(claim.mfsc) == pytest.approx([0.7, 0.8, 0.9])
   p = stats.ttest_ind([0.9, 0.8, 0.7], [0.2, 0.3, 0.1], equal_var=False).pvalue
   assert claim.p == pytest.approx(p)
@@ -150,13 +206,28 @@ def test_a_seed_stopped_at_3m_is_incomplete_at_4m_and_left_out(tmp_path):
 
 
 def test_all_seeds_short_and_calibration_stops(tmp_path):
-  write_run(tmp_path / "runs", "short", mfsc(task="hammer", num_seeds=2),
-            constant_rows([0.5, 0.5], last=2 * M))
+  write_run(
+    tmp_path / "runs",
+    "short",
+    mfsc(task="hammer", num_seeds=2),
+    constant_rows([0.5, 0.5], last=2 * M),
+  )
   # a state-PPO calibration run that stopped at 1.5M once its window success reached 0.8
-  write_run(tmp_path / "calibration", "cal",
-            {"algo": "state_ppo", "env": "metaworld/hammer", "seed": 7, "num_envs": 100,
-             "num_steps": 1000, "minibatch_size": 500, "epochs": 4, "stop_at_success": 0.8},
-            [{**r, "seed": 7} for r in constant_rows([0.9], last=1_500_000)])
+  write_run(
+    tmp_path / "calibration",
+    "cal",
+    {
+      "algo": "state_ppo",
+      "env": "metaworld/hammer",
+      "seed": 7,
+      "num_envs": 100,
+      "num_steps": 1000,
+      "minibatch_size": 500,
+      "epochs": 4,
+      "stop_at_success": 0.8,
+    },
+    [{**r, "seed": 7} for r in constant_rows([0.9], last=1_500_000)],
+  )
   run_list, cells = cells_from(tmp_path)
   md = rp.generate(run_list, str(tmp_path / "fig"), str(tmp_path / "doc.md"))
   row = table_row(md, "hammer", "MFSC")
@@ -164,7 +235,7 @@ def test_all_seeds_short_and_calibration_stops(tmp_path):
   cal = table_row(md, "hammer", "state PPO 100x1000/500/4")
   assert cal[4] == "0.90" and cal[5] == "stopped (reached 0.8)"
   assert cal[6] == "0.8: 1 of 1, median 0.20M; 0.5: 1 of 1, median 0.20M"
-  assert "| state PPO 100x1000/500/4 | 7 |" in md          # its seed key in the detail
+  assert "| state PPO 100x1000/500/4 | 7 |" in md  # its seed key in the detail
 
 
 # --------------------------------------------------------------------------- (c) interval
@@ -201,7 +272,7 @@ def _welch_by_hand(a, b):
   a, b = np.asarray(a), np.asarray(b)
   va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
   t = (a.mean() - b.mean()) / math.sqrt(va + vb)
-  df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+  df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
   return 2 * stats.t.sf(abs(t), df)
 
 
@@ -212,18 +283,22 @@ def test_claim_verdicts_against_a_by_hand_holm(tmp_path):
   write_run(runs, "bc-mfsc", mfsc("box-close", num_seeds=4), constant_rows(hi))
   write_run(runs, "bc-rad", {"env": "metaworld/box-close", "algo": "rad"}, constant_rows(lo))
   write_run(runs, "dc-mfsc", mfsc("drawer-close", num_seeds=4), constant_rows(lo))
-  write_run(runs, "dc-ppo", {"env": "metaworld/drawer-close", "algo": "ppo"},
-            constant_rows(hi))
+  write_run(runs, "dc-ppo", {"env": "metaworld/drawer-close", "algo": "ppo"}, constant_rows(hi))
   write_run(runs, "h-mfsc", mfsc("hammer", num_seeds=4), constant_rows(same_a))
   write_run(runs, "h-rad", {"env": "metaworld/hammer", "algo": "rad"}, constant_rows(same_b))
   run_list, cells = cells_from(tmp_path)
   claims = rp.claim_tests(cells)
   assert len(claims) == 32
   # constant success per seed: success@4M and AUC are both the seed's constant
-  pairs = {("box-close", "RAD"): (hi, lo), ("drawer-close", "PPO"): (lo, hi),
-           ("hammer", "RAD"): (same_a, same_b)}
-  p = [(_welch_by_hand(*pairs[(c.task, c.other)]) if (c.task, c.other) in pairs else 1.0)
-       for c in claims]
+  pairs = {
+    ("box-close", "RAD"): (hi, lo),
+    ("drawer-close", "PPO"): (lo, hi),
+    ("hammer", "RAD"): (same_a, same_b),
+  }
+  p = [
+    (_welch_by_hand(*pairs[(c.task, c.other)]) if (c.task, c.other) in pairs else 1.0)
+    for c in claims
+  ]
   order = sorted(range(32), key=lambda i: p[i])
   rejected, going = [False] * 32, True
   for rank, i in enumerate(order):
@@ -240,7 +315,7 @@ def test_claim_verdicts_against_a_by_hand_holm(tmp_path):
     else:
       assert c.verdict == "not run" and c.p == 1.0
   md = rp.generate(run_list, str(tmp_path / "fig"), str(tmp_path / "doc.md"))
-  row = table_row(md, "hammer", "MFSC > PPO")                  # hammer has no PPO run
+  row = table_row(md, "hammer", "MFSC > PPO")  # hammer has no PPO run
   assert row[-1] == "not run" and row[4] == "no complete seeds"
   assert table_row(md, "box-close", "MFSC > RAD")[-1] == "holds"
 
@@ -266,8 +341,16 @@ def test_first_level_and_k_of_n(tmp_path):
   rows = []
   for i, s in enumerate(seeds):
     for it, v in enumerate(s, start=1):
-      rows.append({"iteration": it, "env_steps": it * ITER, "seed": i, "episodes": 10,
-                   "success_rate": v, "episode_return": v})
+      rows.append(
+        {
+          "iteration": it,
+          "env_steps": it * ITER,
+          "seed": i,
+          "episodes": 10,
+          "success_rate": v,
+          "episode_return": v,
+        }
+      )
   write_run(runs, "three", mfsc(num_seeds=3), rows)
   write_run(runs, "short", mfsc(num_seeds=1, first_seed=3), constant_rows([0.0], last=M))
   run_list, cells = cells_from(tmp_path)
@@ -287,22 +370,35 @@ def test_first_level_and_k_of_n(tmp_path):
 
 
 def test_generated_block_replaces_only_its_region_and_check(tmp_path, capsys):
-  write_run(tmp_path / "runs", "bc", mfsc(num_seeds=2), constant_rows([0.9, 0.8]),
-            run_json={"device": "NVIDIA H100 80GB HBM3", "date": "2026-12-24", "commit": "abc"})
+  write_run(
+    tmp_path / "runs",
+    "bc",
+    mfsc(num_seeds=2),
+    constant_rows([0.9, 0.8]),
+    run_json={"device": "NVIDIA H100 80GB HBM3", "date": "2026-12-24", "commit": "abc"},
+  )
   before = "# Protocol\r\n\nHand-written text  \n\n" + rp.BEGIN + "\n"
   after = rp.END + "\n\ntrailing *text* without newline"
   doc = tmp_path / "docs" / "REPRODUCTION.md"
   doc.parent.mkdir()
   doc.write_bytes((before + "old stale block\n" + after).encode())
-  args = ["--runs", str(tmp_path / "runs"), "--calibration", str(tmp_path / "cal"),
-          "--doc", str(doc), "--figures", str(tmp_path / "docs" / "reproduction")]
+  args = [
+    "--runs",
+    str(tmp_path / "runs"),
+    "--calibration",
+    str(tmp_path / "cal"),
+    "--doc",
+    str(doc),
+    "--figures",
+    str(tmp_path / "docs" / "reproduction"),
+  ]
   assert rp.main(args + ["--check"]) == 1
   assert "stale" in capsys.readouterr().err
-  assert not (tmp_path / "docs" / "reproduction").exists()        # --check writes nothing
+  assert not (tmp_path / "docs" / "reproduction").exists()  # --check writes nothing
   assert rp.main(args) == 0
   text = doc.read_bytes().decode()
   assert text.startswith(before) and text.endswith(after)
-  block = text[len(before):-len(after)]
+  block = text[len(before) : -len(after)]
   assert "old stale block" not in block
   assert "from 1 kept run (NVIDIA H100 80GB HBM3: 1 run)" in block
   assert "![box-close](reproduction/box-close.png)" in block
@@ -325,8 +421,9 @@ def test_generated_block_replaces_only_its_region_and_check(tmp_path, capsys):
 
 
 def test_no_runs_yet(tmp_path):
-  md = rp.generate(rp.load_runs(str(tmp_path / "nothing"), str(tmp_path / "none")),
-                   "figs", "doc.md")
+  md = rp.generate(
+    rp.load_runs(str(tmp_path / "nothing"), str(tmp_path / "none")), "figs", "doc.md"
+  )
   assert "from 0 kept runs (no runs yet)" in md
   assert table_row(md, "window-open", "MFSC")[4:7] == ["not run"] * 3
   assert table_row(md, "ant", "PPO")[4:6] == ["not run"] * 2
@@ -339,20 +436,31 @@ def test_no_runs_yet(tmp_path):
 def test_duplicate_seed_key_and_bad_run_dirs_are_one_line_errors(tmp_path, capsys):
   runs = tmp_path / "runs"
   write_run(runs, "a", mfsc(num_seeds=2, seed=3), constant_rows([0.5, 0.5], last=M))
-  write_run(runs, "b/deeper", mfsc(num_seeds=1, seed=3, first_seed=1),
-            constant_rows([0.5], last=M))
+  write_run(runs, "b/deeper", mfsc(num_seeds=1, seed=3, first_seed=1), constant_rows([0.5], last=M))
   doc = tmp_path / "doc.md"
   doc.write_text("x\n")
-  args = ["--runs", str(runs), "--calibration", str(tmp_path / "cal"), "--doc", str(doc),
-          "--figures", str(tmp_path / "fig")]
+  args = [
+    "--runs",
+    str(runs),
+    "--calibration",
+    str(tmp_path / "cal"),
+    "--doc",
+    str(doc),
+    "--figures",
+    str(tmp_path / "fig"),
+  ]
   assert rp.main(args) == 2
   err = capsys.readouterr().err
   assert err.count("\n") == 1 and "Traceback" not in err
   assert "3:1" in err and "runs/a" in err and "runs/b/deeper" in err
   assert doc.read_text() == "x\n"
   # the same key in another cell is fine
-  write_run(runs, "b/deeper", mfsc(num_seeds=1, seed=3, first_seed=1, dyn=True),
-            constant_rows([0.5], last=M))
+  write_run(
+    runs,
+    "b/deeper",
+    mfsc(num_seeds=1, seed=3, first_seed=1, dyn=True),
+    constant_rows([0.5], last=M),
+  )
   assert rp.main(args) == 0
   os.remove(runs / "a" / "metrics.csv")
   capsys.readouterr()
@@ -370,26 +478,62 @@ def test_arms_from_config():
   assert rp.arm_of(mfsc(noisy_view=True)) == "MFSC +noisy view"
   assert rp.arm_of(mfsc(dyn=True, bisim=False)) == "MFSC (other: dyn=True, bisim=False)"
   assert rp.arm_of({"algo": "rad", "noisy_view": True}) == "RAD +noisy view"
-  assert rp.arm_of({"algo": "state_ppo", "num_envs": 128, "num_steps": 32,
-                    "minibatch_size": 512, "epochs": 4}) == "state PPO 128x32/512/4"
-  assert rp.arm_of({"algo": "sb3_ppo", "num_envs": 16, "num_steps": 400,
-                    "minibatch_size": 64, "epochs": 8}) == "state PPO (SB3) 16x400/64/8"
+  assert (
+    rp.arm_of(
+      {"algo": "state_ppo", "num_envs": 128, "num_steps": 32, "minibatch_size": 512, "epochs": 4}
+    )
+    == "state PPO 128x32/512/4"
+  )
+  assert (
+    rp.arm_of(
+      {"algo": "sb3_ppo", "num_envs": 16, "num_steps": 400, "minibatch_size": 64, "epochs": 8}
+    )
+    == "state PPO (SB3) 16x400/64/8"
+  )
   assert rp.task_of("ant") == "ant" and rp.task_of("ant/ant-nocolor") == "ant-nocolor"
   assert rp.task_of("metaworld/box-close") == "box-close" and rp.task_of("toy/reach") is None
 
 
 def test_missing_view_table_pools_eval_csvs(tmp_path):
   def ev(cond, per_seed, mode="deterministic", step=40):
-    return {"run": "r", "env": "metaworld/window-open", "algo": "mfsc", "label": "MFSC",
-            "checkpoint_step": step, "env_steps": 4 * M, "condition": cond, "mode": mode,
-            "metric": "success_rate", "mean": 0, "ci_low": 0, "ci_high": 0,
-            "n_seeds": len(per_seed), "episodes": 30, "per_seed": ";".join(map(str, per_seed))}
+    return {
+      "run": "r",
+      "env": "metaworld/window-open",
+      "algo": "mfsc",
+      "label": "MFSC",
+      "checkpoint_step": step,
+      "env_steps": 4 * M,
+      "condition": cond,
+      "mode": mode,
+      "metric": "success_rate",
+      "mean": 0,
+      "ci_low": 0,
+      "ci_high": 0,
+      "n_seeds": len(per_seed),
+      "episodes": 30,
+      "per_seed": ";".join(map(str, per_seed)),
+    }
+
   runs = tmp_path / "runs"
-  write_run(runs, "a", mfsc("window-open", num_seeds=2), constant_rows([0.5, 0.5], last=M),
-            eval_rows=[ev("full", [0.9, 0.8]), ev("full", [0.0, 0.0], step=20),
-                       ev("full", [0.1, 0.1], mode="stochastic"), ev("missing:view2", [0.3, 0.5])])
-  write_run(runs, "b", mfsc("window-open", num_seeds=1, first_seed=2),
-            constant_rows([0.5], last=M), eval_rows=[ev("full", [0.7])])
+  write_run(
+    runs,
+    "a",
+    mfsc("window-open", num_seeds=2),
+    constant_rows([0.5, 0.5], last=M),
+    eval_rows=[
+      ev("full", [0.9, 0.8]),
+      ev("full", [0.0, 0.0], step=20),
+      ev("full", [0.1, 0.1], mode="stochastic"),
+      ev("missing:view2", [0.3, 0.5]),
+    ],
+  )
+  write_run(
+    runs,
+    "b",
+    mfsc("window-open", num_seeds=1, first_seed=2),
+    constant_rows([0.5], last=M),
+    eval_rows=[ev("full", [0.7])],
+  )
   run_list, _ = cells_from(tmp_path)
   md = rp.generate(run_list, "fig", "doc.md")
   row = [r for r in md.splitlines() if r.startswith("| window-open | MFSC | 0.")][0].split(" | ")
@@ -402,15 +546,36 @@ def test_missing_view_table_pools_eval_csvs(tmp_path):
 
 
 def test_png_is_written_for_tasks_with_runs(tmp_path):
-  write_run(tmp_path / "runs", "ant", {"env": "ant", "algo": "mfsc", "num_seeds": 2},
-            constant_rows([math.nan, math.nan], last=M, returns=[150.0, 250.0]))
-  write_run(tmp_path / "runs", "wo", mfsc("window-open", num_seeds=4),
-            constant_rows([0.1, 0.2, 0.3, 0.4], last=M))
+  write_run(
+    tmp_path / "runs",
+    "ant",
+    {"env": "ant", "algo": "mfsc", "num_seeds": 2},
+    constant_rows([math.nan, math.nan], last=M, returns=[150.0, 250.0]),
+  )
+  write_run(
+    tmp_path / "runs",
+    "wo",
+    mfsc("window-open", num_seeds=4),
+    constant_rows([0.1, 0.2, 0.3, 0.4], last=M),
+  )
   doc = tmp_path / "doc.md"
   doc.write_text("")
   fig = tmp_path / "fig"
-  assert rp.main(["--runs", str(tmp_path / "runs"), "--calibration", str(tmp_path / "c"),
-                  "--doc", str(doc), "--figures", str(fig)]) == 0
+  assert (
+    rp.main(
+      [
+        "--runs",
+        str(tmp_path / "runs"),
+        "--calibration",
+        str(tmp_path / "c"),
+        "--doc",
+        str(doc),
+        "--figures",
+        str(fig),
+      ]
+    )
+    == 0
+  )
   assert sorted(os.listdir(fig)) == ["ant.png", "window-open.png"]
   for name in ("ant.png", "window-open.png"):
     with open(fig / name, "rb") as f:
@@ -425,7 +590,7 @@ def test_calibration_section_shows_verdicts_and_the_recipe(tmp_path):
   md = rp.generate([], "fig", "doc.md", calibration.decide(cal))
   assert "### Calibration (state PPO)" in md and "Recipe: not chosen yet" in md
   assert "provisional" in md and "box-close.e128.seed0" in md
-  for task in calibration.TASKS:   # e128 learns every task: it is the recipe at once
+  for task in calibration.TASKS:  # e128 learns every task: it is the recipe at once
     for seed in (0, 1):
       d = os.path.join(cal, calibration.run_name(task, "e128", seed))
       os.makedirs(d)
@@ -443,8 +608,15 @@ def test_the_repositorys_report_is_up_to_date_with_its_kept_runs():
   """docs/REPRODUCTION.md's generated block is what the kept runs give (regenerate it with
   `python -m benchmarks.reproduction` after keeping runs)."""
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  argv = ["--runs", os.path.join(root, "docs/reproduction/runs"), "--calibration",
-          os.path.join(root, "docs/reproduction/calibration"), "--doc",
-          os.path.join(root, "docs/REPRODUCTION.md"), "--figures",
-          os.path.join(root, "docs/reproduction"), "--check"]
+  argv = [
+    "--runs",
+    os.path.join(root, "docs/reproduction/runs"),
+    "--calibration",
+    os.path.join(root, "docs/reproduction/calibration"),
+    "--doc",
+    os.path.join(root, "docs/REPRODUCTION.md"),
+    "--figures",
+    os.path.join(root, "docs/reproduction"),
+    "--check",
+  ]
   assert rp.main(argv) == 0

@@ -14,6 +14,7 @@
 Tolerances: jax vs numpy ``|d| <= 1e-3 + 1e-5 |numpy|`` on rewards of up to ~2e3 (1000 x a
 float32 distance), 1e-5 m on distances; branch flags (picked, success) exactly equal.
 """
+
 from __future__ import annotations
 
 import copy
@@ -51,39 +52,139 @@ def _core(backend, task, q, a3, consts, picked):
 
 
 # v1's own numbers where they exist: hammerHeight 0.02, heightTarget 0.11, goal (0.24, 0.74, 0.11)
-HAMMER_C = dict(goal=np.array([0.24, 0.74, 0.11]), rest_z=0.02, height_target=0.11,
-                max_dist=0.5, init_tcp=np.array([0.0, 0.6, 0.2]))
-BONUS_005 = 1000 * (math.exp(-0.05 ** 2 / 0.01) + math.exp(-0.05 ** 2 / 0.001))  # e^-.25 + e^-2.5
+HAMMER_C = dict(
+  goal=np.array([0.24, 0.74, 0.11]),
+  rest_z=0.02,
+  height_target=0.11,
+  max_dist=0.5,
+  init_tcp=np.array([0.0, 0.6, 0.2]),
+)
+BONUS_005 = 1000 * (math.exp(-(0.05**2) / 0.01) + math.exp(-(0.05**2) / 0.001))  # e^-.25 + e^-2.5
 
 # (name, finger, hammer, head, screw, a3, picked in) -> (reward, picked out, success, pick, goal)
 HAMMER_CASES = [
-    # hand 0.18 above the hammer on the table: reach = -0.18; "dropped"; nothing else
-    ("far", (0, .6, .2), (0, .6, .02), (.12, .6, .02), (.24, .65, .11), 1.0, False,
-     -0.18, False, False, 0.0, 0.0),
-    # reach 0.01 < 0.05: -0.01 + max(1, 0)/50; lifted to 0.07 > 0.025 with reach < 0.1: 100 * 0.07
-    ("grasp", (0, .6, .06), (0, .6, .07), (.12, .6, .07), (.24, .65, .11), 1.0, False,
-     -0.01 + 0.02 + 7.0, False, False, 7.0, 0.0),
-    # the gripper command is clipped to 1 (3 -> 1/50) and negative commands give no bonus
-    ("grasp-clip", (0, .6, .06), (0, .6, .07), (.12, .6, .07), (.24, .65, .11), 3.0, False,
-     -0.01 + 0.02 + 7.0, False, False, 7.0, 0.0),
-    ("grasp-open", (0, .6, .06), (0, .6, .07), (.12, .6, .07), (.24, .65, .11), -1.0, False,
-     -0.01 + 7.0, False, False, 7.0, 0.0),
-    # z 0.12 >= 0.11 - 0.01 -> picked: pick 100 * 0.11; hammerDist |(.02,.02,-.01)| = 0.03,
-    # screwDist 0.02: 1000 (0.5 - 0.05) + bonus(0.05); reach -0.03 + 0.5/50; success 0.02 <= 0.05
-    ("strike", (.1, .7, .09), (.1, .7, .12), (.22, .7, .12), (.24, .72, .11), 0.5, False,
-     -0.03 + 0.01 + 11.0 + 450.0 + BONUS_005, True, True, 11.0, 450.0 + BONUS_005),
-    # picked earlier (sticky), hammer lowered to 0.05 but held (reach 0.08 < 0.1): pick 11,
-    # hammerDist 0.2 + screwDist 0.1 = 0.3: 1000 (0.5 - 0.3) + 1000 (e^-9 + e^-90)
-    ("sticky", (.12, .44, .13), (.12, .44, .05), (.24, .44, .11), (.24, .64, .11), 1.0, True,
-     -0.08 + 11.0 + 200.0 + 1000 * (math.exp(-9) + math.exp(-90)), True, False, 11.0,
-     200.0 + 1000 * (math.exp(-9) + math.exp(-90))),
-    # picked earlier, now on the table away from hand and screw: dropped -> no pick / hammer
-    # reward, the flag stays set
-    ("dropped", (0, .5, .17), (0, .5, .02), (.12, .5, .02), (.24, .65, .11), 1.0, True,
-     -0.15, True, False, 0.0, 0.0),
-    # held but 0.9 from the goal: 1000 (0.5 - 0.9) + ~0 < 0 -> 0
-    ("negative", (.0, .64, .18), (.0, .64, .12), (-.56, .64, .11), (.24, .64, .11), 0.0, True,
-     -0.06 + 11.0, True, False, 11.0, 0.0),
+  # hand 0.18 above the hammer on the table: reach = -0.18; "dropped"; nothing else
+  (
+    "far",
+    (0, 0.6, 0.2),
+    (0, 0.6, 0.02),
+    (0.12, 0.6, 0.02),
+    (0.24, 0.65, 0.11),
+    1.0,
+    False,
+    -0.18,
+    False,
+    False,
+    0.0,
+    0.0,
+  ),
+  # reach 0.01 < 0.05: -0.01 + max(1, 0)/50; lifted to 0.07 > 0.025 with reach < 0.1: 100 * 0.07
+  (
+    "grasp",
+    (0, 0.6, 0.06),
+    (0, 0.6, 0.07),
+    (0.12, 0.6, 0.07),
+    (0.24, 0.65, 0.11),
+    1.0,
+    False,
+    -0.01 + 0.02 + 7.0,
+    False,
+    False,
+    7.0,
+    0.0,
+  ),
+  # the gripper command is clipped to 1 (3 -> 1/50) and negative commands give no bonus
+  (
+    "grasp-clip",
+    (0, 0.6, 0.06),
+    (0, 0.6, 0.07),
+    (0.12, 0.6, 0.07),
+    (0.24, 0.65, 0.11),
+    3.0,
+    False,
+    -0.01 + 0.02 + 7.0,
+    False,
+    False,
+    7.0,
+    0.0,
+  ),
+  (
+    "grasp-open",
+    (0, 0.6, 0.06),
+    (0, 0.6, 0.07),
+    (0.12, 0.6, 0.07),
+    (0.24, 0.65, 0.11),
+    -1.0,
+    False,
+    -0.01 + 7.0,
+    False,
+    False,
+    7.0,
+    0.0,
+  ),
+  # z 0.12 >= 0.11 - 0.01 -> picked: pick 100 * 0.11; hammerDist |(.02,.02,-.01)| = 0.03,
+  # screwDist 0.02: 1000 (0.5 - 0.05) + bonus(0.05); reach -0.03 + 0.5/50; success 0.02 <= 0.05
+  (
+    "strike",
+    (0.1, 0.7, 0.09),
+    (0.1, 0.7, 0.12),
+    (0.22, 0.7, 0.12),
+    (0.24, 0.72, 0.11),
+    0.5,
+    False,
+    -0.03 + 0.01 + 11.0 + 450.0 + BONUS_005,
+    True,
+    True,
+    11.0,
+    450.0 + BONUS_005,
+  ),
+  # picked earlier (sticky), hammer lowered to 0.05 but held (reach 0.08 < 0.1): pick 11,
+  # hammerDist 0.2 + screwDist 0.1 = 0.3: 1000 (0.5 - 0.3) + 1000 (e^-9 + e^-90)
+  (
+    "sticky",
+    (0.12, 0.44, 0.13),
+    (0.12, 0.44, 0.05),
+    (0.24, 0.44, 0.11),
+    (0.24, 0.64, 0.11),
+    1.0,
+    True,
+    -0.08 + 11.0 + 200.0 + 1000 * (math.exp(-9) + math.exp(-90)),
+    True,
+    False,
+    11.0,
+    200.0 + 1000 * (math.exp(-9) + math.exp(-90)),
+  ),
+  # picked earlier, now on the table away from hand and screw: dropped -> no pick / hammer
+  # reward, the flag stays set
+  (
+    "dropped",
+    (0, 0.5, 0.17),
+    (0, 0.5, 0.02),
+    (0.12, 0.5, 0.02),
+    (0.24, 0.65, 0.11),
+    1.0,
+    True,
+    -0.15,
+    True,
+    False,
+    0.0,
+    0.0,
+  ),
+  # held but 0.9 from the goal: 1000 (0.5 - 0.9) + ~0 < 0 -> 0
+  (
+    "negative",
+    (0.0, 0.64, 0.18),
+    (0.0, 0.64, 0.12),
+    (-0.56, 0.64, 0.11),
+    (0.24, 0.64, 0.11),
+    0.0,
+    True,
+    -0.06 + 11.0,
+    True,
+    False,
+    11.0,
+    0.0,
+  ),
 ]
 
 
@@ -91,8 +192,12 @@ HAMMER_CASES = [
 @pytest.mark.parametrize("case", HAMMER_CASES, ids=[c[0] for c in HAMMER_CASES])
 def test_hammer_hand_made(backend, case):
   _, f, h, e, s, a3, p_in, want, p_out, succ, pick, goal = case
-  q = {"finger": np.array(f, float), "obj": np.array(h, float), "head": np.array(e, float),
-       "screw": np.array(s, float)}
+  q = {
+    "finger": np.array(f, float),
+    "obj": np.array(h, float),
+    "head": np.array(e, float),
+    "screw": np.array(s, float),
+  }
   r, info, p = _core(backend, "hammer-v3", q, a3, HAMMER_C, p_in)
   tol = 1e-9 if backend == "np" else 1e-4
   np.testing.assert_allclose(r, want, rtol=tol, atol=tol)
@@ -104,31 +209,67 @@ def test_hammer_hand_made(backend, case):
 
 # v1's box-close numbers: goal z 0.133, objHeight 0.11 (lid on the table), heightTarget 0.23;
 # init fingers at z 0.15
-BOX_C = dict(goal=np.array([0.0, 0.9, 0.133]), rest_z=0.11, height_target=0.23, max_dist=0.6,
-             init_tcp=np.array([0.0, 0.6, 0.15]))
+BOX_C = dict(
+  goal=np.array([0.0, 0.9, 0.133]),
+  rest_z=0.11,
+  height_target=0.23,
+  max_dist=0.6,
+  init_tcp=np.array([0.0, 0.6, 0.15]),
+)
 
 # (name, finger, handle, a3, picked in) -> (reward, picked out, success, pick, place)
 BOX_CASES = [
-    # xy reach 0.1 >= 0.05: reach = -0.1 - 2 |0.2 - 0.15|; handle on the table: nothing else
-    ("far", (.1, .6, .2), (0, .6, .11), 1.0, False, -0.2, False, False, 0.0, 0.0),
-    # xy reach 0.03 < 0.05: reach = -|(0.03, 0, 0.08)|; not lifted (0.11 <= 0.115)
-    ("above", (.03, .6, .19), (0, .6, .11), 1.0, False, -math.sqrt(0.0073), False, False,
-     0.0, 0.0),
-    # lifted to 0.2 (> 0.115, reach 0.06 < 0.1, not yet 0.22): pick 100 * 0.2; xy reach 0.06:
-    # reach = -0.06 - 2 |0.2 - 0.15|
-    ("lifting", (.06, .6, .2), (0, .6, .2), 1.0, False, -0.16 + 20.0, False, False, 20.0, 0.0),
-    # 0.225 >= 0.23 - 0.01 -> picked: pick 23; placingDist |(0, -0.2, 0.092)|; reach -0.04 + 0/50
-    ("picked", (0, .7, .185), (0, .7, .225), 0.0, False,
-     -0.04 + 23.0 + 1000 * (0.6 - math.sqrt(0.048464))
-     + 1000 * (math.exp(-0.048464 / 0.01) + math.exp(-0.048464 / 0.001)), True, False, 23.0,
-     1000 * (0.6 - math.sqrt(0.048464))
-     + 1000 * (math.exp(-0.048464 / 0.01) + math.exp(-0.048464 / 0.001))),
-    # picked earlier, lowered to 0.05 from the goal: 1000 (0.6 - 0.05) + bonus(0.05); pick 23;
-    # reach -0.03 + 1/50; success 0.05 <= 0.08
-    ("placing", (0, .9, .153), (0, .9, .183), 1.0, True,
-     -0.03 + 0.02 + 23.0 + 550.0 + BONUS_005, True, True, 23.0, 550.0 + BONUS_005),
-    # picked earlier, back on the table, hand 0.19 away: dropped; the flag stays
-    ("dropped", (0, .6, .3), (0, .6, .11), 1.0, True, -0.19, True, False, 0.0, 0.0),
+  # xy reach 0.1 >= 0.05: reach = -0.1 - 2 |0.2 - 0.15|; handle on the table: nothing else
+  ("far", (0.1, 0.6, 0.2), (0, 0.6, 0.11), 1.0, False, -0.2, False, False, 0.0, 0.0),
+  # xy reach 0.03 < 0.05: reach = -|(0.03, 0, 0.08)|; not lifted (0.11 <= 0.115)
+  (
+    "above",
+    (0.03, 0.6, 0.19),
+    (0, 0.6, 0.11),
+    1.0,
+    False,
+    -math.sqrt(0.0073),
+    False,
+    False,
+    0.0,
+    0.0,
+  ),
+  # lifted to 0.2 (> 0.115, reach 0.06 < 0.1, not yet 0.22): pick 100 * 0.2; xy reach 0.06:
+  # reach = -0.06 - 2 |0.2 - 0.15|
+  ("lifting", (0.06, 0.6, 0.2), (0, 0.6, 0.2), 1.0, False, -0.16 + 20.0, False, False, 20.0, 0.0),
+  # 0.225 >= 0.23 - 0.01 -> picked: pick 23; placingDist |(0, -0.2, 0.092)|; reach -0.04 + 0/50
+  (
+    "picked",
+    (0, 0.7, 0.185),
+    (0, 0.7, 0.225),
+    0.0,
+    False,
+    -0.04
+    + 23.0
+    + 1000 * (0.6 - math.sqrt(0.048464))
+    + 1000 * (math.exp(-0.048464 / 0.01) + math.exp(-0.048464 / 0.001)),
+    True,
+    False,
+    23.0,
+    1000 * (0.6 - math.sqrt(0.048464))
+    + 1000 * (math.exp(-0.048464 / 0.01) + math.exp(-0.048464 / 0.001)),
+  ),
+  # picked earlier, lowered to 0.05 from the goal: 1000 (0.6 - 0.05) + bonus(0.05); pick 23;
+  # reach -0.03 + 1/50; success 0.05 <= 0.08
+  (
+    "placing",
+    (0, 0.9, 0.153),
+    (0, 0.9, 0.183),
+    1.0,
+    True,
+    -0.03 + 0.02 + 23.0 + 550.0 + BONUS_005,
+    True,
+    True,
+    23.0,
+    550.0 + BONUS_005,
+  ),
+  # picked earlier, back on the table, hand 0.19 away: dropped; the flag stays
+  ("dropped", (0, 0.6, 0.3), (0, 0.6, 0.11), 1.0, True, -0.19, True, False, 0.0, 0.0),
 ]
 
 
@@ -147,21 +288,31 @@ def test_box_close_hand_made(backend, case):
 
 def test_episode_consts_hand_made():
   # hammer from (0, 0.45): |(0, 0.45, 0.1184) - (0.24, 0.635, 0.11)| + 0.1184 + |0.635 - 0.74|
-  c = V.episode_consts("hammer", np.array([0.24, 0.74, 0.11]), np.array([0.0, 0.45, 0.0]),
-                       np.zeros(3))
+  c = V.episode_consts(
+    "hammer", np.array([0.24, 0.74, 0.11]), np.array([0.0, 0.45, 0.0]), np.zeros(3)
+  )
   assert c["height_target"] == pytest.approx(0.0284 + 0.09)
-  want = math.sqrt(0.24 ** 2 + 0.185 ** 2 + 0.0084 ** 2) + 0.1184 + 0.105
+  want = math.sqrt(0.24**2 + 0.185**2 + 0.0084**2) + 0.1184 + 0.105
   assert float(c["max_dist"]) == pytest.approx(want, abs=1e-12)
   # box-close lid from (0, 0.5), v3 target (0.05, 0.75, 0.133): goal (0.05, 0.75, 0.1577),
   # heightTarget 0.098 + 0.12, max = |(0, 0.5, 0.218) - goal| + 0.218
-  c = V.episode_consts("box-close", np.array([0.05, 0.75, 0.133]), np.array([0.0, 0.5, 0.02]),
-                       np.array([0.0, 0.6, 0.15]))
+  c = V.episode_consts(
+    "box-close",
+    np.array([0.05, 0.75, 0.133]),
+    np.array([0.0, 0.5, 0.02]),
+    np.array([0.0, 0.6, 0.15]),
+  )
   np.testing.assert_allclose(c["goal"], [0.05, 0.75, 0.1577], atol=1e-12)
   assert float(c["height_target"]) == pytest.approx(0.218)
-  want = math.sqrt(0.05 ** 2 + 0.25 ** 2 + 0.0603 ** 2) + 0.218
+  want = math.sqrt(0.05**2 + 0.25**2 + 0.0603**2) + 0.218
   assert float(c["max_dist"]) == pytest.approx(want, abs=1e-12)
-  cj = V.episode_consts("box-close", jnp.array([0.05, 0.75, 0.133]), jnp.array([0.0, 0.5, 0.02]),
-                        jnp.array([0.0, 0.6, 0.15]), xp=jnp)
+  cj = V.episode_consts(
+    "box-close",
+    jnp.array([0.05, 0.75, 0.133]),
+    jnp.array([0.0, 0.5, 0.02]),
+    jnp.array([0.0, 0.6, 0.15]),
+    xp=jnp,
+  )
   for k in c:
     np.testing.assert_allclose(np.asarray(cj[k]), c[k], atol=1e-6, err_msg=k)
   with pytest.raises(ValueError):
@@ -184,8 +335,9 @@ def test_hammer_model_facts(task_index):
   ids = V.resolve_ids("hammer", env.model)
   d = env.data
   np.testing.assert_allclose(d.site("nailHead").xpos, V.HAMMER_NAIL_HEAD_INIT, atol=1e-9)
-  np.testing.assert_allclose(d.xpos[ids.nail_body] + ids.nail_offset, V.HAMMER_NAIL_HEAD_INIT,
-                             atol=1e-9)
+  np.testing.assert_allclose(
+    d.xpos[ids.nail_body] + ids.nail_offset, V.HAMMER_NAIL_HEAD_INIT, atol=1e-9
+  )
   np.testing.assert_allclose(env._target_pos, [0.24, 0.74, 0.11], atol=1e-9)  # = v1's goal
   c = V.native_episode_consts("hammer", env)
   np.testing.assert_allclose(c["goal"], env._target_pos)
@@ -214,9 +366,9 @@ def test_box_close_model_facts(task_index):
   target = np.asarray(env._target_pos)
   j = m.body("boxbodytop").jntadr[0]
   adr = m.jnt_qposadr[j]
-  d.qpos[adr:adr + 3] = [target[0], target[1], V.BOX_LID_SEATED_Z + 0.002 - 0.075]
-  d.qpos[adr + 3:adr + 7] = [math.sqrt(0.5), 0, 0, math.sqrt(0.5)]
-  d.qvel[m.jnt_dofadr[j]:m.jnt_dofadr[j] + 6] = 0
+  d.qpos[adr : adr + 3] = [target[0], target[1], V.BOX_LID_SEATED_Z + 0.002 - 0.075]
+  d.qpos[adr + 3 : adr + 7] = [math.sqrt(0.5), 0, 0, math.sqrt(0.5)]
+  d.qvel[m.jnt_dofadr[j] : m.jnt_dofadr[j] + 6] = 0
   mujoco.mj_forward(m, d)
   for _ in range(400):
     mujoco.mj_step(m, d)
@@ -256,8 +408,8 @@ class LiftingBoxClosePolicy:
 
 
 EPISODES = {  # (policy, task index, random-action probability)
-    "hammer-v3": (("expert", 0, 0.0), ("expert", 7, 0.3), ("zero", 0, 0.0)),
-    "box-close-v3": (("expert", 0, 0.0), ("lift", 0, 0.0), ("lift", 7, 0.2), ("zero", 0, 0.0)),
+  "hammer-v3": (("expert", 0, 0.0), ("expert", 7, 0.3), ("zero", 0, 0.0)),
+  "box-close-v3": (("expert", 0, 0.0), ("lift", 0, 0.0), ("lift", 7, 0.2), ("zero", 0, 0.0)),
 }
 PUT_DATA_STEPS = (5, 60, 120)
 
@@ -291,8 +443,16 @@ def rollouts():
         steps.append((R.native_data_view(env.data), a, r, info, tracker.picked))
         if t in PUT_DATA_STEPS:
           put.append((copy.copy(env.data), a, r, info, before))
-      out[task].append(dict(name=f"{name}{ti}", consts=tracker.consts, model=env.model,
-                            v3_consts=native_consts(task, env), steps=steps, put=put))
+      out[task].append(
+        dict(
+          name=f"{name}{ti}",
+          consts=tracker.consts,
+          model=env.model,
+          v3_consts=native_consts(task, env),
+          steps=steps,
+          put=put,
+        )
+      )
   return out
 
 
@@ -425,8 +585,9 @@ def test_jax_on_mjx_env_state(task):
   reset, step = jax.jit(env.reset), jax.jit(env.step)
   mw = V.full_name(task)
   ids = V.resolve_ids(mw, env.mj_model)
-  consts_of = jax.vmap(lambda c: V.episode_consts(mw, c["target_pos"], c["obj_init_pos"],
-                                                  c["init_tcp"], xp=jnp))
+  consts_of = jax.vmap(
+    lambda c: V.episode_consts(mw, c["target_pos"], c["obj_init_pos"], c["init_tcp"], xp=jnp)
+  )
   rew = jax.jit(jax.vmap(lambda d, a, c, p: V.reward_jax(mw, ids, d, a, c, p)))
   state = reset(jax.random.PRNGKey(0))
   c1 = consts_of(state.info["episode"]["consts"])

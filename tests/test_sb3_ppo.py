@@ -1,4 +1,5 @@
 """experiments.sb3_ppo: SB3's PPO on native metaworld state (needs the optional `check` extra)."""
+
 import csv
 import json
 import math
@@ -13,17 +14,40 @@ from experiments import sb3_ppo  # noqa: E402
 
 def test_tiny_run_logs_each_update_with_the_episodes_it_ended(tmp_path):
   out = str(tmp_path / "run")
-  assert sb3_ppo.main(["--task", "drawer-close", "--num-envs", "2", "--num-steps", "16",
-                       "--minibatch-size", "16", "--epochs", "1", "--episode-length", "8",
-                       "--hidden", "16", "--total-steps", "64", "--success-window", "32",
-                       "--out", out]) == 0
+  assert (
+    sb3_ppo.main(
+      [
+        "--task",
+        "drawer-close",
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "16",
+        "--minibatch-size",
+        "16",
+        "--epochs",
+        "1",
+        "--episode-length",
+        "8",
+        "--hidden",
+        "16",
+        "--total-steps",
+        "64",
+        "--success-window",
+        "32",
+        "--out",
+        out,
+      ]
+    )
+    == 0
+  )
   with open(os.path.join(out, "config.json")) as f:
     cfg = json.load(f)["config"]
   assert (cfg["algo"], cfg["env"], cfg["num_steps"]) == ("sb3_ppo", "metaworld/drawer-close", 16)
   with open(os.path.join(out, "metrics.csv")) as f:
     rows = list(csv.DictReader(f))
   assert [int(r["env_steps"]) for r in rows] == [32, 64]
-  for r in rows:   # 2 envs x 16 steps of 8-step episodes: 4 episodes end in each update
+  for r in rows:  # 2 envs x 16 steps of 8-step episodes: 4 episodes end in each update
     assert int(r["episodes"]) == 4
     assert 0.0 <= float(r["success_rate"]) <= 1.0
     # metaworld's reward is in [0, 10] per step: an 8-step return lies in [0, 80]
@@ -41,9 +65,28 @@ def test_bad_input_is_a_usage_error(capsys):
 
 def test_checkpoint_and_resume_continue_the_run_without_repeating_an_update(tmp_path, capsys):
   out = str(tmp_path / "run")
-  common = ["--task", "drawer-close", "--num-envs", "2", "--num-steps", "16",
-            "--minibatch-size", "16", "--epochs", "1", "--episode-length", "8", "--hidden", "16",
-            "--success-window", "64", "--checkpoint-every", "1", "--out", out]
+  common = [
+    "--task",
+    "drawer-close",
+    "--num-envs",
+    "2",
+    "--num-steps",
+    "16",
+    "--minibatch-size",
+    "16",
+    "--epochs",
+    "1",
+    "--episode-length",
+    "8",
+    "--hidden",
+    "16",
+    "--success-window",
+    "64",
+    "--checkpoint-every",
+    "1",
+    "--out",
+    out,
+  ]
   assert sb3_ppo.main(common + ["--total-steps", "64"]) == 0
   with open(os.path.join(out, "checkpoint", "state.json")) as f:
     state = json.load(f)

@@ -18,6 +18,7 @@
 * jax.distributed: two CPU processes on 127.0.0.1 (one device each, --devices all) run one
   tiny CLI iteration and report the same parameter hash.
 """
+
 import json
 import os
 import socket
@@ -39,8 +40,9 @@ def _env(devices=None):
 
   Keeps the session's XLA flags (tests/conftest.py) but not a device count set outside.
   """
-  flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
-           if not f.startswith(DEVICE_COUNT_FLAG)]
+  flags = [
+    f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(DEVICE_COUNT_FLAG)
+  ]
   if devices:
     flags.append(f"{DEVICE_COUNT_FLAG}={devices}")
   return dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT, XLA_FLAGS=" ".join(flags))
@@ -49,15 +51,19 @@ def _env(devices=None):
 @pytest.mark.parametrize("variant", ["mfsc", "mfsc+episode-dropout"])
 def test_sharded_equals_one_device_and_checkpoints_cross_restore(variant):
   proc = subprocess.run(
-      [sys.executable, "-m", "tests.sharding_worker", variant], cwd=ROOT, capture_output=True,
-      text=True, timeout=300,
-      env=_env(devices=4))
+    [sys.executable, "-m", "tests.sharding_worker", variant],
+    cwd=ROOT,
+    capture_output=True,
+    text=True,
+    timeout=300,
+    env=_env(devices=4),
+  )
   lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
   assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
-  r = json.loads(lines[-1][len("RESULT "):])
+  r = json.loads(lines[-1][len("RESULT ") :])
   assert r["init"] == [0.0, 0]
   assert r["chunk"][0] <= TOL and r["chunk"][1] == 0, r
-  assert r["epochs"] == 2.0                       # updates really ran
+  assert r["epochs"] == 2.0  # updates really ran
   # the metrics compared by "chunk" include env metrics reduced across devices (psum, pmax)
   assert r["env_metrics"] == ["env_distance", "env_max_distance"], r
   assert r["restore_4_on_1"] == [0.0, 0] and r["restore_1_on_4"] == [0.0, 0], r
@@ -66,14 +72,18 @@ def test_sharded_equals_one_device_and_checkpoints_cross_restore(variant):
 
 def test_mjx_state_restores_across_device_counts():
   proc = subprocess.run(
-      [sys.executable, "-m", "tests.mjx_sharding_worker"], cwd=ROOT, capture_output=True,
-      text=True, timeout=600,
-      env=_env(devices=2))
+    [sys.executable, "-m", "tests.mjx_sharding_worker"],
+    cwd=ROOT,
+    capture_output=True,
+    text=True,
+    timeout=600,
+    env=_env(devices=2),
+  )
   lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
   assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
-  r = json.loads(lines[-1][len("RESULT "):])
-  assert r["same_trajectory"] == 0.0, r          # sharding does not change the physics
-  assert r["nacon_shapes"] == [[1], [2]], r      # one contact counter per device
+  r = json.loads(lines[-1][len("RESULT ") :])
+  assert r["same_trajectory"] == 0.0, r  # sharding does not change the physics
+  assert r["nacon_shapes"] == [[1], [2]], r  # one contact counter per device
   for d, src in ((1, 2), (2, 1)):
     assert "_impl.nacon" in r[f"strict_{src}_on_{d}"], r
     assert r[f"qpos_{src}_on_{d}"] == 0.0, r
@@ -91,14 +101,45 @@ def test_two_processes_agree(tmp_path):
   port = _free_port()
   procs = []
   for i in range(2):
-    cmd = [sys.executable, "-m", "experiments.ppo_metaworld", "--preset", "tiny",
-           "--env", "toy/reach", "--algo", "ppo", "--devices", "all", "--num-envs", "8",
-           "--num-steps", "8", "--minibatch-size", "32", "--update-epochs", "1",
-           "--total-timesteps", "64", "--runs-dir", str(tmp_path), "--name", "mh",
-           "--no-progress", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-           "--process-id", str(i)]
-    procs.append(subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
-                                  stderr=subprocess.STDOUT, text=True))
+    cmd = [
+      sys.executable,
+      "-m",
+      "experiments.ppo_metaworld",
+      "--preset",
+      "tiny",
+      "--env",
+      "toy/reach",
+      "--algo",
+      "ppo",
+      "--devices",
+      "all",
+      "--num-envs",
+      "8",
+      "--num-steps",
+      "8",
+      "--minibatch-size",
+      "32",
+      "--update-epochs",
+      "1",
+      "--total-timesteps",
+      "64",
+      "--runs-dir",
+      str(tmp_path),
+      "--name",
+      "mh",
+      "--no-progress",
+      "--coordinator",
+      f"127.0.0.1:{port}",
+      "--num-processes",
+      "2",
+      "--process-id",
+      str(i),
+    ]
+    procs.append(
+      subprocess.Popen(
+        cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+      )
+    )
   outs = []
   for p in procs:
     try:
@@ -111,5 +152,5 @@ def test_two_processes_agree(tmp_path):
     assert p.returncode == 0, o[-4000:]
   hashes = [line.split()[-1] for o in outs for line in o.splitlines() if "params sha256" in line]
   assert len(hashes) == 2 and hashes[0] == hashes[1], outs
-  assert os.path.exists(tmp_path / "mh" / "metrics.csv")       # process 0 writes the run dir
+  assert os.path.exists(tmp_path / "mh" / "metrics.csv")  # process 0 writes the run dir
   assert os.path.exists(tmp_path / "mh" / "config.json")

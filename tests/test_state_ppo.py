@@ -1,4 +1,5 @@
 """experiments.state_ppo: the native state-PPO diagnostic (CPU, a few seconds)."""
+
 import csv
 import json
 import math
@@ -78,16 +79,43 @@ def test_staggered_clocks_end_first_episodes_early_and_are_not_counted():
 
 def test_cli_tiny_run_writes_metrics_and_plots(tmp_path):
   out = str(tmp_path / "run")
-  rc = state_ppo.main(["--task", "drawer-close", "--num-envs", "2", "--num-steps", "16",
-                       "--minibatch-size", "16", "--total-steps", "64", "--episode-length", "8",
-                       "--hidden", "32", "--out", out])
+  rc = state_ppo.main(
+    [
+      "--task",
+      "drawer-close",
+      "--num-envs",
+      "2",
+      "--num-steps",
+      "16",
+      "--minibatch-size",
+      "16",
+      "--total-steps",
+      "64",
+      "--episode-length",
+      "8",
+      "--hidden",
+      "32",
+      "--out",
+      out,
+    ]
+  )
   assert rc == 0
   with open(os.path.join(out, "metrics.csv")) as f:
     rows = list(csv.DictReader(f))
   assert len(rows) == 2
-  for col in ("iteration", "env_steps", "seed", "episode_return", "success_rate", "entropy",
-              "approx_kl", "value_loss", "policy_loss", "steps_per_s",
-              *(f"mean_action_{i}" for i in range(4))):
+  for col in (
+    "iteration",
+    "env_steps",
+    "seed",
+    "episode_return",
+    "success_rate",
+    "entropy",
+    "approx_kl",
+    "value_loss",
+    "policy_loss",
+    "steps_per_s",
+    *(f"mean_action_{i}" for i in range(4)),
+  ):
     assert col in rows[0], col
   for r in rows:
     assert float(r["episodes"]) == 4 and float(r["episode_length"]) == 8
@@ -97,8 +125,9 @@ def test_cli_tiny_run_writes_metrics_and_plots(tmp_path):
   assert [int(r["env_steps"]) for r in rows] == [32, 64]
   # initial entropy of a 4-D Gaussian with log_std 0
   assert abs(float(rows[0]["entropy"]) - 4 * (0.5 + 0.5 * math.log(2 * math.pi))) < 0.05
-  paths = plot.plot_learning_curves([out], str(tmp_path / "plots"),
-                                    metrics=("success_rate", "episode_return"))
+  paths = plot.plot_learning_curves(
+    [out], str(tmp_path / "plots"), metrics=("success_rate", "episode_return")
+  )
   assert paths and all(os.path.exists(p) for p in paths)
 
 
@@ -108,33 +137,78 @@ def test_reward_version_v1_trains_on_v1_reward_and_rejects_other_tasks(tmp_path,
   returns = {}
   for version in ("v3", "v1"):
     out = str(tmp_path / version)
-    assert state_ppo.main(["--task", "hammer", "--num-envs", "2", "--num-steps", "16",
-                           "--minibatch-size", "16", "--total-steps", "32", "--episode-length",
-                           "8", "--hidden", "32", "--reward-version", version, "--out",
-                           out]) == 0
+    assert (
+      state_ppo.main(
+        [
+          "--task",
+          "hammer",
+          "--num-envs",
+          "2",
+          "--num-steps",
+          "16",
+          "--minibatch-size",
+          "16",
+          "--total-steps",
+          "32",
+          "--episode-length",
+          "8",
+          "--hidden",
+          "32",
+          "--reward-version",
+          version,
+          "--out",
+          out,
+        ]
+      )
+      == 0
+    )
     with open(os.path.join(out, "metrics.csv")) as f:
       returns[version] = [float(r["episode_return"]) for r in csv.DictReader(f)]
     with open(os.path.join(out, "config.json")) as f:
       assert json.load(f)["config"]["reward_version"] == version
   assert all(r >= 0 for r in returns["v3"]) and all(r < 0 for r in returns["v1"]), returns
-  for bad, msg in ((["--task", "window-open", "--reward-version", "v1"], "no v1 reward"),
-                   (["--reward-version", "v2"], "reward_version")):
+  for bad, msg in (
+    (["--task", "window-open", "--reward-version", "v1"], "no v1 reward"),
+    (["--reward-version", "v2"], "reward_version"),
+  ):
     with pytest.raises(SystemExit) as e:
       state_ppo.parse_args(bad + ["--out", str(tmp_path / "bad")])
     assert e.value.code == 2 and msg in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("centre_only", [False, True])
-def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path, centre_only,
-                                                                     capsys):
+def test_cli_fused_heads_standardized_train_and_bad_combination_fails(
+  tmp_path, centre_only, capsys
+):
   # heads=fused: the pixel agent's head shape (L2-normalised trunk -> networks.ActorCritic),
   # with the heads' input standardised (or only centred) by running statistics
   out = str(tmp_path / "run")
-  rc = state_ppo.main(["--task", "drawer-close", "--num-envs", "2", "--num-steps", "16",
-                       "--minibatch-size", "16", "--total-steps", "64", "--episode-length", "8",
-                       "--hidden", "32", "--heads", "fused", "--latent-dim", "8",
-                       "--standardize-fused", "--out", out]
-                      + (["--center-fused-only"] if centre_only else ["--stagger-episodes"]))
+  rc = state_ppo.main(
+    [
+      "--task",
+      "drawer-close",
+      "--num-envs",
+      "2",
+      "--num-steps",
+      "16",
+      "--minibatch-size",
+      "16",
+      "--total-steps",
+      "64",
+      "--episode-length",
+      "8",
+      "--hidden",
+      "32",
+      "--heads",
+      "fused",
+      "--latent-dim",
+      "8",
+      "--standardize-fused",
+      "--out",
+      out,
+    ]
+    + (["--center-fused-only"] if centre_only else ["--stagger-episodes"])
+  )
   assert rc == 0
   with open(os.path.join(out, "config.json")) as f:
     cfg = json.load(f)["config"]
@@ -148,8 +222,10 @@ def test_cli_fused_heads_standardized_train_and_bad_combination_fails(tmp_path, 
     assert 0.0 <= float(r["fused_spread"]) <= 1.0
     for col in ("value_loss", "policy_loss", "approx_kl", "entropy", "std_0"):
       assert math.isfinite(float(r[col])), (col, r[col])
-  for argv, message in ((["--standardize-fused"], "heads='fused'"),
-                        (["--heads", "fused", "--center-fused-only"], "needs standardize_fused")):
+  for argv, message in (
+    (["--standardize-fused"], "heads='fused'"),
+    (["--heads", "fused", "--center-fused-only"], "needs standardize_fused"),
+  ):
     with pytest.raises(SystemExit) as e:
       state_ppo.main(["--task", "drawer-close", *argv, "--out", str(tmp_path / "x")])
     assert e.value.code == 2
@@ -163,17 +239,22 @@ def test_recompute_advantages_is_one_epoch_at_a_time_from_the_current_critic():
   kw = dict(num_envs=N, num_steps=T, minibatch_size=T * N, hidden=16, target_kl=0.0)
   once = state_ppo.make_learner(state_ppo.StatePPOConfig(epochs=1, **kw), D, A)
   twice = state_ppo.make_learner(
-      state_ppo.StatePPOConfig(epochs=2, recompute_advantages=True, **kw), D, A)
+    state_ppo.StatePPOConfig(epochs=2, recompute_advantages=True, **kw), D, A
+  )
   stale = state_ppo.make_learner(state_ppo.StatePPOConfig(epochs=2, **kw), D, A)
   rng = np.random.default_rng(0)
   params, opt = once["init"](jax.random.PRNGKey(0))
   obs = jnp.asarray(rng.normal(size=(T, N, D)), jnp.float32)
   last_obs = jnp.asarray(rng.normal(size=(N, D)), jnp.float32)
   values = lambda p: once["value"](p, obs.reshape(T * N, D)).reshape(T, N)
-  traj = {"obs": obs, "action": jnp.asarray(rng.normal(size=(T, N, A)), jnp.float32),
-          "log_prob": jnp.asarray(rng.normal(size=(T, N)), jnp.float32),
-          "reward": jnp.asarray(rng.normal(size=(T, N)), jnp.float32),
-          "done": jnp.asarray(rng.random((T, N)) < 0.1, jnp.float32), "value": values(params)}
+  traj = {
+    "obs": obs,
+    "action": jnp.asarray(rng.normal(size=(T, N, A)), jnp.float32),
+    "log_prob": jnp.asarray(rng.normal(size=(T, N)), jnp.float32),
+    "reward": jnp.asarray(rng.normal(size=(T, N)), jnp.float32),
+    "done": jnp.asarray(rng.random((T, N)) < 0.1, jnp.float32),
+    "value": values(params),
+  }
   key = jax.random.PRNGKey(1)
   p1, o1, _ = once["learn"](params, opt, traj, last_obs, key)
   p2, _, _ = once["learn"](p1, o1, {**traj, "value": values(p1)}, last_obs, key)
@@ -182,8 +263,12 @@ def test_recompute_advantages_is_one_epoch_at_a_time_from_the_current_critic():
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
   # and it is not what the default (advantages fixed for the whole update) does
   fixed, _, _ = stale["learn"](params, opt, traj, last_obs, key)
-  assert max(float(jnp.max(jnp.abs(a - b)))
-             for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(fixed))) > 1e-5
+  assert (
+    max(
+      float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(fixed))
+    )
+    > 1e-5
+  )
 
 
 def test_success_window_counts_episodes_of_the_last_window_only():
@@ -191,10 +276,10 @@ def test_success_window_counts_episodes_of_the_last_window_only():
   assert math.isnan(w.rate()) and not w.reached(0.0)
   w.add(100, successes=0.0, episodes=4)
   w.add(200, successes=3.0, episodes=4)
-  assert w.rate() == 3 / 8 and not w.reached(0.1)       # the window is not full yet
+  assert w.rate() == 3 / 8 and not w.reached(0.1)  # the window is not full yet
   w.add(300, successes=0.0, episodes=0)
   assert w.rate() == 3 / 8 and w.reached(0.375) and not w.reached(0.376)
-  w.add(400, successes=4.0, episodes=4)                 # (100, 400]: the first row drops out
+  w.add(400, successes=4.0, episodes=4)  # (100, 400]: the first row drops out
   assert w.rate() == 7 / 8
 
 
@@ -221,10 +306,25 @@ class _AlwaysSucceeds(state_ppo.NativeVecEnv):
 def test_stop_at_success_ends_the_run_once_a_full_window_reaches_it(tmp_path, monkeypatch):
   monkeypatch.setattr(state_ppo, "NativeVecEnv", _AlwaysSucceeds)
   out = str(tmp_path / "run")
-  base = ["--task", "drawer-close", "--num-envs", "2", "--num-steps", "8", "--minibatch-size",
-          "16", "--episode-length", "4", "--hidden", "16", "--total-steps", "160"]
-  assert state_ppo.main(base + ["--stop-at-success", "0.9", "--success-window", "48",
-                                "--out", out]) == 0
+  base = [
+    "--task",
+    "drawer-close",
+    "--num-envs",
+    "2",
+    "--num-steps",
+    "8",
+    "--minibatch-size",
+    "16",
+    "--episode-length",
+    "4",
+    "--hidden",
+    "16",
+    "--total-steps",
+    "160",
+  ]
+  assert (
+    state_ppo.main(base + ["--stop-at-success", "0.9", "--success-window", "48", "--out", out]) == 0
+  )
   with open(os.path.join(out, "metrics.csv")) as f:
     rows = list(csv.DictReader(f))
   # every episode succeeds, so the run stops at the first full 48-step window: 3 iterations
@@ -238,9 +338,29 @@ def test_stop_at_success_ends_the_run_once_a_full_window_reaches_it(tmp_path, mo
 
 def test_resume_continues_from_the_checkpoint_with_the_saved_config(tmp_path, capsys):
   out = str(tmp_path / "run")
-  argv = ["--task", "drawer-close", "--num-envs", "2", "--num-steps", "8", "--minibatch-size",
-          "16", "--episode-length", "4", "--hidden", "16", "--heads", "fused", "--latent-dim",
-          "8", "--standardize-fused", "--checkpoint-every", "1", "--out", out]
+  argv = [
+    "--task",
+    "drawer-close",
+    "--num-envs",
+    "2",
+    "--num-steps",
+    "8",
+    "--minibatch-size",
+    "16",
+    "--episode-length",
+    "4",
+    "--hidden",
+    "16",
+    "--heads",
+    "fused",
+    "--latent-dim",
+    "8",
+    "--standardize-fused",
+    "--checkpoint-every",
+    "1",
+    "--out",
+    out,
+  ]
   assert state_ppo.main(argv + ["--total-steps", "32"]) == 0
   with open(os.path.join(out, "metrics.csv")) as f:
     first = list(csv.DictReader(f))
@@ -249,7 +369,7 @@ def test_resume_continues_from_the_checkpoint_with_the_saved_config(tmp_path, ca
     rows = list(csv.DictReader(f))
   assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
   assert [int(r["env_steps"]) for r in rows] == [16, 32, 48, 64]
-  assert rows[:2] == first                                  # the kept rows are the run's own
+  assert rows[:2] == first  # the kept rows are the run's own
   # the learner went on from the checkpoint: its policy std is not back at the initial 1.0
   assert float(rows[2]["std_0"]) != 1.0
   with open(os.path.join(out, "config.json")) as f:
@@ -268,15 +388,37 @@ def test_interrupt_mid_rollout_checkpoints_the_last_whole_iteration(tmp_path, mo
 
     def step(self, action):
       Interrupted.calls += 1
-      if Interrupted.calls == 8 * 2 + 3:       # 3 steps into the third 8-step rollout
+      if Interrupted.calls == 8 * 2 + 3:  # 3 steps into the third 8-step rollout
         raise KeyboardInterrupt
       return super().step(action)
 
   monkeypatch.setattr(state_ppo, "NativeVecEnv", Interrupted)
   out = str(tmp_path / "run")
-  assert state_ppo.main(["--task", "drawer-close", "--num-envs", "2", "--num-steps", "8",
-                         "--minibatch-size", "16", "--episode-length", "4", "--hidden", "16",
-                         "--total-steps", "160", "--checkpoint-every", "5", "--out", out]) == 0
+  assert (
+    state_ppo.main(
+      [
+        "--task",
+        "drawer-close",
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "8",
+        "--minibatch-size",
+        "16",
+        "--episode-length",
+        "4",
+        "--hidden",
+        "16",
+        "--total-steps",
+        "160",
+        "--checkpoint-every",
+        "5",
+        "--out",
+        out,
+      ]
+    )
+    == 0
+  )
   _, host = state_ppo.load_checkpoint(os.path.join(out, state_ppo.CHECKPOINT), {})
   assert (host["iteration"], host["env_steps"]) == (2, 32)
   with open(os.path.join(out, "metrics.csv")) as f:

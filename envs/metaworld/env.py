@@ -7,6 +7,7 @@ for the observation (metaworld calls mj_forward). Reset = the settled robot stat
 natively (model.py) + the task's placement (tasks.py); auto-reset inside ``step`` under
 ``lax.cond(any(done))``. Differences from metaworld: docs/METAWORLD.md.
 """
+
 from __future__ import annotations
 
 from typing import Any, Sequence
@@ -47,14 +48,23 @@ class MetaWorldEnv:
   """
 
   reset_accepts_world_keys = True  # reset((num_envs, 2) keys): worlds seeded individually
-  has_success = True               # the task's own success flag (envs.core.Env)
+  has_success = True  # the task's own success flag (envs.core.Env)
 
-  def __init__(self, task: str, num_envs: int, image_size: int = 64,
-               views: Sequence[str] = VIEWS, episode_length: int = 200,
-               task_sampling: str = "mt1", seed: int = 0, render: bool = True,
-               solver_iterations: int = _model.DEFAULT_SOLVER_ITERATIONS,
-               ls_iterations: int = _model.DEFAULT_LS_ITERATIONS,
-               contacts_per_world: int | None = None, njmax: int | None = None):
+  def __init__(
+    self,
+    task: str,
+    num_envs: int,
+    image_size: int = 64,
+    views: Sequence[str] = VIEWS,
+    episode_length: int = 200,
+    task_sampling: str = "mt1",
+    seed: int = 0,
+    render: bool = True,
+    solver_iterations: int = _model.DEFAULT_SOLVER_ITERATIONS,
+    ls_iterations: int = _model.DEFAULT_LS_ITERATIONS,
+    contacts_per_world: int | None = None,
+    njmax: int | None = None,
+  ):
     spec = _tasks.spec(task)
     if int(num_envs) < 1:
       raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -64,7 +74,9 @@ class MetaWorldEnv:
     if not views or any(v not in VIEWS for v in views) or len(set(views)) != len(views):
       raise ValueError(f"views must be distinct names from {VIEWS}, got {views}")
     if int(episode_length) < 1:
-      raise ValueError(f"episode_length must be >= 1 (paper 200, metaworld 500), got {episode_length}")
+      raise ValueError(
+        f"episode_length must be >= 1 (paper 200, metaworld 500), got {episode_length}"
+      )
     if task_sampling not in TASK_SAMPLING:
       raise ValueError(f"task_sampling must be one of {TASK_SAMPLING}, got {task_sampling!r}")
     if int(solver_iterations) < 1 or int(ls_iterations) < 1:
@@ -92,8 +104,11 @@ class MetaWorldEnv:
     self._rw_task_name = spec.mw_name
     self._ids = self._rw.resolve_ids(self._rw_task_name, m)
     self._rand_vecs = jnp.asarray(
-        _tasks.mt1_rand_vecs(spec.name, self.seed) if task_sampling == "mt1"
-        else np.zeros((1, len(spec.rand_low))), jnp.float32)
+      _tasks.mt1_rand_vecs(spec.name, self.seed)
+      if task_sampling == "mt1"
+      else np.zeros((1, len(spec.rand_low))),
+      jnp.float32,
+    )
     self._settled_qpos = jnp.asarray(self.model.settled_qpos, jnp.float32)
     self._settled_qvel = jnp.asarray(self.model.settled_qvel, jnp.float32)
     self._settled_ctrl = jnp.asarray(self.model.settled_ctrl, jnp.float32)
@@ -102,8 +117,9 @@ class MetaWorldEnv:
     if self.render_pixels:
       # reset() poses cameras and lights once; a reset inside step() keeps the step's poses
       fixed = mujoco.mjtCamLight.mjCAMLIGHT_FIXED
-      if (any(m.cam_bodyid[m.camera(v).id] or m.cam_mode[m.camera(v).id] != fixed for v in views)
-          or np.any(m.light_bodyid)):
+      if any(
+        m.cam_bodyid[m.camera(v).id] or m.cam_mode[m.camera(v).id] != fixed for v in views
+      ) or np.any(m.light_bodyid):
         raise ValueError("metaworld env: every view camera and light must be fixed in the world")
       self._renderer = BatchRenderer(m, views, self.num_envs, self.image_size, self.image_size)
 
@@ -116,16 +132,19 @@ class MetaWorldEnv:
   def observation_spec(self) -> dict:
     hw = self.image_size if self.render_pixels else 0
     return {
-        "pixels": ((self.num_envs, len(self.views), hw, hw, 3 * self.frame_stack), jnp.uint8),
-        "state": ((self.num_envs, 39), jnp.float32),
-        "proprio": ((self.num_envs, 1), jnp.float32),
+      "pixels": ((self.num_envs, len(self.views), hw, hw, 3 * self.frame_stack), jnp.uint8),
+      "state": ((self.num_envs, 39), jnp.float32),
+      "proprio": ((self.num_envs, 1), jnp.float32),
     }
 
   # ------------------------------------------------------------------ internals
   def _make_data(self) -> mjx.Data:
     m, B = self.mj_model, self.num_envs
-    return jax.vmap(lambda _: mjx.make_data(
-        m, impl="warp", naconmax=self.contacts_per_world * B, njmax=self.njmax))(jnp.arange(B))
+    return jax.vmap(
+      lambda _: mjx.make_data(
+        m, impl="warp", naconmax=self.contacts_per_world * B, njmax=self.njmax
+      )
+    )(jnp.arange(B))
 
   def _sample_world(self, key):
     """One world's new episode: (key, rand_vec, placement dict)."""
@@ -146,14 +165,15 @@ class MetaWorldEnv:
     qvel = jnp.where(rob, self._settled_qvel, 0.0)  # objects at rest (docs: peg-unplug-side)
     hand = jnp.asarray(self.spec.hand_init_pos, jnp.float32)
     d = d.replace(
-        qpos=w(p["qpos"], d.qpos),
-        qvel=w(jnp.broadcast_to(qvel, d.qvel.shape), d.qvel),
-        mocap_pos=w(jnp.broadcast_to(hand, d.mocap_pos.shape), d.mocap_pos),
-        mocap_quat=w(jnp.broadcast_to(jnp.array([1.0, 0.0, 1.0, 0.0]), d.mocap_quat.shape),
-                     d.mocap_quat),
-        ctrl=w(jnp.broadcast_to(self._settled_ctrl, d.ctrl.shape), d.ctrl),
-        qacc_warmstart=w(jnp.zeros_like(d.qacc_warmstart), d.qacc_warmstart),
-        time=w(jnp.zeros_like(d.time), d.time),
+      qpos=w(p["qpos"], d.qpos),
+      qvel=w(jnp.broadcast_to(qvel, d.qvel.shape), d.qvel),
+      mocap_pos=w(jnp.broadcast_to(hand, d.mocap_pos.shape), d.mocap_pos),
+      mocap_quat=w(
+        jnp.broadcast_to(jnp.array([1.0, 0.0, 1.0, 0.0]), d.mocap_quat.shape), d.mocap_quat
+      ),
+      ctrl=w(jnp.broadcast_to(self._settled_ctrl, d.ctrl.shape), d.ctrl),
+      qacc_warmstart=w(jnp.zeros_like(d.qacc_warmstart), d.qacc_warmstart),
+      time=w(jnp.zeros_like(d.time), d.time),
     )
     body_pos = episode["body_pos"]
     if p["body_pos"] is not None:
@@ -165,27 +185,38 @@ class MetaWorldEnv:
     target = w(p["target_pos"], episode["target_pos"])
     init_tcp = jnp.asarray(self.model.consts["init_tcp"], jnp.float32)
     if p["obj_init_pos"] is None:  # read from the placed data (drawer handle, peg end)
-      consts = jax.vmap(lambda dd, t: self._rw.episode_consts(
-          self._rw_task_name, self._ids, dd, t, None, init_tcp=init_tcp))(d, target)
+      consts = jax.vmap(
+        lambda dd, t: self._rw.episode_consts(
+          self._rw_task_name, self._ids, dd, t, None, init_tcp=init_tcp
+        )
+      )(d, target)
     else:
-      consts = jax.vmap(lambda dd, t, o: self._rw.episode_consts(
-          self._rw_task_name, self._ids, dd, t, o, init_tcp=init_tcp))(d, target, p["obj_init_pos"])
+      consts = jax.vmap(
+        lambda dd, t, o: self._rw.episode_consts(
+          self._rw_task_name, self._ids, dd, t, o, init_tcp=init_tcp
+        )
+      )(d, target, p["obj_init_pos"])
     consts = jax.tree.map(w, consts, episode["consts"]) if episode["consts"] else consts
     keys = w(new_keys, keys)
-    episode = dict(body_pos=body_pos, target_pos=target, consts=consts,
-                   rand_vec=w(rv, episode["rand_vec"]))
+    episode = dict(
+      body_pos=body_pos, target_pos=target, consts=consts, rand_vec=w(rv, episode["rand_vec"])
+    )
     return d, keys, episode
 
   def _obs(self, d, prev18, target):
     """39-D state obs per world; prev18 None -> metaworld's reset (prev = current)."""
     if prev18 is None:
+
       def one(dd, t):
-        o = self._rw.observation(self._rw_task_name, self._ids, dd, jnp.zeros(18, jnp.float32), t,
-                                 clip=False)
+        o = self._rw.observation(
+          self._rw_task_name, self._ids, dd, jnp.zeros(18, jnp.float32), t, clip=False
+        )
         return o.at[18:36].set(o[:18])
+
       return jax.vmap(one)(d, target)
     return jax.vmap(lambda dd, p, t: self._rw.observation(self._rw_task_name, self._ids, dd, p, t))(
-        d, prev18, target)
+      d, prev18, target
+    )
 
   def _pixels(self, mxb, d):
     B, V = self.num_envs, len(self.views)
@@ -196,8 +227,12 @@ class MetaWorldEnv:
 
   def _empty_episode(self):
     B = self.num_envs
-    return dict(body_pos=jnp.zeros((B, 3), jnp.float32), target_pos=jnp.zeros((B, 3), jnp.float32),
-                consts={}, rand_vec=jnp.zeros((B,) + self._rand_vecs.shape[1:], jnp.float32))
+    return dict(
+      body_pos=jnp.zeros((B, 3), jnp.float32),
+      target_pos=jnp.zeros((B, 3), jnp.float32),
+      consts={},
+      rand_vec=jnp.zeros((B,) + self._rand_vecs.shape[1:], jnp.float32),
+    )
 
   # ------------------------------------------------------------------ API
   def reset(self, key: jax.Array) -> State:
@@ -220,17 +255,28 @@ class MetaWorldEnv:
     d, pixels = self._pixels(mxb, d)
     zeros = jnp.zeros((B,), jnp.float32)
     metrics = self._metric_template(d, obs_state, episode)
-    info = dict(success=zeros, truncation=zeros, steps=jnp.zeros((B,), jnp.int32), key=keys,
-                episode=episode)
-    return State(data=d, obs=dict(pixels=pixels, state=obs_state,
-                                  proprio=d.ctrl[:, :1].astype(jnp.float32)),
-                 reward=zeros, done=zeros, info=info, metrics=metrics)
+    info = dict(
+      success=zeros, truncation=zeros, steps=jnp.zeros((B,), jnp.int32), key=keys, episode=episode
+    )
+    return State(
+      data=d,
+      obs=dict(pixels=pixels, state=obs_state, proprio=d.ctrl[:, :1].astype(jnp.float32)),
+      reward=zeros,
+      done=zeros,
+      info=info,
+      metrics=metrics,
+    )
 
   def _metric_template(self, d, obs, episode):
-    r, rinfo = jax.vmap(lambda dd, o, c: self._rw.reward(
-        self._rw_task_name, self._ids, dd, o, jnp.zeros(4, jnp.float32), c))(d, obs, episode["consts"])
-    return {**{k: jnp.zeros_like(v, jnp.float32) for k, v in rinfo.items() if k != "success"},
-            **buffer_metrics(d)}
+    r, rinfo = jax.vmap(
+      lambda dd, o, c: self._rw.reward(
+        self._rw_task_name, self._ids, dd, o, jnp.zeros(4, jnp.float32), c
+      )
+    )(d, obs, episode["consts"])
+    return {
+      **{k: jnp.zeros_like(v, jnp.float32) for k, v in rinfo.items() if k != "success"},
+      **buffer_metrics(d),
+    }
 
   def step(self, state: State, action: jax.Array) -> State:
     B = self.num_envs
@@ -240,9 +286,10 @@ class MetaWorldEnv:
     lo = jnp.asarray(self.spec.mocap_low, jnp.float32)
     hi = jnp.asarray(self.spec.mocap_high, jnp.float32)
     d = d.replace(
-        mocap_pos=jnp.clip(d.mocap_pos + 0.01 * a[:, None, :3], lo, hi),
-        mocap_quat=jnp.broadcast_to(jnp.array([1.0, 0.0, 1.0, 0.0]), d.mocap_quat.shape),
-        ctrl=jnp.stack([a[:, 3], -a[:, 3]], axis=-1))
+      mocap_pos=jnp.clip(d.mocap_pos + 0.01 * a[:, None, :3], lo, hi),
+      mocap_quat=jnp.broadcast_to(jnp.array([1.0, 0.0, 1.0, 0.0]), d.mocap_quat.shape),
+      ctrl=jnp.stack([a[:, 3], -a[:, 3]], axis=-1),
+    )
     mxb = self.model.batched_model(episode["body_pos"])
     step = jax.vmap(mjx.step, in_axes=(self._axes, 0))
     d = jax.lax.fori_loop(0, _SUBSTEPS, lambda _, dd: step(mxb, dd), d)
@@ -251,12 +298,16 @@ class MetaWorldEnv:
     # Warp keeps one contact pool for all worlds, which vmap does not split: read the pads'
     # contacts (push-wall's grasp_success) per world at batch level, outside the vmap.
     touching = self._rw.touching_object_warp(self._ids, d, self._ids.main_geom)
-    reward, rinfo = jax.vmap(lambda dd, o, aa, c, t: self._rw.reward(
-        self._rw_task_name, self._ids, dd, o, aa, c, touching=t))(
-            d, obs, a, episode["consts"], touching)
+    reward, rinfo = jax.vmap(
+      lambda dd, o, aa, c, t: self._rw.reward(
+        self._rw_task_name, self._ids, dd, o, aa, c, touching=t
+      )
+    )(d, obs, a, episode["consts"], touching)
     success = rinfo["success"].astype(jnp.float32)
-    metrics = {**{k: v.astype(jnp.float32) for k, v in rinfo.items() if k != "success"},
-               **buffer_metrics(d)}  # d: this step's physics, before any reset below
+    metrics = {
+      **{k: v.astype(jnp.float32) for k, v in rinfo.items() if k != "success"},
+      **buffer_metrics(d),
+    }  # d: this step's physics, before any reset below
     steps = state.info["steps"] + 1
     done = steps >= self.episode_length
     keys = state.info["key"]
@@ -268,16 +319,23 @@ class MetaWorldEnv:
       obs = jnp.where(done[:, None], obs_new, obs)
       return d, keys, episode, obs
 
-    d, keys, episode, obs = jax.lax.cond(jnp.any(done), do_reset, lambda x: x,
-                                         (d, keys, episode, obs))
+    d, keys, episode, obs = jax.lax.cond(
+      jnp.any(done), do_reset, lambda x: x, (d, keys, episode, obs)
+    )
     steps = jnp.where(done, 0, steps)
     d, pixels = self._pixels(self.model.batched_model(episode["body_pos"]), d)
     donef = done.astype(jnp.float32)
-    info = dict(success=success, truncation=donef, steps=steps.astype(jnp.int32), key=keys,
-                episode=episode)
-    return State(data=d, obs=dict(pixels=pixels, state=obs,
-                                  proprio=d.ctrl[:, :1].astype(jnp.float32)),
-                 reward=reward.astype(jnp.float32), done=donef, info=info, metrics=metrics)
+    info = dict(
+      success=success, truncation=donef, steps=steps.astype(jnp.int32), key=keys, episode=episode
+    )
+    return State(
+      data=d,
+      obs=dict(pixels=pixels, state=obs, proprio=d.ctrl[:, :1].astype(jnp.float32)),
+      reward=reward.astype(jnp.float32),
+      done=donef,
+      info=info,
+      metrics=metrics,
+    )
 
 
 def make(task: str, num_envs: int = 16, **options: Any) -> MetaWorldEnv:

@@ -5,6 +5,7 @@ paper's render cameras, every change made here in code and listed in docs/METAWO
 MJX-Warp model, and the robot state after metaworld's reset hand settle, computed ONCE natively
 (C MuJoCo) instead of 2 x 250 physics steps per reset.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -45,9 +46,12 @@ def _add_cameras(spec: mujoco.MjSpec) -> None:
   add_cameras(spec, METAWORLD_CAMERAS)
 
 
-def build_mj_model(task: str, solver_iterations: int = DEFAULT_SOLVER_ITERATIONS,
-                   ls_iterations: int = DEFAULT_LS_ITERATIONS,
-                   cameras: bool = True) -> mujoco.MjModel:
+def build_mj_model(
+  task: str,
+  solver_iterations: int = DEFAULT_SOLVER_ITERATIONS,
+  ls_iterations: int = DEFAULT_LS_ITERATIONS,
+  cameras: bool = True,
+) -> mujoco.MjModel:
   """metaworld's XML via MjSpec + render cameras + the model changes of docs/METAWORLD.md."""
   spec = mujoco.MjSpec.from_file(xml_path(task))
   if cameras:
@@ -63,7 +67,8 @@ def build_mj_model(task: str, solver_iterations: int = DEFAULT_SOLVER_ITERATIONS
 
 
 def settle(m: mujoco.MjModel, task: str) -> tuple[mujoco.MjData, np.ndarray]:
-  """-> (data, init_tcp). metaworld's final reset settle, natively: ``mj_resetData``, then ``_reset_hand`` (50 x
+  """-> (data, init_tcp). metaworld's final reset settle, natively: ``mj_resetData``, then
+  ``_reset_hand`` (50 x
   (mocap at hand_init_pos, quat [1,0,1,0], ctrl [-1,1], 5 mj_step)), then the task's extra
   steps (box-close: 5). Uses the model as compiled (moved bodies at their XML positions)."""
   s = _tasks.spec(task)
@@ -85,9 +90,20 @@ def settle(m: mujoco.MjModel, task: str) -> tuple[mujoco.MjData, np.ndarray]:
 
 def _quat2mat(q):
   w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-  r = jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)
+  r = jnp.stack(
+    [
+      1 - 2 * (y * y + z * z),
+      2 * (x * y - z * w),
+      2 * (x * z + y * w),
+      2 * (x * y + z * w),
+      1 - 2 * (x * x + z * z),
+      2 * (y * z - x * w),
+      2 * (x * z - y * w),
+      2 * (y * z + x * w),
+      1 - 2 * (x * x + y * y),
+    ],
+    -1,
+  )
   return r.reshape(q.shape[:-1] + (3, 3))
 
 
@@ -98,12 +114,12 @@ class TaskModel:
   task: str
   mj_model: mujoco.MjModel
   mx: mjx.Model
-  settled_qpos: np.ndarray      # (nq,) float64, after the settle
-  settled_qvel: np.ndarray      # (nv,)
-  settled_ctrl: np.ndarray      # (nu,)
-  consts: dict                  # numbers placement() reads
+  settled_qpos: np.ndarray  # (nq,) float64, after the settle
+  settled_qvel: np.ndarray  # (nv,)
+  settled_ctrl: np.ndarray  # (nu,)
+  consts: dict  # numbers placement() reads
   moved_body_id: Optional[int]  # body whose pos changes per episode, or None
-  static_geoms: np.ndarray      # geom ids MuJoCo-Warp poses only at make_data
+  static_geoms: np.ndarray  # geom ids MuJoCo-Warp poses only at make_data
   n_robot_dof: int = 9
 
   def model_in_axes(self):
@@ -138,12 +154,17 @@ class TaskModel:
     gmat = _quat2mat(jnp.asarray(m.geom_quat[g], jnp.float32))
     xp, xm = d.xpos[gb], d.xmat[gb]
     return d.replace(
-        geom_xpos=d.geom_xpos.at[g].set(xp + jnp.einsum("gij,gj->gi", xm, gpos)),
-        geom_xmat=d.geom_xmat.at[g].set(jnp.einsum("gij,gjk->gik", xm, gmat)))
+      geom_xpos=d.geom_xpos.at[g].set(xp + jnp.einsum("gij,gj->gi", xm, gpos)),
+      geom_xmat=d.geom_xmat.at[g].set(jnp.einsum("gij,gjk->gik", xm, gmat)),
+    )
 
 
-def build(task: str, solver_iterations: int = DEFAULT_SOLVER_ITERATIONS,
-          ls_iterations: int = DEFAULT_LS_ITERATIONS, cameras: bool = True) -> TaskModel:
+def build(
+  task: str,
+  solver_iterations: int = DEFAULT_SOLVER_ITERATIONS,
+  ls_iterations: int = DEFAULT_LS_ITERATIONS,
+  cameras: bool = True,
+) -> TaskModel:
   s = _tasks.spec(task)
   m = build_mj_model(task, solver_iterations, ls_iterations, cameras)
   d, init_tcp = settle(m, task)
@@ -159,13 +180,26 @@ def build(task: str, solver_iterations: int = DEFAULT_SOLVER_ITERATIONS,
   if moved is not None:
     # static geoms of the moved body's subtree (root of a world-welded subtree).
     sub = [b for b in range(m.nbody) if _in_subtree(m, b, moved)]
-    static = np.array([g for g in range(m.ngeom)
-                       if m.geom_bodyid[g] in sub and m.body_weldid[m.geom_bodyid[g]] == 0],
-                      np.int64)
+    static = np.array(
+      [
+        g
+        for g in range(m.ngeom)
+        if m.geom_bodyid[g] in sub and m.body_weldid[m.geom_bodyid[g]] == 0
+      ],
+      np.int64,
+    )
   mx = mjx.put_model(m, impl="warp")
-  return TaskModel(task=s.name, mj_model=m, mx=mx, settled_qpos=d.qpos.copy(),
-                   settled_qvel=d.qvel.copy(), settled_ctrl=d.ctrl.copy(), consts=consts,
-                   moved_body_id=moved, static_geoms=static)
+  return TaskModel(
+    task=s.name,
+    mj_model=m,
+    mx=mx,
+    settled_qpos=d.qpos.copy(),
+    settled_qvel=d.qvel.copy(),
+    settled_ctrl=d.ctrl.copy(),
+    consts=consts,
+    moved_body_id=moved,
+    static_geoms=static,
+  )
 
 
 def _in_subtree(m: mujoco.MjModel, b: int, root: int) -> bool:

@@ -118,6 +118,7 @@ API (``task``: "hammer-v3" / "box-close-v3", or the short names)::
 
 ``picked`` (v1's ``pickCompleted``) is the per-episode state: False at reset, passed back in.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -148,8 +149,16 @@ BOX_BAR_REST_Z = BOX_LID_REST_Z + BOX_BAR_OFFSET
 BOX_BAR_SEATED_Z = BOX_LID_SEATED_Z + BOX_BAR_OFFSET
 BOX_SUCCESS_DIST = 0.08  # v1: placingDist <= 0.08
 
-INFO_KEYS = ("success_v1", "picked", "reach_dist", "reach_rew", "pick_rew", "goal_rew",
-             "goal_dist", "head_dist")
+INFO_KEYS = (
+  "success_v1",
+  "picked",
+  "reach_dist",
+  "reach_rew",
+  "pick_rew",
+  "goal_rew",
+  "goal_dist",
+  "head_dist",
+)
 
 
 def full_name(task: str) -> str:
@@ -192,9 +201,13 @@ def _id(m, objtype, name: str) -> int:
 def bar_geom_id(m) -> int:
   """The unnamed capsule of body ``top_link`` at (0, 0, BOX_BAR_OFFSET): the handle bar."""
   body = _id(m, mujoco.mjtObj.mjOBJ_BODY, "top_link")
-  hits = [g for g in range(m.ngeom)
-          if m.geom_bodyid[g] == body and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE
-          and np.allclose(m.geom_pos[g], (0.0, 0.0, BOX_BAR_OFFSET))]
+  hits = [
+    g
+    for g in range(m.ngeom)
+    if m.geom_bodyid[g] == body
+    and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE
+    and np.allclose(m.geom_pos[g], (0.0, 0.0, BOX_BAR_OFFSET))
+  ]
   if len(hits) != 1:
     raise KeyError(f"expected one handle-bar capsule on top_link, found {hits}")
   return hits[0]
@@ -205,15 +218,21 @@ def resolve_ids(task: str, mj_model) -> V1Ids:
   task = full_name(task)
   m = mj_model
   B, S, G = mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_GEOM
-  common = dict(task=task, right_ee=_id(m, S, "rightEndEffector"),
-                left_ee=_id(m, S, "leftEndEffector"))
+  common = dict(
+    task=task, right_ee=_id(m, S, "rightEndEffector"), left_ee=_id(m, S, "leftEndEffector")
+  )
   if task == "hammer-v3":
     nail = _id(m, B, "nail_link")
     d = mujoco.MjData(m)  # qpos0: NailSlideJoint = 0, box at its reset position
     mujoco.mj_kinematics(m, d)
     offset = d.site_xpos[_id(m, S, "nailHead")] - d.xpos[nail]
-    return V1Ids(**common, obj_body=_id(m, B, "hammer"), head_geom=_id(m, G, "HammerHead"),
-                 nail_body=nail, nail_offset=tuple(float(x) for x in offset))
+    return V1Ids(
+      **common,
+      obj_body=_id(m, B, "hammer"),
+      head_geom=_id(m, G, "HammerHead"),
+      nail_body=nail,
+      nail_offset=tuple(float(x) for x in offset),
+    )
   return V1Ids(**common, obj_body=_id(m, B, "top_link"), bar_geom=bar_geom_id(m))
 
 
@@ -246,8 +265,13 @@ def episode_consts(task: str, target_pos, obj_init_pos, init_tcp, xp=np) -> dict
     lifted = xp.stack([start[0], start[1], xp.asarray(ht, start.dtype)])
     max_dist = xp.linalg.norm(lifted - goal) + ht
   dt = target.dtype
-  return {"goal": goal, "rest_z": xp.asarray(rest, dt), "height_target": xp.asarray(ht, dt),
-          "max_dist": xp.asarray(max_dist, dt), "init_tcp": xp.asarray(init_tcp, dt)}
+  return {
+    "goal": goal,
+    "rest_z": xp.asarray(rest, dt),
+    "height_target": xp.asarray(ht, dt),
+    "max_dist": xp.asarray(max_dist, dt),
+    "init_tcp": xp.asarray(init_tcp, dt),
+  }
 
 
 # --------------------------------------------------------------------------------------------
@@ -264,9 +288,12 @@ def quantities_np(task: str, data) -> dict[str, np.ndarray]:
   finger = (data.site("rightEndEffector").xpos + data.site("leftEndEffector").xpos) / 2.0
   if task == "hammer-v3":
     q = float(data.joint("NailSlideJoint").qpos[0])
-    return {"finger": finger, "obj": data.body("hammer").xpos.copy(),
-            "head": data.geom("HammerHead").xpos.copy(),
-            "screw": data.site("nailHead").xpos + np.array([0.0, q, 0.0])}
+    return {
+      "finger": finger,
+      "obj": data.body("hammer").xpos.copy(),
+      "head": data.geom("HammerHead").xpos.copy(),
+      "screw": data.site("nailHead").xpos + np.array([0.0, q, 0.0]),
+    }
   top = data.body("top_link")
   bar = top.xpos + top.xmat.reshape(3, 3) @ np.array([0.0, 0.0, BOX_BAR_OFFSET])
   return {"finger": finger, "obj": bar}
@@ -289,8 +316,11 @@ def _v1_pick(obj_z, rest_z, ht, reach_dist, goal_dist, picked):
 def _v1_goal_rew(max_dist, dist, picked, reach_dist, dropped):
   """v1's hammerReward / placeReward (hammer: ``dist`` = hammerDist + screwDist)."""
   if picked and reach_dist < 0.1 and not dropped:
-    return max(1000.0 * (max_dist - dist)
-               + 1000.0 * (np.exp(-dist ** 2 / 0.01) + np.exp(-dist ** 2 / 0.001)), 0.0)
+    return max(
+      1000.0 * (max_dist - dist)
+      + 1000.0 * (np.exp(-(dist**2) / 0.01) + np.exp(-(dist**2) / 0.001)),
+      0.0,
+    )
   return 0.0
 
 
@@ -317,11 +347,13 @@ def reward_from_quantities_np(task: str, q, action, consts, picked: bool):
     reach = -reach_dist
     if reach_dist < 0.05:
       reach = -reach_dist + max(a3, 0.0) / 50.0
-    picked, dropped, pick = _v1_pick(o[2], float(c["rest_z"]), float(c["height_target"]),
-                                     reach_dist, head_dist, picked)
+    picked, dropped, pick = _v1_pick(
+      o[2], float(c["rest_z"]), float(c["height_target"]), reach_dist, head_dist, picked
+    )
     # hammerRew = placeRew's formula with dist = hammerDist + screwDist
-    goal_rew = _v1_goal_rew(float(c["max_dist"]), head_dist + goal_dist, picked, reach_dist,
-                            dropped)
+    goal_rew = _v1_goal_rew(
+      float(c["max_dist"]), head_dist + goal_dist, picked, reach_dist, dropped
+    )
     success = goal_dist <= HAMMER_SUCCESS_DIST
   else:
     head_dist = 0.0
@@ -331,14 +363,22 @@ def reward_from_quantities_np(task: str, q, action, consts, picked: bool):
     reach = -reach_dist if reach_xy < 0.05 else -reach_xy - 2.0 * z_rew
     if reach_dist < 0.05:
       reach = -reach_dist + max(a3, 0.0) / 50.0
-    picked, dropped, pick = _v1_pick(o[2], float(c["rest_z"]), float(c["height_target"]),
-                                     reach_dist, goal_dist, picked)
+    picked, dropped, pick = _v1_pick(
+      o[2], float(c["rest_z"]), float(c["height_target"]), reach_dist, goal_dist, picked
+    )
     goal_rew = _v1_goal_rew(float(c["max_dist"]), goal_dist, picked, reach_dist, dropped)
     success = goal_dist <= BOX_SUCCESS_DIST
   reward = reach + pick + goal_rew
-  info = {"success_v1": float(success), "picked": float(picked), "reach_dist": reach_dist,
-          "reach_rew": reach, "pick_rew": pick, "goal_rew": goal_rew, "goal_dist": goal_dist,
-          "head_dist": head_dist}
+  info = {
+    "success_v1": float(success),
+    "picked": float(picked),
+    "reach_dist": reach_dist,
+    "reach_rew": reach,
+    "pick_rew": pick,
+    "goal_rew": goal_rew,
+    "goal_dist": goal_dist,
+    "head_dist": head_dist,
+  }
   return float(reward), info, bool(picked)
 
 
@@ -347,8 +387,12 @@ def native_episode_consts(task: str, env) -> dict[str, np.ndarray]:
   task = full_name(task)
   u = env.unwrapped
   start = u.hammer_init_pos if task == "hammer-v3" else u.obj_init_pos
-  return episode_consts(task, np.asarray(u._target_pos, np.float64),
-                        np.asarray(start, np.float64), np.asarray(u.init_tcp, np.float64))
+  return episode_consts(
+    task,
+    np.asarray(u._target_pos, np.float64),
+    np.asarray(start, np.float64),
+    np.asarray(u.init_tcp, np.float64),
+  )
 
 
 class NativeV1Reward:
@@ -368,8 +412,9 @@ class NativeV1Reward:
     self.picked = False
 
   def step(self, env, action) -> tuple[float, dict[str, float]]:
-    r, info, self.picked = reward_np(self.task, env.unwrapped.data, action, self.consts,
-                                     self.picked)
+    r, info, self.picked = reward_np(
+      self.task, env.unwrapped.data, action, self.consts, self.picked
+    )
     return r, info
 
 
@@ -386,8 +431,12 @@ def quantities_jax(task: str, ids: V1Ids, d) -> dict[str, Any]:
   finger = (_row(d.site_xpos, ids.right_ee) + _row(d.site_xpos, ids.left_ee)) / 2.0
   if task == "hammer-v3":
     screw = _row(d.xpos, ids.nail_body) + jnp.asarray(ids.nail_offset, finger.dtype)
-    return {"finger": finger, "obj": _row(d.xpos, ids.obj_body),
-            "head": _row(d.geom_xpos, ids.head_geom), "screw": screw}
+    return {
+      "finger": finger,
+      "obj": _row(d.xpos, ids.obj_body),
+      "head": _row(d.geom_xpos, ids.head_geom),
+      "screw": screw,
+    }
   return {"finger": finger, "obj": _row(d.geom_xpos, ids.bar_geom)}
 
 
@@ -432,15 +481,25 @@ def reward_from_quantities_jax(task: str, q, action, consts, picked):
   reach = jnp.where(reach_dist < 0.05, -reach_dist + jnp.maximum(a3, 0.0) / 50.0, reach)
   picked = jnp.logical_or(jnp.asarray(picked, bool), o[2] >= ht - 0.01)
   dropped = (o[2] < rest + 0.005) & (drop_dist > 0.02) & (reach_dist > 0.02)
-  pick = jnp.where(picked & ~dropped, 100.0 * ht,
-                   jnp.where((reach_dist < 0.1) & (o[2] > rest + 0.005),
-                             100.0 * jnp.minimum(ht, o[2]), 0.0))
-  bonus = 1000.0 * (jnp.exp(-total ** 2 / 0.01) + jnp.exp(-total ** 2 / 0.001))
-  goal_rew = jnp.where(picked & (reach_dist < 0.1) & ~dropped,
-                       jnp.maximum(1000.0 * linear + bonus, 0.0), 0.0)
+  pick = jnp.where(
+    picked & ~dropped,
+    100.0 * ht,
+    jnp.where((reach_dist < 0.1) & (o[2] > rest + 0.005), 100.0 * jnp.minimum(ht, o[2]), 0.0),
+  )
+  bonus = 1000.0 * (jnp.exp(-(total**2) / 0.01) + jnp.exp(-(total**2) / 0.001))
+  goal_rew = jnp.where(
+    picked & (reach_dist < 0.1) & ~dropped, jnp.maximum(1000.0 * linear + bonus, 0.0), 0.0
+  )
   reward = reach + pick + goal_rew
   f32 = lambda x: jnp.asarray(x).astype(jnp.float32)
-  info = {"success_v1": f32(success), "picked": f32(picked), "reach_dist": f32(reach_dist),
-          "reach_rew": f32(reach), "pick_rew": f32(pick), "goal_rew": f32(goal_rew),
-          "goal_dist": f32(goal_dist), "head_dist": f32(head_dist)}
+  info = {
+    "success_v1": f32(success),
+    "picked": f32(picked),
+    "reach_dist": f32(reach_dist),
+    "reach_rew": f32(reach),
+    "pick_rew": f32(pick),
+    "goal_rew": f32(goal_rew),
+    "goal_dist": f32(goal_dist),
+    "head_dist": f32(head_dist),
+  }
   return f32(reward), info, picked

@@ -10,6 +10,7 @@ task vector ``rand_vec`` to joint positions/velocities of the objects, the posit
 world-fixed body metaworld moves (``model.body(...).pos = ...``), the goal ``target_pos`` and
 metaworld's ``obj_init_pos``. Differences from metaworld are listed in docs/METAWORLD.md.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -61,32 +62,67 @@ class TaskSpec:
 
 
 SPECS = {
-    "drawer-close": TaskSpec(
-        "drawer-close", "sawyer_drawer.xml", (0.0, 0.6, 0.2),
-        (-0.1, 0.9, 0.0), (0.1, 0.9, 0.0), moved_body="drawer",
-        contacts_per_world=24, njmax=256),
-    "window-open": TaskSpec(
-        "window-open", "sawyer_window_horizontal.xml", (0.0, 0.4, 0.2),
-        (-0.1, 0.7, 0.16), (0.1, 0.9, 0.16), moved_body="window",
-        contacts_per_world=24, njmax=256),
-    "box-close": TaskSpec(
-        "box-close", "sawyer_box.xml", (0.0, 0.6, 0.2),
-        (-0.05, 0.5, 0.02, -0.1, 0.7, 0.133), (0.05, 0.55, 0.02, 0.1, 0.8, 0.133),
-        min_xy_dist=0.25, moved_body="boxbody", extra_settle_steps=5,
-        contacts_per_world=64, njmax=256),
-    "hammer": TaskSpec(
-        "hammer", "sawyer_hammer.xml", (0.0, 0.4, 0.2),
-        (-0.1, 0.4, 0.0), (0.1, 0.5, 0.0),
-        contacts_per_world=40, njmax=160),
-    "peg-unplug-side": TaskSpec(
-        "peg-unplug-side", "sawyer_peg_unplug_side.xml", (0.0, 0.6, 0.2),
-        (-0.25, 0.6, -0.001), (-0.15, 0.8, 0.001), moved_body="box",
-        contacts_per_world=40, njmax=160),
-    "push-wall": TaskSpec(
-        "push-wall", "sawyer_push_wall_v3.xml", (0.0, 0.6, 0.2),
-        (-0.05, 0.6, 0.015, -0.05, 0.85, 0.01), (0.05, 0.65, 0.015, 0.05, 0.9, 0.02),
-        min_xy_dist=0.15,
-        contacts_per_world=40, njmax=160),
+  "drawer-close": TaskSpec(
+    "drawer-close",
+    "sawyer_drawer.xml",
+    (0.0, 0.6, 0.2),
+    (-0.1, 0.9, 0.0),
+    (0.1, 0.9, 0.0),
+    moved_body="drawer",
+    contacts_per_world=24,
+    njmax=256,
+  ),
+  "window-open": TaskSpec(
+    "window-open",
+    "sawyer_window_horizontal.xml",
+    (0.0, 0.4, 0.2),
+    (-0.1, 0.7, 0.16),
+    (0.1, 0.9, 0.16),
+    moved_body="window",
+    contacts_per_world=24,
+    njmax=256,
+  ),
+  "box-close": TaskSpec(
+    "box-close",
+    "sawyer_box.xml",
+    (0.0, 0.6, 0.2),
+    (-0.05, 0.5, 0.02, -0.1, 0.7, 0.133),
+    (0.05, 0.55, 0.02, 0.1, 0.8, 0.133),
+    min_xy_dist=0.25,
+    moved_body="boxbody",
+    extra_settle_steps=5,
+    contacts_per_world=64,
+    njmax=256,
+  ),
+  "hammer": TaskSpec(
+    "hammer",
+    "sawyer_hammer.xml",
+    (0.0, 0.4, 0.2),
+    (-0.1, 0.4, 0.0),
+    (0.1, 0.5, 0.0),
+    contacts_per_world=40,
+    njmax=160,
+  ),
+  "peg-unplug-side": TaskSpec(
+    "peg-unplug-side",
+    "sawyer_peg_unplug_side.xml",
+    (0.0, 0.6, 0.2),
+    (-0.25, 0.6, -0.001),
+    (-0.15, 0.8, 0.001),
+    moved_body="box",
+    contacts_per_world=40,
+    njmax=160,
+  ),
+  "push-wall": TaskSpec(
+    "push-wall",
+    "sawyer_push_wall_v3.xml",
+    (0.0, 0.6, 0.2),
+    (-0.05, 0.6, 0.015, -0.05, 0.85, 0.01),
+    (0.05, 0.65, 0.015, 0.05, 0.9, 0.02),
+    min_xy_dist=0.15,
+    contacts_per_world=40,
+    njmax=160,
+  ),
 }
 
 
@@ -130,11 +166,13 @@ def mt1_rand_vecs(task: str, seed: int = 0) -> np.ndarray:
   Runs metaworld's own ``_make_tasks`` (one native env, 50 resets, ~1 s).
   """
   import metaworld  # not at the top: the env registry imports this module
+
   _patch_metaworld()
   mw = spec(task).mw_name
   mt1 = metaworld.MT1(mw, seed=seed)
-  return np.stack([np.asarray(pickle.loads(t.data)["rand_vec"], np.float64)
-                   for t in mt1.train_tasks])
+  return np.stack(
+    [np.asarray(pickle.loads(t.data)["rand_vec"], np.float64) for t in mt1.train_tasks]
+  )
 
 
 def sample_uniform(task: str, key: jax.Array) -> jax.Array:
@@ -180,19 +218,25 @@ def placement(task: str, rv: jax.Array, settled_qpos: jax.Array, consts: dict):
   q = settled_qpos
   f = lambda *x: jnp.asarray(x, jnp.float32)
   if name == "drawer-close":
-    return dict(qpos=q.at[9].set(-0.15), body_pos=rv,
-                target_pos=rv + f(0.0, -0.16, 0.09), obj_init_pos=None)
+    return dict(
+      qpos=q.at[9].set(-0.15), body_pos=rv, target_pos=rv + f(0.0, -0.16, 0.09), obj_init_pos=None
+    )
   if name == "window-open":
-    return dict(qpos=q.at[9].set(0.0), body_pos=rv,
-                target_pos=rv + f(0.2, 0.0, 0.0), obj_init_pos=rv)
+    return dict(
+      qpos=q.at[9].set(0.0), body_pos=rv, target_pos=rv + f(0.2, 0.0, 0.0), obj_init_pos=rv
+    )
   if name == "box-close":
     obj = jnp.stack([rv[0], rv[1], jnp.float32(0.02)])
     target = rv[3:6]
     body = jnp.stack([target[0], target[1], jnp.float32(consts["box_height"])])
     return dict(qpos=q.at[9:12].set(obj), body_pos=body, target_pos=target, obj_init_pos=obj)
   if name == "hammer":
-    return dict(qpos=q.at[9:12].set(rv), body_pos=None,
-                target_pos=jnp.asarray(consts["hammer_goal"], jnp.float32), obj_init_pos=rv)
+    return dict(
+      qpos=q.at[9:12].set(rv),
+      body_pos=None,
+      target_pos=jnp.asarray(consts["hammer_goal"], jnp.float32),
+      obj_init_pos=rv,
+    )
   if name == "peg-unplug-side":
     plug = rv + f(0.044, 0.0, 0.131)
     qpos = q.at[9:12].set(plug).at[12:16].set(f(1.0, 0.0, 0.0, 0.0))
@@ -200,6 +244,10 @@ def placement(task: str, rv: jax.Array, settled_qpos: jax.Array, consts: dict):
   if name == "push-wall":
     z = jnp.float32(consts["puck_geom_z"])
     obj = jnp.stack([rv[0], rv[1], z])
-    return dict(qpos=q.at[9:12].set(obj), body_pos=None,
-                target_pos=jnp.stack([rv[3], rv[4], z]), obj_init_pos=obj)
+    return dict(
+      qpos=q.at[9:12].set(obj),
+      body_pos=None,
+      target_pos=jnp.stack([rv[3], rv[4], z]),
+      obj_init_pos=obj,
+    )
   raise ValueError(task)

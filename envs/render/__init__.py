@@ -7,14 +7,21 @@ The image helpers are pure JAX and imported here; the names that need mujoco (ri
 resolved on first use (PEP 562), so the learner, which needs only the helpers, imports on a
 machine without mujoco (the device machine before its wheels arrive).
 """
+
 import importlib
 
 from envs.render.image import center_crop, random_crop, stack_frames
 
 _NEEDS_MUJOCO = {
-    "BatchRenderer": "renderer", "near_clearance": "renderer",
-    "Camera": "rig", "add_cameras": "rig", "ant_cameras": "rig", "lookat_quat": "rig",
-    "pinned_z": "rig", "METAWORLD_CAMERAS": "rig", "ANT_CAMERAS": "rig",
+  "BatchRenderer": "renderer",
+  "near_clearance": "renderer",
+  "Camera": "rig",
+  "add_cameras": "rig",
+  "ant_cameras": "rig",
+  "lookat_quat": "rig",
+  "pinned_z": "rig",
+  "METAWORLD_CAMERAS": "rig",
+  "ANT_CAMERAS": "rig",
 }
 
 __all__ = ["center_crop", "random_crop", "stack_frames", *_NEEDS_MUJOCO]

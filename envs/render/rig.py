@@ -21,167 +21,201 @@ A :class:`Camera` is either
 
 Camera names, their order and the resolution are part of an environment's configuration.
 """
+
 from __future__ import annotations
 
 import dataclasses
-from typing import Iterable, Mapping, Sequence
+from typing import Iterable, Sequence
 
 import mujoco
 import numpy as np
 
 __all__ = [
-    "Camera",
-    "add_cameras",
-    "lookat_quat",
-    "pinned_z",
-    "METAWORLD_CAMERAS",
-    "ANT_CAMERAS",
-    "ant_cameras",
+  "Camera",
+  "add_cameras",
+  "lookat_quat",
+  "pinned_z",
+  "METAWORLD_CAMERAS",
+  "ANT_CAMERAS",
+  "ant_cameras",
 ]
 
 
 @dataclasses.dataclass(frozen=True)
 class Camera:
-    """One camera of a rig.
+  """One camera of a rig.
 
-    Attributes:
-      name: MuJoCo camera name (must be unique in the model).
-      pos: position (world frame; for tracking cameras see the module docstring).
-      quat: orientation (w, x, y, z), MuJoCo camera convention. Exclusive with ``lookat``.
-      lookat: point the camera looks at (same frame as ``pos``).
-      up: world up hint for ``lookat`` (must not be parallel to the viewing direction).
-      fovy: vertical field of view, degrees.
-      track_body: name of a body to follow (MuJoCo mode "track"), or None for a fixed camera.
-      track_z: for tracking cameras, whether the height follows the body (True, MuJoCo's
-        behaviour) or stays at ``pos[2]`` (False; needs ``pinned_z`` in the renderer).
-    """
+  Attributes:
+    name: MuJoCo camera name (must be unique in the model).
+    pos: position (world frame; for tracking cameras see the module docstring).
+    quat: orientation (w, x, y, z), MuJoCo camera convention. Exclusive with ``lookat``.
+    lookat: point the camera looks at (same frame as ``pos``).
+    up: world up hint for ``lookat`` (must not be parallel to the viewing direction).
+    fovy: vertical field of view, degrees.
+    track_body: name of a body to follow (MuJoCo mode "track"), or None for a fixed camera.
+    track_z: for tracking cameras, whether the height follows the body (True, MuJoCo's
+      behaviour) or stays at ``pos[2]`` (False; needs ``pinned_z`` in the renderer).
+  """
 
-    name: str
-    pos: tuple[float, float, float]
-    quat: tuple[float, float, float, float] | None = None
-    lookat: tuple[float, float, float] | None = None
-    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
-    fovy: float = 80.0
-    track_body: str | None = None
-    track_z: bool = True
+  name: str
+  pos: tuple[float, float, float]
+  quat: tuple[float, float, float, float] | None = None
+  lookat: tuple[float, float, float] | None = None
+  up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+  fovy: float = 80.0
+  track_body: str | None = None
+  track_z: bool = True
 
-    def __post_init__(self):
-        if (self.quat is None) == (self.lookat is None):
-            raise ValueError(f"Camera {self.name!r}: give exactly one of quat or lookat")
-        if len(self.pos) != 3:
-            raise ValueError(f"Camera {self.name!r}: pos must have 3 entries")
+  def __post_init__(self):
+    if (self.quat is None) == (self.lookat is None):
+      raise ValueError(f"Camera {self.name!r}: give exactly one of quat or lookat")
+    if len(self.pos) != 3:
+      raise ValueError(f"Camera {self.name!r}: pos must have 3 entries")
 
-    def world_quat(self) -> np.ndarray:
-        """Orientation as a unit quaternion (w, x, y, z) in the world frame."""
-        if self.quat is not None:
-            q = np.asarray(self.quat, np.float64)
-            return q / np.linalg.norm(q)
-        return lookat_quat(self.pos, self.lookat, self.up)
+  def world_quat(self) -> np.ndarray:
+    """Orientation as a unit quaternion (w, x, y, z) in the world frame."""
+    if self.quat is not None:
+      q = np.asarray(self.quat, np.float64)
+      return q / np.linalg.norm(q)
+    return lookat_quat(self.pos, self.lookat, self.up)
 
 
-def lookat_quat(eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0, 0, 1)) -> np.ndarray:
-    """Quaternion (w, x, y, z) of a MuJoCo camera at ``eye`` looking at ``target``.
+def lookat_quat(
+  eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0, 0, 1)
+) -> np.ndarray:
+  """Quaternion (w, x, y, z) of a MuJoCo camera at ``eye`` looking at ``target``.
 
-    MuJoCo cameras look along their local -z axis with local +y up in the image, +x to the right.
-    """
-    eye = np.asarray(eye, np.float64)
-    fwd = np.asarray(target, np.float64) - eye
-    n = np.linalg.norm(fwd)
-    if n < 1e-9:
-        raise ValueError("lookat target coincides with the camera position")
-    fwd /= n
-    right = np.cross(fwd, np.asarray(up, np.float64))
-    if np.linalg.norm(right) < 1e-9:
-        raise ValueError("camera up vector is parallel to the viewing direction")
-    right /= np.linalg.norm(right)
-    true_up = np.cross(right, fwd)
-    mat = np.stack([right, true_up, -fwd], axis=1)  # columns = camera x, y, z in world
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, mat.reshape(-1))
-    return q
+  MuJoCo cameras look along their local -z axis with local +y up in the image, +x to the right.
+  """
+  eye = np.asarray(eye, np.float64)
+  fwd = np.asarray(target, np.float64) - eye
+  n = np.linalg.norm(fwd)
+  if n < 1e-9:
+    raise ValueError("lookat target coincides with the camera position")
+  fwd /= n
+  right = np.cross(fwd, np.asarray(up, np.float64))
+  if np.linalg.norm(right) < 1e-9:
+    raise ValueError("camera up vector is parallel to the viewing direction")
+  right /= np.linalg.norm(right)
+  true_up = np.cross(right, fwd)
+  mat = np.stack([right, true_up, -fwd], axis=1)  # columns = camera x, y, z in world
+  q = np.zeros(4)
+  mujoco.mju_mat2Quat(q, mat.reshape(-1))
+  return q
 
 
 def _body_pose0(spec: mujoco.MjSpec, body: str) -> tuple[np.ndarray, np.ndarray]:
-    """World position and quaternion of ``body`` at the reference pose (qpos0)."""
-    model = spec.copy().compile() if hasattr(spec, "copy") else spec.compile()
-    bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
-    if bid < 0:
-        raise ValueError(f"track_body {body!r} not found in the model")
-    data = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, data)
-    return data.xpos[bid].copy(), data.xquat[bid].copy()
+  """World position and quaternion of ``body`` at the reference pose (qpos0)."""
+  model = spec.copy().compile() if hasattr(spec, "copy") else spec.compile()
+  bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
+  if bid < 0:
+    raise ValueError(f"track_body {body!r} not found in the model")
+  data = mujoco.MjData(model)
+  mujoco.mj_kinematics(model, data)
+  return data.xpos[bid].copy(), data.xquat[bid].copy()
 
 
 def add_cameras(spec: mujoco.MjSpec, cameras: Iterable[Camera]) -> mujoco.MjSpec:
-    """Adds ``cameras`` to ``spec`` (in place, before ``spec.compile()``); returns ``spec``.
+  """Adds ``cameras`` to ``spec`` (in place, before ``spec.compile()``); returns ``spec``.
 
-    Fixed cameras go to the worldbody; tracking cameras become children of their body with
-    mode ``track`` (see the module docstring for the frame of ``pos``/``lookat``).
-    Raises ``ValueError`` on a duplicate name.
-    """
-    cameras = list(cameras)
-    existing = {c.name for c in spec.cameras}
-    names = [c.name for c in cameras]
-    dup = (set(names) & existing) | {n for n in names if names.count(n) > 1}
-    if dup:
-        raise ValueError(f"duplicate camera names: {sorted(dup)}")
-    pose0 = {}
-    for cam in cameras:
-        if cam.track_body is None:
-            spec.worldbody.add_camera(
-                name=cam.name, pos=list(map(float, cam.pos)), quat=list(cam.world_quat()), fovy=float(cam.fovy)
-            )
-            continue
-        if cam.track_body not in pose0:
-            pose0[cam.track_body] = _body_pose0(spec, cam.track_body)
-        bpos, bquat = pose0[cam.track_body]
-        eye_w = np.array([bpos[0] + cam.pos[0], bpos[1] + cam.pos[1], cam.pos[2]])
-        qw = cam.world_quat()  # lookat/up: translation-invariant, so the rig frame is fine
-        # body-frame pose: p_b = R0^T (p_w - x0), q_b = q0^-1 q_w
-        rot0 = np.zeros(9)
-        mujoco.mju_quat2Mat(rot0, bquat)
-        p_b = rot0.reshape(3, 3).T @ (eye_w - bpos)
-        q0inv = np.zeros(4)
-        mujoco.mju_negQuat(q0inv, bquat)
-        q_b = np.zeros(4)
-        mujoco.mju_mulQuat(q_b, q0inv, qw)
-        body = spec.body(cam.track_body)
-        body.add_camera(
-            name=cam.name,
-            pos=list(map(float, p_b)),
-            quat=list(map(float, q_b)),
-            fovy=float(cam.fovy),
-            mode=mujoco.mjtCamLight.mjCAMLIGHT_TRACK,
-        )
-    return spec
+  Fixed cameras go to the worldbody; tracking cameras become children of their body with
+  mode ``track`` (see the module docstring for the frame of ``pos``/``lookat``).
+  Raises ``ValueError`` on a duplicate name.
+  """
+  cameras = list(cameras)
+  existing = {c.name for c in spec.cameras}
+  names = [c.name for c in cameras]
+  dup = (set(names) & existing) | {n for n in names if names.count(n) > 1}
+  if dup:
+    raise ValueError(f"duplicate camera names: {sorted(dup)}")
+  pose0 = {}
+  for cam in cameras:
+    if cam.track_body is None:
+      spec.worldbody.add_camera(
+        name=cam.name,
+        pos=list(map(float, cam.pos)),
+        quat=list(cam.world_quat()),
+        fovy=float(cam.fovy),
+      )
+      continue
+    if cam.track_body not in pose0:
+      pose0[cam.track_body] = _body_pose0(spec, cam.track_body)
+    bpos, bquat = pose0[cam.track_body]
+    eye_w = np.array([bpos[0] + cam.pos[0], bpos[1] + cam.pos[1], cam.pos[2]])
+    qw = cam.world_quat()  # lookat/up: translation-invariant, so the rig frame is fine
+    # body-frame pose: p_b = R0^T (p_w - x0), q_b = q0^-1 q_w
+    rot0 = np.zeros(9)
+    mujoco.mju_quat2Mat(rot0, bquat)
+    p_b = rot0.reshape(3, 3).T @ (eye_w - bpos)
+    q0inv = np.zeros(4)
+    mujoco.mju_negQuat(q0inv, bquat)
+    q_b = np.zeros(4)
+    mujoco.mju_mulQuat(q_b, q0inv, qw)
+    body = spec.body(cam.track_body)
+    body.add_camera(
+      name=cam.name,
+      pos=list(map(float, p_b)),
+      quat=list(map(float, q_b)),
+      fovy=float(cam.fovy),
+      mode=mujoco.mjtCamLight.mjCAMLIGHT_TRACK,
+    )
+  return spec
 
 
 def pinned_z(cameras: Iterable[Camera]) -> dict[str, float]:
-    """{name: height} for tracking cameras with ``track_z=False`` (for ``BatchRenderer(pinned_z=)``)."""
-    return {c.name: float(c.pos[2]) for c in cameras if c.track_body is not None and not c.track_z}
+  """{name: height} for tracking cameras with ``track_z=False`` (for
+  ``BatchRenderer(pinned_z=)``)."""
+  return {c.name: float(c.pos[2]) for c in cameras if c.track_body is not None and not c.track_z}
 
 
 # The paper's three Meta-World views (docs: shared/spec/MFSC.md), fovy 80.
 METAWORLD_CAMERAS: tuple[Camera, ...] = (
-    Camera("view1", pos=(-0.4, 0.6, 0.4), quat=(0.6123724, 0.3535534, -0.3535534, -0.6123724), fovy=80.0),
-    Camera("view2", pos=(0.3, 0.3, 0.5), quat=(0.8001031, 0.4619398, 0.1913417, 0.3314136), fovy=80.0),
-    Camera("view3", pos=(0.2, 0.7, 0.7), quat=(0.3794095, 0.0499502, 0.1205905, 0.9159756), fovy=80.0),
+  Camera(
+    "view1", pos=(-0.4, 0.6, 0.4), quat=(0.6123724, 0.3535534, -0.3535534, -0.6123724), fovy=80.0
+  ),
+  Camera(
+    "view2", pos=(0.3, 0.3, 0.5), quat=(0.8001031, 0.4619398, 0.1913417, 0.3314136), fovy=80.0
+  ),
+  Camera(
+    "view3", pos=(0.2, 0.7, 0.7), quat=(0.3794095, 0.0499502, 0.1205905, 0.9159756), fovy=80.0
+  ),
 )
 
 
 def ant_cameras(body: str = "torso", track_z: bool = False) -> tuple[Camera, ...]:
-    """The paper's Ant views (top, side from +y, front from +x), fovy 80, following ``body``.
+  """The paper's Ant views (top, side from +y, front from +x), fovy 80, following ``body``.
 
-    Positions are relative to the body's (x, y) at absolute heights (see module docstring).
-    ``track_z=False`` (default) means the spec's (x, y)-only following, which needs
-    ``BatchRenderer(pinned_z=pinned_z(cams))``; without it the height follows the body.
-    """
-    return (
-        Camera("top", pos=(0.0, 0.0, 1.6), lookat=(0.0, 0.0, 1.0), up=(0.0, -1.0, 0.0), fovy=80.0,
-               track_body=body, track_z=track_z),
-        Camera("side", pos=(0.0, 1.8, 0.5), lookat=(0.0, 0.0, 0.3), fovy=80.0, track_body=body, track_z=track_z),
-        Camera("front", pos=(1.8, 0.0, 0.5), lookat=(0.0, 0.0, 0.3), fovy=80.0, track_body=body, track_z=track_z),
-    )
+  Positions are relative to the body's (x, y) at absolute heights (see module docstring).
+  ``track_z=False`` (default) means the spec's (x, y)-only following, which needs
+  ``BatchRenderer(pinned_z=pinned_z(cams))``; without it the height follows the body.
+  """
+  return (
+    Camera(
+      "top",
+      pos=(0.0, 0.0, 1.6),
+      lookat=(0.0, 0.0, 1.0),
+      up=(0.0, -1.0, 0.0),
+      fovy=80.0,
+      track_body=body,
+      track_z=track_z,
+    ),
+    Camera(
+      "side",
+      pos=(0.0, 1.8, 0.5),
+      lookat=(0.0, 0.0, 0.3),
+      fovy=80.0,
+      track_body=body,
+      track_z=track_z,
+    ),
+    Camera(
+      "front",
+      pos=(1.8, 0.0, 0.5),
+      lookat=(0.0, 0.0, 0.3),
+      fovy=80.0,
+      track_body=body,
+      track_z=track_z,
+    ),
+  )
 
 
 ANT_CAMERAS: tuple[Camera, ...] = ant_cameras("torso")

@@ -18,6 +18,7 @@ Bitwise equality holds only for one XLA build and flag set: the fixtures record 
 jaxlib / mujoco versions and XLA_FLAGS (the test suite's, tests/conftest.py), and the test skips
 with that reason when they differ.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -41,8 +42,13 @@ KEY = 11
 def versions() -> dict:
   import jaxlib
   import mujoco
-  return {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "mujoco": mujoco.__version__,
-          "xla_flags": os.environ.get("XLA_FLAGS", "")}
+
+  return {
+    "jax": jax.__version__,
+    "jaxlib": jaxlib.__version__,
+    "mujoco": mujoco.__version__,
+    "xla_flags": os.environ.get("XLA_FLAGS", ""),
+  }
 
 
 def leaf_digests(tree) -> np.ndarray:
@@ -63,9 +69,23 @@ def leaf_digests(tree) -> np.ndarray:
 
 def tiny(**kw):
   from mfsc_jax import config as config_lib
-  base = dict(num_envs=4, num_steps=8, minibatch_size=16, update_epochs=2, target_kl=None,
-              total_timesteps=64, image_size=24, crop_size=20, mask_grid=5, cnn_channels=4,
-              cnn_layers=1, latent_dim=16, fusion_heads=2, episode_length=6)
+
+  base = dict(
+    num_envs=4,
+    num_steps=8,
+    minibatch_size=16,
+    update_epochs=2,
+    target_kl=None,
+    total_timesteps=64,
+    image_size=24,
+    crop_size=20,
+    mask_grid=5,
+    cnn_channels=4,
+    cnn_layers=1,
+    latent_dim=16,
+    fusion_heads=2,
+    episode_length=6,
+  )
   base.update(kw)
   cfg = config_lib.preset("tiny", **base)
   config_lib.validate(cfg)
@@ -73,17 +93,38 @@ def tiny(**kw):
 
 
 TRAIN_CASES = {
-    "toy_mfsc": dict(num_seeds=2, momentum_target=True, act_view_dropout=0.4,
-                     act_view_dropout_unit="episode", standardize_fused=True,
-                     stagger_episodes=True, target_kl=0.005, update_epochs=3),
-    "toy_mfsc_other": dict(act_view_dropout=0.4, joint_encoder_pass=False, fusion="mean",
-                           flatten_optimizer=True, bootstrap_truncation=True, rec_coef=0.5,
-                           normalize_rewards=False),
-    "toy_rad": dict(algo="rad", num_seeds=2),
-    "toy_ppo": dict(algo="ppo", normalize_advantages=False),
-    "metaworld_mfsc": dict(env="metaworld/drawer-close", num_envs=2, num_steps=4,
-                           minibatch_size=8, update_epochs=1, image_size=64, crop_size=56,
-                           mask_grid=7, total_timesteps=8),
+  "toy_mfsc": dict(
+    num_seeds=2,
+    momentum_target=True,
+    act_view_dropout=0.4,
+    act_view_dropout_unit="episode",
+    standardize_fused=True,
+    stagger_episodes=True,
+    target_kl=0.005,
+    update_epochs=3,
+  ),
+  "toy_mfsc_other": dict(
+    act_view_dropout=0.4,
+    joint_encoder_pass=False,
+    fusion="mean",
+    flatten_optimizer=True,
+    bootstrap_truncation=True,
+    rec_coef=0.5,
+    normalize_rewards=False,
+  ),
+  "toy_rad": dict(algo="rad", num_seeds=2),
+  "toy_ppo": dict(algo="ppo", normalize_advantages=False),
+  "metaworld_mfsc": dict(
+    env="metaworld/drawer-close",
+    num_envs=2,
+    num_steps=4,
+    minibatch_size=8,
+    update_epochs=1,
+    image_size=64,
+    crop_size=56,
+    mask_grid=7,
+    total_timesteps=8,
+  ),
 }
 CHUNKS = {"toy_mfsc": 3, "metaworld_mfsc": 2}
 
@@ -92,6 +133,7 @@ def make_trainer(cfg):
   import envs
   from mfsc_jax import config as config_lib
   from mfsc_jax import ppo
+
   env = envs.make(cfg.env, **config_lib.env_options(cfg))
   return ppo.make_train(cfg, env)
 
@@ -123,10 +165,23 @@ def train_result(metrics, state) -> dict:
 
 def eval_result(cfg, params) -> dict:
   from mfsc_jax import evaluate as ev
-  res = ev.evaluate(params, cfg, conditions="all", episodes=2, parallel_episodes=1,
-                    modes="both", key=jax.random.PRNGKey(5))
-  out = {"eval/success": res.success, "eval/returns": res.returns, "eval/lengths": res.lengths,
-         "eval/conditions": np.asarray(res.conditions), "eval/modes": np.asarray(res.modes)}
+
+  res = ev.evaluate(
+    params,
+    cfg,
+    conditions="all",
+    episodes=2,
+    parallel_episodes=1,
+    modes="both",
+    key=jax.random.PRNGKey(5),
+  )
+  out = {
+    "eval/success": res.success,
+    "eval/returns": res.returns,
+    "eval/lengths": res.lengths,
+    "eval/conditions": np.asarray(res.conditions),
+    "eval/modes": np.asarray(res.modes),
+  }
   rows = res.summary()
   out["eval/summary_mean"] = np.asarray([r["mean"] for r in rows])
   return out
@@ -136,6 +191,7 @@ def analysis_result(cfg, params) -> dict:
   import envs
   from mfsc_jax import analysis
   from mfsc_jax import config as config_lib
+
   seed0 = jax.tree.map(lambda x: x[0], params)
   env = envs.make(cfg.env, **config_lib.env_options(cfg, 3))
   pixels, proprio = analysis.collect_observations(seed0, cfg, env, 5, jax.random.PRNGKey(2))
@@ -160,15 +216,32 @@ def analysis_result(cfg, params) -> dict:
 
 
 STATE_PPO_CASES = {
-    "mlp": dict(num_envs=4, num_steps=8, minibatch_size=8, epochs=3, target_kl=0.002,
-                recompute_advantages=True, hidden=16),
-    "fused": dict(num_envs=4, num_steps=8, minibatch_size=16, epochs=2, heads="fused",
-                  latent_dim=8, hidden=16, standardize_fused=True, fused_scale=2.0),
+  "mlp": dict(
+    num_envs=4,
+    num_steps=8,
+    minibatch_size=8,
+    epochs=3,
+    target_kl=0.002,
+    recompute_advantages=True,
+    hidden=16,
+  ),
+  "fused": dict(
+    num_envs=4,
+    num_steps=8,
+    minibatch_size=16,
+    epochs=2,
+    heads="fused",
+    latent_dim=8,
+    hidden=16,
+    standardize_fused=True,
+    fused_scale=2.0,
+  ),
 }
 
 
 def state_ppo_result() -> dict:
   from experiments import state_ppo
+
   out = {}
   for name, kw in STATE_PPO_CASES.items():
     cfg = state_ppo.StatePPOConfig(**kw)
@@ -179,13 +252,18 @@ def state_ppo_result() -> dict:
     obs = jnp.asarray(rng.normal(size=(T, N, 39)), jnp.float32)
     keys = jax.random.split(jax.random.PRNGKey(2), T)
     acts = [learner["act"](params, obs[t], keys[t]) for t in range(T)]
-    traj = {"obs": obs, "action": jnp.stack([a[0] for a in acts]),
-            "log_prob": jnp.stack([a[1] for a in acts]), "value": jnp.stack([a[2] for a in acts]),
-            "reward": jnp.asarray(rng.normal(size=(T, N)), jnp.float32),
-            "done": jnp.asarray(rng.random((T, N)) < 0.1, jnp.float32)}
+    traj = {
+      "obs": obs,
+      "action": jnp.stack([a[0] for a in acts]),
+      "log_prob": jnp.stack([a[1] for a in acts]),
+      "value": jnp.stack([a[2] for a in acts]),
+      "reward": jnp.asarray(rng.normal(size=(T, N)), jnp.float32),
+      "done": jnp.asarray(rng.random((T, N)) < 0.1, jnp.float32),
+    }
     last = jnp.asarray(rng.normal(size=(N, 39)), jnp.float32)
-    params, opt_state, metrics = learner["learn"](params, opt_state, traj, last,
-                                                  jax.random.PRNGKey(3))
+    params, opt_state, metrics = learner["learn"](
+      params, opt_state, traj, last, jax.random.PRNGKey(3)
+    )
     if cfg.heads == "fused":
       params = learner["update_head_norm"](params, jnp.stack([a[3] for a in acts]))
     out[f"state_ppo_{name}/digests"] = leaf_digests((params, opt_state))
@@ -219,15 +297,25 @@ def write_run_dir():
   import envs
   from mfsc_jax import checkpoint as ckpt_lib
   from mfsc_jax import config as config_lib
+
   cfg = tiny(**TRAIN_CASES["toy_mfsc"])
   trainer, state, _ = train_case("toy_mfsc", chunks=1)
   shutil.rmtree(RUN_DIR, ignore_errors=True)
   os.makedirs(RUN_DIR)
   env = envs.make(cfg.env, **config_lib.env_options(cfg))
   with open(os.path.join(RUN_DIR, "config.json"), "w") as f:
-    json.dump({"config": cfg.to_dict(), "env_options": config_lib.env_options(cfg),
-               "env_views": list(env.views), "argv": ["tests/golden/guard.py"],
-               "preset": "tiny"}, f, indent=1, default=list)
+    json.dump(
+      {
+        "config": cfg.to_dict(),
+        "env_options": config_lib.env_options(cfg),
+        "env_views": list(env.views),
+        "argv": ["tests/golden/guard.py"],
+        "preset": "tiny",
+      },
+      f,
+      indent=1,
+      default=list,
+    )
   ck = ckpt_lib.Checkpointer(os.path.join(RUN_DIR, "checkpoints"), 1)
   ck.save(int(state.iteration), state, host={"wall_time": 0.0, "env_steps": 32})
   ck.close()
