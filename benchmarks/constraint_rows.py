@@ -30,7 +30,7 @@ import mujoco
 import numpy as np
 
 from envs.metaworld.env import MetaWorldEnv
-from tests.metaworld_native import make_native
+from envs.metaworld.native import make_native
 
 POLICIES = ("random", "drifting", "pushing")
 

@@ -1,6 +1,6 @@
 """The conventional pipeline as a practitioner builds it: a vectorised env of N worker processes.
 
-Each of N spawn workers owns a slice of native metaworld v3 envs (C MuJoCo, tests/metaworld_native)
+Each of N spawn workers owns a slice of native metaworld v3 envs (C MuJoCo, envs/metaworld/native)
 and one ``mujoco.Renderer`` (``MUJOCO_GL`` from the environment; unset: egl where nvidia-smi
 exists, else osmesa), and renders the project's three views (``envs.render.rig.METAWORLD_CAMERAS``
 view1-3, added to metaworld's XML as envs/metaworld/model.py adds them; ``cameras="native"``: the
@@ -29,7 +29,7 @@ pipes (``"pipe"``). Through pipes every byte is also unpickled and concatenated 
 serially, and the parent is the one process whose work grows with N; the sweep times both
 (worker ``reply``, parent ``assemble``). Workers run with OMP/MKL/OPENBLAS/NUMEXPR_NUM_THREADS=1,
 LP_NUM_THREADS (llvmpipe's rasteriser threads under OSMesa) = ``gl_threads`` (1) and
-JAX_PLATFORMS=cpu (they import jax through tests.metaworld_native but must never open the GPU).
+JAX_PLATFORMS=cpu (they import jax through envs.metaworld.native but must never open the GPU).
 
 Sweep (each N: a new VecEnv, ``--warmup`` untimed steps, then ``--repeats`` timed runs of
 ``--steps`` vec-steps; median and min-max of env-steps/s and images/s, and per vec-step the
@@ -66,7 +66,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-# mujoco, and what imports it or its GL (envs, tests.metaworld_native, OpenGL), is imported in
+# mujoco, and what imports it or its GL (envs, envs.metaworld.native, OpenGL), is imported in
 # the functions that use it ("GL: local"): mujoco binds its GL backend to MUJOCO_GL when first
 # imported, and the workers' MUJOCO_GL (worker_environ) is set before they start and may differ
 # from this process's, which never renders.
@@ -136,7 +136,7 @@ class MetaWorldFactory:
   rig: bool = True
 
   def __call__(self, index: int):
-    from tests.metaworld_native import benchmark  # applies the mujoco 3.17 weld patch (GL: local)
+    from envs.metaworld.native import benchmark  # applies the mujoco 3.17 weld patch (GL: local)
 
     name = self.task + "-v3"
     key = (name, self.seed)
@@ -271,7 +271,7 @@ def record_rollout(
   check_task(task)
   if policy not in POLICIES:
     raise ConventionalError(f"unknown policy {policy!r} (choose from {', '.join(POLICIES)})")
-  from tests.metaworld_native import scripted_policy  # GL: local
+  from envs.metaworld.native import scripted_policy  # GL: local
 
   fac = MetaWorldFactory(task, seed)
   envs = [fac(i) for i in range(num_envs)]

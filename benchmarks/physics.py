@@ -27,8 +27,8 @@ import mujoco
 import numpy as np
 
 from envs.metaworld.env import MetaWorldEnv
+from envs.metaworld.native import make_native  # metaworld 3.0.0 + mujoco 3.17 patch
 from envs.metaworld.tasks import TASKS  # the paper's six (jax + numpy only)
-from tests.metaworld_native import make_native  # metaworld 3.0.0 + mujoco 3.17 patch
 
 
 def _native_env(task: str, seed: int = 0):

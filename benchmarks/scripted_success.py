@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.metaworld.env import MetaWorldEnv
+from envs.metaworld.native import make_native, scripted_policy
 from envs.metaworld.tasks import TASKS, mt1_rand_vecs  # TASKS: the paper's six
-from tests.metaworld_native import make_native, scripted_policy
 
 
 def run_mjx(task, episodes, steps, seed, solver_iterations=None):

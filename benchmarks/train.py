@@ -292,7 +292,7 @@ def _worker(conn, task: str, n: int, image_size: int, episode_length: int, seed:
   # learner-only steps of ops/gpu_campaign.sh run this module where mujoco is not installed yet
   import mujoco
 
-  from tests.metaworld_native import make_native
+  from envs.metaworld.native import make_native
 
   envs_ = [make_native(task, seed=seed, task_index=(seed + i) % 50) for i in range(n)]
   rend = mujoco.Renderer(envs_[0].model, image_size, image_size)

@@ -35,8 +35,8 @@ import time
 import gymnasium as gym
 import numpy as np
 
+from envs.metaworld import native as metaworld_native  # patches metaworld for mujoco 3.17 on import
 from experiments import calibration, state_ppo
-from tests import metaworld_native  # patches metaworld for mujoco 3.17 on import
 
 
 @dataclasses.dataclass(frozen=True)

@@ -76,10 +76,10 @@ import numpy as np
 import optax
 from flax import serialization
 
+from envs.metaworld import native as metaworld_native  # patches metaworld for mujoco 3.17 on import
 from envs.metaworld import rewards_v1
 from mfsc_jax import config as config_lib
 from mfsc_jax import losses, networks, normalize, update
-from tests import metaworld_native  # patches metaworld for mujoco 3.17 on import
 
 # --------------------------------------------------------------------------- host env side
 

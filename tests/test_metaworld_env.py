@@ -20,9 +20,9 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 
 import envs  # noqa: E402
+from envs.metaworld import native  # noqa: E402
 from envs.metaworld import tasks as mw_tasks  # noqa: E402
 from envs.render.renderer import BatchRenderer  # noqa: E402
-from tests import metaworld_native as native  # noqa: E402
 from tests.test_render import _baseline  # noqa: E402
 
 B = 2

@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 
 from envs.metaworld import reward_utils as ru
 from envs.metaworld import rewards as R
-from tests.metaworld_native import (
+from envs.metaworld.native import (
   TASKS,
   make_native,
   native_consts,

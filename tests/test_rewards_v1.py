@@ -31,9 +31,9 @@ from mujoco import mjx
 import envs
 from envs.metaworld import rewards as R
 from envs.metaworld import rewards_v1 as V
+from envs.metaworld.native import make_native, native_consts, scripted_policy
 from experiments.state_ppo import NativeVecEnv
 from experiments.v1_reward_env import V1RewardVecEnv
-from tests.metaworld_native import make_native, native_consts, scripted_policy
 
 REW_ATOL, REW_RTOL = 1e-3, 1e-5
 DIST_ATOL = 1e-5

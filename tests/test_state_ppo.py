@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from envs.metaworld.native import make_native
 from experiments import plot, state_ppo
-from tests.metaworld_native import make_native
 
 
 def test_episode_tracker_aggregates_finished_episodes():

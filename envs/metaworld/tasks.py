@@ -138,7 +138,7 @@ def spec(task: str) -> TaskSpec:
 def _patch_metaworld() -> None:
   """metaworld 3.0.0 writes an 11-wide weld eq_data row; mujoco 3.17 has 12 columns.
 
-  Same fix as tests/metaworld_native.py (envs must not import tests/): write metaworld's row
+  Same fix as envs/metaworld/native.py (which imports metaworld on import): write metaworld's row
   ``[0,0,0, 0,0,0, -1,0,0,0, 5]`` plus ``0`` in slot 11 (keep the explicit relpose).
   """
   # Imported here, not at the top: the env registry imports this module (task names) and

@@ -1,6 +1,6 @@
 """Native (CPU, C MuJoCo) Meta-World v3 envs on mujoco 3.17, for parity tests and task export.
 
-``from tests.metaworld_native import make_native, scripted_policy, task_rand_vecs``
+``from envs.metaworld.native import make_native, scripted_policy, task_rand_vecs``
 
 metaworld 3.0.0 was written against mujoco 3.3, where a weld equality's ``eq_data`` row had
 11 numbers. In mujoco 3.17 ``mjNEQDATA`` is 12 and ``SawyerMocapBase.reset_mocap_welds``
