@@ -1027,15 +1027,21 @@ def plot_task(task: str, cells: Sequence[Cell], path: str) -> None:
         color = _OTHER_COLORS[n_other % len(_OTHER_COLORS)]
         n_other += 1
     seeds = cell.seeds
+    reached = np.array([[s.reached(x) for x in grid] for s in seeds])
+    # the mean ends where a seed that ran there has stopped or not yet reached (it would turn
+    # into a mean over the others); each seed's own line goes on
+    mean_ends = np.cumsum(~reached.all(0)) > 0
     for ax, (metric, _) in zip(axes[0], panels):
-      v = np.array([[s.window(x, metric) if s.reached(x) else np.nan for x in grid] for s in seeds])
+      v = np.array(
+        [
+          [s.window(x, metric) if r else np.nan for x, r in zip(grid, row)]
+          for s, row in zip(seeds, reached)
+        ]
+      )
       n = np.sum(np.isfinite(v), 0)
       with np.errstate(invalid="ignore"):
         mean = np.where(n > 0, np.nansum(v, 0) / np.maximum(n, 1), np.nan)
-      # the mean ends where a seed that ran there has stopped or not yet reached (it would
-      # turn into a mean over the others); each seed's own line goes on
-      ended = np.array([[not s.reached(x) for x in grid] for s in seeds])
-      mean[np.cumsum(ended.any(0)) > 0] = np.nan
+      mean[mean_ends] = np.nan
       x = grid / 1e6
       (line,) = ax.plot(
         x,

@@ -160,11 +160,9 @@ def next_program(
       continue
     missing = [k for k in prog.keys if k not in kept.get((prog.task, prog.arm.name), set())]
     if missing:  # the keys not yet kept, from the first of them (a lease may have run one)
-      first = missing[0]
+      left = prog.keys[-1] - missing[0] + 1
       return dataclasses.replace(
-        prog,
-        first_seed=first,
-        seeds=prog.keys[-1] - first + 1 if seeds is None else min(seeds, prog.keys[-1] - first + 1),
+        prog, first_seed=missing[0], seeds=left if seeds is None else min(seeds, left)
       ), note
   return None, "every program is kept"
 

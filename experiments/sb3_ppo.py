@@ -166,11 +166,8 @@ def train(cfg: SB3Config, out: str, resume: bool = False) -> int:
     venv = VecNormalize.load(os.path.join(ckpt, "vecnormalize.pkl"), venv)
     model = PPO.load(os.path.join(ckpt, "model.zip"), env=venv, device="cpu")
     # the rows up to the checkpoint; the window is rebuilt from them
-    with open(csv_path, newline="") as f:
-      rows = [r for r in csv.DictReader(f) if int(r["iteration"]) <= start_iteration]
-    for r in rows:
-      n = int(r["episodes"])
-      window.add(int(r["env_steps"]), float(r["success_rate"]) * n if n else 0.0, n)
+    rows = state_ppo.read_metrics(csv_path, start_iteration)
+    window.add_metrics_rows(rows)
     print(
       f"resumed {out} at update {start_iteration}, {model.num_timesteps:,} env steps", flush=True
     )

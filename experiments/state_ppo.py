@@ -135,6 +135,12 @@ class SuccessWindow:
   def add(self, env_steps: int, successes: float, episodes: int) -> None:
     self.rows.append((int(env_steps), float(successes), int(episodes)))
 
+  def add_metrics_rows(self, rows: Sequence[Dict[str, str]]) -> None:
+    """Records kept ``metrics.csv`` rows (a resumed run's window rebuilt from its metrics)."""
+    for r in rows:
+      n = int(float(r["episodes"]))
+      self.add(int(r["env_steps"]), float(r["success_rate"]) * n if n else 0.0, n)
+
   def rate(self) -> float:
     if not self.rows:
       return math.nan
@@ -638,9 +644,7 @@ def main(argv=None) -> int:
     # the worlds restart their episodes here, so the running discounted returns restart too
     learner["norm"] = learner["norm"].replace(returns=jnp.zeros_like(learner["norm"].returns))
     kept_rows = read_metrics(csv_path, host["iteration"])
-    for r in kept_rows:
-      n_eps = int(float(r["episodes"]))
-      window.add(int(r["env_steps"]), float(r["success_rate"]) * n_eps if n_eps else 0.0, n_eps)
+    window.add_metrics_rows(kept_rows)
   obs = envs.reset()
   tracker = EpisodeTracker(cfg.num_envs, skip_first=envs.first_offset > 0)
 

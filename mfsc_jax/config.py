@@ -164,6 +164,25 @@ class TrainConfig:
     return dataclasses.asdict(self)
 
 
+_FAST = dict(
+  num_envs=1024,
+  num_steps=32,
+  minibatch_size=512,
+  update_epochs=4,
+  target_kl=0.12,
+  image_size=64,
+  crop_size=56,
+  mask_grid=14,
+  lr=2e-4,
+  total_timesteps=4_000_000,
+  gamma=0.99,
+  gae_lambda=0.95,
+  clip_eps=0.2,
+  iters_per_chunk=4,
+  checkpoint_every=20,
+  stagger_episodes=True,
+)
+
 PRESETS: Dict[str, Dict[str, Any]] = {
   "paper": dict(
     num_envs=16,
@@ -182,46 +201,12 @@ PRESETS: Dict[str, Dict[str, Any]] = {
     iters_per_chunk=1,
     checkpoint_every=10,
   ),
-  "fast": dict(
-    num_envs=1024,
-    num_steps=32,
-    minibatch_size=512,
-    update_epochs=4,
-    target_kl=0.12,
-    image_size=64,
-    crop_size=56,
-    mask_grid=14,
-    lr=2e-4,
-    total_timesteps=4_000_000,
-    gamma=0.99,
-    gae_lambda=0.95,
-    clip_eps=0.2,
-    iters_per_chunk=4,
-    checkpoint_every=20,
-    stagger_episodes=True,
-  ),
-  # The reproduction matrix's recipe (docs/REPRODUCTION.md): the calibration's e128 shape
-  # (128 worlds x 32 steps per seed, minibatch 512, 4 epochs, staggered first episodes) with
-  # the fast preset's images, standardised fused heads and bfloat16, for every task and algo.
+  "fast": _FAST,
+  # The reproduction matrix's recipe (docs/REPRODUCTION.md): the fast preset at the calibration's
+  # e128 shape (128 worlds x 32 steps per seed, one iteration per compiled call), with
+  # standardised fused heads and bfloat16, for every task and algo.
   "reproduction": dict(
-    num_envs=128,
-    num_steps=32,
-    minibatch_size=512,
-    update_epochs=4,
-    target_kl=0.12,
-    image_size=64,
-    crop_size=56,
-    mask_grid=14,
-    lr=2e-4,
-    total_timesteps=4_000_000,
-    gamma=0.99,
-    gae_lambda=0.95,
-    clip_eps=0.2,
-    iters_per_chunk=1,
-    checkpoint_every=20,
-    stagger_episodes=True,
-    standardize_fused=True,
-    compute_dtype="bfloat16",
+    _FAST, num_envs=128, iters_per_chunk=1, standardize_fused=True, compute_dtype="bfloat16"
   ),
   "tiny": dict(
     env="toy/reach",

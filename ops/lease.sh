@@ -13,8 +13,8 @@
 #            runs/<its name> has a checkpoint; SIGINT after $MATRIX_T s (1500), then $GRACE s (90)
 #   follow   until $FOLLOW_UNTIL s after this script started (540) or until everything has ended
 #            (FOLLOW_WHAT=matrix: until the matrix run has):
-#            every 15 s the matrix run's config.json + metrics.csv into $OUT/runs/<name>/ and the
-#            calibration's status table into $OUT/calibration.txt
+#            every 15 s the matrix run's config.json + metrics.csv into $OUT/runs/<name>/; at the
+#            end the calibration's status table into $OUT/calibration.txt
 #   stop     SIGINT to the matrix run and the calibration queues (each run finishes its iteration
 #            and writes its checkpoint), then waits for them ($GRACE + 30 s at most)
 #   eval     the missing-view study's evaluation of the ended matrix run: experiments.eval_sweep,
@@ -74,7 +74,6 @@ snapshot() {
   local name; name=$(matrix_name)
   if [ -n "$name" ]; then mkdir -p "$out/runs/$name"
     cp "runs/$name/config.json" "runs/$name/metrics.csv" "$out/runs/$name/" 2>/dev/null; fi
-  $py -m experiments.calibration status "$cal_root" > "$out/calibration.txt" 2>&1
 }
 any_alive() { local f; for f in $lt/lease_matrix.pid $lt/lease_cal*.pid; do alive "$f" && return 0; done; return 1; }
 followed_alive() { if [ "${FOLLOW_WHAT:-all}" = matrix ]; then alive $lt/lease_matrix.pid; else any_alive; fi; }
@@ -86,7 +85,7 @@ follow() {   # FOLLOW_WHAT=matrix: until the matrix run ends (the calibration ma
     if alive "$f"; then echo "== $f: running at ${SECONDS} s"; else echo "== $f: ended"; fi
     grep -v -e '^Module ' -e 'load on device' "$f.log" | awk '!seen[$0]++' | tail -"${LOG_LINES:-6}"
   done
-  cat "$out/calibration.txt"
+  $py -m experiments.calibration status "$cal_root" | tee "$out/calibration.txt"
 }
 stop_all() {
   local f until=$(( SECONDS + ${GRACE:-90} + 30 ))

@@ -16,6 +16,12 @@ import os
 import pytest
 
 FAST_COMPILE = "--xla_backend_optimization_level=0"
+# ppo_metaworld flags of a toy/reach run that trains one iteration in seconds (tiny nets, 16^2)
+TINY_TOY_RUN = (
+  "--num-envs 2 --num-steps 8 --minibatch-size 16 --update-epochs 1 --episode-length 4 "
+  "--image-size 16 --crop-size 16 --mask-grid 4 --cnn-layers 1 --cnn-channels 4 --latent-dim 16 "
+  "--total-timesteps 16"
+).split()
 
 if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
@@ -39,30 +45,7 @@ def trained_run(tmp_path_factory):
     "--name",
     "e2e",
     "--no-progress",
-    "--num-envs",
-    "2",
-    "--num-steps",
-    "8",
-    "--minibatch-size",
-    "16",
-    "--update-epochs",
-    "1",
-    "--episode-length",
-    "4",
-    "--image-size",
-    "16",
-    "--crop-size",
-    "16",
-    "--mask-grid",
-    "4",
-    "--cnn-layers",
-    "1",
-    "--cnn-channels",
-    "4",
-    "--latent-dim",
-    "16",
-    "--total-timesteps",
-    "16",
+    *TINY_TOY_RUN,
   ]
   assert ppo_metaworld.main(argv) == 0
   return os.path.join(str(runs), "e2e")

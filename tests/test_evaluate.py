@@ -20,6 +20,7 @@ from mfsc_jax import analysis, networks, ppo, run_io
 from mfsc_jax import checkpoint as ckpt_lib
 from mfsc_jax import config as config_lib
 from mfsc_jax import evaluate as ev
+from tests.conftest import TINY_TOY_RUN
 
 # A very small MFSC agent on toy/reach (16 px renders, no crop).
 TINY = config_lib.preset(
@@ -385,30 +386,7 @@ def test_cli_noisy_view_trains_with_a_4th_view(tmp_path):
     "--name",
     "noisy",
     "--no-progress",
-    "--num-envs",
-    "2",
-    "--num-steps",
-    "8",
-    "--minibatch-size",
-    "16",
-    "--update-epochs",
-    "1",
-    "--episode-length",
-    "4",
-    "--image-size",
-    "16",
-    "--crop-size",
-    "16",
-    "--mask-grid",
-    "4",
-    "--cnn-layers",
-    "1",
-    "--cnn-channels",
-    "4",
-    "--latent-dim",
-    "16",
-    "--total-timesteps",
-    "16",
+    *TINY_TOY_RUN,
   ]
   assert ppo_metaworld.main(argv) == 0
   run = os.path.join(str(tmp_path), "noisy")

@@ -11,36 +11,15 @@ pytest.importorskip("stable_baselines3")
 
 from experiments import sb3_ppo  # noqa: E402
 
+# two envs of 8-step episodes, 16-step rollouts in one minibatch of one epoch, small MLPs
+TINY = "--task drawer-close --num-envs 2 --num-steps 16 --minibatch-size 16 --epochs 1".split()
+TINY += "--episode-length 8 --hidden 16".split()
+
 
 def test_tiny_run_logs_each_update_with_the_episodes_it_ended(tmp_path):
   out = str(tmp_path / "run")
-  assert (
-    sb3_ppo.main(
-      [
-        "--task",
-        "drawer-close",
-        "--num-envs",
-        "2",
-        "--num-steps",
-        "16",
-        "--minibatch-size",
-        "16",
-        "--epochs",
-        "1",
-        "--episode-length",
-        "8",
-        "--hidden",
-        "16",
-        "--total-steps",
-        "64",
-        "--success-window",
-        "32",
-        "--out",
-        out,
-      ]
-    )
-    == 0
-  )
+  argv = [*TINY, "--total-steps", "64", "--success-window", "32", "--out", out]
+  assert sb3_ppo.main(argv) == 0
   with open(os.path.join(out, "config.json")) as f:
     cfg = json.load(f)["config"]
   assert (cfg["algo"], cfg["env"], cfg["num_steps"]) == ("sb3_ppo", "metaworld/drawer-close", 16)
@@ -65,28 +44,7 @@ def test_bad_input_is_a_usage_error(capsys):
 
 def test_checkpoint_and_resume_continue_the_run_without_repeating_an_update(tmp_path, capsys):
   out = str(tmp_path / "run")
-  common = [
-    "--task",
-    "drawer-close",
-    "--num-envs",
-    "2",
-    "--num-steps",
-    "16",
-    "--minibatch-size",
-    "16",
-    "--epochs",
-    "1",
-    "--episode-length",
-    "8",
-    "--hidden",
-    "16",
-    "--success-window",
-    "64",
-    "--checkpoint-every",
-    "1",
-    "--out",
-    out,
-  ]
+  common = [*TINY, "--success-window", "64", "--checkpoint-every", "1", "--out", out]
   assert sb3_ppo.main(common + ["--total-steps", "64"]) == 0
   with open(os.path.join(out, "checkpoint", "state.json")) as f:
     state = json.load(f)

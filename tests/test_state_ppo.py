@@ -13,6 +13,9 @@ import pytest
 from envs.metaworld.native import make_native
 from experiments import plot, state_ppo
 
+# the CLI runs' shape: two envs of 8-step episodes, 16-step rollouts in one minibatch, small MLPs
+TINY = "--num-envs 2 --num-steps 16 --minibatch-size 16 --episode-length 8 --hidden 32".split()
+
 
 def test_episode_tracker_aggregates_finished_episodes():
   tr = state_ppo.EpisodeTracker(2)
@@ -79,26 +82,7 @@ def test_staggered_clocks_end_first_episodes_early_and_are_not_counted():
 
 def test_cli_tiny_run_writes_metrics_and_plots(tmp_path):
   out = str(tmp_path / "run")
-  rc = state_ppo.main(
-    [
-      "--task",
-      "drawer-close",
-      "--num-envs",
-      "2",
-      "--num-steps",
-      "16",
-      "--minibatch-size",
-      "16",
-      "--total-steps",
-      "64",
-      "--episode-length",
-      "8",
-      "--hidden",
-      "32",
-      "--out",
-      out,
-    ]
-  )
+  rc = state_ppo.main(["--task", "drawer-close", "--total-steps", "64", *TINY, "--out", out])
   assert rc == 0
   with open(os.path.join(out, "metrics.csv")) as f:
     rows = list(csv.DictReader(f))
@@ -137,31 +121,8 @@ def test_reward_version_v1_trains_on_v1_reward_and_rejects_other_tasks(tmp_path,
   returns = {}
   for version in ("v3", "v1"):
     out = str(tmp_path / version)
-    assert (
-      state_ppo.main(
-        [
-          "--task",
-          "hammer",
-          "--num-envs",
-          "2",
-          "--num-steps",
-          "16",
-          "--minibatch-size",
-          "16",
-          "--total-steps",
-          "32",
-          "--episode-length",
-          "8",
-          "--hidden",
-          "32",
-          "--reward-version",
-          version,
-          "--out",
-          out,
-        ]
-      )
-      == 0
-    )
+    argv = ["--task", "hammer", "--total-steps", "32", *TINY, "--reward-version", version]
+    assert state_ppo.main(argv + ["--out", out]) == 0
     with open(os.path.join(out, "metrics.csv")) as f:
       returns[version] = [float(r["episode_return"]) for r in csv.DictReader(f)]
     with open(os.path.join(out, "config.json")) as f:
@@ -183,32 +144,10 @@ def test_cli_fused_heads_standardized_train_and_bad_combination_fails(
   # heads=fused: the pixel agent's head shape (L2-normalised trunk -> networks.ActorCritic),
   # with the heads' input standardised (or only centred) by running statistics
   out = str(tmp_path / "run")
-  rc = state_ppo.main(
-    [
-      "--task",
-      "drawer-close",
-      "--num-envs",
-      "2",
-      "--num-steps",
-      "16",
-      "--minibatch-size",
-      "16",
-      "--total-steps",
-      "64",
-      "--episode-length",
-      "8",
-      "--hidden",
-      "32",
-      "--heads",
-      "fused",
-      "--latent-dim",
-      "8",
-      "--standardize-fused",
-      "--out",
-      out,
-    ]
-    + (["--center-fused-only"] if centre_only else ["--stagger-episodes"])
-  )
+  fused = ["--heads", "fused", "--latent-dim", "8", "--standardize-fused"]
+  extra = ["--center-fused-only"] if centre_only else ["--stagger-episodes"]
+  argv = ["--task", "drawer-close", "--total-steps", "64", *TINY, *fused, *extra]
+  rc = state_ppo.main(argv + ["--out", out])
   assert rc == 0
   with open(os.path.join(out, "config.json")) as f:
     cfg = json.load(f)["config"]
