@@ -6,8 +6,9 @@
 # Usage: bash ops/lease.sh STEP...
 #   cal      `experiments.calibration run runs/calibration` (seeded with ops/inflight/calibration/'s
 #            unfinished runs) for each queue of $CAL_QUEUES
-#            (space-separated "shapes/tasks/jobs", e.g. "e128/all/12 paper/box-close,hammer/4";
-#            all = every task), each in the background, skipping a queue that is still running
+#            (space-separated "shapes/tasks/jobs[/seeds]", e.g. "e128/all/12 paper/hammer/4/0,1";
+#            all = every task; seeds default to the calibration's first two), each in the
+#            background, skipping a queue that is still running
 #   matrix   the program `experiments.matrix next` names (at most $MATRIX_SEEDS seed keys when set;
 #            or $MATRIX_ARGS), into runs/, resumed if
 #            runs/<its name> has a checkpoint; SIGINT after $MATRIX_T s (1500), then $GRACE s (90)
@@ -40,7 +41,7 @@ start_bg() {
 }
 matrix_name() { cat $lt/lease_matrix.name 2>/dev/null; }
 cal_start() {
-  local q shapes tasks jobs i=0 d
+  local q shapes tasks jobs seeds i=0 d
   # runs a session could not finish travel with the working tree (ops/inflight/calibration/<run>/,
   # committed with their checkpoints); a run not yet here starts from there
   mkdir -p "$cal_root"
@@ -48,11 +49,11 @@ cal_start() {
     [ -d "$d" ] && [ ! -e "$cal_root/$(basename "$d")" ] && cp -r "$d" "$cal_root/"
   done
   for q in ${CAL_QUEUES:-e128/all/12}; do
-    i=$((i + 1)); IFS=/ read -r shapes tasks jobs <<< "$q"
+    i=$((i + 1)); seeds=; IFS=/ read -r shapes tasks jobs seeds <<< "$q"
     [ "$tasks" = all ] && tasks=box-close,drawer-close,hammer,peg-unplug-side,push-wall,window-open
     if alive "$lt/lease_cal$i.pid"; then echo "cal: queue $i ($q) is still running"; continue; fi
     start_bg "$lt/lease_cal$i.pid" $py -m experiments.calibration run "$cal_root" --shapes "$shapes" \
-      --tasks "$tasks" --jobs "$jobs" --report-every 120
+      --tasks "$tasks" ${seeds:+--seeds "$seeds"} --jobs "$jobs" --report-every 120
     echo "cal: queue $i ($q) started, pid $(cat $lt/lease_cal$i.pid)"
   done
 }

@@ -218,8 +218,16 @@ def test_cal_starts_from_the_inflight_runs_the_tree_carries(lease):
   (
     lease.work / "ops" / "inflight" / "calibration" / "box-close.paper.seed0" / "checkpoint.msgpack"
   ).write_bytes(b"older")
-  assert lease("cal", CAL_QUEUES="paper/hammer/1").returncode == 0
+  assert lease("cal", CAL_QUEUES="paper/hammer/1 e128/push-wall/1/2").returncode == 0
   cal = lease.work / "runs" / "calibration"
+
+  # a queue's optional fourth field names its seeds; without it the calibration's default
+  def started():
+    calls = _calls(lease) if lease.log.exists() else []
+    return {c[6]: c[7:9] for c in calls if c[:2] == ["experiments.calibration", "run"]}
+
+  assert _poll(lambda: len(started()) == 2)
+  assert started() == {"hammer": ["--jobs", "1"], "push-wall": ["--seeds", "2"]}
   assert (cal / "hammer.paper.seed1" / "checkpoint.msgpack").read_bytes() == b"ckpt"
   assert (cal / "box-close.paper.seed0" / "checkpoint.msgpack").read_bytes() == b"newer"
   lease("stop", GRACE="60")
