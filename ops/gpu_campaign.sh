@@ -69,7 +69,9 @@
 #   ship     a learning run to another machine (a 4-seed checkpoint is ~260 MiB; a call
 #            brings back 8 files of at most 16 MiB, 64 MiB in all, and carries 64 MiB with the
 #            working tree): the newest checkpoint of each run of $SHIP_RUNS (default $LEARN_TASK)
-#            with its config.json and metrics.csv, as one tar in pieces of $SHIP_SIZE (split -b;
+#            (runs/${SHIP_PREFIX}<run>, SHIP_PREFIX default gpu_ as `learn` names them; SHIP_PREFIX=
+#            for ops/lease.sh's matrix runs) with its config.json and metrics.csv, as one tar in
+#            pieces of $SHIP_SIZE (split -b;
 #            default 15m). Call $SHIP_CALL (default 0) brings back pieces $SHIP_PER_CALL*k ..
 #            (default 4 a call) into $OUT/ship/, with ship.sha256 (every piece's checksum);
 #            SHIP_CALL=0 makes the tar from the checkpoints as they are then, and the calls after
@@ -228,10 +230,10 @@ ship_runs() {
   local dir=/tmp/ship call=${SHIP_CALL:-0} per=${SHIP_PER_CALL:-4} run ck step files=() n i
   if [ "$call" = 0 ]; then
     for run in $1; do
-      ck="runs/gpu_$run/checkpoints"
+      ck="runs/${SHIP_PREFIX-gpu_}$run/checkpoints"
       step=$(ls "$ck" 2>/dev/null | grep -x '[0-9][0-9]*' | sort -n | tail -1)
       if [ -z "$step" ]; then echo "ship: $run: no checkpoint in $ck"; continue; fi
-      files+=("runs/gpu_$run/config.json" "runs/gpu_$run/metrics.csv" "$ck/$step")
+      files+=("${ck%/checkpoints}/config.json" "${ck%/checkpoints}/metrics.csv" "$ck/$step")
       [ -f "$ck/host_$step.json" ] && files+=("$ck/host_$step.json")
       echo "ship: $run: checkpoint $step, $(du -sh "$ck/$step" | cut -f1)"
     done

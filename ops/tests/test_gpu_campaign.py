@@ -409,6 +409,27 @@ def test_ship_stow_land_carry_a_run_to_another_machine_where_it_resumes(tmp_path
   assert rows[-1].split(",")[0] == "2" and (got / "checkpoints" / "2").is_dir()
 
 
+def test_ship_without_the_learn_prefix_carries_a_lease_matrix_run(tmp_path):
+  # ops/lease.sh's matrix runs live in runs/<name>, not runs/gpu_<name>: SHIP_PREFIX= ships them
+  src, dst = tmp_path / "gpu1", tmp_path / "gpu2"
+  ck = src / "runs" / "wo.keys1-1" / "checkpoints"
+  for step in ("3", "5"):
+    (ck / step).mkdir(parents=True)
+    (ck / step / "data").write_bytes(os.urandom(1000) * int(step))
+  for f in ("config.json", "metrics.csv"):
+    (ck.parent / f).write_text(f)
+  out = tmp_path / "out"
+  r = _campaign(["ship"], src, OUT=str(out), SHIP_RUNS="wo.keys1-1", SHIP_PREFIX="")
+  assert r.returncode == 0 and "checkpoint 5," in r.stdout, r.stdout + r.stderr
+  dst.mkdir()
+  r = _campaign(["land"], dst, LAND_DIR=str(out / "ship"))
+  assert r.returncode == 0 and "runs/wo.keys1-1" in r.stdout, r.stdout + r.stderr
+  got = dst / "runs" / "wo.keys1-1"
+  assert sorted(p.name for p in (got / "checkpoints").iterdir()) == ["5"]
+  assert (got / "checkpoints" / "5" / "data").read_bytes() == (ck / "5" / "data").read_bytes()
+  assert (got / "metrics.csv").read_text() == "metrics.csv"
+
+
 FAKE_LEARNER = r"""
 import json, os, signal, sys, time
 args = sys.argv[1:]
