@@ -147,7 +147,12 @@ def make(name: str, **options) -> Any:
   return _REGISTRY[name](**options)
 
 
-_FAMILIES = {"metaworld": "envs.metaworld", "ant": "envs.ant", "toy": "envs.toy"}
+_FAMILIES = {
+  "metaworld": "envs.metaworld",
+  "ant": "envs.ant",
+  "toy": "envs.toy",
+  "dmc": "envs.dmc",
+}
 
 
 def _load_builtin(modules: Optional[Tuple[str, ...]] = None) -> None:

@@ -47,7 +47,9 @@ TASKS: Dict[str, Task] = {
     Task("cheetah-run", "CheetahRun", "cheetah", "run", 4, 48, 100),
     Task("finger-spin", "FingerSpin", "finger", "spin", 2, 16, 50, collision_free_start=True),
     Task("walker-walk", "WalkerWalk", "walker", "walk", 2, 32, 100),
-    Task("reacher-easy", "ReacherEasy", "reacher", "easy", 4, 0, 0),
+    # Playground's config gives reacher no constraint rows (njmax 0), which would let the wrist
+    # pass its +-160 degree limit; one row per limited joint keeps dm_control's limit
+    Task("reacher-easy", "ReacherEasy", "reacher", "easy", 4, 0, 2),
     Task("ball_in_cup-catch", "BallInCup", "ball_in_cup", "catch", 4, 16, 25, True),
   )
 }
