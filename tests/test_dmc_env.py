@@ -196,6 +196,8 @@ def test_bad_task_and_options_fail_before_compile():
     DMCEnv("cartpole-swingup", 0)
   with pytest.raises(ValueError, match="render"):
     DMCEnv("cartpole-swingup", B, render="no")
+  with pytest.raises(ValueError, match="contacts_per_world"):
+    DMCEnv("cheetah-run", B, contacts_per_world=-1)
 
 
 def test_registry_names():

@@ -62,12 +62,16 @@ class DMCEnv:
   ):
     t = _tasks.task(task)
     action_repeat = t.action_repeat if action_repeat is None else action_repeat
+    contacts_per_world = t.contacts_per_world if contacts_per_world is None else contacts_per_world
+    njmax = t.njmax if njmax is None else njmax
     for name, val, lo in (
       ("num_envs", num_envs, 1),
       ("image_size", image_size, 8),
       ("frame_stack", frame_stack, 1),
       ("action_repeat", action_repeat, 1),
       ("time_limit", time_limit, 1),
+      ("contacts_per_world", contacts_per_world, 0),
+      ("njmax", njmax, 0),
     ):
       if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
         raise ValueError(f"{name} must be an integer >= {lo}, got {val!r}")
@@ -87,10 +91,8 @@ class DMCEnv:
     self.time_limit = int(time_limit)
     self.episode_length = self.time_limit // self.action_repeat
     self.render_pixels = bool(render)
-    self.contacts_per_world = int(
-      t.contacts_per_world if contacts_per_world is None else contacts_per_world
-    )
-    self.njmax = int(t.njmax if njmax is None else njmax)
+    self.contacts_per_world = int(contacts_per_world)
+    self.njmax = int(njmax)
 
     self.playground = _tasks.load_playground(t, self.num_envs, self.contacts_per_world, self.njmax)
     pg = self.playground
