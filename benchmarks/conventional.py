@@ -255,6 +255,32 @@ class Rollout:
     return cls(**kw)
 
 
+def rollout_poses(rollout: Rollout, model) -> Dict[str, np.ndarray]:
+  """The recorded states as MjData fields, read back through ``mj_setState`` on ``model`` (an
+  MjModel with the rollout envs' state layout): qpos (T, B, nq), mocap_pos (T, B, nmocap, 3),
+  mocap_quat (T, B, nmocap, 4), float64."""
+  import mujoco  # GL: local
+
+  d = mujoco.MjData(model)
+  spec = state_spec()
+  if mujoco.mj_stateSize(model, spec) != rollout.states.shape[-1]:
+    raise ConventionalError(
+      f"model state size {mujoco.mj_stateSize(model, spec)} != rollout's {rollout.states.shape[-1]}"
+    )
+  T, B = rollout.steps, rollout.num_envs
+  out = {
+    "qpos": np.empty((T, B, model.nq)),
+    "mocap_pos": np.empty((T, B, model.nmocap, 3)),
+    "mocap_quat": np.empty((T, B, model.nmocap, 4)),
+  }
+  for t in range(T):
+    for b in range(B):
+      mujoco.mj_setState(model, d, rollout.states[t, b], spec)
+      for k, v in out.items():
+        v[t, b] = getattr(d, k)
+  return out
+
+
 def record_rollout(
   task: str,
   num_envs: int,
@@ -474,6 +500,12 @@ def _worker(conn, spec: _WorkerSpec) -> None:
           render()
         small = (proprio(),)
         conn.send(("ok", small + (pix,) if spec.transport == "pipe" else small))
+      elif cmd == "source":  # new poses (render) / stagger actions (physics, full)
+        if spec.mode == "render":
+          rollout = arg[0]
+        else:
+          spec.prestep = arg[1]
+        conn.send(("ok", None))
       elif cmd == "states":
         conn.send(("ok", np.stack([get_state(e) for e in envs])))
       elif cmd == "stats":
@@ -659,6 +691,7 @@ class VecEnv:
         raise ConventionalError(f"render mode needs a rollout of >= {num_envs} envs ({have})")
     prestep = None
     self.phases = np.zeros(num_envs, np.int64)
+    self._T = rollout.steps if mode == "render" else None  # steps of the poses / stagger actions
     if stagger and mode == "render":
       self.phases = stagger_phases(num_envs, rollout.steps, episode_length)
     elif stagger:
@@ -670,6 +703,7 @@ class VecEnv:
       if prestep is None or prestep.ndim != 3 or prestep.shape[1] < num_envs:
         raise ConventionalError(f"stagger needs actions (T, >= {num_envs}, A) or a rollout")
       self.phases = stagger_phases(num_envs, prestep.shape[0], episode_length)
+      self._T = prestep.shape[0]
     self.num_envs, self.workers, self.mode = num_envs, workers, mode
     self.cameras = camera_names(cameras) if mode != "physics" else ()
     self.image_size, self.transport, self.copy = image_size, transport, copy
@@ -802,6 +836,28 @@ class VecEnv:
     """One step of every env; see :class:`StepResult`."""
     self.step_async(actions)
     return self.step_wait()
+
+  def set_source(
+    self, rollout: Optional[Rollout] = None, stagger_actions: Optional[np.ndarray] = None
+  ) -> None:
+    """Replaces the recorded poses (render mode: ``rollout``, >= B envs) or the stagger
+    actions (physics/full, (T, >= B, A)) of a VecEnv built with them, keeping the workers, their
+    envs and renderers; T must equal the one the phases were spread over. Call ``reset`` next."""
+    if self.mode == "render":
+      if rollout is None or rollout.num_envs < self.num_envs or rollout.steps != self._T:
+        raise ConventionalError(
+          f"set_source: a rollout of >= {self.num_envs} envs x {self._T} steps"
+        )
+      parts = [(rollout.envs(lo, hi), None) for lo, hi in zip(self.offsets, self.offsets[1:])]
+    else:
+      a = stagger_actions
+      if self._T is None or a is None or a.ndim != 3 or a.shape[:2] < (self._T, self.num_envs):
+        raise ConventionalError(f"set_source: stagger actions ({self._T}, >= {self.num_envs}, A)")
+      parts = [(None, np.asarray(a[:, lo:hi])) for lo, hi in zip(self.offsets, self.offsets[1:])]
+    for w, part in enumerate(parts):
+      self._send(w, ("source", part))
+    for w in range(self.workers):
+      self._recv(w)
 
   def get_states(self) -> np.ndarray:
     """(B, S) float64: each env's ``get_state``."""
@@ -939,45 +995,60 @@ def run_row(
   runs of ``steps`` vec-steps, vec-step k sending ``actions(k)``. Construction, warm-up and
   every stats round trip are outside the timed regions (``t_start``/``t_end``, time.monotonic).
   """
-  load0 = os.getloadavg()
   t0 = time.monotonic()
   venv = VecEnv(num_envs, workers, mode=mode, image_size=image_size, **venv_kw)
   construct_s = time.monotonic() - t0
-  V = len(venv.cameras)
-  reps = []
   try:
-    venv.reset()
-    k = 0
-    for _ in range(warmup):
-      venv.step(actions(k))
-      k += 1
-    venv.worker_stats(reset=True)
-    venv.parent_timers(reset=True)
-    for _ in range(repeats):
-      acts = [actions(k + s) for s in range(steps)]
-      t_start = time.monotonic()
-      for a in acts:
-        venv.step(a)
-      t_end = time.monotonic()
-      k += steps
-      ws = venv.worker_stats(reset=True)
-      pt = venv.parent_timers(reset=True)
-      sec = t_end - t_start
-      reps.append(
-        {
-          "seconds": sec,
-          "t_start": t_start,
-          "t_end": t_end,
-          "env_steps_per_s": num_envs * steps / sec,
-          "images_per_s": num_envs * V * steps / sec if V else None,
-          "first_cmd_at": [s["first_cmd_at"] for s in ws],
-          "last_done_at": [s["last_done_at"] for s in ws],
-          "breakdown": _repeat_breakdown(ws, pt, venv.sizes),
-        }
-      )
-    info = venv.info
+    return time_venv(venv, construct_s, steps, repeats, warmup, actions, log)
   finally:
     venv.close()
+
+
+def time_venv(
+  venv: "VecEnv",
+  construct_s: float,
+  steps: int,
+  repeats: int,
+  warmup: int,
+  actions: Callable[[int], Optional[np.ndarray]],
+  log=print,
+) -> Dict[str, Any]:
+  """Times a built VecEnv (see :func:`run_row`; ``construct_s``: the seconds its construction
+  took, recorded in the row); the VecEnv stays open."""
+  load0 = os.getloadavg()
+  num_envs, workers, mode, image_size = venv.num_envs, venv.workers, venv.mode, venv.image_size
+  V = len(venv.cameras)
+  reps = []
+  venv.reset()
+  k = 0
+  for _ in range(warmup):
+    venv.step(actions(k))
+    k += 1
+  venv.worker_stats(reset=True)
+  venv.parent_timers(reset=True)
+  for _ in range(repeats):
+    acts = [actions(k + s) for s in range(steps)]
+    t_start = time.monotonic()
+    for a in acts:
+      venv.step(a)
+    t_end = time.monotonic()
+    k += steps
+    ws = venv.worker_stats(reset=True)
+    pt = venv.parent_timers(reset=True)
+    sec = t_end - t_start
+    reps.append(
+      {
+        "seconds": sec,
+        "t_start": t_start,
+        "t_end": t_end,
+        "env_steps_per_s": num_envs * steps / sec,
+        "images_per_s": num_envs * V * steps / sec if V else None,
+        "first_cmd_at": [s["first_cmd_at"] for s in ws],
+        "last_done_at": [s["last_done_at"] for s in ws],
+        "breakdown": _repeat_breakdown(ws, pt, venv.sizes),
+      }
+    )
+  info = venv.info
   row = {
     "workers": workers,
     "num_envs": num_envs,
@@ -1173,6 +1244,7 @@ def sweep(
     f"{os.cpu_count()} cpus ({len(os.sched_getaffinity(0))} in affinity), commit {res['commit']}",
     flush=True,
   )
+  sources = {}  # policy -> (rollout for render poses or None, actions (T, >= B, A))
   for policy in policies:
     rec = rollout
     if (mode == "render" or policy == "scripted") and rec is None:
@@ -1195,53 +1267,76 @@ def sweep(
       }
     rng = np.random.default_rng(seed)
     rand = rng.uniform(-1, 1, (EPISODE_LENGTH, B_max, 4)).astype(np.float32)
-
     use_rec = rec is not None and (mode == "render" or policy == "scripted")
     src = rec.actions if policy == "scripted" else rand  # (T, >= B, A)
+    sources[policy] = (rec if use_rec else None, src)
 
-    def make_actions(B, src=src):
-      if mode == "render":
-        return lambda k: None
-      T = src.shape[0]
-      ph = stagger_phases(B, T) if stagger else np.zeros(B, np.int64)
-      ix = np.arange(B)
-      # env i's episode step at vec-step k is (phase_i + k) % 200: all resets are time limits
-      return lambda k: src[((ph + k) % EPISODE_LENGTH) % T, ix]
+  def make_actions(B, src):
+    if mode == "render":
+      return lambda k: None
+    T = src.shape[0]
+    ph = stagger_phases(B, T) if stagger else np.zeros(B, np.int64)
+    ix = np.arange(B)
+    # env i's episode step at vec-step k is (phase_i + k) % 200: all resets are time limits
+    return lambda k: src[((ph + k) % EPISODE_LENGTH) % T, ix]
 
+  def steps_of(policy):  # what the stagger phases are spread over
+    rec, src = sources[policy]
+    return rec.steps if mode == "render" else (src.shape[0] if stagger else 0)
+
+  # one VecEnv per (transport, N) serves every policy whose poses / actions have as many steps
+  # as the first one's (set_source), so that its construction is paid once
+  rows = {(p, tr): [] for p in policies for tr in transports}
+  for tr in transports:
+    for n in workers:
+      B = sizes[n]
+      venv, T_built, construct_s = None, None, 0.0
+      try:
+        for policy in policies:
+          rec, src = sources[policy]
+          if venv is not None and steps_of(policy) != T_built:
+            venv.close()
+            venv = None
+          if venv is None:
+            t0 = time.monotonic()
+            venv = VecEnv(
+              B,
+              n,
+              mode=mode,
+              image_size=image_size,
+              cameras=cameras,
+              task=task,
+              factory=factory,
+              transport=tr,
+              rollout=rec,
+              stagger=stagger,
+              stagger_actions=None if mode == "render" else src,
+              gl_effects=gl_effects,
+              gl_threads=gl_threads,
+              pin=pin,
+              seed=seed,
+              mujoco_gl=mujoco_gl,
+            )
+            construct_s, T_built, reused = time.monotonic() - t0, steps_of(policy), False
+          else:
+            if mode == "render" or stagger:
+              venv.set_source(rollout=rec, stagger_actions=None if mode == "render" else src)
+            reused = True
+          row = time_venv(venv, construct_s, steps, repeats, warmup, make_actions(B, src), log)
+          row["policy"] = policy
+          row["venv_reused"] = reused  # built for an earlier policy: construct_s is its build
+          rows[(policy, tr)].append(row)
+      finally:
+        if venv is not None:
+          venv.close()
+  for policy in policies:
     for tr in transports:
-      rows = []
-      for n in workers:
-        B = sizes[n]
-        row = run_row(
-          B,
-          n,
-          mode,
-          image_size,
-          steps,
-          repeats,
-          warmup,
-          make_actions(B),
-          log=log,
-          cameras=cameras,
-          task=task,
-          factory=factory,
-          transport=tr,
-          rollout=rec if use_rec else None,
-          stagger=stagger,
-          stagger_actions=None if mode == "render" else src,
-          gl_effects=gl_effects,
-          gl_threads=gl_threads,
-          pin=pin,
-          seed=seed,
-          mujoco_gl=mujoco_gl,
-        )
-        row["policy"] = policy
-        rows.append(row)
-        res["rows"].append(row)
-      base = rows[0]["env_steps_per_s"]["median"]
-      for r in rows:
+      rs = rows[(policy, tr)]
+      res["rows"] += rs
+      base = rs[0]["env_steps_per_s"]["median"]
+      for r in rs:
         r["speedup_vs_first"] = r["env_steps_per_s"]["median"] / base
-      best = max(rows, key=lambda r: r["env_steps_per_s"]["median"])
+      best = max(rs, key=lambda r: r["env_steps_per_s"]["median"])
       res["best"][f"{policy}/{tr}"] = {
         "workers": best["workers"],
         "num_envs": best["num_envs"],

@@ -9,6 +9,9 @@
   python -m benchmarks.results_tables --first-at 0.5 --compare 1e6 --chart first_at.png runs/*
                                     # the same seeds as a strip chart, one row per arm
 
+  python -m benchmarks.results_tables --sweep out/ [--write benchmarks/RESULTS.md]
+                                    # a worker sweep's files (benchmarks.sweep_tables)
+
 Each file is recognised by its content: benchmarks.render (``mjx`` + ``mujoco_renderer``),
 benchmarks.physics (``tasks``), benchmarks.train (``presets``); a directory is a learning run
 (its ``metrics.csv`` + ``config.json``).
@@ -28,6 +31,7 @@ import numpy as np
 from matplotlib.lines import Line2D
 from scipy import stats
 
+from benchmarks import sweep_tables
 from experiments import plot
 
 
@@ -654,7 +658,20 @@ def _levels(text: str) -> List[float]:
 
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  ap.add_argument("paths", nargs="+", help="benchmark JSON files and learning-run directories")
+  ap.add_argument("paths", nargs="*", help="benchmark JSON files and learning-run directories")
+  ap.add_argument(
+    "--sweep",
+    default=None,
+    metavar="DIR",
+    help="the files of `ops/gpu_campaign.sh sweep` (render.json physics.json train.json): "
+    "print RESULTS.md's worker-sweep section and the README's ratios (benchmarks.sweep_tables)",
+  )
+  ap.add_argument(
+    "--write",
+    default=None,
+    metavar="RESULTS_MD",
+    help="with --sweep: replace the marked sweep section of this file",
+  )
   ap.add_argument(
     "--around",
     type=float,
@@ -703,6 +720,22 @@ def main(argv=None) -> int:
     help="with --paired: also draw the pairs as a dumbbell chart into PNG",
   )
   args = ap.parse_args(argv)
+  if args.write is not None and args.sweep is None:
+    ap.error("--write RESULTS_MD needs --sweep DIR")
+  if args.sweep is not None:
+    if not os.path.isdir(args.sweep):
+      ap.error(f"--sweep: {args.sweep} is not a directory")
+    out = sweep_tables.section(args.sweep)
+    if args.write:
+      sweep_tables.write_section(args.write, out["section"])
+      print(f"wrote the sweep section of {args.write}")
+    else:
+      print("\n".join(out["section"]))
+    print("\nREADME ratios:\n" + "\n".join(out["ratios"]))
+    if not args.paths:
+      return 0
+  if not args.paths:
+    ap.error("give benchmark files or run directories (or --sweep DIR)")
   if args.paired is not None and args.first_at is None:
     ap.error("--paired FIELD needs --first-at LEVEL")
   if args.paired_chart is not None and args.paired is None:

@@ -1,14 +1,18 @@
 """Training throughput: env steps/s of the presets, with a physics / render / learner split.
 
-For each preset, each piece jitted and timed separately (compile excluded, median of repeats;
-``<piece>_first_s`` is its first call, compile included, for planning a fresh machine's time):
+For each preset, each piece jitted and timed separately (compile excluded; ``--repeats`` warm
+calls, ``<piece>_s`` their median and ``<piece>_s_spread`` / ``<piece>_sps_spread`` median and
+min-max; ``<piece>_first_s`` is its first call, compile included, for planning a fresh machine's
+time):
   physics   T env steps of the world batch, rendering off (env built with render=False)
   render    T env steps with rendering (physics + render)
   collect   the rollout: env + render + each seed's policy (what training actually runs)
   learn     GAE + epochs of minibatch updates on a fixed rollout (the learner alone)
   fused     train_chunk: rollout + learner in one XLA program (iters_per_chunk iterations)
-and the conventional pipeline: native metaworld (C MuJoCo) + mujoco.Renderer in CPU worker
-processes, the same jitted policy acting every step and the same jitted learner per iteration.
+and the conventional pipeline (``bench_baseline``): a vectorised env of N worker processes
+(``benchmarks.conventional``: native metaworld, C MuJoCo, + one mujoco.Renderer each, the rig's
+views at the preset's image size), the same jitted policy acting every step and the same jitted
+learner per iteration, swept over ``--baseline-workers`` (e.g. 1,2,4,8,16).
 
   python -m benchmarks.train --env metaworld/drawer-close --presets paper,fast --out bench.json
   python -m benchmarks.train --env toy/reach --presets tiny --tiny --out /tmp/b.json   # CPU
@@ -27,11 +31,12 @@ from it ``learn_tflop_per_iteration`` and the rate the timed pieces reach (``lea
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
-import multiprocessing as mp
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import time
 from typing import Any, Dict, List, Tuple
@@ -41,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from benchmarks import profile_summary
+from benchmarks import conventional, profile_summary  # conventional imports mujoco in workers
 from experiments.common import env_options, parse_set
 from mfsc_jax import config as config_lib
 from mfsc_jax import distributed, ppo
@@ -49,7 +54,16 @@ from mfsc_jax import learner as learner_lib
 from mfsc_jax import rollout as rollout_lib
 from mfsc_jax.config import ConfigError
 
-NATIVE_CAMERAS = ("corner", "corner2", "topview")  # cameras of metaworld's own XML
+
+def _commit() -> str:
+  """The checkout's short commit hash, or "unknown"."""
+  try:
+    here = os.path.dirname(os.path.abspath(__file__))
+    return subprocess.check_output(
+      ["git", "rev-parse", "--short", "HEAD"], cwd=here, text=True, stderr=subprocess.DEVNULL
+    ).strip()
+  except Exception:  # noqa: BLE001
+    return "unknown"
 
 
 def timed_calls(fn, repeats: int) -> Tuple[float, List[float]]:
@@ -66,23 +80,26 @@ def timed_calls(fn, repeats: int) -> Tuple[float, List[float]]:
   return first, ts
 
 
-def _timeit(fn, repeats: int) -> Tuple[float, float]:
-  """(median seconds of ``repeats`` warm calls, seconds of the first call: compile + one run)."""
+def _timeit(fn, repeats: int) -> Tuple[float, float, List[float]]:
+  """(median seconds of ``repeats`` warm calls, seconds of the first call: compile + one run,
+  seconds of each warm call)."""
   first, ts = timed_calls(fn, repeats)
-  return statistics.median(ts), first
+  return statistics.median(ts), first, ts
 
 
-def _time_fused(trainer, ts, cfg, repeats: int) -> Tuple[float, float]:
+def _time_fused(trainer, ts, cfg, repeats: int) -> Tuple[float, float, List[float]]:
   """(seconds per training iteration of ``train_chunk``: rollout + learner in one program,
-  chained from ``ts``, which is donated; seconds of the first chunk: compile + one chunk)."""
+  chained from ``ts``, which is donated; seconds of the first chunk: compile + one chunk;
+  seconds per iteration of each warm chunk)."""
   state = {"ts": ts}
 
   def fused():
     state["ts"], m = trainer.train_chunk(state["ts"])
     return m
 
-  median, first = _timeit(fused, repeats)
-  return median / cfg.iters_per_chunk, first
+  median, first, times = _timeit(fused, repeats)
+  n = cfg.iters_per_chunk
+  return median / n, first, [t / n for t in times]
 
 
 def xla_flops(fn, *args) -> float:
@@ -138,6 +155,11 @@ def update_flops(trainer) -> float:
   )
 
 
+def _spread(xs: List[float]) -> Dict[str, float]:
+  """{"median", "min", "max", "n"} of ``xs``."""
+  return {"median": statistics.median(xs), "min": min(xs), "max": max(xs), "n": len(xs)}
+
+
 PIECES = ("physics", "render", "collect", "learn", "fused", "baseline")
 
 
@@ -181,6 +203,13 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
   over.update(parse_set(args.set))
   cfg = config_lib.preset(name, **over)
   config_lib.validate(cfg)
+  K = getattr(args, "baseline_steps", 0)
+  if "baseline" in args.pieces and args.baseline and cfg.env.startswith("metaworld/"):
+    if K > cfg.num_steps or (0 < K < cfg.num_steps and "learn" not in args.pieces):
+      raise ConfigError(
+        f"--baseline-steps {K}: at most num_steps={cfg.num_steps}, and below it the "
+        "iteration is composed with the learn piece (add learn to --pieces)"
+      )
   opts = env_options(cfg)
   S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
   steps = S * E * T
@@ -195,10 +224,13 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
   )
   key = jax.random.PRNGKey(0)
 
-  def record(piece: str, timing: Tuple[float, float]):
-    seconds, first = timing
+  def record(piece: str, timing: Tuple[float, float, List[float]]):
+    seconds, first, times = timing
     out[f"{piece}_s"] = seconds
     out[f"{piece}_sps"] = steps / seconds
+    # every warm call: median and min-max of seconds and of env-steps/s
+    out[f"{piece}_s_spread"] = _spread(times)
+    out[f"{piece}_sps_spread"] = _spread([steps / t for t in times])
     # compile included: what a first call on a machine costs (kept if the profile took it)
     out.setdefault(f"{piece}_first_s", first)
     save()
@@ -274,7 +306,7 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
   if "fused" in pieces:
     record("fused", _time_fused(trainer, ts, cfg, args.repeats))
   if "baseline" in pieces and args.baseline and cfg.env.startswith("metaworld/"):
-    out["baseline"] = bench_baseline(cfg, trainer, args)
+    out["baseline"] = bench_baseline(cfg, trainer, args, learn_s=out.get("learn_s"))
     save()
   for piece in ("learn", "fused"):
     if f"{piece}_s" in out and "learn_tflop_per_iteration" in out:
@@ -286,112 +318,80 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
 # --------------------------------------------------------------------------- baseline
 
 
-def _worker(conn, task: str, n: int, image_size: int, episode_length: int, seed: int, cameras):
-  os.environ.setdefault("MUJOCO_GL", "egl")
-  # imported here, not at the top: mujoco picks its GL backend from MUJOCO_GL on import, and the
-  # learner-only steps of ops/gpu_campaign.sh run this module where mujoco is not installed yet
-  import mujoco
-
-  from envs.metaworld.native import make_native
-
-  envs_ = [make_native(task, seed=seed, task_index=(seed + i) % 50) for i in range(n)]
-  rend = mujoco.Renderer(envs_[0].model, image_size, image_size)
-  steps = np.zeros(n, np.int64)
-  grip = np.zeros(n, np.float32)
-
-  def pixels(e):
-    views = []
-    for c in cameras:
-      rend.update_scene(e.data, camera=c)
-      views.append(rend.render())
-    return np.stack(views)
-
-  def obs():
-    return np.stack([pixels(e) for e in envs_]), grip[:, None].copy()
-
-  for e in envs_:
-    e.reset()
-  conn.send(obs())
-  while True:
-    msg = conn.recv()
-    if msg is None:
-      break
-    rew = np.zeros(n, np.float32)
-    done = np.zeros(n, np.float32)
-    succ = np.zeros(n, np.float32)
-    for i, e in enumerate(envs_):
-      a = np.clip(msg[i], -1, 1)
-      _, r, _, _, info = e.step(a)
-      rew[i], succ[i] = r, float(info.get("success", 0.0))
-      grip[i] = a[3]
-      steps[i] += 1
-      if steps[i] >= episode_length:  # time limit (treated as terminal, as the paper)
-        e.reset()
-        steps[i], grip[i], done[i] = 0, 0.0, 1.0
-    p, pr = obs()
-    conn.send((p, pr, rew, done, succ))
-  conn.close()
+def _parse_workers(text) -> List[int]:
+  """ "1,2,4" (or an int) -> [1, 2, 4]; ValueError on a count < 1."""
+  ws = [int(x) for x in str(text).split(",") if x.strip()]
+  if not ws or min(ws) < 1:
+    raise ValueError(f"--baseline-workers: counts >= 1, comma separated (got {text!r})")
+  return ws
 
 
-def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
-  """Native metaworld + mujoco.Renderer in worker processes feeding the same learner."""
+def bench_baseline(cfg, trainer, args, learn_s=None) -> Dict[str, Any]:
+  """The conventional pipeline feeding the same learner, for each N of ``args.baseline_workers``.
+
+  A vectorised env of N spawn worker processes (``benchmarks.conventional.VecEnv``, full mode:
+  native metaworld v3 + one ``mujoco.Renderer`` per worker) with the fused loop's observations:
+  the rig's views (view1-3, ``cfg.image_size``², shadows and reflections off, as the batch
+  renderer draws them) and the gripper's ctrl as proprio. Each vec-step: the jitted policy acts
+  on the device (``trainer.act``), the actions go to the workers, their pixels come back through
+  shared memory, are copied and sent to the device, and the reward is normalised
+  (``trainer.normalise``), as the fused loop's rollout does.
+
+  Timed per N, after construction (spawn, imports, env building, GL contexts) and one untimed
+  warm-up segment (the first N's also compiles ``act``): ``args.repeats`` segments of
+  ``args.baseline_steps`` vec-steps (0: ``cfg.num_steps``). A segment of the full rollout
+  length is a whole iteration: the learner (``trainer.learn``) then runs on the collected
+  rollout inside the timer. A shorter segment gives the collection rate alone, and the
+  iteration is composed as ``num_steps`` x the per-vec-step seconds + ``learn_s`` (the learn
+  piece's median, same learner and process): ``"iteration": "composed"``.
+
+  Returns {"workers": [...], "rows": [per N: spreads of seconds per vec-step (total, env,
+  policy), env-steps/s, iteration seconds, the workers' render/step ms], "best": the N of the
+  highest median env-steps/s, ...}."""
   S, E, T = cfg.num_seeds, cfg.num_envs, cfg.num_steps
   B = S * E
-  workers = max(1, min(args.baseline_workers, B))
-  per = [B // workers + (1 if i < B % workers else 0) for i in range(workers)]
-  task = cfg.env.split("/", 1)[1] + "-v3"
-  ctx = mp.get_context("spawn")
-  procs, conns = [], []
-  for w, n in enumerate(per):
-    a, b = ctx.Pipe()
-    p = ctx.Process(
-      target=_worker,
-      args=(b, task, n, cfg.image_size, cfg.episode_length or 200, w * 1000, NATIVE_CAMERAS),
-      daemon=True,
-    )
-    p.start()
-    procs.append(p)
-    conns.append(a)
-  try:
-    first = [c.recv() for c in conns]
-    pix = np.concatenate([f[0] for f in first])
-    prop = np.concatenate([f[1] for f in first])
-    ts = trainer.init(jax.random.PRNGKey(0))
+  K = int(getattr(args, "baseline_steps", 0) or T)
+  if K > T:
+    raise ValueError(f"--baseline-steps {K} > num_steps {T}")
+  full = K == T
+  if not full and learn_s is None:
+    raise ValueError("--baseline-steps < num_steps composes the iteration: time the learn piece")
+  workers = [n for n in _parse_workers(args.baseline_workers) if n <= B]
+  skipped = [n for n in _parse_workers(args.baseline_workers) if n > B]
+  task = cfg.env.split("/", 1)[1]
+  episode_length = cfg.episode_length or conventional.EPISODE_LENGTH
+  ts0 = trainer.init(jax.random.PRNGKey(0))
 
-    def seeds(x):
-      return jnp.asarray(x).reshape((S, E) + x.shape[1:])
+  def seeds(x):
+    return jnp.asarray(x).reshape((S, E) + x.shape[1:])
 
-    def iteration(ts, pix, prop):
-      keys = ts.key
-      buf = {k: [] for k in ("pixels", "proprio", "action", "log_prob", "value", "reward", "done")}
-      norm = ts.norm
-      t_env = 0.0
-      for _ in range(T):
-        keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
-        a, lp, v = trainer.act(ts.params, seeds(pix), seeds(prop), k_act)
-        a_np = np.asarray(a).reshape(B, -1)
-        t0 = time.perf_counter()
-        off = 0
-        for c, n in zip(conns, per):
-          c.send(a_np[off : off + n])
-          off += n
-        res = [c.recv() for c in conns]
-        t_env += time.perf_counter() - t0
-        buf["pixels"].append(seeds(pix))
-        buf["proprio"].append(seeds(prop))
-        pix = np.concatenate([r[0] for r in res])
-        prop = np.concatenate([r[1] for r in res])
-        rew = seeds(np.concatenate([r[2] for r in res]))
-        done = seeds(np.concatenate([r[3] for r in res]))
-        norm, nrew = trainer.normalise(norm, rew, done)
-        for k, x in (
-          ("action", a),
-          ("log_prob", lp),
-          ("value", v),
-          ("reward", nrew),
-          ("done", done),
-        ):
-          buf[k].append(x)
+  def segment(venv, ts, pix, prop, steps):
+    """``steps`` vec-steps of collection (+ the learner for a whole rollout); returns the
+    state, the last observation and seconds (total, env, policy, learn)."""
+    t_start = time.perf_counter()
+    keys, norm = ts.key, ts.norm
+    buf = {k: [] for k in ("pixels", "proprio", "action", "log_prob", "value", "reward", "done")}
+    t_env = t_pol = 0.0
+    for _ in range(steps):
+      t0 = time.perf_counter()
+      keys, k_act = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
+      a, lp, v = trainer.act(ts.params, seeds(pix), seeds(prop), k_act)
+      a_np = np.asarray(a).reshape(B, -1)
+      t1 = time.perf_counter()
+      res = venv.step(a_np)
+      t2 = time.perf_counter()
+      t_pol += t1 - t0
+      t_env += t2 - t1
+      buf["pixels"].append(seeds(pix))
+      buf["proprio"].append(seeds(prop))
+      pix, prop = res.pixels, res.proprio
+      done = seeds(res.done)
+      norm, nrew = trainer.normalise(norm, seeds(res.reward), done)
+      for k, x in (("action", a), ("log_prob", lp), ("value", v), ("reward", nrew), ("done", done)):
+        buf[k].append(x)
+    ts = ts.replace(norm=norm, key=keys)
+    t_learn = 0.0
+    if steps == T:
       st = {k: jnp.stack(v, axis=1) for k, v in buf.items()}  # (S, T, E, ...)
       traj = rollout_lib.Transition(truncation=jnp.zeros_like(st["done"]), **st)
       zeros = jnp.zeros((S,), jnp.float32)
@@ -401,42 +401,100 @@ def bench_baseline(cfg, trainer, args) -> Dict[str, Any]:
         last_proprio=seeds(prop),
         stats={k: zeros for k in rollout_lib.EPISODE_SUMS},
       )
-      ts = ts.replace(norm=norm, key=keys)
       t0 = time.perf_counter()
-      ts, m = trainer.learn(ts, ro)
+      ts, _ = trainer.learn(ts, ro)
       jax.block_until_ready(ts)
       t_learn = time.perf_counter() - t0
-      return ts, pix, prop, t_env, t_learn
+    else:
+      jax.block_until_ready(norm)
+    return ts, pix, prop, (time.perf_counter() - t_start, t_env, t_pol, t_learn)
 
-    ts, pix, prop, _, _ = iteration(ts, pix, prop)  # compile / warm up
-    times = []
-    for _ in range(args.repeats):
-      t0 = time.perf_counter()
-      ts, pix, prop, t_env, t_learn = iteration(ts, pix, prop)
-      times.append((time.perf_counter() - t0, t_env, t_learn))
-    total, t_env, t_learn = (statistics.median(x) for x in zip(*times))
-    steps = B * T
-    return {
-      "workers": workers,
-      "cameras": list(NATIVE_CAMERAS),
-      "mujoco_gl": os.environ.get("MUJOCO_GL", "egl"),
-      "iteration_s": total,
-      "env_render_s": t_env,
-      "learn_s": t_learn,
-      "policy_and_host_s": total - t_env - t_learn,
-      "sps": steps / total,
-      "env_render_sps": steps / t_env,
+  rows = []
+  for n in workers:
+    t0 = time.monotonic()
+    venv = conventional.VecEnv(
+      B,
+      n,
+      mode="full",
+      image_size=cfg.image_size,
+      cameras="rig",
+      task=task,
+      episode_length=episode_length,
+      copy=True,  # the block is rewritten by the next step; the rollout keeps every frame
+    )
+    construct_s = time.monotonic() - t0
+    try:
+      pix, prop = venv.reset()
+      ts = ts0
+      ts, pix, prop, _ = segment(venv, ts, pix, prop, K)  # warm-up (and compile, first N)
+      venv.worker_stats(reset=True)
+      t_first = time.monotonic()
+      reps = []
+      for _ in range(args.repeats):
+        ts, pix, prop, sec = segment(venv, ts, pix, prop, K)
+        ws = venv.worker_stats(reset=True)
+        w_ms = lambda k: max(1e3 * s[k] / max(s["n"], 1) for s in ws)  # noqa: B023
+        reps.append(sec + (w_ms("render"), w_ms("step"), w_ms("cpu")))
+      built = max(i["built_at"] for i in venv.info)
+      gl = sorted({i.get("gl_renderer") or "" for i in venv.info} - {""})
+    finally:
+      venv.close()
+    total, env_s, pol_s, learn_rep, render_ms, step_ms, cpu_ms = map(list, zip(*reps))
+    per_step = [t / K for t in total]
+    iteration = list(total) if full else [T * p + learn_s for p in per_step]
+    sp = _spread
+    row = {
+      "workers": n,
+      "num_envs": B,
+      "envs_per_worker": venv.sizes,
+      "construct_s": construct_s,
+      "built_before_timing": built <= t_first,
+      "gl_renderer": gl,
+      "segment_steps": K,
+      "vec_step_s": sp(per_step),
+      "env_s_per_vec_step": sp([t / K for t in env_s]),
+      "policy_s_per_vec_step": sp([t / K for t in pol_s]),
+      "learn_s": sp(learn_rep) if full else None,
+      "iteration": "measured" if full else "composed",
+      "iteration_s": sp(iteration),
+      "sps": sp([B * T / t for t in iteration]),
+      "collect_sps": sp([B / p for p in per_step]),
+      "env_render_sps": sp([B * K / t for t in env_s]),
+      "worker_render_ms": sp(render_ms),
+      "worker_step_ms": sp(step_ms),
+      "worker_cpu_ms": sp(cpu_ms),
+      "repeats": len(reps),
     }
-  finally:
-    for c in conns:
-      try:
-        c.send(None)
-      except Exception:
-        pass
-    for p in procs:
-      p.join(timeout=10)
-      if p.is_alive():
-        p.terminate()
+    rows.append(row)
+    print(
+      f"  baseline N={n:3d}: {row['sps']['median']:.1f} env-steps/s "
+      f"({row['sps']['min']:.1f}-{row['sps']['max']:.1f}, iteration {row['iteration']}), "
+      f"collect {row['collect_sps']['median']:.1f}/s, env+render "
+      f"{row['env_render_sps']['median']:.1f}/s; build {construct_s:.1f} s",
+      flush=True,
+    )
+  best = max(rows, key=lambda r: r["sps"]["median"]) if rows else None
+  return {
+    "pipeline": "benchmarks.conventional.VecEnv (full) + trainer.act / normalise / learn",
+    "cameras": list(conventional.RIG_CAMERAS),
+    "image_size": cfg.image_size,
+    "gl_effects": False,
+    "mujoco_gl": conventional.default_mujoco_gl(),
+    "learn_s_piece": learn_s,
+    "workers": workers,
+    "workers_skipped": skipped,
+    "rows": rows,
+    "best": None
+    if best is None
+    else {
+      "workers": best["workers"],
+      "sps": best["sps"]["median"],
+      "iteration_s": best["iteration_s"]["median"],
+    },
+    # the best N's figures at the top level, as the tables read them
+    "sps": None if best is None else best["sps"]["median"],
+    "iteration_s": None if best is None else best["iteration_s"]["median"],
+  }
 
 
 def main(argv=None) -> int:
@@ -451,9 +509,20 @@ def main(argv=None) -> int:
   p.add_argument("--seeds", type=int, default=1)
   p.add_argument("--tiny", action="store_true", help="shrink every preset (CPU smoke run)")
   p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
-  p.add_argument("--repeats", type=int, default=3)
+  p.add_argument("--repeats", type=int, default=5, help="timed calls of every piece")
   p.add_argument("--no-baseline", dest="baseline", action="store_false")
-  p.add_argument("--baseline-workers", type=int, default=os.cpu_count() or 1)
+  p.add_argument(
+    "--baseline-workers",
+    default=str(os.cpu_count() or 1),
+    help="conventional pipeline: comma list of worker counts N (a sweep), each <= the worlds",
+  )
+  p.add_argument(
+    "--baseline-steps",
+    type=int,
+    default=0,
+    help="vec-steps per timed repeat of the conventional pipeline (0: the whole rollout, "
+    "learner included; fewer: collection alone, iteration composed with the learn piece)",
+  )
   p.add_argument(
     "--pieces",
     default=",".join(PIECES),
@@ -474,14 +543,20 @@ def main(argv=None) -> int:
     p.error(f"--pieces: unknown {', '.join(bad)} (choose from {', '.join(PIECES)})")
   try:
     parse_set(args.set)  # bad --set: one error line before any compile
-  except ConfigError as e:
+    _parse_workers(args.baseline_workers)
+  except (ConfigError, ValueError) as e:
     p.error(str(e))
+  if args.repeats < 1 or args.baseline_steps < 0:
+    p.error("--repeats must be >= 1 and --baseline-steps >= 0")
   results: Dict[str, Any] = {
     "device": str(jax.devices()[0]),
     "backend": jax.default_backend(),
     "host": platform.node(),
     "cpus": os.cpu_count(),
     "argv": sys.argv,
+    "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+    "commit": _commit(),
+    "repeats": args.repeats,
     "presets": [],
   }
 
@@ -493,12 +568,17 @@ def main(argv=None) -> int:
   for name in [x for x in args.presets.split(",") if x]:
     r: Dict[str, Any] = {}
     results["presets"].append(r)
-    bench_preset(name, args, out=r, save=save)
+    try:
+      bench_preset(name, args, out=r, save=save)
+    except ConfigError as e:
+      p.error(str(e))
     show = {
       k: (round(v, 4) if isinstance(v, float) else v)
       for k, v in r.items()
-      if k.endswith(("_s", "_sps", "_tflops", "_gflop")) or k == "baseline"
+      if k.endswith(("_s", "_sps", "_tflops", "_gflop"))
     }
+    if r.get("baseline"):
+      show["baseline_best"] = r["baseline"]["best"]
     print(name, json.dumps(show, default=str), flush=True)
     save()
   return 0

@@ -9,7 +9,7 @@
 # of each learning run.
 # Usage: bash ops/gpu_campaign.sh [unpack] [render] [physics] [train] [learnab] [profile] [learn]
 #          [learnbg] [follow] [stopbg] [pickdtype] [antbench] [antlearn] [ant] [analyse] [drift] [rerun] [ship]
-#          [stow] [land] [savecache] [ceiling]
+#          [stow] [land] [savecache] [ceiling] [sweep]
 #   unpack   /tmp/carry/piece.* (an xz tar of the unpacked wheels, sent in pieces) -> /tmp/site;
 #            compile caches from .warpcache/ (carry it; made by ops.warp_aot on any machine,
 #            or brought back from a GPU machine by savecache)
@@ -39,6 +39,18 @@
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
 #   train    benchmarks.train of $TRAIN_PRESETS (fast,paper), extra args $TRAIN_SET, -> train$TRAIN_TAG.json
+#   sweep    issue 67's speed ratios in one call (~8.5 min after unpack): the conventional
+#            baselines swept over N = $SWEEP_WORKERS (1,2,4,8,16) worker processes next to the MJX
+#            side, every figure $SWEEP_REPEATS (5) timed repeats after warm-up, median and min-max:
+#            benchmarks.train (paper preset: learn + fused + the conventional pipeline feeding the
+#            same learner, $SWEEP_BASELINE_STEPS (20) vec-steps per repeat) -> train.json;
+#            benchmarks.render (MJX 4096 worlds and mujoco.Renderer in N processes, 64² and 128²,
+#            scripted and random rollout poses) -> render.json; benchmarks.physics
+#            ($SWEEP_TASKS, drawer-close: MJX 4096 worlds random/contact, native one process and
+#            the pool of N) -> physics.json; then benchmarks.results_tables --sweep -> sweep.md
+#            (RESULTS.md's section and the README's ratios). Time limits $T_SWEEP_TRAIN (240),
+#            $T_SWEEP_RENDER (120), $T_SWEEP_PHYSICS (120) s; SWEEP_{TRAIN,RENDER,PHYSICS}_ARGS add
+#            arguments; $SWEEP_STEPS picks some of "train render physics"
 #   ceiling  benchmarks.conv_ceiling: the view encoder's convs against a same-dtype matmul on this
 #            GPU (encoder fwd+bwd / fwd and the bare convs, TFLOP/s, and the encoder's seconds per
 #            iteration next to each preset's target budget) -> conv_ceiling.json; needs no wheels
@@ -272,6 +284,29 @@ land_runs() {
   names=$( (cd "$dir" && cat $(awk '{print $2}' ship.sha256)) | tar -xv) || return 1
   echo "land: $(echo "$names" | cut -d/ -f1-2 | sort -u | tr '\n' ' ')"
 }
+# issue 67's sweep: each benchmark under its own time limit (its JSON is rewritten after every
+# measurement, so one cut short keeps what it measured), then the tables from whatever came out
+sweep_all() {
+  local w=${SWEEP_WORKERS:-1,2,4,8,16} r=${SWEEP_REPEATS:-5} s
+  for s in ${SWEEP_STEPS:-train render physics}; do
+    echo "== sweep $s (workers $w, $r repeats)"
+    case $s in
+      train)   timeout "${T_SWEEP_TRAIN:-240}" $py -m benchmarks.train --env metaworld/drawer-close \
+                 --presets paper --pieces learn,fused,baseline --repeats "$r" --baseline-workers "$w" \
+                 --baseline-steps "${SWEEP_BASELINE_STEPS:-20}" ${SWEEP_TRAIN_ARGS:-} \
+                 --out "$out/train.json" 2>&1 | quiet | tail -12 ;;
+      render)  timeout "${T_SWEEP_RENDER:-120}" $py -m benchmarks.render --batch 4096 --size 64 128 \
+                 --workers "$w" --repeats "$r" --actions scripted,random ${SWEEP_RENDER_ARGS:-} \
+                 --out "$out/render.json" 2>&1 | quiet | grep -v '^  N=' | tail -16 ;;
+      physics) timeout "${T_SWEEP_PHYSICS:-120}" $py -m benchmarks.physics --tasks ${SWEEP_TASKS:-drawer-close} \
+                 --num-envs 4096 --steps 50 --workers "$w" --envs-per-worker 4 --repeats "$r" \
+                 ${SWEEP_PHYSICS_ARGS:-} --out "$out/physics.json" 2>&1 | quiet | grep -v '^  N=' | tail -8 ;;
+      *) echo "sweep: unknown step $s (train render physics)"; return 2 ;;
+    esac
+  done
+  $py -m benchmarks.results_tables --sweep "$out" > "$out/sweep.md" 2>&1
+  sed -n '/^README ratios/,$p' "$out/sweep.md"
+}
 # /tmp/analysis_$1 -> $2, written beside and renamed, so a kill mid-write leaves the last whole one
 pack_analysis() { tar -czf "$2.part" -C /tmp "analysis_$1" && mv -f "$2.part" "$2"; }
 # ant-nocolor's fast-preset throughput with rendering (the physics / render / learner split)
@@ -299,6 +334,7 @@ for s in $steps; do
                --out "$out/physics.json" 2>&1 | quiet | tail -20 ;;
     train)   timeout "${T_TRAIN:-200}" $py -m benchmarks.train --presets ${TRAIN_PRESETS:-fast,paper} \
                --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
+    sweep)   sweep_all ;;
     ceiling) # the encoder's conv rate against the chip's matmul rate (benchmarks.conv_ceiling)
              timeout "${T_CEILING:-150}" $py -m benchmarks.conv_ceiling ${CEILING_ARGS:-} \
                --out "$out/conv_ceiling.json" 2>&1 | tail -${CEILING_LINES:-40} ;;
@@ -364,6 +400,6 @@ EOF
              # .warpcache/ here and carry it next time (unpack restores them)
              tar -czf - /root/.cache/warp "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null \
                | split -b 15m -d -a 1 - "$out/gpucache.tgz."; ls -la "$out"/gpucache.tgz.* ;;
-    *) echo "unknown step $s (unpack render physics train learnab profile learn learnbg follow stopbg drift rerun pickdtype antbench antlearn ant analyse ship stow land savecache ceiling)"; exit 2 ;;
+    *) echo "unknown step $s (unpack render physics train learnab profile learn learnbg follow stopbg drift rerun pickdtype antbench antlearn ant analyse ship stow land savecache ceiling sweep)"; exit 2 ;;
   esac
 done
