@@ -725,13 +725,7 @@ def main(argv=None) -> int:
   if args.sweep is not None:
     if not os.path.isdir(args.sweep):
       ap.error(f"--sweep: {args.sweep} is not a directory")
-    out = sweep_tables.section(args.sweep)
-    if args.write:
-      sweep_tables.write_section(args.write, out["section"])
-      print(f"wrote the sweep section of {args.write}")
-    else:
-      print("\n".join(out["section"]))
-    print("\nREADME ratios:\n" + "\n".join(out["ratios"]))
+    sweep_tables.main([args.sweep] + (["--write", args.write] if args.write else []))
     if not args.paths:
       return 0
   if not args.paths:

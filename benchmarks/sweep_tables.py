@@ -272,3 +272,28 @@ def write_section(path: str, lines: List[str]) -> None:
     text = text.rstrip("\n") + ("\n\n" if text else "") + block + "\n"
   with open(path, "w") as f:
     f.write(text)
+
+
+def main(argv=None) -> int:
+  """``python -m benchmarks.sweep_tables DIR [--write RESULTS_MD]``: the same as
+  ``results_tables --sweep`` without its plotting imports (what gpu_campaign.sh runs)."""
+  import argparse
+
+  ap = argparse.ArgumentParser(prog="python -m benchmarks.sweep_tables", description=__doc__)
+  ap.add_argument("directory", help="render.json physics.json train.json of one sweep")
+  ap.add_argument("--write", default=None, metavar="RESULTS_MD")
+  a = ap.parse_args(argv)
+  if not os.path.isdir(a.directory):
+    ap.error(f"{a.directory} is not a directory")
+  out = section(a.directory)
+  if a.write:
+    write_section(a.write, out["section"])
+    print(f"wrote the sweep section of {a.write}")
+  else:
+    print("\n".join(out["section"]))
+  print("\nREADME ratios:\n" + "\n".join(out["ratios"]))
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())

@@ -47,7 +47,7 @@
 #            benchmarks.render (MJX 4096 worlds and mujoco.Renderer in N processes, 64² and 128²,
 #            scripted and random rollout poses) -> render.json; benchmarks.physics
 #            ($SWEEP_TASKS, drawer-close: MJX 4096 worlds random/contact, native one process and
-#            the pool of N) -> physics.json; then benchmarks.results_tables --sweep -> sweep.md
+#            the pool of N) -> physics.json; then benchmarks.sweep_tables -> sweep.md
 #            (RESULTS.md's section and the README's ratios). Time limits $T_SWEEP_TRAIN (240),
 #            $T_SWEEP_RENDER (120), $T_SWEEP_PHYSICS (120) s; SWEEP_{TRAIN,RENDER,PHYSICS}_ARGS add
 #            arguments; $SWEEP_STEPS picks some of "train render physics"
@@ -304,7 +304,7 @@ sweep_all() {
       *) echo "sweep: unknown step $s (train render physics)"; return 2 ;;
     esac
   done
-  $py -m benchmarks.results_tables --sweep "$out" > "$out/sweep.md" 2>&1
+  $py -m benchmarks.sweep_tables "$out" > "$out/sweep.md" 2>&1   # = results_tables --sweep
   sed -n '/^README ratios/,$p' "$out/sweep.md"
 }
 # /tmp/analysis_$1 -> $2, written beside and renamed, so a kill mid-write leaves the last whole one
