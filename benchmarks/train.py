@@ -326,7 +326,7 @@ def _parse_workers(text) -> List[int]:
   return ws
 
 
-def bench_baseline(cfg, trainer, args, learn_s=None) -> Dict[str, Any]:
+def bench_baseline(cfg, trainer, args, learn_s=None, factory=None) -> Dict[str, Any]:
   """The conventional pipeline feeding the same learner, for each N of ``args.baseline_workers``.
 
   A vectorised env of N spawn worker processes (``benchmarks.conventional.VecEnv``, full mode:
@@ -343,7 +343,8 @@ def bench_baseline(cfg, trainer, args, learn_s=None) -> Dict[str, Any]:
   length is a whole iteration: the learner (``trainer.learn``) then runs on the collected
   rollout inside the timer. A shorter segment gives the collection rate alone, and the
   iteration is composed as ``num_steps`` x the per-vec-step seconds + ``learn_s`` (the learn
-  piece's median, same learner and process): ``"iteration": "composed"``.
+  piece's median, same learner and process): ``"iteration": "composed"``. ``factory``: the
+  workers' env builder (``VecEnv`` ``factory``; default native metaworld for ``cfg.env``).
 
   Returns {"workers": [...], "rows": [per N: spreads of seconds per vec-step (total, env,
   policy), env-steps/s, iteration seconds, the workers' render/step ms], "best": the N of the
@@ -419,6 +420,7 @@ def bench_baseline(cfg, trainer, args, learn_s=None) -> Dict[str, Any]:
       image_size=cfg.image_size,
       cameras="rig",
       task=task,
+      factory=factory,
       episode_length=episode_length,
       copy=True,  # the block is rewritten by the next step; the rollout keeps every frame
     )
