@@ -306,8 +306,12 @@ def bench_preset(name: str, args, out: Dict[str, Any], save=lambda: None) -> Dic
   if "fused" in pieces:
     record("fused", _time_fused(trainer, ts, cfg, args.repeats))
   if "baseline" in pieces and args.baseline and cfg.env.startswith("metaworld/"):
-    out["baseline"] = bench_baseline(cfg, trainer, args, learn_s=out.get("learn_s"))
-    save()
+
+    def keep(partial):
+      out["baseline"] = partial
+      save()
+
+    keep(bench_baseline(cfg, trainer, args, learn_s=out.get("learn_s"), keep=keep))
   for piece in ("learn", "fused"):
     if f"{piece}_s" in out and "learn_tflop_per_iteration" in out:
       out[f"{piece}_tflops"] = out["learn_tflop_per_iteration"] / out[f"{piece}_s"]
@@ -326,7 +330,9 @@ def _parse_workers(text) -> List[int]:
   return ws
 
 
-def bench_baseline(cfg, trainer, args, learn_s=None, factory=None) -> Dict[str, Any]:
+def bench_baseline(
+  cfg, trainer, args, learn_s=None, factory=None, keep=lambda partial: None
+) -> Dict[str, Any]:
   """The conventional pipeline feeding the same learner, for each N of ``args.baseline_workers``.
 
   A vectorised env of N spawn worker processes (``benchmarks.conventional.VecEnv``, full mode:
@@ -345,6 +351,8 @@ def bench_baseline(cfg, trainer, args, learn_s=None, factory=None) -> Dict[str, 
   iteration is composed as ``num_steps`` x the per-vec-step seconds + ``learn_s`` (the learn
   piece's median, same learner and process): ``"iteration": "composed"``. ``factory``: the
   workers' env builder (``VecEnv`` ``factory``; default native metaworld for ``cfg.env``).
+  ``keep(result)`` is called with the result so far after every N, so a run stopped by a time
+  limit keeps the rows it measured.
 
   Returns {"workers": [...], "rows": [per N: spreads of seconds per vec-step (total, env,
   policy), env-steps/s, iteration seconds, the workers' render/step ms], "best": the N of the
@@ -475,6 +483,11 @@ def bench_baseline(cfg, trainer, args, learn_s=None, factory=None) -> Dict[str, 
       f"{row['env_render_sps']['median']:.1f}/s; build {construct_s:.1f} s",
       flush=True,
     )
+    keep(_baseline_result(cfg, workers, skipped, rows, learn_s))
+  return _baseline_result(cfg, workers, skipped, rows, learn_s)
+
+
+def _baseline_result(cfg, workers, skipped, rows, learn_s) -> Dict[str, Any]:
   best = max(rows, key=lambda r: r["sps"]["median"]) if rows else None
   return {
     "pipeline": "benchmarks.conventional.VecEnv (full) + trainer.act / normalise / learn",

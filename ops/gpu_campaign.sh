@@ -39,17 +39,18 @@
 #            back into .warpcache/ and carry it: the first Warp CUDA compile of a fresh machine took
 #            over a minute for the renderer alone, 2026-12-15, H100)
 #   train    benchmarks.train of $TRAIN_PRESETS (fast,paper), extra args $TRAIN_SET, -> train$TRAIN_TAG.json
-#   sweep    issue 67's speed ratios in one call (~8.5 min after unpack): the conventional
+#   sweep    issue 67's speed ratios in one call (<= 8.2 min, after unpack): the conventional
 #            baselines swept over N = $SWEEP_WORKERS (1,2,4,8,16) worker processes next to the MJX
 #            side, every figure $SWEEP_REPEATS (5) timed repeats after warm-up, median and min-max:
 #            benchmarks.train (paper preset: learn + fused + the conventional pipeline feeding the
-#            same learner, $SWEEP_BASELINE_STEPS (20) vec-steps per repeat) -> train.json;
+#            same learner, $SWEEP_BASELINE_STEPS (20) vec-steps per repeat, largest N first)
+#            -> train.json;
 #            benchmarks.render (MJX 4096 worlds and mujoco.Renderer in N processes, 64² and 128²,
 #            scripted and random rollout poses) -> render.json; benchmarks.physics
 #            ($SWEEP_TASKS, drawer-close: MJX 4096 worlds random/contact, native one process and
 #            the pool of N) -> physics.json; then benchmarks.sweep_tables -> sweep.md
-#            (RESULTS.md's section and the README's ratios). Time limits $T_SWEEP_TRAIN (240),
-#            $T_SWEEP_RENDER (120), $T_SWEEP_PHYSICS (120) s; SWEEP_{TRAIN,RENDER,PHYSICS}_ARGS add
+#            (RESULTS.md's section and the README's ratios). Time limits $T_SWEEP_TRAIN (220),
+#            $T_SWEEP_RENDER (130), $T_SWEEP_PHYSICS (140) s; SWEEP_{TRAIN,RENDER,PHYSICS}_ARGS add
 #            arguments; $SWEEP_STEPS picks some of "train render physics"
 #   ceiling  benchmarks.conv_ceiling: the view encoder's convs against a same-dtype matmul on this
 #            GPU (encoder fwd+bwd / fwd and the bare convs, TFLOP/s, and the encoder's seconds per
@@ -291,15 +292,18 @@ sweep_all() {
   for s in ${SWEEP_STEPS:-train render physics}; do
     echo "== sweep $s (workers $w, $r repeats)"
     case $s in
-      train)   timeout "${T_SWEEP_TRAIN:-240}" $py -m benchmarks.train --env metaworld/drawer-close \
-                 --presets paper --pieces learn,fused,baseline --repeats "$r" --baseline-workers "$w" \
+      # the conventional pipeline's largest N first: a time limit then cuts the slow small ones
+      train)   timeout "${T_SWEEP_TRAIN:-220}" $py -m benchmarks.train --env metaworld/drawer-close \
+                 --presets paper --pieces learn,fused,baseline --repeats "$r" \
+                 --baseline-workers "$(echo "$w" | tr , '\n' | sort -rn | paste -sd, -)" \
                  --baseline-steps "${SWEEP_BASELINE_STEPS:-20}" ${SWEEP_TRAIN_ARGS:-} \
                  --out "$out/train.json" 2>&1 | quiet | tail -12 ;;
-      render)  timeout "${T_SWEEP_RENDER:-120}" $py -m benchmarks.render --batch 4096 --size 64 128 \
+      render)  timeout "${T_SWEEP_RENDER:-130}" $py -m benchmarks.render --batch 4096 --size 64 128 \
                  --workers "$w" --repeats "$r" --actions scripted,random ${SWEEP_RENDER_ARGS:-} \
                  --out "$out/render.json" 2>&1 | quiet | grep -v '^  N=' | tail -16 ;;
-      physics) timeout "${T_SWEEP_PHYSICS:-120}" $py -m benchmarks.physics --tasks ${SWEEP_TASKS:-drawer-close} \
+      physics) timeout "${T_SWEEP_PHYSICS:-140}" $py -m benchmarks.physics --tasks ${SWEEP_TASKS:-drawer-close} \
                  --num-envs 4096 --steps 50 --workers "$w" --envs-per-worker 4 --repeats "$r" \
+                 --native-steps 300 --pool-steps 50 \
                  ${SWEEP_PHYSICS_ARGS:-} --out "$out/physics.json" 2>&1 | quiet | grep -v '^  N=' | tail -8 ;;
       *) echo "sweep: unknown step $s (train render physics)"; return 2 ;;
     esac

@@ -45,7 +45,7 @@ def test_sweep_runs_every_benchmark_with_the_worker_sweep(tmp_path):
   mods = [c.split()[1] for c in calls]
   assert mods == ["benchmarks.train", "benchmarks.render", "benchmarks.physics"]
   train, render, physics = calls
-  assert "--baseline-workers 1,2,4,8,16" in train and "--presets paper" in train
+  assert "--baseline-workers 16,8,4,2,1" in train and "--presets paper" in train
   assert "--pieces learn,fused,baseline" in train and "--baseline-steps 20" in train
   assert "--workers 1,2,4,8,16" in render and "--actions scripted,random" in render
   assert "--workers 1,2,4,8,16" in physics and "--tasks drawer-close" in physics
