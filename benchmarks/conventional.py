@@ -1180,8 +1180,9 @@ def sweep(
 
   B = N x ``envs_per_worker`` (default 1), or ``total_envs`` for every N. ``policies``: the
   actions (physics/full: uniform random, or the scripted expert's recorded actions replayed)
-  or the recorded poses (render). A rollout (``rollout``, else recorded here, outside any timed
-  region, with ``rollout_steps`` steps for the largest B) serves every N. With ``stagger`` the
+  or the recorded poses (render). A rollout (``rollout``: one for every policy, or a dict
+  {policy: Rollout}; else recorded here, outside any timed region, with ``rollout_steps`` steps
+  for the largest B) serves every N. With ``stagger`` the
   envs start spread over the episode (VecEnv ``stagger``), so every timed window holds the
   episode's contacts and resets, not only those of its first steps.
   """
@@ -1246,7 +1247,7 @@ def sweep(
   )
   sources = {}  # policy -> (rollout for render poses or None, actions (T, >= B, A))
   for policy in policies:
-    rec = rollout
+    rec = rollout.get(policy) if isinstance(rollout, dict) else rollout
     if (mode == "render" or policy == "scripted") and rec is None:
       t0 = time.monotonic()
       rec = record_rollout(task, B_max, rollout_steps, policy, seed)

@@ -123,10 +123,11 @@ def bench_mjx(m, batch: int, size: int, steps: int, repeats: int, poses: dict = 
 
 
 def bench_mujoco(
-  rollout, size: int, workers, envs_per_worker: int, steps: int, repeats: int, warmup: int
+  rollouts: dict, size: int, workers, envs_per_worker: int, steps: int, repeats: int, warmup: int
 ) -> dict:
   """mujoco.Renderer in N worker processes (``conventional.sweep`` render mode) for each N of
-  ``workers``, the poses of ``rollout``: the sweep's result (rows with images/s spread, best)."""
+  ``workers``, the poses of each of ``rollouts`` ({policy: Rollout}; one set of workers per N
+  renders them all in turn): the sweep's result (rows with images/s spread, best per policy)."""
   return conventional.sweep(
     TASK,
     workers,
@@ -136,8 +137,8 @@ def bench_mujoco(
     steps=steps,
     repeats=repeats,
     warmup=warmup,
-    policies=(rollout.policy,),
-    rollout=rollout,
+    policies=tuple(rollouts),
+    rollout=rollouts,
   )
 
 
@@ -222,27 +223,27 @@ def main(argv=None):
     }
   best = {}
   for size in a.size:
-    for pol in policies:
-      if a.workers:
-        sw = bench_mujoco(
-          rollouts[pol],
-          size,
-          a.workers,
-          a.envs_per_worker,
-          a.baseline_steps,
-          a.repeats,
-          a.baseline_warmup,
-        )
-        sw["size"], sw["policy"] = size, pol
-        res["mujoco_renderer_sweeps"].append(sw)
-        best[(size, pol)] = sw["best"][f"{pol}/shm"]["images_per_s"]
+    if a.workers:
+      sw = bench_mujoco(
+        rollouts,
+        size,
+        a.workers,
+        a.envs_per_worker,
+        a.baseline_steps,
+        a.repeats,
+        a.baseline_warmup,
+      )
+      sw["size"] = size
+      res["mujoco_renderer_sweeps"].append(sw)
+      for pol in policies:
         b = sw["best"][f"{pol}/shm"]
+        best[(size, pol)] = b["images_per_s"]
         print(
           f"mujoco.Renderer {size}x{size} {pol}: best N={b['workers']} "
           f"{b['images_per_s']:.1f} images/s",
           flush=True,
         )
-        save()
+      save()
     for b in a.batch:
       for pol in policies + (["reset"] if a.static else []):
         r = bench_mjx(m, b, size, a.steps, a.repeats, None if pol == "reset" else poses[pol])

@@ -54,6 +54,16 @@ def _sweep_rows(sw: dict, key: str) -> List[str]:
   return out
 
 
+def _render_best(doc: dict) -> Dict[tuple, dict]:
+  """{(size, policy): the best N of the mujoco.Renderer sweep at that size for those poses}."""
+  return {
+    (sw["size"], key.split("/")[0]): b
+    for sw in doc["mujoco_renderer_sweeps"]
+    for key, b in sw["best"].items()
+    if key.endswith("/shm")
+  }
+
+
 def render_section(doc: Optional[dict]) -> List[str]:
   rows = ["### Rendering: MJX-Warp against mujoco.Renderer in N processes", ""]
   if not doc or "mujoco_renderer_sweeps" not in doc:
@@ -68,10 +78,7 @@ def render_section(doc: Optional[dict]) -> List[str]:
     "its images/s | ratio |",
     "|---|---|---|---|---|---|---|---|",
   ]
-  best = {}
-  for sw in doc["mujoco_renderer_sweeps"]:
-    b = sw["best"][f"{sw['policy']}/shm"]
-    best[(sw["size"], sw["policy"])] = b
+  best = _render_best(doc)
   for m in doc["mjx"]:
     b = best.get((m["size"], m["policy"]))
     ratio = f"{m['images_per_s']['median'] / b['images_per_s']:.1f}x" if b else "-"
@@ -89,7 +96,7 @@ def render_section(doc: Optional[dict]) -> List[str]:
   for sw in doc["mujoco_renderer_sweeps"]:
     rows += (
       [
-        f"{sw['size']}², {sw['policy']} poses:",
+        f"{sw['size']}²:",
         "",
         "| poses | N | envs | images/s | vs N=1 | contacts/env-step |",
         "|---|---|---|---|---|---|",
@@ -190,10 +197,7 @@ def ratios(render: Optional[dict], physics: Optional[dict], train: Optional[dict
   """The README's ratios: each MJX figure over the conventional baseline at its best N."""
   out = []
   if render and "mujoco_renderer_sweeps" in render:
-    best = {
-      (s["size"], s["policy"]): s["best"][f"{s['policy']}/shm"]
-      for s in render["mujoco_renderer_sweeps"]
-    }
+    best = _render_best(render)
     for m in render["mjx"]:
       b = best.get((m["size"], m["policy"]))
       if b:

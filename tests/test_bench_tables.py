@@ -46,7 +46,6 @@ RENDER = {
   "mujoco_renderer_sweeps": [
     {
       "size": 64,
-      "policy": "scripted",
       "best": {"scripted/shm": {"workers": 8, "images_per_s": 4000.0}},
       "rows": [
         _row("scripted", 1, "images_per_s", _s(500.0, 480.0, 510.0), 7.0),
