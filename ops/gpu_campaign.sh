@@ -98,7 +98,8 @@
 #            `learn` of the same LEARN_TASK resumes them; a missing or damaged piece stops the call
 # (a run named with characters outside [A-Za-z0-9._-] comes back with "-" for each)
 # learn / antlearn continue a run of the same name left by an earlier call on the warm machine.
-# RENDER_ARGS / PHYSICS_ARGS replace those benchmarks' arguments (sizes, batches, tasks).
+# RENDER_ARGS / PHYSICS_ARGS replace those benchmarks' arguments (sizes, batches, tasks); by
+# default their baselines run 16 worker processes only (`sweep` runs N = 1..16).
 # Each step has its own time limit (T_RENDER T_PHYSICS T_TRAIN T_LEARN seconds, overridable), so
 # one slow compile cannot eat the whole call; the benchmarks write their JSON after every
 # measurement, so a step cut short keeps what it measured.
@@ -332,9 +333,9 @@ for s in $steps; do
              echo "compile caches: $(ls /root/.cache/warp/*/ 2>/dev/null | wc -l) warp entries, $(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1) jax"
              for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
              nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/device.txt" ;;
-    render)  timeout "${T_RENDER:-150}" $py -m benchmarks.render ${RENDER_ARGS:---batch 1024 4096 --size 64 128} \
+    render)  timeout "${T_RENDER:-150}" $py -m benchmarks.render ${RENDER_ARGS:---batch 1024 4096 --size 64 128 --workers 16} \
                --out "$out/render.json" 2>&1 | quiet | tail -20 ;;
-    physics) timeout "${T_PHYSICS:-200}" $py -m benchmarks.physics ${PHYSICS_ARGS:---num-envs 4096 --native-steps 500} \
+    physics) timeout "${T_PHYSICS:-200}" $py -m benchmarks.physics ${PHYSICS_ARGS:---num-envs 4096 --native-steps 500 --workers 16 --pool-steps 50} \
                --out "$out/physics.json" 2>&1 | quiet | tail -20 ;;
     train)   timeout "${T_TRAIN:-200}" $py -m benchmarks.train --presets ${TRAIN_PRESETS:-fast,paper} \
                --repeats 2 ${TRAIN_SET:-} --out "$out/train${TRAIN_TAG:-}.json" 2>&1 | quiet | tail -20 ;;
