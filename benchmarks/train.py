@@ -450,7 +450,7 @@ def bench_baseline(
     finally:
       venv.close()
     total, env_s, pol_s, learn_rep, render_ms, step_ms, cpu_ms = map(list, zip(*reps))
-    per_step = [t / K for t in total]
+    per_step = [(t - lt) / K for t, lt in zip(total, learn_rep)]  # collection, learner out
     iteration = list(total) if full else [T * p + learn_s for p in per_step]
     sp = _spread
     row = {
@@ -461,7 +461,7 @@ def bench_baseline(
       "built_before_timing": built <= t_first,
       "gl_renderer": gl,
       "segment_steps": K,
-      "vec_step_s": sp(per_step),
+      "vec_step_s": sp(per_step),  # policy + env + host copies per vec-step
       "env_s_per_vec_step": sp([t / K for t in env_s]),
       "policy_s_per_vec_step": sp([t / K for t in pol_s]),
       "learn_s": sp(learn_rep) if full else None,
