@@ -179,15 +179,16 @@ def train_section(doc: Optional[dict]) -> List[str]:
       t4 = 4e6 * p["config"].get("num_seeds", 1) / fused["median"] / 60
       rows.append(
         f"| fused train_chunk | - | measured | {cell(fused)} | - | "
-        f"{cell(p.get('fused_s_spread'), 2)} | {t4:.1f} min |"
+        f"{cell(p.get('fused_s_spread'), 2)} | {t4:.1f} min | - |"
       )
     else:
-      rows.append(f"| fused train_chunk | - | {NOT_MEASURED} | - | - | - | - |")
+      rows.append(f"| fused train_chunk | - | {NOT_MEASURED} | - | - | - | - | - |")
     for r in b["rows"]:
       t4 = 4e6 * p["config"].get("num_seeds", 1) / r["sps"]["median"] / 3600
       rows.append(
         f"| conventional | {r['workers']} | {r['iteration']} | {cell(r['sps'], 1)} | "
-        f"{cell(r['collect_sps'], 1)} | {cell(r['iteration_s'], 2)} | {t4:.1f} h |"
+        f"{cell(r['collect_sps'], 1)} | {cell(r['iteration_s'], 2)} | {t4:.1f} h | "
+        f"{cell(r.get('worker_render_ms'), 2)} |"
       )
     rows.append("")
   return rows

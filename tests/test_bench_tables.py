@@ -109,6 +109,7 @@ TRAIN = {
             "sps": _s(600.0, 580.0, 620.0),
             "collect_sps": _s(1000.0, 950.0, 1050.0),
             "iteration_s": _s(10.7, 10.3, 11.0),
+            "worker_render_ms": _s(9.5, 9.0, 10.25),
           }
         ],
       },
@@ -160,9 +161,10 @@ def test_tables_and_ratios_from_a_sweep_directory(tmp_path):
     "1,000.0 (950.0-1,050.0)",
     "10.70 (10.30-11.00)",
     "1.9 h",
+    "9.50 (9.00-10.25)",
   ]
   fused = next(line for line in lines if line.startswith("| fused train_chunk |"))
-  assert _cells(fused)[3:] == ["1,200 (1,150-1,250)", "-", "5.33 (5.12-5.57)", "55.6 min"]
+  assert _cells(fused)[3:] == ["1,200 (1,150-1,250)", "-", "5.33 (5.12-5.57)", "55.6 min", "-"]
   r = "\n".join(out["ratios"])
   assert "50.0x `mujoco.Renderer` at its best N (8 processes" in r
   assert "13.3x the native pool at its best N (16 processes, random" in r
