@@ -264,12 +264,10 @@ def main(argv=None):
   bad = [x for x in native_actions if x not in NATIVE_ACTIONS] + [
     x for x in mjx_actions if x not in MJX_ACTIONS
   ]
-  if bad or a.repeats < 1 or a.steps < 1 or a.native_steps < 1:
-    p.error(
-      f"bad --actions/--mjx-actions {bad} or non-positive --repeats/--steps/--native-steps"
-      if bad
-      else "--repeats, --steps and --native-steps must be >= 1"
-    )
+  if bad:
+    p.error(f"unknown --actions/--mjx-actions {', '.join(bad)}")
+  if min(a.repeats, a.steps, a.native_steps, a.envs_per_worker, a.pool_steps) < 1:
+    p.error("--repeats, --steps, --native-steps, --envs-per-worker, --pool-steps must be >= 1")
   num_envs = [n for n in a.num_envs if n > 0]
 
   dev = jax.devices()[0]

@@ -173,8 +173,8 @@ def main(argv=None):
   bad = [x for x in policies if x not in conventional.POLICIES]
   if bad or not policies:
     p.error(f"--actions: unknown {bad} (choose from {', '.join(conventional.POLICIES)})")
-  if a.repeats < 1 or a.steps < 1:
-    p.error("--repeats and --steps must be >= 1")
+  if min(a.repeats, a.steps, a.envs_per_worker, a.baseline_steps) < 1:
+    p.error("--repeats, --steps, --envs-per-worker and --baseline-steps must be >= 1")
 
   wp.config.quiet = True
   m = drawer_close_model()
