@@ -110,3 +110,20 @@ def test_sweep_builds_one_pool_per_n_for_both_action_sources():
       for rep in r["repeats_detail"]:
         assert rep["t_start"] > max(w["built_at"] for w in r["worker_info"])
   assert set(res["best"]) == {"random/shm", "scripted/shm"}
+
+
+@pytest.mark.parametrize(
+  "argv, words",
+  [
+    (["--actions", "greedy"], "unknown --actions/--mjx-actions greedy"),
+    (["--mjx-actions", "scripted"], "unknown --actions/--mjx-actions scripted"),
+    (["--repeats", "0"], "must be >= 1"),
+    (["--envs-per-worker", "0"], "must be >= 1"),
+  ],
+)
+def test_bad_physics_arguments_give_one_line(argv, words, capsys):
+  with pytest.raises(SystemExit) as e:
+    physics.main(argv)
+  assert e.value.code == 2
+  err = capsys.readouterr().err
+  assert words in err.strip().splitlines()[-1], err

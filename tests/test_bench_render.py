@@ -12,7 +12,7 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 import mujoco  # noqa: E402
 
 from benchmarks import conventional as C  # noqa: E402
-from benchmarks.render import pose_schedule  # noqa: E402
+from benchmarks import render  # noqa: E402
 from tests.bench_fake_env import BoxEnv, BoxFactory  # noqa: E402
 
 
@@ -38,7 +38,7 @@ def test_rollout_poses_equal_the_native_replay():
 def test_pose_schedule_spreads_worlds_over_the_episode():
   T, R, batch, steps = 8, 2, 4, 3
   qpos = np.arange(T * R, dtype=np.float64).reshape(T, R, 1)  # value = frame * R + env
-  s = pose_schedule({"qpos": qpos}, batch, steps)["qpos"][..., 0]
+  s = render.pose_schedule({"qpos": qpos}, batch, steps)["qpos"][..., 0]
   assert s.shape == (steps, batch) and s.dtype == np.float32
   phases = C.stagger_phases(batch, T)
   assert phases.tolist() == [0, 2, 4, 6]
@@ -96,3 +96,14 @@ def test_set_source_gives_a_render_worker_new_poses():
       venv.set_source(rollout=_box_rollout(np.ones((2, 1, 4), np.float32)))
   finally:
     venv.close()
+
+
+@pytest.mark.parametrize(
+  "argv, words",
+  [(["--actions", "greedy"], "unknown ['greedy']"), (["--baseline-steps", "0"], "must be >= 1")],
+)
+def test_bad_render_arguments_give_one_line(argv, words, capsys):
+  with pytest.raises(SystemExit) as e:
+    render.main(argv)
+  assert e.value.code == 2
+  assert words in capsys.readouterr().err.strip().splitlines()[-1]
