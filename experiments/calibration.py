@@ -31,6 +31,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -221,6 +222,24 @@ def _child_env() -> Dict[str, str]:
     if p
   )
   return env
+
+
+def seed_done_runs(root: str, names: Sequence[str], sources: Sequence[str]) -> List[str]:
+  """Copies into ``root`` each run of ``names`` that is absent there and done in one of
+  ``sources`` (the first that has it), so ``run_queue`` skips it; returns the copied names.
+  Unfinished source runs are left alone: without a checkpoint they could only start over."""
+  copied = []
+  for name in names:
+    dst = os.path.join(root, name)
+    if os.path.exists(dst):
+      continue
+    for src_root in sources:
+      src = os.path.join(src_root, name)
+      if os.path.isdir(src) and run_state(src)["status"] == "done":
+        shutil.copytree(src, dst)
+        copied.append(name)
+        break
+  return copied
 
 
 def run_queue(
@@ -418,6 +437,14 @@ def main(argv=None) -> int:
     help="instead of shapes x tasks x seeds, the runs of those shapes and tasks "
     "that `decide` still needs",
   )
+  r.add_argument(
+    "--seed-from",
+    action="append",
+    default=[],
+    metavar="DIR",
+    help="kept runs (e.g. docs/reproduction/calibration): a run that is done there and absent "
+    "here is copied in, so it is not run again",
+  )
   r.add_argument("--jobs", type=int, default=2)
   r.add_argument("--report-every", type=float, default=300.0, help="seconds")
   for name in ("status", "decide"):
@@ -453,6 +480,8 @@ def main(argv=None) -> int:
   else:
     seeds = [int(s) for s in _list(a.seeds, [str(i) for i in range(100)], "seed")]
     names = all_names(shapes, tasks, seeds)
+  for name in seed_done_runs(a.root, names, a.seed_from):
+    print(f"calibration: {name} is done in the kept runs; copied, not run again", flush=True)
   return run_queue(a.root, names, a.jobs, a.report_every)
 
 

@@ -43,7 +43,8 @@ matrix_name() { cat $lt/lease_matrix.name 2>/dev/null; }
 cal_start() {
   local q shapes tasks jobs seeds i=0 d
   # runs a session could not finish travel with the working tree (ops/inflight/calibration/<run>/,
-  # committed with their checkpoints); a run not yet here starts from there
+  # committed with their checkpoints); a run not yet here starts from there. Finished runs are
+  # kept without checkpoints (docs/reproduction/calibration/): --seed-from copies them in as done
   mkdir -p "$cal_root"
   for d in ops/inflight/calibration/*/; do
     [ -d "$d" ] && [ ! -e "$cal_root/$(basename "$d")" ] && cp -r "$d" "$cal_root/"
@@ -53,7 +54,8 @@ cal_start() {
     [ "$tasks" = all ] && tasks=box-close,drawer-close,hammer,peg-unplug-side,push-wall,window-open
     if alive "$lt/lease_cal$i.pid"; then echo "cal: queue $i ($q) is still running"; continue; fi
     start_bg "$lt/lease_cal$i.pid" $py -m experiments.calibration run "$cal_root" --shapes "$shapes" \
-      --tasks "$tasks" ${seeds:+--seeds "$seeds"} --jobs "$jobs" --report-every 120
+      --tasks "$tasks" ${seeds:+--seeds "$seeds"} --seed-from docs/reproduction/calibration \
+      --jobs "$jobs" --report-every 120
     echo "cal: queue $i ($q) started, pid $(cat $lt/lease_cal$i.pid)"
   done
 }

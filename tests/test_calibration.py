@@ -139,6 +139,26 @@ def test_queue_runs_tiny_state_ppo_processes_and_resumes(tmp_path, monkeypatch, 
   assert "0 runs to go (1 already done)" in capsys.readouterr().out
 
 
+def test_done_kept_runs_are_copied_in_and_skipped_unfinished_ones_are_not(tmp_path):
+  kept, root = str(tmp_path / "kept"), str(tmp_path / "runs")
+  done = _write_run(kept, "hammer.e128.seed0", [0.0] * 5 + [0.6, 0.9, 0.9])
+  _write_run(kept, "hammer.e128.seed1", [0.0] * 12)  # unfinished, no checkpoint
+  here = _write_run(root, "box-close.e128.seed0", [0.0] * 40)
+  _write_run(kept, "box-close.e128.seed0", [0.9] * 3)  # present here already: left alone
+  names = ["hammer.e128.seed0", "hammer.e128.seed1", "box-close.e128.seed0"]
+  assert cal.seed_done_runs(root, names, [str(tmp_path / "none"), kept]) == ["hammer.e128.seed0"]
+  copied = os.path.join(root, "hammer.e128.seed0", "metrics.csv")
+  assert open(copied).read() == open(os.path.join(done, "metrics.csv")).read()
+  assert not os.path.exists(os.path.join(root, "hammer.e128.seed1"))
+  assert cal.run_state(here)["env_steps"] == 4_000_000
+  # the queue then runs only what is left: box-close is done here, hammer seed 1 not started
+  assert [cal.run_state(os.path.join(root, n))["status"] for n in names] == [
+    "done",
+    "not started",
+    "done",
+  ]
+
+
 def test_cli_rejects_unknown_shapes_and_tasks(tmp_path):
   with pytest.raises(SystemExit, match="unknown shape huge"):
     cal.main(["run", str(tmp_path), "--shapes", "huge"])

@@ -138,6 +138,8 @@ def test_runs_outlive_the_call_follow_copies_stop_checkpoints_and_resume(lease):
     "e128",
     "--tasks",
     "hammer",
+    "--seed-from",
+    "docs/reproduction/calibration",
     "--jobs",
     "1",
     "--report-every",
@@ -227,7 +229,10 @@ def test_cal_starts_from_the_inflight_runs_the_tree_carries(lease):
     return {c[6]: c[7:9] for c in calls if c[:2] == ["experiments.calibration", "run"]}
 
   assert _poll(lambda: len(started()) == 2)
-  assert started() == {"hammer": ["--jobs", "1"], "push-wall": ["--seeds", "2"]}
+  assert started() == {
+    "hammer": ["--seed-from", "docs/reproduction/calibration"],
+    "push-wall": ["--seeds", "2"],
+  }
   assert (cal / "hammer.paper.seed1" / "checkpoint.msgpack").read_bytes() == b"ckpt"
   assert (cal / "box-close.paper.seed0" / "checkpoint.msgpack").read_bytes() == b"newer"
   lease("stop", GRACE="60")
