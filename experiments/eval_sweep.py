@@ -26,7 +26,7 @@ from typing import Dict, List, Optional, Sequence
 
 import jax
 
-from experiments import plot
+from experiments import common, plot
 from mfsc_jax import evaluate as ev
 from mfsc_jax import run_io
 
@@ -162,7 +162,7 @@ def _host(run_dir: str, step) -> Dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(
+  p = common.Parser(
     prog="python -m experiments.eval_sweep",
     description=__doc__,
     formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -186,7 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
     help="episodes side by side per (condition, mode, seed); default all",
   )
   p.add_argument("--seeds", default=None, help="seed indices, e.g. 0,1 (default all)")
-  p.add_argument("--step", type=int, default=None, help="checkpoint step (default latest)")
+  p.add_argument(
+    "--step", type=int, default=None, help="checkpoint step (default the newest intact one)"
+  )
   p.add_argument("--key", type=int, default=None, help="eval PRNG seed (default config seed+10000)")
   p.add_argument("--out", default=None, help="output directory (default: next to the runs)")
   return p
@@ -202,6 +204,15 @@ def main(argv=None) -> int:
     if not os.path.exists(os.path.join(r, "config.json")):
       print(f"eval_sweep: error: {r} is not a run directory (no config.json)", file=sys.stderr)
       return 2
+    if args.step is not None:
+      steps = run_io.checkpoint_steps(r)
+      if args.step not in steps:
+        print(
+          f"eval_sweep: error: {r}: no checkpoint at step {args.step} (steps: "
+          f"{', '.join(map(str, steps)) or 'none'})",
+          file=sys.stderr,
+        )
+        return 2
   if args.episodes < 1:
     print("eval_sweep: error: --episodes must be >= 1", file=sys.stderr)
     return 2

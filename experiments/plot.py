@@ -43,7 +43,7 @@ import numpy as np
 from PIL import Image
 from scipy import special
 
-from experiments import eval_sweep, state_ppo
+from experiments import common, eval_sweep, state_ppo
 from mfsc_jax import agent as agent_lib
 from mfsc_jax import analysis, run_io
 from mfsc_jax import config as config_lib
@@ -684,8 +684,31 @@ def interpret_run(
 # --------------------------------------------------------------------------- CLI
 
 
+def eval_csvs(paths: Sequence[str]) -> List[str]:
+  """``paths`` with each directory replaced by the eval_sweep CSVs under it (``eval*.csv``,
+  sorted); ValueError for a directory holding none."""
+  out = []
+  for path in paths:
+    if not os.path.isdir(path):
+      out.append(path)
+      continue
+    found = sorted(
+      os.path.join(root, n)
+      for root, _, names in os.walk(path)
+      for n in names
+      if n.startswith("eval") and n.endswith(".csv")
+    )
+    if not found:
+      raise ValueError(
+        f"no eval CSVs in {path} (python -m experiments.eval_sweep writes eval.csv into each run "
+        "directory)"
+      )
+    out += found
+  return out
+
+
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(
+  p = common.Parser(
     prog="python -m experiments.plot",
     description=__doc__,
     formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -702,7 +725,7 @@ def main(argv=None) -> int:
     f"(default {','.join(METRICS)}; e.g. add fused_spread, loss_fus)",
   )
   b = sub.add_parser("bars", help="condition bars from eval_sweep CSVs")
-  b.add_argument("csvs", nargs="+")
+  b.add_argument("csvs", nargs="+", help="eval_sweep CSVs, or directories holding them")
   b.add_argument("--metric", default="success_rate", choices=("success_rate", "episode_return"))
   b.add_argument("--mode", default="deterministic", choices=("deterministic", "stochastic"))
   i = sub.add_parser(
@@ -721,13 +744,18 @@ def main(argv=None) -> int:
     if args.cmd == "curves":
       paths = plot_learning_curves(args.runs, args.out, metrics=args.metrics, smooth=args.smooth)
     elif args.cmd == "bars":
-      paths = plot_condition_bars(args.csvs, args.out, args.metric, args.mode)
+      paths = plot_condition_bars(eval_csvs(args.csvs), args.out, args.metric, args.mode)
     else:
       paths = interpret_run(
         args.run, args.out, args.seed, args.num_envs, args.steps, target=args.target
       )
-  except (ValueError, FileNotFoundError) as e:  # not an MFSC run, no checkpoint, bad csv ...
+  except (ValueError, OSError) as e:  # not an MFSC run, no checkpoint, no such file ...
     print(f"plot: error: {e}", file=sys.stderr)
+    return 2
+  except KeyError as e:  # a CSV without eval_sweep's / metrics.csv's columns
+    print(
+      f"plot: error: a CSV lacks the column {e}: not one the experiments wrote", file=sys.stderr
+    )
     return 2
   if not paths:
     print("plot: error: nothing to plot (no metrics.csv / matching rows)", file=sys.stderr)

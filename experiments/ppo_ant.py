@@ -17,7 +17,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from experiments import common
+from experiments import interrupts
+
+if __name__ == "__main__":  # before jax is imported: Ctrl-C during start-up is handled too
+  interrupts.install()
+
+from experiments import common  # noqa: E402
 
 DEFAULTS = {
   "all": (("frame_stack", 2),),
@@ -42,6 +47,7 @@ def experiment(preset: str) -> common.Experiment:
     default_preset=DEFAULT_PRESET,
     description=__doc__,
     defaults=DEFAULTS["all"] + DEFAULTS.get(preset, ()),
+    task_family="ant",
   )
 
 

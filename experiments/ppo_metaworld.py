@@ -13,7 +13,12 @@ from __future__ import annotations
 
 import sys
 
-from experiments import common
+from experiments import interrupts
+
+if __name__ == "__main__":  # before jax is imported: Ctrl-C during start-up is handled too
+  interrupts.install()
+
+from experiments import common  # noqa: E402
 
 EXPERIMENT = common.Experiment(
   prog="python -m experiments.ppo_metaworld",
@@ -21,6 +26,7 @@ EXPERIMENT = common.Experiment(
   default_task="drawer-close",
   default_preset="fast",
   description=__doc__,
+  task_family="metaworld",
 )
 
 

@@ -5,14 +5,22 @@ episode accumulators) is an arbitrary pytree of arrays. It is saved as a flat di
 leaves (``leaf_00000`` ...), and restored into the structure of an abstract template
 (``jax.eval_shape(trainer.init, key)``), so any pytree node type (flax structs, mjx dataclasses)
 round-trips without orbax having to know it. Typed PRNG key arrays are stored as their raw
-key data. A small ``host.json`` next to each step holds host-side counters (env steps, wall time).
+key data. A small ``host_<step>.json`` next to each step holds host-side counters (env steps,
+wall time), the number of leaves and the size and CRC-32 of every file orbax wrote for the step;
+it is written (atomically) only once orbax has finished, so a step without it is one whose write
+was interrupted. :meth:`Checkpointer.verify` re-reads those files against it, and
+:meth:`Checkpointer.restore_newest` restores the newest step that verifies (and that orbax can
+read), naming each newer step it skipped and why. Old checkpoints are rotated out only after a
+newer one is complete, so an interrupted write never leaves a run without an intact checkpoint.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from typing import Any, Callable, Dict, Optional, Tuple
+import shutil
+import zlib
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -55,15 +63,48 @@ def _abstract(template, sharding) -> Tuple[Dict[str, Any], Any, list]:
   return flat, treedef, leaves
 
 
+class CheckpointDamaged(ValueError):
+  """A checkpoint step that cannot be read back; ``str(e)`` says which file and how."""
+
+
+def _crc32(path: str) -> int:
+  crc = 0
+  with open(path, "rb") as f:
+    while block := f.read(1 << 24):
+      crc = zlib.crc32(block, crc)
+  return crc
+
+
+def _files(step_dir: str) -> Dict[str, List[int]]:
+  """``{path relative to step_dir: [size in bytes, CRC-32]}`` of every file under ``step_dir``."""
+  out = {}
+  for root, _, names in os.walk(step_dir):
+    for name in sorted(names):
+      path = os.path.join(root, name)
+      out[os.path.relpath(path, step_dir)] = [os.path.getsize(path), _crc32(path)]
+  return dict(sorted(out.items()))
+
+
+def _first_line(e: BaseException, limit: int = 160) -> str:
+  text = (str(e).strip().splitlines() or [type(e).__name__])[0]
+  return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 class Checkpointer:
-  """``Checkpointer(dir).save(step, state, host={...})``; ``restore(template) -> (state, host)``."""
+  """``Checkpointer(dir).save(step, state, host={...})``; ``restore(template) -> (state, host)``.
+
+  ``max_to_keep``: the newest steps kept on disk (None = all); older ones are deleted after a
+  newer step's write is complete.
+  """
 
   def __init__(self, directory: str, max_to_keep: Optional[int] = 3):
     self.directory = os.path.abspath(directory)
+    self.max_to_keep = max_to_keep
+    self._pending: Optional[Tuple[int, Dict[str, Any]]] = None
     os.makedirs(self.directory, exist_ok=True)
     self._mgr = ocp.CheckpointManager(
       self.directory,
-      options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+      options=ocp.CheckpointManagerOptions(max_to_keep=None, create=True),
       item_handlers=ocp.StandardCheckpointHandler(),
     )  # so item_metadata reads saved shapes
 
@@ -71,28 +112,153 @@ class Checkpointer:
     return self._mgr.latest_step()
 
   def all_steps(self):
-    return list(self._mgr.all_steps())
+    return sorted(self._mgr.all_steps())
 
   def save(
     self, step: int, state, host: Optional[Dict[str, Any]] = None, wait: bool = True
   ) -> None:
+    """Writes ``state`` as ``step``; with ``wait=False`` orbax writes in the background and the
+    step is completed (host file, rotation) by the next :meth:`wait`, :meth:`save` or
+    :meth:`close`."""
+    self._finish()
     if step in self._mgr.all_steps():
       return
     self._mgr.save(step, args=ocp.args.StandardSave(_flatten(state)), force=True)
+    self._pending = (step, {"num_leaves": len(jax.tree.leaves(state)), **(host or {})})
     if wait:
-      self._mgr.wait_until_finished()
+      self._finish()
+
+  def _finish(self) -> None:
+    """Once orbax's write of the pending step is done: its host file, then the rotation."""
+    if self._pending is None:
+      return
+    self._mgr.wait_until_finished()
+    step, host = self._pending
+    self._pending = None
     if jax.process_index() != 0:  # several processes: orbax wrote the shards; host file once
       return
-    with open(os.path.join(self.directory, f"host_{step}.json"), "w") as f:
-      json.dump({"step": step, "num_leaves": len(jax.tree.leaves(state)), **(host or {})}, f)
+    record = {"step": step, **host, "files": _files(os.path.join(self.directory, str(step)))}
+    path = self._host_path(step)
+    with open(path + ".tmp", "w") as f:
+      json.dump(record, f)
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(path + ".tmp", path)
+    self._rotate()
+
+  def _rotate(self) -> None:
+    steps = self.all_steps()
+    if self.max_to_keep is not None:
+      for old in steps[: max(0, len(steps) - self.max_to_keep)]:
+        self._mgr.delete(old)
     kept = set(self._mgr.all_steps())
-    for name in os.listdir(self.directory):  # host files of checkpoints orbax rotated out
+    for name in os.listdir(self.directory):  # host files of deleted steps
       if name.startswith("host_") and name.endswith(".json"):
         try:
           if int(name[5:-5]) not in kept:
             os.remove(os.path.join(self.directory, name))
         except ValueError:
           pass
+
+  def _host_path(self, step: int) -> str:
+    return os.path.join(self.directory, f"host_{step}.json")
+
+  def verify(self, step: int) -> Optional[str]:
+    """None if ``step`` is whole: its host file readable and every file orbax wrote present
+    with the size and CRC-32 recorded at the write; else what is wrong, in a few words.
+    (Steps written before the host file listed the files get structural checks only.)"""
+    step_dir = os.path.join(self.directory, str(step))
+    if not os.path.isdir(step_dir):
+      return f"no directory {step_dir}"
+    path = self._host_path(step)
+    if not os.path.exists(path):
+      return f"host_{step}.json is missing (the write was interrupted)"
+    try:
+      with open(path) as f:
+        host = json.load(f)
+    except (OSError, ValueError) as e:
+      return f"host_{step}.json is unreadable ({_first_line(e, 60)}: truncated or damaged)"
+    if not isinstance(host, dict) or host.get("step") != step or "num_leaves" not in host:
+      return f"host_{step}.json does not describe step {step}"
+    files = host.get("files")
+    if files is None:
+      return _check_structure(step_dir)
+    for rel, (size, crc) in files.items():
+      p = os.path.join(step_dir, rel)
+      if not os.path.isfile(p):
+        return f"{rel} is missing"
+      have = os.path.getsize(p)
+      if have != size:
+        return f"{rel} has {have} bytes, {size} were written (truncated)"
+      try:
+        if _crc32(p) != crc:
+          return f"{rel} differs from what was written (damaged bytes)"
+      except OSError as e:
+        return f"{rel} is unreadable ({_first_line(e, 60)})"
+    return None
+
+  def _candidates(self, step: Optional[int]) -> List[int]:
+    steps = self.all_steps()
+    if not steps:
+      raise FileNotFoundError(f"no checkpoint in {self.directory}")
+    if step is None:
+      return steps[::-1]
+    if step not in steps:
+      raise FileNotFoundError(
+        f"no checkpoint at step {step} in {self.directory} (steps: {_steps_text(steps)})"
+      )
+    return [step]
+
+  def newest_intact(self, step: Optional[int] = None) -> Tuple[int, List[str]]:
+    """``(the newest step that verifies, one 'step N: why' per newer step skipped)``; with
+    ``step``, only that step is considered. Raises FileNotFoundError where there is no such
+    step, CheckpointDamaged (naming each step's damage) where none verifies."""
+    skipped = []
+    for s in self._candidates(step):
+      why = self.verify(s)
+      if why is None:
+        return s, skipped
+      skipped.append(f"step {s}: {why}")
+    raise CheckpointDamaged(f"no intact checkpoint in {self.directory}: {'; '.join(skipped)}")
+
+  def newest(self, read: Callable[[int], Any], step: Optional[int] = None):
+    """``read(s)`` of the newest step ``s`` that verifies and that ``read`` gets through
+    without CheckpointDamaged (``step``: only that one) -> ``(value, s, skipped)``; ``skipped``:
+    one 'step N: why' per newer step passed over. Raises as :meth:`newest_intact`."""
+    skipped = []
+    for s in self._candidates(step):
+      why = self.verify(s)
+      if why is None:
+        try:
+          return read(s), s, skipped
+        except CheckpointDamaged as e:
+          why = str(e)
+      skipped.append(f"step {s}: {why}")
+    raise CheckpointDamaged(f"no intact checkpoint in {self.directory}: {'; '.join(skipped)}")
+
+  def restore_newest(self, template, step: Optional[int] = None, **kw):
+    """:meth:`restore` of the newest intact step (see :meth:`newest`) -> ``(state, host, step,
+    skipped)``; ``kw`` as :meth:`restore`'s."""
+    (state, host), s, skipped = self.newest(lambda s: self.restore(template, s, **kw), step)
+    return state, host, s, skipped
+
+  def set_aside(self, steps) -> str:
+    """Moves the given steps (and their host files) out of the way into ``<dir>.damaged/``, so
+    that a resumed run writes those steps afresh; returns that directory."""
+    aside = self.directory + ".damaged"
+    for s in steps:
+      os.makedirs(aside, exist_ok=True)
+      for name in (str(s), f"host_{s}.json"):
+        src = os.path.join(self.directory, name)
+        if os.path.exists(src):
+          dst = os.path.join(aside, name)
+          if os.path.isdir(dst):
+            shutil.rmtree(dst)
+          elif os.path.exists(dst):
+            os.remove(dst)
+          os.replace(src, dst)
+    self._mgr.reload()
+    return aside
 
   def restore(
     self,
@@ -121,10 +287,13 @@ class Checkpointer:
     home = distributed.home_sharding()  # where init's states live too (jit keys on it)
     flat, treedef, leaves = _abstract(template, home)
     host = {}
-    path = os.path.join(self.directory, f"host_{step}.json")
+    path = self._host_path(step)
     if os.path.exists(path):
-      with open(path) as f:
-        host = json.load(f)
+      try:
+        with open(path) as f:
+          host = json.load(f)
+      except (OSError, ValueError) as e:
+        raise CheckpointDamaged(f"host_{step}.json is unreadable ({_first_line(e, 60)})") from None
     paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(template)[0]]
     new = [i for i, p in enumerate(paths) if added is not None and added(p)]
     num_saved = host.get("num_leaves", len(leaves))
@@ -143,7 +312,10 @@ class Checkpointer:
     else:
       saved_index, new = {i: i for i in range(len(leaves))}, []
     template_index = {j: i for i, j in saved_index.items()}
-    saved = self._mgr.item_metadata(step)
+    try:
+      saved = self._mgr.item_metadata(step)
+    except Exception as e:  # orbax / tensorstore raise many types on bad files
+      raise CheckpointDamaged(f"orbax cannot read its metadata ({_first_line(e)})") from None
     saved = getattr(saved, "tree", None) or {}
     rebuilt = set()
     for name, want in list(flat.items()):
@@ -158,7 +330,10 @@ class Checkpointer:
           )
         rebuilt.add(i)  # read as saved (orbax restores whole trees), then replaced by zeros
         flat[name] = jax.ShapeDtypeStruct(tuple(have), want.dtype, sharding=want.sharding)
-    restored = self._mgr.restore(step, args=ocp.args.StandardRestore(flat))
+    try:
+      restored = self._mgr.restore(step, args=ocp.args.StandardRestore(flat))
+    except Exception as e:  # orbax / tensorstore raise many types on bad files
+      raise CheckpointDamaged(f"orbax cannot read it ({_first_line(e)})") from None
     out = []
     for i, x in enumerate(leaves):
       if _empty(x) or i in rebuilt or i in new:
@@ -181,7 +356,10 @@ class Checkpointer:
     step = self.latest_step() if step is None else step
     if step is None:
       raise FileNotFoundError(f"no checkpoint in {self.directory}")
-    flat = self._mgr.restore(step, args=ocp.args.StandardRestore())
+    try:
+      flat = self._mgr.restore(step, args=ocp.args.StandardRestore())
+    except Exception as e:  # orbax / tensorstore raise many types on bad files
+      raise CheckpointDamaged(f"orbax cannot read it ({_first_line(e)})") from None
     leaves, treedef = jax.tree.flatten(template)
     out = []
     for i, t in enumerate(leaves):
@@ -195,9 +373,37 @@ class Checkpointer:
       out.append(jnp.asarray(v, t.dtype))
     return jax.tree.unflatten(treedef, out)
 
-  def wait(self) -> None:
+  def wait_written(self) -> None:
+    """Waits for orbax's write of the pending step, without completing the step (its host
+    file, the rotation): :meth:`wait` does that."""
     self._mgr.wait_until_finished()
 
+  def wait(self) -> None:
+    self._mgr.wait_until_finished()
+    self._finish()
+
   def close(self) -> None:
+    self._finish()
     self._mgr.wait_until_finished()
     self._mgr.close()
+
+
+def _steps_text(steps) -> str:
+  return ", ".join(str(s) for s in steps) or "none"
+
+
+def _check_structure(step_dir: str) -> Optional[str]:
+  """For steps whose host file lists no files: every file non-empty, orbax's JSON readable."""
+  for root, _, names in os.walk(step_dir):
+    for name in names:
+      path = os.path.join(root, name)
+      rel = os.path.relpath(path, step_dir)
+      if os.path.getsize(path) == 0:
+        return f"{rel} is empty"
+      if name in ("_CHECKPOINT_METADATA", "_METADATA"):
+        try:
+          with open(path) as f:
+            json.load(f)
+        except (OSError, ValueError) as e:
+          return f"{rel} is unreadable ({_first_line(e, 60)})"
+  return None

@@ -1,8 +1,10 @@
 """Training configuration: one frozen dataclass, presets, validation.
 
-Every field can be overridden from the command line (``experiments/common.py``). ``validate``
-checks a config against an env description BEFORE anything is compiled and raises
-:class:`ConfigError` with a message naming the valid choices.
+Every field is declared with :func:`mfsc_jax.fields.field`: its meaning, unit and valid values
+are the field's metadata, from which the command line (``experiments/common.py``) writes each
+flag's help and :func:`validate` checks each value. ``validate`` also checks the fields against
+each other and an env description BEFORE anything is compiled, raising :class:`ConfigError`
+with a one-line message naming the valid choices.
 
 Presets:
 
@@ -39,6 +41,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Dict, Optional, Tuple
 
+from mfsc_jax import fields
+from mfsc_jax.fields import ConfigError, field
+
 ALGOS = ("mfsc", "ppo", "rad")
 AUGMENTS = ("crop", "none")
 FUSIONS = ("attention", "mean")
@@ -46,94 +51,138 @@ DTYPES = ("float32", "bfloat16")
 ACT_DROPOUT_UNITS = ("step", "episode")
 
 
-class ConfigError(ValueError):
-  """A user-facing configuration error (printed without traceback by the CLI)."""
-
-
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
   # ---- experiment
-  env: str = "metaworld/drawer-close"
-  algo: str = "mfsc"  # mfsc | ppo (views stacked in channels) | rad (ppo + crop)
-  num_seeds: int = 1  # agents trained in one program (folded into the world batch)
-  seed: int = 0
-  first_seed: int = 0  # this program's seeds are seeds first_seed ..
-  # first_seed + num_seeds - 1 of base key ``seed`` (agent and
-  # worlds as in one larger program), so a seed set can be
-  # split over runs; metrics.csv's "seed" stays the index in
-  # this program
-  views: Optional[Tuple[str, ...]] = None  # None = all views of the env
-  noisy_view: bool = False  # append the 4th view of moving natural images (paper's
-  # robustness run; envs/noisy_view.py, view "noise")
+  env: str = field("metaworld/drawer-close", "environment name (envs.registered())")
+  algo: str = field(
+    "mfsc", "mfsc | ppo (views stacked in channels) | rad (ppo + crop)", choices=ALGOS
+  )
+  num_seeds: int = field(1, "agents trained in one program (folded into the world batch)", ge=1)
+  seed: int = field(0, "base PRNG seed of the run")
+  first_seed: int = field(
+    0,
+    "this program trains seeds first_seed .. first_seed + num_seeds - 1 of base key seed (agent "
+    "and worlds as in one larger program), so a seed set can be split over runs; metrics.csv's "
+    "seed stays the index in this program",
+    ge=0,
+  )
+  views: Optional[Tuple[str, ...]] = field(
+    None, "camera views the agent sees (comma list)", none="all views of the env"
+  )
+  noisy_view: bool = field(
+    False,
+    "append a 4th view of moving natural images (the paper's robustness run; "
+    "envs/noisy_view.py, view 'noise')",
+  )
   # ---- rollout
-  num_envs: int = 16  # worlds per seed
-  num_steps: int = 400  # rollout length T per iteration
-  total_timesteps: int = 4_000_000  # env steps per seed
-  episode_length: Optional[int] = None  # None = env default
-  stagger_episodes: bool = False  # start world i's first episode at a random step in
-  # [0, episode_length) so episodes end every iteration, not
-  # all at once; those shortened first episodes are not
-  # counted in the episode statistics
+  num_envs: int = field(16, "worlds per seed", unit="worlds", ge=1)
+  num_steps: int = field(400, "rollout length T per iteration", unit="env steps", ge=1)
+  total_timesteps: int = field(4_000_000, "training budget", unit="env steps per seed", ge=1)
+  episode_length: Optional[int] = field(
+    None, "episode time limit", unit="env steps", ge=1, none="the env's default"
+  )
+  stagger_episodes: bool = field(
+    False,
+    "start world i's first episode at a random step in [0, episode_length) so episodes end "
+    "every iteration, not all at once (those shortened first episodes are not counted)",
+  )
   # ---- observation / augmentation
-  image_size: int = 128  # render size
-  crop_size: int = 108  # network input size (centre crop when acting)
-  augment: str = "crop"  # training-minibatch augmentation for mfsc/rad: crop | none
-  frame_stack: int = 1
+  image_size: int = field(128, "render size", unit="px", ge=1)
+  crop_size: int = field(108, "network input size (centre crop when acting)", unit="px", ge=1)
+  augment: str = field("crop", "training-minibatch augmentation for mfsc / rad", choices=AUGMENTS)
+  frame_stack: int = field(1, "frames stacked per view", unit="frames", ge=1)
   # ---- PPO
-  minibatch_size: int = 64
-  update_epochs: int = 8
-  target_kl: Optional[float] = 0.12  # None/0 = no early stop; stop once epoch KL > 1.5 target
-  lr: float = 2e-4
-  adam_eps: float = 1e-5
-  max_grad_norm: float = 0.5
-  flatten_optimizer: bool = False  # clip + Adam on one flat vector (optax.flatten) instead of
-  # per-parameter leaves: fewer, larger kernels per update
-  gamma: float = 0.99
-  gae_lambda: float = 0.95
-  clip_eps: float = 0.2
-  vf_coef: float = 0.5
-  ent_coef: float = 0.0
-  normalize_advantages: bool = True
-  normalize_rewards: bool = True
-  reward_clip: float = 10.0
-  bootstrap_truncation: bool = False  # paper: time limit treated as terminal
+  minibatch_size: int = field(64, "transitions per minibatch", unit="transitions", ge=1)
+  update_epochs: int = field(8, "passes over each iteration's batch", unit="epochs", ge=1)
+  target_kl: Optional[float] = field(
+    0.12,
+    "early-stop target: an iteration's epochs stop once the epoch's KL exceeds 1.5x this",
+    ge=0,
+    none="no early stop (0 too)",
+  )
+  lr: float = field(2e-4, "Adam learning rate", gt=0)
+  adam_eps: float = field(1e-5, "Adam epsilon", gt=0)
+  max_grad_norm: float = field(0.5, "global gradient-norm clip", gt=0)
+  flatten_optimizer: bool = field(
+    False,
+    "clip + Adam on one flat vector (optax.flatten) instead of per-parameter leaves: fewer, "
+    "larger kernels per update",
+  )
+  gamma: float = field(0.99, "discount factor", ge=0, le=1)
+  gae_lambda: float = field(0.95, "GAE lambda", ge=0, le=1)
+  clip_eps: float = field(0.2, "PPO ratio clip epsilon", gt=0)
+  vf_coef: float = field(0.5, "value-loss coefficient", ge=0)
+  ent_coef: float = field(0.0, "entropy-bonus coefficient", ge=0)
+  normalize_advantages: bool = field(True, "standardise advantages per minibatch")
+  normalize_rewards: bool = field(
+    True, "divide rewards by the running std of the discounted return"
+  )
+  reward_clip: float = field(10.0, "clip of the normalised reward (+-)", gt=0)
+  bootstrap_truncation: bool = field(
+    False, "bootstrap the value at time limits (the paper treats them as terminal)"
+  )
   # ---- MFSC
-  bisim: bool = True  # L_fus (False = w/o Bis ablation)
-  mlr: bool = True  # L_rec (False = w/o MLR ablation)
-  dyn: bool = True  # L_dyn (train the dynamics ensemble)
-  rec_coef: float = 1.0  # lambda
-  fusion: str = "attention"  # attention | mean (w/o SAFM ablation)
-  momentum_target: bool = False  # EMA target encoder for L_rec / L_dyn targets
-  momentum_tau: float = 0.99  # target <- tau target + (1 - tau) online
-  mask_grid: int = 12
-  mask_ratio: float = 0.8
-  mask_per_sample: bool = True
-  view_dropout: float = 0.2  # prob. a view of the masked branch -> mask token
-  act_view_dropout: float = 0.0  # prob. that a world acts, at a rollout step, with one view
-  # (uniform) missing (mask token); the update sees the same
-  # mask. Not in the paper (it trains the policy on full views)
-  act_view_dropout_unit: str = "step"  # step: the draw is redone every rollout step; episode: a
-  # world draws at each episode start and keeps its mask
-  # to the episode's end (the test-time missing view's shape)
-  dyn_members: int = 5
+  bisim: bool = field(True, "train L_fus (false = the w/o Bis ablation)")
+  mlr: bool = field(True, "train L_rec (false = the w/o MLR ablation)")
+  dyn: bool = field(True, "train L_dyn, the dynamics ensemble")
+  rec_coef: float = field(1.0, "lambda, the weight of L_rec", ge=0)
+  fusion: str = field(
+    "attention", "view fusion: attention (SAFM) | mean (w/o SAFM ablation)", choices=FUSIONS
+  )
+  momentum_target: bool = field(False, "EMA target encoder for the L_rec / L_dyn targets")
+  momentum_tau: float = field(0.99, "EMA rate: target <- tau target + (1 - tau) online", ge=0, le=1)
+  mask_grid: int = field(12, "cube-mask patch grid per side", unit="patches", ge=1)
+  mask_ratio: float = field(0.8, "fraction of patches masked", ge=0, le=1)
+  mask_per_sample: bool = field(True, "draw a new mask per sample (false: one per minibatch)")
+  view_dropout: float = field(
+    0.2, "probability a view of the masked branch becomes the mask token", ge=0, lt=1
+  )
+  act_view_dropout: float = field(
+    0.0,
+    "probability that a world acts, at a rollout step, with one (uniform) view missing (the "
+    "mask token); the update sees the same mask. Not in the paper",
+    ge=0,
+    le=1,
+  )
+  act_view_dropout_unit: str = field(
+    "step",
+    "step: act_view_dropout is drawn again every rollout step; episode: a world draws at each "
+    "episode start and keeps its mask to the episode's end",
+    choices=ACT_DROPOUT_UNITS,
+  )
+  dyn_members: int = field(5, "dynamics-ensemble members", ge=1)
   # ---- network
-  latent_dim: int = 128
-  cnn_channels: int = 64
-  cnn_layers: int = 4
-  fusion_layers: int = 2
-  fusion_heads: int = 4
-  compute_dtype: str = "float32"  # float32 | bfloat16 (encoder convs/matmuls; params f32)
-  standardize_fused: bool = False  # actor/critic read the fused state standardised per
-  # feature by running statistics (not in the paper;
-  # networks.ActorCriticConfig.standardize_input)
-  joint_encoder_pass: bool = True  # mfsc: clean + masked minibatch in one encoder call of 2x
-  # the batch (same values, ~5% faster: benchmarks/RESULTS.md)
+  latent_dim: int = field(128, "latent (view embedding and fused state) width", ge=1)
+  cnn_channels: int = field(64, "channels of each encoder conv layer", ge=1)
+  cnn_layers: int = field(4, "encoder conv layers", ge=1)
+  fusion_layers: int = field(2, "fusion-transformer layers", ge=0)
+  fusion_heads: int = field(4, "fusion-transformer attention heads", ge=1)
+  compute_dtype: str = field(
+    "float32", "dtype of the encoder's convs / matmuls (params stay float32)", choices=DTYPES
+  )
+  standardize_fused: bool = field(
+    False,
+    "actor / critic read the fused state standardised per feature by running statistics (not "
+    "in the paper; networks.ActorCriticConfig.standardize_input)",
+  )
+  joint_encoder_pass: bool = field(
+    True,
+    "mfsc: clean + masked minibatch in one encoder call of 2x the batch (same values, ~5% faster)",
+  )
   # ---- host loop
-  iters_per_chunk: int = 1  # training iterations per compiled call
-  checkpoint_every: int = 10  # iterations (rounded up to whole chunks); 0 = only at end
-  keep_checkpoints: int = 3
+  iters_per_chunk: int = field(
+    1, "training iterations per compiled call (host logging between)", unit="iterations", ge=1
+  )
+  checkpoint_every: int = field(
+    10,
+    "checkpoint interval, rounded up to whole chunks; 0 = only at the end",
+    unit="iterations",
+    ge=0,
+  )
+  keep_checkpoints: int = field(3, "newest checkpoints kept on disk", ge=1)
   # ---- devices (mfsc_jax/distributed.py)
-  devices: int = 1  # data-parallel devices; 0 = all (CLI: --devices all)
+  devices: int = field(1, "data-parallel devices (0 = every device)", ge=0, aliases={"all": 0})
 
   # ---------------------------------------------------------------- derived
   @property
@@ -269,14 +318,7 @@ def validate(
   def err(msg):
     raise ConfigError(msg)
 
-  if cfg.algo not in ALGOS:
-    err(f"unknown algorithm {cfg.algo!r}; valid algorithms: {', '.join(ALGOS)}")
-  if cfg.augment not in AUGMENTS:
-    err(f"unknown augment {cfg.augment!r}; valid: {', '.join(AUGMENTS)}")
-  if cfg.fusion not in FUSIONS:
-    err(f"unknown fusion {cfg.fusion!r}; valid: {', '.join(FUSIONS)}")
-  if cfg.compute_dtype not in DTYPES:
-    err(f"unknown compute_dtype {cfg.compute_dtype!r}; valid: {', '.join(DTYPES)}")
+  fields.check(cfg)  # each field's type, finiteness, range and choices (its metadata)
   if cfg.algo != "mfsc":
     mfsc_only = {
       "bisim": "--no-bisim",
@@ -299,29 +341,6 @@ def validate(
       err(f"option(s) {', '.join(bad)} apply only to --algo mfsc, not {cfg.algo!r}")
   if cfg.algo == "ppo" and "augment" in explicit and cfg.augment != "none":
     err("--algo ppo uses no augmentation (that is --algo rad); drop augment or use rad")
-  for name in (
-    "num_seeds",
-    "num_envs",
-    "num_steps",
-    "minibatch_size",
-    "update_epochs",
-    "image_size",
-    "crop_size",
-    "frame_stack",
-    "iters_per_chunk",
-    "latent_dim",
-    "cnn_channels",
-    "cnn_layers",
-    "dyn_members",
-    "mask_grid",
-    "fusion_heads",
-  ):
-    if getattr(cfg, name) < 1:
-      err(f"{name} must be >= 1 (got {getattr(cfg, name)})")
-  if cfg.first_seed < 0:
-    err(f"first_seed must be >= 0 (got {cfg.first_seed})")
-  if cfg.devices < 0:
-    err(f"devices must be >= 1, or 0 / 'all' for every device (got {cfg.devices})")
   if cfg.devices > 1 and (cfg.num_envs % cfg.devices or cfg.minibatch_size % cfg.devices):
     err(
       f"devices={cfg.devices} must divide num_envs={cfg.num_envs} and "
@@ -343,23 +362,8 @@ def validate(
     err(f"mask_grid={cfg.mask_grid} must divide crop_size={cfg.crop_size} (square patches)")
   if cfg.latent_dim % cfg.fusion_heads:
     err(f"fusion_heads={cfg.fusion_heads} must divide latent_dim={cfg.latent_dim}")
-  if not 0.0 <= cfg.mask_ratio <= 1.0:
-    err(f"mask_ratio must be in [0, 1] (got {cfg.mask_ratio})")
-  if not 0.0 <= cfg.view_dropout < 1.0:
-    err(f"view_dropout must be in [0, 1) (got {cfg.view_dropout})")
-  if not 0.0 <= cfg.act_view_dropout <= 1.0:
-    err(f"act_view_dropout must be in [0, 1] (got {cfg.act_view_dropout})")
-  if cfg.act_view_dropout_unit not in ACT_DROPOUT_UNITS:
-    err(
-      f"unknown act_view_dropout_unit {cfg.act_view_dropout_unit!r}; valid: "
-      f"{', '.join(ACT_DROPOUT_UNITS)}"
-    )
   if "act_view_dropout_unit" in explicit and cfg.act_view_dropout == 0:
     err("act_view_dropout_unit applies only with act_view_dropout > 0")
-  if not 0.0 <= cfg.momentum_tau <= 1.0:
-    err(f"momentum_tau must be in [0, 1] (got {cfg.momentum_tau})")
-  if cfg.target_kl is not None and cfg.target_kl < 0:
-    err(f"target_kl must be >= 0 or None (got {cfg.target_kl})")
   if cfg.views is not None:
     if len(cfg.views) == 0:
       err("views must name at least one view")

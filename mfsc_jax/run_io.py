@@ -13,6 +13,7 @@ import csv
 import dataclasses
 import json
 import os
+import sys
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import jax
@@ -112,8 +113,16 @@ def init_params(config: TrainConfig, env, keys):
   return jax.jit(jax.vmap(init))(keys)
 
 
+def checkpoint_steps(run_dir: str) -> List[int]:
+  """The checkpoint steps of a run directory (from the listing; whole or not), sorted."""
+  d = os.path.join(run_dir, "checkpoints")
+  return sorted(int(n) for n in os.listdir(d) if n.isdigit()) if os.path.isdir(d) else []
+
+
 def load_params(run_dir: str, template, step: Optional[int] = None):
-  """Params ``(S, ...)`` from a run's checkpoint -> ``(params, step)``.
+  """Params ``(S, ...)`` from a run's checkpoint -> ``(params, step)``: the step given, else
+  the newest that verifies and reads (``Checkpointer.restore_newest``; each newer step skipped
+  is named in one line on stderr).
 
   Only the params are read (``ppo.TrainState.params``, the state's leading field: see
   :meth:`mfsc_jax.checkpoint.Checkpointer.restore_leading`), so no training-sized env is
@@ -126,14 +135,15 @@ def load_params(run_dir: str, template, step: Optional[int] = None):
     raise FileNotFoundError(f"no checkpoint in {directory}")
   ck = ckpt_lib.Checkpointer(directory, max_to_keep=None)
   try:
-    step = ck.latest_step() if step is None else step
-    if step is None:
-      raise FileNotFoundError(f"no checkpoint in {directory}")
-    params = ck.restore_leading(template, step)
+    params, step, skipped = ck.newest(lambda s: ck.restore_leading(template, s), step)
+  except ckpt_lib.CheckpointDamaged as e:
+    raise ValueError(f"{run_dir}: {e}") from None
   except ValueError as e:
     raise ValueError(f"{run_dir}: {e}: not this config's checkpoint") from None
   finally:
     ck.close()
+  for why in skipped:
+    print(f"{run_dir}: skipped checkpoint {why}", file=sys.stderr)
   return params, step
 
 

@@ -151,3 +151,121 @@ def test_metaworld_run_checkpoints_and_resumes(tmp_path):
     assert "env_near_object" in row
   with open(run / "config.json") as f:
     assert json.load(f)["config"]["env"] == "metaworld/drawer-close"
+
+
+def _largest_data_file(step_dir):
+  files = [
+    os.path.join(root, n)
+    for root, _, names in os.walk(step_dir)
+    for n in names
+    if os.path.join("ocdbt.process_0", "d") in root
+  ]
+  return max(files, key=os.path.getsize)
+
+
+def _cut(path):
+  with open(path, "r+b") as f:
+    f.truncate(os.path.getsize(path) // 2)
+
+
+def _flip(path):
+  with open(path, "r+b") as f:
+    f.seek(os.path.getsize(path) // 2)
+    b = f.read(8)
+    f.seek(os.path.getsize(path) // 2)
+    f.write(bytes(x ^ 0xFF for x in b))
+
+
+DAMAGE = {  # the damage of a newest checkpoint (step 2) -> what the skip reason must name
+  "data file cut in half": (lambda d: _cut(_largest_data_file(d / "2")), "truncated"),
+  "data bytes flipped": (lambda d: _flip(_largest_data_file(d / "2")), "damaged bytes"),
+  "_METADATA emptied": (
+    lambda d: open(d / "2" / "default" / "_METADATA", "w").close(),
+    "_METADATA",
+  ),
+  "host file truncated": (lambda d: _cut(d / "host_2.json"), "host_2.json is unreadable"),
+  "host file missing": (lambda d: os.remove(d / "host_2.json"), "host_2.json is missing"),
+  "per-process manifest truncated": (
+    lambda d: _cut(d / "2" / "default" / "ocdbt.process_0" / "manifest.ocdbt"),
+    "ocdbt.process_0/manifest.ocdbt has",
+  ),
+}
+
+
+def _w(step):  # incompressible, so that its data file is the largest
+  return jnp.asarray(np.random.default_rng(step).standard_normal((64, 64)), jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def two_steps(tmp_path_factory):
+  """A checkpoint directory with steps 1 and 2 of a state (its arrays differ per step)."""
+  d = tmp_path_factory.mktemp("two_steps")
+  ck = ckpt_lib.Checkpointer(str(d))
+  for step in (1, 2):
+    ck.save(step, dict(_state(), w=_w(step)), host={"env_steps": step})
+  ck.close()
+  return d
+
+
+@pytest.mark.parametrize("damage", list(DAMAGE))
+def test_damaged_newest_checkpoint_falls_back_and_names_the_damage(two_steps, tmp_path, damage):
+  """orbax restores a flipped data file or a truncated per-process manifest without complaint;
+  the file sizes and CRCs in host_<N>.json catch them, and restore falls back to step 1."""
+  import shutil
+
+  d = tmp_path / "ck"
+  shutil.copytree(two_steps, d)
+  hurt, reason = DAMAGE[damage]
+  hurt(d)
+  template = jax.eval_shape(lambda: dict(_state(), w=jnp.zeros((64, 64))))
+  ck = ckpt_lib.Checkpointer(str(d))
+  assert ck.verify(1) is None and reason in ck.verify(2), ck.verify(2)
+  state, host, step, skipped = ck.restore_newest(template)
+  assert step == 1 and host["env_steps"] == 1
+  np.testing.assert_array_equal(state["w"], _w(1))
+  assert len(skipped) == 1 and skipped[0].startswith("step 2: ") and reason in skipped[0]
+  with pytest.raises(ckpt_lib.CheckpointDamaged, match=reason.split(" ")[0]):
+    ck.restore_newest(template, step=2)  # asked for by number: refused, not replaced
+  with pytest.raises(FileNotFoundError, match=r"no checkpoint at step 5 .*\(steps: 1, 2\)"):
+    ck.restore_newest(template, step=5)
+  ck.close()
+
+
+def test_damage_that_only_orbax_sees_falls_back_too(two_steps, tmp_path):
+  """A host file without the file list (written before it listed files): structural checks
+  pass a cut data file, orbax's read fails, and restore still falls back to step 1."""
+  import shutil
+
+  d = tmp_path / "ck"
+  shutil.copytree(two_steps, d)
+  for step in (1, 2):
+    host = json.load(open(d / f"host_{step}.json"))
+    del host["files"]
+    json.dump(host, open(d / f"host_{step}.json", "w"))
+  _cut(_largest_data_file(d / "2"))
+  ck = ckpt_lib.Checkpointer(str(d))
+  assert ck.verify(2) is None  # nothing recorded to compare with
+  state, _, step, skipped = ck.restore_newest(
+    jax.eval_shape(lambda: dict(_state(), w=jnp.zeros((64, 64))))
+  )
+  assert step == 1 and "orbax cannot read" in skipped[0]
+  np.testing.assert_array_equal(state["w"], _w(1))
+  open(d / "1" / "default" / "_METADATA", "w").close()
+  assert "_METADATA is empty" in ck.verify(1)
+  ck.close()
+
+
+def test_rotation_keeps_the_newest_complete_steps(tmp_path):
+  """max_to_keep counts complete steps; a background write is completed by close()."""
+  ck = ckpt_lib.Checkpointer(str(tmp_path), max_to_keep=2)
+  for step in (1, 2, 3):
+    ck.save(step, _state())
+  ck.save(4, _state(), wait=False)
+  ck.close()
+  assert sorted(n for n in os.listdir(tmp_path) if not n.isdigit()) == [
+    "host_3.json",
+    "host_4.json",
+  ]
+  ck = ckpt_lib.Checkpointer(str(tmp_path))
+  assert ck.all_steps() == [3, 4] and ck.verify(4) is None
+  ck.close()
