@@ -14,7 +14,6 @@ differ. Ant defaults on top of the chosen preset:
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from experiments import interrupts
@@ -53,7 +52,7 @@ def experiment(preset: str) -> common.Experiment:
 
 def main(argv=None) -> int:
   # Experiment.defaults apply over every preset, so pick the Ant numbers for the preset given.
-  pre = argparse.ArgumentParser(add_help=False)
+  pre = common.Parser(prog="python -m experiments.ppo_ant", add_help=False)
   pre.add_argument("--preset", default=DEFAULT_PRESET)
   known, _ = pre.parse_known_args(argv)
   return common.main(experiment(known.preset), argv)

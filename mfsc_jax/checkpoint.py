@@ -243,9 +243,9 @@ class Checkpointer:
     return state, host, s, skipped
 
   def set_aside(self, steps) -> str:
-    """Moves the given steps (and their host files) out of the way into ``<dir>.damaged/``, so
+    """Moves the given steps (and their host files) out of the way into ``<dir>.skipped/``, so
     that a resumed run writes those steps afresh; returns that directory."""
-    aside = self.directory + ".damaged"
+    aside = self.directory + ".skipped"
     for s in steps:
       os.makedirs(aside, exist_ok=True)
       for name in (str(s), f"host_{s}.json"):

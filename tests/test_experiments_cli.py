@@ -41,6 +41,14 @@ def cli(*args, timeout=120):
     (["--algo", "rad", "--act-view-dropout", "0.2"], ["act_view_dropout", "mfsc"]),
     (["--act-view-dropout", "0.2", "--act-view-dropout-unit", "world"], ["step", "episode"]),
     (["--act-view-dropout-unit", "episode"], ["act_view_dropout > 0"]),
+    (["--lr", "nan"], ["lr must be a finite number"]),
+    (["--lr", "-1"], ["lr must be > 0"]),
+    (["--gamma", "5"], ["gamma must be in [0, 1]"]),
+    (["--checkpoint-every", "-1"], ["checkpoint_every must be >= 0"]),
+    (["--keep-checkpoints", "0"], ["keep_checkpoints must be >= 1"]),
+    (["--set", "target_kl=-0.1"], ["target_kl must be >= 0"]),
+    (["--bogus", "1"], ["unrecognized arguments: --bogus"]),
+    (["--resume-step", "3"], ["--resume-step needs --resume"]),
   ],
 )
 def test_bad_input_fails_fast_without_traceback(args, expect, capsys):
@@ -52,9 +60,42 @@ def test_bad_input_fails_fast_without_traceback(args, expect, capsys):
     code = e.code
   err = capsys.readouterr().err
   assert code == 2, err
-  assert "error:" in err
+  assert "error:" in err and len(err.strip().splitlines()) == 1, err  # no usage dump
   for e in expect:
     assert e in err, (e, err)
+
+
+def test_help_documents_every_config_field_and_lists_the_tasks(capsys):
+  """Each config flag's help is its field's doc with the default of the entry point's preset;
+  each entry point lists its own tasks."""
+  import dataclasses
+
+  from experiments import ppo_ant
+  from mfsc_jax import fields
+  from mfsc_jax.config import TrainConfig
+
+  with pytest.raises(SystemExit) as e:
+    ppo_metaworld.main(["--help"])
+  assert e.value.code == 0
+  out = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+  for f in dataclasses.fields(TrainConfig):
+    assert f.metadata.get("doc"), f"{f.name} has no doc"
+    if f.name in ("env", "algo", "momentum_target", "noisy_view"):  # hand-written flags
+      continue
+    flag = "--" + f.name.replace("_", "-")
+    assert f"{flag} {fields.type_name(TrainConfig, f)} {f.metadata['doc'][:20]}" in out, flag
+  assert "Adam learning rate (> 0; default 0.0002)" in out
+  assert "worlds per seed (worlds; >= 1; default 1024; --preset paper 16" in out  # fast preset
+  assert "tasks (--task, default drawer-close): box-close, drawer-close, hammer" in out
+  with pytest.raises(SystemExit):
+    ppo_ant.main(["--help"])
+  out = " ".join(capsys.readouterr().out.split())
+  assert "tasks (--task, default ant): ant, ant-nocolor" in out and "drawer-close" not in out
+  assert "frames stacked per view (frames; >= 1; default 2" in out  # Ant's default over paper
+  assert ppo_ant.main(["--task", "ant-blue"]) == 2
+  err = capsys.readouterr().err
+  assert "unknown task 'ant-blue'; valid tasks: ant, ant-nocolor" in err and "drawer" not in err
+  assert ppo_ant.main(["--task", "metaworld/drawer-close"]) == 2  # not one of Ant's tasks
 
 
 def test_unknown_task_and_view_name_the_valid_ones(tmp_path, capsys):
@@ -88,11 +129,45 @@ def _rows(path):
     return list(csv.DictReader(f))
 
 
-def test_run_interrupt_and_resume(tmp_path):
-  """Train toy/reach (rad) from the CLI, Ctrl-C after the first logged iteration, resume."""
+class Proc:
+  """A training subprocess whose stdout / stderr go to files, read while it runs."""
+
+  def __init__(self, tmp, name, args, env=None):
+    self.out, self.err = tmp / f"{name}.out", tmp / f"{name}.err"
+    with open(self.out, "w") as o, open(self.err, "w") as e:
+      self.p = subprocess.Popen(
+        CMD + list(args), cwd=ROOT, stdout=o, stderr=e, env={**os.environ, **(env or {})}
+      )
+
+  def text(self):
+    return self.out.read_text() + self.err.read_text()
+
+  def wait_for(self, marker, hang_guard=600):
+    """Until ``marker`` is in the output (or the process ended: then the test fails)."""
+    deadline = time.time() + hang_guard  # against a hung child only, not a timing check
+    while marker not in self.text():
+      assert self.p.poll() is None, f"ended before {marker!r}:\n{self.text()}"
+      assert time.time() < deadline, f"no {marker!r} in {hang_guard} s:\n{self.text()}"
+      time.sleep(0.1)
+
+  def signal(self, sig=signal.SIGINT):
+    self.p.send_signal(sig)
+
+  def finish(self, hang_guard=600):
+    self.p.wait(timeout=hang_guard)
+    return self.p.returncode, self.text()
+
+
+def test_interrupts_at_every_phase_and_resume(tmp_path):
+  """toy/reach (rad) from the CLI, signalled in each phase -- start-up, first compile, a
+  checkpoint write (once, then twice), a chunk -- then resumed: every interrupt exits 130 with
+  one line saying what happens, without a traceback; a name whose run stopped before its first
+  checkpoint can be started again; a checkpoint cut short is skipped on resume, naming why."""
+  from mfsc_jax import checkpoint as ckpt_lib
+
   runs, cache = tmp_path / "runs", tmp_path / "xla"
   batch = 4 * 8
-  common = [
+  flags = [
     "--env",
     "toy/reach",
     "--preset",
@@ -112,45 +187,76 @@ def test_run_interrupt_and_resume(tmp_path):
     "--no-progress",
     "--compile-cache",
     str(cache),
-    "--checkpoint-every",
-    "0",
   ]
-  proc = subprocess.Popen(
-    CMD + common + ["--name", "demo", "--total-timesteps", str(1000 * batch)],
-    cwd=ROOT,
-    stdout=subprocess.PIPE,
-    stderr=subprocess.PIPE,
-    text=True,
-  )
+  fresh = flags + ["--name", "demo", "--total-timesteps", str(1000 * batch)]
   run_dir = runs / "demo"
   metrics = run_dir / "metrics.csv"
-  deadline = time.time() + 240
-  while time.time() < deadline and proc.poll() is None:
-    if metrics.exists() and len(_rows(metrics)) >= 2:
-      break
-    time.sleep(0.5)
-  assert proc.poll() is None, proc.communicate()
-  proc.send_signal(signal.SIGINT)
-  out, err = proc.communicate(timeout=120)
-  assert proc.returncode == 130, out + err
-  assert "Traceback" not in err and "--resume" in err
+
+  # Start-up (config resolved, env and state being built): stops now, leaves no directory.
+  p = Proc(tmp_path, "startup", fresh)
+  p.wait_for("iterations x")
+  p.signal(signal.SIGTERM)  # a scheduler's stop: as Ctrl-C
+  code, text = p.finish()
+  assert code == 130 and "SIGTERM: stopping now, during" in text, text
+  assert "Traceback" not in text and not run_dir.exists(), text
+  # What a hard kill before the first checkpoint leaves does not hold the name.
+  run_dir.mkdir(parents=True)
+  (run_dir / "config.json").write_text("{}")
+  (run_dir / "metrics.csv").write_text("iteration,seed\n7,0\n")
+
+  # The first compile: stops now; the name is free again.
+  p = Proc(tmp_path, "compile", fresh)
+  p.wait_for("compiling the training program")
+  p.signal()
+  code, text = p.finish()
+  assert "has no checkpoint (an earlier start stopped before its first): starting it afresh" in text
+  assert "warning: JAX found no GPU" in text and "--preset tiny" in text  # the CPU line
+  assert code == 130 and "SIGINT: stopping now, during the first compiled chunk" in text, text
+  assert "Traceback" not in text and not (run_dir / "config.json").exists(), text
+
+  # A checkpoint write (orbax's files written, host file not yet): finishes it, then 130.
+  p = Proc(tmp_path, "ckpt", fresh + ["--checkpoint-every", "1"], {"MFSC_HOLD": "checkpoint"})
+  p.wait_for("hold: checkpoint")
+  p.signal()
+  code, text = p.finish()
+  assert code == 130 and "SIGINT: stopping once this checkpoint is written" in text, text
+  assert "Traceback" not in text and "--resume" in text
   cfg = json.load(open(run_dir / "config.json"))["config"]
   assert cfg["num_seeds"] == 2 and cfg["algo"] == "rad" and cfg["env"] == "toy/reach"
+  ck = ckpt_lib.Checkpointer(str(run_dir / "checkpoints"))
+  assert ck.all_steps() == [1] and ck.verify(1) is None
+  ck.close()
+
+  # Twice during the next write: quits at once, the write cut short, checkpoint 1 intact.
+  resume = ["--resume", str(run_dir), "--no-progress", "--compile-cache", str(cache)]
+  p = Proc(tmp_path, "twice", resume, {"MFSC_HOLD": "checkpoint", "MFSC_HOLD_SIGNALS": "2"})
+  p.wait_for("hold: checkpoint")
+  p.signal()
+  p.wait_for("SIGINT: stopping once this checkpoint is written")
+  p.signal()
+  code, text = p.finish()
+  assert code == 130 and "SIGINT again: quitting now (the checkpoint at iteration 1" in text
+  assert "Traceback" not in text, text
+  ck = ckpt_lib.Checkpointer(str(run_dir / "checkpoints"))
+  assert ck.verify(1) is None and "host_2.json is missing" in ck.verify(2)
+  ck.close()
+
+  # Resume skips the cut-short step 2, saying why; Ctrl-C during a chunk saves and exits 130.
+  p = Proc(tmp_path, "chunk", resume + ["--checkpoint-every", "0"])
+  p.wait_for("iteration 2/")
+  p.signal()
+  code, text = p.finish()
+  assert "resume: skipped step 2: host_2.json is missing (the write was interrupted)" in text
+  assert "resuming from iteration 1" in text and "resumed from iteration 1" in text
+  assert code == 130 and "SIGINT: stopping" in text and "Traceback" not in text, text
   done = int(_rows(metrics)[-1]["iteration"])
-  steps = [int(s) for s in os.listdir(run_dir / "checkpoints") if s.isdigit()]
-  assert steps and max(steps) == done
+  ck = ckpt_lib.Checkpointer(str(run_dir / "checkpoints"))
+  assert ck.all_steps()[-1] == done and ck.verify(done) is None
+  ck.close()
   assert any(f.startswith("events") for f in os.listdir(run_dir / "tb"))
+
   # Resume: one more iteration than were done, from the saved config.
-  r = cli(
-    "--resume",
-    str(run_dir),
-    "--total-timesteps",
-    str((done + 1) * batch),
-    "--no-progress",
-    "--compile-cache",
-    str(cache),
-    timeout=240,
-  )
+  r = cli(*resume, "--total-timesteps", str((done + 1) * batch), timeout=600)
   assert r.returncode == 0, r.stdout + r.stderr
   assert f"resumed from iteration {done}" in r.stdout
   rows = _rows(metrics)
@@ -170,6 +276,13 @@ def test_run_interrupt_and_resume(tmp_path):
     for k in ("loss", "loss_ppo", "value_loss", "approx_kl"):
       assert np.isfinite(float(row[k])), (k, row)
   assert "loss_fus" not in rows[0]
-  # Changing the algorithm of an existing run is refused.
+  # Changing the algorithm of an existing run is refused; so is a step that is not there.
   r = cli("--resume", str(run_dir), "--algo", "ppo")
   assert r.returncode == 2 and "only" in r.stderr and "Traceback" not in r.stderr
+  r = cli("--resume", str(run_dir), "--resume-step", "7")
+  assert r.returncode == 2 and "--resume-step 7: no such checkpoint" in r.stderr, r.stderr
+  assert f"(steps: {', '.join(str(s) for s in steps_on_disk(run_dir))})" in r.stderr
+
+
+def steps_on_disk(run_dir):
+  return sorted(int(s) for s in os.listdir(run_dir / "checkpoints") if s.isdigit())
