@@ -1,17 +1,23 @@
 """Command line, run directory, logging and checkpoints shared by the PPO experiments.
 
-An experiment module (``experiments/ppo_metaworld.py``, later ``ppo_ant.py``) only describes
-its env family and defaults in an :class:`Experiment` and calls :func:`main`.
+An experiment module (``experiments/ppo_metaworld.py``, ``ppo_ant.py``) only describes its env
+family and defaults in an :class:`Experiment` and calls :func:`main`. The config machinery is
+generic: :func:`add_config_flags`, :func:`config_flags` and :func:`parse_set` work for any frozen
+config dataclass whose fields are declared with :func:`mfsc_jax.fields.field`, and
+:class:`Parser` is argparse with one-line errors.
 
 Order of work: parse -> resolve the config (preset, then per-field flags / ``--set``) ->
-validate (config, env name, views) -> print and save the resolved config -> only then import
-the training code, build the env and compile. Any input error prints one ``error:`` line
-naming the valid choices and exits with status 2, without a traceback.
+validate (config, env name, views) -> print the resolved config -> build the env, save the
+config -> compile and train. Any input error prints one ``error:`` line naming the valid
+choices and exits with status 2, without a traceback.
 
 Run directory ``runs/<name>/``: ``config.json``, ``metrics.csv`` (one row per iteration and
 seed), ``tb/`` (TensorBoard events), ``checkpoints/`` (orbax; every ``checkpoint_every``
-iterations, at the end, and on Ctrl-C). ``--resume runs/<name>`` continues a run from its
-latest checkpoint with its saved config (only host-loop fields may be changed).
+iterations, at the end, and on Ctrl-C). ``--resume runs/<name>`` continues a run from its newest
+intact checkpoint (``--resume-step N``: that one) with its saved config (only host-loop fields
+may be changed); newer steps, damaged or not, are moved to ``checkpoints.skipped/``. A name
+whose run stopped before its first checkpoint can be started again. Signals: see
+``experiments/interrupts.py``.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
@@ -652,14 +659,18 @@ def _run(
       ckpt.close()
       raise ConfigError(f"--resume {run_dir}: {e}") from None
     newer = [s for s in ckpt.all_steps() if s > step]
-    if newer and primary:  # a resumed run writes these steps again
-      aside = ckpt.set_aside(newer)
-      print(
-        f"resume: skipped {'; '.join(skipped) or ', '.join(f'step {s}' for s in newer)} "
-        f"(moved to {aside}); resuming from iteration {step}",
-        file=sys.stderr,
-        flush=True,
-      )
+    if newer:  # a resumed run writes these steps again: out of its way
+      if primary:
+        aside = ckpt.set_aside(newer)
+        print(
+          f"resume: skipped {'; '.join(skipped) or ', '.join(f'step {s}' for s in newer)} "
+          f"(moved to {aside}); resuming from iteration {step}",
+          file=sys.stderr,
+          flush=True,
+        )
+      if jax.process_count() > 1:
+        multihost_utils.sync_global_devices("checkpoint steps set aside")
+        ckpt.reload()
     print(f"resumed from iteration {int(state.iteration)}", flush=True)
     intr.checkpoint_done(int(state.iteration))
   else:

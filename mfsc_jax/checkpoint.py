@@ -135,22 +135,23 @@ class Checkpointer:
     self._mgr.wait_until_finished()
     step, host = self._pending
     self._pending = None
-    if jax.process_index() != 0:  # several processes: orbax wrote the shards; host file once
-      return
-    record = {"step": step, **host, "files": _files(os.path.join(self.directory, str(step)))}
-    path = self._host_path(step)
-    with open(path + ".tmp", "w") as f:
-      json.dump(record, f)
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(path + ".tmp", path)
-    self._rotate()
+    if jax.process_index() == 0:  # several processes: orbax wrote the shards; host file once
+      record = {"step": step, **host, "files": _files(os.path.join(self.directory, str(step)))}
+      path = self._host_path(step)
+      with open(path + ".tmp", "w") as f:
+        json.dump(record, f)
+        f.flush()
+        os.fsync(f.fileno())
+      os.replace(path + ".tmp", path)
+    self._rotate()  # in every process: orbax's delete is theirs to agree on
 
   def _rotate(self) -> None:
     steps = self.all_steps()
     if self.max_to_keep is not None:
       for old in steps[: max(0, len(steps) - self.max_to_keep)]:
         self._mgr.delete(old)
+    if jax.process_index() != 0:
+      return
     kept = set(self._mgr.all_steps())
     for name in os.listdir(self.directory):  # host files of deleted steps
       if name.startswith("host_") and name.endswith(".json"):
@@ -372,6 +373,10 @@ class Checkpointer:
         )
       out.append(jnp.asarray(v, t.dtype))
     return jax.tree.unflatten(treedef, out)
+
+  def reload(self) -> None:
+    """Re-reads the steps on disk (after another process moved some)."""
+    self._mgr.reload()
 
   def wait_written(self) -> None:
     """Waits for orbax's write of the pending step, without completing the step (its host

@@ -214,53 +214,51 @@ def test_interrupts_at_every_phase_and_resume(tmp_path):
   assert code == 130 and "SIGINT: stopping now, during the first compiled chunk" in text, text
   assert "Traceback" not in text and not (run_dir / "config.json").exists(), text
 
-  # A checkpoint write (orbax's files written, host file not yet): finishes it, then 130.
-  p = Proc(tmp_path, "ckpt", fresh + ["--checkpoint-every", "1"], {"MFSC_HOLD": "checkpoint"})
-  p.wait_for("hold: checkpoint")
+  # A chunk: stops after it, saves a checkpoint, 130 (the one full compile of this test).
+  p = Proc(tmp_path, "chunk", fresh + ["--checkpoint-every", "0"])
+  p.wait_for("iteration 2/")
   p.signal()
   code, text = p.finish()
-  assert code == 130 and "SIGINT: stopping once this checkpoint is written" in text, text
-  assert "Traceback" not in text and "--resume" in text
+  assert code == 130 and "SIGINT: stopping" in text and "Traceback" not in text, text
+  assert f"continue with --resume {run_dir}" in text
   cfg = json.load(open(run_dir / "config.json"))["config"]
   assert cfg["num_seeds"] == 2 and cfg["algo"] == "rad" and cfg["env"] == "toy/reach"
+  done = int(_rows(metrics)[-1]["iteration"])
   ck = ckpt_lib.Checkpointer(str(run_dir / "checkpoints"))
-  assert ck.all_steps() == [1] and ck.verify(1) is None
+  assert ck.all_steps() == [done] and ck.verify(done) is None
   ck.close()
+  assert any(f.startswith("events") for f in os.listdir(run_dir / "tb"))
 
-  # Twice during the next write: quits at once, the write cut short, checkpoint 1 intact.
+  # Twice during a checkpoint write (orbax's files written, the host file not yet): the first
+  # says the write will finish, the second quits at once; the previous checkpoint is intact.
   resume = ["--resume", str(run_dir), "--no-progress", "--compile-cache", str(cache)]
-  p = Proc(tmp_path, "twice", resume, {"MFSC_HOLD": "checkpoint", "MFSC_HOLD_SIGNALS": "2"})
+  p = Proc(
+    tmp_path,
+    "twice",
+    resume + ["--checkpoint-every", "1"],
+    {"MFSC_HOLD": "checkpoint", "MFSC_HOLD_SIGNALS": "2"},
+  )
   p.wait_for("hold: checkpoint")
   p.signal()
   p.wait_for("SIGINT: stopping once this checkpoint is written")
   p.signal()
   code, text = p.finish()
-  assert code == 130 and "SIGINT again: quitting now (the checkpoint at iteration 1" in text
+  assert code == 130 and f"SIGINT again: quitting now (the checkpoint at iteration {done}" in text
   assert "Traceback" not in text, text
   ck = ckpt_lib.Checkpointer(str(run_dir / "checkpoints"))
-  assert ck.verify(1) is None and "host_2.json is missing" in ck.verify(2)
+  assert ck.verify(done) is None and f"host_{done + 1}.json is missing" in ck.verify(done + 1)
   ck.close()
 
-  # Resume skips the cut-short step 2, saying why; Ctrl-C during a chunk saves and exits 130.
-  p = Proc(tmp_path, "chunk", resume + ["--checkpoint-every", "0"])
-  p.wait_for("iteration 2/")
-  p.signal()
-  code, text = p.finish()
-  assert "resume: skipped step 2: host_2.json is missing (the write was interrupted)" in text
-  assert "resuming from iteration 1" in text and "resumed from iteration 1" in text
-  assert code == 130 and "SIGINT: stopping" in text and "Traceback" not in text, text
-  done = int(_rows(metrics)[-1]["iteration"])
-  ck = ckpt_lib.Checkpointer(str(run_dir / "checkpoints"))
-  assert ck.all_steps()[-1] == done and ck.verify(done) is None
-  ck.close()
-  assert any(f.startswith("events") for f in os.listdir(run_dir / "tb"))
-
-  # Resume: one more iteration than were done, from the saved config.
-  r = cli(*resume, "--total-timesteps", str((done + 1) * batch), timeout=600)
+  # Resume skips the cut-short step, saying why in one line, and trains on to the end.
+  r = cli(*resume, "--total-timesteps", str((done + 2) * batch), timeout=600)
   assert r.returncode == 0, r.stdout + r.stderr
+  skip = [line for line in r.stderr.splitlines() if line.startswith("resume: skipped")]
+  assert len(skip) == 1 and f"step {done + 1}: host_{done + 1}.json is missing" in skip[0]
+  assert f"resuming from iteration {done}" in skip[0], skip
   assert f"resumed from iteration {done}" in r.stdout
   rows = _rows(metrics)
-  assert len(rows) == 2 * (done + 1) and rows[-1]["iteration"] == str(done + 1)
+  assert len(rows) == 2 * (done + 2) and rows[-1]["iteration"] == str(done + 2)
+  assert [int(r["iteration"]) for r in rows[::2]] == list(range(1, done + 3))
   for k in (
     "env_steps",
     "episode_return",
@@ -276,13 +274,33 @@ def test_interrupts_at_every_phase_and_resume(tmp_path):
     for k in ("loss", "loss_ppo", "value_loss", "approx_kl"):
       assert np.isfinite(float(row[k])), (k, row)
   assert "loss_fus" not in rows[0]
-  # Changing the algorithm of an existing run is refused; so is a step that is not there.
-  r = cli("--resume", str(run_dir), "--algo", "ppo")
-  assert r.returncode == 2 and "only" in r.stderr and "Traceback" not in r.stderr
-  r = cli("--resume", str(run_dir), "--resume-step", "7")
-  assert r.returncode == 2 and "--resume-step 7: no such checkpoint" in r.stderr, r.stderr
-  assert f"(steps: {', '.join(str(s) for s in steps_on_disk(run_dir))})" in r.stderr
 
 
-def steps_on_disk(run_dir):
-  return sorted(int(s) for s in os.listdir(run_dir / "checkpoints") if s.isdigit())
+def test_resume_refusals(tmp_path, capsys):
+  """Changing the algorithm of a run, a step that is not there, a run without checkpoints:
+  one line each, before any env is built."""
+  run = tmp_path / "r"
+  (run / "checkpoints" / "4").mkdir(parents=True)
+  (run / "checkpoints" / "8").mkdir()
+  cfg = ppo_metaworld.common.resolve_config(
+    ppo_metaworld.EXPERIMENT,
+    ppo_metaworld.common.build_parser(ppo_metaworld.EXPERIMENT).parse_args(
+      ["--env", "toy/reach", "--preset", "tiny"]
+    ),
+  )[0]
+  (run / "config.json").write_text(json.dumps({"config": cfg.to_dict()}))
+  for argv, expect in [
+    (["--algo", "ppo"], "only total_timesteps, checkpoint_every"),
+    (["--resume-step", "7"], "--resume-step 7: no such checkpoint in"),
+    (["--total-timesteps", "-5"], "total_timesteps must be >= 1"),
+  ]:
+    assert ppo_metaworld.main(["--resume", str(run)] + argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert expect in err and len(err.splitlines()) == 1, err
+  assert ppo_metaworld.main(["--resume", str(run), "--resume-step", "7"]) == 2
+  assert "(steps: 4, 8)" in capsys.readouterr().err
+  for step in ("4", "8"):
+    (run / "checkpoints" / step).rmdir()
+  assert ppo_metaworld.main(["--resume", str(run)]) == 2
+  err = capsys.readouterr().err
+  assert "no checkpoint there (the run stopped before its first); start it afresh" in err
