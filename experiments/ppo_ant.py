@@ -14,10 +14,14 @@ differ. Ant defaults on top of the chosen preset:
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from experiments import common
+from experiments import interrupts
+
+if __name__ == "__main__":  # before jax is imported: Ctrl-C during start-up is handled too
+  interrupts.install()
+
+from experiments import common  # noqa: E402
 
 DEFAULTS = {
   "all": (("frame_stack", 2),),
@@ -42,12 +46,13 @@ def experiment(preset: str) -> common.Experiment:
     default_preset=DEFAULT_PRESET,
     description=__doc__,
     defaults=DEFAULTS["all"] + DEFAULTS.get(preset, ()),
+    task_family="ant",
   )
 
 
 def main(argv=None) -> int:
   # Experiment.defaults apply over every preset, so pick the Ant numbers for the preset given.
-  pre = argparse.ArgumentParser(add_help=False)
+  pre = common.Parser(prog="python -m experiments.ppo_ant", add_help=False)
   pre.add_argument("--preset", default=DEFAULT_PRESET)
   known, _ = pre.parse_known_args(argv)
   return common.main(experiment(known.preset), argv)
