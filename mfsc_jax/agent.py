@@ -7,20 +7,26 @@ view (3 x frame_stack), ``P`` proprioception size, ``A`` action size, ``d`` late
 Pixels stay uint8 up to the encoder, which scales them to [-1, 1]
 (``networks.scale_pixels``). ``mfsc`` gives the encoder the views as they are (one CNN per
 view, fused); ``ppo`` / ``rad`` stack the views channel-wise into one image for one CNN
-(``(B, 1, h, w, V*C)``), and have no representation heads.
+(``(B, 1, h, w, V*C)``), and have no representation heads. The multi-view baselines
+``keypoint3d`` and ``lookcloser`` (``PER_VIEW_ALGOS``) see the views apart as MFSC does, each
+through its own encoder (:mod:`mfsc_jax.keypoint3d`, :mod:`mfsc_jax.lookcloser`), whose
+config's ``make_encoder()`` builds it.
 """
 
 from __future__ import annotations
 
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from envs.render import image as image_ops
-from mfsc_jax import losses, networks
+from mfsc_jax import keypoint3d, lookcloser, losses, networks
 from mfsc_jax.config import TrainConfig
+
+# algorithms whose encoder takes the views apart, (B, V, h, w, C) + a view mask
+PER_VIEW_ALGOS = ("mfsc", "keypoint3d", "lookcloser")
 
 
 class Agent(nn.Module):
@@ -31,14 +37,18 @@ class Agent(nn.Module):
       transition model, L_dyn); False for ppo / rad.
   """
 
-  encoder_config: networks.EncoderConfig
+  encoder_config: Any  # networks.EncoderConfig, or a baseline's config with make_encoder()
   action_size: int
   representation_heads: bool
   dyn_members: int = 5
   actor_critic_config: networks.ActorCriticConfig = networks.ActorCriticConfig()
 
   def setup(self):
-    self.encoder = networks.MFSCEncoder(self.encoder_config)
+    cfg = self.encoder_config
+    if isinstance(cfg, networks.EncoderConfig):
+      self.encoder = networks.MFSCEncoder(cfg)
+    else:
+      self.encoder = cfg.make_encoder()
     self.actor_critic = networks.ActorCritic(self.action_size, self.actor_critic_config)
     if self.representation_heads:
       self.predictor = networks.PredictionHead()
@@ -94,8 +104,9 @@ def encoder_config(config: TrainConfig) -> networks.EncoderConfig:
 
 def make_agent(config: TrainConfig, action_size: int) -> Agent:
   """The agent of ``config`` (encoder, heads, and MFSC's prediction head and dynamics)."""
+  baselines = {"keypoint3d": keypoint3d.encoder_config, "lookcloser": lookcloser.encoder_config}
   return Agent(
-    encoder_config(config),
+    baselines.get(config.algo, encoder_config)(config),
     action_size,
     config.algo == "mfsc",
     config.dyn_members,
@@ -121,14 +132,15 @@ def network_input(config: TrainConfig, pixels, view_mask=None):
   """Env pixels uint8 ``(B, V, H, W, C)`` + views present ``view_mask`` bool ``(B, V)`` (None:
   all) -> ``(encoder input, encoder view mask)``, as the policy sees them when acting.
 
-  Centre crop to ``config.crop_size``. MFSC: pixels unchanged (uint8), the mask goes to the
-  encoder (missing views -> its mask token). ppo / rad: views stacked channel-wise into one
-  image, encoder mask None; with a ``view_mask``, missing views' pixels are first set to 0 on
-  the [-1, 1] scale (mid-grey, the value MFSC's masking uses), so the input is float.
+  Centre crop to ``config.crop_size``. MFSC (and the ``PER_VIEW_ALGOS``): pixels unchanged
+  (uint8), the mask goes to the encoder (MFSC: missing views -> its mask token). ppo / rad:
+  views stacked channel-wise into one image, encoder mask None; with a ``view_mask``, missing
+  views' pixels are first set to 0 on the [-1, 1] scale (mid-grey, the value MFSC's masking
+  uses), so the input is float.
   """
   if pixels.shape[2] != config.crop_size:
     pixels = image_ops.center_crop(pixels, config.crop_size)
-  if config.algo == "mfsc":
+  if config.algo in PER_VIEW_ALGOS:
     return pixels, view_mask
   if view_mask is None:
     return stack_views(pixels), None
@@ -150,7 +162,7 @@ def augmented_input(config: TrainConfig, key, pixels, draw: Callable = None):
   draw = draw or (lambda fn, k, n: fn(k, n))
   offsets = draw(lambda k, n: image_ops.crop_offsets(k, n, v, h, w, config.crop_size), key, b)
   pixels = image_ops.crop_at(pixels, offsets, config.crop_size)
-  return pixels if config.algo == "mfsc" else stack_views(pixels)
+  return pixels if config.algo in PER_VIEW_ALGOS else stack_views(pixels)
 
 
 def init_params(

@@ -39,7 +39,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Dict, Optional, Tuple
 
-ALGOS = ("mfsc", "ppo", "rad")
+ALGOS = ("mfsc", "ppo", "rad", "keypoint3d", "lookcloser")
 AUGMENTS = ("crop", "none")
 FUSIONS = ("attention", "mean")
 DTYPES = ("float32", "bfloat16")
@@ -54,7 +54,8 @@ class ConfigError(ValueError):
 class TrainConfig:
   # ---- experiment
   env: str = "metaworld/drawer-close"
-  algo: str = "mfsc"  # mfsc | ppo (views stacked in channels) | rad (ppo + crop)
+  algo: str = "mfsc"  # mfsc | ppo (views stacked in channels) | rad (ppo + crop) |
+  # keypoint3d (mfsc_jax/keypoint3d.py) | lookcloser (mfsc_jax/lookcloser.py)
   num_seeds: int = 1  # agents trained in one program (folded into the world batch)
   seed: int = 0
   first_seed: int = 0  # this program's seeds are seeds first_seed ..
@@ -116,6 +117,21 @@ class TrainConfig:
   # world draws at each episode start and keeps its mask
   # to the episode's end (the test-time missing view's shape)
   dyn_members: int = 5
+  # ---- Keypoint3D (--algo keypoint3d; values of the original code, mfsc_jax/keypoint3d.py)
+  kp_num_keypoints: int = 32  # 3-D keypoints per frame (x frame_stack in total)
+  kp_filters: int = 16  # base filters f of the per-view detector / decoder CNNs
+  kp_mean_depth: float = 0.5  # metres; keypoint depths are 2 kp_mean_depth sigmoid(.)
+  # (the original's Ant command: 1.7)
+  kp_feature_dim: int = 512  # first layer of the policy MLP on the keypoints
+  kp_decode_attention: bool = True  # the decoder's Gaussians scaled by K x confidence / 2
+  kp_ae_coef: float = 5.0  # weight of the reconstruction loss L_ae
+  kp_multiview_coef: float = 0.05  # weight of the multi-view consistency loss L_mv
+  kp_separation_coef: float = 0.0025  # weight of the separation loss L_sep (Ant: 0.005)
+  # ---- LookCloser (--algo lookcloser; values of the original code, mfsc_jax/lookcloser.py)
+  lc_filters: int = 32  # channels of every conv layer
+  lc_shared_layers: int = 11  # per-view conv layers before the cross-view attention
+  lc_head_layers: int = 3  # conv layers after the views are fused
+  lc_projection_dim: int = 100  # fused state: Dense -> LayerNorm -> tanh of this size
   # ---- network
   latent_dim: int = 128
   cnn_channels: int = 64
@@ -227,6 +243,12 @@ PRESETS: Dict[str, Dict[str, Any]] = {
     dyn_members=2,
     iters_per_chunk=1,
     checkpoint_every=2,
+    kp_num_keypoints=4,
+    kp_filters=4,
+    lc_filters=8,
+    lc_shared_layers=2,
+    lc_head_layers=1,
+    lc_projection_dim=16,
   ),
 }
 
@@ -297,6 +319,10 @@ def validate(
     bad = [flag for f, flag in mfsc_only.items() if f in explicit]
     if bad:
       err(f"option(s) {', '.join(bad)} apply only to --algo mfsc, not {cfg.algo!r}")
+  from mfsc_jax import keypoint3d, lookcloser  # they import this module
+
+  keypoint3d.check_config(cfg, explicit)
+  lookcloser.check_config(cfg, explicit)
   if cfg.algo == "ppo" and "augment" in explicit and cfg.augment != "none":
     err("--algo ppo uses no augmentation (that is --algo rad); drop augment or use rad")
   for name in (

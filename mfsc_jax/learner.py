@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import optax
 
 from mfsc_jax import agent as agent_lib
-from mfsc_jax import distributed, losses, networks, update
+from mfsc_jax import distributed, keypoint3d, losses, networks, update
 from mfsc_jax.agent import Agent
 from mfsc_jax.config import TrainConfig
 from mfsc_jax.representation import RepresentationLosses
@@ -53,7 +53,7 @@ class Learner(NamedTuple):
   loss: Callable  # (params, target_params, Batch, key) -> (loss, metrics); one seed
   learn: Callable  # (ts, Rollout) -> (ts, metrics (S,))
   advantages: Callable  # (params (S, ...), Rollout) -> (advantages, targets) (S, T, E)
-  representation: RepresentationLosses
+  representation: Any  # RepresentationLosses, or keypoint3d.KeypointLosses
 
 
 def make_learner(
@@ -64,7 +64,8 @@ def make_learner(
   T, E = cfg.num_steps, rows_per_env
   E_all = E * dp.n
   rows = cfg.minibatch_size // dp.n  # this device's rows of each minibatch
-  representation = RepresentationLosses(cfg, agent, rows, dp)
+  terms_of = keypoint3d.KeypointLosses if cfg.algo == "keypoint3d" else RepresentationLosses
+  representation = terms_of(cfg, agent, rows, dp)
 
   def value_of(params, pixels, proprio):
     return agent_lib.policy_outputs(agent, cfg, params, pixels, proprio)[2]
@@ -72,7 +73,7 @@ def make_learner(
   # ---- the loss of one seed's minibatch
   def loss(params, target_params, batch: Batch, key):
     k_crop, k_crop_next, k_mask, k_intensity, k_views, k_member = jax.random.split(key, 6)
-    x = agent_lib.augmented_input(cfg, k_crop, batch.pixels, dp.draw)
+    x = representation.augment(k_crop, batch.pixels)
     out, out_masked, x = representation.encode(
       params, x, batch.proprio, batch.view_mask, k_mask, k_intensity, k_views
     )

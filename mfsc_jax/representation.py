@@ -77,6 +77,11 @@ class RepresentationLosses:
     )
 
   # ------------------------------------------------------------------ encoding
+  def augment(self, key, pixels):
+    """A minibatch's pixels uint8 (B, V, H, W, C) -> the encoder's input
+    (:func:`mfsc_jax.agent.augmented_input`)."""
+    return agent_lib.augmented_input(self.config, key, pixels, self.dp.draw)
+
   def masked_input(self, x, acting_mask, k_mask, k_intensity, k_views):
     """L_rec's input from the clean encoder input ``x`` float (B, V, h, w, C) in [-1, 1] ->
     ``(masked pixels, views present bool (B, V))``: a cube mask over (views x patches),

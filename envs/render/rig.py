@@ -20,6 +20,18 @@ A :class:`Camera` is either
   world-fixed either way, so nothing else changes).
 
 Camera names, their order and the resolution are part of an environment's configuration.
+
+Camera matrices (:meth:`Camera.intrinsics`, :meth:`Camera.extrinsics`, :func:`camera_matrices`)
+describe each camera as a pinhole in pixels, for methods that reason about 3-D geometry
+(Keypoint3D, ``mfsc_jax/keypoint3d.py``). Conventions: the extrinsic ``E`` (4, 4) maps
+homogeneous world points to MuJoCo's camera frame (x right, y up, looking along -z); the
+intrinsic ``K`` (3, 3) maps a camera point to pixels ``(u, v)`` with u to the right and v DOWN
+the image (row 0 at the top, as ``mujoco.Renderer`` and the batch renderer return images),
+continuous coordinates in which pixel ``(row i, column j)`` covers ``[j, j + 1) x [i, i + 1)``:
+``u = cx + f x / (-z)``, ``v = cy - f y / (-z)``, ``f = (H / 2) / tan(fovy / 2)`` (MuJoCo's
+fovy is vertical and its pixels square), ``(cx, cy) = (W / 2, H / 2)``. :func:`project` applies
+both. For a tracking camera the frame is the rig frame (see above): world coordinates minus
+``(body_x, body_y, 0)``, exact when the height is pinned (``track_z=False``).
 """
 
 from __future__ import annotations
@@ -33,10 +45,13 @@ import numpy as np
 __all__ = [
   "Camera",
   "add_cameras",
+  "camera_matrices",
+  "project",
   "lookat_quat",
   "pinned_z",
   "METAWORLD_CAMERAS",
   "ANT_CAMERAS",
+  "TOY_CAMERAS",
   "ant_cameras",
 ]
 
@@ -78,6 +93,21 @@ class Camera:
       q = np.asarray(self.quat, np.float64)
       return q / np.linalg.norm(q)
     return lookat_quat(self.pos, self.lookat, self.up)
+
+  def intrinsics(self, width: int, height: int) -> np.ndarray:
+    """(3, 3) pinhole matrix in pixels of a ``width`` x ``height`` render (module docstring)."""
+    f = 0.5 * height / np.tan(np.deg2rad(self.fovy) / 2.0)
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+
+  def extrinsics(self) -> np.ndarray:
+    """(4, 4) world (rig frame for tracking cameras) -> MuJoCo camera frame."""
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, self.world_quat())
+    rot = rot.reshape(3, 3)  # columns: the camera's x, y, z axes in the world
+    e = np.eye(4)
+    e[:3, :3] = rot.T
+    e[:3, 3] = -rot.T @ np.asarray(self.pos, np.float64)
+    return e
 
 
 def lookat_quat(
@@ -162,6 +192,28 @@ def add_cameras(spec: mujoco.MjSpec, cameras: Iterable[Camera]) -> mujoco.MjSpec
   return spec
 
 
+def camera_matrices(
+  cameras: Sequence[Camera], width: int, height: int
+) -> tuple[np.ndarray, np.ndarray]:
+  """``(K (V, 3, 3), E (V, 4, 4))`` of ``cameras`` for ``width`` x ``height`` renders."""
+  cams = list(cameras)
+  return (
+    np.stack([c.intrinsics(width, height) for c in cams]),
+    np.stack([c.extrinsics() for c in cams]),
+  )
+
+
+def project(points: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
+  """World points ``(..., 3)`` -> ``(..., 3)`` = pixel ``(u, v)`` and depth in front of the
+  camera (metres along the optical axis) for one camera's ``K (3, 3)``, ``E (4, 4)``."""
+  p = np.asarray(points, np.float64)
+  cam = p @ extrinsics[:3, :3].T + extrinsics[:3, 3]
+  depth = -cam[..., 2]
+  u = intrinsics[0, 2] + intrinsics[0, 0] * cam[..., 0] / depth
+  v = intrinsics[1, 2] - intrinsics[1, 1] * cam[..., 1] / depth
+  return np.stack([u, v, depth], -1)
+
+
 def pinned_z(cameras: Iterable[Camera]) -> dict[str, float]:
   """{name: height} for tracking cameras with ``track_z=False`` (for
   ``BatchRenderer(pinned_z=)``)."""
@@ -219,3 +271,23 @@ def ant_cameras(body: str = "torso", track_z: bool = False) -> tuple[Camera, ...
 
 
 ANT_CAMERAS: tuple[Camera, ...] = ant_cameras("torso")
+
+
+def _toy_camera(name: str, right: tuple[float, float], up: tuple[float, float]) -> Camera:
+  """A camera above toy/reach's plane whose image of the plane z = 0 is the env's drawing."""
+  scale = float(np.hypot(*right))  # the drawing's map is a similarity: rows of equal norm
+  height = 0.6
+  # pixel centre j of an S-pixel image shows x = (j + 0.5) / S * 2.4 - 1.2 (envs/toy.py), i.e.
+  # the image spans 2.4 / scale plane units at the camera's height
+  fovy = float(np.rad2deg(2.0 * np.arctan(1.2 / (scale * height))))
+  del right  # fixed by up and the viewing direction (straight down)
+  return Camera(name, pos=(0.0, 0.0, height), lookat=(0.0, 0.0, 0.0), up=(*up, 0.0), fovy=fovy)
+
+
+# toy/reach's views (envs/toy.py) are drawn, not rendered; they are exact pinhole images of its
+# plane z = 0 under these cameras (straight down, rotated in the plane as each view's 2x2 map).
+TOY_CAMERAS: tuple[Camera, ...] = (
+  _toy_camera("view1", (1.0, 0.0), (0.0, 1.0)),
+  _toy_camera("view2", (0.0, 1.0), (-1.0, 0.0)),
+  _toy_camera("view3", (0.7, 0.7), (-0.7, 0.7)),
+)
