@@ -243,12 +243,6 @@ PRESETS: Dict[str, Dict[str, Any]] = {
     dyn_members=2,
     iters_per_chunk=1,
     checkpoint_every=2,
-    kp_num_keypoints=4,
-    kp_filters=4,
-    lc_filters=8,
-    lc_shared_layers=2,
-    lc_head_layers=1,
-    lc_projection_dim=16,
   ),
 }
 

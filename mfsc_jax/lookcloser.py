@@ -156,7 +156,7 @@ class CrossViewBlock(nn.Module):
     att = cross_attention(flat(proj("q")(query)), flat(proj("k")(key)), flat(proj("v")(value)))
     a = query + att.astype(F32).reshape(b, h, w, f)
     y = ln("norm")(a)
-    y = nn.gelu(nn.Dense(4 * f, dtype=cfg.dtype, name="mlp_in")(y))
+    y = nn.gelu(nn.Dense(4 * f, dtype=cfg.dtype, name="mlp_in")(y), approximate=False)
     return nn.Dense(f, dtype=cfg.dtype, name="mlp_out")(y).astype(F32)
 
 
