@@ -1,12 +1,15 @@
-"""PPO / RAD / MFSC on Meta-World from multi-view pixels.
+"""PPO / RAD / MFSC / Keypoint3D / LookCloser on Meta-World from multi-view pixels.
 
   python -m experiments.ppo_metaworld --task drawer-close --algo mfsc --preset fast --seeds 4
+  python -m experiments.ppo_metaworld --task drawer-close --algo keypoint3d --preset fast
   python -m experiments.ppo_metaworld --env toy/reach --preset tiny --algo mfsc   # CPU demo
   python -m experiments.ppo_metaworld --resume runs/<name>
 
 Ablations: --no-bisim, --no-mlr, --set fusion=mean (or --fusion mean), --views view1,view3,
---momentum-target; robustness: --noisy-view (a 4th view of moving natural images). Every config
-field: --<field-name> VALUE or --set field=value.
+--momentum-target; robustness: --noisy-view (a 4th view of moving natural images). The
+multi-view baselines: --algo keypoint3d (mfsc_jax/keypoint3d.py, options --kp-*) and --algo
+lookcloser (mfsc_jax/lookcloser.py, options --lc-*). Every config field: --<field-name> VALUE or
+--set field=value.
 """
 
 from __future__ import annotations

@@ -242,7 +242,7 @@ def test_fusion_weights_views_by_confidence_and_drops_missing_ones(tiny_run):
   variables = {"params": jax.tree.map(lambda x: x[0], params["params"]["encoder"])}
   px = jax.random.randint(jax.random.PRNGKey(0), (2, 3, 22, 22, 3), 0, 256).astype(jnp.uint8)
   mask = jnp.asarray([[True, True, True], [True, False, True]])
-  apply = jax.jit(enc.apply)
+  apply = jax.jit(lambda v, x, m: enc.apply(v, x, m, jnp.zeros((2, 1))))  # toy: proprio (B, 1)
   out = apply(variables, px, mask)
   w = np.asarray(out.view_confidence) * np.asarray(mask)[..., None]
   want = (w[..., None] * np.asarray(out.view_keypoints)).sum(1) / w.sum(1)[..., None]

@@ -111,7 +111,7 @@ def test_a_missing_view_takes_no_part(tiny_run):
   variables = {"params": jax.tree.map(lambda x: x[0], params["params"]["encoder"])}
   px = jax.random.randint(jax.random.PRNGKey(0), (2, 3, 16, 16, 3), 0, 256).astype(jnp.uint8)
   mask = jnp.asarray([[True, True, True], [True, False, True]])
-  apply = jax.jit(enc.apply)
+  apply = jax.jit(lambda v, x, m: enc.apply(v, x, m, jnp.zeros((2, 1))))  # toy: proprio (B, 1)
   out, out2 = apply(variables, px, mask), apply(variables, px.at[:, 1].set(0), mask)
   np.testing.assert_allclose(out2.fused[1], out.fused[1], rtol=1e-6)
   assert not np.allclose(out2.fused[0], out.fused[0])  # view 2 present in row 0
