@@ -8,8 +8,8 @@ views) from pixels.
 Same CLI as experiments.ppo_metaworld (experiments/common.py); only the env and the defaults
 differ. Ant defaults on top of the chosen preset:
   every preset   frame_stack 2 (the paper's Ant stacks 2 frames per view); for
-                 --algo keypoint3d the original's Ant command: kp_mean_depth 1.7,
-                 kp_separation_coef 0.005 (unused by the other algos)
+                 --algo keypoint3d the original's Ant command: 16 keypoints per frame,
+                 kp_mean_depth 1.7, kp_separation_coef 0.005 (unused by the other algos)
   paper          16 envs x 1000 steps per rollout, minibatch 64, 10 epochs, no target KL,
                  5M env steps (the paper's Ant column); episodes of 1000 steps (env default)
   fast           no target KL, 5M env steps (the paper's Ant budget); the rest as the preset
@@ -23,7 +23,12 @@ import sys
 from experiments import common
 
 DEFAULTS = {
-  "all": (("frame_stack", 2), ("kp_mean_depth", 1.7), ("kp_separation_coef", 0.005)),
+  "all": (
+    ("frame_stack", 2),
+    ("kp_num_keypoints", 16),
+    ("kp_mean_depth", 1.7),
+    ("kp_separation_coef", 0.005),
+  ),
   "paper": (
     ("num_envs", 16),
     ("num_steps", 1000),

@@ -43,7 +43,9 @@ Where this departs from that code:
   centres over the whole crop, edge to edge) and geometry is done in pixels with the rig's
   pinhole matrices instead of OpenGL's normalised projection; the policy MLP is shared by actor
   and critic (SB3's PPO gives each its own 64-64 tanh MLP);
-* pixels enter the CNN on [-1, 1] (``networks.scale_pixels``), the decoder's target on [0, 1].
+* pixels enter the CNN on [-1, 1] (``networks.scale_pixels``), the decoder's target on [0, 1];
+* the original crops 128-px renders to 108 (a 12 x 12 heatmap, as the ``paper`` preset); the
+  ``fast`` preset's 56-px crop gives a 5 x 5 heatmap (keypoints are still sub-cell expectations).
 
 Missing views (``view_mask``, evaluation's ``missing:<view>``): a missing view gets no weight in
 the fused keypoints (they come from the views present) and no part in ``L_mv``. The noisy view
