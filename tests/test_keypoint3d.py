@@ -153,6 +153,27 @@ def test_projection_lands_where_mujoco_renderer_draws_the_point(metaworld_scene)
     renderer.close()
 
 
+def test_ant_tracking_cameras_are_constant_in_the_rig_frame():
+  """Ant's cameras follow the torso: with the torso moved in x, y (height and orientation as at
+  qpos0), MuJoCo's camera poses minus (torso_x, torso_y, 0) are the rig's extrinsics."""
+  from envs.ant import make_ant_xml
+
+  spec = mujoco.MjSpec.from_string(make_ant_xml())
+  rig.add_cameras(spec, rig.ANT_CAMERAS)
+  m = spec.compile()
+  d = mujoco.MjData(m)
+  d.qpos[:2] += (1.3, -0.7)  # the free joint's x, y
+  mujoco.mj_forward(m, d)
+  torso = d.body("torso").xpos
+  _, extr = rig.camera_matrices(rig.ANT_CAMERAS, 64, 64)
+  for i, cam in enumerate(rig.ANT_CAMERAS):
+    cid = m.camera(cam.name).id
+    rot = d.cam_xmat[cid].reshape(3, 3)
+    np.testing.assert_allclose(extr[i][:3, :3], rot.T, atol=1e-6)
+    pos = d.cam_xpos[cid] - np.array([torso[0], torso[1], 0.0])
+    np.testing.assert_allclose(extr[i][:3, 3], -rot.T @ pos, atol=1e-6)
+
+
 def test_unproject_inverts_project():
   rng = np.random.default_rng(2)
   intr, extr = rig.camera_matrices(rig.METAWORLD_CAMERAS, 64, 64)
