@@ -44,7 +44,7 @@ from typing import Any, Dict, Optional, Tuple
 from mfsc_jax import fields
 from mfsc_jax.fields import ConfigError, field
 
-ALGOS = ("mfsc", "ppo", "rad")
+ALGOS = ("mfsc", "ppo", "rad", "keypoint3d", "lookcloser")
 AUGMENTS = ("crop", "none")
 FUSIONS = ("attention", "mean")
 DTYPES = ("float32", "bfloat16")
@@ -56,7 +56,10 @@ class TrainConfig:
   # ---- experiment
   env: str = field("metaworld/drawer-close", "environment name (envs.registered())")
   algo: str = field(
-    "mfsc", "mfsc | ppo (views stacked in channels) | rad (ppo + crop)", choices=ALGOS
+    "mfsc",
+    "mfsc | ppo (views stacked in channels) | rad (ppo + crop) | keypoint3d "
+    "(mfsc_jax/keypoint3d.py) | lookcloser (mfsc_jax/lookcloser.py)",
+    choices=ALGOS,
   )
   num_seeds: int = field(1, "agents trained in one program (folded into the world batch)", ge=1)
   seed: int = field(0, "base PRNG seed of the run")
@@ -152,6 +155,29 @@ class TrainConfig:
     choices=ACT_DROPOUT_UNITS,
   )
   dyn_members: int = field(5, "dynamics-ensemble members", ge=1)
+  # ---- Keypoint3D (--algo keypoint3d; values of the original code, mfsc_jax/keypoint3d.py)
+  kp_num_keypoints: int = field(32, "3-D keypoints per frame (x frame_stack in total)", ge=1)
+  kp_filters: int = field(16, "base filters f of the per-view detector / decoder CNNs", ge=1)
+  kp_mean_depth: float = field(
+    0.5,
+    "keypoint depths are 2 kp_mean_depth sigmoid(.) (the original's Ant command: 1.7)",
+    unit="m",
+    gt=0,
+  )
+  kp_feature_dim: int = field(512, "first layer of the policy MLP on the keypoints", ge=1)
+  kp_decode_attention: bool = field(True, "the decoder's Gaussians scaled by K x confidence / 2")
+  kp_ae_coef: float = field(5.0, "weight of the reconstruction loss L_ae", ge=0)
+  kp_multiview_coef: float = field(0.05, "weight of the multi-view consistency loss L_mv", ge=0)
+  kp_separation_coef: float = field(
+    0.0025, "weight of the separation loss L_sep (the original's Ant: 0.005)", ge=0
+  )
+  # ---- LookCloser (--algo lookcloser; values of the original code, mfsc_jax/lookcloser.py)
+  lc_filters: int = field(32, "channels of every conv layer", ge=1)
+  lc_shared_layers: int = field(11, "per-view conv layers before the cross-view attention", ge=1)
+  lc_head_layers: int = field(3, "conv layers after the views are fused", ge=1)
+  lc_projection_dim: int = field(
+    100, "fused state width: Dense -> LayerNorm -> tanh of this size", ge=1
+  )
   # ---- network
   latent_dim: int = field(128, "latent (view embedding and fused state) width", ge=1)
   cnn_channels: int = field(64, "channels of each encoder conv layer", ge=1)
@@ -339,6 +365,10 @@ def validate(
     bad = [flag for f, flag in mfsc_only.items() if f in explicit]
     if bad:
       err(f"option(s) {', '.join(bad)} apply only to --algo mfsc, not {cfg.algo!r}")
+  from mfsc_jax import keypoint3d, lookcloser  # they import this module
+
+  keypoint3d.check_config(cfg, explicit)
+  lookcloser.check_config(cfg, explicit)
   if cfg.algo == "ppo" and "augment" in explicit and cfg.augment != "none":
     err("--algo ppo uses no augmentation (that is --algo rad); drop augment or use rad")
   if cfg.devices > 1 and (cfg.num_envs % cfg.devices or cfg.minibatch_size % cfg.devices):
