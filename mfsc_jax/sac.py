@@ -52,11 +52,15 @@ class TrainState:
 
 class Trainer(NamedTuple):
   """``init(key)`` and ``train_chunk(state) -> (state, metrics (S,) each)`` are jitted;
-  ``act(params (S, ...), obs (S, E, V, H, W, 3F), keys (S, 2)) -> actions (S, E, A)``."""
+  ``act(params (S, ...), obs (S, E, V, H, W, 3F), keys (S, 2)) -> actions (S, E, A)``;
+  the chunk's halves for benchmarks: ``collect(state) -> (state, stats)`` (the env steps) and
+  ``learn(state) -> (state, metrics)`` (the updates, run whether or not the ring is ready)."""
 
   init: Callable
   train_chunk: Callable
   act: Callable
+  collect: Callable
+  learn: Callable
   agent: SACAgent
   config: SACConfig
   env: Any
@@ -211,6 +215,8 @@ def make_train(cfg: SACConfig, env: envs.Env) -> Trainer:
     init=init,
     train_chunk=jax.jit(train_chunk, donate_argnums=0),
     act=jax.jit(act),
+    collect=jax.jit(collect),
+    learn=jax.jit(learn),
     agent=agent,
     config=cfg,
     env=env,
