@@ -83,7 +83,9 @@ def check_env(cfg: SACConfig, env) -> None:
     raise ValueError(f"env renders {env.image_size}^2, config image_size={cfg.image_size}")
 
 
-def make_train(cfg: SACConfig, env: envs.Env) -> Trainer:
+def make_train(cfg: SACConfig, env: envs.Env, compiler_options=None) -> Trainer:
+  """The trainer of ``cfg`` on ``env`` (``num_seeds * num_envs`` worlds). ``compiler_options``:
+  XLA options of the chunk program (``jax.jit``'s), e.g. an optimisation level for a test."""
   check_env(cfg, env)
   S, E, A = cfg.num_seeds, cfg.num_envs, env.action_size
   H, V, F = env.image_size, cfg.views, cfg.frame_stack
@@ -213,10 +215,10 @@ def make_train(cfg: SACConfig, env: envs.Env) -> Trainer:
   init = jax.jit(lambda key: init_from_seed_keys(seed_keys(key, S)), out_shardings=home)
   return Trainer(
     init=init,
-    train_chunk=jax.jit(train_chunk, donate_argnums=0),
+    train_chunk=jax.jit(train_chunk, donate_argnums=0, compiler_options=compiler_options),
     act=jax.jit(act),
     collect=jax.jit(collect),
-    learn=jax.jit(learn),
+    learn=jax.jit(learn, compiler_options=compiler_options),
     agent=agent,
     config=cfg,
     env=env,

@@ -1,0 +1,161 @@
+"""The SAC program end to end on toy/reach (one camera): it learns, the CLI's interrupt + resume
+gives bitwise the run an uninterrupted one gives (replay ring included), bad input fails in one
+line before anything compiles, and the run directory plots.
+
+One program is compiled for the module (``trained`` fixture), at XLA's optimisation level 2
+rather than the suite's 0 (conftest.py): it runs ~1500 updates, which level 0 makes ~6x slower
+than the compile it saves. The CLI runs reuse it through ``sac.make_train`` (the host loop, run
+directory and checkpoints are what those tests check), so their env is the fixture's: toy/reach
+with 2-D actions and steps of 0.15.
+"""
+
+import csv
+import os
+import signal
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from experiments import plot, sac_dmc
+from mfsc_jax import checkpoint as ckpt_lib
+from mfsc_jax import sac, sac_config
+
+# toy/reach learnt in ~1500 updates: a short horizon, fast targets, one frame per view
+LEARN = dict(
+  algo="sac",
+  num_envs=8,
+  chunk_steps=20,
+  updates_per_step=4.0,
+  random_transitions=160,
+  buffer_size=3200,
+  batch_size=128,
+  frame_stack=1,
+  lr=1e-3,
+  gamma=0.9,
+  critic_tau=0.05,
+  target_update_every=1,
+  actor_update_every=1,
+)
+ENV_EXTRA = dict(action_size=2, step_size=0.15)
+OPTIMISED = {"xla_backend_optimization_level": 2}
+CHUNKS = 20
+ARGV = ["--env", "toy/reach", "--preset", "tiny", "--no-progress"] + [
+  f"--{k.replace('_', '-')}={v}" for k, v in LEARN.items()
+]
+HOST_ONLY = ("total_timesteps", "checkpoint_every", "keep_checkpoints")
+TIMING = ("sps", "wall_time", "updates_per_s")
+
+
+def _config(**kw):
+  return sac_config.SACConfig(**{**sac_config.PRESETS["tiny"], **LEARN, **kw})
+
+
+@pytest.fixture(scope="module")
+def trained():
+  cfg = _config(total_timesteps=CHUNKS * 8 * 20)
+  env = envs.make(cfg.env, **sac_config.env_options(cfg), **ENV_EXTRA)
+  trainer = sac.make_train(cfg, env, compiler_options=OPTIMISED)
+  state = trainer.init(jax.random.PRNGKey(0))
+  rows = []
+  for _ in range(CHUNKS):
+    state, m = trainer.train_chunk(state)
+    rows.append(jax.tree.map(lambda x: float(np.asarray(x)[0]), m))
+  return trainer, rows
+
+
+def test_learns_over_random(trained):
+  _, rows = trained
+  ret = np.array([r["episode_return"] for r in rows])
+  # chunk 0 acts uniformly at random (random_transitions = one chunk); episodes of 20 steps
+  assert rows[0]["updates"] == 80  # the first updates follow it
+  random_return, late = ret[0], np.nanmean(ret[-3:])
+  assert late > random_return + 3.0, (random_return, ret.tolist())
+  assert np.nanmean([r["success_rate"] for r in rows[-3:]]) > rows[0]["success_rate"]
+  assert rows[-1]["utd"] == 0.5 and rows[-1]["updates"] == 80 * CHUNKS
+
+
+@pytest.fixture
+def cached_trainer(trained, monkeypatch):
+  """``sac.make_train`` returning the module's compiled trainer for its config (host-loop
+  fields aside), so CLI runs do not compile again."""
+  trainer = trained[0]
+  key = lambda c: c.replace(**{k: getattr(trainer.config, k) for k in HOST_ONLY})
+
+  def make_train(cfg, env):
+    assert key(cfg) == trainer.config, "a CLI config that is not the module's"
+    return trainer
+
+  monkeypatch.setattr(sac, "make_train", make_train)
+  return trainer
+
+
+def _rows(run_dir):
+  with open(os.path.join(run_dir, "metrics.csv"), newline="") as f:
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
+
+
+def _final_state(trainer, run_dir):
+  ck = ckpt_lib.Checkpointer(os.path.join(run_dir, "checkpoints"))
+  try:
+    state, _ = ck.restore(jax.eval_shape(trainer.init, jax.random.PRNGKey(0)))
+  finally:
+    ck.close()
+  return state
+
+
+def test_interrupt_resume_is_bitwise(cached_trainer, tmp_path, monkeypatch):
+  runs = str(tmp_path)
+  total = ["--total-timesteps", str(4 * 160)]
+  assert sac_dmc.main(ARGV + total + ["--runs-dir", runs, "--name", "full"]) == 0
+
+  calls = {"n": 0}
+  chunk = cached_trainer.train_chunk
+
+  def interrupted_after_two(state):
+    out = chunk(state)
+    calls["n"] += 1
+    if calls["n"] == 2:  # Ctrl-C during the second chunk: the CLI finishes it and saves
+      os.kill(os.getpid(), signal.SIGINT)
+    return out
+
+  monkeypatch.setattr(sac, "make_train", lambda c, e: cached_trainer._replace(
+    train_chunk=interrupted_after_two))  # fmt: skip
+  part = os.path.join(runs, "part")
+  assert sac_dmc.main(ARGV + total + ["--runs-dir", runs, "--name", "part"]) == 130
+  assert len(_rows(part)) == 2
+  monkeypatch.setattr(sac, "make_train", lambda c, e: cached_trainer)
+  assert sac_dmc.main(["--resume", part, "--no-progress"]) == 0
+
+  full_rows, part_rows = _rows(os.path.join(runs, "full")), _rows(part)
+  assert len(full_rows) == 4 and part_rows == full_rows
+  a = _final_state(cached_trainer, os.path.join(runs, "full"))
+  b = _final_state(cached_trainer, part)
+  assert int(a.chunk) == 4 and int(a.replay.count[0]) == 80
+  assert np.asarray(a.replay.frames).any()  # the ring is in the checkpoint
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+  paths = plot.plot_learning_curves([os.path.join(runs, "full")], str(tmp_path / "fig"))
+  assert len(paths) == 1 and os.path.getsize(paths[0]) > 0
+
+
+@pytest.mark.parametrize(
+  "args, message",
+  [
+    (["--task", "no-such-task"], "unknown task 'no-such-task'"),
+    (["--env", "toy/reach", "--algo", "sac", "--rec-coef", "1"], "apply only to --algo mfsc"),
+    (["--env", "toy/reach", "--preset", "tiny", "--buffer-size", "8"], "raise buffer_size"),
+    (["--env", "toy/reach", "--preset", "tiny", "--batch-size", "two"], "bad value 'two'"),
+    (["--env", "toy/reach", "--preset", "tiny", "--updates-per-step", "0.33"], "whole number"),
+    (["--env", "toy/reach", "--preset", "tiny", "--set", "nope=1"], "unknown config field"),
+    (["--resume", "/nonexistent/run"], "no config.json"),
+    (["--env", "toy/reach", "--preset", "tiny", "--camera", "none"], "reads one camera"),
+  ],
+)
+def test_bad_input_one_line(args, message, tmp_path, capsys):
+  assert sac_dmc.main(args + ["--runs-dir", str(tmp_path), "--no-progress"]) == 2
+  err = capsys.readouterr().err.strip()
+  assert "\n" not in err and message in err and "Traceback" not in err
+  assert not any(os.scandir(tmp_path))  # no run directory made
