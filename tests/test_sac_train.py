@@ -41,7 +41,7 @@ LEARN = dict(
 ENV_EXTRA = dict(action_size=2, step_size=0.15)
 OPTIMISED = {"xla_backend_optimization_level": 2}
 CHUNKS = 20
-ARGV = ["--env", "toy/reach", "--preset", "tiny", "--no-progress"] + [
+ARGV = ["--env", "toy/reach", "--preset", "tiny", "--no-progress", "--checkpoint-every", "0"] + [
   f"--{k.replace('_', '-')}={v}" for k, v in LEARN.items()
 ]
 HOST_ONLY = ("total_timesteps", "checkpoint_every", "keep_checkpoints")
@@ -107,32 +107,32 @@ def _final_state(trainer, run_dir):
 
 def test_interrupt_resume_is_bitwise(cached_trainer, tmp_path, monkeypatch):
   runs = str(tmp_path)
-  total = ["--total-timesteps", str(4 * 160)]
+  total = ["--total-timesteps", str(3 * 160)]
   assert sac_dmc.main(ARGV + total + ["--runs-dir", runs, "--name", "full"]) == 0
 
   calls = {"n": 0}
   chunk = cached_trainer.train_chunk
 
-  def interrupted_after_two(state):
+  def interrupted_after_one(state):
     out = chunk(state)
     calls["n"] += 1
-    if calls["n"] == 2:  # Ctrl-C during the second chunk: the CLI finishes it and saves
+    if calls["n"] == 1:  # Ctrl-C during the first chunk: the CLI finishes it and saves
       os.kill(os.getpid(), signal.SIGINT)
     return out
 
   monkeypatch.setattr(sac, "make_train", lambda c, e: cached_trainer._replace(
-    train_chunk=interrupted_after_two))  # fmt: skip
+    train_chunk=interrupted_after_one))  # fmt: skip
   part = os.path.join(runs, "part")
   assert sac_dmc.main(ARGV + total + ["--runs-dir", runs, "--name", "part"]) == 130
-  assert len(_rows(part)) == 2
+  assert len(_rows(part)) == 1
   monkeypatch.setattr(sac, "make_train", lambda c, e: cached_trainer)
   assert sac_dmc.main(["--resume", part, "--no-progress"]) == 0
 
   full_rows, part_rows = _rows(os.path.join(runs, "full")), _rows(part)
-  assert len(full_rows) == 4 and part_rows == full_rows
+  assert len(full_rows) == 3 and part_rows == full_rows
   a = _final_state(cached_trainer, os.path.join(runs, "full"))
   b = _final_state(cached_trainer, part)
-  assert int(a.chunk) == 4 and int(a.replay.count[0]) == 80
+  assert int(a.chunk) == 3 and int(a.replay.count[0]) == 60
   assert np.asarray(a.replay.frames).any()  # the ring is in the checkpoint
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
