@@ -187,13 +187,9 @@ def make_train(cfg: SACConfig, env: envs.Env, compiler_options=None) -> Trainer:
     ts = ts.replace(learner=learner, key=k_next, updates=ts.updates + cfg.updates_per_chunk)
     return ts, metrics
 
-  metric_shapes = None
-
   def train_chunk(ts: TrainState):
-    nonlocal metric_shapes
     ts, stats = collect(ts)
-    if metric_shapes is None:
-      metric_shapes = jax.eval_shape(learn, ts)[1]
+    metric_shapes = jax.eval_shape(learn, ts)[1]  # NaNs of these while the ring fills
     ready = (ts.replay.count[0] * E >= max(cfg.random_transitions, 1)) & (cfg.updates_per_chunk > 0)
     skip = lambda t: (t, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), metric_shapes))
     ts, metrics = jax.lax.cond(ready, learn, skip, ts)
