@@ -60,8 +60,9 @@ class SB3Config:
   total_steps: int = 4_000_000
   success_window: int = 200_000
   # save the model, its optimiser and VecNormalize's statistics into ``checkpoint/`` every this
-  # many updates (0 = never); ``--resume`` continues from there
-  checkpoint_every: int = 0
+  # many updates (0 = never; 25 updates of the paper's 16 x 400 shape = 160k env steps, ~20 min on
+  # one loaded core); ``--resume`` continues from there
+  checkpoint_every: int = 25
 
 
 CHECKPOINT = "checkpoint"
