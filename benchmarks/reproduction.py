@@ -378,9 +378,10 @@ def arm_of(cfg: Dict) -> Optional[str]:
   algo = cfg.get("algo")
   if algo in STATE_ALGOS:
     who = " (SB3)" if algo == "sb3_ppo" else ""
+    reward = " v1 reward" if cfg.get("reward_version", "v3") == "v1" else ""
     return (
       f"state PPO{who} {cfg.get('num_envs')}x{cfg.get('num_steps')}/"
-      f"{cfg.get('minibatch_size')}/{cfg.get('epochs')}"
+      f"{cfg.get('minibatch_size')}/{cfg.get('epochs')}{reward}"
     )
   if algo == "rad":
     arm = "RAD"

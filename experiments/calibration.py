@@ -16,7 +16,9 @@ docs/REPRODUCTION.md fixes the rules this module applies:
 * The recipe is the first shape in ``COST_ORDER`` (GPU seconds per env step, cheapest first)
   that learns every task; if none does, the shape that learns the most tasks (ties: cheaper).
   It is known as soon as no undecided pair could change it.
-  ``SHAPES`` also holds the fast preset's shape, which runs but is not a candidate.
+  ``SHAPES`` also holds the fast preset's shape, which runs but is not a candidate, and e128 on
+  Meta-World v1's reward (``e128v1``, box-close and hammer only: the protocol's v1 check,
+  amendment 3), which is not a candidate either.
 
 ``run`` keeps at most ``--jobs`` state_ppo processes going (lowered priority, one CPU thread
 each), skips finished runs, resumes interrupted ones from their checkpoints, and prints a line
@@ -44,7 +46,12 @@ SHAPES: Dict[str, Tuple[int, int, int, int, bool]] = {
   "fast": (1024, 32, 512, 4, True),  # the fast preset's per-seed shape
   "e128": (128, 32, 512, 4, True),  # the shape of the project's 4M-step pixel runs
   "paper": (16, 400, 64, 8, False),  # the paper's (Keypoint3D's) PPO setting
+  "e128v1": (128, 32, 512, 4, True),  # e128 on Meta-World v1's reward (amendment 3)
 }
+# shapes that train on another reward than v3's (state_ppo --reward-version); never candidates
+REWARD_VERSIONS: Dict[str, str] = {"e128v1": "v1"}
+# the tasks each such shape can run (the v1 rewards ported so far: envs.metaworld.rewards_v1)
+SHAPE_TASKS: Dict[str, Tuple[str, ...]] = {"e128v1": ("box-close", "hammer")}
 # The shapes the recipe is chosen from, cheapest first. The fast shape is out of it (protocol
 # amendment 1): its native state runs need 20-29 GB each, more than a CPU machine here holds.
 COST_ORDER = ("e128", "paper")
@@ -91,7 +98,7 @@ def state_ppo_argv(task: str, shape: str, seed: int, out: str) -> List[str]:
     str(CHECKPOINT_EVERY),
     "--out",
     out,
-  ]
+  ] + (["--reward-version", REWARD_VERSIONS[shape]] if shape in REWARD_VERSIONS else [])
 
 
 # --------------------------------------------------------------------------- reading runs
@@ -389,7 +396,14 @@ def keep(root: str, dest: str, device: str, commit: str, date: str) -> List[str]
 
 
 def all_names(shapes: Sequence[str], tasks: Sequence[str], seeds: Sequence[int]) -> List[str]:
-  return [run_name(t, sh, s) for sh in shapes for t in tasks for s in seeds]
+  """Every (shape, task, seed) run name, less the tasks a shape cannot run (``SHAPE_TASKS``)."""
+  return [
+    run_name(t, sh, s)
+    for sh in shapes
+    for t in tasks
+    if t in SHAPE_TASKS.get(sh, TASKS)
+    for s in seeds
+  ]
 
 
 def _fmt_steps(x: Optional[int]) -> str:

@@ -159,6 +159,18 @@ def test_done_kept_runs_are_copied_in_and_skipped_unfinished_ones_are_not(tmp_pa
   ]
 
 
+def test_the_v1_reward_shape_runs_box_close_and_hammer_only_and_is_no_candidate():
+  argv = cal.state_ppo_argv("hammer", "e128v1", 0, "out")
+  e128 = cal.state_ppo_argv("hammer", "e128", 0, "out")
+  assert argv == e128 + ["--reward-version", "v1"]
+  assert "--reward-version" not in e128
+  assert cal.all_names(["e128v1"], cal.TASKS, [0]) == [
+    "box-close.e128v1.seed0",
+    "hammer.e128v1.seed0",
+  ]
+  assert "e128v1" not in cal.COST_ORDER
+
+
 def test_cli_rejects_unknown_shapes_and_tasks(tmp_path):
   with pytest.raises(SystemExit, match="unknown shape huge"):
     cal.main(["run", str(tmp_path), "--shapes", "huge"])

@@ -484,6 +484,10 @@ def test_arms_from_config():
     )
     == "state PPO 128x32/512/4"
   )
+  state = {"algo": "state_ppo", "num_envs": 128, "num_steps": 32, "minibatch_size": 512}
+  assert rp.arm_of({**state, "epochs": 4, "reward_version": "v1"}) == (
+    "state PPO 128x32/512/4 v1 reward"
+  )
   assert (
     rp.arm_of(
       {"algo": "sb3_ppo", "num_envs": 16, "num_steps": 400, "minibatch_size": 64, "epochs": 8}
