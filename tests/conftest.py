@@ -7,11 +7,21 @@ and float summation order, not what is computed: tests compare against reference
 tolerances, or one program against itself bitwise. MJX-Warp's kernels are Warp's own (not XLA's)
 and are unaffected. Benchmarks and training runs keep XLA's default.
 
-Runs before any test module imports JAX, so the flag is in place when the backend starts, and
-subprocesses started by tests inherit it through the environment.
+Programs compiled more than once in a session (the same tiny training program built by several
+modules, each CLI run a test starts in a subprocess, each pytest-xdist worker's copy of a
+session fixture) are compiled once: JAX's persistent compilation cache is on, in one directory
+per session that xdist's workers and every subprocess share through the environment. A cached
+executable is the one XLA compiled for the same HLO, flags and devices, so it computes exactly
+what a fresh compile would. The directory is removed when the process that made it exits.
+
+Runs before any test module imports JAX, so the flags are in place when the backend starts, and
+subprocesses started by tests inherit them through the environment.
 """
 
+import atexit
 import os
+import shutil
+import tempfile
 
 import pytest
 
@@ -25,6 +35,12 @@ TINY_TOY_RUN = (
 
 if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # else: set by the xdist controller, or by hand
+  _xla_cache = tempfile.mkdtemp(prefix="mfsc-jax-xla-cache-")
+  atexit.register(shutil.rmtree, _xla_cache, ignore_errors=True)
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = _xla_cache
+# programs that compile in under half a second are cheaper to compile again than to store
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 
 @pytest.fixture(scope="session")

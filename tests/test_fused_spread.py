@@ -7,6 +7,7 @@ import os
 
 import jax
 import numpy as np
+import pytest
 
 from experiments import fused_spread
 from mfsc_jax import agent as agent_lib
@@ -24,23 +25,33 @@ def test_unit_spread_is_the_mean_pairwise_cosine_distance():
   assert np.isclose(analysis.unit_spread(np.concatenate([np.eye(7), -np.eye(7)])), 1.0)
 
 
-def test_run_rows_match_the_encoder_computed_stage_by_stage(trained_run, tmp_path):
-  # The CLI on a trained run: one row per seed; each stage checked against the encoder's
-  # modules applied by hand to the same observations (same policy, same key).
-  assert (
-    fused_spread.main([trained_run, "--worlds", "2", "--steps", "3", "--out", str(tmp_path)]) == 0
-  )
-  with open(tmp_path / "fused_spread.csv") as f:
-    rows = list(csv.DictReader(f))
+@pytest.fixture(scope="module")
+def cli_run(trained_run, tmp_path_factory):
+  """The CLI's output on the trained run (2 worlds, 3 steps) and, per seed, its params and the
+  observations the CLI sees (same policy, same key), collected here independently."""
+  out = tmp_path_factory.mktemp("fused_spread")
+  assert fused_spread.main([trained_run, "--worlds", "2", "--steps", "3", "--out", str(out)]) == 0
   config, params, _ = run_io.load_run(trained_run)
-  assert [int(r["seed"]) for r in rows] == list(range(config.num_seeds))
   env = run_io.make_eval_env(config, 2)
-  for r in rows:
-    p = jax.tree.map(lambda x: x[int(r["seed"])], params)
+  seeds = {}
+  for s in range(config.num_seeds):
+    p = jax.tree.map(lambda x, s=s: x[s], params)
     pix, prop = analysis.collect_observations(
       p, config, env, 3, jax.random.PRNGKey(0), deterministic=False
     )
-    pix, prop = pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:])
+    seeds[s] = (p, pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:]))
+  return out, config, env, seeds
+
+
+def test_run_rows_match_the_encoder_computed_stage_by_stage(cli_run):
+  # The CLI on a trained run: one row per seed; each stage checked against the encoder's
+  # modules applied by hand to the same observations (same policy, same key).
+  out, config, _, seeds = cli_run
+  with open(out / "fused_spread.csv") as f:
+    rows = list(csv.DictReader(f))
+  assert [int(r["seed"]) for r in rows] == list(range(config.num_seeds))
+  for r in rows:
+    p, pix, prop = seeds[int(r["seed"])]
     assert int(r["observations"]) == pix.shape[0] == 6
     x, m = agent_lib.network_input(config, pix)
     views = networks.ViewEncoder(agent_lib.encoder_config(config).view).apply(
@@ -125,26 +136,18 @@ def test_relative_shift_is_row_distance_over_the_median_pairwise_distance():
   assert np.isnan(analysis.relative_shift(np.tile(a[:1] * 1e3, (4, 1)), b[:4]))  # all rows equal
 
 
-def test_missing_shift_rows_match_the_heads_with_each_view_masked(trained_run, tmp_path):
+def test_missing_shift_rows_match_the_heads_with_each_view_masked(cli_run):
   """The CLI's missing_shift.csv: one row per seed and view, each the fused state's and the
   policy mean's shift when that view's embedding is the mask token, recomputed here."""
-  assert (
-    fused_spread.main([trained_run, "--worlds", "2", "--steps", "3", "--out", str(tmp_path)]) == 0
-  )
-  with open(tmp_path / "missing_shift.csv") as f:
+  out, config, env, seeds = cli_run
+  with open(out / "missing_shift.csv") as f:
     rows = list(csv.DictReader(f))
-  config, params, _ = run_io.load_run(trained_run)
-  env = run_io.make_eval_env(config, 2)
   views = tuple(env.views)
   assert [(int(r["seed"]), r["view"]) for r in rows] == [
     (s, v) for s in range(config.num_seeds) for v in views
   ]
   for r in rows:
-    p = jax.tree.map(lambda x: x[int(r["seed"])], params)
-    pix, prop = analysis.collect_observations(
-      p, config, env, 3, jax.random.PRNGKey(0), deterministic=False
-    )
-    pix, prop = pix.reshape((-1,) + pix.shape[2:]), prop.reshape((-1,) + prop.shape[2:])
+    p, pix, prop = seeds[int(r["seed"])]
     agent = agent_lib.agent_of(p, config)
     mean, _, _, out = agent_lib.policy_outputs(agent, config, p, pix, prop)
     mask = np.ones(pix.shape[:2], bool)
