@@ -65,3 +65,21 @@ def trained_run(tmp_path_factory):
   ]
   assert ppo_metaworld.main(argv) == 0
   return os.path.join(str(runs), "e2e")
+
+
+# Test files, most CPU time first (CPU seconds of each file alone on a loaded 2-core machine,
+# cold Warp kernel cache); files not named here follow in collection order. pytest-xdist hands
+# whole files to its two workers in this order (its reorder by test count is switched off
+# below), so the long files start first and the short ones fill in at the end: longest first
+# keeps either worker from being left with one long file while the other is idle.
+HEAVIEST_FIRST = ()
+
+
+def pytest_configure(config):
+  if hasattr(config.option, "loadscopereorder"):  # pytest-xdist's --dist loadfile
+    config.option.loadscopereorder = False
+
+
+def pytest_collection_modifyitems(config, items):
+  rank = {path: i for i, path in enumerate(HEAVIEST_FIRST)}
+  items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))

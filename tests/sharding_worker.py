@@ -5,7 +5,8 @@ cannot do any more).
 Trains toy/reach with ``devices=1`` and ``devices=4`` (same total batch: 2 seeds x 8 envs,
 minibatch 32), one chunk each from the same key, then cross-restores checkpoints (saved with 4
 devices -> restored with 1, and vice versa) and, from each checkpoint, trains one more chunk with 1
-and with 4 devices. Prints one JSON line of max differences.
+and with 4 devices. Prints one JSON line of max differences per variant named on the command
+line (each variant's programs are independent of the others').
 """
 
 import json
@@ -103,8 +104,10 @@ def main(variant):
     continued.append(diff(cont[1], cont[4], relative=True))
   # float and int maxima separately (a max over the tuples would hide the other's int diff)
   out["continued"] = [max(c[0] for c in continued), max(c[1] for c in continued)]
+  out["variant"] = variant
   print("RESULT " + json.dumps(out), flush=True)
 
 
 if __name__ == "__main__":
-  main(sys.argv[1] if len(sys.argv) > 1 else "mfsc")
+  for v in sys.argv[1:] or ["mfsc"]:
+    main(v)

@@ -65,6 +65,12 @@ def mfsc2():
   return trainer, state, metrics
 
 
+@pytest.fixture(scope="module")
+def mfsc1():
+  """MFSC, one seed: the tiny config as it is (shared by the tests that need that program)."""
+  return make(tiny())
+
+
 def test_mfsc_trains_with_finite_losses(mfsc2):
   trainer, state, m = mfsc2
   for k in ("loss", "loss_ppo", "loss_fus", "loss_rec", "loss_dyn", "approx_kl", "value_loss"):
@@ -107,9 +113,10 @@ def test_resume_is_bitwise_identical(mfsc2, tmp_path):
   assert leaves_equal(resumed, straight)  # whole state: opt, normaliser, env, keys
 
 
-def test_two_seeds_in_one_program_equal_each_seed_alone(mfsc2):
+def test_two_seeds_in_one_program_equal_each_seed_alone(mfsc2, mfsc1):
   trainer2, state2, m2 = mfsc2
-  trainer1 = make(tiny(num_seeds=1))
+  trainer1 = mfsc1
+  assert trainer1.config.num_seeds == 1
   keys = ppo.seed_keys(KEY, 2)
   for s in range(2):
     alone, m1 = run(trainer1, trainer1.init_from_seed_keys(keys[s : s + 1]), 3)
@@ -178,11 +185,12 @@ def test_mfsc_losses_reach_encoder_and_stop_gradients_hold():
   assert norm(p["predictor"], ppo_) == 0.0 and norm(p["dynamics_model"], ppo_) == 0.0
 
 
-def test_joint_encoder_pass_gives_the_same_losses_and_gradients():
+def test_joint_encoder_pass_gives_the_same_losses_and_gradients(mfsc1):
   # joint_encoder_pass sends the clean and masked minibatch through one encoder call of twice
   # the batch; every layer acts per sample, so losses and gradients equal the two-call path's
   # (up to float summation order in the weight gradients).
-  separate, joint = make(tiny(joint_encoder_pass=False)), make(tiny(joint_encoder_pass=True))
+  separate, joint = make(tiny(joint_encoder_pass=False)), mfsc1
+  assert joint.config.joint_encoder_pass
   state = separate.init(KEY)
   params = jax.tree.map(lambda x: x[0], state.params)
   target = jax.tree.map(lambda x: x[0], state.target_params)
@@ -204,11 +212,12 @@ def test_joint_encoder_pass_gives_the_same_losses_and_gradients():
   assert sum(float(np.abs(a).sum()) for _, a in flat_sep) > 0
 
 
-def test_flatten_optimizer_takes_the_same_steps():
+def test_flatten_optimizer_takes_the_same_steps(mfsc1):
   # flatten_optimizer runs clip + Adam on one concatenated vector (optax.flatten); the global
   # norm and Adam's per-element moments are the same numbers, so two iterations of training
   # land on the same parameters (up to float summation order in the norm).
-  per_leaf, flat = make(tiny()), make(tiny(flatten_optimizer=True))
+  per_leaf, flat = mfsc1, make(tiny(flatten_optimizer=True))
+  assert not per_leaf.config.flatten_optimizer
   s_leaf, m_leaf = run(per_leaf, per_leaf.init(KEY), 2)
   s_flat, m_flat = run(flat, flat.init(KEY), 2)
   assert jax.tree.structure(s_flat.params) == jax.tree.structure(s_leaf.params)

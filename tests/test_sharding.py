@@ -48,19 +48,35 @@ def _env(devices=None):
   return dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT, XLA_FLAGS=" ".join(flags))
 
 
-@pytest.mark.parametrize("variant", ["mfsc", "mfsc+episode-dropout"])
-def test_sharded_equals_one_device_and_checkpoints_cross_restore(variant):
+VARIANTS = ("mfsc", "mfsc+episode-dropout")
+
+
+@pytest.fixture(scope="module")
+def sharded_results():
+  """Both variants from one worker process (one start of JAX on 4 devices): variant -> its RESULT
+  line, or the worker's output where it failed."""
   proc = subprocess.run(
-    [sys.executable, "-m", "tests.sharding_worker", variant],
+    [sys.executable, "-m", "tests.sharding_worker", *VARIANTS],
     cwd=ROOT,
     capture_output=True,
     text=True,
-    timeout=300,
+    timeout=600,
     env=_env(devices=4),
   )
-  lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
-  assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
-  r = json.loads(lines[-1][len("RESULT ") :])
+  results = [
+    json.loads(line[len("RESULT ") :])
+    for line in proc.stdout.splitlines()
+    if line.startswith("RESULT ")
+  ]
+  got = {r["variant"]: r for r in results if proc.returncode == 0}
+  return got, proc.stdout[-3000:] + proc.stderr[-3000:]
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_sharded_equals_one_device_and_checkpoints_cross_restore(variant, sharded_results):
+  got, output = sharded_results
+  assert variant in got, output
+  r = got[variant]
   assert r["init"] == [0.0, 0]
   assert r["chunk"][0] <= TOL and r["chunk"][1] == 0, r
   assert r["epochs"] == 2.0  # updates really ran
@@ -99,6 +115,8 @@ def _free_port():
 
 def test_two_processes_agree(tmp_path):
   port = _free_port()
+  # each process compiles its own program, as a multi-host run's do (no shared XLA cache)
+  env = {k: v for k, v in _env().items() if k != "JAX_COMPILATION_CACHE_DIR"}
   procs = []
   for i in range(2):
     cmd = [
@@ -137,7 +155,7 @@ def test_two_processes_agree(tmp_path):
     ]
     procs.append(
       subprocess.Popen(
-        cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
       )
     )
   outs = []
