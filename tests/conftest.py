@@ -67,12 +67,34 @@ def trained_run(tmp_path_factory):
   return os.path.join(str(runs), "e2e")
 
 
-# Test files, most CPU time first (CPU seconds of each file alone on a loaded 2-core machine,
-# cold Warp kernel cache); files not named here follow in collection order. pytest-xdist hands
-# whole files to its two workers in this order (its reorder by test count is switched off
-# below), so the long files start first and the short ones fill in at the end: longest first
-# keeps either worker from being left with one long file while the other is idle.
-HEAVIEST_FIRST = ()
+# Test files, most CPU time first (each file alone with --durations, cold Warp kernel cache, on a
+# 2-core machine; the order matters, not the seconds); files not named here follow in collection
+# order. pytest-xdist hands whole files (--dist loadfile) to its two workers in this order once
+# its own reorder by number of tests is off (below): the long files start first and the short
+# ones fill in at the end, so neither worker is left running one long file while the other
+# idles. Files that build the same Meta-World model also start apart in time this way, and the
+# later one loads the Warp kernels the earlier one compiled from the shared kernel cache.
+HEAVIEST_FIRST = (
+  "tests/test_ppo.py",
+  "tests/test_metaworld_env.py",
+  "tests/test_evaluate.py",
+  "tests/test_render.py",
+  "tests/test_dtype_drift.py",
+  "tests/test_equality_guard.py",
+  "tests/test_sharding.py",
+  "ops/tests/test_gpu_campaign.py",
+  "tests/test_rewards_v1.py",
+  "tests/test_checkpoint.py",
+  "tests/test_ant.py",
+  "tests/test_experiments_cli.py",
+  "tests/test_fused_spread.py",
+  "tests/test_state_ppo.py",
+  "tests/test_calibration.py",
+  "tests/test_conventional.py",
+  "tests/test_networks.py",
+  "tests/test_metaworld_rewards.py",
+  "tests/test_conv_ceiling.py",
+)
 
 
 def pytest_configure(config):
