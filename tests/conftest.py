@@ -1,4 +1,5 @@
-"""Test-session setup: XLA's CPU backend compiles at its cheapest optimisation level.
+"""Test-session setup: XLA's CPU backend compiles at its cheapest optimisation level, each program
+once per session, and pytest-xdist starts the longest test files first.
 
 The suite is compile-bound: each tiny training program is compiled once and run for a few
 iterations, so XLA's optimisation passes cost more than they save. Level 0 took
@@ -12,7 +13,9 @@ modules, each CLI run a test starts in a subprocess, each pytest-xdist worker's 
 session fixture) are compiled once: JAX's persistent compilation cache is on, in one directory
 per session that xdist's workers and every subprocess share through the environment. A cached
 executable is the one XLA compiled for the same HLO, flags and devices, so it computes exactly
-what a fresh compile would. The directory is removed when the process that made it exits.
+what a fresh compile would. Programs that call MJX-Warp are found again only by a process that
+traced them the same way (Warp numbers its FFI calls per process, and the numbers are in the HLO).
+The directory is removed when the process that made it exits.
 
 Runs before any test module imports JAX, so the flags are in place when the backend starts, and
 subprocesses started by tests inherit them through the environment.
