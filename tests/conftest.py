@@ -79,12 +79,12 @@ def trained_run(tmp_path_factory):
 # later one loads the Warp kernels the earlier one compiled from the shared kernel cache.
 HEAVIEST_FIRST = (
   "tests/test_ppo.py",
+  "tests/test_sharding.py",
   "tests/test_equality_guard.py",
   "tests/test_metaworld_env.py",
   "tests/test_evaluate.py",
   "tests/test_render.py",
   "tests/test_dtype_drift.py",
-  "tests/test_sharding.py",
   "ops/tests/test_gpu_campaign.py",
   "tests/test_rewards_v1.py",
   "tests/test_checkpoint.py",
