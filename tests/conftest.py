@@ -92,6 +92,7 @@ HEAVIEST_FIRST = (
   "tests/test_experiments_cli.py",
   "tests/test_fused_spread.py",
   "tests/test_state_ppo.py",
+  "tests/test_profile_summary.py",
   "tests/test_calibration.py",
   "tests/test_conventional.py",
   "tests/test_networks.py",
