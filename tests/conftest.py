@@ -80,8 +80,8 @@ def trained_run(tmp_path_factory):
 HEAVIEST_FIRST = (
   "tests/test_ppo.py",
   "tests/test_sharding.py",
-  "tests/test_equality_guard.py",
   "tests/test_metaworld_env.py",
+  "tests/test_equality_guard.py",
   "tests/test_evaluate.py",
   "tests/test_render.py",
   "tests/test_dtype_drift.py",
