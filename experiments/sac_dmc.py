@@ -1,4 +1,4 @@
-"""MFSC-SAC and DrQ-style SAC on the DeepMind Control Suite from pixels.
+"""MFSC-SAC and DrQ-style SAC on the DeepMind Control Suite from pixels (one camera).
 
   python -m experiments.sac_dmc --task cheetah-run --algo mfsc --seeds 4
   python -m experiments.sac_dmc --task cheetah-run --algo sac --seeds 4      # the baseline
@@ -6,40 +6,48 @@
   python -m experiments.sac_dmc --resume runs/<name>
   python -m experiments.plot curves runs/<name> runs/<other> --out figures/
 
-A step is one env step (agent decision; the env repeats the action inside it). Every config
-field of ``mfsc_jax.sac_config.SACConfig`` has a flag (``--updates-per-step 8``) and
-``--set field=value``; the update-to-data ratio (updates per transition, per seed) is printed
-and logged (``utd``).
+Steps: an agent step is one env.step (one decision); a dmc env repeats the action inside it
+for action_repeat simulator (control) steps. total_timesteps and the logged env_steps count
+agent steps per seed; the logged sim_steps (= env_steps x action_repeat) count simulator
+steps, the unit of the paper's / DrQ's DMC "500k / 1M steps". Every config field of
+mfsc_jax.sac_config.SACConfig has a flag (--updates-per-step 8) and --set field=value; the
+update-to-data ratio (updates per transition, per seed) is printed and logged (utd).
 
-Run directory ``runs/<name>/`` as ``experiments.ppo_metaworld``'s: ``config.json``,
-``metrics.csv`` (one row per chunk and seed), ``tb/``, ``checkpoints/`` (the whole train
-state, replay ring included: every ``checkpoint_every`` chunks, at the end, and on Ctrl-C).
-``--resume`` continues from the latest checkpoint with the saved config (only
-total_timesteps, checkpoint_every, keep_checkpoints may change).
+Run directory runs/<name>/ as experiments.ppo_metaworld's: config.json, metrics.csv (one row
+per chunk and seed), tb/, checkpoints/ (the whole train state, replay ring included: every
+checkpoint_every chunks, at the end, and on a signal). --resume continues from the newest
+intact checkpoint (--resume-step N: that one) with the saved config (only total_timesteps,
+checkpoint_every, keep_checkpoints may change). Signals: experiments/interrupts.py (the first
+stops after the running chunk and saves, exit 130; a second quits at once).
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import datetime
-import json
-import os
-import signal
 import sys
-import time
-from typing import Any, Dict, Optional, Sequence, Tuple
 
-import jax
-import numpy as np
-from tqdm import tqdm
+from experiments import interrupts
 
-import envs
-from experiments import common
-from mfsc_jax import checkpoint as ckpt_lib
-from mfsc_jax import sac_config
-from mfsc_jax.config import ConfigError
-from mfsc_jax.sac_config import SACConfig
+if __name__ == "__main__":  # before jax is imported: a signal during start-up is handled too
+  interrupts.install()
+
+import argparse  # noqa: E402
+import datetime  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import shutil  # noqa: E402
+import time  # noqa: E402
+from typing import Any, Dict, Optional, Sequence, Tuple  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import envs  # noqa: E402
+from experiments import common  # noqa: E402
+from mfsc_jax import checkpoint as ckpt_lib  # noqa: E402
+from mfsc_jax import sac_config  # noqa: E402
+from mfsc_jax.config import ConfigError  # noqa: E402
+from mfsc_jax.sac_config import SACConfig  # noqa: E402
 
 PROG = "python -m experiments.sac_dmc"
 EXPERIMENT = common.Experiment(
@@ -48,58 +56,72 @@ EXPERIMENT = common.Experiment(
   default_task="cheetah-run",
   default_preset="paper",
   description=__doc__,
+  task_family="dmc",
 )
-_FIELDS = {f.name: f for f in dataclasses.fields(SACConfig)}
+
+
+def _preset(name: str) -> Dict[str, Any]:
+  return {**sac_config.PRESETS[name]}
 
 
 def build_parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(
+  p = common.Parser(
     prog=PROG,
+    usage="%(prog)s [--task TASK | --env ENV] [--algo ALGO] [--preset PRESET] [options]\n"
+    "       [--<config-field> VALUE ...]   (every option and config field below)",
     description=__doc__,
     formatter_class=argparse.RawDescriptionHelpFormatter,
-    epilog="Every SACConfig field also has a flag (--num-envs 16) and --set field=value.",
+    epilog_fn=common._tasks_epilog(EXPERIMENT),
   )
   p.add_argument("--task", default=None, help="task, env 'dmc/<task>' (default cheetah-run)")
   p.add_argument("--env", default=None, help="full env name instead of --task (toy/reach)")
-  p.add_argument("--algo", default=None, choices=sac_config.ALGOS)
-  p.add_argument("--preset", default="paper", choices=tuple(sac_config.PRESETS))
+  p.add_argument("--algo", default=None, choices=sac_config.ALGOS, help="algorithm (default mfsc)")
+  p.add_argument(
+    "--preset",
+    default="paper",
+    choices=tuple(sac_config.PRESETS),
+    help="starting values of the config (default paper; tiny: a CPU demo on toy/reach)",
+  )
   p.add_argument("--seeds", type=int, default=None, help="agents trained in one program")
-  p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
-  p.add_argument("--name", default=None, help="run name (runs/<name>)")
-  p.add_argument("--runs-dir", default="runs")
-  p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue runs/<name>")
+  p.add_argument(
+    "--set", action="append", default=[], metavar="FIELD=VALUE", help="any config field"
+  )
+  p.add_argument("--name", default=None, help="run name: the run directory is <runs-dir>/<name>")
+  p.add_argument("--runs-dir", default="runs", help="where run directories go (default runs)")
+  p.add_argument(
+    "--resume",
+    default=None,
+    metavar="RUN_DIR",
+    help="continue a run from its newest intact checkpoint, with its saved config",
+  )
+  p.add_argument(
+    "--resume-step",
+    type=int,
+    default=None,
+    metavar="N",
+    help="with --resume: continue from the checkpoint of chunk N",
+  )
   p.add_argument("--dry-run", action="store_true", help="resolve, validate, print; no training")
   p.add_argument(
     "--compile-cache",
     default=os.environ.get("MFSC_COMPILE_CACHE", ""),
     help="JAX persistent compilation cache directory ('' = off)",
   )
-  p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
-  docs = sac_config.field_docs()
-  for name, f in _FIELDS.items():
-    flag = "--" + name.replace("_", "-")
-    if flag in p._option_string_actions:  # --env, --algo above
-      continue
-    p.add_argument(flag, dest=f"field__{name}", default=None, metavar=str(f.type).upper(),
-                   help=docs.get(name, f"config field {name}"))  # fmt: skip
+  p.add_argument("--no-progress", action="store_true", help="no tqdm bar: one line per chunk")
+  common.add_config_flags(
+    p,
+    SACConfig,
+    _preset("paper"),
+    presets={k: _preset(k) for k in sac_config.PRESETS if k != "paper"},
+    title="config fields (defaults: --preset paper; also --set field=value)",
+  )
   return p
 
 
 def resolve_config(args) -> Tuple[SACConfig, Tuple[str, ...]]:
   """Preset + flags -> (config, the fields set explicitly)."""
-  explicit: Dict[str, Any] = {}
-  for item in args.set:
-    if "=" not in item:
-      raise ConfigError(f"--set expects FIELD=VALUE, got {item!r}")
-    name, text = item.split("=", 1)
-    name = name.strip().replace("-", "_")
-    if name not in _FIELDS:
-      raise ConfigError(f"unknown config field {name!r}; valid fields: {', '.join(_FIELDS)}")
-    explicit[name] = common._parse_value(_FIELDS[name], text)
-  for name, f in _FIELDS.items():
-    text = getattr(args, f"field__{name}", None)
-    if text is not None:
-      explicit[name] = common._parse_value(f, text)
+  explicit: Dict[str, Any] = common.parse_set(args.set, SACConfig)
+  explicit.update(common.config_flags(args, SACConfig))
   if args.algo is not None:
     explicit["algo"] = args.algo
   if args.seeds is not None:
@@ -110,22 +132,54 @@ def resolve_config(args) -> Tuple[SACConfig, Tuple[str, ...]]:
     explicit["env"] = args.env
   elif args.task is not None:
     explicit["env"] = EXPERIMENT.env_prefix + args.task
-  values = {**sac_config.PRESETS[args.preset], **explicit}
+  values = {**_preset(args.preset), **explicit}
+  if values.get("env", "").startswith("dmc/") and "camera" not in explicit:
+    values["camera"] = None  # a preset's toy camera: a dmc env renders its camera 0
   return SACConfig(**values), tuple(explicit)
 
 
 def describe(cfg: SACConfig) -> str:
+  ar = sac_config.action_repeat(cfg)
   return (
-    f"{cfg.num_chunks} chunks x {cfg.steps_per_chunk} env steps per seed "
-    f"({cfg.num_envs} worlds x {cfg.chunk_steps} steps) x {cfg.num_seeds} seeds; "
+    f"{cfg.num_chunks} chunks x {cfg.steps_per_chunk} agent steps per seed "
+    f"({cfg.num_envs} worlds x {cfg.chunk_steps} steps; x action repeat {ar} = "
+    f"{cfg.num_chunks * cfg.steps_per_chunk * ar} simulator steps) x {cfg.num_seeds} seeds; "
     f"{cfg.updates_per_chunk} updates of {cfg.batch_size} per chunk: "
     f"update-to-data ratio {cfg.utd:g}"
   )
 
 
+def cpu_warning(cfg: SACConfig) -> Optional[str]:
+  """One line for a run on the CPU backend (None on an accelerator)."""
+  if jax.default_backend() != "cpu":
+    return None
+  if cfg.env.startswith("toy/"):
+    return common.CPU_WARNING.format(
+      speed="100", what=f"{cfg.env} at the tiny preset's sizes", pointer="--preset tiny"
+    )
+  return common.CPU_WARNING.format(
+    speed="a few",
+    what=f"{cfg.env} from pixels (MJX physics + ray-traced frames; days per 100k)",
+    pointer="for a quick CPU run use --env toy/reach --preset tiny",
+  )
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
-  args = build_parser().parse_args(argv)  # argparse: bad choices -> usage + error, exit 2
+  own = interrupts.current() is None  # the __main__ block installs it before jax
+  intr = interrupts.install()
   try:
+    return _main(argv, intr)
+  finally:
+    if own:
+      interrupts.release()
+
+
+def _main(argv, intr: interrupts.Interrupts) -> int:
+  args = build_parser().parse_args(argv)  # bad flags / choices: one error line, exit 2
+  intr.ensure_handlers()
+  try:
+    if args.resume_step is not None and not args.resume:
+      raise ConfigError("--resume-step needs --resume RUN_DIR")
     cfg, explicit = resolve_config(args)
     if args.resume:
       run_dir = args.resume.rstrip("/")
@@ -143,8 +197,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
       cfg = saved.replace(
         **{k: getattr(cfg, k) for k in explicit if k in sac_config.RESUME_MUTABLE}
       )
+      steps = common._steps(run_dir)
+      if args.resume_step is not None and args.resume_step not in steps:
+        raise ConfigError(
+          f"--resume-step {args.resume_step}: no such checkpoint in {run_dir}/checkpoints "
+          f"(steps: {', '.join(map(str, steps)) or 'none'})"
+        )
+      if not steps:
+        raise ConfigError(f"--resume {run_dir}: no checkpoint in {run_dir}/checkpoints")
     sac_config.validate(cfg, explicit)
-    common.check_env(EXPERIMENT, cfg)
+    common.check_env(EXPERIMENT, cfg, task=None if args.resume else args.task)
     if args.resume is None:
       name = args.name or "{}-{}-{}-{}".format(
         cfg.env.replace("/", "_"),
@@ -161,13 +223,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   print(describe(cfg), flush=True)
   if args.dry_run:
     return 0
+  warning = cpu_warning(cfg)
+  if warning:
+    print(warning, file=sys.stderr, flush=True)
   try:
-    return _run(args, cfg, run_dir, resume=args.resume is not None)
+    return _run(args, cfg, run_dir, resume=args.resume is not None, intr=intr)
   except ConfigError as e:
     return common._error(PROG, str(e))
 
 
-def _run(args, cfg: SACConfig, run_dir: str, resume: bool) -> int:
+def _run(args, cfg: SACConfig, run_dir: str, resume: bool, intr: interrupts.Interrupts) -> int:
   if args.compile_cache:
     jax.config.update("jax_compilation_cache_dir", args.compile_cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
@@ -179,19 +244,38 @@ def _run(args, cfg: SACConfig, run_dir: str, resume: bool) -> int:
   except (TypeError, ValueError) as e:
     opts = sac_config.env_options(cfg)
     raise ConfigError(f"cannot train on env {cfg.env!r} with {opts}: {e}") from None
-  os.makedirs(run_dir, exist_ok=True)
-  if not resume:
+  intr.ensure_handlers()  # after the env family's imports
+  if not resume:  # the run directory only once the env and learner could be built
+    created = not os.path.exists(run_dir)
+    os.makedirs(run_dir, exist_ok=True)
+    if created:  # stopped before the first checkpoint: the name stays free
+      intr.on_exit_now.append(lambda: shutil.rmtree(run_dir, ignore_errors=True))
     sac_config.save_run_config(run_dir, cfg, env.views, sys.argv, args.preset)
   key = jax.random.PRNGKey(cfg.seed)
   ckpt = ckpt_lib.Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.keep_checkpoints)
   host: Dict[str, Any] = {"wall_time": 0.0}
   if resume:
-    if ckpt.latest_step() is None:
-      raise ConfigError(f"--resume {run_dir}: no checkpoint in {run_dir}/checkpoints")
-    state, host = ckpt.restore(
-      jax.eval_shape(trainer.init, key), scratch=envs.is_scratch_leaf, added=envs.is_added_leaf
-    )
+    try:
+      state, host, step, skipped = ckpt.restore_newest(
+        jax.eval_shape(trainer.init, key),
+        step=args.resume_step,
+        scratch=envs.is_scratch_leaf,
+        added=envs.is_added_leaf,
+      )
+    except (FileNotFoundError, ValueError) as e:  # damaged, or another config's checkpoint
+      ckpt.close()
+      raise ConfigError(f"--resume {run_dir}: {e}") from None
+    newer = [s for s in ckpt.all_steps() if s > step]
+    if newer:  # a resumed run writes these steps again: out of its way
+      aside = ckpt.set_aside(newer)
+      print(
+        f"resume: skipped {'; '.join(skipped) or ', '.join(f'step {s}' for s in newer)} "
+        f"(moved to {aside}); resuming from chunk {step}",
+        file=sys.stderr,
+        flush=True,
+      )
     print(f"resumed from chunk {int(state.chunk)}", flush=True)
+    intr.checkpoint_done(int(state.chunk))
   else:
     state = trainer.init(key)
   log = common.MetricsLog(run_dir, cfg.num_seeds)
@@ -199,21 +283,8 @@ def _run(args, cfg: SACConfig, run_dir: str, resume: bool) -> int:
   if resume:
     log.truncate_after(chunk)
 
-  interrupted = {"flag": False}
-
-  def on_sigint(signum, frame):
-    if interrupted["flag"]:
-      raise KeyboardInterrupt
-    interrupted["flag"] = True
-    print(
-      "\ninterrupt: finishing the current chunk, then saving a checkpoint "
-      "(Ctrl-C again to abort without saving)",
-      file=sys.stderr,
-      flush=True,
-    )
-
-  old_handler = signal.signal(signal.SIGINT, on_sigint)
   per_chunk = cfg.steps_per_chunk
+  repeat = sac_config.action_repeat(cfg)
   bar = None
   if not args.no_progress:
     bar = tqdm(
@@ -221,48 +292,72 @@ def _run(args, cfg: SACConfig, run_dir: str, resume: bool) -> int:
       initial=chunk * per_chunk,
       unit="step",
       unit_scale=True,
-      desc="env steps/seed",
+      desc="agent steps/seed",
       dynamic_ncols=True,
     )
+  say = (lambda msg: tqdm.write(msg, file=sys.stderr)) if bar is not None else common._stderr
   wall0, t_start = float(host.get("wall_time", 0.0)), time.time()
 
   def save(c):
+    intr.enter("checkpoint")
     wall = wall0 + time.time() - t_start
-    ckpt.save(c, state, host={"wall_time": wall, "env_steps": c * per_chunk})
+    host = {"wall_time": wall, "env_steps": c * per_chunk, "sim_steps": c * per_chunk * repeat}
+    ckpt.save(c, state, host=host, wait=False)
+    ckpt.wait_written()
+    intr.hold("checkpoint")
+    ckpt.wait()
+    intr.checkpoint_done(c)
 
-  last_ckpt, code = chunk, 0
+  last_ckpt, code, first = chunk, 0, True
   try:
-    while chunk < cfg.num_chunks and not interrupted["flag"]:
+    while chunk < cfg.num_chunks and not intr.requested.is_set():
+      if first:
+        say("compiling the training program, then running its first chunk (minutes on CPU)")
+        intr.enter("compile")
+        intr.hold("compile")
+      else:
+        intr.enter("chunk", iteration=chunk + 1)
       t0 = time.time()
       state, metrics = trainer.train_chunk(state)
       metrics = jax.tree.map(np.asarray, metrics)  # blocks until the chunk is done
       dt = time.time() - t0
+      if not first:
+        intr.chunk_done()
+      intr.enter("host")
       chunk += 1
       sps = per_chunk * cfg.num_seeds / dt
       metrics["updates_per_s"] = np.full((cfg.num_seeds,), cfg.updates_per_chunk / dt)
+      metrics["sim_steps"] = np.full((cfg.num_seeds,), chunk * per_chunk * repeat)
       log.write(chunk, chunk * per_chunk, sps, wall0 + time.time() - t_start, metrics)
+      ret = metrics["episode_return"]
+      post = {"sps": f"{sps:,.0f}", "utd": f"{cfg.utd:g}"}
+      if np.any(~np.isnan(ret)):
+        post["ret"] = f"{np.nanmean(ret):.1f}"
+      if np.any(~np.isnan(metrics["alpha"])):
+        post["alpha"] = f"{np.nanmean(metrics['alpha']):.3f}"
       if bar is not None:
-        ret = metrics["episode_return"]
-        post = {"sps": f"{sps:,.0f}", "utd": f"{cfg.utd:g}"}
-        if np.any(~np.isnan(ret)):
-          post["ret"] = f"{np.nanmean(ret):.1f}"
-        if np.any(~np.isnan(metrics["alpha"])):
-          post["alpha"] = f"{np.nanmean(metrics['alpha']):.3f}"
         bar.set_postfix(post, refresh=False)
         bar.update(per_chunk)
+      else:
+        say(
+          f"chunk {chunk}/{cfg.num_chunks} ({chunk * per_chunk} agent steps = "
+          f"{chunk * per_chunk * repeat} simulator steps per seed, {dt:.1f} s"
+          f"{' incl. compile' if first else ''}): " + ", ".join(f"{k} {v}" for k, v in post.items())
+        )
+      first = False
       if cfg.checkpoint_every and chunk - last_ckpt >= cfg.checkpoint_every:
         save(chunk)
         last_ckpt = chunk
-    save(chunk)
-    if interrupted["flag"] and chunk < cfg.num_chunks:
-      print(
+    if chunk not in ckpt.all_steps():
+      save(chunk)
+    intr.enter("done")
+    if intr.requested.is_set() and chunk < cfg.num_chunks:
+      say(
         f"saved checkpoint at chunk {chunk} in {run_dir}/checkpoints; "
-        f"continue with --resume {run_dir}",
-        file=sys.stderr,
+        f"continue with --resume {run_dir}"
       )
-      code = 130
+      code = interrupts.EXIT_CODE
   finally:
-    signal.signal(signal.SIGINT, old_handler)
     if bar is not None:
       bar.close()
     log.close()

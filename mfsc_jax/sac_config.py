@@ -5,10 +5,11 @@ is silent the values are DrQ's (Kostrikov et al. 2020): Q / actor MLPs of 2 x 10
 bounded to [-10, 2], the temperature's Adam with beta1 = 0.5, random shifts of +-4 px
 (edge-padded), 1000 random-action transitions before learning, target entropy ``-A``.
 
-Steps: one env step (``env.step``) is one agent decision; action repeat happens inside the
-env, so a DMC env step is ``action_repeat`` control steps of the suite. ``total_timesteps`` and
-every logged ``env_steps`` count agent decisions per seed (multiply by the task's action
-repeat for the frames DrQ / the paper's "1M steps" count).
+Steps: one agent step (``env.step``) is one decision; action repeat happens inside the env, so
+a DMC agent step is ``action_repeat`` simulator (control) steps of the suite. The paper's /
+DrQ's DMC "steps" (500k, 1M) are simulator steps. ``total_timesteps``, ``random_transitions``,
+``episode_length`` and the logged ``env_steps`` count agent steps per seed; the logged
+``sim_steps`` = ``env_steps * action_repeat`` (:func:`action_repeat`) counts simulator steps.
 
 Parallel worlds and updates: ``num_envs`` worlds per seed step together; after every
 ``chunk_steps`` batched steps (``num_envs * chunk_steps`` transitions per seed) the learner runs
@@ -29,6 +30,7 @@ import math
 import os
 from typing import Any, Dict, Optional, Tuple
 
+from mfsc_jax import fields
 from mfsc_jax.config import ConfigError
 
 ALGOS = ("mfsc", "sac")
@@ -37,121 +39,144 @@ DTYPES = ("float32", "bfloat16")
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
-  """Every option of a SAC run (``python -m experiments.sac_dmc --<field-name> VALUE``).
-
-  Attributes:
-    env: registry name (``dmc/<task>``; ``toy/reach`` for CPU demos and tests).
-    algo: ``mfsc`` (MFSC's losses on the critic's encoder, ``num_views`` frame-stack views)
-      or ``sac`` (DrQ-style: random shifts only, the newest view alone through the same
-      encoder, its fusion the identity over one view).
-    num_seeds: agents trained in one program (their worlds folded into one env batch).
-    seed: base PRNG seed; seed ``s`` of a program uses ``fold_in(PRNGKey(seed), s)``.
-    camera: the env view to read (None: the env's only view; toy/reach: ``view1``).
-    episode_length: env time limit in env steps (None: the env's default).
-    image_size: rendered frame size H = W (pixels; 84 as DrQ / CURL).
-    num_envs: worlds per seed stepping together.
-    chunk_steps: batched env steps per compiled chunk (then the chunk's updates).
-    updates_per_step: gradient updates per batched env step; ``chunk_steps *
-      updates_per_step`` must be whole.
-    total_timesteps: env steps (agent decisions) per seed.
-    random_transitions: transitions per seed collected with uniform random actions before
-      the first update (DrQ: 1000).
-    buffer_size: replay capacity in transitions per seed (split evenly over its worlds).
-    batch_size: transitions per gradient update.
-    frame_stack: frames per view, newest last in channels.
-    num_views: MFSC's "views": the stacked observations at t - num_views + 1 .. t.
-    gamma: discount.
-    critic_tau: soft-update rate of the target critic (encoder + Q heads).
-    target_update_every: updates between target-critic soft updates.
-    actor_update_every: updates between actor (and temperature) updates.
-    init_temperature: initial entropy temperature alpha.
-    lr: Adam learning rate of the critic (with its encoder) and the actor.
-    temperature_lr: Adam learning rate of log alpha.
-    temperature_beta1: Adam beta1 of log alpha.
-    latent_dim: state representation size d.
-    cnn_channels: feature maps per conv layer of the view CNN.
-    cnn_layers: conv layers (the first with stride 2).
-    fusion_layers: self-attention fusion blocks (mfsc).
-    fusion_heads: attention heads (must divide latent_dim).
-    hidden_dim: width of the Q and actor MLPs.
-    hidden_layers: hidden layers of the Q and actor MLPs.
-    log_std_min: lower bound of the actor's log-std.
-    log_std_max: upper bound of the actor's log-std.
-    shift_pad: random-shift augmentation: pad by this many pixels (edge) and crop back.
-    representation_lr: Adam learning rate of the representation step (encoder, prediction
-      head, dynamics ensemble; mfsc).
-    mfsc_coef: weight lambda of ``L_mfsc`` against ``L_dyn`` in the representation step.
-    fus_coef: weight of the fusion (bisimulation) loss in ``L_mfsc``.
-    rec_coef: weight of the masked latent reconstruction loss in ``L_mfsc``.
-    bisim: train with L_fus (False: the w/o-Bis ablation).
-    mlr: train with L_rec (False: w/o MLR).
-    dyn: train the dynamics ensemble with L_dyn.
-    dyn_members: dynamics models in the ensemble.
-    mask_ratio: fraction of the 12 x 12 cube patches masked (shared by all views of a row).
-    mask_grid: patches per side of the cube mask.
-    view_dropout: probability that a view of the masked branch becomes the mask token.
-    normalize_rewards: L_fus reads rewards divided by the running std of the discounted
-      return (the critic always reads raw rewards).
-    compute_dtype: convs / matmuls dtype of the encoder (params float32).
-    checkpoint_every: chunks between checkpoints (0: only at the end and on Ctrl-C).
-    keep_checkpoints: checkpoints kept (each holds the replay buffer).
-  """
+  """Every option of a SAC run (``python -m experiments.sac_dmc --<field-name> VALUE``); each
+  field's meaning, unit and valid values are declared with it (``--help`` prints them)."""
 
   # ---- experiment
-  env: str = "dmc/cheetah-run"
-  algo: str = "mfsc"
-  num_seeds: int = 1
-  seed: int = 0
-  camera: Optional[str] = None
-  episode_length: Optional[int] = None
-  image_size: int = 84
+  env: str = fields.field(
+    "dmc/cheetah-run", "registry name (dmc/<task>; toy/reach for CPU demos and tests)"
+  )
+  algo: str = fields.field(
+    "mfsc",
+    "mfsc: MFSC's losses on the critic's encoder over num_views frame-stack views; sac: "
+    "DrQ-style, random shifts only, the newest view alone",
+    choices=ALGOS,
+  )
+  num_seeds: int = fields.field(1, "agents trained in one program", unit="seeds", ge=1)
+  seed: int = fields.field(0, "base PRNG seed; seed s of a program uses fold_in(PRNGKey(seed), s)")
+  camera: Optional[str] = fields.field(
+    None, "the env view to read (toy/reach: view1)", none="the env's only view (dmc: camera 0)"
+  )
+  action_repeat: Optional[int] = fields.field(
+    None,
+    "simulator (control) steps per agent step, inside the env (dmc only)",
+    unit="control steps",
+    ge=1,
+    none="the task's benchmark value (cartpole 8, cheetah / reacher / ball_in_cup 4, "
+    "finger / walker 2)",
+  )
+  episode_length: Optional[int] = fields.field(
+    None,
+    "env time limit",
+    unit="agent steps",
+    ge=2,
+    none="the env's default (dmc: 1000 control steps)",
+  )
+  image_size: int = fields.field(
+    84, "rendered frame size H = W (84 as DrQ / CURL)", unit="px", ge=1
+  )
   # ---- data collection and update schedule
-  num_envs: int = 8
-  chunk_steps: int = 125
-  updates_per_step: float = 8.0
-  total_timesteps: int = 500_000
-  random_transitions: int = 1000
+  num_envs: int = fields.field(8, "worlds per seed stepping together", unit="worlds", ge=1)
+  chunk_steps: int = fields.field(
+    125, "batched agent steps per compiled chunk (then the chunk's updates)", unit="steps", ge=1
+  )
+  updates_per_step: float = fields.field(
+    8.0,
+    "gradient updates per batched agent step (chunk_steps * updates_per_step must be whole; "
+    "update-to-data ratio = updates_per_step / num_envs)",
+    unit="updates",
+    ge=0,
+  )
+  total_timesteps: int = fields.field(
+    500_000,
+    "training length (x action_repeat = simulator steps, the paper's / DrQ's 'steps')",
+    unit="agent steps per seed",
+    ge=1,
+  )
+  random_transitions: int = fields.field(
+    1000,
+    "transitions collected with uniform random actions before the first update (DrQ: 1000)",
+    unit="agent steps per seed",
+    ge=0,
+  )
   # ---- SAC (paper's table)
-  buffer_size: int = 100_000
-  batch_size: int = 128
-  frame_stack: int = 3
-  num_views: int = 4
-  gamma: float = 0.99
-  critic_tau: float = 0.01
-  target_update_every: int = 2
-  actor_update_every: int = 2
-  init_temperature: float = 0.1
-  lr: float = 2e-4
-  temperature_lr: float = 1e-4
-  temperature_beta1: float = 0.5
+  buffer_size: int = fields.field(
+    100_000, "replay capacity (split evenly over the worlds)", unit="transitions per seed", ge=1
+  )
+  batch_size: int = fields.field(128, "transitions per gradient update", unit="transitions", ge=1)
+  frame_stack: int = fields.field(
+    3, "frames per view, newest last in channels", unit="frames", ge=1
+  )
+  num_views: int = fields.field(
+    4, "MFSC's views: the stacked observations at t - num_views + 1 .. t", unit="views", ge=1
+  )
+  gamma: float = fields.field(0.99, "discount", ge=0, le=1)
+  critic_tau: float = fields.field(
+    0.01, "soft-update rate of the target critic (encoder + Q heads)", gt=0, le=1
+  )
+  target_update_every: int = fields.field(
+    2, "updates between target-critic soft updates", unit="updates", ge=1
+  )
+  actor_update_every: int = fields.field(
+    2, "updates between actor (and temperature) updates", unit="updates", ge=1
+  )
+  init_temperature: float = fields.field(0.1, "initial entropy temperature alpha", gt=0)
+  lr: float = fields.field(
+    2e-4, "Adam learning rate of the critic (with its encoder) and the actor", gt=0
+  )
+  temperature_lr: float = fields.field(1e-4, "Adam learning rate of log alpha", gt=0)
+  temperature_beta1: float = fields.field(0.5, "Adam beta1 of log alpha", ge=0, lt=1)
   # ---- networks
-  latent_dim: int = 50
-  cnn_channels: int = 32
-  cnn_layers: int = 4
-  fusion_layers: int = 2
-  fusion_heads: int = 2
-  hidden_dim: int = 1024
-  hidden_layers: int = 2
-  log_std_min: float = -10.0
-  log_std_max: float = 2.0
-  shift_pad: int = 4
+  latent_dim: int = fields.field(50, "state representation size d", ge=1)
+  cnn_channels: int = fields.field(32, "feature maps per conv layer of the view CNN", ge=1)
+  cnn_layers: int = fields.field(4, "conv layers (the first with stride 2)", ge=1)
+  fusion_layers: int = fields.field(2, "self-attention fusion blocks (mfsc)", ge=0)
+  fusion_heads: int = fields.field(2, "attention heads (must divide latent_dim)", ge=1)
+  hidden_dim: int = fields.field(1024, "width of the Q and actor MLPs", ge=1)
+  hidden_layers: int = fields.field(2, "hidden layers of the Q and actor MLPs", ge=1)
+  log_std_min: float = fields.field(-10.0, "lower bound of the actor's log-std (below log_std_max)")
+  log_std_max: float = fields.field(2.0, "upper bound of the actor's log-std")
+  shift_pad: int = fields.field(
+    4, "random-shift augmentation: pad by this many pixels (edge) and crop back", unit="px", ge=0
+  )
   # ---- MFSC (paper's table)
-  representation_lr: float = 2e-4
-  mfsc_coef: float = 1.0
-  fus_coef: float = 1.0
-  rec_coef: float = 0.5
-  bisim: bool = True
-  mlr: bool = True
-  dyn: bool = True
-  dyn_members: int = 5
-  mask_ratio: float = 0.5
-  mask_grid: int = 12
-  view_dropout: float = 0.0
-  normalize_rewards: bool = True
-  compute_dtype: str = "float32"
+  representation_lr: float = fields.field(
+    2e-4,
+    "Adam learning rate of the representation step (encoder, prediction head, dynamics "
+    "ensemble; mfsc)",
+    gt=0,
+  )
+  mfsc_coef: float = fields.field(
+    1.0, "weight lambda of L_mfsc against L_dyn in the representation step"
+  )
+  fus_coef: float = fields.field(1.0, "weight of the fusion (bisimulation) loss in L_mfsc")
+  rec_coef: float = fields.field(0.5, "weight of the masked latent reconstruction loss in L_mfsc")
+  bisim: bool = fields.field(True, "train with L_fus (false: the w/o-Bis ablation)")
+  mlr: bool = fields.field(True, "train with L_rec (false: w/o MLR)")
+  dyn: bool = fields.field(True, "train the dynamics ensemble with L_dyn")
+  dyn_members: int = fields.field(5, "dynamics models in the ensemble", ge=1)
+  mask_ratio: float = fields.field(
+    0.5, "fraction of the cube patches masked (shared by all views of a row)", ge=0, le=1
+  )
+  mask_grid: int = fields.field(
+    12, "patches per side of the cube mask (must divide image_size)", ge=1
+  )
+  view_dropout: float = fields.field(
+    0.0, "probability that a view of the masked branch becomes the mask token", ge=0, lt=1
+  )
+  normalize_rewards: bool = fields.field(
+    True,
+    "L_fus reads rewards divided by the running std of the discounted return (the critic "
+    "always reads raw rewards)",
+  )
+  compute_dtype: str = fields.field(
+    "float32", "convs / matmuls dtype of the encoder (params float32)", choices=DTYPES
+  )
   # ---- host loop
-  checkpoint_every: int = 20
-  keep_checkpoints: int = 2
+  checkpoint_every: int = fields.field(
+    20, "chunks between checkpoints (0: only at the end and on a signal)", unit="chunks", ge=0
+  )
+  keep_checkpoints: int = fields.field(2, "checkpoints kept (each holds the replay buffer)", ge=1)
 
   # ---------------------------------------------------------------- derived
   @property
@@ -229,17 +254,39 @@ PRESETS: Dict[str, Dict[str, Any]] = {
 RESUME_MUTABLE = ("total_timesteps", "checkpoint_every", "keep_checkpoints")
 
 
-def field_types() -> Dict[str, str]:
-  """``{field: its annotation as text}`` (the CLI parses values by these)."""
-  return {f.name: str(f.type) for f in dataclasses.fields(SACConfig)}
+def is_dmc(cfg: SACConfig) -> bool:
+  return cfg.env.startswith("dmc/")
+
+
+def action_repeat(cfg: SACConfig) -> int:
+  """Simulator (control) steps per agent step: ``cfg.action_repeat``, else the dmc task's
+  benchmark value (``envs.dmc.TASKS``), else 1 (an env without action repeat)."""
+  if cfg.action_repeat is not None:
+    return cfg.action_repeat
+  if is_dmc(cfg):
+    from envs.dmc import tasks  # mujoco + numpy only: no model is built
+
+    try:
+      return tasks.task(cfg.env[len("dmc/") :]).action_repeat
+    except (KeyError, ValueError):
+      return 1  # an unknown task: the registry check names the valid ones
+  return 1
 
 
 def env_options(cfg: SACConfig, num_envs: Optional[int] = None) -> Dict[str, Any]:
-  """``envs.make`` options of ``cfg``'s env (``num_envs`` worlds; default all seeds')."""
+  """``envs.make`` options of ``cfg``'s env (``num_envs`` worlds; default all seeds'). A dmc
+  env renders one frame per step (``frame_stack=1``: the replay ring stacks) and its episode
+  is ``episode_length * action_repeat`` control steps."""
   opts: Dict[str, Any] = {
     "num_envs": int(cfg.world_batch if num_envs is None else num_envs),
     "image_size": cfg.image_size,
   }
+  if is_dmc(cfg):
+    opts["frame_stack"] = 1
+    opts["action_repeat"] = action_repeat(cfg)
+    if cfg.episode_length is not None:
+      opts["time_limit"] = cfg.episode_length * opts["action_repeat"]
+    return opts
   if cfg.camera is not None:
     opts["views"] = (cfg.camera,)
   if cfg.episode_length is not None:
@@ -253,10 +300,7 @@ def validate(cfg: SACConfig, explicit: Tuple[str, ...] = ()) -> None:
   def err(msg):
     raise ConfigError(msg)
 
-  if cfg.algo not in ALGOS:
-    err(f"unknown algorithm {cfg.algo!r}; valid algorithms: {', '.join(ALGOS)}")
-  if cfg.compute_dtype not in DTYPES:
-    err(f"unknown compute_dtype {cfg.compute_dtype!r}; valid: {', '.join(DTYPES)}")
+  fields.check(cfg)  # types, ranges, choices: from the field declarations
   if cfg.algo != "mfsc":
     mfsc_only = (
       "bisim mlr dyn dyn_members mask_ratio mask_grid view_dropout representation_lr "
@@ -265,36 +309,16 @@ def validate(cfg: SACConfig, explicit: Tuple[str, ...] = ()) -> None:
     bad = [f for f in mfsc_only if f in explicit]
     if bad:
       err(f"option(s) {', '.join(bad)} apply only to --algo mfsc, not {cfg.algo!r}")
-  positive = (
-    "num_seeds num_envs chunk_steps total_timesteps buffer_size batch_size frame_stack "
-    "num_views target_update_every actor_update_every latent_dim cnn_channels cnn_layers "
-    "fusion_heads hidden_dim hidden_layers dyn_members mask_grid image_size"
-  ).split()
-  for name in positive:
-    if getattr(cfg, name) < 1:
-      err(f"{name} must be >= 1 (got {getattr(cfg, name)})")
-  for name in ("random_transitions", "shift_pad", "fusion_layers", "checkpoint_every"):
-    if getattr(cfg, name) < 0:
-      err(f"{name} must be >= 0 (got {getattr(cfg, name)})")
-  for name in ("lr", "temperature_lr", "representation_lr", "init_temperature"):
-    if not getattr(cfg, name) > 0:
-      err(f"{name} must be > 0 (got {getattr(cfg, name)})")
-  if cfg.updates_per_step < 0:
-    err(f"updates_per_step must be >= 0 (got {cfg.updates_per_step})")
+  if is_dmc(cfg) and cfg.camera is not None:
+    err(f"{cfg.env} renders camera 0 only: leave camera unset (got {cfg.camera!r})")
+  if cfg.action_repeat is not None and not is_dmc(cfg):
+    err(f"action_repeat applies to dmc/ envs only, not {cfg.env!r}")
   whole = cfg.chunk_steps * cfg.updates_per_step
   if not math.isclose(whole, round(whole), abs_tol=1e-9):
     err(
       f"chunk_steps*updates_per_step={cfg.chunk_steps}*{cfg.updates_per_step} must be a "
       "whole number of updates per chunk"
     )
-  if not 0.0 <= cfg.gamma <= 1.0:
-    err(f"gamma must be in [0, 1] (got {cfg.gamma})")
-  if not 0.0 < cfg.critic_tau <= 1.0:
-    err(f"critic_tau must be in (0, 1] (got {cfg.critic_tau})")
-  if not 0.0 <= cfg.mask_ratio <= 1.0:
-    err(f"mask_ratio must be in [0, 1] (got {cfg.mask_ratio})")
-  if not 0.0 <= cfg.view_dropout < 1.0:
-    err(f"view_dropout must be in [0, 1) (got {cfg.view_dropout})")
   if cfg.log_std_min >= cfg.log_std_max:
     err(f"log_std_min={cfg.log_std_min} must be below log_std_max={cfg.log_std_max}")
   if cfg.latent_dim % cfg.fusion_heads:
@@ -309,8 +333,6 @@ def validate(cfg: SACConfig, explicit: Tuple[str, ...] = ()) -> None:
       f"(num_envs={cfg.num_envs}); a stack of {cfg.views} view(s) x {cfg.frame_stack} frames "
       f"needs at least {need}: raise buffer_size to >= {need * cfg.num_envs}"
     )
-  if cfg.episode_length is not None and cfg.episode_length < 2:
-    err(f"episode_length must be >= 2 (got {cfg.episode_length})")
 
 
 def save_run_config(run_dir: str, cfg: SACConfig, env_views, argv, preset: str) -> None:
@@ -343,21 +365,3 @@ def load_run_config(run_dir: str) -> SACConfig:
     raise ConfigError(f"--resume {run_dir}: not a SAC run (written by another experiment)")
   known = {f.name for f in dataclasses.fields(SACConfig)}
   return SACConfig(**{k: v for k, v in meta["config"].items() if k in known})
-
-
-def field_docs() -> Dict[str, str]:
-  """``{field: its one-paragraph description}`` from :class:`SACConfig`'s docstring (the
-  CLI's ``--help``)."""
-  docs: Dict[str, str] = {}
-  name = None
-  lines = (SACConfig.__doc__ or "").split("Attributes:", 1)[-1].splitlines()
-  for line in lines:
-    stripped = line.strip()
-    indent = len(line) - len(line.lstrip())
-    head = stripped.split(":", 1)
-    if indent == 4 and len(head) == 2 and head[0].isidentifier():
-      name = head[0]
-      docs[name] = head[1].strip()
-    elif name and stripped:
-      docs[name] += " " + stripped
-  return docs
