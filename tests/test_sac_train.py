@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import envs
-from experiments import plot, sac_dmc
+from experiments import interrupts, plot, sac_dmc
 from mfsc_jax import checkpoint as ckpt_lib
 from mfsc_jax import sac, sac_config
 
@@ -96,6 +96,10 @@ def _rows(run_dir):
     return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
 
 
+def _steps(run_dir):
+  return sorted(int(n) for n in os.listdir(os.path.join(run_dir, "checkpoints")) if n.isdigit())
+
+
 def _final_state(trainer, run_dir):
   ck = ckpt_lib.Checkpointer(os.path.join(run_dir, "checkpoints"))
   try:
@@ -113,20 +117,22 @@ def test_interrupt_resume_is_bitwise(cached_trainer, tmp_path, monkeypatch):
   calls = {"n": 0}
   chunk = cached_trainer.train_chunk
 
-  def interrupted_after_one(state):
+  def interrupted_in_second(state):
     out = chunk(state)
     calls["n"] += 1
-    if calls["n"] == 1:  # Ctrl-C during the first chunk: the CLI finishes it and saves
+    if calls["n"] == 2:  # SIGINT during the second chunk: the CLI finishes it and saves
       os.kill(os.getpid(), signal.SIGINT)
+      assert interrupts.current().requested.wait(30)  # the watcher thread has read it
     return out
 
   monkeypatch.setattr(sac, "make_train", lambda c, e: cached_trainer._replace(
-    train_chunk=interrupted_after_one))  # fmt: skip
+    train_chunk=interrupted_in_second))  # fmt: skip
   part = os.path.join(runs, "part")
   assert sac_dmc.main(ARGV + total + ["--runs-dir", runs, "--name", "part"]) == 130
-  assert len(_rows(part)) == 1
+  assert len(_rows(part)) == 2 and _steps(part) == [2]
   monkeypatch.setattr(sac, "make_train", lambda c, e: cached_trainer)
   assert sac_dmc.main(["--resume", part, "--no-progress"]) == 0
+  assert _steps(part) == [2, 3]
 
   full_rows, part_rows = _rows(os.path.join(runs, "full")), _rows(part)
   assert len(full_rows) == 3 and part_rows == full_rows
@@ -144,18 +150,38 @@ def test_interrupt_resume_is_bitwise(cached_trainer, tmp_path, monkeypatch):
 @pytest.mark.parametrize(
   "args, message",
   [
-    (["--task", "no-such-task"], "unknown task 'no-such-task'"),
+    (["--task", "no-such-task"], "unknown task 'no-such-task'; valid tasks: ball_in_cup-catch"),
     (["--env", "toy/reach", "--algo", "sac", "--rec-coef", "1"], "apply only to --algo mfsc"),
     (["--env", "toy/reach", "--preset", "tiny", "--buffer-size", "8"], "raise buffer_size"),
     (["--env", "toy/reach", "--preset", "tiny", "--batch-size", "two"], "bad value 'two'"),
     (["--env", "toy/reach", "--preset", "tiny", "--updates-per-step", "0.33"], "whole number"),
     (["--env", "toy/reach", "--preset", "tiny", "--set", "nope=1"], "unknown config field"),
+    (["--preset", "tiny", "--gamma", "1.5"], "gamma must be in [0, 1] (got 1.5)"),
+    (["--preset", "tiny", "--compute-dtype", "f16"], "valid: float32, bfloat16"),
+    (["--preset", "tiny", "--action-repeat", "2"], "action_repeat applies to dmc/ envs only"),
+    (["--task", "cheetah-run", "--camera", "side"], "renders camera 0 only"),
+    (["--task", "cheetah-run", "--action-repeat", "0"], "action_repeat must be >= 1"),
     (["--resume", "/nonexistent/run"], "no config.json"),
+    (["--resume-step", "2"], "--resume-step needs --resume"),
+    (["--algo", "ppo"], "invalid choice: 'ppo'"),
     (["--env", "toy/reach", "--preset", "tiny", "--camera", "none"], "reads one camera"),
   ],
 )
 def test_bad_input_one_line(args, message, tmp_path, capsys):
-  assert sac_dmc.main(args + ["--runs-dir", str(tmp_path), "--no-progress"]) == 2
-  err = capsys.readouterr().err.strip()
-  assert "\n" not in err and message in err and "Traceback" not in err
+  try:
+    code = sac_dmc.main(args + ["--runs-dir", str(tmp_path), "--no-progress"])
+  except SystemExit as e:  # argparse's own errors (common.Parser: one line, status 2)
+    code = e.code
+  assert code == 2
+  lines = capsys.readouterr().err.strip().splitlines()
+  err = [x for x in lines if not x.startswith("warning: JAX found no GPU")]  # cpu_warning
+  assert len(err) == 1 and message in err[0] and "Traceback" not in err[0], lines
   assert not any(os.scandir(tmp_path))  # no run directory made
+
+
+def test_help_lists_tasks_and_field_docs(capsys):
+  with pytest.raises(SystemExit):
+    sac_dmc.main(["--help"])
+  out = capsys.readouterr().out
+  assert "cartpole-swingup, cheetah-run, finger-spin" in out
+  assert "agent steps per seed" in out and "--preset tiny 16" in out  # unit, preset value
