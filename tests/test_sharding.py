@@ -60,7 +60,7 @@ def sharded_results():
     cwd=ROOT,
     capture_output=True,
     text=True,
-    timeout=600,
+    timeout=1800,  # a hang guard only: under load the two variants have taken over 600 s
     env=_env(devices=4),
   )
   results = [
