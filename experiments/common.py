@@ -431,6 +431,59 @@ class MetricsLog:
 # --------------------------------------------------------------------------- main
 
 
+def check_resume_steps(run_dir: str, resume_step: Optional[int]) -> None:
+  """ConfigError unless ``run_dir`` has a checkpoint (and step ``resume_step``, when given)."""
+  steps = _steps(run_dir)
+  if resume_step is not None and resume_step not in steps:
+    raise ConfigError(
+      f"--resume-step {resume_step}: no such checkpoint in {run_dir}/checkpoints "
+      f"(steps: {', '.join(map(str, steps)) or 'none'})"
+    )
+  if not steps:
+    raise ConfigError(
+      f"--resume {run_dir}: no checkpoint there (the run stopped before its first); "
+      f"start it afresh: --name {os.path.basename(run_dir)} --runs-dir "
+      f"{os.path.dirname(run_dir) or '.'} with its flags"
+    )
+
+
+def new_run_dir(args, cfg) -> str:
+  """``--runs-dir/--name``, the name defaulting to ``<env>-<algo>-<preset>-<date>``."""
+  name = args.name or "{}-{}-{}-{}".format(
+    cfg.env.replace("/", "_"),
+    cfg.algo,
+    args.preset,
+    datetime.datetime.now().strftime("%Y%m%d-%H%M%S"),
+  )
+  return os.path.join(args.runs_dir, name)
+
+
+def restore_for_resume(
+  ckpt, target, run_dir: str, resume_step: Optional[int], unit: str, primary: bool = True
+):
+  """The newest intact checkpoint (or ``resume_step``) restored onto ``target`` (an
+  ``eval_shape`` of the train state): ``(state, host, newer)``. Steps newer than it (damaged,
+  or written after it) are the resumed run's to write again: the primary process moves them
+  aside and says so in one line (``unit``: what a step counts). ConfigError where none restores."""
+  try:
+    state, host, step, skipped = ckpt.restore_newest(
+      target, step=resume_step, scratch=envs.is_scratch_leaf, added=envs.is_added_leaf
+    )
+  except (FileNotFoundError, ValueError) as e:  # damaged, or another config's checkpoint
+    ckpt.close()
+    raise ConfigError(f"--resume {run_dir}: {e}") from None
+  newer = [s for s in ckpt.all_steps() if s > step]
+  if newer and primary:
+    aside = ckpt.set_aside(newer)
+    print(
+      f"resume: skipped {'; '.join(skipped) or ', '.join(f'step {s}' for s in newer)} "
+      f"(moved to {aside}); resuming from {unit} {step}",
+      file=sys.stderr,
+      flush=True,
+    )
+  return state, host, newer
+
+
 def _error(prog: str, msg: str) -> int:
   print(f"{prog}: error: {msg}", file=sys.stderr)
   return 2
@@ -514,28 +567,11 @@ def _main(exp: Experiment, argv, intr: interrupts.Interrupts) -> int:
           f"may change (got {', '.join(bad or ['env'])})"
         )
       cfg = saved.replace(**{k: getattr(cfg, k) for k in explicit if k in RESUME_MUTABLE})
-      steps = _steps(run_dir)
-      if args.resume_step is not None and args.resume_step not in steps:
-        raise ConfigError(
-          f"--resume-step {args.resume_step}: no such checkpoint in {run_dir}/checkpoints "
-          f"(steps: {', '.join(map(str, steps)) or 'none'})"
-        )
-      if not steps:
-        raise ConfigError(
-          f"--resume {run_dir}: no checkpoint there (the run stopped before its first); "
-          f"start it afresh: --name {os.path.basename(run_dir)} --runs-dir "
-          f"{os.path.dirname(run_dir) or '.'} with its flags"
-        )
+      check_resume_steps(run_dir, args.resume_step)
     config_lib.validate(cfg, explicit=explicit)
     check_env(exp, cfg, task=None if args.resume else args.task)
     if args.resume is None:
-      name = args.name or "{}-{}-{}-{}".format(
-        cfg.env.replace("/", "_"),
-        cfg.algo,
-        args.preset,
-        datetime.datetime.now().strftime("%Y%m%d-%H%M%S"),
-      )
-      run_dir = os.path.join(args.runs_dir, name)
+      run_dir = new_run_dir(args, cfg)
       if os.path.exists(os.path.join(run_dir, "config.json")) and not args.dry_run:
         if _has_checkpoint(run_dir):
           raise ConfigError(
@@ -648,29 +684,12 @@ def _run(
   ckpt = ckpt_lib.Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.keep_checkpoints)
   host = {"wall_time": 0.0}
   if resume:
-    try:
-      state, host, step, skipped = ckpt.restore_newest(
-        jax.eval_shape(trainer.init, key),
-        step=args.resume_step,
-        scratch=envs.is_scratch_leaf,
-        added=envs.is_added_leaf,
-      )
-    except (FileNotFoundError, ValueError) as e:  # damaged, or another config's checkpoint
-      ckpt.close()
-      raise ConfigError(f"--resume {run_dir}: {e}") from None
-    newer = [s for s in ckpt.all_steps() if s > step]
-    if newer:  # a resumed run writes these steps again: out of its way
-      if primary:
-        aside = ckpt.set_aside(newer)
-        print(
-          f"resume: skipped {'; '.join(skipped) or ', '.join(f'step {s}' for s in newer)} "
-          f"(moved to {aside}); resuming from iteration {step}",
-          file=sys.stderr,
-          flush=True,
-        )
-      if jax.process_count() > 1:
-        multihost_utils.sync_global_devices("checkpoint steps set aside")
-        ckpt.reload()
+    state, host, newer = restore_for_resume(
+      ckpt, jax.eval_shape(trainer.init, key), run_dir, args.resume_step, "iteration", primary
+    )
+    if newer and jax.process_count() > 1:  # every process sees the steps the primary moved
+      multihost_utils.sync_global_devices("checkpoint steps set aside")
+      ckpt.reload()
     print(f"resumed from iteration {int(state.iteration)}", flush=True)
     intr.checkpoint_done(int(state.iteration))
   else:

@@ -31,7 +31,6 @@ if __name__ == "__main__":  # before jax is imported: a signal during start-up i
   interrupts.install()
 
 import argparse  # noqa: E402
-import datetime  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import shutil  # noqa: E402
@@ -197,24 +196,11 @@ def _main(argv, intr: interrupts.Interrupts) -> int:
       cfg = saved.replace(
         **{k: getattr(cfg, k) for k in explicit if k in sac_config.RESUME_MUTABLE}
       )
-      steps = common._steps(run_dir)
-      if args.resume_step is not None and args.resume_step not in steps:
-        raise ConfigError(
-          f"--resume-step {args.resume_step}: no such checkpoint in {run_dir}/checkpoints "
-          f"(steps: {', '.join(map(str, steps)) or 'none'})"
-        )
-      if not steps:
-        raise ConfigError(f"--resume {run_dir}: no checkpoint in {run_dir}/checkpoints")
+      common.check_resume_steps(run_dir, args.resume_step)
     sac_config.validate(cfg, explicit)
     common.check_env(EXPERIMENT, cfg, task=None if args.resume else args.task)
     if args.resume is None:
-      name = args.name or "{}-{}-{}-{}".format(
-        cfg.env.replace("/", "_"),
-        cfg.algo,
-        args.preset,
-        datetime.datetime.now().strftime("%Y%m%d-%H%M%S"),
-      )
-      run_dir = os.path.join(args.runs_dir, name)
+      run_dir = common.new_run_dir(args, cfg)
       if os.path.exists(os.path.join(run_dir, "config.json")) and not args.dry_run:
         raise ConfigError(f"run directory {run_dir} exists; use --resume {run_dir} or --name")
   except ConfigError as e:
@@ -255,25 +241,9 @@ def _run(args, cfg: SACConfig, run_dir: str, resume: bool, intr: interrupts.Inte
   ckpt = ckpt_lib.Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.keep_checkpoints)
   host: Dict[str, Any] = {"wall_time": 0.0}
   if resume:
-    try:
-      state, host, step, skipped = ckpt.restore_newest(
-        jax.eval_shape(trainer.init, key),
-        step=args.resume_step,
-        scratch=envs.is_scratch_leaf,
-        added=envs.is_added_leaf,
-      )
-    except (FileNotFoundError, ValueError) as e:  # damaged, or another config's checkpoint
-      ckpt.close()
-      raise ConfigError(f"--resume {run_dir}: {e}") from None
-    newer = [s for s in ckpt.all_steps() if s > step]
-    if newer:  # a resumed run writes these steps again: out of its way
-      aside = ckpt.set_aside(newer)
-      print(
-        f"resume: skipped {'; '.join(skipped) or ', '.join(f'step {s}' for s in newer)} "
-        f"(moved to {aside}); resuming from chunk {step}",
-        file=sys.stderr,
-        flush=True,
-      )
+    state, host, _ = common.restore_for_resume(
+      ckpt, jax.eval_shape(trainer.init, key), run_dir, args.resume_step, "chunk"
+    )
     print(f"resumed from chunk {int(state.chunk)}", flush=True)
     intr.checkpoint_done(int(state.chunk))
   else:
