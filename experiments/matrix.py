@@ -1,6 +1,7 @@
 """The reproduction matrix's cells, in the protocol's order: what to run next, and keeping a run.
 
   python -m experiments.matrix next                  # the next program to run, as a command
+  python -m experiments.matrix next --seeds 1 --count 2   # two one-seed programs, side by side
   python -m experiments.matrix list                  # every program and whether it is kept
   python -m experiments.matrix keep runs/<name> --device "NVIDIA H100 80GB HBM3" \\
       --commit abc1234 --date 2026-12-24             # into docs/reproduction/runs/<name>/
@@ -137,12 +138,25 @@ def next_program(
 ) -> Tuple[Optional[Program], str]:
   """The first program not yet kept (its keys not yet kept; at most ``seeds`` of them when
   given, for a lease too short for two), or None with the reason."""
+  progs, why = next_programs(runs_root, calibration_root, seeds, count=1)
+  return (progs[0] if progs else None), why
+
+
+def next_programs(
+  runs_root: str = RUNS,
+  calibration_root: str = CALIBRATION,
+  seeds: Optional[int] = None,
+  count: int = 1,
+) -> Tuple[List[Program], str]:
+  """The first ``count`` programs not yet kept, to train side by side: each takes the keys
+  that neither the kept runs nor the programs before it hold (at most ``seeds`` of them).
+  An empty list comes with the reason; otherwise the reason is a note ("" or provisional)."""
   d = calibration.decide(calibration_root)
   if PRESET not in config_lib.PRESETS:
-    return None, f"no '{PRESET}' preset yet: the recipe is not chosen ({d['why']})"
+    return [], f"no '{PRESET}' preset yet: the recipe is not chosen ({d['why']})"
   shape = preset_shape()
   if d["recipe"] is not None and d["recipe"] != shape:
-    return None, (
+    return [], (
       f"the '{PRESET}' preset has the {shape} shape but the calibration chose "
       f"{d['recipe']}: the preset must follow it"
     )
@@ -155,16 +169,25 @@ def next_program(
     )
   )
   kept, held = kept_keys(runs_root), held_back(calibration_root)
+  out: List[Program] = []
   for prog in programs():
     if prog.task in held:
       continue
-    missing = [k for k in prog.keys if k not in kept.get((prog.task, prog.arm.name), set())]
-    if missing:  # the keys not yet kept, from the first of them (a lease may have run one)
+    have = kept.setdefault((prog.task, prog.arm.name), set())
+    while len(out) < count:
+      missing = [k for k in prog.keys if k not in have]
+      if not missing:
+        break
+      # the keys not yet kept, from the first of them (a lease may have run one)
       left = prog.keys[-1] - missing[0] + 1
-      return dataclasses.replace(
+      take = dataclasses.replace(
         prog, first_seed=missing[0], seeds=left if seeds is None else min(seeds, left)
-      ), note
-  return None, "every program is kept"
+      )
+      out.append(take)
+      have.update(take.keys)
+  if not out:
+    return [], "every program is kept"
+  return out, note
 
 
 def preset_shape() -> Optional[str]:
@@ -218,6 +241,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     default=None,
     help="at most this many seed keys (a lease too short for the whole program)",
   )
+  n.add_argument(
+    "--count",
+    type=int,
+    default=1,
+    help="this many programs (one command a line) with distinct seed keys, to run side by side",
+  )
   sub.add_parser("list", help="every program and whether its seeds are kept")
   k = sub.add_parser("keep", help="copy a finished run into the kept runs")
   k.add_argument("run_dir")
@@ -242,16 +271,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         )
         print(f"{prog.name:48s} {state}")
       return 0
-    prog, why = next_program(a.runs, a.calibration, a.seeds)
+    if a.count < 1:
+      print(f"error: --count must be at least 1, not {a.count}", file=sys.stderr)
+      return 2
+    progs, why = next_programs(a.runs, a.calibration, a.seeds, a.count)
   except reproduction.InputError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  if prog is None:
+  if not progs:
     print(why)
     return 1
   if why:
     print(why, file=sys.stderr)
-  print("python " + " ".join(prog.argv()))
+  for prog in progs:
+    print("python " + " ".join(prog.argv()))
   return 0
 
 

@@ -9,18 +9,21 @@
 #            (space-separated "shapes/tasks/jobs[/seeds]", e.g. "e128/all/12 paper/hammer/4/0,1";
 #            all = every task; seeds default to the calibration's first two), each in the
 #            background, skipping a queue that is still running
-#   matrix   the program `experiments.matrix next` names (at most $MATRIX_SEEDS seed keys when set;
-#            or $MATRIX_ARGS), into runs/, resumed if
-#            runs/<its name> has a checkpoint; SIGINT after $MATRIX_T s (1500), then $GRACE s (90)
+#   matrix   the $MATRIX_PROGRAMS (1) programs `experiments.matrix next --count` names (distinct
+#            seed keys, at most $MATRIX_SEEDS each when set; or the one program $MATRIX_ARGS),
+#            side by side on the one GPU (each with 0.8/N of its memory for XLA when N > 1), into
+#            runs/, each resumed if runs/<its name> has a checkpoint; SIGINT after $MATRIX_T s
+#            (1500), then $GRACE s (90)
 #   follow   until $FOLLOW_UNTIL s after this script started (540) or until everything has ended
-#            (FOLLOW_WHAT=matrix: until the matrix run has):
-#            every 15 s the matrix run's config.json + metrics.csv into $OUT/runs/<name>/; at the
+#            (FOLLOW_WHAT=matrix: until the matrix runs have):
+#            every 15 s each matrix run's config.json + metrics.csv into $OUT/runs/<name>/; at the
 #            end the calibration's status table into $OUT/calibration.txt
-#   stop     SIGINT to the matrix run and the calibration queues (each run finishes its iteration
+#   stop     SIGINT to the matrix runs and the calibration queues (each run finishes its iteration
 #            and writes its checkpoint), then waits for them ($GRACE + 30 s at most)
-#   eval     the missing-view study's evaluation of the ended matrix run: experiments.eval_sweep,
+#   eval     the missing-view study's evaluation of the ended matrix runs (one still training is
+#            skipped, and the eval then takes 0.15 of the GPU's memory): experiments.eval_sweep,
 #            $EVAL_EPISODES (50) deterministic episodes per seed and condition, every condition;
-#            eval_sweep.csv into $OUT/eval/ (at most $T_EVAL s, 300)
+#            eval_sweep.csv (and one CSV per run) into $OUT/eval/ (at most $T_EVAL s, 300)
 #   collect  runs/calibration (config, metrics, log, checkpoint of every run) as one tar.gz in
 #            pieces of 15 MB: $OUT/cal/cal.tgz.N (cat them | tar -xz here)
 set -u
@@ -39,7 +42,9 @@ start_bg() {
   setsid bash -c 'echo $$ > "$1"; shift; exec "$@"' _ "$pidf" "$@" > "$pidf.log" 2>&1 < /dev/null &
   for _ in $(seq 50); do [ -s "$pidf" ] && break; sleep 0.1; done
 }
-matrix_name() { cat $lt/lease_matrix.name 2>/dev/null; }
+matrix_names() { cat $lt/lease_matrix.names 2>/dev/null; }   # slot i's run is line i
+matrix_pids() { local i=0 n; for n in $(matrix_names); do i=$((i + 1)); echo $lt/lease_matrix$i.pid; done; }
+matrix_alive() { local f; for f in $(matrix_pids); do alive "$f" && return 0; done; return 1; }
 cal_start() {
   local q shapes tasks jobs seeds i=0 d
   # runs a session could not finish travel with the working tree (ops/inflight/calibration/<run>/,
@@ -60,30 +65,37 @@ cal_start() {
   done
 }
 matrix_start() {
-  local args name
-  if alive $lt/lease_matrix.pid; then echo "matrix: $(matrix_name) is still running"; return; fi
-  args=${MATRIX_ARGS:-$($py -m experiments.matrix next ${MATRIX_SEEDS:+--seeds $MATRIX_SEEDS} | sed -n 's/^python -m //p')}
-  [ -n "$args" ] || { echo "matrix: no program to run"; return 1; }
-  name=$(echo "$args" | sed -n 's/.*--name \([^ ]*\).*/\1/p'); echo "$name" > $lt/lease_matrix.name
-  if ls "runs/$name/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then
-    args="$(echo "$args" | awk '{print $1}') --resume runs/$name"
-  else rm -rf "runs/$name"; fi
-  # --foreground: the SIGINT goes to the learner once (a second one aborts without saving)
-  start_bg $lt/lease_matrix.pid timeout --foreground -s INT -k "${GRACE:-90}" "${MATRIX_T:-1500}" \
-    $py -m $args --no-progress
-  echo "matrix: $args (pid $(cat $lt/lease_matrix.pid), at most ${MATRIX_T:-1500} s)"
+  local progs args name i=0 n frac=
+  if matrix_alive; then echo "matrix: $(matrix_names | tr '\n' ' ')still running"; return; fi
+  if [ -n "${MATRIX_ARGS:-}" ]; then progs=$MATRIX_ARGS
+  else progs=$($py -m experiments.matrix next ${MATRIX_SEEDS:+--seeds $MATRIX_SEEDS} \
+    --count "${MATRIX_PROGRAMS:-1}" | sed -n 's/^python -m //p'); fi
+  [ -n "$progs" ] || { echo "matrix: no program to run"; return 1; }
+  n=$(echo "$progs" | wc -l)
+  [ "$n" -gt 1 ] && frac=$(awk -v n="$n" 'BEGIN { printf "%.2f", 0.8 / n }')
+  echo "$progs" | sed -n 's/.*--name \([^ ]*\).*/\1/p' > $lt/lease_matrix.names
+  while read -r args; do
+    i=$((i + 1)); name=$(echo "$args" | sed -n 's/.*--name \([^ ]*\).*/\1/p')
+    if ls "runs/$name/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then
+      args="$(echo "$args" | awk '{print $1}') --resume runs/$name"
+    else rm -rf "runs/$name"; fi
+    # --foreground: the SIGINT goes to the learner once (a second one aborts without saving)
+    start_bg $lt/lease_matrix$i.pid ${frac:+env XLA_PYTHON_CLIENT_MEM_FRACTION=$frac} \
+      timeout --foreground -s INT -k "${GRACE:-90}" "${MATRIX_T:-1500}" $py -m $args --no-progress
+    echo "matrix: $args (pid $(cat $lt/lease_matrix$i.pid), at most ${MATRIX_T:-1500} s${frac:+, memory fraction $frac})"
+  done <<< "$progs"
 }
 snapshot() {
-  local name; name=$(matrix_name)
-  if [ -n "$name" ]; then mkdir -p "$out/runs/$name"
-    cp "runs/$name/config.json" "runs/$name/metrics.csv" "$out/runs/$name/" 2>/dev/null; fi
+  local name
+  for name in $(matrix_names); do mkdir -p "$out/runs/$name"
+    cp "runs/$name/config.json" "runs/$name/metrics.csv" "$out/runs/$name/" 2>/dev/null; done
 }
-any_alive() { local f; for f in $lt/lease_matrix.pid $lt/lease_cal*.pid; do alive "$f" && return 0; done; return 1; }
-followed_alive() { if [ "${FOLLOW_WHAT:-all}" = matrix ]; then alive $lt/lease_matrix.pid; else any_alive; fi; }
-follow() {   # FOLLOW_WHAT=matrix: until the matrix run ends (the calibration may run on)
+any_alive() { local f; for f in $(matrix_pids) $lt/lease_cal*.pid; do alive "$f" && return 0; done; return 1; }
+followed_alive() { if [ "${FOLLOW_WHAT:-all}" = matrix ]; then matrix_alive; else any_alive; fi; }
+follow() {   # FOLLOW_WHAT=matrix: until the matrix runs end (the calibration may run on)
   while followed_alive && [ "$SECONDS" -lt "${FOLLOW_UNTIL:-540}" ]; do snapshot; sleep 15; done
   snapshot
-  for f in $lt/lease_matrix.pid $lt/lease_cal*.pid; do
+  for f in $(matrix_pids) $lt/lease_cal*.pid; do
     [ -f "$f" ] || continue
     if alive "$f"; then echo "== $f: running at ${SECONDS} s"; else echo "== $f: ended"; fi
     grep -v -e '^Module ' -e 'load on device' "$f.log" | awk '!seen[$0]++' | tail -"${LOG_LINES:-6}"
@@ -92,15 +104,20 @@ follow() {   # FOLLOW_WHAT=matrix: until the matrix run ends (the calibration ma
 }
 stop_all() {
   local f until=$(( SECONDS + ${GRACE:-90} + 30 ))
-  for f in $lt/lease_matrix.pid $lt/lease_cal*.pid; do alive "$f" && kill -INT "$(cat "$f")"; done
+  for f in $(matrix_pids) $lt/lease_cal*.pid; do alive "$f" && kill -INT "$(cat "$f")"; done
   while any_alive && [ "$SECONDS" -lt "$until" ]; do sleep 2; done
   FOLLOW_UNTIL=0 follow
 }
 eval_run() {
-  local name; name=$(matrix_name)
-  alive $lt/lease_matrix.pid && { echo "eval: $name is still training"; return 1; }
-  timeout "${T_EVAL:-300}" $py -m experiments.eval_sweep "runs/$name" --episodes "${EVAL_EPISODES:-50}" \
-    --conditions all --out "$out/eval" 2>&1 | grep -v -e '^Module ' -e 'load on device' | tail -20
+  local name i=0 ended=() frac=
+  for name in $(matrix_names); do i=$((i + 1))
+    if alive $lt/lease_matrix$i.pid; then echo "eval: $name is still training"; frac=0.15
+    else ended+=("runs/$name"); fi
+  done
+  [ ${#ended[@]} -gt 0 ] || { echo "eval: no ended matrix run to evaluate"; return 1; }
+  ${frac:+env XLA_PYTHON_CLIENT_MEM_FRACTION=$frac} timeout "${T_EVAL:-300}" $py -m experiments.eval_sweep "${ended[@]}" \
+    --episodes "${EVAL_EPISODES:-50}" --conditions all --out "$out/eval" 2>&1 \
+    | grep -v -e '^Module ' -e 'load on device' | tail -20
 }
 collect() {
   local d gpu; gpu=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)

@@ -105,6 +105,29 @@ def test_next_needs_the_recipe_then_skips_kept_and_held_back_programs(
   assert matrix.next_program(runs, cal)[0].name == "peg-unplug-side.mfsc.keys0-1"
 
 
+def test_next_programs_side_by_side_take_distinct_keys_in_order(tmp_path, with_preset, capsys):
+  runs, cal = str(tmp_path / "runs"), str(tmp_path / "cal")
+  _pixel_run(runs, "k0", "window-open", "mfsc", 0, seeds=1)
+  progs, _ = matrix.next_programs(runs, cal, seeds=1, count=3)
+  assert [p.name for p in progs] == [
+    "window-open.mfsc.keys1-1",
+    "window-open.mfsc.keys2-2",
+    "window-open.mfsc.keys3-3",
+  ]
+  # without a seed cap a program takes what is left of its pair, then the next cell follows
+  progs, _ = matrix.next_programs(runs, cal, count=3)
+  assert [p.name for p in progs] == [
+    "window-open.mfsc.keys1-1",
+    "window-open.mfsc.keys2-3",
+    "drawer-close.mfsc.keys0-1",
+  ]
+  assert matrix.main(["--runs", runs, "--calibration", cal, "next", "--count", "2"]) == 0
+  lines = capsys.readouterr().out.splitlines()
+  assert len(lines) == 2 and lines[1].endswith("--name window-open.mfsc.keys2-3")
+  assert matrix.main(["--runs", runs, "--calibration", cal, "next", "--count", "0"]) == 2
+  assert "--count must be at least 1" in capsys.readouterr().err
+
+
 def _calibration_run(root, task, shape, seed, success):
   """A calibration run of ``task`` at ``shape`` whose windowed success is ``success`` to 4M."""
   d = os.path.join(root, calibration.run_name(task, shape, seed))

@@ -1,5 +1,5 @@
 """ops/lease.sh without a GPU or real training: a stand-in interpreter plays the calibration
-queue, the matrix program and the eval, so the tests check only the script's own work: runs
+queue, the matrix programs and the eval, so the tests check only the script's own work: runs
 started in sessions of their own that outlive the call, follow's copies into $OUT, SIGINT on
 stop (and the checkpoint the stand-in writes for it), resume of a checkpointed program, eval's
 refusal while training, and collect's pieces.
@@ -46,7 +46,8 @@ if module == "experiments.calibration":
   print("calibration: 1 runs to go", flush=True)
   wait_for_int(lambda: print("calibration: interrupted", flush=True))
 elif module == "experiments.matrix":
-  print("python -m experiments.ppo_metaworld --task window-open --seeds 1 --name wo.keys0-0")
+  for k in range(int(args[args.index("--count") + 1])):
+    print(f"python -m experiments.ppo_metaworld --task window-open --seeds 1 --name wo.keys{k}-{k}")
 elif module == "experiments.ppo_metaworld":
   name = args[args.index("--name") + 1] if "--name" in args else \
       os.path.basename(args[args.index("--resume") + 1])
@@ -54,9 +55,13 @@ elif module == "experiments.ppo_metaworld":
   os.makedirs(run, exist_ok=True)
   json.dump({"config": {}}, open(os.path.join(run, "config.json"), "w"))
   open(os.path.join(run, "metrics.csv"), "w").write("iteration,env_steps\n1,4096\n")
+  frac = os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION", "-")
+  open(os.path.join(run, "mem_fraction"), "w").write(frac)
   wait_for_int(lambda: os.makedirs(os.path.join(run, "checkpoints", "7"), exist_ok=True))
 elif module == "experiments.eval_sweep":
   out = args[args.index("--out") + 1]
+  open(os.path.join(os.path.dirname(out), "eval_mem_fraction"), "w").write(
+      os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION", "-"))
   os.makedirs(out, exist_ok=True)
   open(os.path.join(out, "eval_sweep.csv"), "w").write("condition\nfull\n")
 """
@@ -126,10 +131,10 @@ def test_runs_outlive_the_call_follow_copies_stop_checkpoints_and_resume(lease):
   assert r.returncode == 0, r.stderr
   assert "cal: queue 1 (e128/hammer/1) started" in r.stdout and "matrix:" in r.stdout
   pids = {f.stem: int(f.read_text()) for f in lease.lt.glob("*.pid")}
-  assert set(pids) == {"lease_cal1", "lease_matrix"}
+  assert set(pids) == {"lease_cal1", "lease_matrix1"}
   assert all(_alive(p) for p in pids.values())  # the call has returned; they run on
   matrix_calls = [c for c in _calls(lease) if c[0] == "experiments.matrix"]
-  assert matrix_calls == [["experiments.matrix", "next", "--seeds", "1"]]
+  assert matrix_calls == [["experiments.matrix", "next", "--seeds", "1", "--count", "1"]]
   assert [
     "experiments.calibration",
     "run",
@@ -150,13 +155,14 @@ def test_runs_outlive_the_call_follow_copies_stop_checkpoints_and_resume(lease):
   # a second start while they run starts nothing
   r = lease("cal", "matrix", CAL_QUEUES="e128/hammer/1")
   assert "still running" in r.stdout and r.stdout.count("still running") == 2
+  assert (run_dir / "mem_fraction").read_text() == "-"  # alone on the GPU: JAX's default
   # follow (the matrix run only) gives up at its limit and copies what exists into $OUT
   r = lease("follow", FOLLOW_WHAT="matrix", FOLLOW_UNTIL="0")
   assert (lease.out / "runs" / "wo.keys0-0" / "metrics.csv").read_text().startswith("iteration")
   assert "status of runs/calibration" in (lease.out / "calibration.txt").read_text()
   assert "running at" in r.stdout
   r = lease("eval")
-  assert r.returncode != 0 and "still training" in r.stdout
+  assert r.returncode != 0 and "still training" in r.stdout and "no ended matrix run" in r.stdout
   # stop: SIGINT to both; the stand-ins write their checkpoint / line and end
   r = lease("stop", GRACE="60")
   assert r.returncode == 0, r.stderr
@@ -184,6 +190,36 @@ def test_runs_outlive_the_call_follow_copies_stop_checkpoints_and_resume(lease):
     "--out",
     str(lease.out / "eval"),
   ]
+
+
+def test_programs_side_by_side_share_the_gpu_follow_all_and_eval_the_ended_ones(lease):
+  r = lease("matrix", MATRIX_PROGRAMS="2", MATRIX_SEEDS="1")
+  assert r.returncode == 0, r.stderr
+  assert r.stdout.count("memory fraction 0.40") == 2
+  runs = [lease.work / "runs" / f"wo.keys{k}-{k}" for k in (0, 1)]
+  assert _poll(lambda: all((d / "mem_fraction").exists() for d in runs))
+  assert [(d / "mem_fraction").read_text() for d in runs] == ["0.40", "0.40"]
+  pids = [int((lease.lt / f"lease_matrix{i}.pid").read_text()) for i in (1, 2)]
+  r = lease("matrix", MATRIX_PROGRAMS="2")
+  assert "wo.keys0-0 wo.keys1-1 still running" in r.stdout
+  r = lease("follow", FOLLOW_WHAT="matrix", FOLLOW_UNTIL="0")
+  assert r.stdout.count("running at") == 2
+  assert all((lease.out / "runs" / d.name / "metrics.csv").exists() for d in runs)
+  # one program ends: eval takes it, with a small share of the memory, and skips the other
+  os.kill(pids[0], signal.SIGINT)
+  assert _poll(lambda: not _alive(pids[0]))
+  r = lease("eval", EVAL_EPISODES="5")
+  assert "eval: wo.keys1-1 is still training" in r.stdout
+  evals = [c for c in _calls(lease) if c[0] == "experiments.eval_sweep"]
+  assert evals[-1][1] == "runs/wo.keys0-0" and evals[-1][2] == "--episodes"
+  assert (lease.out / "eval_mem_fraction").read_text() == "0.15"
+  r = lease("stop", GRACE="60")
+  assert not any(_alive(p) for p in pids)
+  assert all((d / "checkpoints" / "7").is_dir() for d in runs)
+  r = lease("eval", EVAL_EPISODES="5")
+  evals = [c for c in _calls(lease) if c[0] == "experiments.eval_sweep"]
+  assert evals[-1][1:3] == ["runs/wo.keys0-0", "runs/wo.keys1-1"]
+  assert (lease.out / "eval_mem_fraction").read_text() == "-"
 
 
 def test_collect_packs_the_calibration_runs_with_where_they_trained(lease):
