@@ -177,6 +177,40 @@ def pair_verdict(learned: Sequence[Optional[bool]]) -> Optional[bool]:
   return None
 
 
+SB3_SHAPE = "sb3"  # experiments.sb3_ppo's runs, kept beside the calibration's as <task>.sb3.seed0
+V1_SHAPE = "e128v1"
+
+
+def state_check(root: str, task: str) -> Dict:
+  """The protocol's check of a task no candidate shape learns from state: ``{"sb3": learned,
+  "v1": verdict, "outcome": text}``. ``sb3`` is seed 0 of Stable-Baselines3's PPO on v3
+  (True / False / None while it runs), ``v1`` the e128v1 pair's verdict (None while undecided
+  or for a task without a v1 reward). ``outcome``: "pending" until both have decided;
+  "v1 learns" (the task's cells run on v1's reward); "sb3 learns" (v3 is learnable: our PPO is
+  the suspect); "fails" (no PPO learns it from state: its cells run on the recipe, a result)."""
+  sb3 = run_state(os.path.join(root, run_name(task, SB3_SHAPE, 0)))["learned"]
+  has_v1 = task in SHAPE_TASKS[V1_SHAPE]
+  v1 = (
+    pair_verdict(
+      [
+        run_state(os.path.join(root, run_name(task, V1_SHAPE, s)))["learned"]
+        for s in (*SEEDS_FIRST, TIE_BREAK_SEED)
+      ]
+    )
+    if has_v1
+    else None
+  )
+  if v1 is True:
+    outcome = "v1 learns"
+  elif sb3 is True:
+    outcome = "sb3 learns"
+  elif sb3 is False and (v1 is False or not has_v1):
+    outcome = "fails"
+  else:
+    outcome = "pending"
+  return {"sb3": sb3, "v1": v1, "outcome": outcome}
+
+
 def decide(root: str, shapes: Sequence[str] = COST_ORDER) -> Dict:
   """``{"pairs": {(shape, task): verdict}, "needed": [run names still to run],
   "recipe": shape or None (undecided), "why": text}`` from the runs under ``root``."""

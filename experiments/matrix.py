@@ -121,15 +121,28 @@ def kept_keys(runs_root: str = RUNS) -> Dict[Tuple[str, str], Set[int]]:
   return out
 
 
+HELD_BECAUSE = {
+  "pending": "no candidate shape learns it from state: waits for the SB3 / v1 check",
+  "v1 learns": (
+    "state PPO learns it on v1's reward: its cells need the pixel env's v1 reward, not built"
+  ),
+  "sb3 learns": "SB3's PPO learns it from state and ours does not: our PPO is the suspect",
+}
+
+
 def held_back(calibration_root: str = CALIBRATION) -> Dict[str, str]:
-  """Tasks the calibration keeps out of the matrix, with why: none of the candidate shapes
-  learns them from state (they wait for the SB3 / v1-reward check), or undecided yet."""
+  """Tasks the calibration keeps out of the matrix, with why: no candidate shape learns them
+  from state and the SB3 / v1-reward check has not ended, or it ended with something to act on
+  first. A task the check finds no PPO learns is not held: its cells run on the recipe and
+  report the failure (the protocol: a result, not a reason to retune)."""
   d = calibration.decide(calibration_root)
   out = {}
   for task in calibration.TASKS:
     verdicts = [d["pairs"][(shape, task)] for shape in calibration.COST_ORDER]
     if all(v is False for v in verdicts):
-      out[task] = "no candidate shape learns it from state: waits for the SB3 / v1 check"
+      outcome = calibration.state_check(calibration_root, task)["outcome"]
+      if outcome in HELD_BECAUSE:
+        out[task] = HELD_BECAUSE[outcome]
   return out
 
 

@@ -161,18 +161,44 @@ def test_next_is_provisional_until_the_calibration_decides_and_refuses_another_r
   assert matrix.main(["--runs", runs, "--calibration", cal, "next"]) == 1
 
 
-def test_held_back_reads_the_calibration_verdicts(tmp_path):
+def _state_run(root, task, shape, seed, success, steps=4_000_000):
+  """A state run (16 x 400) whose windowed success is ``success`` up to ``steps``."""
+  d = os.path.join(root, calibration.run_name(task, shape, seed))
+  os.makedirs(d, exist_ok=True)
+  with open(os.path.join(d, "config.json"), "w") as f:
+    json.dump({"config": {"num_envs": 16, "num_steps": 400, "total_steps": 4_000_000}}, f)
+  with open(os.path.join(d, "metrics.csv"), "w") as f:
+    f.write("iteration,env_steps,episodes,success_rate\n")
+    n = steps // 400_000
+    f.write("".join(f"{i},{i * 400_000},10,{success}\n" for i in range(1, n + 1)))
+
+
+def test_held_back_until_the_sb3_and_v1_check_ends_then_by_its_outcome(tmp_path):
   root = str(tmp_path)
-  for shape in calibration.COST_ORDER:
-    for s in (0, 1):
-      d = os.path.join(root, calibration.run_name("hammer", shape, s))
-      os.makedirs(d)
-      with open(os.path.join(d, "config.json"), "w") as f:
-        json.dump({"config": {"num_envs": 16, "num_steps": 400, "total_steps": 4_000_000}}, f)
-      with open(os.path.join(d, "metrics.csv"), "w") as f:
-        f.write("iteration,env_steps,episodes,success_rate\n")
-        f.write("".join(f"{i},{i * 400_000},10,0.0\n" for i in range(1, 11)))
-  assert list(matrix.held_back(root)) == ["hammer"]
+  for task in ("hammer", "box-close"):
+    for shape in calibration.COST_ORDER:
+      for s in (0, 1):
+        _state_run(root, task, shape, s, 0.0)
+  pending = matrix.HELD_BECAUSE["pending"]
+  assert matrix.held_back(root) == {"box-close": pending, "hammer": pending}
+  # SB3 fails both, v1 fails hammer on both seeds: hammer is released (its cells run on the
+  # recipe and report the failure); box-close waits for its v1 pair (seed 1 still running)
+  for task in ("hammer", "box-close"):
+    _state_run(root, task, "sb3", 0, 0.0)
+  for s in (0, 1):
+    _state_run(root, "hammer", "e128v1", s, 0.0)
+  _state_run(root, "box-close", "e128v1", 0, 0.0)
+  _state_run(root, "box-close", "e128v1", 1, 0.3, steps=1_600_000)
+  assert calibration.state_check(root, "hammer") == {"sb3": False, "v1": False, "outcome": "fails"}
+  assert matrix.held_back(root) == {"box-close": pending}
+  # seeds 0 and 1 disagree, seed 2 learns too: v1's reward is what the cells need
+  _state_run(root, "box-close", "e128v1", 1, 0.6)
+  assert calibration.state_check(root, "box-close")["outcome"] == "pending"
+  _state_run(root, "box-close", "e128v1", 2, 0.6)
+  assert matrix.held_back(root) == {"box-close": matrix.HELD_BECAUSE["v1 learns"]}
+  # SB3 learning a task ours cannot holds it for another reason
+  _state_run(root, "hammer", "sb3", 0, 0.7)
+  assert matrix.held_back(root)["hammer"] == matrix.HELD_BECAUSE["sb3 learns"]
 
 
 def test_keep_copies_config_rounded_metrics_and_run_info(tmp_path):
