@@ -124,7 +124,8 @@ def kept_keys(runs_root: str = RUNS) -> Dict[Tuple[str, str], Set[int]]:
 HELD_BECAUSE = {
   "pending": "no candidate shape learns it from state: waits for the SB3 / v1 check",
   "v1 learns": (
-    "state PPO learns it on v1's reward: its cells need the pixel env's v1 reward, not built"
+    "state PPO learns it on v1's reward: its programs need --reward-version v1 (the pixel env "
+    "has it), which the matrix and the report do not carry yet"
   ),
   "sb3 learns": "SB3's PPO learns it from state and ours does not: our PPO is the suspect",
 }

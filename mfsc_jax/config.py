@@ -85,6 +85,12 @@ class TrainConfig:
   episode_length: Optional[int] = field(
     None, "episode time limit", unit="env steps", ge=1, none="the env's default"
   )
+  reward_version: str = field(
+    "v3",
+    "Meta-World reward: v3 (metaworld 3.0.0's) or v1 (Meta-World v1's; metaworld/box-close and "
+    "metaworld/hammer only; success stays v3's)",
+    choices=("v3", "v1"),
+  )
   stagger_episodes: bool = field(
     False,
     "start world i's first episode at a random step in [0, episode_length) so episodes end "
@@ -328,6 +334,10 @@ def preset(name: str, **overrides) -> TrainConfig:
   return TrainConfig(**{**PRESETS[name], **overrides})
 
 
+# the envs with Meta-World v1's reward (envs.metaworld.rewards_v1.TASKS)
+V1_REWARD_ENVS = ("metaworld/box-close", "metaworld/hammer")
+
+
 def env_options(cfg: TrainConfig, num_envs: Optional[int] = None) -> Dict[str, Any]:
   """``envs.make`` options of ``cfg``'s env (``num_envs`` worlds; default ``cfg.world_batch``).
 
@@ -343,6 +353,8 @@ def env_options(cfg: TrainConfig, num_envs: Optional[int] = None) -> Dict[str, A
     opts["frame_stack"] = cfg.frame_stack
   if cfg.episode_length is not None:
     opts["episode_length"] = cfg.episode_length
+  if cfg.reward_version != "v3":
+    opts["reward_version"] = cfg.reward_version
   return opts
 
 
@@ -408,6 +420,11 @@ def validate(
     err(
       f"total_timesteps={cfg.total_timesteps} is less than one iteration "
       f"(num_envs*num_steps={cfg.batch_size})"
+    )
+  if cfg.reward_version != "v3" and cfg.env not in V1_REWARD_ENVS:
+    err(
+      f"reward_version {cfg.reward_version!r} exists for {', '.join(V1_REWARD_ENVS)} only, "
+      f"not {cfg.env}"
     )
   if cfg.crop_size > cfg.image_size:
     err(f"crop_size={cfg.crop_size} must be <= image_size={cfg.image_size}")

@@ -49,6 +49,8 @@ def cli(*args, timeout=120):
     (["--set", "target_kl=-0.1"], ["target_kl must be >= 0"]),
     (["--bogus", "1"], ["unrecognized arguments: --bogus"]),
     (["--resume-step", "3"], ["--resume-step needs --resume"]),
+    (["--task", "drawer-close", "--reward-version", "v1"], ["v1", "metaworld/box-close"]),
+    (["--reward-version", "v2"], ["reward_version", "v3", "v1"]),
   ],
 )
 def test_bad_input_fails_fast_without_traceback(args, expect, capsys):

@@ -34,6 +34,7 @@ from envs.metaworld import rewards_v1 as V
 from envs.metaworld.native import make_native, native_consts, scripted_policy
 from experiments.state_ppo import NativeVecEnv
 from experiments.v1_reward_env import V1RewardVecEnv
+from mfsc_jax import config as config_lib
 
 REW_ATOL, REW_RTOL = 1e-3, 1e-5
 DIST_ATOL = 1e-5
@@ -570,18 +571,32 @@ def test_v1_reward_vec_env():
 # the MJX-Warp env's own state (slow: one MJX-Warp compile per task)
 
 
+def test_config_names_the_envs_that_have_a_v1_reward():
+  assert set(config_lib.V1_REWARD_ENVS) == {"metaworld/" + t.removesuffix("-v3") for t in V.TASKS}
+  cfg = config_lib.preset("reproduction", env="metaworld/hammer", reward_version="v1")
+  assert config_lib.env_options(cfg)["reward_version"] == "v1"
+  assert "reward_version" not in config_lib.env_options(config_lib.preset("reproduction"))
+
+
 MJX_STEPS = {"hammer": 60, "box-close": 120}  # the experts pass v1's pick height by then
+AFTER_RESET = 4  # steps of the next episode, after the auto-reset
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["hammer", "box-close"])
-def test_jax_on_mjx_env_state(task):
-  """v1 reward from the MJX env's batched state (vmap, consts from its episode dict) == numpy
-  on a native MjData posed at the same qpos (and the moved box body)."""
+def test_mjx_env_pays_v1_reward(task):
+  """The MJX env with ``reward_version="v1"`` pays v1's reward: its reward (and the same
+  function applied from outside to its batched state, consts from its episode dict) == numpy on
+  a native MjData posed at the same qpos (and the moved box body); ``v1_picked`` is sticky and
+  starts over with the next episode."""
   pytest.importorskip("warp")
 
-  B = 2
-  env = envs.make(f"metaworld/{task}", num_envs=B, render=False, episode_length=500)
+  B, L = 2, MJX_STEPS[task]
+  with pytest.raises(ValueError, match="v1"):
+    envs.make("metaworld/drawer-close", num_envs=1, render=False, reward_version="v1")
+  env = envs.make(
+    f"metaworld/{task}", num_envs=B, render=False, episode_length=L, reward_version="v1"
+  )
   reset, step = jax.jit(env.reset), jax.jit(env.step)
   mw = V.full_name(task)
   ids = V.resolve_ids(mw, env.mj_model)
@@ -590,17 +605,24 @@ def test_jax_on_mjx_env_state(task):
   )
   rew = jax.jit(jax.vmap(lambda d, a, c, p: V.reward_jax(mw, ids, d, a, c, p)))
   state = reset(jax.random.PRNGKey(0))
-  c1 = consts_of(state.info["episode"]["consts"])
-  picked = jnp.zeros(B, bool)
+  assert "v3_reward" in state.metrics and not bool(jnp.any(state.info["episode"]["v1_picked"]))
   pol = scripted_policy(mw) if task == "hammer" else LiftingBoxClosePolicy()
   m = copy.copy(env.mj_model)
   d = mujoco.MjData(m)
   moved = env.model.moved_body_id
   seen_picked = False
-  for t in range(MJX_STEPS[task]):
+  for t in range(L + AFTER_RESET):
+    episode = state.info["episode"]
+    c1, picked = consts_of(episode["consts"]), episode["v1_picked"]
     a = jnp.asarray(np.stack([pol.get_action(np.asarray(o)) for o in state.obs["state"]]))
     state = step(state, a)
+    if t == L - 1:  # the step that ended the episode: its data is the next episode's reset
+      assert not bool(jnp.any(state.info["episode"]["v1_picked"])) and seen_picked
+      continue
     r, _, picked_new = rew(state.data, jnp.clip(a, -1, 1), c1, picked)
+    np.testing.assert_allclose(np.asarray(state.reward), np.asarray(r), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(state.info["episode"]["v1_picked"]), picked_new)
+    assert not np.allclose(np.asarray(state.metrics["v3_reward"]), np.asarray(r))
     for b in range(B):
       d.qpos[:] = np.asarray(state.data.qpos[b])
       if moved is not None:
@@ -610,6 +632,5 @@ def test_jax_on_mjx_env_state(task):
       want, _, p_np = V.reward_np(mw, d, np.asarray(a[b]), cb, bool(picked[b]))
       np.testing.assert_allclose(float(r[b]), want, atol=5e-3, rtol=1e-4, err_msg=f"t{t} b{b}")
       assert bool(picked_new[b]) == p_np
-    picked = picked_new
-    seen_picked |= bool(jnp.any(picked))
+    seen_picked |= bool(jnp.any(picked_new))
   assert seen_picked, f"{task}: the MJX episode never reached v1's pick height"

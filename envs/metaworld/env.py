@@ -6,6 +6,10 @@ mocap box, mocap_quat [1,0,1,0], ctrl [a3, -a3], 5 x mj_step (timestep 0.0025), 
 for the observation (metaworld calls mj_forward). Reset = the settled robot state computed once
 natively (model.py) + the task's placement (tasks.py); auto-reset inside ``step`` under
 ``lax.cond(any(done))``. Differences from metaworld: docs/METAWORLD.md.
+
+``reward_version="v1"`` (box-close and hammer) pays Meta-World v1's reward
+(``envs.metaworld.rewards_v1``) instead of v3's; success stays v3's, and v3's reward is logged
+as the metric ``v3_reward``.
 """
 
 from __future__ import annotations
@@ -21,12 +25,14 @@ from mujoco import mjx
 from envs.core import State, buffer_metrics, world_keys
 from envs.metaworld import model as _model
 from envs.metaworld import rewards as _rewards
+from envs.metaworld import rewards_v1 as _rewards_v1
 from envs.metaworld import tasks as _tasks
 from envs.render.renderer import BatchRenderer
 
 VIEWS = ("view1", "view2", "view3")
 IMAGE_SIZES = (64, 128)
 TASK_SAMPLING = ("mt1", "uniform")
+REWARD_VERSIONS = ("v3", "v1")
 _SUBSTEPS = 5  # metaworld frame_skip
 
 
@@ -45,6 +51,8 @@ class MetaWorldEnv:
     render: False -> no renderer, obs["pixels"] is an empty (B, V, 0, 0, 3) array.
     solver_iterations, ls_iterations: Newton iterations (metaworld: 50/50).
     contacts_per_world, njmax: MJX-Warp buffers (default: measured per task, tasks.py).
+    reward_version: "v3" (metaworld 3.0.0's reward) or "v1" (Meta-World v1's, box-close and
+      hammer only: v1's scale, roughly -1 before the grasp up to ~1e3 near the goal).
   """
 
   reset_accepts_world_keys = True  # reset((num_envs, 2) keys): worlds seeded individually
@@ -64,8 +72,15 @@ class MetaWorldEnv:
     ls_iterations: int = _model.DEFAULT_LS_ITERATIONS,
     contacts_per_world: int | None = None,
     njmax: int | None = None,
+    reward_version: str = "v3",
   ):
     spec = _tasks.spec(task)
+    if reward_version not in REWARD_VERSIONS:
+      raise ValueError(f"reward_version must be one of {REWARD_VERSIONS}, got {reward_version!r}")
+    if reward_version == "v1" and spec.mw_name not in _rewards_v1.TASKS:
+      raise ValueError(
+        f"reward_version 'v1' exists for {', '.join(_rewards_v1.TASKS)} only, not {spec.mw_name}"
+      )
     if int(num_envs) < 1:
       raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     if image_size not in IMAGE_SIZES:
@@ -103,6 +118,8 @@ class MetaWorldEnv:
     self._rw = _rewards
     self._rw_task_name = spec.mw_name
     self._ids = self._rw.resolve_ids(self._rw_task_name, m)
+    self.reward_version = reward_version
+    self._v1_ids = _rewards_v1.resolve_ids(spec.mw_name, m) if reward_version == "v1" else None
     self._rand_vecs = jnp.asarray(
       _tasks.mt1_rand_vecs(spec.name, self.seed)
       if task_sampling == "mt1"
@@ -198,10 +215,12 @@ class MetaWorldEnv:
       )(d, target, p["obj_init_pos"])
     consts = jax.tree.map(w, consts, episode["consts"]) if episode["consts"] else consts
     keys = w(new_keys, keys)
-    episode = dict(
+    new_episode = dict(
       body_pos=body_pos, target_pos=target, consts=consts, rand_vec=w(rv, episode["rand_vec"])
     )
-    return d, keys, episode
+    if "v1_picked" in episode:
+      new_episode["v1_picked"] = episode["v1_picked"] & ~done
+    return d, keys, new_episode
 
   def _obs(self, d, prev18, target):
     """39-D state obs per world; prev18 None -> metaworld's reset (prev = current)."""
@@ -227,12 +246,25 @@ class MetaWorldEnv:
 
   def _empty_episode(self):
     B = self.num_envs
-    return dict(
+    episode = dict(
       body_pos=jnp.zeros((B, 3), jnp.float32),
       target_pos=jnp.zeros((B, 3), jnp.float32),
       consts={},
       rand_vec=jnp.zeros((B,) + self._rand_vecs.shape[1:], jnp.float32),
     )
+    if self._v1_ids is not None:  # v1's pickCompleted, sticky within an episode
+      episode["v1_picked"] = jnp.zeros((B,), bool)
+    return episode
+
+  def _v1_reward(self, d, action, episode):
+    """v1's reward per world (B,), its terms and the new ``v1_picked`` (B,) bool."""
+    mw = self._rw_task_name
+
+    def one(dd, aa, c, picked):
+      c1 = _rewards_v1.episode_consts(mw, c["target_pos"], c["obj_init_pos"], c["init_tcp"], xp=jnp)
+      return _rewards_v1.reward_jax(mw, self._v1_ids, dd, aa, c1, picked)
+
+    return jax.vmap(one)(d, action, episode["consts"], episode["v1_picked"])
 
   # ------------------------------------------------------------------ API
   def reset(self, key: jax.Array) -> State:
@@ -273,9 +305,19 @@ class MetaWorldEnv:
         self._rw_task_name, self._ids, dd, o, jnp.zeros(4, jnp.float32), c
       )
     )(d, obs, episode["consts"])
+    template = {k: jnp.zeros_like(v, jnp.float32) for k, v in rinfo.items() if k != "success"}
+    if self._v1_ids is not None:
+      _, info1, _ = self._v1_reward(d, jnp.zeros((self.num_envs, 4), jnp.float32), episode)
+      template.update(self._v1_metrics(r, info1, zeros=True))
+    return {**template, **buffer_metrics(d)}
+
+  @staticmethod
+  def _v1_metrics(v3_reward, info1, zeros=False):
+    """The metrics a v1-reward env adds: v3's reward and v1's terms (``v1_<term>``)."""
+    out = {"v3_reward": v3_reward, **{f"v1_{k}": v for k, v in info1.items()}}
     return {
-      **{k: jnp.zeros_like(v, jnp.float32) for k, v in rinfo.items() if k != "success"},
-      **buffer_metrics(d),
+      k: (jnp.zeros_like(v, jnp.float32) if zeros else v.astype(jnp.float32))
+      for k, v in out.items()
     }
 
   def step(self, state: State, action: jax.Array) -> State:
@@ -304,10 +346,13 @@ class MetaWorldEnv:
       )
     )(d, obs, a, episode["consts"], touching)
     success = rinfo["success"].astype(jnp.float32)
-    metrics = {
-      **{k: v.astype(jnp.float32) for k, v in rinfo.items() if k != "success"},
-      **buffer_metrics(d),
-    }  # d: this step's physics, before any reset below
+    metrics = {k: v.astype(jnp.float32) for k, v in rinfo.items() if k != "success"}
+    if self._v1_ids is not None:
+      v3_reward = reward
+      reward, info1, picked = self._v1_reward(d, a, episode)
+      metrics.update(self._v1_metrics(v3_reward, info1))
+      episode = {**episode, "v1_picked": picked}
+    metrics.update(buffer_metrics(d))  # d: this step's physics, before any reset below
     steps = state.info["steps"] + 1
     done = steps >= self.episode_length
     keys = state.info["key"]
