@@ -91,7 +91,8 @@
 #            it (back to back, on the warm machine) bring the rest: it prints how many calls.
 #   stow     HERE, not on the device: the pieces those calls brought back (their ship/ folders,
 #            $STOW_FROM) checked and regrouped into .ckpt/00, .ckpt/01 ... (ignored by git),
-#            $STOW_PER_CALL (default 3) pieces and ship.sha256 each, so each fits one call's carry
+#            $STOW_PER_CALL pieces and ship.sha256 each (default: as many as fit one 63-MiB
+#            call beside the working tree), so each fits one call's carry
 #            (git ignores .ckpt/, like .carry/ .gl/ .warpcache/: a new checkout starts without
 #            them)
 #   land     on the next machine, after carrying each .ckpt/NN in a call of its own (`mkdir -p
@@ -265,14 +266,23 @@ ship_runs() {
   echo "ship: call $call of $(( (n + per - 1) / per )) (SHIP_CALL 0..$(( (n + per - 1) / per - 1 ))): pieces $((call * per))-$((i - 1)) of $n -> $out/ship/"
 }
 # here: the ship/ folders in $1 -> .ckpt/NN/ of $STOW_PER_CALL pieces each, every piece checked
+# how many pieces of $1 bytes one call carries beside the working tree (63 MiB a call, as
+# pack_wheels.sh sizes them; the tree is what git tracks plus what it does not ignore)
+stow_per_call() {
+  local tree
+  tree=$( (git ls-files -z; git ls-files -z --others --exclude-standard) 2>/dev/null \
+    | xargs -0 -r du -cb 2>/dev/null | awk '$2 == "total" {s += $1} END {printf "%d", s}')
+  awk -v t="${tree:-0}" -v p="$1" 'BEGIN { n = int((63 * 1048576 - t) / p); print (n < 1 ? 1 : n) }'
+}
 stow_pieces() {
-  local per=${STOW_PER_CALL:-3} sha="" d f src i=0
+  local per=${STOW_PER_CALL:-} sha="" d f src i=0
   for d in $1; do [ -f "$d/ship.sha256" ] && sha="$d/ship.sha256"; done
   [ -n "$sha" ] || { echo "stow: no ship.sha256 in $1"; return 1; }
   rm -rf .ckpt/[0-9][0-9]
   for f in $(awk '{print $2}' "$sha"); do
     src=""; for d in $1; do [ -f "$d/$f" ] && src="$d/$f"; done
     [ -n "$src" ] || { echo "stow: $f is in none of $1 (a ship call missed?)"; return 1; }
+    [ -n "$per" ] || per=$(stow_per_call "$(stat -c %s "$src")")
     [ "$(sha256sum < "$src" | cut -d' ' -f1)" = "$(awk -v f="$f" '$2 == f {print $1}' "$sha")" ] \
       || { echo "stow: $src is damaged"; return 1; }
     d=$(printf ".ckpt/%02d" $((i / per))); mkdir -p "$d"; cp "$src" "$sha" "$d/"; i=$((i + 1))

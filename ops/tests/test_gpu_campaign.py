@@ -344,6 +344,29 @@ def _campaign(steps, cwd, timeout=300, **env):
   )
 
 
+def test_stow_groups_as_many_pieces_as_fit_one_call_beside_the_working_tree(tmp_path):
+  # a checkout whose tree holds 40 MiB (an untracked, not ignored file counts): pieces of 10 MiB
+  # go 2 to a group, (63 - 40) // 10, so a group and the tree fit one 64-MiB call
+  here = tmp_path / "checkout"
+  here.mkdir()
+  subprocess.run(["git", "init", "-q"], cwd=here, check=True)
+  with open(here / "data.bin", "wb") as f:
+    f.truncate(40 * 1024 * 1024)
+  back = tmp_path / "ship"
+  back.mkdir()
+  for i in range(5):
+    with open(back / f"ship.tar.{i:02d}", "wb") as f:
+      f.truncate(10 * 1024 * 1024)
+  subprocess.run(
+    "sha256sum ship.tar.* > ship.sha256", shell=True, cwd=back, check=True, capture_output=True
+  )
+  r = _campaign(["stow"], here, STOW_FROM=str(back))
+  assert r.returncode == 0, r.stdout + r.stderr
+  groups = sorted((here / ".ckpt").iterdir())
+  assert [len(list(g.glob("ship.tar.*"))) for g in groups] == [2, 2, 1]
+  assert all((g / "ship.sha256").exists() for g in groups)
+
+
 def test_ship_stow_land_carry_a_run_to_another_machine_where_it_resumes(tmp_path, trained_run):
   # `ship` brings a run's newest checkpoint back in pieces, a few per device call (the tool returns
   # 8 files of <= 16 MiB); `stow` (here) checks them and regroups them into .ckpt/NN/ to carry one
@@ -379,6 +402,10 @@ def test_ship_stow_land_carry_a_run_to_another_machine_where_it_resumes(tmp_path
   here.mkdir()
   r = _campaign(["stow"], here, STOW_FROM=" ".join(backs[:-1]))
   assert r.returncode == 4 and "is in none of" in r.stdout and not (here / "out").exists()
+  # by default as many pieces to a group as one call carries beside the (here empty) tree
+  r = _campaign(["stow"], here, STOW_FROM=" ".join(backs))
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert [len(list(g.glob("ship.tar.*"))) for g in (here / ".ckpt").iterdir()] == [pieces]
   r = _campaign(["stow"], here, STOW_FROM=" ".join(backs), STOW_PER_CALL="3")
   assert r.returncode == 0, r.stdout + r.stderr
   groups = sorted((here / ".ckpt").iterdir())
