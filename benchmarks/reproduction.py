@@ -500,7 +500,29 @@ def load_runs(runs_root: str, calibration_root: str) -> List[Run]:
   runs = [load_run(d, runs_root, "pixel") for d in find_run_dirs(runs_root)]
   runs += [load_run(d, calibration_root, "state") for d in find_run_dirs(calibration_root)]
   _check_unique_seed_keys(runs)
+  _check_one_reward_per_cell(runs)
   return runs
+
+
+def reward_version(run: Run) -> str:
+  """The Meta-World reward a run trained on ("v3", or "v1": amendments 3 and 5)."""
+  return str(run.config.get("reward_version", "v3"))
+
+
+def _check_one_reward_per_cell(runs) -> None:
+  """InputError where a pixel cell pools runs on different rewards: a task's cells run on one
+  reward, v1's where state PPO learns the task only on it (amendment 5)."""
+  seen: Dict[Tuple, Tuple[str, str]] = {}
+  for r in runs:
+    if r.excluded or r.kind != "pixel":
+      continue
+    cell, v = (r.task, r.arm), reward_version(r)
+    if cell in seen and seen[cell][0] != v:
+      raise InputError(
+        f"{r.task} {r.arm} pools runs on two rewards: {seen[cell][1]} ({seen[cell][0]}) and "
+        f"{r.path} ({v})"
+      )
+    seen.setdefault(cell, (v, r.path))
 
 
 # --------------------------------------------------------------------------- statistics
@@ -681,6 +703,8 @@ def _task_row(task: str, arm: str, cell: Optional[Cell]) -> List[str]:
   if cell is None:
     return [task, arm, "0", "—"] + ["not run"] * (n_cols - 5) + ["—"]
   seeds = cell.seeds
+  if not arm.startswith("state PPO") and any(reward_version(r) == "v1" for r in cell.runs):
+    arm += " (v1 reward)"
   row = [task, arm, str(len(seeds)), steps_label(min(s.last for s in seeds)) if seeds else "—"]
   for x in (1_000_000, proto.horizon):
     row.append(summary(cell.values_at(x), proto.metric, cell.stop_at))

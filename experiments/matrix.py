@@ -62,6 +62,7 @@ class Program:
   arm: Arm
   first_seed: int
   seeds: int = SEEDS_PER_PROGRAM
+  reward_version: str = "v3"  # "v1": the task's cells run on Meta-World v1's reward (amendment 5)
 
   @property
   def keys(self) -> Tuple[int, ...]:
@@ -87,6 +88,7 @@ class Program:
       "--preset",
       PRESET,
       *self.arm.flags,
+      *(["--reward-version", self.reward_version] if self.reward_version != "v3" else []),
       "--seeds",
       str(self.seeds),
       "--first-seed",
@@ -109,11 +111,16 @@ def programs() -> List[Program]:
   return [Program(task, arm, k) for task, arm in cells for k in SEED_KEYS[::SEEDS_PER_PROGRAM]]
 
 
-def kept_keys(runs_root: str = RUNS) -> Dict[Tuple[str, str], Set[int]]:
-  """(task, arm) -> the seed keys (base key 0) the kept runs hold, complete or not."""
+def kept_keys(
+  runs_root: str = RUNS, rewards: Optional[Dict[str, str]] = None
+) -> Dict[Tuple[str, str], Set[int]]:
+  """(task, arm) -> the seed keys (base key 0) the kept runs hold, complete or not; with
+  ``rewards`` (task -> reward version), only the runs on that task's reward count."""
   out: Dict[Tuple[str, str], Set[int]] = {}
   for run in reproduction.load_runs(runs_root, ""):
     if run.excluded:
+      continue
+    if rewards and run.config.get("reward_version", "v3") != rewards.get(run.task, "v3"):
       continue
     for s in run.seeds:
       if s.key[0] == 0:
@@ -123,28 +130,34 @@ def kept_keys(runs_root: str = RUNS) -> Dict[Tuple[str, str], Set[int]]:
 
 HELD_BECAUSE = {
   "pending": "no candidate shape learns it from state: waits for the SB3 / v1 check",
-  "v1 learns": (
-    "state PPO learns it on v1's reward: its programs need --reward-version v1 (the pixel env "
-    "has it), which the matrix and the report do not carry yet"
-  ),
   "sb3 learns": "SB3's PPO learns it from state and ours does not: our PPO is the suspect",
 }
 
 
-def held_back(calibration_root: str = CALIBRATION) -> Dict[str, str]:
-  """Tasks the calibration keeps out of the matrix, with why: no candidate shape learns them
-  from state and the SB3 / v1-reward check has not ended, or it ended with something to act on
-  first. A task the check finds no PPO learns is not held: its cells run on the recipe and
-  report the failure (the protocol: a result, not a reason to retune)."""
+def _check_outcomes(calibration_root: str) -> Dict[str, str]:
+  """task -> the SB3 / v1 check's outcome, for the tasks no candidate shape learns."""
   d = calibration.decide(calibration_root)
   out = {}
   for task in calibration.TASKS:
-    verdicts = [d["pairs"][(shape, task)] for shape in calibration.COST_ORDER]
-    if all(v is False for v in verdicts):
-      outcome = calibration.state_check(calibration_root, task)["outcome"]
-      if outcome in HELD_BECAUSE:
-        out[task] = HELD_BECAUSE[outcome]
+    if all(d["pairs"][(shape, task)] is False for shape in calibration.COST_ORDER):
+      out[task] = calibration.state_check(calibration_root, task)["outcome"]
   return out
+
+
+def held_back(calibration_root: str = CALIBRATION) -> Dict[str, str]:
+  """Tasks the calibration keeps out of the matrix, with why: no candidate shape learns them
+  from state and the SB3 / v1-reward check has not ended, or only SB3's PPO learns them. A task
+  the check finds no PPO learns is not held: its cells run on the recipe and report the failure
+  (the protocol: a result, not a reason to retune); one state PPO learns on v1's reward runs on
+  that reward (:func:`rewards`)."""
+  return {
+    t: HELD_BECAUSE[o] for t, o in _check_outcomes(calibration_root).items() if o in HELD_BECAUSE
+  }
+
+
+def rewards(calibration_root: str = CALIBRATION) -> Dict[str, str]:
+  """task -> "v1" for the tasks whose cells run on Meta-World v1's reward (amendment 5)."""
+  return {t: "v1" for t, o in _check_outcomes(calibration_root).items() if o == "v1 learns"}
 
 
 def next_program(
@@ -182,11 +195,14 @@ def next_programs(
       f"the calibration chooses it (protocol amendment 2)"
     )
   )
-  kept, held = kept_keys(runs_root), held_back(calibration_root)
+  reward_of = rewards(calibration_root)
+  kept, held = kept_keys(runs_root, reward_of), held_back(calibration_root)
   out: List[Program] = []
   for prog in programs():
     if prog.task in held:
       continue
+    if prog.task in reward_of:
+      prog = dataclasses.replace(prog, reward_version=reward_of[prog.task])
     have = kept.setdefault((prog.task, prog.arm.name), set())
     while len(out) < count:
       missing = [k for k in prog.keys if k not in have]
@@ -273,7 +289,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
       print(keep(a.run_dir, a.runs, a.device, a.commit, a.date))
       return 0
     if a.cmd == "list":
-      kept, held = kept_keys(a.runs), held_back(a.calibration)
+      reward_of = rewards(a.calibration)
+      kept, held = kept_keys(a.runs, reward_of), held_back(a.calibration)
       for prog in programs():
         have = kept.get((prog.task, prog.arm.name), set())
         state = (
@@ -283,6 +300,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
           if set(prog.keys) <= have
           else "to run"
         )
+        if prog.task in reward_of and state != "kept":
+          state += f" (on {reward_of[prog.task]}'s reward)"
         print(f"{prog.name:48s} {state}")
       return 0
     if a.count < 1:

@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import shutil
 
 import pytest
 
@@ -191,14 +192,32 @@ def test_held_back_until_the_sb3_and_v1_check_ends_then_by_its_outcome(tmp_path)
   _state_run(root, "box-close", "e128v1", 1, 0.3, steps=1_600_000)
   assert calibration.state_check(root, "hammer") == {"sb3": False, "v1": False, "outcome": "fails"}
   assert matrix.held_back(root) == {"box-close": pending}
-  # seeds 0 and 1 disagree, seed 2 learns too: v1's reward is what the cells need
+  # seeds 0 and 1 disagree, seed 2 learns too: box-close's cells run on v1's reward
   _state_run(root, "box-close", "e128v1", 1, 0.6)
   assert calibration.state_check(root, "box-close")["outcome"] == "pending"
   _state_run(root, "box-close", "e128v1", 2, 0.6)
-  assert matrix.held_back(root) == {"box-close": matrix.HELD_BECAUSE["v1 learns"]}
+  assert matrix.held_back(root) == {} and matrix.rewards(root) == {"box-close": "v1"}
   # SB3 learning a task ours cannot holds it for another reason
   _state_run(root, "hammer", "sb3", 0, 0.7)
   assert matrix.held_back(root)["hammer"] == matrix.HELD_BECAUSE["sb3 learns"]
+
+
+def test_a_task_on_v1s_reward_gets_the_flag_and_counts_only_its_v1_runs(
+  tmp_path, with_preset, monkeypatch
+):
+  runs, cal = str(tmp_path / "runs"), str(tmp_path / "cal")
+  monkeypatch.setattr(matrix, "rewards", lambda root: {"window-open": "v1"})
+  prog = matrix.next_program(runs, cal)[0]
+  assert prog.name == "window-open.mfsc.keys0-1" and prog.reward_version == "v1"
+  argv = prog.argv()
+  assert argv[argv.index("--reward-version") + 1] == "v1"
+  assert "--reward-version" not in matrix.Program("hammer", matrix.MFSC, 0).argv()
+  # a v3 run of that task fills nothing; a v1 run does
+  _pixel_run(runs, "v3", "window-open", "mfsc", 0)
+  assert matrix.next_program(runs, cal)[0].name == "window-open.mfsc.keys0-1"
+  shutil.rmtree(os.path.join(runs, "v3"))
+  _pixel_run(runs, "v1", "window-open", "mfsc", 0, reward_version="v1")
+  assert matrix.next_program(runs, cal)[0].name == "window-open.mfsc.keys2-3"
 
 
 def test_keep_copies_config_rounded_metrics_and_run_info(tmp_path):

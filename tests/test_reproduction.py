@@ -469,6 +469,23 @@ def test_duplicate_seed_key_and_bad_run_dirs_are_one_line_errors(tmp_path, capsy
   assert err.count("\n") == 1 and "no metrics.csv" in err
 
 
+def test_a_cell_on_v1s_reward_is_labelled_and_may_not_pool_v3_runs(tmp_path):
+  runs = tmp_path / "runs"
+  write_run(runs, "a", mfsc(num_seeds=2, reward_version="v1"), constant_rows([0.5, 0.7]))
+  loaded, cells = cells_from(tmp_path)
+  row = table_row(
+    "\n".join(rp.task_section("box-close", cells, str(tmp_path), "d.md")),
+    "box-close",
+    "MFSC (v1 reward)",
+  )
+  assert row[2] == "2"
+  # the claims still read it as the MFSC cell
+  assert [c.mfsc for c in rp.claim_tests(cells) if c.task == "box-close"][0] == [0.5, 0.7]
+  write_run(runs, "b", mfsc(num_seeds=1, first_seed=2), constant_rows([0.1]))
+  with pytest.raises(rp.InputError, match="two rewards"):
+    cells_from(tmp_path)
+
+
 def test_arms_from_config():
   assert rp.arm_of(mfsc()) == "MFSC"
   assert rp.arm_of(mfsc(dyn=True)) == "MFSC (L_dyn trained)"
