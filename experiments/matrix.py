@@ -120,7 +120,7 @@ def kept_keys(
   for run in reproduction.load_runs(runs_root, ""):
     if run.excluded:
       continue
-    if rewards and run.config.get("reward_version", "v3") != rewards.get(run.task, "v3"):
+    if rewards and reproduction.reward_version(run) != rewards.get(run.task, "v3"):
       continue
     for s in run.seeds:
       if s.key[0] == 0:

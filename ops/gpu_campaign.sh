@@ -266,13 +266,14 @@ ship_runs() {
   echo "ship: call $call of $(( (n + per - 1) / per )) (SHIP_CALL 0..$(( (n + per - 1) / per - 1 ))): pieces $((call * per))-$((i - 1)) of $n -> $out/ship/"
 }
 # here: the ship/ folders in $1 -> .ckpt/NN/ of $STOW_PER_CALL pieces each, every piece checked
-# how many pieces of $1 bytes one call carries beside the working tree (63 MiB a call, as
-# pack_wheels.sh sizes them; the tree is what git tracks plus what it does not ignore)
+# how many pieces of $1 bytes one call carries beside the working tree ($CALL_MIB, default 63,
+# as pack_wheels.sh sizes them; the tree is what git tracks plus what it does not ignore)
 stow_per_call() {
   local tree
   tree=$( (git ls-files -z; git ls-files -z --others --exclude-standard) 2>/dev/null \
     | xargs -0 -r du -cb 2>/dev/null | awk '$2 == "total" {s += $1} END {printf "%d", s}')
-  awk -v t="${tree:-0}" -v p="$1" 'BEGIN { n = int((63 * 1048576 - t) / p); print (n < 1 ? 1 : n) }'
+  awk -v t="${tree:-0}" -v p="$1" -v c="${CALL_MIB:-63}" \
+    'BEGIN { n = int((c * 1048576 - t) / p); print (n < 1 ? 1 : n) }'
 }
 stow_pieces() {
   local per=${STOW_PER_CALL:-} sha="" d f src i=0

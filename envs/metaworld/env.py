@@ -308,17 +308,14 @@ class MetaWorldEnv:
     template = {k: jnp.zeros_like(v, jnp.float32) for k, v in rinfo.items() if k != "success"}
     if self._v1_ids is not None:
       _, info1, _ = self._v1_reward(d, jnp.zeros((self.num_envs, 4), jnp.float32), episode)
-      template.update(self._v1_metrics(r, info1, zeros=True))
+      template.update({k: jnp.zeros_like(v) for k, v in self._v1_metrics(r, info1).items()})
     return {**template, **buffer_metrics(d)}
 
   @staticmethod
-  def _v1_metrics(v3_reward, info1, zeros=False):
-    """The metrics a v1-reward env adds: v3's reward and v1's terms (``v1_<term>``)."""
+  def _v1_metrics(v3_reward, info1):
+    """The metrics a v1-reward env adds (float32): v3's reward and v1's terms (``v1_<term>``)."""
     out = {"v3_reward": v3_reward, **{f"v1_{k}": v for k, v in info1.items()}}
-    return {
-      k: (jnp.zeros_like(v, jnp.float32) if zeros else v.astype(jnp.float32))
-      for k, v in out.items()
-    }
+    return {k: v.astype(jnp.float32) for k, v in out.items()}
 
   def step(self, state: State, action: jax.Array) -> State:
     B = self.num_envs
