@@ -13,13 +13,19 @@
 #            seed keys, at most $MATRIX_SEEDS each when set; or the one program $MATRIX_ARGS),
 #            side by side on the one GPU (each with 0.8/N of its memory for XLA when N > 1), into
 #            runs/, each resumed if runs/<its name> has a checkpoint; SIGINT after $MATRIX_T s
-#            (1500), then $GRACE s (90)
+#            (1500), then $GRACE s (90). Programs side by side time-slice the GPU: on an H200 three
+#            gave 0.93x the env-steps/s of one alone (docs/NOTEBOOK.md), so $MATRIX_QUEUE is the
+#            way to fill a lease:
+#            with $MATRIX_QUEUE=K, the K programs `matrix next --count K` names run one after
+#            another (the next starts as one ends), all within $MATRIX_T s of the start; one is
+#            not started with less than $MATRIX_MIN_T s (240) left
 #   follow   until $FOLLOW_UNTIL s after this script started (540) or until everything has ended
 #            (FOLLOW_WHAT=matrix: until the matrix runs have):
 #            every 15 s each matrix run's config.json + metrics.csv into $OUT/runs/<name>/; at the
 #            end the calibration's status table into $OUT/calibration.txt
 #   stop     SIGINT to the matrix runs and the calibration queues (each run finishes its iteration
-#            and writes its checkpoint), then waits for them ($GRACE + 30 s at most)
+#            and writes its checkpoint; a queue starts no further program), then waits for them
+#            ($GRACE + 30 s at most)
 #   eval     the missing-view study's evaluation of the ended matrix runs (one still training is
 #            skipped, and the eval then takes 0.15 of the GPU's memory): experiments.eval_sweep,
 #            $EVAL_EPISODES (50) deterministic episodes per seed and condition, every condition;
@@ -44,7 +50,8 @@ start_bg() {
 }
 matrix_names() { cat $lt/lease_matrix.names 2>/dev/null; }   # slot i's run is line i
 matrix_pids() { local i=0 n; for n in $(matrix_names); do i=$((i + 1)); echo $lt/lease_matrix$i.pid; done; }
-matrix_alive() { local f; for f in $(matrix_pids); do alive "$f" && return 0; done; return 1; }
+queue_pid=$lt/lease_matrix.queue.pid   # the $MATRIX_QUEUE loop, which starts slot i's run in turn
+matrix_alive() { local f; for f in $queue_pid $(matrix_pids); do alive "$f" && return 0; done; return 1; }
 cal_start() {
   local q shapes tasks jobs seeds i=0 d
   # runs a session could not finish travel with the working tree (ops/inflight/calibration/<run>/,
@@ -64,38 +71,74 @@ cal_start() {
     echo "cal: queue $i ($q) started, pid $(cat $lt/lease_cal$i.pid)"
   done
 }
+# $1: a program's arguments; with --resume runs/<name> in place of its own when that run has a
+# checkpoint (its folder is removed otherwise, so a stale one cannot mix in)
+resume_args() {
+  local name; name=$(echo "$1" | sed -n 's/.*--name \([^ ]*\).*/\1/p')
+  if ls "runs/$name/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then
+    echo "$(echo "$1" | awk '{print $1}') --resume runs/$name"
+  else rm -rf "runs/$name"; echo "$1"; fi
+}
 matrix_start() {
-  local progs args name i=0 n frac=
+  local progs args i=0 n frac= count=${MATRIX_PROGRAMS:-1}
   if matrix_alive; then echo "matrix: $(matrix_names | tr '\n' ' ')still running"; return; fi
+  if [ -n "${MATRIX_QUEUE:-}" ]; then
+    [ "$count" = 1 ] || { echo "matrix: MATRIX_QUEUE runs one program at a time: unset MATRIX_PROGRAMS"; return 2; }
+    count=$MATRIX_QUEUE
+  fi
   if [ -n "${MATRIX_ARGS:-}" ]; then progs=$MATRIX_ARGS
   else progs=$($py -m experiments.matrix next ${MATRIX_SEEDS:+--seeds $MATRIX_SEEDS} \
-    --count "${MATRIX_PROGRAMS:-1}" | sed -n 's/^python -m //p'); fi
+    --count "$count" | sed -n 's/^python -m //p'); fi
   [ -n "$progs" ] || { echo "matrix: no program to run"; return 1; }
+  rm -f $lt/lease_matrix[0-9]*.pid   # an earlier start's slots: a slot without one has not started
+  echo "$progs" | sed -n 's/.*--name \([^ ]*\).*/\1/p' > $lt/lease_matrix.names
+  if [ -n "${MATRIX_QUEUE:-}" ]; then
+    echo "$progs" > $lt/lease_matrix.progs
+    export MATRIX_DEADLINE=$(( $(date +%s) + ${MATRIX_T:-1500} ))
+    start_bg $queue_pid bash "${BASH_SOURCE[0]}" _queue
+    echo "matrix: a queue of $(echo "$progs" | wc -l) programs, one at a time, within ${MATRIX_T:-1500} s (pid $(cat $queue_pid)):"
+    echo "$progs" | sed 's/^/  /'
+    return
+  fi
   n=$(echo "$progs" | wc -l)
   [ "$n" -gt 1 ] && frac=$(awk -v n="$n" 'BEGIN { printf "%.2f", 0.8 / n }')
-  echo "$progs" | sed -n 's/.*--name \([^ ]*\).*/\1/p' > $lt/lease_matrix.names
   while read -r args; do
-    i=$((i + 1)); name=$(echo "$args" | sed -n 's/.*--name \([^ ]*\).*/\1/p')
-    if ls "runs/$name/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then
-      args="$(echo "$args" | awk '{print $1}') --resume runs/$name"
-    else rm -rf "runs/$name"; fi
+    i=$((i + 1)); args=$(resume_args "$args")
     # --foreground: the SIGINT goes to the learner once (a second one aborts without saving)
     start_bg $lt/lease_matrix$i.pid ${frac:+env XLA_PYTHON_CLIENT_MEM_FRACTION=$frac} \
       timeout --foreground -s INT -k "${GRACE:-90}" "${MATRIX_T:-1500}" $py -m $args --no-progress
     echo "matrix: $args (pid $(cat $lt/lease_matrix$i.pid), at most ${MATRIX_T:-1500} s${frac:+, memory fraction $frac})"
   done <<< "$progs"
 }
+# the $MATRIX_QUEUE loop (its own session, from matrix_start): slot i's run under the time left
+# before $MATRIX_DEADLINE. SIGTERM ends it after the run in progress (SIGINT cannot: a background
+# job starts with SIGINT ignored, and bash cannot trap a signal ignored on entry)
+queue_run() {
+  local i=0 args left stop=
+  trap 'stop=1' TERM
+  while read -r args; do
+    i=$((i + 1))
+    [ -z "$stop" ] || { echo "queue: stopped; slot $i not started"; break; }
+    left=$(( MATRIX_DEADLINE - $(date +%s) ))
+    if [ "$left" -lt "${MATRIX_MIN_T:-240}" ]; then echo "queue: $left s left; slot $i not started"; break; fi
+    args=$(resume_args "$args")
+    echo "queue: slot $i: $args (at most $left s)"
+    bash -c 'echo $$ > "$1"; shift; exec "$@"' _ $lt/lease_matrix$i.pid \
+      timeout --foreground -s INT -k "${GRACE:-90}" "$left" $py -m $args --no-progress \
+      > $lt/lease_matrix$i.pid.log 2>&1 < /dev/null
+  done < $lt/lease_matrix.progs
+}
 snapshot() {
   local name
   for name in $(matrix_names); do mkdir -p "$out/runs/$name"
     cp "runs/$name/config.json" "runs/$name/metrics.csv" "$out/runs/$name/" 2>/dev/null; done
 }
-any_alive() { local f; for f in $(matrix_pids) $lt/lease_cal*.pid; do alive "$f" && return 0; done; return 1; }
+any_alive() { local f; for f in $queue_pid $(matrix_pids) $lt/lease_cal*.pid; do alive "$f" && return 0; done; return 1; }
 followed_alive() { if [ "${FOLLOW_WHAT:-all}" = matrix ]; then matrix_alive; else any_alive; fi; }
 follow() {   # FOLLOW_WHAT=matrix: until the matrix runs end (the calibration may run on)
   while followed_alive && [ "$SECONDS" -lt "${FOLLOW_UNTIL:-540}" ]; do snapshot; sleep 15; done
   snapshot
-  for f in $(matrix_pids) $lt/lease_cal*.pid; do
+  for f in $queue_pid $(matrix_pids) $lt/lease_cal*.pid; do
     [ -f "$f" ] || continue
     if alive "$f"; then echo "== $f: running at ${SECONDS} s"; else echo "== $f: ended"; fi
     grep -v -e '^Module ' -e 'load on device' "$f.log" | awk '!seen[$0]++' | tail -"${LOG_LINES:-6}"
@@ -103,16 +146,24 @@ follow() {   # FOLLOW_WHAT=matrix: until the matrix runs end (the calibration ma
   $py -m experiments.calibration status "$cal_root" | tee "$out/calibration.txt"
 }
 stop_all() {
-  local f until=$(( SECONDS + ${GRACE:-90} + 30 ))
-  for f in $(matrix_pids) $lt/lease_cal*.pid; do alive "$f" && kill -INT "$(cat "$f")"; done
-  while any_alive && [ "$SECONDS" -lt "$until" ]; do sleep 2; done
+  local f p sent=' ' until=$(( SECONDS + ${GRACE:-90} + 30 ))
+  alive $queue_pid && kill -TERM "$(cat $queue_pid)"
+  # each run gets one SIGINT (a second aborts it unsaved), also one the queue started meanwhile
+  while any_alive && [ "$SECONDS" -lt "$until" ]; do
+    for f in $(matrix_pids) $lt/lease_cal*.pid; do
+      alive "$f" || continue; p=$(cat "$f")
+      case $sent in *" $p "*) ;; *) kill -INT "$p"; sent="$sent$p " ;; esac
+    done
+    sleep 2
+  done
   FOLLOW_UNTIL=0 follow
 }
 eval_run() {
   local name i=0 ended=() frac=
   for name in $(matrix_names); do i=$((i + 1))
     if alive $lt/lease_matrix$i.pid; then echo "eval: $name is still training"; frac=0.15
-    else ended+=("runs/$name"); fi
+    elif [ -f $lt/lease_matrix$i.pid ]; then ended+=("runs/$name")
+    else echo "eval: $name has not started"; fi
   done
   [ ${#ended[@]} -gt 0 ] || { echo "eval: no ended matrix run to evaluate"; return 1; }
   ${frac:+env XLA_PYTHON_CLIENT_MEM_FRACTION=$frac} timeout "${T_EVAL:-300}" $py -m experiments.eval_sweep "${ended[@]}" \
@@ -132,6 +183,7 @@ for s in "$@"; do
   case $s in
     cal) cal_start ;;
     matrix) matrix_start ;;
+    _queue) queue_run ;;
     follow) follow ;;
     stop) stop_all ;;
     eval) eval_run ;;

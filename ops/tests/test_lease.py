@@ -222,6 +222,65 @@ def test_programs_side_by_side_share_the_gpu_follow_all_and_eval_the_ended_ones(
   assert (lease.out / "eval_mem_fraction").read_text() == "-"
 
 
+def test_a_queue_runs_its_programs_one_at_a_time_and_stop_ends_it(lease):
+  r = lease("matrix", MATRIX_QUEUE="3", MATRIX_SEEDS="1", MATRIX_T="600")
+  assert r.returncode == 0, r.stderr
+  assert "a queue of 3 programs, one at a time, within 600 s" in r.stdout
+  matrix_calls = [c for c in _calls(lease) if c[0] == "experiments.matrix"]
+  assert matrix_calls == [["experiments.matrix", "next", "--seeds", "1", "--count", "3"]]
+  runs = [lease.work / "runs" / f"wo.keys{k}-{k}" for k in (0, 1, 2)]
+  slot = [lease.lt / f"lease_matrix{i}.pid" for i in (1, 2, 3)]
+  assert _poll(lambda: (runs[0] / "mem_fraction").exists())
+  assert (runs[0] / "mem_fraction").read_text() == "-"  # alone on the GPU
+  assert not slot[1].exists() and not runs[1].exists()  # the second waits for the first
+  r = lease("eval", EVAL_EPISODES="5")
+  assert "wo.keys0-0 is still training" in r.stdout and "wo.keys1-1 has not started" in r.stdout
+  assert "still running" in lease("matrix", MATRIX_QUEUE="3").stdout
+  # the first ends (with its checkpoint): the queue starts the second
+  first = int(slot[0].read_text())
+  os.kill(first, signal.SIGINT)
+  assert _poll(lambda: not _alive(first) and (runs[1] / "mem_fraction").exists())
+  assert (runs[0] / "checkpoints" / "7").is_dir()
+  log = (lease.lt / "lease_matrix.queue.pid.log").read_text()
+  limits = [
+    int(x.split("(at most ")[1].split(" s)")[0]) for x in log.splitlines() if "at most" in x
+  ]
+  assert len(limits) == 2 and all(0 < t <= 600 for t in limits)
+  # stop: the running one checkpoints, the third never starts, and the queue ends
+  r = lease("stop", GRACE="60")
+  assert r.returncode == 0, r.stderr
+  queue = int((lease.lt / "lease_matrix.queue.pid").read_text())
+  assert not _alive(queue) and not _alive(int(slot[1].read_text()))
+  assert (runs[1] / "checkpoints" / "7").is_dir() and not runs[2].exists()
+  assert (
+    "queue: stopped; slot 3 not started" in (lease.lt / "lease_matrix.queue.pid.log").read_text()
+  )
+  r = lease("eval", EVAL_EPISODES="5")
+  evals = [c for c in _calls(lease) if c[0] == "experiments.eval_sweep"]
+  assert evals[-1][1:3] == ["runs/wo.keys0-0", "runs/wo.keys1-1"] and evals[-1][3] == "--episodes"
+  assert "wo.keys2-2 has not started" in r.stdout
+  # a new queue resumes the checkpointed programs
+  r = lease("matrix", MATRIX_QUEUE="1", MATRIX_SEEDS="1")
+  assert _poll(
+    lambda: (
+      ["experiments.ppo_metaworld", "--resume", "runs/wo.keys0-0", "--no-progress"] in _calls(lease)
+    )
+  )
+  lease("stop", GRACE="60")
+
+
+def test_a_queue_starts_no_program_without_its_minimum_time_and_is_not_side_by_side(lease):
+  r = lease("matrix", MATRIX_QUEUE="2", MATRIX_T="100", MATRIX_MIN_T="200")
+  assert r.returncode == 0, r.stderr
+  queue = lease.lt / "lease_matrix.queue.pid"
+  assert _poll(lambda: not _alive(int(queue.read_text())))
+  assert "slot 1 not started" in (lease.lt / "lease_matrix.queue.pid.log").read_text()
+  assert not (lease.work / "runs").exists() or not any((lease.work / "runs").iterdir())
+  r = lease("matrix", MATRIX_QUEUE="2", MATRIX_PROGRAMS="2")
+  assert "MATRIX_QUEUE runs one program at a time" in r.stdout
+  assert not any(c[0] == "experiments.ppo_metaworld" for c in _calls(lease))
+
+
 def test_collect_packs_the_calibration_runs_with_where_they_trained(lease):
   run = lease.work / "runs" / "calibration" / "box-close.e128.seed1"
   run.mkdir(parents=True)
