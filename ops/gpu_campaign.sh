@@ -265,7 +265,6 @@ ship_runs() {
     cp "$(printf "%s/ship.tar.%02d" "$dir" "$i")" "$out/ship/"; done
   echo "ship: call $call of $(( (n + per - 1) / per )) (SHIP_CALL 0..$(( (n + per - 1) / per - 1 ))): pieces $((call * per))-$((i - 1)) of $n -> $out/ship/"
 }
-# here: the ship/ folders in $1 -> .ckpt/NN/ of $STOW_PER_CALL pieces each, every piece checked
 # how many pieces of $1 bytes one call carries beside the working tree ($CALL_MIB, default 63,
 # as pack_wheels.sh sizes them; the tree is what git tracks plus what it does not ignore)
 stow_per_call() {
@@ -275,6 +274,7 @@ stow_per_call() {
   awk -v t="${tree:-0}" -v p="$1" -v c="${CALL_MIB:-63}" \
     'BEGIN { n = int((c * 1048576 - t) / p); print (n < 1 ? 1 : n) }'
 }
+# here: the ship/ folders in $1 -> .ckpt/NN/ of $STOW_PER_CALL pieces each, every piece checked
 stow_pieces() {
   local per=${STOW_PER_CALL:-} sha="" d f src i=0
   for d in $1; do [ -f "$d/ship.sha256" ] && sha="$d/ship.sha256"; done

@@ -71,10 +71,11 @@ cal_start() {
     echo "cal: queue $i ($q) started, pid $(cat $lt/lease_cal$i.pid)"
   done
 }
+run_names() { sed -n 's/.*--name \([^ ]*\).*/\1/p'; }   # stdin: programs' arguments, one a line
 # $1: a program's arguments; with --resume runs/<name> in place of its own when that run has a
 # checkpoint (its folder is removed otherwise, so a stale one cannot mix in)
 resume_args() {
-  local name; name=$(echo "$1" | sed -n 's/.*--name \([^ ]*\).*/\1/p')
+  local name; name=$(echo "$1" | run_names)
   if ls "runs/$name/checkpoints" 2>/dev/null | grep -qx '[0-9][0-9]*'; then
     echo "$(echo "$1" | awk '{print $1}') --resume runs/$name"
   else rm -rf "runs/$name"; echo "$1"; fi
@@ -91,7 +92,7 @@ matrix_start() {
     --count "$count" | sed -n 's/^python -m //p'); fi
   [ -n "$progs" ] || { echo "matrix: no program to run"; return 1; }
   rm -f $lt/lease_matrix[0-9]*.pid   # an earlier start's slots: a slot without one has not started
-  echo "$progs" | sed -n 's/.*--name \([^ ]*\).*/\1/p' > $lt/lease_matrix.names
+  echo "$progs" | run_names > $lt/lease_matrix.names
   if [ -n "${MATRIX_QUEUE:-}" ]; then
     echo "$progs" > $lt/lease_matrix.progs
     export MATRIX_DEADLINE=$(( $(date +%s) + ${MATRIX_T:-1500} ))
