@@ -88,7 +88,8 @@
 #            default 15m). Call $SHIP_CALL (default 0) brings back pieces $SHIP_PER_CALL*k ..
 #            (default 4 a call) into $OUT/ship/, with ship.sha256 (every piece's checksum);
 #            SHIP_CALL=0 makes the tar from the checkpoints as they are then, and the calls after
-#            it (back to back, on the warm machine) bring the rest: it prints how many calls.
+#            it (back to back, on the warm machine) bring the rest: it prints how many calls,
+#            and a warning when $OUT holds more than the $CALL_FILES (8) files a call brings back.
 #   stow     HERE, not on the device: the pieces those calls brought back (their ship/ folders,
 #            $STOW_FROM) checked and regrouped into .ckpt/00, .ckpt/01 ... (ignored by git),
 #            $STOW_PER_CALL pieces and ship.sha256 each (default: as many as fit one 63-MiB
@@ -240,9 +241,9 @@ analyse_runs() {
   done
 }
 # the newest checkpoint (+ config.json, metrics.csv) of each run in $1 as pieces of one tar in
-# /tmp/ship (SHIP_CALL=0 makes them), and call $SHIP_CALL's share of them with ship.sha256 -> $out/ship/
+# $SHIP_DIR (/tmp/ship; SHIP_CALL=0 makes them), and call $SHIP_CALL's share of them with ship.sha256 -> $out/ship/
 ship_runs() {
-  local dir=/tmp/ship call=${SHIP_CALL:-0} per=${SHIP_PER_CALL:-4} run ck step files=() n i
+  local dir=${SHIP_DIR:-/tmp/ship} call=${SHIP_CALL:-0} per=${SHIP_PER_CALL:-4} run ck step files=() n i
   if [ "$call" = 0 ]; then
     for run in $1; do
       ck="runs/${SHIP_PREFIX-gpu_}$run/checkpoints"
@@ -264,6 +265,9 @@ ship_runs() {
   for ((i = call * per; i < (call + 1) * per && i < n; i++)); do
     cp "$(printf "%s/ship.tar.%02d" "$dir" "$i")" "$out/ship/"; done
   echo "ship: call $call of $(( (n + per - 1) / per )) (SHIP_CALL 0..$(( (n + per - 1) / per - 1 ))): pieces $((call * per))-$((i - 1)) of $n -> $out/ship/"
+  # a call brings back $CALL_FILES files of $out; say so before pieces are left out unnoticed
+  n=$(find "$out" -type f | wc -l)
+  [ "$n" -le "${CALL_FILES:-8}" ] || echo "ship: warning: $out holds $n files and a call brings back ${CALL_FILES:-8}: some pieces will stay behind (ship in a call of its own)"
 }
 # how many pieces of $1 bytes one call carries beside the working tree ($CALL_MIB, default 63,
 # as pack_wheels.sh sizes them; the tree is what git tracks plus what it does not ignore)

@@ -455,6 +455,33 @@ def test_ship_without_the_learn_prefix_carries_a_lease_matrix_run(tmp_path):
   assert sorted(p.name for p in (got / "checkpoints").iterdir()) == ["5"]
   assert (got / "checkpoints" / "5" / "data").read_bytes() == (ck / "5" / "data").read_bytes()
   assert (got / "metrics.csv").read_text() == "metrics.csv"
+  assert "warning" not in r.stdout
+
+
+def test_ship_warns_when_out_holds_more_files_than_a_call_brings_back(tmp_path):
+  # lease.sh's stop leaves each run's config + metrics in $OUT: four pieces more would pass 8
+  src = tmp_path / "gpu1"
+  ck = src / "runs" / "wo.keys1-1" / "checkpoints" / "5"
+  ck.mkdir(parents=True)
+  (ck / "data").write_bytes(os.urandom(5000))
+  for f in ("config.json", "metrics.csv"):
+    (ck.parent.parent / f).write_text(f)
+  out = tmp_path / "out"
+  for i in range(4):
+    (out / "runs" / f"r{i}").mkdir(parents=True)
+    (out / "runs" / f"r{i}" / "metrics.csv").write_text("x")
+  env = dict(
+    OUT=str(out),
+    SHIP_RUNS="wo.keys1-1",
+    SHIP_PREFIX="",
+    SHIP_SIZE="1k",
+    SHIP_DIR=str(tmp_path / "pieces"),
+  )
+  r = _campaign(["ship"], src, **env)
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert "warning: " + str(out) + " holds 9 files" in r.stdout, r.stdout
+  r = _campaign(["ship"], src, **env, CALL_FILES="9")
+  assert r.returncode == 0 and "warning" not in r.stdout, r.stdout
 
 
 FAKE_LEARNER = r"""
