@@ -34,7 +34,8 @@ from mfsc_jax import config as config_lib
 PRESET = "reproduction"
 RUNS = "docs/reproduction/runs"
 CALIBRATION = "docs/reproduction/calibration"
-SEEDS_PER_PROGRAM = 2
+SEEDS_PER_PROGRAM = 2  # keys 0-1 and 2-3: a 2-seed 4M program fits one device lease
+PER_PROGRAM_CHOICES = (1, 2, 4)  # the ways to split SEED_KEYS into programs (amendment 6: 4)
 SEED_KEYS = (0, 1, 2, 3)
 ORDER = ("window-open", "drawer-close", "peg-unplug-side", "box-close", "push-wall", "hammer")
 
@@ -100,15 +101,21 @@ class Program:
     ]
 
 
-def programs() -> List[Program]:
-  """Every program of the matrix, in the protocol's order."""
+def programs(per_program: int = SEEDS_PER_PROGRAM) -> List[Program]:
+  """Every program of the matrix, in the protocol's order, ``per_program`` seed keys each."""
   cells: List[Tuple[str, Arm]] = []
   for arm in (MFSC, RAD, PPO):
     cells += [(task, arm) for task in ORDER]
   cells += [("box-close", arm) for arm in ABLATIONS]
   cells += [(task, PAPER_AS_WRITTEN) for task in ("box-close", "peg-unplug-side")]
   cells += [(task, arm) for task in reproduction.ANT_TASKS for arm in (MFSC, RAD, PPO)]
-  return [Program(task, arm, k) for task, arm in cells for k in SEED_KEYS[::SEEDS_PER_PROGRAM]]
+  if per_program not in PER_PROGRAM_CHOICES:
+    raise ValueError(f"per_program must be one of {PER_PROGRAM_CHOICES}, not {per_program}")
+  return [
+    Program(task, arm, k, seeds=per_program)
+    for task, arm in cells
+    for k in SEED_KEYS[::per_program]
+  ]
 
 
 def kept_keys(
@@ -174,9 +181,12 @@ def next_programs(
   calibration_root: str = CALIBRATION,
   seeds: Optional[int] = None,
   count: int = 1,
+  per_program: int = SEEDS_PER_PROGRAM,
 ) -> Tuple[List[Program], str]:
   """The first ``count`` programs not yet kept, to train side by side: each takes the keys
-  that neither the kept runs nor the programs before it hold (at most ``seeds`` of them).
+  that neither the kept runs nor the programs before it hold (at most ``seeds`` of them), of
+  a cell split into programs of ``per_program`` keys (a cell with keys kept keeps the
+  remaining keys of its program together, e.g. keys 2-3 of a 4-key program).
   An empty list comes with the reason; otherwise the reason is a note ("" or provisional)."""
   d = calibration.decide(calibration_root)
   if PRESET not in config_lib.PRESETS:
@@ -198,7 +208,7 @@ def next_programs(
   reward_of = rewards(calibration_root)
   kept, held = kept_keys(runs_root, reward_of), held_back(calibration_root)
   out: List[Program] = []
-  for prog in programs():
+  for prog in programs(per_program):
     if prog.task in held:
       continue
     if prog.task in reward_of:
@@ -208,8 +218,11 @@ def next_programs(
       missing = [k for k in prog.keys if k not in have]
       if not missing:
         break
-      # the keys not yet kept, from the first of them (a lease may have run one)
-      left = prog.keys[-1] - missing[0] + 1
+      # the run of keys not yet kept from the first of them (a lease may have run one; with
+      # 4 keys a program, one kept between missing ones ends the run)
+      left = 1
+      while missing[0] + left in missing:
+        left += 1
       take = dataclasses.replace(
         prog, first_seed=missing[0], seeds=left if seeds is None else min(seeds, left)
       )
@@ -267,9 +280,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   n.add_argument(
     "--seeds",
     type=int,
-    choices=range(1, SEEDS_PER_PROGRAM + 1),
+    choices=range(1, len(SEED_KEYS) + 1),
     default=None,
     help="at most this many seed keys (a lease too short for the whole program)",
+  )
+  n.add_argument(
+    "--per-program",
+    type=int,
+    choices=PER_PROGRAM_CHOICES,
+    default=SEEDS_PER_PROGRAM,
+    help="seed keys of a cell per program (4: one program spans leases, amendment 6)",
   )
   n.add_argument(
     "--count",
@@ -307,7 +327,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if a.count < 1:
       print(f"error: --count must be at least 1, not {a.count}", file=sys.stderr)
       return 2
-    progs, why = next_programs(a.runs, a.calibration, a.seeds, a.count)
+    if a.seeds is not None and a.seeds > a.per_program:
+      print(
+        f"error: --seeds {a.seeds} is more than a program's {a.per_program} keys (--per-program)",
+        file=sys.stderr,
+      )
+      return 2
+    progs, why = next_programs(a.runs, a.calibration, a.seeds, a.count, a.per_program)
   except reproduction.InputError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

@@ -10,7 +10,8 @@
 #            all = every task; seeds default to the calibration's first two), each in the
 #            background, skipping a queue that is still running
 #   matrix   the $MATRIX_PROGRAMS (1) programs `experiments.matrix next --count` names (distinct
-#            seed keys, at most $MATRIX_SEEDS each when set; or the one program $MATRIX_ARGS),
+#            seed keys, at most $MATRIX_SEEDS each when set, a cell's keys split into programs of
+#            $MATRIX_PER_PROGRAM (2; 4 by amendment 6); or the one program $MATRIX_ARGS),
 #            side by side on the one GPU (each with 0.8/N of its memory for XLA when N > 1), into
 #            runs/, each resumed if runs/<its name> has a checkpoint; SIGINT after $MATRIX_T s
 #            (1500), then $GRACE s (90). Programs side by side time-slice the GPU: on an H200 three
@@ -89,7 +90,8 @@ matrix_start() {
   fi
   if [ -n "${MATRIX_ARGS:-}" ]; then progs=$MATRIX_ARGS
   else progs=$($py -m experiments.matrix next ${MATRIX_SEEDS:+--seeds $MATRIX_SEEDS} \
-    --count "$count" | sed -n 's/^python -m //p'); fi
+    ${MATRIX_PER_PROGRAM:+--per-program $MATRIX_PER_PROGRAM} --count "$count" \
+    | sed -n 's/^python -m //p'); fi
   [ -n "$progs" ] || { echo "matrix: no program to run"; return 1; }
   rm -f $lt/lease_matrix[0-9]*.pid   # an earlier start's slots: a slot without one has not started
   echo "$progs" | run_names > $lt/lease_matrix.names

@@ -129,6 +129,33 @@ def test_next_programs_side_by_side_take_distinct_keys_in_order(tmp_path, with_p
   assert "--count must be at least 1" in capsys.readouterr().err
 
 
+def test_four_keys_a_program_keep_a_cells_remaining_keys_together(tmp_path, with_preset, capsys):
+  # amendment 6: a cell may run as one 4-seed program; a cell begun in 2-seed programs finishes
+  # in the keys they left, and a kept key between missing ones splits them
+  assert len(matrix.programs(4)) * 2 == len(matrix.programs())
+  assert matrix.programs(4)[0].name == "window-open.mfsc.keys0-3"
+  with pytest.raises(ValueError, match="per_program"):
+    matrix.programs(3)
+  runs, cal = str(tmp_path / "runs"), str(tmp_path / "cal")
+  progs, _ = matrix.next_programs(runs, cal, count=2, per_program=4)
+  assert [p.name for p in progs] == ["window-open.mfsc.keys0-3", "drawer-close.mfsc.keys0-3"]
+  _pixel_run(runs, "wo01", "window-open", "mfsc", 0, seeds=2)
+  _pixel_run(runs, "dc0", "drawer-close", "mfsc", 0, seeds=1)
+  _pixel_run(runs, "dc2", "drawer-close", "mfsc", 2, seeds=1)
+  progs, _ = matrix.next_programs(runs, cal, count=4, per_program=4)
+  assert [p.name for p in progs] == [
+    "window-open.mfsc.keys2-3",
+    "drawer-close.mfsc.keys1-1",
+    "drawer-close.mfsc.keys3-3",
+    "peg-unplug-side.mfsc.keys0-3",
+  ]
+  args = ["--runs", runs, "--calibration", cal, "next", "--per-program", "4", "--count", "4"]
+  assert matrix.main(args + ["--seeds", "3"]) == 0
+  assert capsys.readouterr().out.splitlines()[-1].endswith("--name peg-unplug-side.mfsc.keys0-2")
+  assert matrix.main(["--runs", runs, "--calibration", cal, "next", "--seeds", "3"]) == 2
+  assert "--seeds 3 is more than a program's 2 keys" in capsys.readouterr().err
+
+
 def _calibration_run(root, task, shape, seed, success):
   """A calibration run of ``task`` at ``shape`` whose windowed success is ``success`` to 4M."""
   d = os.path.join(root, calibration.run_name(task, shape, seed))

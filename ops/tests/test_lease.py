@@ -270,8 +270,10 @@ def test_a_queue_runs_its_programs_one_at_a_time_and_stop_ends_it(lease):
 
 
 def test_a_queue_starts_no_program_without_its_minimum_time_and_is_not_side_by_side(lease):
-  r = lease("matrix", MATRIX_QUEUE="2", MATRIX_T="100", MATRIX_MIN_T="200")
+  r = lease("matrix", MATRIX_QUEUE="2", MATRIX_T="100", MATRIX_MIN_T="200", MATRIX_PER_PROGRAM="4")
   assert r.returncode == 0, r.stderr
+  matrix_calls = [c for c in _calls(lease) if c[0] == "experiments.matrix"]
+  assert matrix_calls == [["experiments.matrix", "next", "--per-program", "4", "--count", "2"]]
   queue = lease.lt / "lease_matrix.queue.pid"
   assert _poll(lambda: not _alive(int(queue.read_text())))
   assert "slot 1 not started" in (lease.lt / "lease_matrix.queue.pid.log").read_text()
