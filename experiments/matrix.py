@@ -5,6 +5,7 @@
   python -m experiments.matrix list                  # every program and whether it is kept
   python -m experiments.matrix keep runs/<name> --device "NVIDIA H100 80GB HBM3" \\
       --commit abc1234 --date 2026-12-24             # into docs/reproduction/runs/<name>/
+  python -m experiments.matrix cut s2.json s4.json   # amendment 6: seeds per program
 
 docs/REPRODUCTION.md fixes the cells. A cell (task, arm) has seed keys 0-3; a program trains
 two of them (``--seeds 2 --first-seed 0`` or ``2``), so a 4M-step program fits one device
@@ -13,7 +14,10 @@ kept runs (``docs/reproduction/runs``, read as the report reads them), skipping 
 calibration keeps back (no candidate shape learns them from state). It runs at the
 ``reproduction`` preset; while the calibration has not decided, a program is provisional (it
 counts only if the calibration chooses the preset's shape), and once it has decided otherwise,
-``next`` refuses until the preset follows the recipe.
+``next`` refuses until the preset follows the recipe. By amendment 6 a cell's four keys may
+run as one program (``next --per-program 4``) when ``cut`` finds, from two ``benchmarks.train``
+measurements of the fused loop (2 and 4 seeds, one machine), that 4 run at least
+``CUT_RATIO`` times the env-steps/s of 2.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ CALIBRATION = "docs/reproduction/calibration"
 SEEDS_PER_PROGRAM = 2  # keys 0-1 and 2-3: a 2-seed 4M program fits one device lease
 PER_PROGRAM_CHOICES = (1, 2, 4)  # the ways to split SEED_KEYS into programs (amendment 6: 4)
 SEED_KEYS = (0, 1, 2, 3)
+CUT_RATIO = 1.15  # amendment 6: 4 seeds a program when their fused rate is >= 1.15x 2 seeds
 ORDER = ("window-open", "drawer-close", "peg-unplug-side", "box-close", "push-wall", "hammer")
 
 
@@ -269,6 +274,38 @@ def keep(run_dir: str, dest_root: str, device: str, commit: str, date: str) -> s
   return out
 
 
+def per_program_from(two: dict, four: dict) -> Tuple[int, float, str]:
+  """Amendment 6's rule from two ``benchmarks.train`` results (their JSON, the fused piece of
+  the ``reproduction`` preset at 2 and at 4 seeds on one device): (seed keys per program, the
+  4-over-2 ratio of env-steps/s, a line that says so)."""
+
+  def fused(result: dict, seeds: int) -> Tuple[float, dict]:
+    rows = [r for r in result.get("presets", []) if r.get("preset") == PRESET]
+    if not rows or "fused_sps" not in rows[0]:
+      raise reproduction.InputError(
+        f"no fused rate of the '{PRESET}' preset in the {seeds}-seed file"
+      )
+    if rows[0]["config"]["num_seeds"] != seeds:
+      raise reproduction.InputError(
+        f"the {seeds}-seed file measured {rows[0]['config']['num_seeds']} seeds"
+      )
+    return float(rows[0]["fused_sps"]), rows[0]["config"]
+
+  (a, ca), (b, cb) = fused(two, 2), fused(four, 4)
+  if two.get("device") != four.get("device") or ca["env"] != cb["env"]:
+    raise reproduction.InputError(
+      f"the two measurements differ in device or env ({two.get('device')} {ca['env']}, "
+      f"{four.get('device')} {cb['env']}): amendment 6 compares one machine"
+    )
+  ratio = b / a
+  per = 4 if ratio >= CUT_RATIO else SEEDS_PER_PROGRAM
+  line = (
+    f"amendment 6: 4 seeds {b:,.0f} env-steps/s, 2 seeds {a:,.0f} ({ratio:.2f}x, rule "
+    f">= {CUT_RATIO}; {four.get('device')}, {ca['env']}): per_program={per}"
+  )
+  return per, ratio, line
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
   p = argparse.ArgumentParser(
     prog="python -m experiments.matrix", description=__doc__.split("\n\n")[0]
@@ -303,8 +340,21 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   k.add_argument("--device", required=True)
   k.add_argument("--commit", required=True)
   k.add_argument("--date", required=True)
+  c = sub.add_parser("cut", help="amendment 6: seed keys per program from two measurements")
+  c.add_argument("two", help="benchmarks.train --out JSON of the fused loop at --seeds 2")
+  c.add_argument("four", help="the same at --seeds 4")
   a = p.parse_args(argv)
   try:
+    if a.cmd == "cut":
+      loaded = []
+      for path in (a.two, a.four):
+        try:
+          with open(path) as f:
+            loaded.append(json.load(f))
+        except (OSError, ValueError) as e:
+          raise reproduction.InputError(f"{path}: {e}") from None
+      print(per_program_from(*loaded)[2])
+      return 0
     if a.cmd == "keep":
       print(keep(a.run_dir, a.runs, a.device, a.commit, a.date))
       return 0

@@ -31,6 +31,10 @@
 #            skipped, and the eval then takes 0.15 of the GPU's memory): experiments.eval_sweep,
 #            $EVAL_EPISODES (50) deterministic episodes per seed and condition, every condition;
 #            eval_sweep.csv (and one CSV per run) into $OUT/eval/ (at most $T_EVAL s, 300)
+#   cut      amendment 6's measurement, before `matrix` (the GPU to itself): benchmarks.train's
+#            fused loop of the reproduction preset on drawer-close at 2 and at 4 seeds ($OUT/
+#            cut_s2.json, cut_s4.json, at most $T_CUT s each, 300), then `experiments.matrix cut`:
+#            the ratio and per_program=N into $OUT/cut.txt (N is MATRIX_PER_PROGRAM from then on)
 #   collect  runs/calibration (config, metrics, log, checkpoint of every run) as one tar.gz in
 #            pieces of 15 MB: $OUT/cal/cal.tgz.N (cat them | tar -xz here)
 set -u
@@ -173,6 +177,15 @@ eval_run() {
     --episodes "${EVAL_EPISODES:-50}" --conditions all --out "$out/eval" 2>&1 \
     | grep -v -e '^Module ' -e 'load on device' | tail -20
 }
+cut() {
+  local n
+  for n in 2 4; do
+    timeout "${T_CUT:-300}" $py -m benchmarks.train --env metaworld/drawer-close \
+      --presets reproduction --pieces fused --set dyn=False --no-baseline --repeats 5 --seeds $n \
+      --out "$out/cut_s$n.json" 2>&1 | grep -v -e '^Module ' -e 'load on device' | tail -2
+  done
+  $py -m experiments.matrix cut "$out/cut_s2.json" "$out/cut_s4.json" | tee "$out/cut.txt"
+}
 collect() {
   local d gpu; gpu=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
   for d in "$cal_root"/*/; do   # where each run trained, for the kept data's run.json
@@ -190,7 +203,8 @@ for s in "$@"; do
     follow) follow ;;
     stop) stop_all ;;
     eval) eval_run ;;
+    cut) cut ;;
     collect) collect ;;
-    *) echo "unknown step $s (cal matrix follow stop eval collect)"; exit 2 ;;
+    *) echo "unknown step $s (cal matrix follow stop eval cut collect)"; exit 2 ;;
   esac
 done

@@ -156,6 +156,32 @@ def test_four_keys_a_program_keep_a_cells_remaining_keys_together(tmp_path, with
   assert "--seeds 3 is more than a program's 2 keys" in capsys.readouterr().err
 
 
+def _bench(tmp_path, seeds, sps, device="cuda:0", env="metaworld/drawer-close"):
+  """A benchmarks.train --out file: the fused piece of the reproduction preset."""
+  path = tmp_path / f"s{seeds}.{sps:.0f}.{device.replace(':', '')}.json"
+  row = {"preset": matrix.PRESET, "config": {"num_seeds": seeds, "env": env}, "fused_sps": sps}
+  path.write_text(json.dumps({"device": device, "presets": [{"preset": "fast"}, row]}))
+  return str(path)
+
+
+def test_cut_applies_amendment_6s_rule_to_two_measurements(tmp_path, capsys):
+  two = _bench(tmp_path, 2, 8000.0)
+  assert matrix.per_program_from(
+    json.load(open(two)), json.load(open(_bench(tmp_path, 4, 9200.0)))
+  )[:2] == (4, 1.15)
+  assert matrix.main(["cut", two, _bench(tmp_path, 4, 9100.0)]) == 0
+  out = capsys.readouterr().out
+  assert "(1.14x" in out and out.strip().endswith("per_program=2")
+  # one machine, the right seed counts, a file that exists: else one line and exit 2
+  for bad, msg in [
+    (_bench(tmp_path, 4, 9500.0, device="cuda:1"), "differ in device or env"),
+    (_bench(tmp_path, 2, 9500.0), "the 4-seed file measured 2 seeds"),
+    (str(tmp_path / "missing.json"), "missing.json"),
+  ]:
+    assert matrix.main(["cut", two, bad]) == 2
+    assert msg in capsys.readouterr().err
+
+
 def _calibration_run(root, task, shape, seed, success):
   """A calibration run of ``task`` at ``shape`` whose windowed success is ``success`` to 4M."""
   d = os.path.join(root, calibration.run_name(task, shape, seed))

@@ -45,6 +45,11 @@ if module == "experiments.calibration":
   open(os.path.join(run, "metrics.csv"), "w").write("iteration\n1\n")
   print("calibration: 1 runs to go", flush=True)
   wait_for_int(lambda: print("calibration: interrupted", flush=True))
+elif module == "benchmarks.train":
+  json.dump({"seeds": args[args.index("--seeds") + 1]}, open(args[args.index("--out") + 1], "w"))
+  print("reproduction {}")
+elif module == "experiments.matrix" and args[0] == "cut":
+  print("amendment 6: ... per_program=4")
 elif module == "experiments.matrix":
   for k in range(int(args[args.index("--count") + 1])):
     print(f"python -m experiments.ppo_metaworld --task window-open --seeds 1 --name wo.keys{k}-{k}")
@@ -333,6 +338,20 @@ def test_cal_starts_from_the_inflight_runs_the_tree_carries(lease):
   assert (cal / "hammer.paper.seed1" / "checkpoint.msgpack").read_bytes() == b"ckpt"
   assert (cal / "box-close.paper.seed0" / "checkpoint.msgpack").read_bytes() == b"newer"
   lease("stop", GRACE="60")
+
+
+def test_cut_measures_two_and_four_seeds_then_lets_the_matrix_decide(lease):
+  r = lease("cut")
+  assert r.returncode == 0, r.stderr
+  calls = _calls(lease)
+  bench = [c for c in calls if c[0] == "benchmarks.train"]
+  assert [c[c.index("--seeds") + 1] for c in bench] == ["2", "4"]
+  for c in bench:
+    assert c[c.index("--presets") + 1] == "reproduction" and c[c.index("--pieces") + 1] == "fused"
+    assert "dyn=False" in c and "--no-baseline" in c
+  two, four = (str(lease.out / f"cut_s{n}.json") for n in (2, 4))
+  assert calls[-1] == ["experiments.matrix", "cut", two, four]
+  assert (lease.out / "cut.txt").read_text().strip().endswith("per_program=4")
 
 
 def test_an_unknown_step_is_an_error(lease):
