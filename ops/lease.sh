@@ -33,7 +33,7 @@
 #            eval_sweep.csv (and one CSV per run) into $OUT/eval/ (at most $T_EVAL s, 300)
 #   cut      amendment 6's measurement, before `matrix` (the GPU to itself): benchmarks.train's
 #            fused loop of the reproduction preset on drawer-close at 2 and at 4 seeds ($OUT/
-#            cut_s2.json, cut_s4.json, at most $T_CUT s each, 300), then `experiments.matrix cut`:
+#            cut_s2.json, cut_s4.json, at most $T_CUT s each, 270), then `experiments.matrix cut`:
 #            the ratio and per_program=N into $OUT/cut.txt (N is MATRIX_PER_PROGRAM from then on)
 #   collect  runs/calibration (config, metrics, log, checkpoint of every run) as one tar.gz in
 #            pieces of 15 MB: $OUT/cal/cal.tgz.N (cat them | tar -xz here)
@@ -180,7 +180,7 @@ eval_run() {
 cut() {
   local n
   for n in 2 4; do
-    timeout "${T_CUT:-300}" $py -m benchmarks.train --env metaworld/drawer-close \
+    timeout "${T_CUT:-270}" $py -m benchmarks.train --env metaworld/drawer-close \
       --presets reproduction --pieces fused --set dyn=False --no-baseline --repeats 5 --seeds $n \
       --out "$out/cut_s$n.json" 2>&1 | grep -v -e '^Module ' -e 'load on device' | tail -2
   done
