@@ -300,7 +300,8 @@ def _int_field(cfg: Dict, key: str, run_dir: str) -> int:
   return v
 
 
-def _read_json(path: str) -> Dict:
+def read_json(path: str) -> Dict:
+  """The JSON object in ``path``; InputError (one line) if unreadable or not an object."""
   try:
     with open(path) as f:
       out = json.load(f)
@@ -414,12 +415,12 @@ def _run_header(run_dir: str, root: str) -> Tuple[str, Dict, Dict, Dict[str, str
   rel = os.path.relpath(run_dir, root)
   name = os.path.basename(os.path.normpath(root))
   shown = name if rel == "." else f"{name}/{rel}".replace(os.sep, "/")
-  meta = _read_json(os.path.join(run_dir, "config.json"))
+  meta = read_json(os.path.join(run_dir, "config.json"))
   cfg = meta.get("config")
   if not isinstance(cfg, dict):
     raise InputError(f'{run_dir}/config.json: no "config" object')
   info_path = os.path.join(run_dir, "run.json")
-  info = _read_json(info_path) if os.path.exists(info_path) else {}
+  info = read_json(info_path) if os.path.exists(info_path) else {}
   where = {k: str(info.get(k) or "?") for k in ("device", "date", "commit")}
   return shown, meta, cfg, where
 

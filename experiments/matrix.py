@@ -346,14 +346,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   a = p.parse_args(argv)
   try:
     if a.cmd == "cut":
-      loaded = []
-      for path in (a.two, a.four):
-        try:
-          with open(path) as f:
-            loaded.append(json.load(f))
-        except (OSError, ValueError) as e:
-          raise reproduction.InputError(f"{path}: {e}") from None
-      print(per_program_from(*loaded)[2])
+      print(per_program_from(reproduction.read_json(a.two), reproduction.read_json(a.four))[2])
       return 0
     if a.cmd == "keep":
       print(keep(a.run_dir, a.runs, a.device, a.commit, a.date))

@@ -76,6 +76,7 @@ cal_start() {
     echo "cal: queue $i ($q) started, pid $(cat $lt/lease_cal$i.pid)"
   done
 }
+warp_quiet() { grep -v -e '^Module ' -e 'load on device'; }   # drop Warp's per-module load lines
 run_names() { sed -n 's/.*--name \([^ ]*\).*/\1/p'; }   # stdin: programs' arguments, one a line
 # $1: a program's arguments; with --resume runs/<name> in place of its own when that run has a
 # checkpoint (its folder is removed otherwise, so a stale one cannot mix in)
@@ -148,7 +149,7 @@ follow() {   # FOLLOW_WHAT=matrix: until the matrix runs end (the calibration ma
   for f in $queue_pid $(matrix_pids) $lt/lease_cal*.pid; do
     [ -f "$f" ] || continue
     if alive "$f"; then echo "== $f: running at ${SECONDS} s"; else echo "== $f: ended"; fi
-    grep -v -e '^Module ' -e 'load on device' "$f.log" | awk '!seen[$0]++' | tail -"${LOG_LINES:-6}"
+    warp_quiet < "$f.log" | awk '!seen[$0]++' | tail -"${LOG_LINES:-6}"
   done
   $py -m experiments.calibration status "$cal_root" | tee "$out/calibration.txt"
 }
@@ -175,14 +176,14 @@ eval_run() {
   [ ${#ended[@]} -gt 0 ] || { echo "eval: no ended matrix run to evaluate"; return 1; }
   ${frac:+env XLA_PYTHON_CLIENT_MEM_FRACTION=$frac} timeout "${T_EVAL:-300}" $py -m experiments.eval_sweep "${ended[@]}" \
     --episodes "${EVAL_EPISODES:-50}" --conditions all --out "$out/eval" 2>&1 \
-    | grep -v -e '^Module ' -e 'load on device' | tail -20
+    | warp_quiet | tail -20
 }
 cut() {
   local n
   for n in 2 4; do
     timeout "${T_CUT:-270}" $py -m benchmarks.train --env metaworld/drawer-close \
       --presets reproduction --pieces fused --set dyn=False --no-baseline --repeats 5 --seeds $n \
-      --out "$out/cut_s$n.json" 2>&1 | grep -v -e '^Module ' -e 'load on device' | tail -2
+      --out "$out/cut_s$n.json" 2>&1 | warp_quiet | tail -2
   done
   $py -m experiments.matrix cut "$out/cut_s2.json" "$out/cut_s4.json" | tee "$out/cut.txt"
 }
