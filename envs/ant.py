@@ -216,7 +216,7 @@ class Ant:
     assert m.nq == 15 and m.nv == 14 and m.nu == 8
     self.mx = mjx.put_model(m, impl="warp")
     self._naconmax = int(naconmax_per_world) * self.num_envs
-    self._njmax = int(njmax)
+    self.njmax = int(njmax)  # constraint rows per world
     self.torso_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "torso")
     self.floor_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
     rng = m.jnt_range[1:]  # 8 hinge joints, radians
@@ -260,7 +260,7 @@ class Ant:
   def _make_data(self):
     m = self.mj_model
     return jax.vmap(
-      lambda _: mjx.make_data(m, impl="warp", naconmax=self._naconmax, njmax=self._njmax)
+      lambda _: mjx.make_data(m, impl="warp", naconmax=self._naconmax, njmax=self.njmax)
     )(jnp.arange(self.num_envs))
 
   def _initial_qpos(self, keys):

@@ -651,6 +651,7 @@ def _run(
   except (TypeError, ValueError) as e:
     raise ConfigError(f"cannot build env {cfg.env!r} with {env_options(cfg)}: {e}") from None
   intr.ensure_handlers()  # after the env family's imports
+  njmax = getattr(env, "njmax", None)  # constraint rows per world; the kept run is checked on it
   primary = jax.process_index() == 0  # several processes: only process 0 writes the run dir
   env = noisy_view.wrap(env, cfg.noisy_view)  # env.views gains "noise" (saved in config.json)
   # The run directory is created only once the env could be built from the config.
@@ -671,6 +672,7 @@ def _run(
           "config": cfg.to_dict(),
           "env_options": env_options(cfg),
           "env_views": list(env.views),
+          "env_njmax": njmax,
           "argv": sys.argv,
           "preset": args.preset,
         },

@@ -253,11 +253,50 @@ def preset_shape() -> Optional[str]:
   return None
 
 
+def run_njmax(config: dict) -> Optional[int]:
+  """The constraint rows per world a run's env had: config.json's ``env_njmax``; for a
+  Meta-World run written before that key existed, its task's current ``njmax``; else None."""
+  if config.get("env_njmax") is not None:
+    return int(config["env_njmax"])
+  env = config.get("config", {}).get("env", "")
+  if env.startswith("metaworld/"):
+    from envs.metaworld import tasks
+
+    return tasks.spec(env.split("/", 1)[1]).njmax
+  return None
+
+
+def constraint_overflow(config: dict, rows: List[Dict[str, str]]) -> Optional[str]:
+  """Why a run's physics is not to be trusted, or None: MJX-Warp drops the constraint rows a
+  world asks for past ``njmax`` (metrics.csv ``env_max_nefc`` counts past it), which changes the
+  contacts of that world."""
+  njmax = run_njmax(config)
+  peak = [(float(r["env_max_nefc"]), r["iteration"]) for r in rows if r.get("env_max_nefc")]
+  if njmax is None or not peak:
+    return None
+  over = [p for p in peak if p[0] > njmax]
+  if not over:
+    return None
+  top = max(over)
+  return (
+    f"its worlds asked for more constraint rows than njmax {njmax} in {len(over)} of "
+    f"{len(peak)} (iteration, seed) rows (peak {top[0]:g} at iteration {top[1]}): MJX-Warp "
+    "dropped the rows past it, so its contacts are wrong"
+  )
+
+
 def keep(run_dir: str, dest_root: str, device: str, commit: str, date: str) -> str:
   """Copies a finished pixel run into ``dest_root/<its name>/``: config.json, metrics.csv (to 4
-  significant digits), eval_sweep.csv if present, run.json (device, date, commit)."""
+  significant digits), eval_sweep.csv if present, run.json (device, date, commit). A run whose
+  worlds overflowed ``njmax`` (:func:`constraint_overflow`) is refused."""
   if not os.path.exists(os.path.join(run_dir, "metrics.csv")):
     raise SystemExit(f"error: {run_dir} has no metrics.csv")
+  with open(os.path.join(run_dir, "config.json")) as f:
+    config = json.load(f)
+  with open(os.path.join(run_dir, "metrics.csv"), newline="") as f:
+    why = constraint_overflow(config, list(csv.DictReader(f)))
+  if why:
+    raise SystemExit(f"error: {run_dir} is not kept: {why}")
   name = os.path.basename(os.path.normpath(run_dir))
   out = os.path.join(dest_root, name)
   os.makedirs(out, exist_ok=True)

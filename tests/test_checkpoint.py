@@ -150,7 +150,9 @@ def test_metaworld_run_checkpoints_and_resumes(tmp_path):
     assert 0 < float(row["env_max_nefc"]) <= njmax, row
     assert "env_near_object" in row
   with open(run / "config.json") as f:
-    assert json.load(f)["config"]["env"] == "metaworld/drawer-close"
+    cfg = json.load(f)
+  assert cfg["config"]["env"] == "metaworld/drawer-close"
+  assert cfg["env_njmax"] == njmax  # what `experiments.matrix keep` checks env_max_nefc against
 
 
 def _largest_data_file(step_dir):

@@ -280,3 +280,43 @@ def test_keep_copies_config_rounded_metrics_and_run_info(tmp_path):
   with open(os.path.join(out, "run.json")) as f:
     assert json.load(f)["device"] == "NVIDIA H100 80GB HBM3"
   assert matrix.kept_keys(str(tmp_path / "kept")) == {("window-open", "MFSC"): {0, 1}}
+
+
+def _with_nefc(run_dir, peaks, env_njmax=None):
+  """Rewrites a _pixel_run's metrics with one row per peak (iteration i, seed 0) and sets its
+  config.json's env_njmax (None: the key is left out, as in runs written before it existed)."""
+  with open(os.path.join(run_dir, "metrics.csv"), "w", newline="") as f:
+    w = csv.writer(f)
+    w.writerow(["iteration", "env_steps", "seed", "episodes", "success_rate", "env_max_nefc"])
+    for i, peak in enumerate(peaks, 1):
+      w.writerow([i, 4_000_000 * i // len(peaks), 0, 10, 0.5, peak])
+  if env_njmax is not None:
+    path = os.path.join(run_dir, "config.json")
+    with open(path) as f:
+      cfg = json.load(f)
+    with open(path, "w") as f:
+      json.dump({**cfg, "env_njmax": env_njmax}, f)
+  return run_dir
+
+
+def test_keep_refuses_a_run_whose_worlds_overflowed_njmax(tmp_path):
+  runs, kept = str(tmp_path / "runs"), str(tmp_path / "kept")
+  at = _with_nefc(_pixel_run(runs, "a", "peg-unplug-side", "mfsc", 0), [88, 160, 160], 160)
+  assert os.path.isdir(matrix.keep(at, kept, "d", "c", "2026-12-25"))  # at njmax: nothing dropped
+  over = _with_nefc(_pixel_run(runs, "b", "peg-unplug-side", "mfsc", 0), [88, 241, 161], 160)
+  with pytest.raises(SystemExit, match=r"njmax 160 in 2 of 3 .*peak 241 at iteration 2"):
+    matrix.keep(over, kept, "d", "c", "2026-12-25")
+  assert not os.path.exists(os.path.join(kept, "b"))
+
+
+def test_keep_without_env_njmax_checks_the_tasks_current_njmax(tmp_path):
+  from envs.metaworld import tasks
+
+  njmax = tasks.spec("drawer-close").njmax
+  run = _pixel_run(str(tmp_path / "runs"), "a", "drawer-close", "mfsc", 0)
+  _with_nefc(run, [njmax + 1])
+  with pytest.raises(SystemExit, match=f"njmax {njmax} in 1 of 1"):
+    matrix.keep(run, str(tmp_path / "kept"), "d", "c", "2026-12-25")
+  # a run with no env_max_nefc column (older logs) has nothing to check
+  plain = _pixel_run(str(tmp_path / "runs"), "b", "drawer-close", "mfsc", 0)
+  assert os.path.isdir(matrix.keep(plain, str(tmp_path / "kept"), "d", "c", "2026-12-25"))

@@ -54,7 +54,7 @@ class TaskSpec:
   mocap_low: tuple = (-0.5, 0.40, 0.05)
   mocap_high: tuple = (0.5, 1.0, 0.5)
   contacts_per_world: int = 32
-  njmax: int = 160
+  njmax: int = 256
 
   @property
   def mw_name(self) -> str:
@@ -101,7 +101,7 @@ SPECS = {
     (-0.1, 0.4, 0.0),
     (0.1, 0.5, 0.0),
     contacts_per_world=40,
-    njmax=160,
+    njmax=256,
   ),
   "peg-unplug-side": TaskSpec(
     "peg-unplug-side",
@@ -111,7 +111,7 @@ SPECS = {
     (-0.15, 0.8, 0.001),
     moved_body="box",
     contacts_per_world=40,
-    njmax=160,
+    njmax=384,
   ),
   "push-wall": TaskSpec(
     "push-wall",
@@ -121,7 +121,7 @@ SPECS = {
     (0.05, 0.65, 0.015, 0.05, 0.9, 0.02),
     min_xy_dist=0.15,
     contacts_per_world=40,
-    njmax=160,
+    njmax=256,
   ),
 }
 
