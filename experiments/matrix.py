@@ -42,6 +42,8 @@ SEEDS_PER_PROGRAM = 2  # keys 0-1 and 2-3: a 2-seed 4M program fits one device l
 PER_PROGRAM_CHOICES = (1, 2, 4)  # the ways to split SEED_KEYS into programs (amendment 6: 4)
 SEED_KEYS = (0, 1, 2, 3)
 CUT_RATIO = 1.15  # amendment 6: 4 seeds a program when their fused rate is >= 1.15x 2 seeds
+# amendment 6's outcome (cut on an H200, 2026-12-25: 4 seeds 1.20x 2): `next`'s default
+DECIDED_PER_PROGRAM = 4
 ORDER = ("window-open", "drawer-close", "peg-unplug-side", "box-close", "push-wall", "hammer")
 
 
@@ -364,8 +366,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     "--per-program",
     type=int,
     choices=PER_PROGRAM_CHOICES,
-    default=SEEDS_PER_PROGRAM,
-    help="seed keys of a cell per program (4: one program spans leases, amendment 6)",
+    default=DECIDED_PER_PROGRAM,
+    help="seed keys of a cell per program (default: amendment 6's outcome, one program spanning"
+    " leases)",
   )
   n.add_argument(
     "--count",

@@ -11,7 +11,7 @@
 #            background, skipping a queue that is still running
 #   matrix   the $MATRIX_PROGRAMS (1) programs `experiments.matrix next --count` names (distinct
 #            seed keys, at most $MATRIX_SEEDS each when set, a cell's keys split into programs of
-#            $MATRIX_PER_PROGRAM (2; 4 by amendment 6); or the one program $MATRIX_ARGS),
+#            $MATRIX_PER_PROGRAM (default: `matrix next`'s, amendment 6's outcome); or the one program $MATRIX_ARGS),
 #            side by side on the one GPU (each with 0.8/N of its memory for XLA when N > 1), into
 #            runs/, each resumed if runs/<its name> has a checkpoint; SIGINT after $MATRIX_T s
 #            (1500), then $GRACE s (90). Programs side by side time-slice the GPU: on an H200 three

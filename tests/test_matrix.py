@@ -122,9 +122,13 @@ def test_next_programs_side_by_side_take_distinct_keys_in_order(tmp_path, with_p
     "window-open.mfsc.keys2-3",
     "drawer-close.mfsc.keys0-1",
   ]
-  assert matrix.main(["--runs", runs, "--calibration", cal, "next", "--count", "2"]) == 0
+  two = ["--runs", runs, "--calibration", cal, "next", "--per-program", "2"]
+  assert matrix.main(two + ["--count", "2"]) == 0
   lines = capsys.readouterr().out.splitlines()
   assert len(lines) == 2 and lines[1].endswith("--name window-open.mfsc.keys2-3")
+  # the command's default is amendment 6's outcome: a fresh cell's four keys in one program
+  assert matrix.main(["--runs", runs, "--calibration", cal, "next", "--count", "2"]) == 0
+  assert capsys.readouterr().out.splitlines()[1].endswith("--name drawer-close.mfsc.keys0-3")
   assert matrix.main(["--runs", runs, "--calibration", cal, "next", "--count", "0"]) == 2
   assert "--count must be at least 1" in capsys.readouterr().err
 
@@ -152,7 +156,12 @@ def test_four_keys_a_program_keep_a_cells_remaining_keys_together(tmp_path, with
   args = ["--runs", runs, "--calibration", cal, "next", "--per-program", "4", "--count", "4"]
   assert matrix.main(args + ["--seeds", "3"]) == 0
   assert capsys.readouterr().out.splitlines()[-1].endswith("--name peg-unplug-side.mfsc.keys0-2")
-  assert matrix.main(["--runs", runs, "--calibration", cal, "next", "--seeds", "3"]) == 2
+  assert (
+    matrix.main(
+      ["--runs", runs, "--calibration", cal, "next", "--per-program", "2", "--seeds", "3"]
+    )
+    == 2
+  )
   assert "--seeds 3 is more than a program's 2 keys" in capsys.readouterr().err
 
 
