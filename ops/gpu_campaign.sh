@@ -88,8 +88,9 @@
 #            default 15m). Call $SHIP_CALL (default 0) brings back pieces $SHIP_PER_CALL*k ..
 #            (default 4 a call) into $OUT/ship/, with ship.sha256 (every piece's checksum);
 #            SHIP_CALL=0 makes the tar from the checkpoints as they are then, and the calls after
-#            it (back to back, on the warm machine) bring the rest: it prints how many calls,
-#            and a warning when $OUT holds more than the $CALL_FILES (8) files a call brings back.
+#            it (back to back, on the warm machine) bring the rest: it prints how many calls.
+#            It copies nothing and fails when $OUT's files and its own would pass what a call
+#            brings back ($CALL_FILES 8 files, $CALL_OUT_MIB 64 MiB): e.g. after lease.sh stop.
 #   stow     HERE, not on the device: the pieces those calls brought back (their ship/ folders,
 #            $STOW_FROM) checked and regrouped into .ckpt/00, .ckpt/01 ... (ignored by git),
 #            $STOW_PER_CALL pieces and ship.sha256 each (default: as many as fit one 63-MiB
@@ -261,13 +262,21 @@ ship_runs() {
   [ -f "$dir/ship.sha256" ] || { echo "ship: nothing packed in $dir (SHIP_CALL=0 first, on this machine)"; return 1; }
   n=$(wc -l < "$dir/ship.sha256")
   [ $((call * per)) -lt "$n" ] || { echo "ship: call $call: no pieces left ($n pieces)"; return 1; }
-  mkdir -p "$out/ship" && cp "$dir/ship.sha256" "$out/ship/"
+  local mine=("$dir/ship.sha256") have_n have_b add_b=0 f
   for ((i = call * per; i < (call + 1) * per && i < n; i++)); do
-    cp "$(printf "%s/ship.tar.%02d" "$dir" "$i")" "$out/ship/"; done
+    mine+=("$(printf "%s/ship.tar.%02d" "$dir" "$i")"); done
+  for f in "${mine[@]}"; do add_b=$((add_b + $(stat -c %s "$f"))); done
+  # a call brings back $CALL_FILES files and $CALL_OUT_MIB MiB of $out in all: pieces past that
+  # would stay behind unnoticed, so nothing is copied and the call is to be made on its own
+  have_n=$(find "$out" -type f 2>/dev/null | wc -l)
+  have_b=$(find "$out" -type f -printf '%s\n' 2>/dev/null | awk '{s += $1} END {print s + 0}')
+  if [ $((have_n + ${#mine[@]})) -gt "${CALL_FILES:-8}" ] ||
+     [ $(( (have_b + add_b) / 1048576 )) -ge "${CALL_OUT_MIB:-64}" ]; then
+    echo "ship: error: $out already holds $have_n files ($((have_b / 1048576)) MiB) and call $call's ${#mine[@]} would pass what a call brings back (${CALL_FILES:-8} files, ${CALL_OUT_MIB:-64} MiB): nothing copied; run this ship in a call of its own (SHIP_CALL=$call)"
+    return 1
+  fi
+  mkdir -p "$out/ship" && cp "${mine[@]}" "$out/ship/"
   echo "ship: call $call of $(( (n + per - 1) / per )) (SHIP_CALL 0..$(( (n + per - 1) / per - 1 ))): pieces $((call * per))-$((i - 1)) of $n -> $out/ship/"
-  # a call brings back $CALL_FILES files of $out; say so before pieces are left out unnoticed
-  n=$(find "$out" -type f | wc -l)
-  [ "$n" -le "${CALL_FILES:-8}" ] || echo "ship: warning: $out holds $n files and a call brings back ${CALL_FILES:-8}: some pieces will stay behind (ship in a call of its own)"
 }
 # how many pieces of $1 bytes one call carries beside the working tree ($CALL_MIB, default 63,
 # as pack_wheels.sh sizes them; the tree is what git tracks plus what it does not ignore)

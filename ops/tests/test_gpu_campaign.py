@@ -455,10 +455,10 @@ def test_ship_without_the_learn_prefix_carries_a_lease_matrix_run(tmp_path):
   assert sorted(p.name for p in (got / "checkpoints").iterdir()) == ["5"]
   assert (got / "checkpoints" / "5" / "data").read_bytes() == (ck / "5" / "data").read_bytes()
   assert (got / "metrics.csv").read_text() == "metrics.csv"
-  assert "warning" not in r.stdout
+  assert "error" not in r.stdout
 
 
-def test_ship_warns_when_out_holds_more_files_than_a_call_brings_back(tmp_path):
+def test_ship_refuses_when_out_and_its_pieces_pass_what_a_call_brings_back(tmp_path):
   # lease.sh's stop leaves each run's config + metrics in $OUT: four pieces more would pass 8
   src = tmp_path / "gpu1"
   ck = src / "runs" / "wo.keys1-1" / "checkpoints" / "5"
@@ -478,10 +478,17 @@ def test_ship_warns_when_out_holds_more_files_than_a_call_brings_back(tmp_path):
     SHIP_DIR=str(tmp_path / "pieces"),
   )
   r = _campaign(["ship"], src, **env)
-  assert r.returncode == 0, r.stdout + r.stderr
-  assert "warning: " + str(out) + " holds 9 files" in r.stdout, r.stdout
+  assert r.returncode != 0, r.stdout + r.stderr
+  assert "error: " + str(out) + " already holds 4 files" in r.stdout, r.stdout
+  assert not (out / "ship").exists()  # nothing copied: no piece is left behind unnoticed
   r = _campaign(["ship"], src, **env, CALL_FILES="9")
-  assert r.returncode == 0 and "warning" not in r.stdout, r.stdout
+  assert r.returncode == 0 and "error" not in r.stdout, r.stdout
+  assert len(list((out / "ship").iterdir())) == 5  # ship.sha256 and pieces 0-3
+  # the bytes count too: 9 files fit, but not within a (test-sized) 0 MiB a call
+  shutil.rmtree(out / "ship")
+  r = _campaign(["ship"], src, **env, CALL_FILES="9", CALL_OUT_MIB="0")
+  assert r.returncode != 0 and "(9 files, 0 MiB): nothing copied" in r.stdout, r.stdout
+  assert not (out / "ship").exists()
 
 
 FAKE_LEARNER = r"""
