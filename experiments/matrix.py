@@ -6,6 +6,7 @@
   python -m experiments.matrix keep runs/<name> --device "NVIDIA H100 80GB HBM3" \\
       --commit abc1234 --date 2026-12-24             # into docs/reproduction/runs/<name>/
   python -m experiments.matrix cut s2.json s4.json   # amendment 6: seeds per program
+  python -m experiments.matrix check runs/<name>      # worlds within njmax (what keep requires)
 
 docs/REPRODUCTION.md fixes the cells. A cell (task, arm) has seed keys 0-3; a program trains
 two of them (``--seeds 2 --first-seed 0`` or ``2``), so a 4M-step program fits one device
@@ -287,6 +288,25 @@ def constraint_overflow(config: dict, rows: List[Dict[str, str]]) -> Optional[st
   )
 
 
+def check_rows(run_dir: str) -> Tuple[bool, str]:
+  """(whether the run's worlds stayed within njmax, a line that says so) from its config.json
+  and metrics.csv: what ``keep`` requires, readable while the run still trains."""
+  name = os.path.basename(os.path.normpath(run_dir))
+  try:
+    with open(os.path.join(run_dir, "config.json")) as f:
+      config = json.load(f)
+    with open(os.path.join(run_dir, "metrics.csv"), newline="") as f:
+      rows = list(csv.DictReader(f))
+  except (OSError, ValueError) as e:
+    return False, f"{name}: cannot read its config.json and metrics.csv ({e})"
+  why = constraint_overflow(config, rows)
+  if why:
+    return False, f"{name}: not keepable: {why}"
+  peaks = [float(r["env_max_nefc"]) for r in rows if r.get("env_max_nefc")]
+  peak = f"peak {max(peaks):g}" if peaks else "no env_max_nefc logged"
+  return True, f"{name}: constraint rows within njmax {run_njmax(config)} ({peak})"
+
+
 def keep(run_dir: str, dest_root: str, device: str, commit: str, date: str) -> str:
   """Copies a finished pixel run into ``dest_root/<its name>/``: config.json, metrics.csv (to 4
   significant digits), eval_sweep.csv if present, run.json (device, date, commit). A run whose
@@ -382,6 +402,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   k.add_argument("--device", required=True)
   k.add_argument("--commit", required=True)
   k.add_argument("--date", required=True)
+  ch = sub.add_parser("check", help="whether runs' worlds stayed within njmax (exit 1 if not)")
+  ch.add_argument("run_dirs", nargs="+")
   c = sub.add_parser("cut", help="amendment 6: seed keys per program from two measurements")
   c.add_argument("two", help="benchmarks.train --out JSON of the fused loop at --seeds 2")
   c.add_argument("four", help="the same at --seeds 4")
@@ -390,6 +412,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if a.cmd == "cut":
       print(per_program_from(reproduction.read_json(a.two), reproduction.read_json(a.four))[2])
       return 0
+    if a.cmd == "check":
+      results = [check_rows(d) for d in a.run_dirs]
+      for _, line in results:
+        print(line)
+      return 0 if all(ok for ok, _ in results) else 1
     if a.cmd == "keep":
       print(keep(a.run_dir, a.runs, a.device, a.commit, a.date))
       return 0

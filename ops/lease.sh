@@ -23,7 +23,8 @@
 #   follow   until $FOLLOW_UNTIL s after this script started (540) or until everything has ended
 #            (FOLLOW_WHAT=matrix: until the matrix runs have):
 #            every 15 s each matrix run's config.json + metrics.csv into $OUT/runs/<name>/; at the
-#            end the calibration's status table into $OUT/calibration.txt
+#            end `experiments.matrix check` of each matrix run (its worlds within njmax, which keep
+#            requires) and the calibration's status table into $OUT/calibration.txt
 #   stop     SIGINT to the matrix runs and the calibration queues (each run finishes its iteration
 #            and writes its checkpoint; a queue starts no further program), then waits for them
 #            ($GRACE + 30 s at most)
@@ -144,12 +145,17 @@ snapshot() {
 any_alive() { local f; for f in $queue_pid $(matrix_pids) $lt/lease_cal*.pid; do alive "$f" && return 0; done; return 1; }
 followed_alive() { if [ "${FOLLOW_WHAT:-all}" = matrix ]; then matrix_alive; else any_alive; fi; }
 follow() {   # FOLLOW_WHAT=matrix: until the matrix runs end (the calibration may run on)
+  local f n
   while followed_alive && [ "$SECONDS" -lt "${FOLLOW_UNTIL:-540}" ]; do snapshot; sleep 15; done
   snapshot
   for f in $queue_pid $(matrix_pids) $lt/lease_cal*.pid; do
     [ -f "$f" ] || continue
     if alive "$f"; then echo "== $f: running at ${SECONDS} s"; else echo "== $f: ended"; fi
     warp_quiet < "$f.log" | awk '!seen[$0]++' | tail -"${LOG_LINES:-6}"
+  done
+  # a run whose worlds pass njmax is not keepable: say so while it trains
+  for n in $(matrix_names); do
+    [ -f "runs/$n/metrics.csv" ] && { $py -m experiments.matrix check "runs/$n" || true; }
   done
   $py -m experiments.calibration status "$cal_root" | tee "$out/calibration.txt"
 }

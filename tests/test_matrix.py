@@ -318,6 +318,19 @@ def test_keep_refuses_a_run_whose_worlds_overflowed_njmax(tmp_path):
   assert not os.path.exists(os.path.join(kept, "b"))
 
 
+def test_check_says_whether_runs_stayed_within_njmax(tmp_path, capsys):
+  runs = str(tmp_path / "runs")
+  ok = _with_nefc(_pixel_run(runs, "ok", "peg-unplug-side", "mfsc", 0), [88, 150], 160)
+  bad = _with_nefc(_pixel_run(runs, "bad", "peg-unplug-side", "mfsc", 0), [88, 241], 160)
+  assert matrix.main(["check", ok]) == 0
+  assert "ok: constraint rows within njmax 160 (peak 150)" in capsys.readouterr().out
+  assert matrix.main(["check", ok, bad]) == 1
+  out = capsys.readouterr().out
+  assert "bad: not keepable: its worlds asked for more constraint rows than njmax 160" in out
+  assert matrix.main(["check", str(tmp_path / "missing")]) == 1
+  assert "missing: cannot read" in capsys.readouterr().out
+
+
 def test_keep_without_env_njmax_checks_the_tasks_current_njmax(tmp_path):
   from envs.metaworld import tasks
 

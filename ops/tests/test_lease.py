@@ -50,6 +50,8 @@ elif module == "benchmarks.train":
   print("reproduction {}")
 elif module == "experiments.matrix" and args[0] == "cut":
   print("amendment 6: ... per_program=4")
+elif module == "experiments.matrix" and args[0] == "check":
+  print(f"{os.path.basename(args[1])}: constraint rows within njmax")
 elif module == "experiments.matrix":
   for k in range(int(args[args.index("--count") + 1])):
     print(f"python -m experiments.ppo_metaworld --task window-open --seeds 1 --name wo.keys{k}-{k}")
@@ -166,6 +168,9 @@ def test_runs_outlive_the_call_follow_copies_stop_checkpoints_and_resume(lease):
   assert (lease.out / "runs" / "wo.keys0-0" / "metrics.csv").read_text().startswith("iteration")
   assert "status of runs/calibration" in (lease.out / "calibration.txt").read_text()
   assert "running at" in r.stdout
+  # and says whether the run's worlds stay within njmax (what keeping it will require)
+  assert "wo.keys0-0: constraint rows within njmax" in r.stdout
+  assert ["experiments.matrix", "check", "runs/wo.keys0-0"] in _calls(lease)
   r = lease("eval")
   assert r.returncode != 0 and "still training" in r.stdout and "no ended matrix run" in r.stdout
   # stop: SIGINT to both; the stand-ins write their checkpoint / line and end
