@@ -396,7 +396,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     default=1,
     help="this many programs (one command a line) with distinct seed keys, to run side by side",
   )
-  sub.add_parser("list", help="every program and whether its seeds are kept")
+  sub.add_parser("list", help="every program (4 keys each: amendment 6) and whether it is kept")
   k = sub.add_parser("keep", help="copy a finished run into the kept runs")
   k.add_argument("run_dir")
   k.add_argument("--device", required=True)
@@ -423,7 +423,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if a.cmd == "list":
       reward_of = rewards(a.calibration)
       kept, held = kept_keys(a.runs, reward_of), held_back(a.calibration)
-      for prog in programs():
+      for prog in programs(DECIDED_PER_PROGRAM):
         have = kept.get((prog.task, prog.arm.name), set())
         state = (
           "held back: " + held[prog.task]

@@ -342,3 +342,15 @@ def test_keep_without_env_njmax_checks_the_tasks_current_njmax(tmp_path):
   # a run with no env_max_nefc column (older logs) has nothing to check
   plain = _pixel_run(str(tmp_path / "runs"), "b", "drawer-close", "mfsc", 0)
   assert os.path.isdir(matrix.keep(plain, str(tmp_path / "kept"), "d", "c", "2026-12-25"))
+
+
+def test_list_shows_four_key_programs_kept_once_all_their_keys_are(tmp_path, with_preset, capsys):
+  runs, cal = str(tmp_path / "runs"), str(tmp_path / "cal")
+  _pixel_run(runs, "a", "window-open", "mfsc", 0, seeds=2)
+  assert matrix.main(["--runs", runs, "--calibration", cal, "list"]) == 0
+  lines = capsys.readouterr().out.splitlines()
+  assert len(lines) == len(matrix.programs(4))
+  assert lines[0].split() == ["window-open.mfsc.keys0-3", "to", "run"]  # keys 2-3 are missing
+  _pixel_run(runs, "b", "window-open", "mfsc", 2, seeds=2)
+  assert matrix.main(["--runs", runs, "--calibration", cal, "list"]) == 0
+  assert capsys.readouterr().out.splitlines()[0].split() == ["window-open.mfsc.keys0-3", "kept"]
