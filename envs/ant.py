@@ -30,7 +30,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.core import State, buffer_metrics, register, world_keys
+from envs.core import State, buffer_metrics, clear_overflow, register, world_keys
 from envs.render import ANT_CAMERAS, BatchRenderer, add_cameras, pinned_z, stack_frames
 
 __all__ = ["Ant", "ANT_VIEWS", "NOCOLOR_RGBA", "LIMB_COLORS", "make_ant_xml"]
@@ -396,7 +396,7 @@ class Ant:
   def step(self, state: State, action) -> State:
     action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
     data0 = state.data
-    data = data0.replace(ctrl=action)
+    data = clear_overflow(data0).replace(ctrl=action)
     batched_step = jax.vmap(mjx.step, in_axes=(None, 0))
     data = jax.lax.fori_loop(0, self.substeps, lambda _, d: batched_step(self.mx, d), data)
     qpos, qvel = data.qpos, data.qvel

@@ -104,19 +104,49 @@ def is_scratch_leaf(path: str) -> bool:
 
 
 def is_added_leaf(path: str) -> bool:
-  """True for train-state leaves that older checkpoints may lack: ``info["success"]``, which
-  Ant (no success criterion, always 0) holds only since it implements :class:`Env`; an Ant
-  checkpoint without it resumes with the leaf rebuilt as zeros (``mfsc_jax.checkpoint``,
-  ``added=``)."""
-  return path.endswith(".info['success']") or path.endswith("['info']['success']")
+  """True for train-state leaves that older checkpoints may lack, which a resume rebuilds as
+  zeros (``mfsc_jax.checkpoint``, ``added=``): ``info["success"]``, which Ant (no success
+  criterion, always 0) holds only since it implements :class:`Env`; and ``metrics["max_dropped"]``
+  (:func:`buffer_metrics`), recomputed at every step."""
+  return any(
+    path.endswith(f".{group}['{name}']") or path.endswith(f"['{group}']['{name}']")
+    for group, name in (("info", "success"), ("metrics", "max_dropped"))
+  )
+
+
+# MJX-Warp's per-world overflow bitmask (mujoco_warp's OverflowType): every flag but the
+# solver's iteration caps (ITERATIONS 512, LS_ITERATIONS 1024, which stop iterating early and
+# drop nothing) says constraint rows, contacts or collision candidates were dropped
+DROPPING_OVERFLOWS = ~(512 | 1024)
+
+
+def clear_overflow(data):
+  """``data`` with MJX-Warp's per-world overflow bitmask zeroed. The bitmask accumulates over
+  physics steps, so an env clears it before a control step's substeps and
+  :func:`buffer_metrics` then reports what those substeps overflowed. Data without it is
+  returned as is."""
+  impl = getattr(data, "_impl", None)
+  if getattr(impl, "overflow", None) is None:
+    return data
+  return data.replace(_impl=impl.replace(overflow=jnp.zeros_like(impl.overflow)))
 
 
 def buffer_metrics(data) -> Dict[str, jax.Array]:
-  """``{"max_nefc": (B,) float32}``: constraint rows each world asked for in its last physics
-  step (MJX-Warp's ``nefc``, which counts past ``njmax`` when rows overflow and are dropped), so
-  a training log shows how close a run comes to its ``njmax``. Empty for data without it."""
-  nefc = getattr(getattr(data, "_impl", None), "nefc", None)
-  return {} if nefc is None else {"max_nefc": nefc.astype(jnp.float32)}
+  """``{"max_nefc": (B,) float32, "max_dropped": (B,) float32}``: the constraint rows each
+  world asked for in its last physics step (MJX-Warp's ``nefc``, which counts past ``njmax`` when
+  rows overflow and are dropped), so a training log shows how close a run comes to its
+  ``njmax``; and 1 where a world dropped rows or contacts in any substep since
+  :func:`clear_overflow` (any of :data:`DROPPING_OVERFLOWS`), 0 elsewhere. Each is left out for
+  data without it."""
+  impl = getattr(data, "_impl", None)
+  out = {}
+  nefc = getattr(impl, "nefc", None)
+  if nefc is not None:
+    out["max_nefc"] = nefc.astype(jnp.float32)
+  overflow = getattr(impl, "overflow", None)
+  if overflow is not None:
+    out["max_dropped"] = ((overflow & DROPPING_OVERFLOWS) != 0).astype(jnp.float32)
+  return out
 
 
 _REGISTRY: Dict[str, Callable[..., Any]] = {}

@@ -271,8 +271,17 @@ def run_njmax(config: dict) -> Optional[int]:
 
 def constraint_overflow(config: dict, rows: List[Dict[str, str]]) -> Optional[str]:
   """Why a run's physics is not to be trusted, or None: MJX-Warp drops the constraint rows a
-  world asks for past ``njmax`` (metrics.csv ``env_max_nefc`` counts past it), which changes the
-  contacts of that world."""
+  world asks for past ``njmax``, and contacts past its contact pool, which changes that world's
+  physics. metrics.csv says so in ``env_max_dropped`` (its overflow flags, every substep) and,
+  for runs logged before that column, in ``env_max_nefc`` (counts past ``njmax``, last
+  substep only)."""
+  dropped = [r["iteration"] for r in rows if float(r.get("env_max_dropped") or 0) > 0]
+  if dropped:
+    return (
+      f"its worlds dropped constraint rows or contacts (MJX-Warp's overflow flags, "
+      f"env_max_dropped) in {len(dropped)} of {len(rows)} (iteration, seed) rows, first at "
+      f"iteration {dropped[0]}, so their physics is wrong"
+    )
   njmax = run_njmax(config)
   peak = [(float(r["env_max_nefc"]), r["iteration"]) for r in rows if r.get("env_max_nefc")]
   if njmax is None or not peak:

@@ -92,6 +92,23 @@ def test_checkpoint_without_an_added_leaf_restores_it_as_zeros(tmp_path):
   ck.close()
 
 
+def test_checkpoint_without_the_dropped_metric_restores_it_as_zeros(tmp_path):
+  """An env state saved before its metrics gained "max_dropped" resumes with it as zeros."""
+  import envs
+
+  old = {"env_state": {"metrics": {"max_nefc": jnp.array([40.0, 41.0])}}, "w": jnp.arange(3.0)}
+  ck = ckpt_lib.Checkpointer(str(tmp_path))
+  ck.save(5, old)
+  ck.close()
+  metrics = dict(old["env_state"]["metrics"], max_dropped=jnp.ones((2,)))
+  new = {"env_state": {"metrics": metrics}, "w": old["w"]}
+  ck = ckpt_lib.Checkpointer(str(tmp_path))
+  r, _ = ck.restore(jax.eval_shape(lambda: new), added=envs.is_added_leaf)
+  np.testing.assert_array_equal(r["env_state"]["metrics"]["max_dropped"], [0.0, 0.0])
+  np.testing.assert_array_equal(r["env_state"]["metrics"]["max_nefc"], [40.0, 41.0])
+  ck.close()
+
+
 def test_metaworld_run_checkpoints_and_resumes(tmp_path):
   """A tiny MFSC drawer-close run from the CLI: every loss finite and the env's metrics logged,
   then resumed from its checkpoint."""
@@ -148,6 +165,7 @@ def test_metaworld_run_checkpoints_and_resumes(tmp_path):
     # the constraint-row high-water mark reaches the log: the mocap weld alone gives rows; none
     # overflowed here
     assert 0 < float(row["env_max_nefc"]) <= njmax, row
+    assert float(row["env_max_dropped"]) == 0, row  # nor dropped any in a substep
     assert "env_near_object" in row
   with open(run / "config.json") as f:
     cfg = json.load(f)

@@ -331,6 +331,23 @@ def test_check_says_whether_runs_stayed_within_njmax(tmp_path, capsys):
   assert "missing: cannot read" in capsys.readouterr().out
 
 
+def test_keep_refuses_a_run_whose_worlds_dropped_rows_or_contacts(tmp_path):
+  # MJX-Warp's overflow flags see every substep (and the contact pool), env_max_nefc only the
+  # last substep's rows: a flag refuses the run though every logged nefc is within njmax
+  run = _with_nefc(_pixel_run(str(tmp_path / "runs"), "a", "box-close", "mfsc", 0), [88, 90], 256)
+  path = os.path.join(run, "metrics.csv")
+  with open(path, newline="") as f:
+    rows = list(csv.DictReader(f))
+  with open(path, "w", newline="") as f:
+    w = csv.DictWriter(f, [*rows[0], "env_max_dropped"])
+    w.writeheader()
+    w.writerows([{**r, "env_max_dropped": d} for r, d in zip(rows, (0, 1))])
+  with pytest.raises(
+    SystemExit, match="dropped constraint rows or contacts .* 1 of 2 .* iteration 2"
+  ):
+    matrix.keep(run, str(tmp_path / "kept"), "d", "c", "2026-12-25")
+
+
 def test_keep_without_env_njmax_checks_the_tasks_current_njmax(tmp_path):
   from envs.metaworld import tasks
 

@@ -238,6 +238,25 @@ def test_scripted_window_open(window):
   assert _run_scripted(*window, max_steps=120).all()
 
 
+def test_dropped_rows_are_reported_per_control_step():
+  # njmax 16: the hand pressed into the table asks for more (MJX-Warp drops the rest); lifted,
+  # it asks for fewer. max_dropped comes from MJX-Warp's own overflow bitmask over all
+  # substeps (max_nefc sees the last substep only), cleared at each control step.
+  env, reset, step = _env("drawer-close", njmax=16)
+  s = reset(jax.random.PRNGKey(0))
+  assert np.all(np.asarray(s.metrics["max_dropped"]) == 0)
+  seen = []
+  for a in [[0.0, 0.0, -1.0, 0.0]] * 25 + [[0.0, 0.0, 1.0, 0.0]] * 25:
+    s = step(s, jnp.tile(jnp.array([a]), (B, 1)))
+    nefc, dropped = np.asarray(s.metrics["max_nefc"]), np.asarray(s.metrics["max_dropped"])
+    assert np.all(dropped[nefc > 16] == 1), (nefc, dropped)  # the last substep's overflow
+    seen.append(dropped)
+  assert np.stack(seen[:25]).any()  # pressing down overflowed
+  # lifted clear of the table: nothing dropped in the last control step, though earlier steps
+  # dropped rows and the solver's iteration cap (not a drop) may have been hit meanwhile
+  assert np.all(seen[-1] == 0) and np.all(np.asarray(s.metrics["max_nefc"]) <= 16)
+
+
 def test_pixels_and_auto_reset(pix):
   env, reset, step = pix
   s0 = reset(jax.random.PRNGKey(0))

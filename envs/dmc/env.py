@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.core import State, buffer_metrics, world_keys
+from envs.core import State, buffer_metrics, clear_overflow, world_keys
 from envs.dmc import tasks as _tasks
 from envs.render.image import stack_frames
 from envs.render.renderer import BatchRenderer
@@ -217,7 +217,7 @@ class DMCEnv:
       d = self._forward(d)
       return d, total + self.reward(d, a)[0]
 
-    d = state.data.replace(ctrl=a)
+    d = clear_overflow(state.data).replace(ctrl=a)
     d, reward = jax.lax.fori_loop(
       0, self.action_repeat, control_step, (d, jnp.zeros((b,), jnp.float32))
     )

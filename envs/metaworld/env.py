@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.core import State, buffer_metrics, world_keys
+from envs.core import State, buffer_metrics, clear_overflow, world_keys
 from envs.metaworld import model as _model
 from envs.metaworld import rewards as _rewards
 from envs.metaworld import rewards_v1 as _rewards_v1
@@ -321,7 +321,7 @@ class MetaWorldEnv:
     B = self.num_envs
     a = jnp.clip(jnp.asarray(action, jnp.float32).reshape(B, 4), -1.0, 1.0)
     episode = state.info["episode"]
-    d = state.data
+    d = clear_overflow(state.data)
     lo = jnp.asarray(self.spec.mocap_low, jnp.float32)
     hi = jnp.asarray(self.spec.mocap_high, jnp.float32)
     d = d.replace(

@@ -92,7 +92,7 @@ SPECS = {
     moved_body="boxbody",
     extra_settle_steps=5,
     contacts_per_world=64,
-    njmax=256,
+    njmax=512,
   ),
   "hammer": TaskSpec(
     "hammer",
@@ -101,7 +101,7 @@ SPECS = {
     (-0.1, 0.4, 0.0),
     (0.1, 0.5, 0.0),
     contacts_per_world=40,
-    njmax=256,
+    njmax=320,
   ),
   "peg-unplug-side": TaskSpec(
     "peg-unplug-side",
