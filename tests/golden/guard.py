@@ -5,6 +5,8 @@
 plus ``tests/golden/toy_run/``: a run directory (config.json, orbax checkpoint of iteration 1)
 written by the recording code. ``tests/test_equality_guard.py`` reruns the cases and asserts
 bitwise equality with the fixtures, and resumes the stored checkpoint under the current code.
+``python -m tests.golden.guard --record-only NAME...`` re-records the named fixtures alone, for a
+deliberate change of their results whose other entries are checked to stay as recorded.
 
 Cases: toy/reach MFSC with most training options on (two seeds, EMA target, per-episode
 acting view dropout, standardised fused state, staggered episodes, target-KL stop), toy/reach
@@ -345,7 +347,35 @@ def write_run_dir():
   ck.close()
 
 
+def recorded_versions() -> dict:
+  """versions.json: what the fixtures were recorded under."""
+  with open(os.path.join(HERE, "versions.json")) as f:
+    return json.load(f)
+
+
+def record_only(names) -> int:
+  """Re-records the fixtures ``names`` alone, beside the others: for a deliberate change of
+  those cases' results (e.g. a metric added) checked to leave the rest of them as they were.
+  Refused unless this is the versions (and CPU, where recorded) of versions.json, which stays."""
+  recorded = recorded_versions()
+  here = {**versions(), **({"cpu": cpu()} if "cpu" in recorded else {})}
+  if recorded != here:
+    print(f"error: fixtures recorded under {recorded}, this is {here}: record them all")
+    return 2
+  unknown = [n for n in names if n not in FIXTURES]
+  if unknown:
+    print(f"error: unknown fixtures {unknown}; valid: {', '.join(FIXTURES)}")
+    return 2
+  for name in names:
+    res = compute(name)
+    np.savez(os.path.join(HERE, f"{name}.npz"), **res)
+    print(name, len(res), "entries", flush=True)
+  return 0
+
+
 def main(argv) -> int:
+  if argv[:1] == ["--record-only"] and argv[1:]:
+    return record_only(argv[1:])
   if argv != ["--record"]:
     print(__doc__)
     return 2
