@@ -24,7 +24,9 @@
 #            (FOLLOW_WHAT=matrix: until the matrix runs have):
 #            every 15 s each matrix run's config.json + metrics.csv into $OUT/runs/<name>/; at the
 #            end `experiments.matrix check` of each matrix run (its worlds within njmax, which keep
-#            requires) and the calibration's status table into $OUT/calibration.txt
+#            requires) and the calibration's status table into $OUT/calibration.txt. Every 60 s
+#            a running matrix run that check finds not keepable gets SIGINT, once
+#            (FOLLOW_STOP_DROPPED=0: not)
 #   stop     SIGINT to the matrix runs and the calibration queues (each run finishes its iteration
 #            and writes its checkpoint; a queue starts no further program), then waits for them
 #            ($GRACE + 30 s at most)
@@ -144,9 +146,28 @@ snapshot() {
 }
 any_alive() { local f; for f in $queue_pid $(matrix_pids) $lt/lease_cal*.pid; do alive "$f" && return 0; done; return 1; }
 followed_alive() { if [ "${FOLLOW_WHAT:-all}" = matrix ]; then matrix_alive; else any_alive; fi; }
+# SIGINT, once ($lt/lease_dropped keeps their names across calls: a second SIGINT would abort the
+# save), to each running matrix run that `experiments.matrix check` finds not keepable (its worlds
+# dropped constraint rows or contacts): it checkpoints and ends, and a queue starts its next one
+stop_dropped() {
+  local i=0 n line
+  for n in $(matrix_names); do i=$((i + 1))
+    alive $lt/lease_matrix$i.pid && [ -f "runs/$n/metrics.csv" ] || continue
+    grep -qx "$n" $lt/lease_dropped 2>/dev/null && continue
+    line=$($py -m experiments.matrix check "runs/$n" 2>/dev/null)
+    case $line in *"not keepable"*)
+      echo "$n" >> $lt/lease_dropped; kill -INT "$(cat $lt/lease_matrix$i.pid)"
+      echo "follow: $line; SIGINT to it (it checkpoints and ends; a queue goes on)" ;;
+    esac
+  done
+}
 follow() {   # FOLLOW_WHAT=matrix: until the matrix runs end (the calibration may run on)
-  local f n
-  while followed_alive && [ "$SECONDS" -lt "${FOLLOW_UNTIL:-540}" ]; do snapshot; sleep 15; done
+  local f n k=0
+  while followed_alive && [ "$SECONDS" -lt "${FOLLOW_UNTIL:-540}" ]; do
+    snapshot
+    [ "${FOLLOW_STOP_DROPPED:-1}" = 1 ] && [ $((k++ % 4)) = 0 ] && stop_dropped
+    sleep 15
+  done
   snapshot
   for f in $queue_pid $(matrix_pids) $lt/lease_cal*.pid; do
     [ -f "$f" ] || continue

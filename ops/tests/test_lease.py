@@ -51,7 +51,11 @@ elif module == "benchmarks.train":
 elif module == "experiments.matrix" and args[0] == "cut":
   print("amendment 6: ... per_program=4")
 elif module == "experiments.matrix" and args[0] == "check":
-  print(f"{os.path.basename(args[1])}: constraint rows within njmax")
+  name = os.path.basename(args[1])
+  if os.environ.get("STUB_DROPPED"):
+    print(f"{name}: not keepable: its worlds dropped constraint rows")
+    sys.exit(1)
+  print(f"{name}: constraint rows within njmax")
 elif module == "experiments.matrix":
   for k in range(int(args[args.index("--count") + 1])):
     print(f"python -m experiments.ppo_metaworld --task window-open --seeds 1 --name wo.keys{k}-{k}")
@@ -357,6 +361,23 @@ def test_cut_measures_two_and_four_seeds_then_lets_the_matrix_decide(lease):
   two, four = (str(lease.out / f"cut_s{n}.json") for n in (2, 4))
   assert calls[-1] == ["experiments.matrix", "cut", two, four]
   assert (lease.out / "cut.txt").read_text().strip().endswith("per_program=4")
+
+
+def test_follow_stops_a_run_whose_worlds_dropped_rows_once(lease):
+  r = lease("matrix", MATRIX_SEEDS="1")
+  run_dir = lease.work / "runs" / "wo.keys0-0"
+  assert _poll(lambda: (run_dir / "metrics.csv").exists())
+  # FOLLOW_STOP_DROPPED=0: reported, not stopped
+  r = lease(
+    "follow", FOLLOW_WHAT="matrix", FOLLOW_UNTIL="1", FOLLOW_STOP_DROPPED="0", STUB_DROPPED="1"
+  )
+  assert "SIGINT to it" not in r.stdout and "not keepable" in r.stdout
+  assert _alive(int((lease.lt / "lease_matrix1.pid").read_text()))
+  r = lease("follow", FOLLOW_WHAT="matrix", FOLLOW_UNTIL="100", STUB_DROPPED="1")
+  assert "wo.keys0-0: not keepable: its worlds dropped constraint rows; SIGINT to it" in r.stdout
+  assert (run_dir / "checkpoints" / "7").is_dir()  # the stand-in saved on its one SIGINT
+  assert (lease.lt / "lease_dropped").read_text().split() == ["wo.keys0-0"]
+  assert "== " + str(lease.lt / "lease_matrix1.pid") + ": ended" in r.stdout
 
 
 def test_an_unknown_step_is_an_error(lease):
