@@ -101,6 +101,12 @@ matrix_start() {
     ${MATRIX_PER_PROGRAM:+--per-program $MATRIX_PER_PROGRAM} --count "$count" \
     | sed -n 's/^python -m //p'); fi
   [ -n "$progs" ] || { echo "matrix: no program to run"; return 1; }
+  # a run follow stopped for dropped rows would drop them again: its buffers need changing first
+  for n in $(echo "$progs" | run_names); do
+    grep -qx "$n" $lt/lease_dropped 2>/dev/null || continue
+    echo "matrix: $n dropped constraint rows or contacts (follow stopped it): raise its task's buffers and remove runs/$n first"
+    return 1
+  done
   rm -f $lt/lease_matrix[0-9]*.pid   # an earlier start's slots: a slot without one has not started
   echo "$progs" | run_names > $lt/lease_matrix.names
   if [ -n "${MATRIX_QUEUE:-}" ]; then

@@ -378,6 +378,9 @@ def test_follow_stops_a_run_whose_worlds_dropped_rows_once(lease):
   assert (run_dir / "checkpoints" / "7").is_dir()  # the stand-in saved on its one SIGINT
   assert (lease.lt / "lease_dropped").read_text().split() == ["wo.keys0-0"]
   assert "== " + str(lease.lt / "lease_matrix1.pid") + ": ended" in r.stdout
+  # the same program is not started again (resumed, it would drop rows again)
+  r = lease("matrix", MATRIX_SEEDS="1")
+  assert r.returncode != 0 and "wo.keys0-0 dropped constraint rows" in r.stdout, r.stdout
 
 
 def test_an_unknown_step_is_an_error(lease):
