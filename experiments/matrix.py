@@ -297,17 +297,28 @@ def constraint_overflow(config: dict, rows: List[Dict[str, str]]) -> Optional[st
   )
 
 
+def _read_run(run_dir: str) -> Tuple[dict, List[List[str]]]:
+  """(config.json's object, metrics.csv's rows as strings, the header first)."""
+  with open(os.path.join(run_dir, "config.json")) as f:
+    config = json.load(f)
+  with open(os.path.join(run_dir, "metrics.csv"), newline="") as f:
+    return config, list(csv.reader(f))
+
+
+def _records(rows: List[List[str]]) -> List[Dict[str, str]]:
+  """metrics.csv's rows (header first) as one dict per row."""
+  return [dict(zip(rows[0], r)) for r in rows[1:]] if rows else []
+
+
 def check_rows(run_dir: str) -> Tuple[bool, str]:
   """(whether the run's worlds stayed within njmax, a line that says so) from its config.json
   and metrics.csv: what ``keep`` requires, readable while the run still trains."""
   name = os.path.basename(os.path.normpath(run_dir))
   try:
-    with open(os.path.join(run_dir, "config.json")) as f:
-      config = json.load(f)
-    with open(os.path.join(run_dir, "metrics.csv"), newline="") as f:
-      rows = list(csv.DictReader(f))
+    config, table = _read_run(run_dir)
   except (OSError, ValueError) as e:
     return False, f"{name}: cannot read its config.json and metrics.csv ({e})"
+  rows = _records(table)
   why = constraint_overflow(config, rows)
   if why:
     return False, f"{name}: not keepable: {why}"
@@ -322,18 +333,14 @@ def keep(run_dir: str, dest_root: str, device: str, commit: str, date: str) -> s
   worlds overflowed ``njmax`` (:func:`constraint_overflow`) is refused."""
   if not os.path.exists(os.path.join(run_dir, "metrics.csv")):
     raise SystemExit(f"error: {run_dir} has no metrics.csv")
-  with open(os.path.join(run_dir, "config.json")) as f:
-    config = json.load(f)
-  with open(os.path.join(run_dir, "metrics.csv"), newline="") as f:
-    why = constraint_overflow(config, list(csv.DictReader(f)))
+  config, rows = _read_run(run_dir)
+  why = constraint_overflow(config, _records(rows))
   if why:
     raise SystemExit(f"error: {run_dir} is not kept: {why}")
   name = os.path.basename(os.path.normpath(run_dir))
   out = os.path.join(dest_root, name)
   os.makedirs(out, exist_ok=True)
   shutil.copyfile(os.path.join(run_dir, "config.json"), os.path.join(out, "config.json"))
-  with open(os.path.join(run_dir, "metrics.csv"), newline="") as f:
-    rows = list(csv.reader(f))
   with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
     csv.writer(f).writerows([rows[0]] + [[calibration._round(v) for v in r] for r in rows[1:]])
   for extra in ("eval_sweep.csv",):

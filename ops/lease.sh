@@ -60,6 +60,7 @@ matrix_names() { cat $lt/lease_matrix.names 2>/dev/null; }   # slot i's run is l
 matrix_pids() { local i=0 n; for n in $(matrix_names); do i=$((i + 1)); echo $lt/lease_matrix$i.pid; done; }
 queue_pid=$lt/lease_matrix.queue.pid   # the $MATRIX_QUEUE loop, which starts slot i's run in turn
 matrix_alive() { local f; for f in $queue_pid $(matrix_pids); do alive "$f" && return 0; done; return 1; }
+was_dropped() { grep -qx "$1" $lt/lease_dropped 2>/dev/null; }   # follow stopped run $1 (stop_dropped)
 cal_start() {
   local q shapes tasks jobs seeds i=0 d
   # runs a session could not finish travel with the working tree (ops/inflight/calibration/<run>/,
@@ -103,7 +104,7 @@ matrix_start() {
   [ -n "$progs" ] || { echo "matrix: no program to run"; return 1; }
   # a run follow stopped for dropped rows would drop them again: its buffers need changing first
   for n in $(echo "$progs" | run_names); do
-    grep -qx "$n" $lt/lease_dropped 2>/dev/null || continue
+    was_dropped "$n" || continue
     echo "matrix: $n dropped constraint rows or contacts (follow stopped it): raise its task's buffers and remove runs/$n first"
     return 1
   done
@@ -159,7 +160,7 @@ stop_dropped() {
   local i=0 n line
   for n in $(matrix_names); do i=$((i + 1))
     alive $lt/lease_matrix$i.pid && [ -f "runs/$n/metrics.csv" ] || continue
-    grep -qx "$n" $lt/lease_dropped 2>/dev/null && continue
+    was_dropped "$n" && continue
     line=$($py -m experiments.matrix check "runs/$n" 2>/dev/null)
     case $line in *"not keepable"*)
       echo "$n" >> $lt/lease_dropped; kill -INT "$(cat $lt/lease_matrix$i.pid)"

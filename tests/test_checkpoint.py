@@ -58,6 +58,14 @@ def test_shape_mismatch_raises_unless_scratch(tmp_path):
     ck.restore(jax.eval_shape(lambda: bad), scratch=lambda path: "nacon" in path)
 
 
+def _saved_and_reopened(path, tree):
+  """A Checkpointer on ``path`` opened after ``tree`` was saved there (step 5) and closed."""
+  ck = ckpt_lib.Checkpointer(str(path))
+  ck.save(5, tree)
+  ck.close()
+  return ckpt_lib.Checkpointer(str(path))
+
+
 def test_checkpoint_without_an_added_leaf_restores_it_as_zeros(tmp_path):
   """An env state saved before its info gained "success" (Ant): the other leaves are read in
   order, the added one is zeros; a checkpoint lacking any other leaf is still refused."""
@@ -71,14 +79,11 @@ def test_checkpoint_without_an_added_leaf_restores_it_as_zeros(tmp_path):
     },
     "w": jnp.arange(3.0),
   }
-  ck = ckpt_lib.Checkpointer(str(tmp_path))
-  ck.save(5, old)
-  ck.close()
+  ck = _saved_and_reopened(tmp_path, old)
   info = dict(old["env_state"]["info"], success=jnp.ones((2,)))
   new = {"env_state": {"info": info}, "w": old["w"]}
   import envs
 
-  ck = ckpt_lib.Checkpointer(str(tmp_path))
   r, _ = ck.restore(jax.eval_shape(lambda: new), added=envs.is_added_leaf)
   np.testing.assert_array_equal(r["env_state"]["info"]["success"], [0.0, 0.0])
   for k in ("key", "steps", "truncation"):
@@ -97,12 +102,9 @@ def test_checkpoint_without_the_dropped_metric_restores_it_as_zeros(tmp_path):
   import envs
 
   old = {"env_state": {"metrics": {"max_nefc": jnp.array([40.0, 41.0])}}, "w": jnp.arange(3.0)}
-  ck = ckpt_lib.Checkpointer(str(tmp_path))
-  ck.save(5, old)
-  ck.close()
+  ck = _saved_and_reopened(tmp_path, old)
   metrics = dict(old["env_state"]["metrics"], max_dropped=jnp.ones((2,)))
   new = {"env_state": {"metrics": metrics}, "w": old["w"]}
-  ck = ckpt_lib.Checkpointer(str(tmp_path))
   r, _ = ck.restore(jax.eval_shape(lambda: new), added=envs.is_added_leaf)
   np.testing.assert_array_equal(r["env_state"]["metrics"]["max_dropped"], [0.0, 0.0])
   np.testing.assert_array_equal(r["env_state"]["metrics"]["max_nefc"], [40.0, 41.0])

@@ -366,11 +366,16 @@ def record_only(names) -> int:
   if unknown:
     print(f"error: unknown fixtures {unknown}; valid: {', '.join(FIXTURES)}")
     return 2
+  write_fixtures(names)
+  return 0
+
+
+def write_fixtures(names) -> None:
+  """``<name>.npz`` of each fixture in ``names``, from :func:`compute`."""
   for name in names:
     res = compute(name)
     np.savez(os.path.join(HERE, f"{name}.npz"), **res)
     print(name, len(res), "entries", flush=True)
-  return 0
 
 
 def main(argv) -> int:
@@ -380,10 +385,7 @@ def main(argv) -> int:
     print(__doc__)
     return 2
   meta = {**versions(), "cpu": cpu()}
-  for name in FIXTURES:
-    res = compute(name)
-    np.savez(os.path.join(HERE, f"{name}.npz"), **res)
-    print(name, len(res), "entries", flush=True)
+  write_fixtures(FIXTURES)
   write_run_dir()
   with open(os.path.join(HERE, "versions.json"), "w") as f:
     json.dump(meta, f, indent=1)
