@@ -182,6 +182,37 @@ def _tasks_epilog(exp: Experiment) -> Callable[[], str]:
   return text
 
 
+def add_run_flags(p: argparse.ArgumentParser, unit: str) -> None:
+  """The run directory, resume, dry-run, compile-cache and progress flags every entry point has.
+
+  ``unit`` names what a checkpoint is numbered by (``iteration`` for PPO, ``chunk`` for SAC).
+  """
+  p.add_argument("--name", default=None, help="run name: the run directory is <runs-dir>/<name>")
+  p.add_argument("--runs-dir", default="runs", help="where run directories go (default runs)")
+  p.add_argument(
+    "--resume",
+    default=None,
+    metavar="RUN_DIR",
+    help="continue a run from its newest intact checkpoint, with its saved config",
+  )
+  p.add_argument(
+    "--resume-step",
+    type=int,
+    default=None,
+    metavar="N",
+    help=f"with --resume: continue from the checkpoint of {unit} N",
+  )
+  p.add_argument("--dry-run", action="store_true", help="resolve, validate, print; no training")
+  p.add_argument(
+    "--compile-cache",
+    default=os.environ.get("MFSC_COMPILE_CACHE", ""),
+    help="JAX persistent compilation cache directory ('' = off)",
+  )
+  p.add_argument(
+    "--no-progress", action="store_true", help="no tqdm bar: one line per chunk instead"
+  )
+
+
 def build_parser(exp: Experiment) -> argparse.ArgumentParser:
   p = Parser(
     prog=exp.prog,
@@ -228,30 +259,7 @@ def build_parser(exp: Experiment) -> argparse.ArgumentParser:
     metavar="FIELD=VALUE",
     help="override any config field (repeatable)",
   )
-  p.add_argument("--name", default=None, help="run name: the run directory is <runs-dir>/<name>")
-  p.add_argument("--runs-dir", default="runs", help="where run directories go (default runs)")
-  p.add_argument(
-    "--resume",
-    default=None,
-    metavar="RUN_DIR",
-    help="continue runs/<name> from its newest intact checkpoint, with its saved config",
-  )
-  p.add_argument(
-    "--resume-step",
-    type=int,
-    default=None,
-    metavar="N",
-    help="with --resume: continue from the checkpoint of iteration N",
-  )
-  p.add_argument("--dry-run", action="store_true", help="resolve, validate, print; no training")
-  p.add_argument(
-    "--compile-cache",
-    default=os.environ.get("MFSC_COMPILE_CACHE", ""),
-    help="JAX persistent compilation cache directory ('' = off)",
-  )
-  p.add_argument(
-    "--no-progress", action="store_true", help="no tqdm bar: one line per chunk instead"
-  )
+  add_run_flags(p, unit="iteration")
   p.add_argument(
     "--coordinator",
     default=None,

@@ -87,28 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument(
     "--set", action="append", default=[], metavar="FIELD=VALUE", help="any config field"
   )
-  p.add_argument("--name", default=None, help="run name: the run directory is <runs-dir>/<name>")
-  p.add_argument("--runs-dir", default="runs", help="where run directories go (default runs)")
-  p.add_argument(
-    "--resume",
-    default=None,
-    metavar="RUN_DIR",
-    help="continue a run from its newest intact checkpoint, with its saved config",
-  )
-  p.add_argument(
-    "--resume-step",
-    type=int,
-    default=None,
-    metavar="N",
-    help="with --resume: continue from the checkpoint of chunk N",
-  )
-  p.add_argument("--dry-run", action="store_true", help="resolve, validate, print; no training")
-  p.add_argument(
-    "--compile-cache",
-    default=os.environ.get("MFSC_COMPILE_CACHE", ""),
-    help="JAX persistent compilation cache directory ('' = off)",
-  )
-  p.add_argument("--no-progress", action="store_true", help="no tqdm bar: one line per chunk")
+  common.add_run_flags(p, unit="chunk")
   common.add_config_flags(
     p,
     SACConfig,
