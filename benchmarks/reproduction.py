@@ -872,8 +872,13 @@ def claims_section(cells: Dict[Tuple[str, str], Cell]) -> List[str]:
     "MFSC's mean above / below the other's.",
     "",
   ]
-  lines += _table(
-    ["task", "claim", "metric", "MFSC", "other", "difference", "p", "Holm threshold", "verdict"],
+  return lines + _claim_table(claims, rows, "other") + [""]
+
+
+def _claim_table(claims, rows: List[List[str]], other: str) -> List[str]:
+  """The claims' table, with the zero-variance footnote where any test is degenerate."""
+  lines = _table(
+    ["task", "claim", "metric", "MFSC", other, "difference", "p", "Holm threshold", "verdict"],
     rows,
   )
   if any(c.degenerate for c in claims):
@@ -882,7 +887,7 @@ def claims_section(cells: Dict[Tuple[str, str], Cell]) -> List[str]:
       "\\* both arms' per-seed values have zero variance: p = 0 where the means "
       "differ, 1 where they are equal (no t statistic).",
     ]
-  return lines + [""]
+  return lines
 
 
 def missing_view_section(cells: Dict[Tuple[str, str], Cell]) -> List[str]:
@@ -1246,16 +1251,7 @@ def dmc_section(runs: Sequence[DMCRun]) -> List[str]:
     "complete seeds in either arm: not run (p = 1).",
     "",
   ]
-  lines += _table(
-    ["task", "claim", "metric", "MFSC", "SAC", "difference", "p", "Holm threshold", "verdict"],
-    claim_rows,
-  )
-  if any(c.degenerate for c in claims):
-    lines += [
-      "",
-      "\\* both arms' per-seed values have zero variance: p = 0 where the means "
-      "differ, 1 where they are equal (no t statistic).",
-    ]
+  lines += _claim_table(claims, claim_rows, "SAC")
   lines += [
     "",
     f"Issue 66's targets: MFSC's mean within the paper's ± 2 sd on {within} of "

@@ -327,6 +327,22 @@ def test_zero_variance_groups():
   assert not degenerate and p == pytest.approx(_welch_by_hand([1.0, 1.0], [0.0, 0.2]))
 
 
+def test_a_zero_variance_claim_is_starred_with_its_footnote(tmp_path):
+  runs = tmp_path / "runs"
+  write_run(runs, "dc-mfsc", mfsc("drawer-close", num_seeds=2), constant_rows([1.0, 1.0]))
+  write_run(runs, "dc-rad", {"env": "metaworld/drawer-close", "algo": "rad"}, constant_rows([0.0]))
+  run_list, _ = cells_from(tmp_path)
+  md = rp.generate(run_list, str(tmp_path / "fig"), str(tmp_path / "doc.md"))
+  assert "zero variance" not in md  # one RAD seed: the test is not run, nothing degenerate
+  rad2 = {"env": "metaworld/drawer-close", "algo": "rad", "num_seeds": 2}
+  write_run(runs, "dc-rad", rad2, constant_rows([0.0, 0.0]))
+  run_list, _ = cells_from(tmp_path)
+  md = rp.generate(run_list, str(tmp_path / "fig"), str(tmp_path / "doc.md"))
+  row = table_row(md, "drawer-close", "MFSC > RAD")
+  assert row[6] == "0*" and row[-1] == "holds"
+  assert "\\* both arms' per-seed values have zero variance" in md
+
+
 # --------------------------------------------------------------------------- (e) first 0.8
 
 
