@@ -10,7 +10,9 @@ never do. This measures how many rows worlds ask for under three action distribu
   the hand keeps pressing one way (into the table, the object, its mocap bounds).
 
 Native metaworld (C MuJoCo) records every physics substep; MJX-Warp (one batched env, one
-compiled scan per episode) the last substep of each control step (its ``max_nefc`` metric).
+compiled scan per episode) the last substep of each control step (its ``max_nefc`` metric),
+and which of MJX-Warp's dropping overflow flags each world raised in any substep (its
+``max_dropped`` bits, counted per (control step, world) sample by flag name).
 Each prints one JSON line: maximum, 99.9th percentile, and how many samples exceed 96 / 160 /
 the env's ``njmax``.
 
@@ -29,6 +31,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from envs import core
 from envs.metaworld.env import MetaWorldEnv
 from envs.metaworld.native import make_native
 
@@ -106,25 +109,32 @@ def run_warp(task: str, policy: str, worlds: int, episodes: int, steps: int, see
     """One episode of (steps, worlds, 4) actions -> (state, (steps, worlds) rows per step)."""
 
     def body(s, a):
-      s = env.step(s, a)
-      return s, s.metrics["max_nefc"]  # this step's physics, before the episode-end reset
+      s = env.step(s, a)  # this step's physics, before the episode-end reset
+      return s, (s.metrics["max_nefc"], s.metrics["max_dropped"])
 
     return jax.lax.scan(body, s, actions)
 
   rng = np.random.default_rng(seed)
   s = jax.jit(env.reset)(jax.random.PRNGKey(seed))
   hist = np.zeros(4096, np.int64)
+  dropped: dict = {}  # flag name -> (control step, world) samples that raised it
   t0 = time.perf_counter()
   for ep in range(episodes):
-    s, rows = episode(s, jnp.asarray(episode_actions(policy, rng, worlds, steps)))
+    s, (rows, bits) = episode(s, jnp.asarray(episode_actions(policy, rng, worlds, steps)))
     np.add.at(hist, np.minimum(np.asarray(rows).astype(np.int64), hist.size - 1), 1)
+    for value, count in zip(*np.unique(np.asarray(bits).astype(np.int64), return_counts=True)):
+      for name in core.overflow_names(value):
+        dropped[name] = dropped.get(name, 0) + int(count)
     print(
-      f"  warp episode {ep + 1}/{episodes}: max so far {int(np.nonzero(hist)[0].max())}", flush=True
+      f"  warp episode {ep + 1}/{episodes}: max so far {int(np.nonzero(hist)[0].max())}, "
+      f"dropping flags {dropped or 'none'}",
+      flush=True,
     )
   return summary(
     hist,
     env.njmax,
-    backend=f"mjx-warp ({jax.devices()[0].platform}, last substep)",
+    dropped=dropped,
+    backend=f"mjx-warp ({jax.devices()[0].platform}, last substep; flags: every substep)",
     task=task,
     policy=policy,
     worlds=worlds,

@@ -119,6 +119,26 @@ def is_added_leaf(path: str) -> bool:
 # drop nothing) says constraint rows, contacts or collision candidates were dropped
 DROPPING_OVERFLOWS = ~(512 | 1024)
 
+# the bits of mujoco_warp's OverflowType that drop something, by name (its docstring's meaning)
+OVERFLOW_NAMES = {
+  1 << 0: "NEFC (constraint rows past njmax)",
+  1 << 1: "NJMAX_NNZ (sparse Jacobian entries)",
+  1 << 2: "BROADPHASE (collision candidates past naconmax)",
+  1 << 3: "NARROWPHASE (contacts past naconmax)",
+  1 << 4: "CCD (convex collision pairs past naccdmax)",
+  1 << 5: "HFIELD",
+  1 << 6: "CONTACT_MATCH",
+  1 << 7: "NVMAX",
+  1 << 8: "EPA_HORIZON (EPA's fixed horizon buffer: that pair's contact is lost)",
+  1 << 11: "TACTILE",
+}
+
+
+def overflow_names(bits) -> list[str]:
+  """The dropping flags set in a ``max_dropped`` value (a bitmask as an int, float or its text,
+  e.g. metrics.csv's ``"256.0"``), lowest bit first."""
+  return [name for bit, name in OVERFLOW_NAMES.items() if int(float(bits)) & bit]
+
 
 def clear_overflow(data):
   """``data`` with MJX-Warp's per-world overflow bitmask zeroed. The bitmask accumulates over
@@ -135,9 +155,11 @@ def buffer_metrics(data) -> Dict[str, jax.Array]:
   """``{"max_nefc": (B,) float32, "max_dropped": (B,) float32}``: the constraint rows each
   world asked for in its last physics step (MJX-Warp's ``nefc``, which counts past ``njmax`` when
   rows overflow and are dropped), so a training log shows how close a run comes to its
-  ``njmax``; and 1 where a world dropped rows or contacts in any substep since
-  :func:`clear_overflow` (any of :data:`DROPPING_OVERFLOWS`), 0 elsewhere. Each is left out for
-  data without it."""
+  ``njmax``; and the dropping flags a world raised in any substep since :func:`clear_overflow`
+  (its bitmask AND :data:`DROPPING_OVERFLOWS`, as a float: exact below 2**24; 0 where nothing
+  was dropped, :func:`overflow_names` reads it). As a ``max_*`` high-water mark over worlds and
+  steps it keeps the largest bitmask, so > 0 says something was dropped and the value names at
+  least the highest flag. Each is left out for data without it."""
   impl = getattr(data, "_impl", None)
   out = {}
   nefc = getattr(impl, "nefc", None)
@@ -145,7 +167,7 @@ def buffer_metrics(data) -> Dict[str, jax.Array]:
     out["max_nefc"] = nefc.astype(jnp.float32)
   overflow = getattr(impl, "overflow", None)
   if overflow is not None:
-    out["max_dropped"] = ((overflow & DROPPING_OVERFLOWS) != 0).astype(jnp.float32)
+    out["max_dropped"] = (overflow & DROPPING_OVERFLOWS).astype(jnp.float32)
   return out
 
 

@@ -275,12 +275,18 @@ def constraint_overflow(config: dict, rows: List[Dict[str, str]]) -> Optional[st
   physics. metrics.csv says so in ``env_max_dropped`` (its overflow flags, every substep) and,
   for runs logged before that column, in ``env_max_nefc`` (counts past ``njmax``, last
   substep only)."""
-  dropped = [r["iteration"] for r in rows if float(r.get("env_max_dropped") or 0) > 0]
+  from envs.core import overflow_names
+
+  dropped = [r for r in rows if float(r.get("env_max_dropped") or 0) > 0]
   if dropped:
+    values = sorted({int(float(r["env_max_dropped"])) for r in dropped})
+    flags = {n.split(" ")[0]: None for v in values for n in overflow_names(v)}
+    old_log = " (or any flag, where env_max_dropped was logged as 0/1)" if values == [1] else ""
     return (
       f"its worlds dropped constraint rows or contacts (MJX-Warp's overflow flags, "
       f"env_max_dropped) in {len(dropped)} of {len(rows)} (iteration, seed) rows, first at "
-      f"iteration {dropped[0]}, so their physics is wrong"
+      f"iteration {dropped[0]['iteration']}, so their physics is wrong; flags seen: "
+      f"{', '.join(flags)}{old_log}"
     )
   njmax = run_njmax(config)
   peak = [(float(r["env_max_nefc"]), r["iteration"]) for r in rows if r.get("env_max_nefc")]

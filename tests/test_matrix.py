@@ -343,8 +343,15 @@ def test_keep_refuses_a_run_whose_worlds_dropped_rows_or_contacts(tmp_path):
     w.writeheader()
     w.writerows([{**r, "env_max_dropped": d} for r, d in zip(rows, (0, 1))])
   with pytest.raises(
-    SystemExit, match="dropped constraint rows or contacts .* 1 of 2 .* iteration 2"
+    SystemExit, match=r"dropped constraint rows or contacts .* 1 of 2 .* iteration 2.*: NEFC \("
   ):
+    matrix.keep(run, str(tmp_path / "kept"), "d", "c", "2026-12-25")
+  # the value is the worst world's bitmask of dropping flags: 264 = EPA_HORIZON | NARROWPHASE
+  with open(path, "w", newline="") as f:
+    w = csv.DictWriter(f, [*rows[0], "env_max_dropped"])
+    w.writeheader()
+    w.writerows([{**r, "env_max_dropped": d} for r, d in zip(rows, ("264.0", "0.0"))])
+  with pytest.raises(SystemExit, match="iteration 1.*flags seen: NARROWPHASE, EPA_HORIZON$"):
     matrix.keep(run, str(tmp_path / "kept"), "d", "c", "2026-12-25")
 
 

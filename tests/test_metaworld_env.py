@@ -249,7 +249,9 @@ def test_dropped_rows_are_reported_per_control_step():
   for a in [[0.0, 0.0, -1.0, 0.0]] * 25 + [[0.0, 0.0, 1.0, 0.0]] * 25:
     s = step(s, jnp.tile(jnp.array([a]), (B, 1)))
     nefc, dropped = np.asarray(s.metrics["max_nefc"]), np.asarray(s.metrics["max_dropped"])
-    assert np.all(dropped[nefc > 16] == 1), (nefc, dropped)  # the last substep's overflow
+    # the last substep's overflow: NEFC, bit 0 of the dropping flags the metric holds
+    assert np.all(dropped[nefc > 16].astype(int) & 1 == 1), (nefc, dropped)
+    assert not np.any(dropped.astype(int) & (512 | 1024))  # iteration caps drop nothing
     seen.append(dropped)
   assert np.stack(seen[:25]).any()  # pressing down overflowed
   # lifted clear of the table: nothing dropped in the last control step, though earlier steps
