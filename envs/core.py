@@ -106,37 +106,44 @@ def is_scratch_leaf(path: str) -> bool:
 def is_added_leaf(path: str) -> bool:
   """True for train-state leaves that older checkpoints may lack, which a resume rebuilds as
   zeros (``mfsc_jax.checkpoint``, ``added=``): ``info["success"]``, which Ant (no success
-  criterion, always 0) holds only since it implements :class:`Env`; and ``metrics["max_dropped"]``
-  (:func:`buffer_metrics`), recomputed at every step."""
+  criterion, always 0) holds only since it implements :class:`Env`; and the ``metrics`` of
+  :func:`buffer_metrics` other than ``max_nefc``, recomputed at every step."""
+  added = [("info", "success")] + [("metrics", m) for m in _ADDED_BUFFER_METRICS]
   return any(
     path.endswith(f".{group}['{name}']") or path.endswith(f"['{group}']['{name}']")
-    for group, name in (("info", "success"), ("metrics", "max_dropped"))
+    for group, name in added
   )
 
 
-# MJX-Warp's per-world overflow bitmask (mujoco_warp's OverflowType): every flag but the
-# solver's iteration caps (ITERATIONS 512, LS_ITERATIONS 1024, which stop iterating early and
-# drop nothing) says constraint rows, contacts or collision candidates were dropped
-DROPPING_OVERFLOWS = ~(512 | 1024)
+_ADDED_BUFFER_METRICS = ("max_dropped", "max_epa_horizon", "max_pool_use")
 
-# the bits of mujoco_warp's OverflowType that drop something, by name (its docstring's meaning)
+
+# MJX-Warp's per-world overflow bitmask (mujoco_warp's OverflowType). The solver's iteration caps
+# (ITERATIONS, LS_ITERATIONS) stop iterating early and drop nothing. EPA_HORIZON is EPA's fixed
+# horizon buffer (24 edges, a constant of mujoco_warp, not an option): when a deep penetration
+# needs more, that pair's contact is lost for that substep. Every other flag is a buffer an env
+# sizes (njmax, the contact pool) that dropped constraint rows, contacts or collision candidates.
+ITERATION_CAPS = (1 << 9) | (1 << 10)
+EPA_HORIZON = 1 << 8
+DROPPING_OVERFLOWS = ~(ITERATION_CAPS | EPA_HORIZON)
+
+# the bits of DROPPING_OVERFLOWS by name (mujoco_warp's docstring's meaning)
 OVERFLOW_NAMES = {
   1 << 0: "NEFC (constraint rows past njmax)",
   1 << 1: "NJMAX_NNZ (sparse Jacobian entries)",
-  1 << 2: "BROADPHASE (collision candidates past naconmax)",
-  1 << 3: "NARROWPHASE (contacts past naconmax)",
+  1 << 2: "BROADPHASE (collision candidates past the contact pool)",
+  1 << 3: "NARROWPHASE (contacts past the contact pool)",
   1 << 4: "CCD (convex collision pairs past naccdmax)",
   1 << 5: "HFIELD",
   1 << 6: "CONTACT_MATCH",
   1 << 7: "NVMAX",
-  1 << 8: "EPA_HORIZON (EPA's fixed horizon buffer: that pair's contact is lost)",
   1 << 11: "TACTILE",
 }
 
 
 def overflow_names(bits) -> list[str]:
-  """The dropping flags set in a ``max_dropped`` value (a bitmask as an int, float or its text,
-  e.g. metrics.csv's ``"256.0"``), lowest bit first."""
+  """The flags set in a ``max_dropped`` value (a bitmask as an int, float or its text, e.g.
+  metrics.csv's ``"4.0"``), lowest bit first."""
   return [name for bit, name in OVERFLOW_NAMES.items() if int(float(bits)) & bit]
 
 
@@ -152,22 +159,35 @@ def clear_overflow(data):
 
 
 def buffer_metrics(data) -> Dict[str, jax.Array]:
-  """``{"max_nefc": (B,) float32, "max_dropped": (B,) float32}``: the constraint rows each
-  world asked for in its last physics step (MJX-Warp's ``nefc``, which counts past ``njmax`` when
-  rows overflow and are dropped), so a training log shows how close a run comes to its
-  ``njmax``; and the dropping flags a world raised in any substep since :func:`clear_overflow`
-  (its bitmask AND :data:`DROPPING_OVERFLOWS`, as a float: exact below 2**24; 0 where nothing
-  was dropped, :func:`overflow_names` reads it). As a ``max_*`` high-water mark over worlds and
-  steps it keeps the largest bitmask, so > 0 says something was dropped and the value names at
-  least the highest flag. Each is left out for data without it."""
+  """How close each world came to MJX-Warp's buffers, as ``(B,)`` float32 ``max_*`` high-water
+  marks (the rollout keeps their maximum over worlds and steps); each is left out for data
+  without its field:
+
+  - ``max_nefc``: the constraint rows the world asked for in its last physics step (``nefc``
+    counts past ``njmax`` when rows overflow and are dropped);
+  - ``max_pool_use``: the shared contact pool's use in the last physics step, the larger of the
+    broadphase's candidate pairs and the contacts over ``naconmax`` (above 1: dropped; one value
+    for every world, as the pool is one);
+  - ``max_dropped``: the buffer flags the world raised in any substep since
+    :func:`clear_overflow` (its bitmask AND :data:`DROPPING_OVERFLOWS`; 0 where nothing was
+    dropped; :func:`overflow_names` reads it). The maximum over worlds keeps the largest
+    bitmask, so > 0 says a buffer dropped something and the value names at least its highest flag;
+  - ``max_epa_horizon``: 1 where EPA's fixed horizon lost a contact in any substep since
+    :func:`clear_overflow`.
+  """
   impl = getattr(data, "_impl", None)
   out = {}
   nefc = getattr(impl, "nefc", None)
   if nefc is not None:
     out["max_nefc"] = nefc.astype(jnp.float32)
+  naconmax = getattr(impl, "naconmax", None)
+  if nefc is not None and naconmax and getattr(impl, "ncollision", None) is not None:
+    used = jnp.maximum(jnp.max(impl.ncollision), jnp.max(impl.nacon)).astype(jnp.float32)
+    out["max_pool_use"] = jnp.broadcast_to(used / naconmax, nefc.shape)
   overflow = getattr(impl, "overflow", None)
   if overflow is not None:
     out["max_dropped"] = (overflow & DROPPING_OVERFLOWS).astype(jnp.float32)
+    out["max_epa_horizon"] = ((overflow & EPA_HORIZON) != 0).astype(jnp.float32)
   return out
 
 

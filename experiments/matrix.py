@@ -30,7 +30,7 @@ import json
 import os
 import shutil
 import sys
-from typing import Dict, List, Optional, Sequence, Set, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Set, Tuple
 
 from benchmarks import reproduction
 from experiments import calibration
@@ -269,15 +269,26 @@ def run_njmax(config: dict) -> Optional[int]:
   return None
 
 
+# amendment 7: the share of (iteration, seed) rows in which EPA's fixed horizon may have lost a
+# contact (env_max_epa_horizon) before a run is refused
+EPA_ROW_SHARE = 0.01
+
+
+def _flagged(rows: List[Dict[str, str]], column: str, above: float = 0.0) -> List[Dict[str, str]]:
+  return [r for r in rows if float(r.get(column) or 0) > above]
+
+
 def constraint_overflow(config: dict, rows: List[Dict[str, str]]) -> Optional[str]:
-  """Why a run's physics is not to be trusted, or None: MJX-Warp drops the constraint rows a
+  """Why a run's physics is not to be trusted, or None. MJX-Warp drops the constraint rows a
   world asks for past ``njmax``, and contacts past its contact pool, which changes that world's
-  physics. metrics.csv says so in ``env_max_dropped`` (its overflow flags, every substep) and,
-  for runs logged before that column, in ``env_max_nefc`` (counts past ``njmax``, last
-  substep only)."""
+  physics. metrics.csv says so in ``env_max_dropped`` (its buffer flags, every substep),
+  ``env_max_pool_use`` (above 1: the pool overflowed, last substep) and, for runs logged before
+  those columns, in ``env_max_nefc`` (counts past ``njmax``, last substep only). EPA's fixed
+  horizon (``env_max_epa_horizon``) loses one pair's contact for one substep: a run is refused
+  when that happened in more than :data:`EPA_ROW_SHARE` of its rows (amendment 7)."""
   from envs.core import overflow_names
 
-  dropped = [r for r in rows if float(r.get("env_max_dropped") or 0) > 0]
+  dropped = _flagged(rows, "env_max_dropped")
   if dropped:
     values = sorted({int(float(r["env_max_dropped"])) for r in dropped})
     flags = {n.split(" ")[0]: None for v in values for n in overflow_names(v)}
@@ -287,6 +298,19 @@ def constraint_overflow(config: dict, rows: List[Dict[str, str]]) -> Optional[st
       f"env_max_dropped) in {len(dropped)} of {len(rows)} (iteration, seed) rows, first at "
       f"iteration {dropped[0]['iteration']}, so their physics is wrong; flags seen: "
       f"{', '.join(flags)}{old_log}"
+    )
+  pool = _flagged(rows, "env_max_pool_use", above=1.0)
+  if pool:
+    top = max(float(r["env_max_pool_use"]) for r in pool)
+    return (
+      f"its contact pool overflowed (env_max_pool_use above 1) in {len(pool)} of {len(rows)} "
+      f"(iteration, seed) rows (peak {top:.2f}x), so contacts were dropped"
+    )
+  epa = _flagged(rows, "env_max_epa_horizon")
+  if len(epa) > EPA_ROW_SHARE * len(rows):
+    return (
+      f"EPA's fixed horizon lost contacts (env_max_epa_horizon) in {len(epa)} of {len(rows)} "
+      f"(iteration, seed) rows, more than amendment 7's {EPA_ROW_SHARE:.0%}"
     )
   njmax = run_njmax(config)
   peak = [(float(r["env_max_nefc"]), r["iteration"]) for r in rows if r.get("env_max_nefc")]
@@ -301,6 +325,23 @@ def constraint_overflow(config: dict, rows: List[Dict[str, str]]) -> Optional[st
     f"{len(peak)} (iteration, seed) rows (peak {top[0]:g} at iteration {top[1]}): MJX-Warp "
     "dropped the rows past it, so its contacts are wrong"
   )
+
+
+def buffer_summary(config: dict, rows: List[Dict[str, str]]) -> Dict[str, Any]:
+  """What a kept run's buffers saw, for its run.json: the peak rows against ``njmax``, the peak
+  contact-pool use, and the rows in which EPA's horizon lost a contact (amendment 7)."""
+
+  def peak(column: str) -> Optional[float]:
+    vals = [float(r[column]) for r in rows if r.get(column)]
+    return max(vals) if vals else None
+
+  return {
+    "njmax": run_njmax(config),
+    "peak_nefc": peak("env_max_nefc"),
+    "peak_pool_use": peak("env_max_pool_use"),
+    "epa_horizon_rows": len(_flagged(rows, "env_max_epa_horizon")),
+    "rows": len(rows),
+  }
 
 
 def _read_run(run_dir: str) -> Tuple[dict, List[List[str]]]:
@@ -328,15 +369,20 @@ def check_rows(run_dir: str) -> Tuple[bool, str]:
   why = constraint_overflow(config, rows)
   if why:
     return False, f"{name}: not keepable: {why}"
-  peaks = [float(r["env_max_nefc"]) for r in rows if r.get("env_max_nefc")]
-  peak = f"peak {max(peaks):g}" if peaks else "no env_max_nefc logged"
-  return True, f"{name}: constraint rows within njmax {run_njmax(config)} ({peak})"
+  b = buffer_summary(config, rows)
+  peak = f"peak {b['peak_nefc']:g}" if b["peak_nefc"] is not None else "no env_max_nefc logged"
+  pool = f"; contact pool peak {b['peak_pool_use']:.2f}" if b["peak_pool_use"] is not None else ""
+  epa = (
+    f"; EPA horizon in {b['epa_horizon_rows']} of {b['rows']} rows" if b["epa_horizon_rows"] else ""
+  )
+  return True, f"{name}: constraint rows within njmax {b['njmax']} ({peak}){pool}{epa}"
 
 
 def keep(run_dir: str, dest_root: str, device: str, commit: str, date: str) -> str:
   """Copies a finished pixel run into ``dest_root/<its name>/``: config.json, metrics.csv (to 4
-  significant digits), eval_sweep.csv if present, run.json (device, date, commit). A run whose
-  worlds overflowed ``njmax`` (:func:`constraint_overflow`) is refused."""
+  significant digits), eval_sweep.csv if present, run.json (device, date, commit, and
+  :func:`buffer_summary`). A run whose worlds dropped rows or contacts
+  (:func:`constraint_overflow`) is refused."""
   if not os.path.exists(os.path.join(run_dir, "metrics.csv")):
     raise SystemExit(f"error: {run_dir} has no metrics.csv")
   config, rows = _read_run(run_dir)
@@ -353,7 +399,8 @@ def keep(run_dir: str, dest_root: str, device: str, commit: str, date: str) -> s
     if os.path.exists(os.path.join(run_dir, extra)):
       shutil.copyfile(os.path.join(run_dir, extra), os.path.join(out, extra))
   with open(os.path.join(out, "run.json"), "w") as f:
-    json.dump({"device": device, "date": date, "commit": commit}, f, indent=1)
+    buffers = buffer_summary(config, _records(rows))
+    json.dump({"device": device, "date": date, "commit": commit, "buffers": buffers}, f, indent=1)
   return out
 
 

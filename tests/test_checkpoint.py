@@ -97,16 +97,19 @@ def test_checkpoint_without_an_added_leaf_restores_it_as_zeros(tmp_path):
   ck.close()
 
 
-def test_checkpoint_without_the_dropped_metric_restores_it_as_zeros(tmp_path):
-  """An env state saved before its metrics gained "max_dropped" resumes with it as zeros."""
+def test_checkpoint_without_the_buffer_flags_restores_them_as_zeros(tmp_path):
+  """An env state saved before its metrics gained the buffer flags ("max_dropped",
+  "max_epa_horizon", "max_pool_use") resumes with them as zeros."""
   import envs
 
+  added = ("max_dropped", "max_epa_horizon", "max_pool_use")
   old = {"env_state": {"metrics": {"max_nefc": jnp.array([40.0, 41.0])}}, "w": jnp.arange(3.0)}
   ck = _saved_and_reopened(tmp_path, old)
-  metrics = dict(old["env_state"]["metrics"], max_dropped=jnp.ones((2,)))
+  metrics = dict(old["env_state"]["metrics"], **{m: jnp.ones((2,)) for m in added})
   new = {"env_state": {"metrics": metrics}, "w": old["w"]}
   r, _ = ck.restore(jax.eval_shape(lambda: new), added=envs.is_added_leaf)
-  np.testing.assert_array_equal(r["env_state"]["metrics"]["max_dropped"], [0.0, 0.0])
+  for m in added:
+    np.testing.assert_array_equal(r["env_state"]["metrics"][m], [0.0, 0.0])
   np.testing.assert_array_equal(r["env_state"]["metrics"]["max_nefc"], [40.0, 41.0])
   ck.close()
 

@@ -346,13 +346,63 @@ def test_keep_refuses_a_run_whose_worlds_dropped_rows_or_contacts(tmp_path):
     SystemExit, match=r"dropped constraint rows or contacts .* 1 of 2 .* iteration 2.*: NEFC \("
   ):
     matrix.keep(run, str(tmp_path / "kept"), "d", "c", "2026-12-25")
-  # the value is the worst world's bitmask of dropping flags: 264 = EPA_HORIZON | NARROWPHASE
+  # the value is the worst world's bitmask of buffer flags: 12 = NARROWPHASE | BROADPHASE
   with open(path, "w", newline="") as f:
     w = csv.DictWriter(f, [*rows[0], "env_max_dropped"])
     w.writeheader()
-    w.writerows([{**r, "env_max_dropped": d} for r, d in zip(rows, ("264.0", "0.0"))])
-  with pytest.raises(SystemExit, match="iteration 1.*flags seen: NARROWPHASE, EPA_HORIZON$"):
+    w.writerows([{**r, "env_max_dropped": d} for r, d in zip(rows, ("12.0", "0.0"))])
+  with pytest.raises(SystemExit, match="iteration 1.*flags seen: BROADPHASE, NARROWPHASE$"):
     matrix.keep(run, str(tmp_path / "kept"), "d", "c", "2026-12-25")
+
+
+def _with_column(run_dir, column, values):
+  """Adds ``column`` to a run's metrics.csv, one value per row."""
+  path = os.path.join(run_dir, "metrics.csv")
+  with open(path, newline="") as f:
+    rows = list(csv.DictReader(f))
+  with open(path, "w", newline="") as f:
+    w = csv.DictWriter(f, [*rows[0], column])
+    w.writeheader()
+    w.writerows([{**r, column: v} for r, v in zip(rows, values)])
+  return run_dir
+
+
+def test_keep_refuses_an_overflowed_contact_pool(tmp_path):
+  runs, kept = str(tmp_path / "runs"), str(tmp_path / "kept")
+  ok = _with_nefc(_pixel_run(runs, "a", "box-close", "mfsc", 0), [88, 90], 512)
+  _with_column(ok, "env_max_pool_use", ["0.41", "1.0"])  # full, not past it
+  assert os.path.isdir(matrix.keep(ok, kept, "d", "c", "2026-12-25"))
+  with open(os.path.join(kept, "a", "run.json")) as f:
+    buffers = json.load(f)["buffers"]
+  assert buffers == {
+    "njmax": 512,
+    "peak_nefc": 90.0,
+    "peak_pool_use": 1.0,
+    "epa_horizon_rows": 0,
+    "rows": 2,
+  }
+  over = _with_nefc(_pixel_run(runs, "b", "box-close", "mfsc", 0), [88, 90], 512)
+  _with_column(over, "env_max_pool_use", ["0.41", "1.07"])
+  with pytest.raises(SystemExit, match=r"contact pool overflowed .* 1 of 2 .*peak 1.07x"):
+    matrix.keep(over, kept, "d", "c", "2026-12-25")
+
+
+def test_epa_horizon_refuses_a_run_only_past_amendment_7s_share(tmp_path, capsys):
+  # EPA's fixed horizon loses one pair's contact for one substep: a run is refused when that
+  # happened in more than 1% of its (iteration, seed) rows
+  runs, kept = str(tmp_path / "runs"), str(tmp_path / "kept")
+  assert matrix.EPA_ROW_SHARE == 0.01
+  rare = _with_nefc(_pixel_run(runs, "rare", "peg-unplug-side", "mfsc", 0), [150] * 100, 384)
+  _with_column(rare, "env_max_epa_horizon", ["1"] + ["0"] * 99)  # 1 of 100: at the share
+  assert matrix.main(["check", rare]) == 0
+  assert "EPA horizon in 1 of 100 rows" in capsys.readouterr().out
+  matrix.keep(rare, kept, "d", "c", "2026-12-25")
+  with open(os.path.join(kept, "rare", "run.json")) as f:
+    assert json.load(f)["buffers"]["epa_horizon_rows"] == 1
+  often = _with_nefc(_pixel_run(runs, "often", "peg-unplug-side", "mfsc", 0), [150] * 100, 384)
+  _with_column(often, "env_max_epa_horizon", ["1", "1"] + ["0"] * 98)
+  with pytest.raises(SystemExit, match=r"EPA's fixed horizon .* in 2 of 100 .* amendment 7's 1%"):
+    matrix.keep(often, kept, "d", "c", "2026-12-25")
 
 
 def test_keep_without_env_njmax_checks_the_tasks_current_njmax(tmp_path):

@@ -238,25 +238,34 @@ def test_scripted_window_open(window):
   assert _run_scripted(*window, max_steps=120).all()
 
 
-def test_dropped_rows_are_reported_per_control_step():
-  # njmax 16: the hand pressed into the table asks for more (MJX-Warp drops the rest); lifted,
-  # it asks for fewer. max_dropped comes from MJX-Warp's own overflow bitmask over all
-  # substeps (max_nefc sees the last substep only), cleared at each control step.
-  env, reset, step = _env("drawer-close", njmax=16)
+def test_dropped_rows_and_contacts_are_reported_per_control_step():
+  # njmax 16 and a contact pool of 1 contact per world: the hand pressed into the table asks for
+  # more of both (MJX-Warp drops the rest); lifted, it asks for fewer. max_dropped comes from
+  # MJX-Warp's own overflow bitmask over all substeps (max_nefc and max_pool_use see the last
+  # substep only), cleared at each control step.
+  env, reset, step = _env("drawer-close", njmax=16, contacts_per_world=1)
   s = reset(jax.random.PRNGKey(0))
   assert np.all(np.asarray(s.metrics["max_dropped"]) == 0)
-  seen = []
+  seen, pool_seen = [], []
   for a in [[0.0, 0.0, -1.0, 0.0]] * 25 + [[0.0, 0.0, 1.0, 0.0]] * 25:
     s = step(s, jnp.tile(jnp.array([a]), (B, 1)))
-    nefc, dropped = np.asarray(s.metrics["max_nefc"]), np.asarray(s.metrics["max_dropped"])
-    # the last substep's overflow: NEFC, bit 0 of the dropping flags the metric holds
-    assert np.all(dropped[nefc > 16].astype(int) & 1 == 1), (nefc, dropped)
-    assert not np.any(dropped.astype(int) & (512 | 1024))  # iteration caps drop nothing
+    m = {k: np.asarray(v) for k, v in s.metrics.items()}
+    dropped = m["max_dropped"].astype(int)
+    # the last substep's overflow: NEFC, bit 0 of the buffer flags the metric holds
+    assert np.all(dropped[m["max_nefc"] > 16] & 1 == 1), m
+    assert not np.any(dropped & (512 | 1024 | 256))  # iteration caps and EPA: not buffer flags
+    # the pool is one for all worlds: past it, MJX-Warp flags BROADPHASE or NARROWPHASE in each
+    assert np.all(m["max_pool_use"] == m["max_pool_use"][0])
+    if m["max_pool_use"][0] > 1:
+      assert np.all(dropped & (4 | 8)), m
+    assert np.all(m["max_epa_horizon"] == 0)  # this short press raises none
     seen.append(dropped)
-  assert np.stack(seen[:25]).any()  # pressing down overflowed
+    pool_seen.append(m["max_pool_use"][0])
+  assert np.stack(seen[:25]).any() and max(pool_seen[:25]) > 1  # pressing down overflowed
   # lifted clear of the table: nothing dropped in the last control step, though earlier steps
   # dropped rows and the solver's iteration cap (not a drop) may have been hit meanwhile
   assert np.all(seen[-1] == 0) and np.all(np.asarray(s.metrics["max_nefc"]) <= 16)
+  assert pool_seen[-1] <= 1
 
 
 def test_pixels_and_auto_reset(pix):
