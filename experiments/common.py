@@ -681,6 +681,7 @@ def _run(
           "env_options": env_options(cfg),
           "env_views": list(env.views),
           "env_njmax": njmax,
+          "env_contacts_per_world": getattr(env, "contacts_per_world", None),
           "argv": sys.argv,
           "preset": args.preset,
         },

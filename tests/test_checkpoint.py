@@ -171,11 +171,14 @@ def test_metaworld_run_checkpoints_and_resumes(tmp_path):
     # overflowed here
     assert 0 < float(row["env_max_nefc"]) <= njmax, row
     assert float(row["env_max_dropped"]) == 0, row  # nor dropped any in a substep
+    assert 0 <= float(row["env_max_pool_use"]) <= 1, row  # the contact pool did not overflow
+    assert float(row["env_max_epa_horizon"]) == 0, row
     assert "env_near_object" in row
   with open(run / "config.json") as f:
     cfg = json.load(f)
   assert cfg["config"]["env"] == "metaworld/drawer-close"
   assert cfg["env_njmax"] == njmax  # what `experiments.matrix keep` checks env_max_nefc against
+  assert cfg["env_contacts_per_world"] == njmax // 4
 
 
 def _largest_data_file(step_dir):

@@ -50,7 +50,8 @@ class MetaWorldEnv:
     seed: the MT1 benchmark seed of the task vectors.
     render: False -> no renderer, obs["pixels"] is an empty (B, V, 0, 0, 3) array.
     solver_iterations, ls_iterations: Newton iterations (metaworld: 50/50).
-    contacts_per_world, njmax: MJX-Warp buffers (default: measured per task, tasks.py).
+    njmax, contacts_per_world: MJX-Warp buffers, constraint rows per world and the world's share
+      of the contact pool (defaults: the task's njmax, tasks.py, and ``njmax // 4``).
     reward_version: "v3" (metaworld 3.0.0's reward) or "v1" (Meta-World v1's, box-close and
       hammer only: v1's scale, roughly -1 before the grasp up to ~1e3 near the goal).
   """
@@ -108,8 +109,8 @@ class MetaWorldEnv:
     self.task_sampling = task_sampling
     self.seed = int(seed)
     self.render_pixels = bool(render)
-    self.contacts_per_world = int(contacts_per_world or spec.contacts_per_world)
     self.njmax = int(njmax or spec.njmax)
+    self.contacts_per_world = int(contacts_per_world or self.njmax // 4)
 
     self.model = _model.build(spec.name, solver_iterations, ls_iterations, cameras=True)
     m = self.model.mj_model

@@ -40,7 +40,10 @@ class TaskSpec:
       ``|rand_vec[:2] - rand_vec[3:5]|`` (None: no rejection).
     moved_body: world-fixed body whose ``pos`` reset_model overwrites (None: none).
     extra_settle_steps: physics steps reset_model runs after the settle (box-close: 5).
-    contacts_per_world, njmax: MJX-Warp buffer sizes (docs/METAWORLD.md: measured maxima).
+    njmax: MJX-Warp's constraint rows per world (docs/METAWORLD.md: ~1.6x measured maxima).
+    contacts_per_world: its share of the shared contact pool (``naconmax`` = this x worlds):
+      ``njmax // 4``, the contacts a world's rows can carry at 4 rows each (condim 3, pyramidal
+      cone), so the pool overflows only where the rows do too (docs/METAWORLD.md).
   """
 
   name: str
@@ -53,8 +56,12 @@ class TaskSpec:
   extra_settle_steps: int = 0
   mocap_low: tuple = (-0.5, 0.40, 0.05)
   mocap_high: tuple = (0.5, 1.0, 0.5)
-  contacts_per_world: int = 32
   njmax: int = 256
+
+  @property
+  def contacts_per_world(self) -> int:
+    """Its share of the contact pool: ``njmax // 4``."""
+    return self.njmax // 4
 
   @property
   def mw_name(self) -> str:
@@ -69,7 +76,6 @@ SPECS = {
     (-0.1, 0.9, 0.0),
     (0.1, 0.9, 0.0),
     moved_body="drawer",
-    contacts_per_world=24,
     njmax=256,
   ),
   "window-open": TaskSpec(
@@ -79,7 +85,6 @@ SPECS = {
     (-0.1, 0.7, 0.16),
     (0.1, 0.9, 0.16),
     moved_body="window",
-    contacts_per_world=24,
     njmax=256,
   ),
   "box-close": TaskSpec(
@@ -91,7 +96,6 @@ SPECS = {
     min_xy_dist=0.25,
     moved_body="boxbody",
     extra_settle_steps=5,
-    contacts_per_world=64,
     njmax=512,
   ),
   "hammer": TaskSpec(
@@ -100,7 +104,6 @@ SPECS = {
     (0.0, 0.4, 0.2),
     (-0.1, 0.4, 0.0),
     (0.1, 0.5, 0.0),
-    contacts_per_world=40,
     njmax=320,
   ),
   "peg-unplug-side": TaskSpec(
@@ -110,7 +113,6 @@ SPECS = {
     (-0.25, 0.6, -0.001),
     (-0.15, 0.8, 0.001),
     moved_body="box",
-    contacts_per_world=40,
     njmax=384,
   ),
   "push-wall": TaskSpec(
@@ -120,7 +122,6 @@ SPECS = {
     (-0.05, 0.6, 0.015, -0.05, 0.85, 0.01),
     (0.05, 0.65, 0.015, 0.05, 0.9, 0.02),
     min_xy_dist=0.15,
-    contacts_per_world=40,
     njmax=256,
   ),
 }
