@@ -260,8 +260,20 @@ def test_dmc_matrix_next_list_keep(tmp_path, capsys):
   assert capsys.readouterr().out.strip() == out
   assert sorted(os.listdir(out)) == ["config.json", "metrics.csv", "run.json"]
   with open(os.path.join(out, "run.json")) as f:
-    assert json.load(f) == {"device": "NVIDIA H100 80GB HBM3", "date": "2026-12-24",
-                            "commit": "abc1234"}  # fmt: skip
+    record = json.load(f)
+  assert {k: record[k] for k in ("device", "date", "commit")} == {
+    "device": "NVIDIA H100 80GB HBM3",
+    "date": "2026-12-24",
+    "commit": "abc1234",
+  }
+  # no buffer columns in this fake log: nothing to peak, no EPA rows among its 400 rows
+  assert record["buffers"] == {
+    "njmax": None,
+    "peak_nefc": None,
+    "peak_pool_use": None,
+    "epa_horizon_rows": 0,
+    "rows": 400,
+  }
   (kept_run,) = rp.load_dmc_runs(kept)  # the report reads the kept copy as the original
   (orig,) = rp.load_dmc_runs(str(tmp_path / "runs"))
   for a, b in zip(kept_run.seeds, orig.seeds):
