@@ -103,6 +103,9 @@ def is_scratch_leaf(path: str) -> bool:
   return "._impl." in path
 
 
+_ADDED_BUFFER_METRICS = ("max_dropped", "max_epa_horizon", "max_pool_use")
+
+
 def is_added_leaf(path: str) -> bool:
   """True for train-state leaves that older checkpoints may lack, which a resume rebuilds as
   zeros (``mfsc_jax.checkpoint``, ``added=``): ``info["success"]``, which Ant (no success
@@ -115,9 +118,6 @@ def is_added_leaf(path: str) -> bool:
   )
 
 
-_ADDED_BUFFER_METRICS = ("max_dropped", "max_epa_horizon", "max_pool_use")
-
-
 # MJX-Warp's per-world overflow bitmask (mujoco_warp's OverflowType). The solver's iteration caps
 # (ITERATIONS, LS_ITERATIONS) stop iterating early and drop nothing. EPA_HORIZON is EPA's fixed
 # horizon buffer (24 edges, a constant of mujoco_warp, not an option): when a deep penetration
@@ -127,13 +127,15 @@ ITERATION_CAPS = (1 << 9) | (1 << 10)
 EPA_HORIZON = 1 << 8
 DROPPING_OVERFLOWS = ~(ITERATION_CAPS | EPA_HORIZON)
 
-# the bits of DROPPING_OVERFLOWS by name (mujoco_warp's docstring's meaning)
+# the bits of DROPPING_OVERFLOWS by mujoco_warp's name: NEFC constraint rows past njmax,
+# NJMAX_NNZ sparse Jacobian entries, BROADPHASE collision candidates and NARROWPHASE contacts past
+# the contact pool, CCD convex collision pairs past naccdmax
 OVERFLOW_NAMES = {
-  1 << 0: "NEFC (constraint rows past njmax)",
-  1 << 1: "NJMAX_NNZ (sparse Jacobian entries)",
-  1 << 2: "BROADPHASE (collision candidates past the contact pool)",
-  1 << 3: "NARROWPHASE (contacts past the contact pool)",
-  1 << 4: "CCD (convex collision pairs past naccdmax)",
+  1 << 0: "NEFC",
+  1 << 1: "NJMAX_NNZ",
+  1 << 2: "BROADPHASE",
+  1 << 3: "NARROWPHASE",
+  1 << 4: "CCD",
   1 << 5: "HFIELD",
   1 << 6: "CONTACT_MATCH",
   1 << 7: "NVMAX",

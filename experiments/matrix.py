@@ -291,7 +291,7 @@ def constraint_overflow(config: dict, rows: List[Dict[str, str]]) -> Optional[st
   dropped = _flagged(rows, "env_max_dropped")
   if dropped:
     values = sorted({int(float(r["env_max_dropped"])) for r in dropped})
-    flags = {n.split(" ")[0]: None for v in values for n in overflow_names(v)}
+    flags = dict.fromkeys(n for v in values for n in overflow_names(v))
     old_log = " (or any flag, where env_max_dropped was logged as 0/1)" if values == [1] else ""
     return (
       f"its worlds dropped constraint rows or contacts (MJX-Warp's overflow flags, "
@@ -386,7 +386,8 @@ def keep(run_dir: str, dest_root: str, device: str, commit: str, date: str) -> s
   if not os.path.exists(os.path.join(run_dir, "metrics.csv")):
     raise SystemExit(f"error: {run_dir} has no metrics.csv")
   config, rows = _read_run(run_dir)
-  why = constraint_overflow(config, _records(rows))
+  records = _records(rows)
+  why = constraint_overflow(config, records)
   if why:
     raise SystemExit(f"error: {run_dir} is not kept: {why}")
   name = os.path.basename(os.path.normpath(run_dir))
@@ -399,7 +400,7 @@ def keep(run_dir: str, dest_root: str, device: str, commit: str, date: str) -> s
     if os.path.exists(os.path.join(run_dir, extra)):
       shutil.copyfile(os.path.join(run_dir, extra), os.path.join(out, extra))
   with open(os.path.join(out, "run.json"), "w") as f:
-    buffers = buffer_summary(config, _records(rows))
+    buffers = buffer_summary(config, records)
     json.dump({"device": device, "date": date, "commit": commit, "buffers": buffers}, f, indent=1)
   return out
 

@@ -51,7 +51,9 @@ class MetaWorldEnv:
     render: False -> no renderer, obs["pixels"] is an empty (B, V, 0, 0, 3) array.
     solver_iterations, ls_iterations: Newton iterations (metaworld: 50/50).
     njmax, contacts_per_world: MJX-Warp buffers, constraint rows per world and the world's share
-      of the contact pool (defaults: the task's njmax, tasks.py, and ``njmax // 4``).
+      of the shared contact pool (``naconmax`` = this x worlds). Defaults: the task's njmax
+      (tasks.py) and ``njmax // 4``, the contacts a world's rows can carry at 4 rows each
+      (condim 3, pyramidal cone), so contacts alone fill the pool only where rows overflow too.
     reward_version: "v3" (metaworld 3.0.0's reward) or "v1" (Meta-World v1's, box-close and
       hammer only: v1's scale, roughly -1 before the grasp up to ~1e3 near the goal).
   """

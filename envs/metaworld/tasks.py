@@ -40,10 +40,8 @@ class TaskSpec:
       ``|rand_vec[:2] - rand_vec[3:5]|`` (None: no rejection).
     moved_body: world-fixed body whose ``pos`` reset_model overwrites (None: none).
     extra_settle_steps: physics steps reset_model runs after the settle (box-close: 5).
-    njmax: MJX-Warp's constraint rows per world (docs/METAWORLD.md: ~1.6x measured maxima).
-    contacts_per_world: its share of the shared contact pool (``naconmax`` = this x worlds):
-      ``njmax // 4``, the contacts a world's rows can carry at 4 rows each (condim 3, pyramidal
-      cone), so the pool overflows only where the rows do too (docs/METAWORLD.md).
+    njmax: MJX-Warp's constraint rows per world (docs/METAWORLD.md: ~1.6x measured maxima);
+      the env sizes the contact pool from it.
   """
 
   name: str
@@ -57,11 +55,6 @@ class TaskSpec:
   mocap_low: tuple = (-0.5, 0.40, 0.05)
   mocap_high: tuple = (0.5, 1.0, 0.5)
   njmax: int = 256
-
-  @property
-  def contacts_per_world(self) -> int:
-    """Its share of the contact pool: ``njmax // 4``."""
-    return self.njmax // 4
 
   @property
   def mw_name(self) -> str:
