@@ -40,7 +40,7 @@ class TaskSpec:
       ``|rand_vec[:2] - rand_vec[3:5]|`` (None: no rejection).
     moved_body: world-fixed body whose ``pos`` reset_model overwrites (None: none).
     extra_settle_steps: physics steps reset_model runs after the settle (box-close: 5).
-    njmax: MJX-Warp's constraint rows per world (docs/METAWORLD.md: ~1.6x measured maxima);
+    njmax: MJX-Warp's constraint rows per world, sized from measured peaks (docs/METAWORLD.md);
       the env sizes the contact pool from it.
   """
 
@@ -89,7 +89,7 @@ SPECS = {
     min_xy_dist=0.25,
     moved_body="boxbody",
     extra_settle_steps=5,
-    njmax=512,
+    njmax=768,
   ),
   "hammer": TaskSpec(
     "hammer",
@@ -97,7 +97,7 @@ SPECS = {
     (0.0, 0.4, 0.2),
     (-0.1, 0.4, 0.0),
     (0.1, 0.5, 0.0),
-    njmax=320,
+    njmax=400,
   ),
   "peg-unplug-side": TaskSpec(
     "peg-unplug-side",
@@ -115,7 +115,7 @@ SPECS = {
     (-0.05, 0.6, 0.015, -0.05, 0.85, 0.01),
     (0.05, 0.65, 0.015, 0.05, 0.9, 0.02),
     min_xy_dist=0.15,
-    njmax=256,
+    njmax=320,
   ),
 }
 
