@@ -347,7 +347,8 @@ export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
 for s in $steps; do
   case $s in
-    unpack)  mkdir -p /tmp/site && cat /tmp/carry/piece.* | $py -c "import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.stdin.buffer), sys.stdout.buffer)" | tar -x -C /tmp/site || exit 3
+    unpack)  t_unpack=$SECONDS
+             mkdir -p /tmp/site && cat /tmp/carry/piece.* | $py -c "import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.stdin.buffer), sys.stdout.buffer)" | tar -x -C /tmp/site || exit 3
              # compile caches from an earlier machine (carry .warpcache): Warp's CUDA kernels and
              # XLA executables, which otherwise take minutes on a fresh machine
              # (.warpcache/<name>.tgz.N: pieces of one archive, cache.tgz.N from ops.warp_aot,
@@ -358,7 +359,8 @@ for s in $steps; do
                cat "$g".[0-9] | tar -xz -C /; done
              echo "compile caches: $(ls /root/.cache/warp/*/ 2>/dev/null | wc -l) warp entries, $(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1) jax"
              for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
-             nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/device.txt" ;;
+             nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/device.txt"
+             echo "unpack: $((SECONDS - t_unpack)) s (wheels, compile caches, EGL)" ;;
     render)  timeout "${T_RENDER:-150}" $py -m benchmarks.render ${RENDER_ARGS:---batch 1024 4096 --size 64 128 --workers 16} \
                --out "$out/render.json" 2>&1 | quiet | tail -20 ;;
     physics) timeout "${T_PHYSICS:-200}" $py -m benchmarks.physics ${PHYSICS_ARGS:---num-envs 4096 --native-steps 500 --workers 16 --pool-steps 50} \
