@@ -123,6 +123,8 @@ def is_added_leaf(path: str) -> bool:
 # horizon buffer (24 edges, a constant of mujoco_warp, not an option): when a deep penetration
 # needs more, that pair's contact is lost for that substep. Every other flag is a buffer an env
 # sizes (njmax, the contact pool) that dropped constraint rows, contacts or collision candidates.
+# The bits are written out, not imported: this module imports no warp, since mfsc_jax (through
+# envs) runs on machines without it (tests/test_metaworld_env.py checks them against the enum).
 ITERATION_CAPS = (1 << 9) | (1 << 10)
 EPA_HORIZON = 1 << 8
 DROPPING_OVERFLOWS = ~(ITERATION_CAPS | EPA_HORIZON)

@@ -238,6 +238,19 @@ def test_scripted_window_open(window):
   assert _run_scripted(*window, max_steps=120).all()
 
 
+def test_overflow_flags_are_mujoco_warps_own():
+  # envs.core writes MJX-Warp's overflow bits out (it imports no warp): they must be the enum's,
+  # and every flag but the iteration caps and EPA's horizon must be named as a buffer flag
+  from mujoco.mjx.third_party.mujoco_warp import OverflowType
+
+  from envs import core
+
+  assert core.ITERATION_CAPS == OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS
+  assert core.EPA_HORIZON == OverflowType.EPA_HORIZON
+  buffers = {int(f.value): f.name for f in OverflowType if f.value & core.DROPPING_OVERFLOWS}
+  assert core.OVERFLOW_NAMES == buffers
+
+
 def test_dropped_rows_and_contacts_are_reported_per_control_step():
   # njmax 16 and a contact pool of 1 contact per world: the hand pressed into the table asks for
   # more of both (MJX-Warp drops the rest); lifted, it asks for fewer. max_dropped comes from
