@@ -28,10 +28,9 @@ Prints a markdown table; ``--out DIR`` also writes view_visibility.csv.
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import sys
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional
 
 import numpy as np
 
@@ -52,11 +51,9 @@ COLUMNS = (
 
 def _subtree(m, root: int) -> set:
   """Body ids of ``root`` and everything below it."""
-  out = {root}
-  for b in range(root + 1, m.nbody):  # a child's id is larger than its parent's
-    if int(m.body_parentid[b]) in out:
-      out.add(b)
-  return out
+  from envs.metaworld.model import in_subtree
+
+  return {b for b in range(m.nbody) if in_subtree(m, b, root)}
 
 
 def _robot_root(m) -> int:
@@ -136,11 +133,12 @@ def measure(task: str, episodes: int, steps: int, size: int, seed: int = 0) -> L
         ren.update_scene(d, camera=v, scene_option=opt)
         seg = ren.render()
         gid = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
-        for k in ("object", "gripper"):
-          frac = float(geom_in[k][gid].mean())  # gid -1 indexes the trailing False
+        masks = {k: in_k[gid] for k, in_k in geom_in.items()}  # gid -1: the trailing False
+        for k, mask in masks.items():
+          frac = float(mask.mean())
           sums[v][f"{k}_px"] += frac
           sums[v][f"{k}_seen"] += int(frac > 0)
-        mask = geom_in["object"][gid]
+        mask = masks["object"]
         if mask.any():
           c = np.array([pix_r[mask].mean(), pix_c[mask].mean()])
           if last[v] is not None:
@@ -170,14 +168,6 @@ def measure(task: str, episodes: int, steps: int, size: int, seed: int = 0) -> L
   ]
 
 
-def markdown(rows: Sequence[dict]) -> str:
-  lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-  for r in rows:
-    cells = [f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in COLUMNS]
-    lines.append("| " + " | ".join(cells) + " |")
-  return "\n".join(lines)
-
-
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(
     prog="python -m experiments.view_visibility",
@@ -204,16 +194,17 @@ def main(argv: Optional[List[str]] = None) -> int:
   for name, v, lo, hi in limits:
     if not lo <= v <= hi:
       p.exit(2, f"error: --{name} {v} is out of range ({lo}..{hi})\n")
+  from experiments import common
+
   rows = []
   for t in a.task:
-    rows += measure(t, a.episodes, a.steps, a.size)
-    print(markdown([r for r in rows if r["task"] == t]), flush=True)
+    task_rows = measure(t, a.episodes, a.steps, a.size)
+    print("\n".join(common.markdown_rows(task_rows, COLUMNS)), flush=True)
+    rows += task_rows
   if a.out:
-    os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, "view_visibility.csv"), "w", newline="") as f:
-      w = csv.DictWriter(f, fieldnames=COLUMNS)
-      w.writeheader()
-      w.writerows(rows)
+    print(
+      f"wrote {common.write_rows_csv(rows, COLUMNS, os.path.join(a.out, 'view_visibility.csv'))}"
+    )
   return 0
 
 

@@ -7,6 +7,7 @@ import pytest
 
 from envs.metaworld import native, tasks
 from envs.metaworld.model import build_mj_model
+from experiments import common
 from experiments import view_visibility as vv
 
 
@@ -56,7 +57,7 @@ def test_measure_rows():
     assert 0.0 <= r["object_shift"] <= r["object_travel"] + 1e-9 <= 3 * 16 * 2**0.5
   # the three cameras see the scene from different places: their object coverage differs
   assert len({round(r["object_px"], 6) for r in rows}) == 3
-  table = vv.markdown(rows)
+  table = "\n".join(common.markdown_rows(rows, vv.COLUMNS))
   assert table.count("\n") == 4 and "| view2 |" in table
 
 

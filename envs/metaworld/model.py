@@ -179,7 +179,7 @@ def build(
   static = np.array([], np.int64)
   if moved is not None:
     # static geoms of the moved body's subtree (root of a world-welded subtree).
-    sub = [b for b in range(m.nbody) if _in_subtree(m, b, moved)]
+    sub = [b for b in range(m.nbody) if in_subtree(m, b, moved)]
     static = np.array(
       [
         g
@@ -202,7 +202,8 @@ def build(
   )
 
 
-def _in_subtree(m: mujoco.MjModel, b: int, root: int) -> bool:
+def in_subtree(m: mujoco.MjModel, b: int, root: int) -> bool:
+  """True if body ``b`` is ``root`` or below it (every body is below the world, 0)."""
   while b > 0:
     if b == root:
       return True
